@@ -1,0 +1,310 @@
+"""Twin-image removal: ADMM with an anisotropic total-variation prior.
+
+Problem (the paper's model, fidelity on differences so that the frame's pedestal and DC do
+not matter)::
+
+    minimise_x  1/2 ||D (A x - b)||_2^2 + tau ||D x||_1
+
+with ``A`` the FZA convolution at the focused distance and ``D`` periodic forward differences.
+Splitting ``q = D A x`` (fidelity) and ``w = D x`` (prior) with penalties ``eta`` and ``mu``,
+multipliers ``y_q``, ``y_w`` and dual step ``beta`` in (0, (1 + sqrt 5)/2) gives closed-form
+subproblems:
+
+    x:  (eta A^T D^T D A + mu D^T D) x = A^T D^T (eta q + y_q) + D^T (mu w + y_w)
+        diagonal in Fourier: denominator |D|^2 (eta G^2 + mu), zero only at DC, where x is
+        unobservable (differences remove it) and is set to 0;
+    q:  (D b + eta D A x - y_q) / (1 + eta);
+    w:  soft-threshold(D x - y_w / mu, tau / mu);
+    y:  y_q += beta eta (q - D A x),   y_w += beta mu (w - D x).
+
+Everything but the soft threshold is linear and shift-invariant, so ``q`` and ``y_q`` live in
+the Fourier domain and never need a transform: one iteration costs one forward and one
+inverse real FFT plus elementwise work.
+
+Scale: :func:`normalise_measurement` divides the frame by the RMS of its band-passed part
+(DC and the lowest frequencies removed), and the transfer function is divided by its peak
+fringe gain, so one ``tau`` serves any exposure, bit depth and frame size.
+
+Each iteration records the objective and the primal and dual residuals; the solver stops
+when both residuals fall below ``tol`` (relative) or when any value stops being finite, in
+which case the last finite iterate is returned with status ``"non_finite"``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from .operators import (
+    difference_symbols,
+    forward_difference,
+    forward_difference_adjoint,
+    half_spectrum_weights,
+    irfft2,
+    laplacian_symbol,
+    rfft2,
+)
+from .optics import CameraModel, fringe_gain, transfer_function
+
+FloatArray = npt.NDArray[np.floating[Any]]
+ComplexArray = npt.NDArray[np.complexfloating[Any, Any]]
+
+GOLDEN_STEP = (1.0 + math.sqrt(5.0)) / 2.0
+
+
+@dataclasses.dataclass(frozen=True)
+class ADMMParams:
+    """Regularisation ``tau``, penalties ``mu`` (prior split) and ``eta`` (fidelity split),
+    dual step ``beta``, iteration cap and relative residual tolerance."""
+
+    tau: float = 0.3
+    mu: float = 1.0
+    eta: float = 1.0
+    beta: float = 1.0
+    iterations: int = 20
+    tol: float = 1e-4
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.tau) and self.tau >= 0):
+            raise ValueError(f"ADMM tau must be >= 0, got {self.tau}")
+        for name in ("mu", "eta"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"ADMM {name} must be positive, got {v}")
+        if not (0 < self.beta < GOLDEN_STEP):
+            raise ValueError(f"ADMM beta must lie in (0, {GOLDEN_STEP:.3f}), got {self.beta}")
+        if self.iterations < 0:
+            raise ValueError(f"ADMM iterations must be >= 0, got {self.iterations}")
+
+
+@dataclasses.dataclass(frozen=True)
+class IterationStats:
+    objective: float
+    primal_residual: float
+    dual_residual: float
+
+
+@dataclasses.dataclass
+class ADMMResult:
+    """The reconstruction ``x`` (zero mean, in units of the normalised measurement),
+    per-iteration statistics, why the solver stopped, and the dual state for warm starts."""
+
+    x: FloatArray
+    history: list[IterationStats]
+    status: str  # "converged" | "max_iterations" | "non_finite"
+    iterations: int
+    state: dict[str, Any] = dataclasses.field(default_factory=dict, repr=False)
+
+
+@dataclasses.dataclass(frozen=True)
+class TVDeconvolution:
+    """The problem ``1/2 ||D (A x - b)||^2 + tau ||D x||_1`` on the half spectrum.
+
+    ``spectrum`` is ``rfft2(b)``; ``transfer`` the real half-spectrum ``G`` of ``A``.
+    """
+
+    spectrum: ComplexArray
+    transfer: FloatArray
+    shape: tuple[int, int]
+    tau: float
+
+    def objective(self, x: FloatArray) -> float:
+        dy, dx = difference_symbols(self.shape, self.spectrum.dtype)
+        resid = self.transfer * rfft2(x) - self.spectrum
+        weights = half_spectrum_weights(self.shape, self.transfer.dtype)
+        fidelity = float(np.sum(weights * (np.abs(dy * resid) ** 2 + np.abs(dx * resid) ** 2)))
+        return 0.5 * fidelity + self.tau * float(np.sum(np.abs(forward_difference(x))))
+
+
+def fringe_rms(spectrum: ComplexArray, shape: tuple[int, int], low_cut: int = 2) -> float:
+    """RMS of the band-passed measurement: frequencies within ``low_cut`` bins of DC (the
+    pedestal, vignetting, ambient gradients) excluded, by Parseval on the half spectrum."""
+    rows, _ = shape
+    weights = half_spectrum_weights(shape, np.float64)
+    power = weights * np.abs(spectrum.astype(np.complex128)) ** 2
+    ky = np.minimum(np.arange(rows), rows - np.arange(rows))[:, None]
+    kx = np.arange(spectrum.shape[1])[None, :]
+    power = np.where(np.hypot(ky, kx) <= low_cut, 0.0, power)
+    return math.sqrt(float(np.sum(power)) / (rows * shape[1]))
+
+
+def normalise_measurement(frame: FloatArray, dtype: npt.DTypeLike = np.float32) -> tuple[ComplexArray, float]:
+    """Half spectrum of ``(frame - mean) / fringe_rms`` and the scale used (0 for a frame
+    with no fringe signal at all, which then stays all zero)."""
+    spec = rfft2(np.asarray(frame, dtype=dtype))
+    spec[0, 0] = 0.0
+    scale = fringe_rms(spec, frame.shape)
+    if scale > 0 and math.isfinite(scale):
+        spec *= np.asarray(1.0 / scale, dtype=spec.real.dtype)
+    else:
+        spec[...] = 0.0
+        scale = 0.0
+    return spec, scale
+
+
+def solve_tv_admm(
+    problem: TVDeconvolution,
+    params: ADMMParams,
+    x0: FloatArray | None = None,
+    state: dict[str, Any] | None = None,
+) -> ADMMResult:
+    """Run ADMM on ``problem`` from ``x0`` (default zero) and optional dual ``state``.
+
+    Implemented in scaled form (``u_q = y_q / eta``, ``u_w = y_w / mu``), with the
+    fidelity split ``q`` and its multiplier on the half spectrum. Floating-point warnings
+    are silenced inside: a non-finite value is detected after each iteration and stops it.
+    """
+    with np.errstate(all="ignore"):
+        return _solve(problem, params, x0, state)
+
+
+def _solve(
+    problem: TVDeconvolution,
+    params: ADMMParams,
+    x0: FloatArray | None,
+    state: dict[str, Any] | None,
+) -> ADMMResult:
+    shape = problem.shape
+    rdtype = problem.transfer.dtype
+    cdtype = problem.spectrum.dtype
+    one = rdtype.type(1)
+    eta, mu, beta = rdtype.type(params.eta), rdtype.type(params.mu), rdtype.type(params.beta)
+    thresh = rdtype.type(params.tau / params.mu)
+    dy, dx = difference_symbols(shape, cdtype)
+    ay, ax = dy * problem.transfer, dx * problem.transfer  # symbols of D_y A and D_x A
+    ay_h, ax_h = np.conj(ay), np.conj(ax)
+    denom = laplacian_symbol(shape, rdtype) * (eta * problem.transfer**2 + mu)
+    denom[0, 0] = 1.0  # DC: x's mean is unobservable; its numerator is 0, so X[0, 0] = 0
+    k_fid = (eta / denom).astype(rdtype)
+    k_tv = (mu / denom).astype(rdtype)
+    c_b, c_ax = one / (one + eta), eta / (one + eta)
+    db_y, db_x = dy * problem.spectrum, dx * problem.spectrum  # D b
+    cb_y, cb_x = c_b * db_y, c_b * db_x
+    hnorm2 = _half_spectrum_norm2(shape)
+
+    if x0 is None:
+        X = np.zeros_like(problem.spectrum)
+        x = np.zeros(shape, dtype=rdtype)
+    else:
+        x = np.ascontiguousarray(x0, dtype=rdtype)
+        X = rfft2(x)
+        X[0, 0] = 0.0
+    state = dict(state or {})
+    uq_y = np.array(state.get("uq_y", np.zeros_like(X)), dtype=cdtype)
+    uq_x = np.array(state.get("uq_x", np.zeros_like(X)), dtype=cdtype)
+    uw = np.array(state.get("uw", np.zeros((2, *shape), dtype=rdtype)), dtype=rdtype)
+    dax_y, dax_x = ay * X, ax * X
+    q_y = cb_y + c_ax * (dax_y - uq_y)
+    q_x = cb_x + c_ax * (dax_x - uq_x)
+    dxs = forward_difference(x)
+    w = _shrink(dxs - uw, thresh)
+    clipped = np.empty_like(w)
+    rw = np.empty_like(w)
+
+    history: list[IterationStats] = []
+    status = "max_iterations"
+    iterations = 0
+    b_norm = math.sqrt(hnorm2(db_y) + hnorm2(db_x)) or 1.0
+    for _ in range(params.iterations):
+        x_prev = x
+        # x-step: the prior's part takes one forward FFT, the solve is diagonal.
+        X = rfft2(forward_difference_adjoint(w + uw))
+        X *= k_tv
+        X += (ay_h * (q_y + uq_y) + ax_h * (q_x + uq_x)) * k_fid
+        X[0, 0] = 0.0
+        x = irfft2(X, shape).astype(rdtype, copy=False)
+        dax_y, dax_x = ay * X, ax * X
+        dxs = forward_difference(x)
+        # q-step on the half spectrum, w-step by soft threshold.
+        q_prev_y, q_prev_x, w_prev = q_y, q_x, w
+        q_y = cb_y + c_ax * (dax_y - uq_y)
+        q_x = cb_x + c_ax * (dax_x - uq_x)
+        # w = shrink(v) = v - clip(v); its primal residual w - Dx is -(u_w + clip(v)).
+        clipped = np.subtract(dxs, uw, out=clipped)
+        np.clip(clipped, -thresh, thresh, out=clipped)
+        rw = np.add(uw, clipped, out=rw)
+        np.negative(rw, out=rw)
+        w = dxs + rw
+        # scaled multipliers
+        rq_y, rq_x = q_y - dax_y, q_x - dax_x
+        uq_y += beta * rq_y
+        uq_x += beta * rq_x
+        uw += beta * rw
+        iterations += 1
+
+        primal = math.sqrt(hnorm2(rq_y) + hnorm2(rq_x) + _norm2(rw))
+        w_prev -= w
+        dual = math.sqrt(
+            float(eta) ** 2 * (hnorm2(q_y - q_prev_y) + hnorm2(q_x - q_prev_x))
+            + float(mu) ** 2 * _norm2(w_prev)
+        )
+        fidelity = hnorm2(dax_y - db_y) + hnorm2(dax_x - db_x)
+        objective = 0.5 * fidelity + params.tau * float(np.abs(dxs).sum(dtype=np.float64))
+        if not (math.isfinite(primal) and math.isfinite(dual) and math.isfinite(objective)):
+            x = x_prev
+            status = "non_finite"
+            break
+        history.append(IterationStats(objective, primal / b_norm, dual / b_norm))
+        if primal <= params.tol * b_norm and dual <= params.tol * b_norm:
+            status = "converged"
+            break
+    return ADMMResult(
+        x=x,
+        history=history,
+        status=status,
+        iterations=iterations,
+        state={"uq_y": uq_y, "uq_x": uq_x, "uw": uw},
+    )
+
+
+def _norm2(a: FloatArray) -> float:
+    flat = a.reshape(-1)
+    return float(np.dot(flat, flat))
+
+
+def _half_spectrum_norm2(shape: tuple[int, int]) -> Any:
+    """``z -> sum(weights * |z|^2)`` by BLAS dot products instead of a weighted pass."""
+    rows, cols = shape
+    scale = 1.0 / (rows * cols)
+    even = cols % 2 == 0
+
+    def norm2(z: ComplexArray) -> float:
+        total = 2.0 * float(np.vdot(z, z).real)
+        total -= float(np.vdot(z[:, 0], z[:, 0]).real)
+        if even and z.shape[1] > 1:
+            total -= float(np.vdot(z[:, -1], z[:, -1]).real)
+        return total * scale
+
+    return norm2
+
+
+def _shrink(v: FloatArray, t: Any) -> FloatArray:
+    """Soft threshold ``sign(v) max(|v| - t, 0)`` as ``v - clip(v, -t, t)``."""
+    return v - np.clip(v, -t, t)
+
+
+def reconstruct(
+    frame: FloatArray,
+    camera: CameraModel,
+    distance_mm: float,
+    params: ADMMParams | None = None,
+    x0: FloatArray | None = None,
+    dtype: npt.DTypeLike = np.float32,
+    spectrum: tuple[ComplexArray, float] | None = None,
+) -> ADMMResult:
+    """Normalise ``frame`` and remove the twin image by TV-ADMM at ``distance_mm``.
+
+    ``spectrum`` may pass a precomputed :func:`normalise_measurement` of the frame.
+    """
+    params = ADMMParams() if params is None else params
+    frame = np.asarray(frame)
+    shape = (int(frame.shape[0]), int(frame.shape[1]))
+    spec, _ = normalise_measurement(frame, dtype) if spectrum is None else spectrum
+    g = transfer_function(camera, distance_mm, shape, dtype=dtype, include_dc=False)
+    g *= np.asarray(1.0 / fringe_gain(camera, distance_mm), dtype=g.dtype)
+    problem = TVDeconvolution(spec, g, shape, params.tau)
+    return solve_tv_admm(problem, params, x0=x0)

@@ -1,0 +1,258 @@
+"""Autofocus: find the object distance whose back propagation is sharpest.
+
+Depth enters the model only through ``r1'^2 = (1 + d/z)^2 r1^2``, so searches run in the
+variable ``s = (1 + d/z)^2`` (the squared shadow magnification), in which the focus curve is
+close to symmetric about its peak.
+
+Strategies
+----------
+``sweep``  the paper's reference: every plane from ``z_min`` to ``z_max`` in steps of
+           ``step_mm`` (5 mm over 100..400 mm is 61 planes); the peak of the curve wins.
+``fast``   a coarse grid of ``coarse_planes`` planes uniform in ``s``, then a bounded Brent
+           search (scipy) between the neighbours of the best coarse plane. Composite
+           metrics are normalised with the coarse grid's min and max, a fixed affine map,
+           so Brent sees one consistent function. Falls back to the sweep when the coarse
+           peak sits at the edge of the range, the curve is flat, or a second local maximum
+           comes within ``ambiguity`` of the peak.
+
+Each plane costs one multiply and one inverse real FFT (:class:`BackPropagator`) plus the
+metric; planes are cached, so no distance is evaluated twice.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import scipy.optimize
+
+from . import metrics as M
+from .backprop import BackPropagator
+
+FloatArray = npt.NDArray[np.floating[Any]]
+
+
+@dataclasses.dataclass(frozen=True)
+class FocusResult:
+    """Outcome of a focus search.
+
+    ``distances_mm``/``scores`` hold every evaluated plane sorted by distance, the scores of
+    composites normalised as the strategy normalised them; ``planes_evaluated`` counts the
+    back propagations done; ``fallback`` says why a fast search fell back to the sweep.
+    """
+
+    distance_mm: float
+    distances_mm: FloatArray
+    scores: FloatArray
+    planes_evaluated: int
+    strategy: str
+    metric: str
+    fallback: str | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "distance_mm": self.distance_mm,
+            "strategy": self.strategy,
+            "metric": self.metric,
+            "planes_evaluated": self.planes_evaluated,
+            "fallback": self.fallback,
+            "curve": {
+                "distance_mm": [float(z) for z in self.distances_mm],
+                "score": [float(s) for s in self.scores],
+            },
+        }
+
+
+class PlaneScorer:
+    """Base-metric values of back-propagated planes, cached per distance."""
+
+    def __init__(self, propagator: BackPropagator, metric: str) -> None:
+        self.propagator = propagator
+        self.metric = metric
+        self.bases = M.base_metrics(metric)
+        self.cache: dict[float, dict[str, float]] = {}
+
+    def __call__(self, distance_mm: float) -> dict[str, float]:
+        key = float(distance_mm)
+        if key not in self.cache:
+            plane = self.propagator.refocus(key)
+            self.cache[key] = M.evaluate(self.bases, plane)
+        return self.cache[key]
+
+    def curve(self, distances: npt.ArrayLike) -> dict[str, FloatArray]:
+        values = [self(float(z)) for z in np.asarray(distances, dtype=np.float64)]
+        return {b: np.array([v[b] for v in values]) for b in self.bases}
+
+    def evaluated(self) -> tuple[FloatArray, dict[str, FloatArray]]:
+        zs = np.array(sorted(self.cache))
+        return zs, self.curve(zs)
+
+
+def _check_range(z_min: float, z_max: float) -> None:
+    if not (math.isfinite(z_min) and math.isfinite(z_max) and 0 < z_min < z_max):
+        raise ValueError(f"focus range must satisfy 0 < z_min < z_max, got {z_min}, {z_max}")
+
+
+def sweep_distances(z_min: float, z_max: float, step_mm: float) -> FloatArray:
+    _check_range(z_min, z_max)
+    if not step_mm > 0:
+        raise ValueError(f"sweep step must be positive, got {step_mm}")
+    n = math.floor((z_max - z_min) / step_mm + 1e-9) + 1
+    return z_min + step_mm * np.arange(n)
+
+
+def sweep(
+    propagator: BackPropagator,
+    metric: str = "wtn",
+    z_range_mm: tuple[float, float] = (100.0, 400.0),
+    step_mm: float = 5.0,
+    scorer: PlaneScorer | None = None,
+) -> FocusResult:
+    """The exhaustive reference search on a regular grid of distances."""
+    scorer = PlaneScorer(propagator, metric) if scorer is None else scorer
+    zs = sweep_distances(*z_range_mm, step_mm)
+    scores = M.combine(metric, scorer.curve(zs))
+    best = int(np.argmax(scores))
+    return FocusResult(
+        distance_mm=float(zs[best]),
+        distances_mm=zs,
+        scores=scores,
+        planes_evaluated=len(scorer.cache),
+        strategy="sweep",
+        metric=metric,
+    )
+
+
+def _s_of_z(d: float, z: FloatArray | float) -> Any:
+    return (1.0 + d / np.asarray(z)) ** 2
+
+
+def _z_of_s(d: float, s: float) -> float:
+    return d / (math.sqrt(s) - 1.0)
+
+
+def _local_maxima(values: FloatArray) -> list[int]:
+    n = len(values)
+    return [
+        i
+        for i in range(n)
+        if (i == 0 or values[i] >= values[i - 1]) and (i == n - 1 or values[i] >= values[i + 1])
+    ]
+
+
+def fast_search(
+    propagator: BackPropagator,
+    metric: str = "wtn",
+    z_range_mm: tuple[float, float] = (100.0, 400.0),
+    coarse_planes: int = 7,
+    max_refine_planes: int = 9,
+    tolerance: float = 1e-3,
+    ambiguity: float = 0.9,
+    fallback_step_mm: float = 5.0,
+    hint_mm: float | None = None,
+) -> FocusResult:
+    """Coarse grid in ``s = (1 + d/z)^2``, then bounded Brent; falls back to the sweep.
+
+    ``tolerance`` is the relative distance precision Brent aims for. With ``hint_mm`` (the
+    distance found in the previous frame of a live stream) the coarse grid first spans only
+    +-10 % around the hint; a peak at that grid's edge widens it to the whole range.
+    """
+    z_min, z_max = z_range_mm
+    _check_range(z_min, z_max)
+    d = propagator.camera.mask_distance_mm
+    scorer = PlaneScorer(propagator, metric)
+    if hint_mm is not None and z_min < hint_mm < z_max:
+        near = (max(z_min, hint_mm / 1.1), min(z_max, hint_mm * 1.1))
+        result = _fast_in(scorer, metric, near, 5, max_refine_planes, tolerance, ambiguity, d)
+        if result is not None and result.fallback is None:
+            return dataclasses.replace(result, strategy="fast-hint")
+    result = _fast_in(scorer, metric, z_range_mm, coarse_planes, max_refine_planes, tolerance, ambiguity, d)
+    if result is not None and result.fallback is None:
+        return result
+    reason = "edge" if result is None else result.fallback
+    full = sweep(propagator, metric, z_range_mm, fallback_step_mm, scorer=scorer)
+    return dataclasses.replace(full, strategy="fast->sweep", fallback=reason)
+
+
+def _fast_in(
+    scorer: PlaneScorer,
+    metric: str,
+    z_range_mm: tuple[float, float],
+    coarse_planes: int,
+    max_refine_planes: int,
+    tolerance: float,
+    ambiguity: float,
+    d: float,
+) -> FocusResult | None:
+    z_min, z_max = z_range_mm
+    s_grid = np.linspace(_s_of_z(d, z_max), _s_of_z(d, z_min), max(coarse_planes, 3))
+    z_grid = np.array([_z_of_s(d, s) for s in s_grid])
+    base = scorer.curve(z_grid)
+    bounds = {b: (float(np.min(v)), float(np.max(v))) for b, v in base.items()}
+    coarse = M.combine(metric, base, bounds)
+    best = int(np.argmax(coarse))
+
+    def finish(z: float, fallback: str | None) -> FocusResult:
+        zs, curves = scorer.evaluated()
+        return FocusResult(
+            distance_mm=z,
+            distances_mm=zs,
+            scores=M.combine(metric, curves, bounds),
+            planes_evaluated=len(scorer.cache),
+            strategy="fast",
+            metric=metric,
+            fallback=fallback,
+        )
+
+    span = float(np.max(coarse) - np.min(coarse))
+    if not span > 0:
+        return finish(float(z_grid[best]), "flat")
+    floor = float(np.min(coarse))
+    rivals = [i for i in _local_maxima(coarse) if abs(i - best) > 1]
+    if any(coarse[i] - floor >= ambiguity * (coarse[best] - floor) for i in rivals):
+        return finish(float(z_grid[best]), "ambiguous")
+
+    def objective(s: float) -> float:
+        z = _z_of_s(d, s)
+        values = scorer(z)
+        return -float(M.combine(metric, {b: [values[b]] for b in values}, bounds)[0])
+
+    # A coarse peak at the grid's edge is refined towards its one neighbour; only a refined
+    # peak that still sits on the range bound sends the search to the sweep.
+    s_lo = float(s_grid[max(best - 1, 0)])
+    s_hi = float(s_grid[min(best + 1, len(s_grid) - 1)])
+    s_best = float(s_grid[best])
+    # Relative precision in z maps to precision in s: ds/s = 2 (d/z) / (1 + d/z) dz/z.
+    xatol = tolerance * 2.0 * (math.sqrt(s_best) - 1.0) / math.sqrt(s_best) * s_best
+    opt = scipy.optimize.minimize_scalar(
+        objective,
+        bounds=(s_lo, s_hi),
+        method="bounded",
+        options={"xatol": xatol, "maxiter": max_refine_planes},
+    )
+    s_found = float(opt.x)
+    # Brent's returned point was evaluated; keep the best of it and the coarse peak.
+    z_found = _z_of_s(d, s_found)
+    if objective(s_found) > -coarse[best]:
+        s_found, z_found = s_best, float(z_grid[best])
+    at_bound = min(s_found - s_grid[0], s_grid[-1] - s_found) <= 2.0 * xatol
+    return finish(z_found, "edge" if at_bound else None)
+
+
+def autofocus(
+    propagator: BackPropagator,
+    strategy: str = "fast",
+    metric: str = "wtn",
+    z_range_mm: tuple[float, float] = (100.0, 400.0),
+    step_mm: float = 5.0,
+    hint_mm: float | None = None,
+) -> FocusResult:
+    """Dispatch to :func:`sweep` or :func:`fast_search`."""
+    if strategy == "sweep":
+        return sweep(propagator, metric, z_range_mm, step_mm)
+    if strategy == "fast":
+        return fast_search(propagator, metric, z_range_mm, fallback_step_mm=step_mm, hint_mm=hint_mm)
+    raise ValueError(f"unknown focus strategy {strategy!r}; known: sweep, fast")

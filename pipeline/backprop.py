@@ -1,0 +1,68 @@
+"""Back propagation (BP): refocus an FZA frame to any object distance.
+
+The paper refocuses with ``H = i exp(-i pi r1'^2 rho^2)``. For a real frame and a radially
+symmetric ``H``, the real part of the back propagation is the frame filtered by
+``Re H = sin(pi r1'^2 rho^2)``, which is (up to the gain ``r1'^2 / 2`` and the DC term) the
+FZA's own real transfer function: BP is the adjoint of the forward model. The in-focus image
+is ``O/2`` plus the defocused twin image ``O * cos(2 pi r1'^2 rho^2)``, which ADMM later removes.
+
+:class:`BackPropagator` takes the frame's half spectrum once; each distance then costs one
+multiply and one inverse real FFT. The filter is normalised to unit peak gain so that
+planes at different distances are comparable by any sharpness metric.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from .operators import irfft2, rfft2
+from .optics import CameraModel, fringe_gain, transfer_function
+
+FloatArray = npt.NDArray[np.floating[Any]]
+
+
+def backprop_filter(
+    camera: CameraModel, distance_mm: float, shape: tuple[int, int], dtype: npt.DTypeLike = np.float32
+) -> FloatArray:
+    """Unit-gain real BP filter on the half spectrum: the fringe part of the FZA transfer
+    function (DC removed) divided by its peak gain ``r1'^2 / (2 p^2)``."""
+    g = transfer_function(camera, distance_mm, shape, dtype=dtype, include_dc=False)
+    g *= np.asarray(1.0 / fringe_gain(camera, distance_mm), dtype=g.dtype)
+    g[0, 0] = 0.0  # the sampled fringe has a small mean; the pedestal carries no focus
+    return g
+
+
+class BackPropagator:
+    """Back propagation of one frame to many distances, reusing the frame's FFT.
+
+    Parameters
+    ----------
+    frame: 2-D real array (any scale; the pedestal is irrelevant, the filter has no DC).
+    camera: the camera model; its pitch is used, the frame's own shape is the grid.
+    dtype: working precision (float32 is ample for refocusing).
+    """
+
+    def __init__(self, frame: FloatArray, camera: CameraModel, dtype: npt.DTypeLike = np.float32) -> None:
+        frame = np.asarray(frame)
+        if frame.ndim != 2:
+            raise ValueError(f"frame must be 2-D, got shape {frame.shape}")
+        self.camera = camera
+        self.shape: tuple[int, int] = (int(frame.shape[0]), int(frame.shape[1]))
+        self.dtype = np.dtype(dtype)
+        self.spectrum = rfft2(frame.astype(self.dtype, copy=False))
+        self.spectrum[0, 0] = 0.0
+
+    def filter(self, distance_mm: float) -> FloatArray:
+        return backprop_filter(self.camera, distance_mm, self.shape, self.dtype)
+
+    def refocus(self, distance_mm: float) -> FloatArray:
+        """The real BP image at ``distance_mm`` (same shape as the frame)."""
+        return irfft2(self.spectrum * self.filter(distance_mm), self.shape)
+
+
+def backpropagate(frame: FloatArray, camera: CameraModel, distance_mm: float) -> FloatArray:
+    """One-off BP of ``frame`` to ``distance_mm``."""
+    return BackPropagator(frame, camera).refocus(distance_mm)

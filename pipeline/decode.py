@@ -1,0 +1,163 @@
+"""QR decoding of reconstructions through the established decoders.
+
+Decoders, by name: ``zbar`` (pyzbar), ``wechat`` (OpenCV contrib's ``wechat_qrcode``
+detector, without its CNN model files: traditional detection and the ZXing-derived decoder),
+``opencv`` (``cv2.QRCodeDetector``, several codes per image) and ``zxing`` (zxing-cpp, the
+maintained successor of the ZXing decoder the paper used; optional extra ``fzascan[zxing]``).
+They are tried in the configured order; by default decoding stops at the first decoder that
+finds a code, and codes are deduplicated by their text.
+
+Each :class:`Code` carries its text, the decoder that read it and its corner points in the
+image's pixel coordinates (x, y). Payloads are sensitive: nothing here logs them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+FloatArray = npt.NDArray[np.floating[Any]]
+GrayImage = npt.NDArray[np.uint8]
+
+
+@dataclasses.dataclass(frozen=True)
+class Code:
+    text: str
+    decoder: str
+    corners: tuple[tuple[float, float], ...] = ()
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"text": self.text, "decoder": self.decoder, "corners": [list(p) for p in self.corners]}
+
+
+def to_gray8(image: npt.ArrayLike, low_pct: float = 0.5, high_pct: float = 99.5) -> GrayImage:
+    """Stretch a real image to 8 bits between two percentiles; non-finite values and a flat
+    image give mid-grey rather than an error."""
+    img = np.asarray(image, dtype=np.float32)
+    finite = np.isfinite(img)
+    if not finite.all():
+        img = np.where(finite, img, np.float32(np.median(img[finite])) if finite.any() else 0.0)
+    if img.size == 0:
+        return np.zeros(img.shape, dtype=np.uint8)
+    lo, hi = np.percentile(img, [low_pct, high_pct])
+    if not hi > lo:
+        return np.full(img.shape, 128, dtype=np.uint8)
+    out = (img - lo) * np.float32(255.0 / (hi - lo))
+    return np.clip(out, 0, 255).astype(np.uint8)
+
+
+def _text(data: bytes) -> str:
+    return data.decode("utf-8", errors="replace")
+
+
+def decode_zbar(gray: GrayImage) -> list[Code]:
+    from pyzbar import pyzbar
+
+    out = []
+    for sym in pyzbar.decode(gray, symbols=[pyzbar.ZBarSymbol.QRCODE]):
+        corners = tuple((float(p.x), float(p.y)) for p in sym.polygon)
+        out.append(Code(_text(sym.data), "zbar", corners))
+    return out
+
+
+@functools.lru_cache(maxsize=1)
+def _wechat() -> Any:
+    return cv2.wechat_qrcode.WeChatQRCode()
+
+
+def decode_wechat(gray: GrayImage) -> list[Code]:
+    texts, points = _wechat().detectAndDecode(gray)
+    out = []
+    for text, pts in zip(texts, points, strict=False):
+        if text:
+            corners = tuple((float(x), float(y)) for x, y in np.asarray(pts).reshape(-1, 2))
+            out.append(Code(text, "wechat", corners))
+    return out
+
+
+@functools.lru_cache(maxsize=1)
+def _opencv() -> Any:
+    return cv2.QRCodeDetector()
+
+
+def decode_opencv(gray: GrayImage) -> list[Code]:
+    ok, texts, points, _ = _opencv().detectAndDecodeMulti(gray)
+    if not ok or points is None:
+        return []
+    out = []
+    for text, pts in zip(texts, points, strict=False):
+        if text:
+            corners = tuple((float(x), float(y)) for x, y in np.asarray(pts).reshape(-1, 2))
+            out.append(Code(text, "opencv", corners))
+    return out
+
+
+def decode_zxing(gray: GrayImage) -> list[Code]:
+    import zxingcpp
+
+    out = []
+    for res in zxingcpp.read_barcodes(gray, formats=zxingcpp.BarcodeFormat.QRCode):  # type: ignore[arg-type]
+        if not res.valid:
+            continue
+        pos = res.position
+        corners = tuple(
+            (float(p.x), float(p.y)) for p in (pos.top_left, pos.top_right, pos.bottom_right, pos.bottom_left)
+        )
+        out.append(Code(res.text, "zxing", corners))
+    return out
+
+
+def zxing_available() -> bool:
+    try:
+        import zxingcpp  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+DECODERS: dict[str, Callable[[GrayImage], list[Code]]] = {
+    "zbar": decode_zbar,
+    "wechat": decode_wechat,
+    "opencv": decode_opencv,
+    "zxing": decode_zxing,
+}
+
+DEFAULT_ORDER: tuple[str, ...] = ("zbar", "wechat", "opencv")
+
+
+def check_decoders(names: Sequence[str]) -> tuple[str, ...]:
+    """Validate a decoder order; ``zxing`` needs the optional zxing-cpp package."""
+    names = tuple(names)
+    if not names:
+        raise ValueError("at least one decoder must be configured")
+    for name in names:
+        if name not in DECODERS:
+            raise ValueError(f"unknown decoder {name!r}; known: {', '.join(DECODERS)}")
+        if name == "zxing" and not zxing_available():
+            raise ValueError("decoder 'zxing' needs the zxing-cpp package (pip install 'fzascan[zxing]')")
+    return names
+
+
+def decode(
+    image: FloatArray | GrayImage,
+    decoders: Sequence[str] = DEFAULT_ORDER,
+    stop_at_first: bool = True,
+) -> list[Code]:
+    """Decode every QR code a real image (any range) or an 8-bit image shows."""
+    arr = np.asarray(image)
+    gray: GrayImage = np.ascontiguousarray(arr if arr.dtype == np.uint8 else to_gray8(arr))
+    if gray.ndim != 2 or min(gray.shape) < 21:  # a version 1 symbol has 21 modules
+        return []
+    found: dict[str, Code] = {}
+    for name in decoders:
+        for code in DECODERS[name](gray):
+            found.setdefault(code.text, code)
+        if found and stop_at_first:
+            break
+    return list(found.values())

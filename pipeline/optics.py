@@ -1,0 +1,285 @@
+"""Camera model of an FZA lensless camera and its geometric transfer function.
+
+A scene point at distance ``z`` in front of a Fresnel zone aperture (FZA) that sits a
+distance ``d`` before the sensor casts the mask's shadow magnified by ``1 + d/z``. For a
+Gabor zone plate of zone radius ``r1`` the shadow is
+
+    T(r) = 1/2 + 1/2 cos(pi r^2 / r1'^2),     r1' = (1 + d/z) r1,
+
+and the frame is the convolution of the (inverted, demagnified) scene with T. Everything a
+reconstruction needs from the optics is the discrete transfer function of that convolution
+on the sensor grid, which is what this module builds.
+
+Sampling
+--------
+The zone pattern is a chirp: its local spatial frequency at radius r is r / r1'^2. Its
+Fourier transform is again a chirp, ``r1'^2 sin(pi r1'^2 rho^2)`` (plus the DC term), whose
+phase changes by ``2 pi r1'^2 rho d_rho`` between frequency samples. With N samples of pitch
+p along an axis:
+
+* the spatial pattern is free of aliasing when its frequency at the frame edge,
+  ``N p / (2 r1'^2)``, stays below Nyquist ``1 / (2 p)``, i.e. ``N <= r1'^2 / p^2``;
+* the analytic spectrum is free of aliasing when ``N >= r1'^2 / p^2``.
+
+Both presets (and most practical working sizes) have ``N < r1'^2 / p^2``: there the analytic
+chirp is aliased and the right discrete transfer function is the DFT of the sampled zone
+pattern (which is exactly the circular convolution the camera performs on the pixel grid).
+The pattern is separable, ``exp(i pi (x^2 + y^2) / r1'^2) = c(x) c(y)``, so the choice is made
+per axis and only two 1-D transforms are needed for any frame shape, square or not. At
+``N = r1'^2 / p^2`` (N even) both constructions agree exactly (a discrete Gauss sum), which the
+tests check.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from typing import Any, Literal
+
+import numpy as np
+import numpy.typing as npt
+
+MaskKind = Literal["gabor", "binary"]
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraModel:
+    """Geometry of an FZA camera. Lengths in millimetres.
+
+    Attributes
+    ----------
+    pitch_mm: pixel pitch of the (possibly binned) sensor.
+    zone_radius_mm: r1, radius of the first zone of the mask.
+    mask_distance_mm: d, distance from the mask to the sensor.
+    shape: sensor shape (rows, columns).
+    bit_depth: bits per pixel of the raw data.
+    mask: ``"gabor"`` (sinusoidal zone plate, the paper's model) or ``"binary"``
+        (the fabricated FZP; the reconstruction still uses the Gabor model).
+    name: preset name or a free label.
+    """
+
+    pitch_mm: float
+    zone_radius_mm: float
+    mask_distance_mm: float
+    shape: tuple[int, int] = (512, 512)
+    bit_depth: int = 12
+    mask: MaskKind = "gabor"
+    name: str = "custom"
+
+    def __post_init__(self) -> None:
+        for field in ("pitch_mm", "zone_radius_mm", "mask_distance_mm"):
+            value = getattr(self, field)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"camera {field} must be a positive finite number, got {value!r}")
+        if len(self.shape) != 2 or any(int(n) < 1 for n in self.shape):
+            raise ValueError(f"camera shape must be two positive integers, got {self.shape!r}")
+        object.__setattr__(self, "shape", (int(self.shape[0]), int(self.shape[1])))
+        if not (1 <= int(self.bit_depth) <= 32):
+            raise ValueError(f"camera bit_depth must be in 1..32, got {self.bit_depth!r}")
+        if self.mask not in ("gabor", "binary"):
+            raise ValueError(f"camera mask must be 'gabor' or 'binary', got {self.mask!r}")
+
+    # -- geometry ---------------------------------------------------------------------------
+    def magnification(self, distance_mm: float) -> float:
+        """Shadow magnification ``1 + d/z`` of the mask for a point at ``distance_mm``."""
+        _check_distance(distance_mm)
+        return 1.0 + self.mask_distance_mm / distance_mm
+
+    def shadow_zone_radius_mm(self, distance_mm: float) -> float:
+        """r1' = (1 + d/z) r1, the zone radius of the shadow on the sensor."""
+        return self.magnification(distance_mm) * self.zone_radius_mm
+
+    def distance_from_shadow_radius(self, shadow_radius_mm: float) -> float:
+        """Inverse of :meth:`shadow_zone_radius_mm`: the z whose shadow has radius r1'."""
+        ratio = shadow_radius_mm / self.zone_radius_mm
+        if ratio <= 1.0:
+            return math.inf
+        return self.mask_distance_mm / (ratio - 1.0)
+
+    def image_scale(self, distance_mm: float) -> float:
+        """Pinhole demagnification d/z: object millimetres to sensor millimetres."""
+        _check_distance(distance_mm)
+        return self.mask_distance_mm / distance_mm
+
+    def sampling_ratio(self, distance_mm: float) -> float:
+        """``r1'^2 / p^2``: the frame size at which both domains are exactly sampled."""
+        return self.shadow_zone_radius_mm(distance_mm) ** 2 / self.pitch_mm**2
+
+    def spatially_sampled(self, distance_mm: float, n: int | None = None) -> bool:
+        """True when the zone pattern over ``n`` pixels (default: the larger side) is
+        free of aliasing, i.e. ``n <= r1'^2 / p^2``."""
+        n = max(self.shape) if n is None else n
+        return n <= self.sampling_ratio(distance_mm)
+
+    def finest_zone_period_mm(self, distance_mm: float) -> float:
+        """Period of the zone pattern's finest fringe on the sensor (at the frame corner)."""
+        half_diagonal = 0.5 * self.pitch_mm * math.hypot(*self.shape)
+        return self.shadow_zone_radius_mm(distance_mm) ** 2 / half_diagonal
+
+    def binned(self, factor: int) -> CameraModel:
+        """The same camera read out with ``factor x factor`` binning (frame cropped to a
+        multiple of the factor)."""
+        if factor < 1:
+            raise ValueError(f"binning factor must be >= 1, got {factor}")
+        if factor == 1:
+            return self
+        rows, cols = self.shape
+        return dataclasses.replace(
+            self,
+            pitch_mm=self.pitch_mm * factor,
+            shape=(max(rows // factor, 1), max(cols // factor, 1)),
+            name=f"{self.name}/bin{factor}",
+        )
+
+    def with_shape(self, shape: tuple[int, int]) -> CameraModel:
+        return dataclasses.replace(self, shape=(int(shape[0]), int(shape[1])))
+
+    # -- serialisation ----------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "pitch_mm": self.pitch_mm,
+            "zone_radius_mm": self.zone_radius_mm,
+            "mask_distance_mm": self.mask_distance_mm,
+            "shape": list(self.shape),
+            "bit_depth": self.bit_depth,
+            "mask": self.mask,
+        }
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> CameraModel:
+        """Build a camera from a mapping with at least ``pitch_mm``, ``zone_radius_mm`` and
+        ``mask_distance_mm``; unknown keys are an error (they are usually typos)."""
+        if not isinstance(data, Mapping):
+            raise ValueError("camera description must be a JSON object")
+        required = ("pitch_mm", "zone_radius_mm", "mask_distance_mm")
+        missing = [k for k in required if k not in data]
+        if missing:
+            raise ValueError(f"camera description lacks {', '.join(missing)}")
+        known = {"name", "shape", "bit_depth", "mask", *required}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"camera description has unknown keys: {', '.join(unknown)}")
+        kwargs: dict[str, Any] = {k: data[k] for k in required}
+        for k in required:
+            if isinstance(kwargs[k], bool) or not isinstance(kwargs[k], (int, float)):
+                raise ValueError(f"camera {k} must be a number, got {kwargs[k]!r}")
+            kwargs[k] = float(kwargs[k])
+        if "shape" in data:
+            shape = data["shape"]
+            if not (isinstance(shape, (list, tuple)) and len(shape) == 2):
+                raise ValueError(f"camera shape must be [rows, columns], got {shape!r}")
+            kwargs["shape"] = (int(shape[0]), int(shape[1]))
+        if "bit_depth" in data:
+            kwargs["bit_depth"] = int(data["bit_depth"])
+        if "mask" in data:
+            kwargs["mask"] = data["mask"]
+        kwargs["name"] = str(data.get("name", "custom"))
+        return cls(**kwargs)
+
+
+PRESETS: dict[str, CameraModel] = {
+    # The paper's simulation: 10 um pixels, 512 x 512.
+    "paper-sim": CameraModel(
+        pitch_mm=0.010,
+        zone_radius_mm=0.3,
+        mask_distance_mm=2.5,
+        shape=(512, 512),
+        bit_depth=12,
+        name="paper-sim",
+    ),
+    # The Imaging Source DFM 37UX178 (Sony IMX178): 2.4 um pixels, 3072 x 2048, 12-bit.
+    "dfm37ux178": CameraModel(
+        pitch_mm=0.0024,
+        zone_radius_mm=0.3,
+        mask_distance_mm=2.5,
+        shape=(2048, 3072),
+        bit_depth=12,
+        name="dfm37ux178",
+    ),
+}
+
+
+def get_camera(name_or_mapping: str | Mapping[str, Any] | CameraModel) -> CameraModel:
+    """A preset by name, a camera from a mapping, or the camera itself."""
+    if isinstance(name_or_mapping, CameraModel):
+        return name_or_mapping
+    if isinstance(name_or_mapping, str):
+        try:
+            return PRESETS[name_or_mapping]
+        except KeyError:
+            raise ValueError(
+                f"unknown camera preset {name_or_mapping!r}; known: {', '.join(sorted(PRESETS))}"
+            ) from None
+    return CameraModel.from_dict(name_or_mapping)
+
+
+def _check_distance(distance_mm: float) -> None:
+    if not (math.isfinite(distance_mm) and distance_mm > 0):
+        raise ValueError(f"object distance must be a positive finite number, got {distance_mm!r}")
+
+
+# -- transfer function ----------------------------------------------------------------------
+def chirp_spectrum_1d(n: int, pitch_mm: float, shadow_radius_mm: float) -> npt.NDArray[np.complex128]:
+    """DFT (length ``n``, numpy order) of the 1-D chirp ``exp(i pi x^2 / r1'^2)`` sampled on a
+    circular grid centred on index 0, built in the domain that is adequately sampled.
+
+    Spatial domain when ``n <= r1'^2 / p^2`` (the pattern itself is sampled finely enough:
+    its DFT is the exact circular kernel), otherwise the analytic continuous transform
+    ``r1' e^{i pi/4} exp(-i pi r1'^2 u^2) / p`` sampled at ``u = k / (n p)``.
+    """
+    a2 = shadow_radius_mm**2
+    if n <= a2 / pitch_mm**2:
+        idx = np.arange(n)
+        x = np.where(idx <= n // 2, idx, idx - n) * pitch_mm
+        return np.fft.fft(np.exp(1j * np.pi * x * x / a2))
+    u = np.fft.fftfreq(n, d=pitch_mm)
+    return (math.sqrt(a2) / pitch_mm) * np.exp(1j * np.pi / 4) * np.exp(-1j * np.pi * a2 * u * u)
+
+
+def transfer_function(
+    camera: CameraModel,
+    distance_mm: float,
+    shape: tuple[int, int] | None = None,
+    *,
+    dtype: npt.DTypeLike = np.float32,
+    include_dc: bool = True,
+) -> npt.NDArray[np.floating[Any]]:
+    """Real rFFT-domain transfer function ``G`` of the Gabor FZA at ``distance_mm``.
+
+    ``irfft2(G * rfft2(o))`` is the circular convolution of ``o`` with the sampled shadow
+    ``T = 1/2 + 1/2 cos(pi r^2 / r1'^2)`` (sum over pixels, no area factor). ``G`` is real
+    because T is real and even. Shape ``(rows, cols // 2 + 1)``.
+
+    With ``include_dc=False`` the constant 1/2 of T is dropped; the fringe part alone is
+    ``1/2 Re(C_y C_x)``, of peak magnitude about ``r1'^2 / (2 p^2)``.
+    """
+    rows, cols = camera.shape if shape is None else shape
+    a = camera.shadow_zone_radius_mm(distance_mm)
+    cy = chirp_spectrum_1d(rows, camera.pitch_mm, a)
+    cx = chirp_spectrum_1d(cols, camera.pitch_mm, a)[: cols // 2 + 1]
+    # Re(cy cx) = Re cy Re cx - Im cy Im cx, as two real outer products in the target dtype.
+    g = np.multiply.outer(cy.real.astype(dtype), cx.real.astype(dtype))
+    g -= np.multiply.outer(cy.imag.astype(dtype), cx.imag.astype(dtype))
+    g *= 0.5
+    if include_dc:
+        g[0, 0] += 0.5 * rows * cols
+    return g
+
+
+def fringe_gain(camera: CameraModel, distance_mm: float) -> float:
+    """Peak gain ``r1'^2 / (2 p^2)`` of the fringe part of the transfer function."""
+    return camera.shadow_zone_radius_mm(distance_mm) ** 2 / (2.0 * camera.pitch_mm**2)
+
+
+def zone_pattern(
+    camera: CameraModel, distance_mm: float, shape: tuple[int, int] | None = None
+) -> npt.NDArray[np.float64]:
+    """The sampled shadow T on a grid centred in the frame (for display and tests)."""
+    rows, cols = camera.shape if shape is None else shape
+    a2 = camera.shadow_zone_radius_mm(distance_mm) ** 2
+    y = (np.arange(rows) - rows // 2) * camera.pitch_mm
+    x = (np.arange(cols) - cols // 2) * camera.pitch_mm
+    r2 = y[:, None] ** 2 + x[None, :] ** 2
+    return 0.5 + 0.5 * np.cos(np.pi * r2 / a2)

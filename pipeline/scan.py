@@ -1,0 +1,222 @@
+"""One frame in, one :class:`ScanResult` out: bin, autofocus, reconstruct, decode.
+
+Stages and their costs are timed separately. The frame is binned towards the resolution
+limit set by the zone plate's finest zone (``binning="auto"``), which is where most of the
+speed on the full-resolution sensor comes from: beyond ``b = r1'^2 / (N p^2)`` the zone
+pattern itself would alias on the binned grid, so finer pixels carry no more resolution.
+
+The reconstruction is rotated by 180 degrees before decoding and display, because the
+pinhole geometry inverts the scene on the sensor.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from .admm import ADMMParams, normalise_measurement, reconstruct
+from .autofocus import FocusResult, autofocus
+from .backprop import BackPropagator
+from .decode import DEFAULT_ORDER, Code, check_decoders, decode
+from .optics import CameraModel
+
+FloatArray = npt.NDArray[np.floating[Any]]
+
+
+class InvalidFrameError(ValueError):
+    """The frame cannot be scanned (wrong dimensionality, empty, non-finite values)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class ScanOptions:
+    z_range_mm: tuple[float, float] = (100.0, 400.0)
+    focus: str = "fast"  # "fast" | "sweep"
+    metric: str = "wtn"
+    sweep_step_mm: float = 5.0
+    admm: ADMMParams = dataclasses.field(default_factory=ADMMParams)
+    decoders: tuple[str, ...] = DEFAULT_ORDER
+    binning: int | str = "auto"
+    decode_backprop: bool = False
+    keep_images: bool = True
+
+    def __post_init__(self) -> None:
+        z0, z1 = self.z_range_mm
+        if not (math.isfinite(z0) and math.isfinite(z1) and 0 < z0 < z1):
+            raise ValueError(f"z range must satisfy 0 < min < max, got {self.z_range_mm}")
+        if self.focus not in ("fast", "sweep"):
+            raise ValueError(f"focus strategy must be 'fast' or 'sweep', got {self.focus!r}")
+        if not (isinstance(self.binning, int) and self.binning >= 1) and self.binning != "auto":
+            raise ValueError(f"binning must be 'auto' or an integer >= 1, got {self.binning!r}")
+        check_decoders(self.decoders)
+
+
+@dataclasses.dataclass
+class ScanResult:
+    """What a scan found in one frame.
+
+    ``distance_mm`` is the focused distance; ``codes`` the decoded QR codes (corners in the
+    coordinates of ``reconstruction``); ``quality`` numbers describing the focus and the
+    solver; ``timings_ms`` per stage. Images are kept for previews unless disabled.
+    """
+
+    sequence: int | None
+    distance_mm: float
+    codes: list[Code]
+    focus: FocusResult
+    quality: dict[str, Any]
+    timings_ms: dict[str, float]
+    binning: int
+    backprop_codes: list[Code] | None = None
+    backprop: FloatArray | None = dataclasses.field(default=None, repr=False)
+    reconstruction: FloatArray | None = dataclasses.field(default=None, repr=False)
+
+    def to_dict(self, include_curve: bool = True) -> dict[str, Any]:
+        focus = self.focus.to_dict()
+        if not include_curve:
+            focus.pop("curve")
+        out: dict[str, Any] = {
+            "sequence": self.sequence,
+            "distance_mm": self.distance_mm,
+            "codes": [c.to_dict() for c in self.codes],
+            "focus": focus,
+            "quality": self.quality,
+            "binning": self.binning,
+            "timings_ms": self.timings_ms,
+        }
+        if self.backprop_codes is not None:
+            out["backprop_codes"] = [c.to_dict() for c in self.backprop_codes]
+        return out
+
+
+def validate_frame(frame: npt.ArrayLike) -> FloatArray:
+    """The frame as float32, or :class:`InvalidFrameError` saying why it cannot be."""
+    arr = np.asarray(frame)
+    if arr.ndim == 3 and arr.shape[2] == 1:
+        arr = arr[:, :, 0]
+    if arr.ndim != 2:
+        raise InvalidFrameError(f"frame must be a 2-D array, got shape {arr.shape}")
+    if arr.size == 0:
+        raise InvalidFrameError("frame is empty")
+    if not (np.issubdtype(arr.dtype, np.number) or arr.dtype == np.bool_) or np.iscomplexobj(arr):
+        raise InvalidFrameError(f"frame must hold real numbers, got dtype {arr.dtype}")
+    out = arr.astype(np.float32)
+    if not np.isfinite(out).all():
+        bad = int(np.count_nonzero(~np.isfinite(out)))
+        raise InvalidFrameError(f"frame has {bad} non-finite pixel values (NaN, inf or overflow)")
+    return out
+
+
+def auto_binning(camera: CameraModel, shape: tuple[int, int], z_max_mm: float) -> int:
+    """Largest bin factor that keeps the zone pattern of the farthest plane sampled:
+    ``b <= r1'^2(z_max) / (N p^2)`` with N the frame's larger side."""
+    ratio = camera.sampling_ratio(z_max_mm) / max(shape)
+    return max(1, math.floor(ratio))
+
+
+def bin_frame(frame: FloatArray, factor: int) -> FloatArray:
+    """Mean over ``factor x factor`` blocks (the frame cropped to a multiple of the factor)."""
+    if factor <= 1:
+        return frame
+    rows, cols = (frame.shape[0] // factor) * factor, (frame.shape[1] // factor) * factor
+    if rows == 0 or cols == 0:
+        return frame
+    block = frame[:rows, :cols].reshape(rows // factor, factor, cols // factor, factor)
+    return block.mean(axis=(1, 3), dtype=np.float32)
+
+
+def scan(
+    frame: npt.ArrayLike,
+    camera: CameraModel,
+    options: ScanOptions | None = None,
+    sequence: int | None = None,
+    hint_mm: float | None = None,
+    x0: FloatArray | None = None,
+) -> ScanResult:
+    """Scan one frame. ``hint_mm`` starts the focus search near a previous distance and
+    ``x0`` warm-starts the reconstruction (both for live streams)."""
+    options = ScanOptions() if options is None else options
+    timings: dict[str, float] = {}
+    t = time.perf_counter()
+
+    def lap(stage: str) -> None:
+        nonlocal t
+        now = time.perf_counter()
+        timings[stage] = round((now - t) * 1e3, 3)
+        t = now
+
+    data = validate_frame(frame)
+    shape = (int(data.shape[0]), int(data.shape[1]))
+    factor = (
+        auto_binning(camera, shape, options.z_range_mm[1])
+        if options.binning == "auto"
+        else int(options.binning)
+    )
+    factor = max(1, min(factor, min(shape)))
+    data = bin_frame(data, factor)
+    cam = camera.binned(factor).with_shape(data.shape)
+    lap("bin")
+
+    propagator = BackPropagator(data, cam)
+    lap("fft")
+    if options.focus == "fast":
+        focus = autofocus(
+            propagator, "fast", options.metric, options.z_range_mm, options.sweep_step_mm, hint_mm=hint_mm
+        )
+    else:
+        focus = autofocus(propagator, "sweep", options.metric, options.z_range_mm, options.sweep_step_mm)
+    lap("focus")
+    z = focus.distance_mm
+
+    spectrum = normalise_measurement(data)
+    warm = x0 if x0 is not None and x0.shape == data.shape else None
+    result = reconstruct(data, cam, z, options.admm, x0=warm, spectrum=spectrum)
+    lap("admm")
+
+    recon = np.rot90(result.x, 2)
+    codes = decode(recon, options.decoders)
+    lap("decode")
+
+    bp_image: FloatArray | None = None
+    bp_codes: list[Code] | None = None
+    if options.keep_images or options.decode_backprop:
+        bp_image = np.rot90(propagator.refocus(z), 2)
+    if options.decode_backprop:
+        assert bp_image is not None
+        bp_codes = decode(bp_image, options.decoders)
+        lap("decode_backprop")
+
+    last = result.history[-1] if result.history else None
+    quality = {
+        "admm_status": result.status,
+        "admm_iterations": result.iterations,
+        "warm_start": warm is not None,
+        "objective": None if last is None else last.objective,
+        "primal_residual": None if last is None else last.primal_residual,
+        "dual_residual": None if last is None else last.dual_residual,
+        "fringe_rms": spectrum[1],
+    }
+    timings["total"] = round(sum(timings.values()), 3)
+    return ScanResult(
+        sequence=sequence,
+        distance_mm=z,
+        codes=codes,
+        focus=focus,
+        quality=quality,
+        timings_ms=timings,
+        binning=factor,
+        backprop_codes=bp_codes,
+        backprop=bp_image if options.keep_images else None,
+        reconstruction=np.ascontiguousarray(recon) if options.keep_images else None,
+    )
+
+
+def scan_many(
+    frames: Sequence[npt.ArrayLike], camera: CameraModel, options: ScanOptions | None = None
+) -> list[ScanResult]:
+    return [scan(f, camera, options, sequence=i) for i, f in enumerate(frames)]

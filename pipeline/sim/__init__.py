@@ -1,0 +1,22 @@
+"""Scene simulator: frames of an FZA camera from a scene description.
+
+A :class:`~pipeline.sim.scene.Scene` names its objects, their distances and an explicit list
+of effects; :func:`~pipeline.sim.render.render` applies exactly those effects and nothing
+else. With no effects the frame is the linear geometric model (pinhole image convolved with
+the Gabor zone-plate shadow), in floating point.
+"""
+
+from .effects import EFFECTS, apply_effects
+from .qr import qr_modules
+from .render import render, render_clean
+from .scene import Scene, SceneObject
+
+__all__ = [
+    "EFFECTS",
+    "Scene",
+    "SceneObject",
+    "apply_effects",
+    "qr_modules",
+    "render",
+    "render_clean",
+]

@@ -1,0 +1,209 @@
+"""The ``fzascan`` console script: thin subcommands over the pipeline and the drivers.
+
+``fzascan scan FRAME...``      scan frame files and print what was decoded
+``fzascan simulate SCENE.json`` render a frame of a scene with exactly its effects
+
+Exit status: 0 when every input was processed (a frame without a code is a normal result),
+2 when any input could not be read or was invalid (each gets a one-line error on stderr and
+the others are still processed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from drivers.frame_files import FrameFileError, read_frame, write_frame
+from pipeline.admm import ADMMParams
+from pipeline.decode import DECODERS, DEFAULT_ORDER
+from pipeline.optics import PRESETS, CameraModel, get_camera
+from pipeline.scan import InvalidFrameError, ScanOptions, ScanResult, scan
+
+EXIT_BAD_INPUT = 2
+
+
+class CliError(Exception):
+    """A usage or input problem reported as one line, exit status 2."""
+
+
+def load_camera(spec: str) -> CameraModel:
+    """A preset name or the path of a camera JSON file."""
+    if spec in PRESETS:
+        return PRESETS[spec]
+    path = Path(spec)
+    if not path.exists():
+        raise CliError(f"camera {spec!r} is neither a preset ({', '.join(PRESETS)}) nor a file")
+    try:
+        return get_camera(json.loads(path.read_text()))
+    except (OSError, ValueError) as exc:
+        raise CliError(f"{spec}: invalid camera description: {exc}") from None
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError("must be >= 0")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="fzascan", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    sp = sub.add_parser("scan", help="scan frame files for QR codes")
+    sp.add_argument("frames", nargs="+", metavar="FRAME", help="PNG (8/16-bit), TIFF or .npy frame")
+    sp.add_argument("--camera", default="paper-sim", help="preset name or camera JSON file")
+    sp.add_argument("--z-range-mm", nargs=2, type=float, metavar=("MIN", "MAX"), default=(100.0, 400.0))
+    sp.add_argument("--focus", choices=("fast", "sweep"), default="fast")
+    sp.add_argument("--metric", default="wtn", help="focus metric (default: wtn)")
+    sp.add_argument("--iterations", type=_positive_int, default=20, help="ADMM iterations")
+    sp.add_argument("--tau", type=float, default=0.3, help="TV weight on the normalised frame")
+    sp.add_argument("--binning", default="auto", help="'auto' or an integer factor")
+    sp.add_argument(
+        "--decoders",
+        default=",".join(DEFAULT_ORDER),
+        help=f"comma-separated order from {', '.join(DECODERS)}",
+    )
+    sp.add_argument("--json", action="store_true", help="one JSON object per frame and line")
+    sp.add_argument("--save-dir", type=Path, help="write backprop, reconstruction and focus-curve PNGs")
+
+    sm = sub.add_parser("simulate", help="render a frame of a scene JSON file")
+    sm.add_argument("scene", type=Path)
+    sm.add_argument("-o", "--output", type=Path, required=True, help="frame file (.png 16-bit or .npy)")
+    sm.add_argument("--truth", type=Path, help="write the ground truth JSON here")
+    return parser
+
+
+def _scan_options(args: argparse.Namespace) -> ScanOptions:
+    binning: int | str = args.binning
+    if binning != "auto":
+        try:
+            binning = int(binning)
+        except ValueError:
+            raise CliError(f"--binning must be 'auto' or an integer, got {args.binning!r}") from None
+    try:
+        return ScanOptions(
+            z_range_mm=(float(args.z_range_mm[0]), float(args.z_range_mm[1])),
+            focus=args.focus,
+            metric=args.metric,
+            admm=ADMMParams(tau=args.tau, iterations=args.iterations),
+            decoders=tuple(d.strip() for d in args.decoders.split(",") if d.strip()),
+            binning=binning,
+        )
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+
+
+def _result_json(path: str, result: ScanResult) -> dict[str, Any]:
+    out = {"file": path, **result.to_dict(include_curve=False)}
+    out.pop("sequence")
+    return out
+
+
+def _save_images(save_dir: Path, stem: str, result: ScanResult) -> None:
+    import cv2
+    import matplotlib
+
+    from pipeline.decode import to_gray8
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    save_dir.mkdir(parents=True, exist_ok=True)
+    for name, image in (("backprop", result.backprop), ("recon", result.reconstruction)):
+        if image is not None and not cv2.imwrite(str(save_dir / f"{stem}.{name}.png"), to_gray8(image)):
+            raise OSError(f"cannot write {save_dir / f'{stem}.{name}.png'}")
+    fig, ax = plt.subplots(figsize=(5, 3), dpi=100)
+    ax.plot(result.focus.distances_mm, result.focus.scores, "o-", ms=3)
+    ax.axvline(result.distance_mm, color="tab:red", lw=1)
+    ax.set_xlabel("distance (mm)")
+    ax.set_ylabel(result.focus.metric)
+    ax.set_title(
+        f"{result.focus.strategy}: {result.distance_mm:.1f} mm, {result.focus.planes_evaluated} planes"
+    )
+    fig.tight_layout()
+    fig.savefig(save_dir / f"{stem}.focus.png")
+    plt.close(fig)
+
+
+def cmd_scan(args: argparse.Namespace) -> int:
+    camera = load_camera(args.camera)
+    options = _scan_options(args)
+    status = 0
+    for path in args.frames:
+        try:
+            frame = read_frame(path)
+            result = scan(frame, camera, options)
+        except (FrameFileError, InvalidFrameError) as exc:
+            print(f"fzascan: {path}: {exc}", file=sys.stderr)
+            status = EXIT_BAD_INPUT
+            continue
+        if args.json:
+            print(json.dumps(_result_json(path, result)), flush=True)
+        else:
+            texts = ", ".join(repr(c.text) for c in result.codes) or "no code"
+            print(
+                f"{path}: {result.distance_mm:.1f} mm: {texts} ({result.timings_ms['total']:.0f} ms)",
+                flush=True,
+            )
+        if args.save_dir is not None:
+            try:
+                _save_images(args.save_dir, Path(path).stem, result)
+            except OSError as exc:
+                print(f"fzascan: {path}: cannot save images: {exc}", file=sys.stderr)
+                status = EXIT_BAD_INPUT
+    return status
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from pipeline.sim import Scene, render
+
+    def load_image(p: str) -> np.ndarray:
+        img = read_frame(args.scene.parent / p)
+        return img.astype(np.float64) / float(np.iinfo(img.dtype).max if img.dtype.kind in "ui" else 1.0)
+
+    try:
+        data = json.loads(args.scene.read_text())
+        scene = Scene.from_dict(data, image_loader=load_image)
+    except (OSError, ValueError, FrameFileError) as exc:
+        raise CliError(f"{args.scene}: {exc}") from None
+    try:
+        frame, truth = render(scene)
+    except ValueError as exc:
+        raise CliError(f"{args.scene}: {exc}") from None
+    try:
+        write_frame(args.output, frame)
+        if args.truth is not None:
+            write_frame(args.truth.with_suffix(".object.npy"), truth["object_image"])
+            meta = {k: v for k, v in truth.items() if k != "object_image"}
+            meta["object_image"] = str(args.truth.with_suffix(".object.npy").name)
+            meta["scene"] = scene.to_dict()
+            args.truth.write_text(json.dumps(meta, indent=2))
+    except (OSError, FrameFileError) as exc:
+        raise CliError(f"{args.output}: {exc}") from None
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        if args.command == "scan":
+            return cmd_scan(args)
+        if args.command == "simulate":
+            return cmd_simulate(args)
+    except CliError as exc:
+        print(f"fzascan: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        return 130
+    raise AssertionError(f"unhandled command {args.command}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

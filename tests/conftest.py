@@ -1,0 +1,50 @@
+"""Shared fixtures: simulated frames from the scene simulator."""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import pytest
+
+from pipeline.sim import Scene, render
+
+NOISY = ({"name": "gaussian_noise", "snr_db": 25}, {"name": "quantize", "bits": 12})
+
+
+@functools.lru_cache(maxsize=64)
+def qr_frame(
+    distance_mm: float,
+    version: int = 3,
+    ecc: str = "M",
+    payload: str = "FZA-TEST",
+    noisy: bool = True,
+    camera: str = "paper-sim",
+    side_mm: float = 200.0,
+    seed: int = 1,
+) -> np.ndarray:
+    scene = Scene.from_dict(
+        {
+            "camera": camera,
+            "objects": [
+                {
+                    "kind": "qr",
+                    "payload": payload,
+                    "version": version,
+                    "ecc": ecc,
+                    "side_mm": side_mm,
+                    "distance_mm": distance_mm,
+                }
+            ],
+            "effects": list(NOISY) if noisy else [],
+            "seed": seed,
+        }
+    )
+    frame, _ = render(scene)
+    frame.setflags(write=False)
+    return frame
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(12345)

@@ -1,0 +1,100 @@
+import numpy as np
+import pytest
+
+from pipeline.admm import ADMMParams, TVDeconvolution, normalise_measurement, reconstruct, solve_tv_admm
+from pipeline.operators import CircularConvolution
+from pipeline.optics import PRESETS, CameraModel, fringe_gain, transfer_function
+from tests.conftest import qr_frame
+
+# pitch chosen so that r1'^2 / p^2 is close to N: the transfer function then covers the whole
+# band and vanishes only on rings, where TV must fill in.
+CAM = CameraModel(pitch_mm=0.031, zone_radius_mm=0.3, mask_distance_mm=2.5, shape=(96, 96))
+
+
+def _blocks(shape, rng):
+    img = np.kron(rng.integers(0, 2, (shape[0] // 8, shape[1] // 8)), np.ones((8, 8))).astype(np.float64)
+    return img - img.mean()
+
+
+def _problem(x_true, z=220.0, tau=1e-4, dtype=np.float64):
+    g = transfer_function(CAM, z, dtype=dtype, include_dc=False) / fringe_gain(CAM, z)
+    b = CircularConvolution(g, CAM.shape)(x_true)
+    return TVDeconvolution(
+        np.fft.rfft2(b).astype(np.result_type(dtype, np.complex64)), g.astype(dtype), CAM.shape, tau
+    )
+
+
+def test_exact_recovery_on_noise_free_circular_data(rng):
+    x_true = _blocks(CAM.shape, rng)
+    problem = _problem(x_true, tau=1e-3)
+    result = solve_tv_admm(problem, ADMMParams(tau=1e-3, iterations=400, tol=1e-9))
+    err = np.linalg.norm(result.x - x_true) / np.linalg.norm(x_true)
+    assert err < 0.01
+
+
+def test_objective_decreases_and_residuals_vanish(rng):
+    x_true = _blocks(CAM.shape, rng)
+    problem = _problem(x_true, tau=0.05)
+    result = solve_tv_admm(problem, ADMMParams(tau=0.05, iterations=150, tol=0))
+    obj = np.array([h.objective for h in result.history])
+    primal = np.array([h.primal_residual for h in result.history])
+    assert obj[-1] < 0.5 * obj[0]
+    # monotone after the transient, up to a small tolerance
+    assert np.all(np.diff(obj[20:]) <= 1e-3 * obj[0])
+    assert primal[-1] < 1e-2 * primal[0]
+    assert problem.objective(result.x) == pytest.approx(obj[-1], rel=0.05)
+
+
+def test_stops_on_tolerance(rng):
+    problem = _problem(_blocks(CAM.shape, rng), tau=0.05)
+    result = solve_tv_admm(problem, ADMMParams(tau=0.05, iterations=5000, tol=1e-3))
+    assert result.status == "converged" and result.iterations < 5000
+
+
+def test_stops_on_non_finite_values(rng):
+    problem = _problem(_blocks(CAM.shape, rng))
+    spectrum = problem.spectrum.copy()
+    spectrum[3, 4] = np.inf
+    bad = TVDeconvolution(spectrum, problem.transfer, problem.shape, problem.tau)
+    result = solve_tv_admm(bad, ADMMParams(iterations=10))
+    assert result.status == "non_finite"
+    assert np.all(np.isfinite(result.x))
+
+
+def test_float32_matches_float64(rng):
+    x_true = _blocks(CAM.shape, rng)
+    r64 = solve_tv_admm(_problem(x_true, tau=0.05), ADMMParams(tau=0.05, iterations=30))
+    r32 = solve_tv_admm(_problem(x_true, tau=0.05, dtype=np.float32), ADMMParams(tau=0.05, iterations=30))
+    assert r32.x.dtype == np.float32
+    assert np.linalg.norm(r32.x - r64.x) / np.linalg.norm(r64.x) < 1e-3
+
+
+def test_normalisation_makes_tau_scale_free():
+    frame = qr_frame(250.0, 3)
+    cam = PRESETS["paper-sim"]
+    a = reconstruct(frame, cam, 250.0, ADMMParams(iterations=10))
+    b = reconstruct(frame * 37.0 + 1000.0, cam, 250.0, ADMMParams(iterations=10))
+    np.testing.assert_allclose(a.x, b.x, atol=1e-3 * np.abs(a.x).max())
+
+
+def test_warm_start_continues_where_it_stopped():
+    frame = qr_frame(250.0, 3)
+    cam = PRESETS["paper-sim"]
+    cold = reconstruct(frame, cam, 250.0, ADMMParams(iterations=10))
+    warm = reconstruct(frame, cam, 250.0, ADMMParams(iterations=10), x0=cold.x)
+    assert warm.history[0].objective < cold.history[0].objective
+
+
+def test_zero_frame_reconstructs_to_zero():
+    spec, scale = normalise_measurement(np.zeros((32, 32)))
+    assert scale == 0.0 and not np.any(spec)
+    result = reconstruct(np.zeros((32, 32)), CAM, 200.0)
+    assert np.all(result.x == 0)
+
+
+@pytest.mark.parametrize(
+    "kwargs", [{"beta": 0.0}, {"beta": 1.62}, {"mu": 0.0}, {"eta": -1.0}, {"tau": -0.1}, {"iterations": -1}]
+)
+def test_invalid_parameters(kwargs):
+    with pytest.raises(ValueError):
+        ADMMParams(**kwargs)

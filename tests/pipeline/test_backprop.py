@@ -1,0 +1,40 @@
+import numpy as np
+import pytest
+
+from pipeline.backprop import BackPropagator, backprop_filter
+from pipeline.operators import CircularConvolution
+from pipeline.optics import PRESETS, CameraModel, fringe_gain, transfer_function
+
+
+def test_backprop_is_the_scaled_adjoint_of_the_forward_model():
+    cam = CameraModel(pitch_mm=0.01, zone_radius_mm=0.3, mask_distance_mm=2.5, shape=(64, 48))
+    rng = np.random.default_rng(0)
+    frame = rng.standard_normal(cam.shape)
+    z = 210.0
+    fringe = CircularConvolution(transfer_function(cam, z, dtype=np.float64, include_dc=False), cam.shape)
+    expected = fringe.adjoint(frame - frame.mean()) / fringe_gain(cam, z)
+    got = BackPropagator(frame, cam, dtype=np.float64).refocus(z)
+    np.testing.assert_allclose(got, expected, atol=1e-9)
+
+
+def test_filter_has_no_dc_and_unit_scale():
+    cam = PRESETS["paper-sim"]
+    f = backprop_filter(cam, 250.0, cam.shape)
+    assert f[0, 0] == 0.0
+    # unit fringe gain; the truncated chirp's DFT ripples (Gibbs) by up to about a third
+    assert 0.5 < np.max(np.abs(f)) <= 1.5
+
+
+def test_point_source_refocuses_to_a_peak_at_its_position():
+    cam = PRESETS["paper-sim"]
+    obj = np.zeros(cam.shape)
+    obj[140, 300] = 1.0
+    frame = CircularConvolution(transfer_function(cam, 150.0, dtype=np.float64), cam.shape)(obj)
+    bp = BackPropagator(frame, cam)
+    assert np.unravel_index(np.argmax(bp.refocus(150.0)), cam.shape) == (140, 300)
+    assert bp.refocus(150.0).max() > 2 * bp.refocus(400.0).max()
+
+
+def test_rejects_non_2d():
+    with pytest.raises(ValueError, match="2-D"):
+        BackPropagator(np.zeros((2, 3, 4)), PRESETS["paper-sim"])

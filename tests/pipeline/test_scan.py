@@ -1,0 +1,89 @@
+import json
+
+import numpy as np
+import pytest
+
+from pipeline.admm import ADMMParams
+from pipeline.optics import PRESETS
+from pipeline.scan import InvalidFrameError, ScanOptions, auto_binning, bin_frame, scan
+from tests.conftest import qr_frame
+
+CAM = PRESETS["paper-sim"]
+
+
+@pytest.mark.parametrize("z, version, ecc", [(160.0, 1, "L"), (240.0, 4, "Q"), (330.0, 6, "H")])
+def test_end_to_end_decodes_simulated_frames(z, version, ecc):
+    payload = f"fza {z:.0f} v{version}-{ecc}"
+    result = scan(qr_frame(z, version, ecc, payload), CAM)
+    assert [c.text for c in result.codes] == [payload]
+    assert abs(result.distance_mm - z) / z < 0.03
+    assert result.focus.planes_evaluated <= 16
+    assert set(result.timings_ms) >= {"focus", "admm", "decode", "total"}
+    assert result.reconstruction is not None and np.all(np.isfinite(result.reconstruction))
+    json.dumps(result.to_dict())  # serialisable as is
+
+
+def test_sweep_option_and_backprop_decoding():
+    opts = ScanOptions(focus="sweep", decode_backprop=True, admm=ADMMParams(iterations=20))
+    result = scan(qr_frame(250.0, 2, "M", "bp too"), CAM, opts)
+    assert result.focus.planes_evaluated == 61
+    assert result.backprop_codes is not None and result.to_dict()["backprop_codes"] is not None
+
+
+DEGENERATE = {
+    "zeros": np.zeros((512, 512)),
+    "constant": np.full((512, 512), 1000.0),
+    "saturated": np.full((512, 512), 4095, np.uint16),
+    "hot-pixel": np.pad(np.ones((1, 1)), ((100, 411), (7, 504))) * 4095,
+    "tiny-1x1": np.ones((1, 1)),
+    "tiny-2x2": np.arange(4.0).reshape(2, 2),
+    "odd": np.random.default_rng(0).integers(0, 4096, (101, 77)),
+    "non-square": np.random.default_rng(1).integers(0, 4096, (3072, 16)).astype(np.uint16),
+    "negative": -np.random.default_rng(2).random((64, 64)),
+    "uint8-few-levels": np.random.default_rng(3).integers(120, 124, (256, 256)).astype(np.uint8),
+}
+
+
+@pytest.mark.parametrize("name", sorted(DEGENERATE))
+def test_degenerate_frames_give_a_defined_result(name):
+    result = scan(DEGENERATE[name], CAM)
+    assert np.isfinite(result.distance_mm) and 100.0 <= result.distance_mm <= 400.0
+    assert result.codes == []
+    assert result.reconstruction is not None and np.all(np.isfinite(result.reconstruction))
+    assert all(np.isfinite(v) for v in result.timings_ms.values())
+    text = json.dumps(result.to_dict())
+    assert "NaN" not in text and "Infinity" not in text
+
+
+@pytest.mark.parametrize(
+    "frame, message",
+    [
+        (np.full((8, 8), np.nan), "non-finite"),
+        (np.array([[1.0, np.inf]]), "non-finite"),
+        (np.zeros((4, 4, 3)), "2-D"),
+        (np.zeros((0, 5)), "empty"),
+        (np.array([["a"]]), "real numbers"),
+        (np.zeros((4, 4), complex), "real numbers"),
+    ],
+)
+def test_invalid_frames_are_refused_clearly(frame, message):
+    with pytest.raises(InvalidFrameError, match=message):
+        scan(frame, CAM)
+
+
+def test_auto_binning_follows_the_zone_plate_limit():
+    dfm = PRESETS["dfm37ux178"]
+    assert auto_binning(CAM, CAM.shape, 400.0) == 1
+    factor = auto_binning(dfm, dfm.shape, 400.0)
+    assert factor == int(dfm.sampling_ratio(400.0) // 3072) == 5
+    binned = bin_frame(np.ones((2048, 3072), np.float32), factor)
+    assert binned.shape == (409, 614)
+
+
+def test_invalid_options():
+    with pytest.raises(ValueError):
+        ScanOptions(z_range_mm=(300.0, 100.0))
+    with pytest.raises(ValueError):
+        ScanOptions(focus="guess")
+    with pytest.raises(ValueError):
+        ScanOptions(binning=0)

@@ -1,0 +1,119 @@
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.frame_files import write_frame
+from service.cli import main
+from tests.conftest import qr_frame
+
+SAMPLE = Path(__file__).resolve().parents[2] / "service" / "samples" / "paper-sim-qr.png"
+
+
+def test_sample_frame_decodes_through_the_console_script():
+    # the README's main command, as a user runs it
+    out = subprocess.run(
+        [sys.executable, "-m", "service.cli", "scan", str(SAMPLE), "--json"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    record = json.loads(out.stdout)
+    assert [c["text"] for c in record["codes"]] == ["fzascan sample v3-M 230mm"]
+    assert record["file"] == str(SAMPLE)
+    assert abs(record["distance_mm"] - 230.0) < 7.0
+    assert record["focus"]["strategy"] == "fast" and record["focus"]["planes_evaluated"] <= 16
+    assert {"focus", "admm", "decode", "total"} <= set(record["timings_ms"])
+
+
+def test_bad_inputs_are_one_line_errors_and_the_rest_is_scanned(tmp_path, capsys):
+    good = tmp_path / "good.png"
+    write_frame(good, qr_frame(200.0, 2, "M", "second"))
+    (tmp_path / "corrupt.png").write_bytes(b"\x89PNG\r\n\x1a\n....")
+    np.save(tmp_path / "nan.npy", np.full((16, 16), np.nan))
+    rc = main(["scan", str(tmp_path / "corrupt.png"), str(tmp_path / "nan.npy"), str(good), "--json"])
+    captured = capsys.readouterr()
+    assert rc == 2
+    errors = captured.err.strip().splitlines()
+    assert len(errors) == 2 and "corrupt.png: cannot decode" in errors[0] and "nan.npy" in errors[1]
+    assert "Traceback" not in captured.err
+    records = [json.loads(line) for line in captured.out.strip().splitlines()]
+    assert [r["codes"][0]["text"] for r in records] == ["second"]
+
+
+def test_frame_without_code_is_a_normal_result(tmp_path, capsys):
+    write_frame(tmp_path / "flat.png", np.full((64, 64), 100))
+    assert main(["scan", str(tmp_path / "flat.png"), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["codes"] == []
+
+
+def test_save_dir_and_options(tmp_path, capsys):
+    rc = main(
+        [
+            "scan",
+            str(SAMPLE),
+            "--focus",
+            "sweep",
+            "--iterations",
+            "5",
+            "--z-range-mm",
+            "150",
+            "350",
+            "--save-dir",
+            str(tmp_path),
+        ]
+    )
+    assert rc == 0
+    assert "paper-sim-qr.png" in capsys.readouterr().out
+    for name in ("backprop", "recon", "focus"):
+        assert (tmp_path / f"paper-sim-qr.{name}.png").stat().st_size > 1000
+
+
+def test_camera_json_file(tmp_path, capsys):
+    cam = tmp_path / "cam.json"
+    cam.write_text(json.dumps({"pitch_mm": 0.01, "zone_radius_mm": 0.3, "mask_distance_mm": 2.5}))
+    assert main(["scan", str(SAMPLE), "--camera", str(cam), "--json"]) == 0
+    bad = tmp_path / "bad.json"
+    bad.write_text("{")
+    assert main(["scan", str(SAMPLE), "--camera", str(bad)]) == 2
+    assert main(["scan", str(SAMPLE), "--camera", "no-such-preset"]) == 2
+    assert main(["scan", str(SAMPLE), "--decoders", "zbar,nope"]) == 2
+    err = capsys.readouterr().err
+    assert "invalid camera description" in err and "unknown decoder" in err
+
+
+def test_simulate_writes_a_frame_and_truth(tmp_path):
+    scene = tmp_path / "scene.json"
+    scene.write_text(
+        json.dumps(
+            {
+                "objects": [
+                    {
+                        "kind": "qr",
+                        "payload": "S",
+                        "version": 1,
+                        "ecc": "L",
+                        "side_mm": 150,
+                        "distance_mm": 200,
+                    }
+                ],
+                "effects": [{"name": "quantize", "bits": 12}],
+            }
+        )
+    )
+    out, truth = tmp_path / "f.png", tmp_path / "t.json"
+    assert main(["simulate", str(scene), "-o", str(out), "--truth", str(truth)]) == 0
+    meta = json.loads(truth.read_text())
+    assert meta["codes"] == ["S"] and meta["distances_mm"] == [200.0]
+    assert main(["scan", str(out), "--json"]) == 0
+    scene.write_text(json.dumps({"objects": [], "effects": []}))
+    assert main(["simulate", str(scene), "-o", str(out)]) == 2
+
+
+def test_usage_errors_exit_2():
+    with pytest.raises(SystemExit) as exc:
+        main(["scan"])
+    assert exc.value.code == 2
