@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+import scipy.linalg.blas
 
 from .operators import (
     difference_symbols,
@@ -168,6 +169,8 @@ def _solve(
     x0: FloatArray | None,
     state: dict[str, Any] | None,
 ) -> ADMMResult:
+    # Memory traffic, not arithmetic, bounds an iteration: every array below is allocated
+    # once and updated in place, and reductions and the axpy go through BLAS.
     shape = problem.shape
     rdtype = problem.transfer.dtype
     cdtype = problem.spectrum.dtype
@@ -181,69 +184,85 @@ def _solve(
     denom[0, 0] = 1.0  # DC: x's mean is unobservable; its numerator is 0, so X[0, 0] = 0
     k_fid = (eta / denom).astype(rdtype)
     k_tv = (mu / denom).astype(rdtype)
-    c_b, c_ax = one / (one + eta), eta / (one + eta)
-    db_y, db_x = dy * problem.spectrum, dx * problem.spectrum  # D b
-    cb_y, cb_x = c_b * db_y, c_b * db_x
+    c_b, c_u = one / (one + eta), eta / (one + eta)
+    db = (dy * problem.spectrum, dx * problem.spectrum)  # D b
     hnorm2 = _half_spectrum_norm2(shape)
+    asum, axpy, dot = scipy.linalg.blas.get_blas_funcs(("asum", "axpy", "dot"), dtype=rdtype)
 
     if x0 is None:
-        X = np.zeros_like(problem.spectrum)
         x = np.zeros(shape, dtype=rdtype)
     else:
         x = np.ascontiguousarray(x0, dtype=rdtype)
-        X = rfft2(x)
-        X[0, 0] = 0.0
-    state = dict(state or {})
-    uq_y = np.array(state.get("uq_y", np.zeros_like(X)), dtype=cdtype)
-    uq_x = np.array(state.get("uq_x", np.zeros_like(X)), dtype=cdtype)
+    X = rfft2(x)
+    X[0, 0] = 0.0
+    state = state or {}
+    uq = [np.array(state.get(k, np.zeros_like(X)), dtype=cdtype) for k in ("uq_y", "uq_x")]
     uw = np.array(state.get("uw", np.zeros((2, *shape), dtype=rdtype)), dtype=rdtype)
-    dax_y, dax_x = ay * X, ax * X
-    q_y = cb_y + c_ax * (dax_y - uq_y)
-    q_x = cb_x + c_ax * (dax_x - uq_x)
+    # q = D A x + r_q with r_q = c_b (D b - D A x) - c_u u_q; s = q + u_q feeds the x-step.
+    dax = [ay * X, ax * X]
+    err = [db[k] - dax[k] for k in range(2)]
+    rq = [c_b * err[k] - c_u * uq[k] for k in range(2)]
+    q = [dax[k] + rq[k] for k in range(2)]
+    sq = [q[k] + uq[k] for k in range(2)]
+    tmp = [np.empty_like(X), np.empty_like(X)]
     dxs = forward_difference(x)
-    w = _shrink(dxs - uw, thresh)
-    clipped = np.empty_like(w)
-    rw = np.empty_like(w)
+    nrw = np.clip(dxs - uw, -thresh, thresh)  # clip(v); w = v - clip(v), -r_w = u_w + clip(v)
+    w = dxs - uw - nrw
+    w_old = np.empty_like(w)
+    zsum = np.empty_like(w)
+    dt = np.empty(shape, dtype=rdtype)
+    uw_flat, nrw_flat = uw.reshape(-1), nrw.reshape(-1)
 
     history: list[IterationStats] = []
     status = "max_iterations"
     iterations = 0
-    b_norm = math.sqrt(hnorm2(db_y) + hnorm2(db_x)) or 1.0
+    b_norm = math.sqrt(hnorm2(db[0]) + hnorm2(db[1])) or 1.0
     for _ in range(params.iterations):
         x_prev = x
         # x-step: the prior's part takes one forward FFT, the solve is diagonal.
-        X = rfft2(forward_difference_adjoint(w + uw))
+        X = rfft2(forward_difference_adjoint(np.add(w, uw, out=zsum), out=dt))
         X *= k_tv
-        X += (ay_h * (q_y + uq_y) + ax_h * (q_x + uq_x)) * k_fid
+        np.multiply(ay_h, sq[0], out=tmp[0])
+        np.multiply(ax_h, sq[1], out=tmp[1])
+        tmp[0] += tmp[1]
+        tmp[0] *= k_fid
+        X += tmp[0]
         X[0, 0] = 0.0
         x = irfft2(X, shape).astype(rdtype, copy=False)
-        dax_y, dax_x = ay * X, ax * X
-        dxs = forward_difference(x)
-        # q-step on the half spectrum, w-step by soft threshold.
-        q_prev_y, q_prev_x, w_prev = q_y, q_x, w
-        q_y = cb_y + c_ax * (dax_y - uq_y)
-        q_x = cb_x + c_ax * (dax_x - uq_x)
-        # w = shrink(v) = v - clip(v); its primal residual w - Dx is -(u_w + clip(v)).
-        clipped = np.subtract(dxs, uw, out=clipped)
-        np.clip(clipped, -thresh, thresh, out=clipped)
-        rw = np.add(uw, clipped, out=rw)
-        np.negative(rw, out=rw)
-        w = dxs + rw
-        # scaled multipliers
-        rq_y, rq_x = q_y - dax_y, q_x - dax_x
-        uq_y += beta * rq_y
-        uq_x += beta * rq_x
-        uw += beta * rw
+        # q-step and its multiplier, on the half spectrum.
+        dual_q = 0.0
+        fidelity = 0.0
+        primal_q = 0.0
+        for k, a in enumerate((ay, ax)):
+            np.multiply(a, X, out=dax[k])
+            np.subtract(db[k], dax[k], out=err[k])
+            fidelity += hnorm2(err[k])
+            np.multiply(err[k], c_b, out=rq[k])
+            np.multiply(uq[k], c_u, out=tmp[k])
+            rq[k] -= tmp[k]
+            primal_q += hnorm2(rq[k])
+            q[k] -= dax[k]
+            q[k] -= rq[k]  # q_old - q_new
+            dual_q += hnorm2(q[k])
+            np.add(dax[k], rq[k], out=q[k])
+            np.multiply(rq[k], beta, out=tmp[k])
+            uq[k] += tmp[k]
+            np.add(q[k], uq[k], out=sq[k])
+        # w-step (soft threshold) and its multiplier, in space.
+        forward_difference(x, out=dxs)
+        np.subtract(dxs, uw, out=nrw)
+        np.clip(nrw, -thresh, thresh, out=nrw)
+        nrw += uw  # = -(w - D x)
+        w, w_old = w_old, w
+        np.subtract(dxs, nrw, out=w)
+        w_old -= w
+        axpy(nrw_flat, uw_flat, a=-beta)
         iterations += 1
 
-        primal = math.sqrt(hnorm2(rq_y) + hnorm2(rq_x) + _norm2(rw))
-        w_prev -= w
-        dual = math.sqrt(
-            float(eta) ** 2 * (hnorm2(q_y - q_prev_y) + hnorm2(q_x - q_prev_x))
-            + float(mu) ** 2 * _norm2(w_prev)
-        )
-        fidelity = hnorm2(dax_y - db_y) + hnorm2(dax_x - db_x)
-        objective = 0.5 * fidelity + params.tau * float(np.abs(dxs).sum(dtype=np.float64))
+        primal = math.sqrt(primal_q + float(dot(nrw_flat, nrw_flat)))
+        w_diff = w_old.reshape(-1)
+        dual = math.sqrt(float(eta) ** 2 * dual_q + float(mu) ** 2 * float(dot(w_diff, w_diff)))
+        objective = 0.5 * fidelity + params.tau * float(asum(dxs.reshape(-1)))
         if not (math.isfinite(primal) and math.isfinite(dual) and math.isfinite(objective)):
             x = x_prev
             status = "non_finite"
@@ -257,7 +276,7 @@ def _solve(
         history=history,
         status=status,
         iterations=iterations,
-        state={"uq_y": uq_y, "uq_x": uq_x, "uw": uw},
+        state={"uq_y": uq[0], "uq_x": uq[1], "uw": uw},
     )
 
 

@@ -67,9 +67,10 @@ def laplacian_symbol(shape: tuple[int, int], dtype: npt.DTypeLike = np.float32) 
     return (sy[:, None] + sx[None, :]).astype(dtype)
 
 
-def forward_difference(x: FloatArray) -> FloatArray:
+def forward_difference(x: FloatArray, out: FloatArray | None = None) -> FloatArray:
     """Periodic forward differences, stacked as ``(2, rows, cols)``: ``[D_y x, D_x x]``."""
-    out = np.empty((2, *x.shape), dtype=x.dtype)
+    if out is None:
+        out = np.empty((2, *x.shape), dtype=x.dtype)
     np.subtract(x[1:], x[:-1], out=out[0, :-1])
     np.subtract(x[:1], x[-1:], out=out[0, -1:])
     np.subtract(x[:, 1:], x[:, :-1], out=out[1, :, :-1])
@@ -77,11 +78,12 @@ def forward_difference(x: FloatArray) -> FloatArray:
     return out
 
 
-def forward_difference_adjoint(g: FloatArray) -> FloatArray:
+def forward_difference_adjoint(g: FloatArray, out: FloatArray | None = None) -> FloatArray:
     """Adjoint of :func:`forward_difference`: ``D_y^T g_y + D_x^T g_x`` (backward
     differences with the sign flipped)."""
     gy, gx = g[0], g[1]
-    out = np.empty(gy.shape, dtype=g.dtype)
+    if out is None:
+        out = np.empty(gy.shape, dtype=g.dtype)
     np.subtract(gy[:-1], gy[1:], out=out[1:])
     np.subtract(gy[-1:], gy[:1], out=out[:1])
     out[:, 1:] += gx[:, :-1]
