@@ -13,6 +13,8 @@ speed       median whole-scan time at 512 x 512, and one ADMM iteration against 
             FFTs of the same size measured in the same run.
 dfm         the full 3072 x 2048 DFM 37UX178 sensor, 18 cm codes at 150..350 mm, scanned
             with automatic binning to the zone plate's resolution limit.
+decoders    each decoder alone on the same reconstructions and BP images; the pooled NoG
+            against the exact nuclear norm (W-T-N sweep error and metric cost per plane).
 
 Prints tables and writes ``results.json`` (every number, machine, versions, seed).
 """
@@ -54,7 +56,7 @@ def machine() -> dict[str, Any]:
 
 
 def qr_scene(camera: str, z: float, version: int, ecc: str, side_mm: float, seed: int) -> tuple[Scene, str]:
-    payload = f"FZA {version}{ecc} {int(z)} {seed % 1000:03d}"
+    payload = f"F{version}{ecc}{int(z)}-{seed % 100:02d}"  # fits a version 1-H symbol
     scene = Scene.from_dict(
         {
             "camera": camera,
@@ -231,14 +233,52 @@ def run_dfm(quick: bool, seed: int) -> dict[str, Any]:
     }
 
 
+def run_decoders_and_nog(quick: bool, seed: int) -> dict[str, Any]:
+    """Each decoder alone on the same reconstructions and back propagations; and the
+    pooled NoG against the exact one (focus error of the W-T-N sweep, cost per plane)."""
+    from pipeline import metrics as M
+    from pipeline.decode import DECODERS, decode, zxing_available
+
+    cam = PRESETS["paper-sim"]
+    names = [n for n in DECODERS if n != "zxing" or zxing_available()]
+    distances = [150, 200, 250, 300, 350] if quick else list(range(150, 351, 25))
+    hits = {f"{stage}:{n}": [] for stage in ("admm", "bp") for n in names}
+    nog_err: dict[str, list[float]] = {"wtn": [], "wtn-exact": []}
+    plane_ms: dict[str, list[float]] = {"nog": [], "nog-exact": [], "tog": []}
+    for version in range(1, 7):
+        for ecc in "LH" if quick else "LMQH":
+            for z in distances:
+                scene, payload = qr_scene(
+                    "paper-sim", float(z), version, ecc, 200.0, seed * 7919 + version * 97 + z
+                )
+                frame, _ = render(scene)
+                result = scan(frame, cam, ScanOptions())
+                for stage, image in (("admm", result.reconstruction), ("bp", result.backprop)):
+                    for n in names:
+                        hits[f"{stage}:{n}"].append(payload in [c.text for c in decode(image, (n,))])
+                bp = BackPropagator(frame, cam)
+                for metric in nog_err:
+                    found = sweep(bp, metric, (100.0, 400.0), 5.0).distance_mm
+                    nog_err[metric].append(abs(found - z) / z)
+                plane = bp.refocus(float(z))
+                for metric in plane_ms:
+                    plane_ms[metric].append(1e3 * min(_best_of(lambda m=metric, p=plane: M.METRICS[m](p), 3)))
+    return {
+        "frames": len(next(iter(hits.values()))),
+        "recognition_pct": {k: percent(v) for k, v in hits.items()},
+        "wtn_sweep_error_pct": {k: {"mean": percent(v), "max": 100 * max(v)} for k, v in nog_err.items()},
+        "metric_ms_per_plane": {k: statistics.median(v) for k, v in plane_ms.items()},
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="scanning-core benchmark")
     parser.add_argument("--quick", action="store_true", help="fewer distances and frames")
     parser.add_argument("--out", type=Path, default=Path("bench-out/core"))
     parser.add_argument("--seed", type=int, default=1)
-    parser.add_argument("--only", choices=("paper-sim", "speed", "dfm"), action="append")
+    parser.add_argument("--only", choices=("paper-sim", "speed", "dfm", "decoders"), action="append")
     args = parser.parse_args(argv)
-    only = set(args.only or ("paper-sim", "speed", "dfm"))
+    only = set(args.only or ("paper-sim", "speed", "dfm", "decoders"))
     results: dict[str, Any] = {"machine": machine(), "seed": args.seed, "quick": args.quick}
     t0 = time.perf_counter()
     if "speed" in only:
@@ -286,6 +326,18 @@ def main(argv: list[str] | None = None) -> int:
         )
         print(f"| binning | {d['binning']} |")
         print(f"| scan time median / max | {d['scan_ms']['median']:.0f} / {d['scan_ms']['max']:.0f} ms |")
+    if "decoders" in only:
+        q = results["decoders"] = run_decoders_and_nog(args.quick, args.seed)
+        print(f"\n## Each decoder alone, paper-sim ({q['frames']} frames)")
+        print("| stage:decoder | recognition |\n|---|---|")
+        for k, v in q["recognition_pct"].items():
+            print(f"| {k} | {v:.1f} % |")
+        print("\n## NoG: pooled (default) against exact")
+        print("| metric | W-T-N sweep error mean / max | metric ms per 512^2 plane |\n|---|---|---|")
+        for metric, nog in (("wtn", "nog"), ("wtn-exact", "nog-exact")):
+            e = q["wtn_sweep_error_pct"][metric]
+            print(f"| {metric} | {e['mean']:.2f} / {e['max']:.2f} % | {q['metric_ms_per_plane'][nog]:.2f} |")
+        print(f"| (tog alone) | | {q['metric_ms_per_plane']['tog']:.2f} |")
     results["wall_s"] = time.perf_counter() - t0
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "results.json").write_text(json.dumps(results, indent=1, default=float))

@@ -12,6 +12,7 @@ pinhole geometry inverts the scene on the sensor.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 from collections.abc import Sequence
@@ -19,6 +20,7 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+from threadpoolctl import ThreadpoolController
 
 from .admm import ADMMParams, normalise_measurement, reconstruct
 from .autofocus import FocusResult, autofocus
@@ -130,6 +132,11 @@ def bin_frame(frame: FloatArray, factor: int) -> FloatArray:
     return block.mean(axis=(1, 3), dtype=np.float32)
 
 
+@functools.lru_cache(maxsize=1)
+def _blas_controller() -> ThreadpoolController:
+    return ThreadpoolController()
+
+
 def scan(
     frame: npt.ArrayLike,
     camera: CameraModel,
@@ -139,7 +146,25 @@ def scan(
     x0: FloatArray | None = None,
 ) -> ScanResult:
     """Scan one frame. ``hint_mm`` starts the focus search near a previous distance and
-    ``x0`` warm-starts the reconstruction (both for live streams)."""
+    ``x0`` warm-starts the reconstruction (both for live streams).
+
+    BLAS runs single-threaded inside: its operands here are small (NoG's pooled SVD) or
+    memory-bound, and OpenBLAS's spinning threads make a scan ~30x slower when another
+    process or thread competes for the cores (measured: 8 s instead of 0.25 s on 2 cores).
+    The FFTs keep all cores.
+    """
+    with _blas_controller().limit(limits=1, user_api="blas"):
+        return _scan(frame, camera, options, sequence, hint_mm, x0)
+
+
+def _scan(
+    frame: npt.ArrayLike,
+    camera: CameraModel,
+    options: ScanOptions | None = None,
+    sequence: int | None = None,
+    hint_mm: float | None = None,
+    x0: FloatArray | None = None,
+) -> ScanResult:
     options = ScanOptions() if options is None else options
     timings: dict[str, float] = {}
     t = time.perf_counter()

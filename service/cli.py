@@ -2,6 +2,7 @@
 
 ``fzascan scan FRAME...``      scan frame files and print what was decoded
 ``fzascan simulate SCENE.json`` render a frame of a scene with exactly its effects
+``fzascan record --driver sim``  write a recording of simulated frames
 
 Exit status: 0 when every input was processed (a frame without a code is a normal result),
 2 when any input could not be read or was invalid (each gets a one-line error on stderr and
@@ -77,6 +78,18 @@ def build_parser() -> argparse.ArgumentParser:
     sm.add_argument("scene", type=Path)
     sm.add_argument("-o", "--output", type=Path, required=True, help="frame file (.png 16-bit or .npy)")
     sm.add_argument("--truth", type=Path, help="write the ground truth JSON here")
+    sr = sub.add_parser("record", help="write a recording (manifest.json + 16-bit PNG frames)")
+    sr.add_argument("--driver", choices=("sim",), default="sim", help="frame source")
+    sr.add_argument(
+        "--scene", type=Path, action="append", required=True, help="scene JSON; repeat to cycle scenes"
+    )
+    sr.add_argument("--frames", type=_positive_int, default=10)
+    sr.add_argument("--fps", type=float, default=10.0, help="timestamps of the recording")
+    sr.add_argument(
+        "--sweep-distance", nargs=2, type=float, metavar=("MIN", "MAX"), help="move all objects linearly"
+    )
+    sr.add_argument("--vary-payload", action="store_true", help="append the frame number to every payload")
+    sr.add_argument("--out", type=Path, required=True)
     return parser
 
 
@@ -161,18 +174,24 @@ def cmd_scan(args: argparse.Namespace) -> int:
     return status
 
 
-def cmd_simulate(args: argparse.Namespace) -> int:
-    from pipeline.sim import Scene, render
+def load_scene(path: Path) -> Any:
+    """A scene JSON file; image objects' paths are relative to the file."""
+    from pipeline.sim import Scene
 
     def load_image(p: str) -> np.ndarray:
-        img = read_frame(args.scene.parent / p)
+        img = read_frame(path.parent / p)
         return img.astype(np.float64) / float(np.iinfo(img.dtype).max if img.dtype.kind in "ui" else 1.0)
 
     try:
-        data = json.loads(args.scene.read_text())
-        scene = Scene.from_dict(data, image_loader=load_image)
+        return Scene.from_dict(json.loads(path.read_text()), image_loader=load_image)
     except (OSError, ValueError, FrameFileError) as exc:
-        raise CliError(f"{args.scene}: {exc}") from None
+        raise CliError(f"{path}: {exc}") from None
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from pipeline.sim import render
+
+    scene = load_scene(args.scene)
     try:
         frame, truth = render(scene)
     except ValueError as exc:
@@ -190,6 +209,48 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_record(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from drivers.recording import RecordingError, RecordingWriter
+    from pipeline.sim import render
+
+    scenes = [load_scene(p) for p in args.scene]
+    cameras = {s.camera for s in scenes}
+    if len(cameras) != 1:
+        raise CliError("all scenes of one recording must use the same camera")
+    if not args.fps > 0:
+        raise CliError("--fps must be positive")
+    try:
+        with RecordingWriter(args.out, scenes[0].camera) as writer:
+            for i in range(args.frames):
+                scene = scenes[i % len(scenes)]
+                objects = []
+                for obj in scene.objects:
+                    if args.sweep_distance is not None:
+                        lo, hi = args.sweep_distance
+                        z = lo + (hi - lo) * (i / (args.frames - 1) if args.frames > 1 else 0.0)
+                        obj = dataclasses.replace(obj, distance_mm=z)
+                    if args.vary_payload and obj.kind == "qr":
+                        obj = dataclasses.replace(obj, payload=f"{obj.payload} #{i}")
+                    objects.append(obj)
+                scene_i = dataclasses.replace(scene, objects=tuple(objects))
+                try:
+                    frame, truth = render(scene_i, frame_index=i)
+                except ValueError as exc:
+                    raise CliError(f"frame {i}: {exc}") from None
+                meta = {
+                    "distance_mm": truth["distances_mm"][0],
+                    "distances_mm": truth["distances_mm"],
+                    "codes": truth["codes"],
+                }
+                writer.add(frame, i / args.fps, meta)
+    except RecordingError as exc:
+        raise CliError(str(exc)) from None
+    print(f"{args.out}: {args.frames} frames", flush=True)
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
@@ -197,6 +258,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return cmd_scan(args)
         if args.command == "simulate":
             return cmd_simulate(args)
+        if args.command == "record":
+            return cmd_record(args)
     except CliError as exc:
         print(f"fzascan: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT

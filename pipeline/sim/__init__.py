@@ -6,7 +6,7 @@ else. With no effects the frame is the linear geometric model (pinhole image con
 the Gabor zone-plate shadow), in floating point.
 """
 
-from .effects import EFFECTS, apply_effects
+from .effects import EFFECTS, validate_effects
 from .qr import qr_modules
 from .render import render, render_clean
 from .scene import Scene, SceneObject
@@ -15,8 +15,8 @@ __all__ = [
     "EFFECTS",
     "Scene",
     "SceneObject",
-    "apply_effects",
     "qr_modules",
     "render",
     "render_clean",
+    "validate_effects",
 ]

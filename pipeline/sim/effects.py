@@ -1,19 +1,35 @@
-"""Named, parameterised effects applied to a clean frame, in the order a scene lists them.
+"""Named, parameterised effects, applied in the order a scene lists them.
 
-Each effect is a function ``fn(frame, rng, **params) -> frame`` with a declared parameter
-table; an effect that a scene does not name is never called, so it costs nothing. Unknown
-names and bad parameters are refused with a message naming them.
+An effect belongs to one stage of the simulation:
+
+``optics``  changes the shadow the mask casts: ``binary_mask``, ``finite_aperture``,
+            ``broadband``, ``pixel_integration``, ``mask_misalignment``. These only set
+            fields of :class:`OpticsConfig`; the renderer builds the kernel from it.
+``object``  changes the pinhole image before it is convolved: ``display_pixels``,
+            ``motion_blur``.
+``frame``   acts on the sensor frame: ``vignetting``, ``ambient_light``,
+            ``exposure_drift``, ``shot_noise``, ``read_noise``, ``gaussian_noise``,
+            ``saturation``, ``quantize``, ``black_level``.
+
+An effect a scene does not name is never called, so it costs nothing. Unknown names, bad
+parameters and impossible orders (``black_level`` before ``quantize``) are refused with a
+message naming them.
+
+Frame effects share a context: ``full_scale`` is the clean frame's maximum (the exposure
+reference that noise and the ADC refer to), ``units`` becomes ``"adu"`` after ``quantize``,
+``frame_index`` numbers frames of a recording (for ``exposure_drift``).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+import scipy.ndimage
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -28,60 +44,333 @@ class Param:
 
 @dataclasses.dataclass(frozen=True)
 class Effect:
-    fn: Callable[..., FloatArray]
+    stage: str
+    fn: Callable[..., Any]
     params: Mapping[str, Param]
     doc: str
+
+
+@dataclasses.dataclass
+class OpticsConfig:
+    """What the optics-stage effects ask of the shadow kernel."""
+
+    mask: str = "gabor"
+    harmonics: int = 0  # binary mask: odd harmonics kept (0: up to the sampling limit)
+    aperture_radius_mm: float | None = None
+    band_nm: tuple[float, float] | None = None
+    band_step_nm: float = 10.0
+    pixel_integration: bool = False
+    fill_factor: float = 1.0
+    shift_mm: tuple[float, float] = (0.0, 0.0)
+    rotation_deg: float = 0.0
+    distance_error: float = 0.0
+
+    @property
+    def mask_offset_mm(self) -> tuple[float, float]:
+        """The mask centre's offset on the sensor axes, after the rotation about the
+        sensor centre (a radially symmetric mask is unchanged by rotating it about itself)."""
+        t = math.radians(self.rotation_deg)
+        sx, sy = self.shift_mm
+        return (sx * math.cos(t) - sy * math.sin(t), sx * math.sin(t) + sy * math.cos(t))
+
+
+@dataclasses.dataclass
+class ObjectConfig:
+    """What the object-stage effects ask of the pinhole image."""
+
+    display_pitch_mm: float | None = None
+    display_fill: float = 1.0
+    blur_length_mm: float = 0.0
+    blur_angle_deg: float = 0.0
 
 
 EFFECTS: dict[str, Effect] = {}
 
 
 def _effect(
-    name: str, doc: str, **params: Param
-) -> Callable[[Callable[..., FloatArray]], Callable[..., FloatArray]]:
-    def register(fn: Callable[..., FloatArray]) -> Callable[..., FloatArray]:
-        EFFECTS[name] = Effect(fn, params, doc)
+    name: str, stage: str, doc: str, **params: Param
+) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+    def register(fn: Callable[..., Any]) -> Callable[..., Any]:
+        EFFECTS[name] = Effect(stage, fn, params, doc)
         return fn
 
     return register
 
 
-def _finite_positive(v: Any) -> bool:
+def _pos(v: Any) -> bool:
     return math.isfinite(v) and v > 0
+
+
+def _nonneg(v: Any) -> bool:
+    return math.isfinite(v) and v >= 0
+
+
+def _unit(v: Any) -> bool:
+    return math.isfinite(v) and 0 < v <= 1
+
+
+def _pair(v: Any) -> bool:
+    return (
+        isinstance(v, Sequence)
+        and len(v) == 2
+        and all(isinstance(x, (int, float)) and math.isfinite(x) for x in v)
+    )
+
+
+# -- optics --------------------------------------------------------------------------------
+@_effect(
+    "binary_mask",
+    "optics",
+    "the fabricated binary FZP (transmission 0/1) instead of the Gabor plate, as its odd "
+    "harmonics cos((2k+1) pi r^2/r1'^2); `harmonics` 0 keeps all below the sampling limit",
+    harmonics=Param(int, default=0, check=lambda v: 0 <= v <= 200, rule="an integer in 0..200"),
+)
+def binary_mask(cfg: OpticsConfig, harmonics: int = 0) -> None:
+    cfg.mask = "binary"
+    cfg.harmonics = harmonics
+
+
+@_effect(
+    "finite_aperture",
+    "optics",
+    "an opaque surround beyond the mask radius `radius_mm` (its shadow is magnified too)",
+    radius_mm=Param(float, check=_pos, rule="a positive number"),
+)
+def finite_aperture(cfg: OpticsConfig, radius_mm: float) -> None:
+    cfg.aperture_radius_mm = radius_mm
+
+
+@_effect(
+    "broadband",
+    "optics",
+    "Fresnel diffraction of the mask over d for a wavelength band: fringe contrast at "
+    "frequency rho scaled by the band average of cos(pi lambda L rho^2), L = d (1 + d/z)",
+    band_nm=Param(
+        list, default=[440.0, 700.0], check=lambda v: _pair(v) and 0 < v[0] <= v[1], rule="[min, max] nm"
+    ),
+    step_nm=Param(float, default=10.0, check=_pos, rule="a positive number"),
+)
+def broadband(cfg: OpticsConfig, band_nm: Sequence[float] = (440.0, 700.0), step_nm: float = 10.0) -> None:
+    cfg.band_nm = (float(band_nm[0]), float(band_nm[1]))
+    cfg.band_step_nm = step_nm
+
+
+@_effect(
+    "pixel_integration",
+    "optics",
+    "each pixel integrates the shadow over its area (`fill_factor` of the pitch per axis) "
+    "instead of sampling it at its centre",
+    fill_factor=Param(float, default=1.0, check=_unit, rule="in (0, 1]"),
+)
+def pixel_integration(cfg: OpticsConfig, fill_factor: float = 1.0) -> None:
+    cfg.pixel_integration = True
+    cfg.fill_factor = fill_factor
+
+
+@_effect(
+    "mask_misalignment",
+    "optics",
+    "mask offset `shift_mm` [x, y], rotation about the sensor centre `rotation_deg`, and "
+    "a relative error `distance_error` of the true mask-sensor distance against the model",
+    shift_mm=Param(list, default=[0.0, 0.0], check=_pair, rule="[x, y] in mm"),
+    rotation_deg=Param(float, default=0.0, check=math.isfinite, rule="a finite number"),
+    distance_error=Param(
+        float, default=0.0, check=lambda v: math.isfinite(v) and -0.5 < v < 0.5, rule="in (-0.5, 0.5)"
+    ),
+)
+def mask_misalignment(
+    cfg: OpticsConfig,
+    shift_mm: Sequence[float] = (0.0, 0.0),
+    rotation_deg: float = 0.0,
+    distance_error: float = 0.0,
+) -> None:
+    cfg.shift_mm = (float(shift_mm[0]), float(shift_mm[1]))
+    cfg.rotation_deg = rotation_deg
+    cfg.distance_error = distance_error
+
+
+# -- object --------------------------------------------------------------------------------
+@_effect(
+    "display_pixels",
+    "object",
+    "the code shown on a monitor: pixels of `pitch_mm` in the object plane, each lit over "
+    "`fill` of its area (the black matrix between them is dark)",
+    pitch_mm=Param(float, check=_pos, rule="a positive number"),
+    fill=Param(float, default=0.8, check=_unit, rule="in (0, 1]"),
+)
+def display_pixels(cfg: ObjectConfig, pitch_mm: float, fill: float = 0.8) -> None:
+    cfg.display_pitch_mm = pitch_mm
+    cfg.display_fill = fill
+
+
+@_effect(
+    "motion_blur",
+    "object",
+    "linear motion of the object during the exposure: `length_mm` in the object plane at `angle_deg`",
+    length_mm=Param(float, check=_nonneg, rule="a number >= 0"),
+    angle_deg=Param(float, default=0.0, check=math.isfinite, rule="a finite number"),
+)
+def motion_blur(cfg: ObjectConfig, length_mm: float, angle_deg: float = 0.0) -> None:
+    cfg.blur_length_mm = length_mm
+    cfg.blur_angle_deg = angle_deg
+
+
+def blur_image(image: FloatArray, length_px: float, angle_deg: float) -> FloatArray:
+    """Average of the image shifted along a line of ``length_px`` (linear interpolation)."""
+    if length_px <= 0:
+        return image
+    n = max(2, math.ceil(length_px) + 1)
+    t = math.radians(angle_deg)
+    out = np.zeros_like(image)
+    for s in np.linspace(-length_px / 2, length_px / 2, n):
+        out += scipy.ndimage.shift(image, (s * math.sin(t), s * math.cos(t)), order=1, mode="constant")
+    return out / n
+
+
+# -- frame ---------------------------------------------------------------------------------
+@_effect(
+    "vignetting",
+    "frame",
+    "cos^power obliquity of the light reaching each pixel from the mask (power 4: cos^4)",
+    power=Param(float, default=4.0, check=_nonneg, rule="a number >= 0"),
+)
+def vignetting(
+    frame: FloatArray, rng: np.random.Generator, ctx: dict[str, Any], power: float = 4.0
+) -> FloatArray:
+    cam = ctx["camera"]
+    rows, cols = frame.shape
+    ox, oy = ctx["mask_offset_mm"]
+    y = (np.arange(rows) - (rows - 1) / 2) * cam.pitch_mm - oy
+    x = (np.arange(cols) - (cols - 1) / 2) * cam.pitch_mm - ox
+    d = ctx["mask_distance_mm"]
+    cos2 = d * d / (d * d + y[:, None] ** 2 + x[None, :] ** 2)  # cos^2 of the obliquity
+    return frame * cos2 ** (power / 2)
+
+
+@_effect(
+    "ambient_light",
+    "frame",
+    "uniform light that does not pass the mask's zones: `fraction` of the mean signal",
+    fraction=Param(float, check=_nonneg, rule="a number >= 0"),
+)
+def ambient_light(
+    frame: FloatArray, rng: np.random.Generator, ctx: dict[str, Any], fraction: float
+) -> FloatArray:
+    return frame + fraction * float(np.mean(frame))
+
+
+@_effect(
+    "exposure_drift",
+    "frame",
+    "frame-to-frame gain drift: a log-normal random walk of `sigma` per frame (seeded by the scene)",
+    sigma=Param(float, check=_nonneg, rule="a number >= 0"),
+)
+def exposure_drift(
+    frame: FloatArray, rng: np.random.Generator, ctx: dict[str, Any], sigma: float
+) -> FloatArray:
+    index = int(ctx.get("frame_index", 0))
+    steps = np.random.default_rng(ctx.get("drift_seed", 0)).standard_normal(index + 1)
+    return frame * math.exp(sigma * float(np.sum(steps[1:])) + sigma * float(steps[0]))
+
+
+@_effect(
+    "shot_noise",
+    "frame",
+    "Poisson photon noise with `photons` at full scale (the clean frame's maximum)",
+    photons=Param(float, check=_pos, rule="a positive number"),
+)
+def shot_noise(
+    frame: FloatArray, rng: np.random.Generator, ctx: dict[str, Any], photons: float
+) -> FloatArray:
+    full = ctx["full_scale"]
+    if not full > 0:
+        return frame
+    lam = np.clip(frame, 0.0, None) * (photons / full)
+    return rng.poisson(lam).astype(np.float64) * (full / photons)
+
+
+@_effect(
+    "read_noise",
+    "frame",
+    "Gaussian read noise of `electrons` rms, with `full_well_electrons` at full scale",
+    electrons=Param(float, check=_nonneg, rule="a number >= 0"),
+    full_well_electrons=Param(float, default=15000.0, check=_pos, rule="a positive number"),
+)
+def read_noise(
+    frame: FloatArray,
+    rng: np.random.Generator,
+    ctx: dict[str, Any],
+    electrons: float,
+    full_well_electrons: float = 15000.0,
+) -> FloatArray:
+    sigma = electrons / full_well_electrons * ctx["full_scale"]
+    return frame + rng.normal(0.0, sigma, frame.shape) if sigma > 0 else frame
 
 
 @_effect(
     "gaussian_noise",
-    "white Gaussian noise at a signal-to-noise ratio (dB) against the fringe signal, "
-    "i.e. the variance of the frame about its mean",
+    "frame",
+    "white Gaussian noise at `snr_db` against the fringe signal (the variance of the frame about its mean)",
     snr_db=Param(float, check=math.isfinite, rule="a finite number"),
 )
-def gaussian_noise(frame: FloatArray, rng: np.random.Generator, snr_db: float) -> FloatArray:
+def gaussian_noise(
+    frame: FloatArray, rng: np.random.Generator, ctx: dict[str, Any], snr_db: float
+) -> FloatArray:
     signal_var = float(np.var(frame))
     sigma = math.sqrt(signal_var / 10.0 ** (snr_db / 10.0)) if signal_var > 0 else 0.0
     return frame + rng.normal(0.0, sigma, frame.shape)
 
 
 @_effect(
+    "saturation",
+    "frame",
+    "the sensor clips at `level` times full scale (full well or ADC range)",
+    level=Param(float, default=1.0, check=_pos, rule="a positive number"),
+)
+def saturation(
+    frame: FloatArray, rng: np.random.Generator, ctx: dict[str, Any], level: float = 1.0
+) -> FloatArray:
+    top = level * ctx["full_scale"] if ctx["units"] == "signal" else level * ctx["adu_max"]
+    return np.minimum(frame, top)
+
+
+@_effect(
     "quantize",
-    "ADC: scale so the frame's maximum sits at `exposure` of full scale, round to `bits`; "
-    "`alignment` msb shifts the code to the top of a 16-bit container",
+    "frame",
+    "ADC: full scale maps to `exposure` of the code range of `bits` bits; rounded and "
+    "clipped; `alignment` msb puts the code in the top bits of a 16-bit container",
     bits=Param(int, check=lambda v: 1 <= v <= 16, rule="an integer in 1..16"),
-    exposure=Param(float, default=0.9, check=lambda v: 0 < v <= 1, rule="in (0, 1]"),
+    exposure=Param(float, default=0.9, check=_unit, rule="in (0, 1]"),
     alignment=Param(str, default="lsb", check=lambda v: v in ("lsb", "msb"), rule="'lsb' or 'msb'"),
 )
 def quantize(
-    frame: FloatArray, rng: np.random.Generator, bits: int, exposure: float = 0.9, alignment: str = "lsb"
+    frame: FloatArray,
+    rng: np.random.Generator,
+    ctx: dict[str, Any],
+    bits: int,
+    exposure: float = 0.9,
+    alignment: str = "lsb",
 ) -> FloatArray:
-    full = float(2**bits - 1)
-    peak = float(np.max(frame)) if frame.size else 0.0
-    scale = exposure * full / peak if peak > 0 else 0.0
-    codes = np.clip(np.rint(frame * scale), 0.0, full)
-    if alignment == "msb":
-        codes *= float(2 ** (16 - bits))
-    return codes
+    top = float(2**bits - 1)
+    full = ctx["full_scale"]
+    scale = exposure * top / full if full > 0 else 0.0
+    codes = np.clip(np.rint(frame * scale), 0.0, top)
+    shift = float(2 ** (16 - bits)) if alignment == "msb" else 1.0
+    ctx.update(units="adu", adu_max=top * shift, adu_step=shift)
+    return codes * shift
 
 
+@_effect(
+    "black_level",
+    "frame",
+    "the sensor's black-level offset of `adu` codes (after quantize), clipped to the code range",
+    adu=Param(int, check=lambda v: 0 <= v <= 65535, rule="an integer in 0..65535"),
+)
+def black_level(frame: FloatArray, rng: np.random.Generator, ctx: dict[str, Any], adu: int) -> FloatArray:
+    return np.minimum(frame + adu * ctx["adu_step"], ctx["adu_max"])
+
+
+# -- validation and application ------------------------------------------------------------
 def validate_effect(effect: Any) -> None:
     """Raise ``ValueError`` naming the effect and parameter that is wrong."""
     if not isinstance(effect, Mapping) or "name" not in effect:
@@ -100,16 +389,60 @@ def validate_effect(effect: Any) -> None:
             continue
         value = effect[pname]
         ok_type = isinstance(value, param.kind) or (param.kind is float and isinstance(value, int))
-        if isinstance(value, bool) or not ok_type or not param.check(value):
+        if param.kind is list:
+            ok_type = isinstance(value, (list, tuple))
+        try:
+            ok = not isinstance(value, bool) and ok_type and bool(param.check(value))
+        except TypeError:
+            ok = False
+        if not ok:
             raise ValueError(f"effect {name!r} parameter {pname!r} must be {param.rule}, got {value!r}")
 
 
-def apply_effects(
-    frame: FloatArray, effects: tuple[Mapping[str, Any], ...], rng: np.random.Generator
-) -> FloatArray:
+def validate_effects(effects: Sequence[Any]) -> None:
+    """Each effect valid, each named at most once, ADU effects after ``quantize``."""
+    seen: set[str] = set()
     for effect in effects:
         validate_effect(effect)
+        name = effect["name"]
+        if name in seen:
+            raise ValueError(f"effect {name!r} is listed twice")
+        if name == "black_level" and "quantize" not in seen:
+            raise ValueError("effect 'black_level' is in ADU and must come after 'quantize'")
+        seen.add(name)
+
+
+def _params(effect: Mapping[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in effect.items() if k != "name"}
+
+
+def optics_config(effects: Sequence[Mapping[str, Any]]) -> OpticsConfig:
+    cfg = OpticsConfig()
+    for effect in effects:
         spec = EFFECTS[effect["name"]]
-        params = {k: v for k, v in effect.items() if k != "name"}
-        frame = spec.fn(frame, rng, **params)
+        if spec.stage == "optics":
+            spec.fn(cfg, **_params(effect))
+    return cfg
+
+
+def object_config(effects: Sequence[Mapping[str, Any]]) -> ObjectConfig:
+    cfg = ObjectConfig()
+    for effect in effects:
+        spec = EFFECTS[effect["name"]]
+        if spec.stage == "object":
+            spec.fn(cfg, **_params(effect))
+    return cfg
+
+
+def apply_frame_effects(
+    frame: FloatArray, effects: Sequence[Mapping[str, Any]], rng: np.random.Generator, ctx: dict[str, Any]
+) -> FloatArray:
+    """Apply the frame-stage effects in order; ``ctx`` needs ``camera``, ``mask_distance_mm``
+    and ``mask_offset_mm``; ``full_scale`` defaults to the frame's maximum."""
+    ctx.setdefault("full_scale", float(np.max(frame)) if frame.size else 0.0)
+    ctx.setdefault("units", "signal")
+    for effect in effects:
+        spec = EFFECTS[effect["name"]]
+        if spec.stage == "frame":
+            frame = spec.fn(frame, rng, ctx, **_params(effect))
     return frame

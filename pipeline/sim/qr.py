@@ -41,6 +41,15 @@ def overlap_matrix(
     return np.clip(hi - lo, 0.0, None) / width
 
 
+def overlap_matrix_intervals(
+    pixel_edges: npt.NDArray[np.float64], lo: npt.NDArray[np.float64], hi: npt.NDArray[np.float64]
+) -> npt.NDArray[np.float64]:
+    """``W[i, j]`` = fraction of pixel ``i`` covered by the interval ``[lo[j], hi[j]]``."""
+    a = np.maximum(pixel_edges[:-1, None], lo[None, :])
+    b = np.minimum(pixel_edges[1:, None], hi[None, :])
+    return np.clip(b - a, 0.0, None) / np.diff(pixel_edges)[:, None]
+
+
 def rasterize_cells(
     cells: npt.NDArray[Any],
     cell_mm: float,

@@ -102,10 +102,9 @@ class Scene:
     def __post_init__(self) -> None:
         if not self.objects:
             raise ValueError("a scene needs at least one object")
-        from .effects import validate_effect  # local: effects imports nothing from here
+        from .effects import validate_effects  # local: effects imports nothing from here
 
-        for effect in self.effects:
-            validate_effect(effect)
+        validate_effects(self.effects)
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], image_loader: ImageLoader | None = None) -> Scene:

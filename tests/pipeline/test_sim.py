@@ -116,3 +116,28 @@ def test_scene_validation():
     with pytest.raises(ValueError, match="payload"):
         Scene.from_dict({"objects": [{"kind": "qr", "side_mm": 1, "distance_mm": 100}]})
     assert PRESETS["paper-sim"] == _scene().camera
+
+
+def test_clean_frame_matches_the_forward_operator_on_a_padded_grid():
+    # Zero-padding to twice the sensor makes the circular forward operator a linear
+    # convolution over the sensor; 2N stays below r1'^2/p^2, so the transfer function is
+    # built from the sampled pattern on both sides.
+    from pipeline.operators import CircularConvolution
+    from pipeline.optics import transfer_function
+
+    camera = {"pitch_mm": 0.01, "zone_radius_mm": 0.3, "mask_distance_mm": 2.5, "shape": [200, 200]}
+    scene = Scene.from_dict(
+        {
+            "camera": camera,
+            "objects": [{"kind": "qr", "payload": "OP", "version": 1, "side_mm": 100, "distance_mm": 300}],
+        }
+    )
+    frame, truth = render_clean(scene)
+    cam = scene.camera.with_shape((400, 400))
+    assert cam.spatially_sampled(300.0)
+    padded = np.zeros((400, 400))
+    padded[:200, :200] = truth
+    expected = CircularConvolution(transfer_function(cam, 300.0, dtype=np.float64), (400, 400))(padded)[
+        :200, :200
+    ]
+    np.testing.assert_allclose(frame, expected, rtol=1e-9, atol=1e-9 * expected.max())

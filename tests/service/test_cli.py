@@ -117,3 +117,46 @@ def test_usage_errors_exit_2():
     with pytest.raises(SystemExit) as exc:
         main(["scan"])
     assert exc.value.code == 2
+
+
+def test_record_sim_sweep_writes_a_recording_that_scans(tmp_path):
+    from drivers.recording import read_recording
+
+    scene = tmp_path / "scene.json"
+    scene.write_text(
+        json.dumps(
+            {
+                "objects": [
+                    {
+                        "kind": "qr",
+                        "payload": "REC",
+                        "version": 2,
+                        "ecc": "M",
+                        "side_mm": 200,
+                        "distance_mm": 250,
+                    }
+                ],
+                "effects": [{"name": "gaussian_noise", "snr_db": 25}, {"name": "quantize", "bits": 12}],
+                "seed": 5,
+            }
+        )
+    )
+    out = tmp_path / "rec"
+    argv = ["record", "--driver", "sim", "--scene", str(scene), "--frames", "3", "--out", str(out)]
+    assert main([*argv, "--sweep-distance", "180", "300", "--vary-payload"]) == 0
+    rec = read_recording(out)
+    assert [f.truth["distance_mm"] for f in rec.frames] == [180.0, 240.0, 300.0]
+    assert [f.truth["codes"] for f in rec.frames] == [["REC #0"], ["REC #1"], ["REC #2"]]
+    frame = rec.read(1)
+    assert frame.dtype == np.uint16 and frame.max() <= 4095
+    assert main(["scan", str(out / rec.frames[1].file), "--json"]) == 0
+    assert main(argv) == 2  # the directory is not empty any more
+
+
+def test_record_needs_quantized_frames(tmp_path, capsys):
+    scene = tmp_path / "scene.json"
+    scene.write_text(
+        json.dumps({"objects": [{"kind": "qr", "payload": "R", "side_mm": 200, "distance_mm": 250}]})
+    )
+    assert main(["record", "--scene", str(scene), "--frames", "1", "--out", str(tmp_path / "r")]) == 2
+    assert "quantize" in capsys.readouterr().err
