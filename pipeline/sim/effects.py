@@ -31,7 +31,7 @@ import numpy as np
 import numpy.typing as npt
 import scipy.ndimage
 
-FloatArray = npt.NDArray[np.float64]
+FloatArray = npt.NDArray[np.floating[Any]]
 
 
 @dataclasses.dataclass(frozen=True)

@@ -32,8 +32,8 @@ def qr_modules(payload: str, version: int | None = None, ecc: str = "M") -> npt.
 
 
 def overlap_matrix(
-    pixel_edges: npt.NDArray[np.float64], cell_edges: npt.NDArray[np.float64]
-) -> npt.NDArray[np.float64]:
+    pixel_edges: npt.NDArray[np.floating[Any]], cell_edges: npt.NDArray[np.floating[Any]]
+) -> npt.NDArray[np.floating[Any]]:
     """``W[i, j]`` = fraction of pixel ``i`` covered by cell ``j`` (1-D, edges ascending)."""
     lo = np.maximum(pixel_edges[:-1, None], cell_edges[None, :-1])
     hi = np.minimum(pixel_edges[1:, None], cell_edges[None, 1:])
@@ -42,8 +42,10 @@ def overlap_matrix(
 
 
 def overlap_matrix_intervals(
-    pixel_edges: npt.NDArray[np.float64], lo: npt.NDArray[np.float64], hi: npt.NDArray[np.float64]
-) -> npt.NDArray[np.float64]:
+    pixel_edges: npt.NDArray[np.floating[Any]],
+    lo: npt.NDArray[np.floating[Any]],
+    hi: npt.NDArray[np.floating[Any]],
+) -> npt.NDArray[np.floating[Any]]:
     """``W[i, j]`` = fraction of pixel ``i`` covered by the interval ``[lo[j], hi[j]]``."""
     a = np.maximum(pixel_edges[:-1, None], lo[None, :])
     b = np.minimum(pixel_edges[1:, None], hi[None, :])
@@ -54,9 +56,9 @@ def rasterize_cells(
     cells: npt.NDArray[Any],
     cell_mm: float,
     center_mm: tuple[float, float],
-    pixel_edges_y: npt.NDArray[np.float64],
-    pixel_edges_x: npt.NDArray[np.float64],
-) -> npt.NDArray[np.float64]:
+    pixel_edges_y: npt.NDArray[np.floating[Any]],
+    pixel_edges_x: npt.NDArray[np.floating[Any]],
+) -> npt.NDArray[np.floating[Any]]:
     """Area-average a grid of square cells (values per cell) centred at ``center_mm`` onto
     pixels with the given edges: exact box integration, no supersampling."""
     rows, cols = cells.shape

@@ -38,7 +38,7 @@ from .effects import (
 from .qr import overlap_matrix, overlap_matrix_intervals, qr_modules, rasterize_cells
 from .scene import Scene, SceneObject
 
-FloatArray = npt.NDArray[np.float64]
+FloatArray = npt.NDArray[np.floating[Any]]
 ComplexArray = npt.NDArray[np.complex128]
 
 #: Odd harmonics of a binary mask kept by default (up to the 9th).
