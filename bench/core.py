@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 import scipy
+from threadpoolctl import threadpool_limits
 
 from pipeline.admm import ADMMParams, reconstruct
 from pipeline.autofocus import sweep
@@ -278,6 +279,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--only", choices=("paper-sim", "speed", "dfm", "decoders"), action="append")
     args = parser.parse_args(argv)
+    # as inside scan(): single-threaded BLAS, so that a busy machine cannot make
+    # OpenBLAS's spinning threads dominate the timings
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _run(args)
+
+
+def _run(args: argparse.Namespace) -> int:
     only = set(args.only or ("paper-sim", "speed", "dfm", "decoders"))
     results: dict[str, Any] = {"machine": machine(), "seed": args.seed, "quick": args.quick}
     t0 = time.perf_counter()

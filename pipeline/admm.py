@@ -136,7 +136,9 @@ def fringe_rms(spectrum: ComplexArray, shape: tuple[int, int], low_cut: int = 2)
 def normalise_measurement(frame: FloatArray, dtype: npt.DTypeLike = np.float32) -> tuple[ComplexArray, float]:
     """Half spectrum of ``(frame - mean) / fringe_rms`` and the scale used (0 for a frame
     with no fringe signal at all, which then stays all zero)."""
-    spec = rfft2(np.asarray(frame, dtype=dtype))
+    work = np.array(frame, dtype=dtype)
+    work -= work.mean(dtype=np.float64)  # see BackPropagator: keep the pedestal out of the FFT
+    spec = rfft2(work)
     spec[0, 0] = 0.0
     scale = fringe_rms(spec, frame.shape)
     if scale > 0 and math.isfinite(scale):

@@ -52,7 +52,11 @@ class BackPropagator:
         self.camera = camera
         self.shape: tuple[int, int] = (int(frame.shape[0]), int(frame.shape[1]))
         self.dtype = np.dtype(dtype)
-        self.spectrum = rfft2(frame.astype(self.dtype, copy=False))
+        # The pedestal is removed before the transform: the filter ignores it anyway, and a
+        # float32 FFT of a large pedestal would leak its rounding error into every bin.
+        work = frame.astype(self.dtype, copy=True)
+        work -= work.mean(dtype=np.float64)
+        self.spectrum = rfft2(work)
         self.spectrum[0, 0] = 0.0
 
     def filter(self, distance_mm: float) -> FloatArray:

@@ -144,20 +144,50 @@ def check_decoders(names: Sequence[str]) -> tuple[str, ...]:
     return names
 
 
+#: Variants of the image tried, in order, when the image itself gives no code: a code shown
+#: in negative (light modules on dark), and a mirrored one (seen through glass from behind,
+#: or a sensor read out flipped). Corner points are mapped back to the original image.
+FALLBACKS: tuple[str, ...] = ("invert", "mirror")
+
+
+def _variant(gray: GrayImage, name: str) -> GrayImage:
+    if name == "invert":
+        return np.ascontiguousarray(255 - gray)
+    if name == "mirror":
+        return np.ascontiguousarray(gray[:, ::-1])
+    raise ValueError(f"unknown decode fallback {name!r}; known: {', '.join(FALLBACKS)}")
+
+
+def _unmirror(code: Code, width: int) -> Code:
+    corners = tuple((width - 1 - x, y) for x, y in code.corners)
+    return dataclasses.replace(code, corners=corners)
+
+
 def decode(
     image: FloatArray | GrayImage,
     decoders: Sequence[str] = DEFAULT_ORDER,
     stop_at_first: bool = True,
+    fallbacks: Sequence[str] = FALLBACKS,
 ) -> list[Code]:
-    """Decode every QR code a real image (any range) or an 8-bit image shows."""
+    """Decode every QR code a real image (any range) or an 8-bit image shows.
+
+    Decoders run in order (all of them with ``stop_at_first=False``); only when none finds
+    a code are the ``fallbacks`` variants of the image tried.
+    """
     arr = np.asarray(image)
     gray: GrayImage = np.ascontiguousarray(arr if arr.dtype == np.uint8 else to_gray8(arr))
     if gray.ndim != 2 or min(gray.shape) < 21:  # a version 1 symbol has 21 modules
         return []
-    found: dict[str, Code] = {}
-    for name in decoders:
-        for code in DECODERS[name](gray):
-            found.setdefault(code.text, code)
-        if found and stop_at_first:
-            break
-    return list(found.values())
+    for variant in ("", *fallbacks):
+        img = gray if not variant else _variant(gray, variant)
+        found: dict[str, Code] = {}
+        for name in decoders:
+            for code in DECODERS[name](img):
+                if variant == "mirror":
+                    code = _unmirror(code, gray.shape[1])
+                found.setdefault(code.text, code)
+            if found and stop_at_first:
+                break
+        if found:
+            return list(found.values())
+    return []

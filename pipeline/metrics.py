@@ -24,7 +24,8 @@ Cost of NoG
 -----------
 The exact nuclear norm needs an SVD, ``O(n^3)``, and dominates a sweep (about 14 ms at
 512 x 512 on 2 cores against 0.6 ms for the plane's FFT). ``nog`` therefore sum-pools
-``E`` by :data:`NOG_POOL` before the SVD; pooling with orthonormal averaging is a contraction,
+``E`` by :data:`NOG_POOL` (more for frames larger than ``4 * NOG_MAX_SIDE``) before the
+SVD; pooling with orthonormal averaging is a contraction,
 so the pooled value is a lower bound of the exact one, and the benchmark compares the focus
 each finds (``nog-exact`` is the unpooled reference).
 
@@ -47,6 +48,10 @@ Metric = Callable[[FloatArray], float]
 
 #: Sum-pooling factor applied to the gradient energy image before NoG's SVD.
 NOG_POOL = 4
+#: Largest side of the pooled matrix whose SVD NoG computes.
+NOG_MAX_SIDE = 160
+#: Relative span below which a focus curve counts as flat.
+FLAT_CURVE = 1e-5
 
 
 def _gradients(img: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -119,8 +124,11 @@ def nuclear_norm_of_gradient(img: FloatArray, pool: int | None = None) -> float:
     :data:`NOG_POOL`) and divided by ``pool`` so that the value keeps its scale."""
     if min(img.shape) < 2:
         return 0.0
-    pool = NOG_POOL if pool is None else pool
     energy = _gradient_energy(img)
+    if pool is None:
+        # at least NOG_POOL, and enough that the SVD never exceeds NOG_MAX_SIDE: the cost
+        # stays O(n^2) for the pooling plus a bounded SVD, whatever the frame size
+        pool = max(NOG_POOL, -(-max(energy.shape) // NOG_MAX_SIDE))
     pool = max(1, min(pool, min(energy.shape)))
     return nuclear_norm(_sum_pool(energy, pool)) / pool
 
@@ -207,12 +215,19 @@ def evaluate(names: tuple[str, ...], img: FloatArray) -> dict[str, float]:
 
 
 def minmax(values: npt.ArrayLike, lo: float | None = None, hi: float | None = None) -> FloatArray:
-    """Min-max normalise to [0, 1] (by ``lo``/``hi`` when given); a flat curve maps to 0."""
+    """Min-max normalise to [0, 1] (by ``lo``/``hi`` when given); a flat curve maps to 0.
+
+    Flat means a span below :data:`FLAT_CURVE` of the curve's magnitude: metrics of float32
+    planes vary at that level from rounding alone, and normalising would blow it up to a
+    full-height curve with an arbitrary peak.
+    """
     v = np.asarray(values, dtype=np.float64)
+    if v.size == 0:
+        return v
     lo = float(np.min(v)) if lo is None else lo
     hi = float(np.max(v)) if hi is None else hi
     span = hi - lo
-    if not span > 1e-12 * max(abs(hi), abs(lo), 1e-300):
+    if not span > FLAT_CURVE * max(abs(hi), abs(lo), 1e-300):
         return np.zeros_like(v)
     return (v - lo) / span
 

@@ -48,3 +48,11 @@ def qr_frame(
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(12345)
+
+
+@pytest.fixture(autouse=True)
+def numpy_errors_raise():
+    """Floating-point errors (overflow, invalid, divide) raise in every test: a hard case
+    must be handled by design, not by luck of a NaN that nobody looks at."""
+    with np.errstate(all="raise", under="ignore"):
+        yield

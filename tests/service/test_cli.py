@@ -160,3 +160,27 @@ def test_record_needs_quantized_frames(tmp_path, capsys):
     )
     assert main(["record", "--scene", str(scene), "--frames", "1", "--out", str(tmp_path / "r")]) == 2
     assert "quantize" in capsys.readouterr().err
+
+
+def test_cli_on_every_hard_frame(tmp_path, capsys):
+    from tests.pipeline.test_scan import DEGENERATE
+
+    hard = dict(DEGENERATE)
+    hard["nan"] = np.full((32, 32), np.nan)
+    hard["inf"] = np.where(np.eye(16) > 0, np.inf, 1.0)
+    hard["cube"] = np.zeros((4, 4, 3))
+    codes = {}
+    for name, frame in hard.items():
+        path = tmp_path / f"{name}.npy"
+        np.save(path, frame)
+        rc = codes[name] = main(["scan", str(path), "--json"])
+        out, err = capsys.readouterr()
+        assert "Traceback" not in err
+        if rc == 0:
+            record = json.loads(out)
+            assert "NaN" not in out and "Infinity" not in out, name
+            assert record["codes"] == [] and np.isfinite(record["distance_mm"])
+        else:
+            assert rc == 2 and out == "" and len(err.strip().splitlines()) == 1, name
+            assert err.startswith(f"fzascan: {path}: "), err
+    assert {n for n, rc in codes.items() if rc == 2} == {"nan", "inf", "cube"}
