@@ -18,8 +18,13 @@ subproblems:
     y:  y_q += beta eta (q - D A x),   y_w += beta mu (w - D x).
 
 Everything but the soft threshold is linear and shift-invariant, so ``q`` and ``y_q`` live in
-the Fourier domain and never need a transform: one iteration costs one forward and one
-inverse real FFT plus elementwise work.
+the Fourier domain and never need a transform; there they collapse to one array each (see
+``_solve``). One iteration costs one forward and one inverse real FFT plus elementwise work.
+
+Error bound: per frequency, the fidelity part of the x-step maps the measurement to the
+image with gain ``eta G / (eta G^2 + mu) <= sqrt(eta / mu) / 2``, so the rings where the
+transfer function ``G`` vanishes lose information (the prior fills them in) but never
+amplify noise; the x-step's denominator is at least ``mu |D|^2 > 0`` off DC.
 
 Scale: :func:`normalise_measurement` divides the frame by the RMS of its band-passed part
 (DC and the lowest frequencies removed), and the transfer function is divided by its peak
@@ -171,42 +176,49 @@ def _solve(
     x0: FloatArray | None,
     state: dict[str, Any] | None,
 ) -> ADMMResult:
-    # Memory traffic, not arithmetic, bounds an iteration: every array below is allocated
-    # once and updated in place, and reductions and the axpy go through BLAS.
+    # The fidelity split lives on the half spectrum, where it collapses exactly: D is
+    # diagonal there, D_k = d_k, so if u_q,k = d_k U then r_q,k = d_k R, q_k = d_k Q and
+    # the update keeps that form. With R = c_b (B - G X) - c_u U, Q = G X + R and
+    # U <- U + beta R, one array per quantity replaces one per difference direction, and
+    # the x-step needs sum_k conj(d_k G) (q_k + u_q,k) = G |D|^2 (Q + U).
+    # Memory traffic, not arithmetic, bounds an iteration: every array is allocated once and
+    # updated in place; norms and the axpy go through BLAS.
     shape = problem.shape
     rdtype = problem.transfer.dtype
     cdtype = problem.spectrum.dtype
     one = rdtype.type(1)
     eta, mu, beta = rdtype.type(params.eta), rdtype.type(params.mu), rdtype.type(params.beta)
     thresh = rdtype.type(params.tau / params.mu)
-    dy, dx = difference_symbols(shape, cdtype)
-    ay, ax = dy * problem.transfer, dx * problem.transfer  # symbols of D_y A and D_x A
-    ay_h, ax_h = np.conj(ay), np.conj(ax)
-    denom = laplacian_symbol(shape, rdtype) * (eta * problem.transfer**2 + mu)
+    g = problem.transfer
+    lap = laplacian_symbol(shape, rdtype)
+    denom = lap * (eta * g * g + mu)
     denom[0, 0] = 1.0  # DC: x's mean is unobservable; its numerator is 0, so X[0, 0] = 0
-    k_fid = (eta / denom).astype(rdtype)
     k_tv = (mu / denom).astype(rdtype)
+    k_q = (eta * g * lap / denom).astype(rdtype)
     c_b, c_u = one / (one + eta), eta / (one + eta)
-    db = (dy * problem.spectrum, dx * problem.spectrum)  # D b
-    hnorm2 = _half_spectrum_norm2(shape)
+    # sum_k ||d_k Z||^2 over the full spectrum is ||sqrt(w |D|^2) Z||^2 on the half spectrum
+    root_w = np.sqrt(half_spectrum_weights(shape, rdtype) * lap).astype(rdtype)
     asum, axpy, dot = scipy.linalg.blas.get_blas_funcs(("asum", "axpy", "dot"), dtype=rdtype)
+    (cdot,) = scipy.linalg.blas.get_blas_funcs(("dotc",), dtype=cdtype)
+    tmp = np.empty_like(problem.spectrum)
 
-    if x0 is None:
-        x = np.zeros(shape, dtype=rdtype)
-    else:
-        x = np.ascontiguousarray(x0, dtype=rdtype)
+    def dnorm2(z: ComplexArray) -> float:
+        np.multiply(z, root_w, out=tmp)
+        flat = tmp.reshape(-1)
+        return float(cdot(flat, flat).real)
+
+    b = problem.spectrum
+    x = np.zeros(shape, dtype=rdtype) if x0 is None else np.ascontiguousarray(x0, dtype=rdtype)
     X = rfft2(x)
     X[0, 0] = 0.0
     state = state or {}
-    uq = [np.array(state.get(k, np.zeros_like(X)), dtype=cdtype) for k in ("uq_y", "uq_x")]
-    uw = np.array(state.get("uw", np.zeros((2, *shape), dtype=rdtype)), dtype=rdtype)
-    # q = D A x + r_q with r_q = c_b (D b - D A x) - c_u u_q; s = q + u_q feeds the x-step.
-    dax = [ay * X, ax * X]
-    err = [db[k] - dax[k] for k in range(2)]
-    rq = [c_b * err[k] - c_u * uq[k] for k in range(2)]
-    q = [dax[k] + rq[k] for k in range(2)]
-    sq = [q[k] + uq[k] for k in range(2)]
-    tmp = [np.empty_like(X), np.empty_like(X)]
+    U = np.array(state.get("u_q", np.zeros_like(X)), dtype=cdtype)
+    uw = np.array(state.get("u_w", np.zeros((2, *shape), dtype=rdtype)), dtype=rdtype)
+    gx = g * X
+    err = b - gx
+    R = c_b * err - c_u * U
+    Q = gx + R
+    S = np.empty_like(X)
     dxs = forward_difference(x)
     nrw = np.clip(dxs - uw, -thresh, thresh)  # clip(v); w = v - clip(v), -r_w = u_w + clip(v)
     w = dxs - uw - nrw
@@ -218,39 +230,32 @@ def _solve(
     history: list[IterationStats] = []
     status = "max_iterations"
     iterations = 0
-    b_norm = math.sqrt(hnorm2(db[0]) + hnorm2(db[1])) or 1.0
+    b_norm = math.sqrt(dnorm2(b)) or 1.0
     for _ in range(params.iterations):
         x_prev = x
         # x-step: the prior's part takes one forward FFT, the solve is diagonal.
         X = rfft2(forward_difference_adjoint(np.add(w, uw, out=zsum), out=dt))
         X *= k_tv
-        np.multiply(ay_h, sq[0], out=tmp[0])
-        np.multiply(ax_h, sq[1], out=tmp[1])
-        tmp[0] += tmp[1]
-        tmp[0] *= k_fid
-        X += tmp[0]
+        np.add(Q, U, out=S)
+        S *= k_q
+        X += S
         X[0, 0] = 0.0
         x = irfft2(X, shape).astype(rdtype, copy=False)
-        # q-step and its multiplier, on the half spectrum.
-        dual_q = 0.0
-        fidelity = 0.0
-        primal_q = 0.0
-        for k, a in enumerate((ay, ax)):
-            np.multiply(a, X, out=dax[k])
-            np.subtract(db[k], dax[k], out=err[k])
-            fidelity += hnorm2(err[k])
-            np.multiply(err[k], c_b, out=rq[k])
-            np.multiply(uq[k], c_u, out=tmp[k])
-            rq[k] -= tmp[k]
-            primal_q += hnorm2(rq[k])
-            q[k] -= dax[k]
-            q[k] -= rq[k]  # q_old - q_new
-            dual_q += hnorm2(q[k])
-            np.add(dax[k], rq[k], out=q[k])
-            np.multiply(rq[k], beta, out=tmp[k])
-            uq[k] += tmp[k]
-            np.add(q[k], uq[k], out=sq[k])
-        # w-step (soft threshold) and its multiplier, in space.
+        # q-step and its multiplier, on the half spectrum
+        np.multiply(g, X, out=gx)
+        np.subtract(b, gx, out=err)
+        fidelity = dnorm2(err)
+        np.multiply(U, -c_u / c_b, out=R)
+        R += err
+        R *= c_b
+        primal_q = dnorm2(R)
+        Q -= gx
+        Q -= R  # q_old - q_new
+        dual_q = dnorm2(Q)
+        np.add(gx, R, out=Q)
+        np.multiply(R, beta, out=S)
+        U += S
+        # w-step (soft threshold) and its multiplier, in space
         forward_difference(x, out=dxs)
         np.subtract(dxs, uw, out=nrw)
         np.clip(nrw, -thresh, thresh, out=nrw)
@@ -273,34 +278,12 @@ def _solve(
         if primal <= params.tol * b_norm and dual <= params.tol * b_norm:
             status = "converged"
             break
-    return ADMMResult(
-        x=x,
-        history=history,
-        status=status,
-        iterations=iterations,
-        state={"uq_y": uq[0], "uq_x": uq[1], "uw": uw},
-    )
+    return ADMMResult(x=x, history=history, status=status, iterations=iterations, state={"u_q": U, "u_w": uw})
 
 
 def _norm2(a: FloatArray) -> float:
     flat = a.reshape(-1)
     return float(np.dot(flat, flat))
-
-
-def _half_spectrum_norm2(shape: tuple[int, int]) -> Any:
-    """``z -> sum(weights * |z|^2)`` by BLAS dot products instead of a weighted pass."""
-    rows, cols = shape
-    scale = 1.0 / (rows * cols)
-    even = cols % 2 == 0
-
-    def norm2(z: ComplexArray) -> float:
-        total = 2.0 * float(np.vdot(z, z).real)
-        total -= float(np.vdot(z[:, 0], z[:, 0]).real)
-        if even and z.shape[1] > 1:
-            total -= float(np.vdot(z[:, -1], z[:, -1]).real)
-        return total * scale
-
-    return norm2
 
 
 def _shrink(v: FloatArray, t: Any) -> FloatArray:

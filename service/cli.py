@@ -2,7 +2,8 @@
 
 ``fzascan scan FRAME...``      scan frame files and print what was decoded
 ``fzascan simulate SCENE.json`` render a frame of a scene with exactly its effects
-``fzascan record --driver sim``  write a recording of simulated frames
+``fzascan record --driver ...``  write a recording (sim, aravis, v4l2 or replay)
+``fzascan devices``             list the cameras each driver can see
 
 Exit status: 0 when every input was processed (a frame without a code is a normal result),
 2 when any input could not be read or was invalid (each gets a one-line error on stderr and
@@ -78,18 +79,32 @@ def build_parser() -> argparse.ArgumentParser:
     sm.add_argument("scene", type=Path)
     sm.add_argument("-o", "--output", type=Path, required=True, help="frame file (.png 16-bit or .npy)")
     sm.add_argument("--truth", type=Path, help="write the ground truth JSON here")
+
     sr = sub.add_parser("record", help="write a recording (manifest.json + 16-bit PNG frames)")
-    sr.add_argument("--driver", choices=("sim",), default="sim", help="frame source")
     sr.add_argument(
-        "--scene", type=Path, action="append", required=True, help="scene JSON; repeat to cycle scenes"
+        "--driver", choices=("sim", "aravis", "v4l2", "replay"), default="sim", help="frame source"
     )
+    sr.add_argument("--device", help="camera id (aravis), device node (v4l2) or recording directory (replay)")
+    sr.add_argument("--camera", default="dfm37ux178", help="camera model for the manifest (aravis, v4l2)")
+    sr.add_argument("--exposure-us", type=float)
+    sr.add_argument("--gain-db", type=float)
+    sr.add_argument("--timeout-s", type=float, default=5.0, help="per-frame read timeout")
+    sr.add_argument("--scene", type=Path, action="append", help="scene JSON (sim); repeat to cycle scenes")
     sr.add_argument("--frames", type=_positive_int, default=10)
-    sr.add_argument("--fps", type=float, default=10.0, help="timestamps of the recording")
+    sr.add_argument("--fps", type=float, default=10.0, help="timestamps of the recording (sim)")
     sr.add_argument(
         "--sweep-distance", nargs=2, type=float, metavar=("MIN", "MAX"), help="move all objects linearly"
     )
     sr.add_argument("--vary-payload", action="store_true", help="append the frame number to every payload")
     sr.add_argument("--out", type=Path, required=True)
+
+    sd = sub.add_parser("devices", help="list the cameras each driver can see")
+    sd.add_argument(
+        "--gige",
+        action="store_true",
+        help="also discover GigE Vision cameras (broadcasts on every interface)",
+    )
+    sd.add_argument("--fake", action="store_true", help="include Aravis's fake camera")
     return parser
 
 
@@ -210,6 +225,92 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def cmd_record(args: argparse.Namespace) -> int:
+    if args.driver != "sim":
+        return record_from_driver(args)
+    if not args.scene:
+        raise CliError("--driver sim needs at least one --scene")
+    return record_sim(args)
+
+
+def open_driver(args: argparse.Namespace) -> Any:
+    from drivers.base import DriverError
+    from drivers.recording import RecordingError
+
+    try:
+        if args.driver == "aravis":
+            from drivers.aravis import AravisDriver
+
+            return AravisDriver(args.device)
+        if args.driver == "v4l2":
+            from drivers.v4l2 import V4L2Driver
+
+            return V4L2Driver(args.device or "/dev/video0")
+        from drivers.replay import ReplayDriver
+
+        if not args.device:
+            raise CliError("--driver replay needs --device RECORDING_DIR")
+        return ReplayDriver(args.device, fps=0)
+    except (DriverError, RecordingError) as exc:
+        raise CliError(str(exc)) from None
+
+
+def record_from_driver(args: argparse.Namespace) -> int:
+    import time
+
+    from drivers.base import CorruptFrame, DriverError, FrameTimeout
+    from drivers.recording import RecordingError, RecordingWriter
+
+    driver = open_driver(args)
+    written = skipped = 0
+    try:
+        with driver:
+            if args.exposure_us is not None:
+                driver.set_control("exposure_us", args.exposure_us)
+            if args.gain_db is not None:
+                driver.set_control("gain_db", args.gain_db)
+            driver.start()
+            frame = driver.read(args.timeout_s)
+            camera = getattr(driver, "camera", None) or load_camera(args.camera)
+            with RecordingWriter(args.out, camera.with_shape(frame.pixels.shape)) as writer:
+                t0 = frame.timestamp_s
+                while True:
+                    writer.add(frame.pixels, frame.timestamp_s - t0, frame.truth)
+                    written += 1
+                    if written >= args.frames:
+                        break
+                    give_up = time.monotonic() + 10 * args.timeout_s
+                    while True:
+                        try:
+                            frame = driver.read(args.timeout_s)
+                            break
+                        except (FrameTimeout, CorruptFrame) as exc:
+                            skipped += 1
+                            print(f"fzascan: {exc}", file=sys.stderr)
+                            if time.monotonic() > give_up:
+                                raise
+    except (DriverError, RecordingError) as exc:
+        raise CliError(f"after {written} frames: {exc}") from None
+    print(f"{args.out}: {written} frames ({skipped} skipped) from {driver.camera_id}", flush=True)
+    return 0
+
+
+def cmd_devices(args: argparse.Namespace) -> int:
+    from drivers.base import DriverError
+    from drivers.v4l2 import list_devices as v4l2_devices
+
+    try:
+        from drivers.aravis import list_devices as aravis_devices
+
+        for dev in aravis_devices(allow_gige=args.gige, fake=args.fake):
+            print(json.dumps({"driver": "aravis", **dev}))
+    except DriverError as exc:
+        print(f"fzascan: aravis: {exc}", file=sys.stderr)
+    for node in v4l2_devices():
+        print(json.dumps({"driver": "v4l2", "id": node}))
+    return 0
+
+
+def record_sim(args: argparse.Namespace) -> int:
     import dataclasses
 
     from drivers.recording import RecordingError, RecordingWriter
@@ -260,6 +361,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return cmd_simulate(args)
         if args.command == "record":
             return cmd_record(args)
+        if args.command == "devices":
+            return cmd_devices(args)
     except CliError as exc:
         print(f"fzascan: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT

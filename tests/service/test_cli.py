@@ -184,3 +184,51 @@ def test_cli_on_every_hard_frame(tmp_path, capsys):
             assert rc == 2 and out == "" and len(err.strip().splitlines()) == 1, name
             assert err.startswith(f"fzascan: {path}: "), err
     assert {n for n, rc in codes.items() if rc == 2} == {"nan", "inf", "cube"}
+
+
+def test_record_from_the_fake_aravis_camera_replays(tmp_path, capsys):
+    pytest.importorskip("gi")
+    from drivers.recording import read_recording
+    from drivers.replay import ReplayDriver
+
+    out = tmp_path / "fake"
+    rc = main(
+        [
+            "record",
+            "--driver",
+            "aravis",
+            "--device",
+            "Fake_1",
+            "--frames",
+            "10",
+            "--exposure-us",
+            "3000",
+            "--out",
+            str(out),
+        ]
+    )
+    assert rc == 0, capsys.readouterr().err
+    rec = read_recording(out)
+    assert len(rec) == 10 and rec.camera.pitch_mm == 0.0024
+    with ReplayDriver(out, fps=0) as d:
+        d.start()
+        assert [d.read(1.0).pixels.shape for _ in range(10)] == [rec.read(0).shape] * 10
+
+
+def test_record_errors_are_one_line(tmp_path, capsys):
+    assert main(["record", "--driver", "replay", "--frames", "2", "--out", str(tmp_path / "x")]) == 2
+    assert (
+        main(["record", "--driver", "replay", "--device", str(tmp_path), "--out", str(tmp_path / "y")]) == 2
+    )
+    assert main(["record", "--driver", "sim", "--out", str(tmp_path / "z")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert (
+        len(err) == 3 and "needs --device" in err[0] and "not a recording" in err[1] and "--scene" in err[2]
+    )
+
+
+def test_devices_lists_the_fake_camera_only_when_asked(capsys):
+    pytest.importorskip("gi")
+    assert main(["devices", "--fake"]) == 0
+    lines = [json.loads(x) for x in capsys.readouterr().out.strip().splitlines()]
+    assert {"driver": "aravis", "id": "Fake_1"}.items() <= lines[0].items()

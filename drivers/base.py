@@ -1,0 +1,328 @@
+"""What every capture driver provides: the :class:`Driver` protocol, :class:`Frame`, the
+statistics, the errors, and the reconnect-with-backoff policy they share.
+
+A driver is opened and closed (a context manager), started and stopped, and read one frame
+at a time with a timeout it never overruns. Faults are reported, not raised past the
+driver's own error types: :class:`FrameTimeout` when no frame came in time,
+:class:`CorruptFrame` when one came damaged (the stream goes on), :class:`DeviceGone` when
+the camera vanished (the driver reopens it with backoff on later reads).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import Mapping
+from types import TracebackType
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+import numpy.typing as npt
+
+#: The controls a driver may support, with their units.
+CONTROLS = {
+    "exposure_us": "exposure time, microseconds",
+    "gain_db": "analogue gain, dB",
+    "black_level": "black level offset, ADU",
+    "frame_rate": "acquisition frame rate, frames per second",
+    "roi": "region of interest (x, y, width, height), pixels",
+    "pixel_format": "pixel format name (Mono8, Mono12, Mono16, Mono12Packed, ...)",
+}
+
+
+class DriverError(RuntimeError):
+    """A capture fault, with a message fit for a log line and ``/health``."""
+
+
+class FrameTimeout(DriverError):
+    """No frame arrived within the timeout."""
+
+
+class CorruptFrame(DriverError):
+    """A frame arrived damaged (incomplete buffer, undecodable file); the stream goes on."""
+
+
+class DeviceGone(DriverError):
+    """The camera disappeared; reads keep trying to reopen it with backoff."""
+
+
+class UnsupportedControl(DriverError):
+    """A control this driver (or camera) does not have, or a value it refuses."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Frame:
+    """One captured frame, immutable once published: the pixel array is read-only.
+
+    ``timestamp_s`` is monotonic (``time.monotonic()`` at arrival, or the recording's time
+    for replays). ``truth`` is the ground truth a recording carries, if any.
+    """
+
+    pixels: npt.NDArray[Any]
+    sequence: int
+    timestamp_s: float
+    camera_id: str
+    pixel_format: str
+    exposure_us: float | None = None
+    gain_db: float | None = None
+    truth: Mapping[str, Any] | None = None
+
+    def __post_init__(self) -> None:
+        pixels = np.asarray(self.pixels)
+        if pixels.ndim != 2:
+            raise ValueError(f"a frame is 2-D, got shape {pixels.shape}")
+        if pixels.flags.writeable:
+            # a read-only view: drivers hand over arrays they never touch again
+            pixels = pixels.view()
+            pixels.setflags(write=False)
+        object.__setattr__(self, "pixels", pixels)
+
+
+@dataclasses.dataclass
+class DriverStats:
+    """Acquisition statistics; ``fps`` is measured over the last frames delivered."""
+
+    delivered: int = 0
+    dropped: int = 0
+    incomplete: int = 0
+    timeouts: int = 0
+    disconnects: int = 0
+    reconnects: int = 0
+    last_error: str | None = None
+    _times: deque[float] = dataclasses.field(default_factory=lambda: deque(maxlen=32), repr=False)
+
+    def delivered_at(self, t: float) -> None:
+        self.delivered += 1
+        self._times.append(t)
+
+    @property
+    def fps(self) -> float:
+        if len(self._times) < 2:
+            return 0.0
+        span = self._times[-1] - self._times[0]
+        return (len(self._times) - 1) / span if span > 0 else 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "delivered": self.delivered,
+            "dropped": self.dropped,
+            "incomplete": self.incomplete,
+            "timeouts": self.timeouts,
+            "disconnects": self.disconnects,
+            "reconnects": self.reconnects,
+            "fps": round(self.fps, 3),
+            "last_error": self.last_error,
+        }
+
+
+@runtime_checkable
+class Driver(Protocol):
+    """The capture protocol. ``read`` returns within ``timeout_s`` or raises a
+    :class:`DriverError`; controls not in :meth:`supported_controls` raise
+    :class:`UnsupportedControl`."""
+
+    camera_id: str
+    stats: DriverStats
+
+    def open(self) -> None: ...
+    def close(self) -> None: ...
+    def start(self) -> None: ...
+    def stop(self) -> None: ...
+    def read(self, timeout_s: float) -> Frame: ...
+    def supported_controls(self) -> frozenset[str]: ...
+    def get_control(self, name: str) -> Any: ...
+    def set_control(self, name: str, value: Any) -> None: ...
+    def __enter__(self) -> Driver: ...
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None: ...
+
+
+class Backoff:
+    """Exponential backoff between reconnect attempts: ``initial_s``, doubling up to
+    ``max_s``; :meth:`reset` after a success."""
+
+    def __init__(self, initial_s: float = 0.1, max_s: float = 1.0) -> None:
+        self.initial_s, self.max_s = initial_s, max_s
+        self.delay_s = initial_s
+        self.next_attempt = 0.0
+
+    def ready(self, now: float) -> bool:
+        return now >= self.next_attempt
+
+    def failed(self, now: float) -> None:
+        self.next_attempt = now + self.delay_s
+        self.delay_s = min(self.delay_s * 2, self.max_s)
+
+    def reset(self) -> None:
+        self.delay_s = self.initial_s
+        self.next_attempt = 0.0
+
+
+class BaseDriver:
+    """Common state and the control bookkeeping; subclasses implement the device part:
+    ``_open``, ``_close``, ``_start``, ``_stop``, ``_read(deadline)`` and the controls."""
+
+    controls: frozenset[str] = frozenset()
+    #: consecutive timeouts after which the camera is taken for gone and reopened (0: never)
+    gone_after_timeouts: int = 0
+
+    def __init__(self, camera_id: str) -> None:
+        self.camera_id = camera_id
+        self.stats = DriverStats()
+        self.backoff = Backoff()
+        self.is_open = False
+        self.running = False
+        self.gone = False
+        self._sequence = 0
+        self._consecutive_timeouts = 0
+        self._lock = threading.Lock()
+
+    # context manager
+    def __enter__(self) -> BaseDriver:
+        self.open()
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+    def open(self) -> None:
+        if not self.is_open:
+            self._open()
+            self.is_open = True
+
+    def close(self) -> None:
+        if self.running:
+            self.stop()
+        if self.is_open:
+            self._close()
+            self.is_open = False
+
+    def start(self) -> None:
+        if not self.is_open:
+            self.open()
+        if not self.running:
+            self._start()
+            self.running = True
+
+    def stop(self) -> None:
+        if self.running:
+            self.running = False
+            self._stop()
+
+    def read(self, timeout_s: float) -> Frame:
+        """The next frame, or a :class:`DriverError` within ``timeout_s``."""
+        if not (math.isfinite(timeout_s) and timeout_s >= 0):
+            raise ValueError(f"timeout must be a finite number >= 0, got {timeout_s}")
+        if not self.running:
+            raise DriverError(f"{self.camera_id}: acquisition is not started")
+        deadline = time.monotonic() + timeout_s
+        with self._lock:
+            if self.gone:
+                self._try_reconnect(deadline)
+            try:
+                frame = self._read(deadline)
+            except FrameTimeout as exc:
+                self.stats.timeouts += 1
+                self.stats.last_error = str(exc)
+                self._consecutive_timeouts += 1
+                if self.gone_after_timeouts and self._consecutive_timeouts >= self.gone_after_timeouts:
+                    # a camera that stopped sending without saying so: reopen it
+                    self._mark_gone(f"{self.camera_id}: {self._consecutive_timeouts} timeouts in a row")
+                raise
+            except CorruptFrame as exc:
+                self.stats.incomplete += 1
+                self.stats.last_error = str(exc)
+                raise
+            except DeviceGone as exc:
+                self._mark_gone(str(exc))
+                raise
+            self._consecutive_timeouts = 0
+            self.stats.delivered_at(time.monotonic())
+            return frame
+
+    def _mark_gone(self, message: str) -> None:
+        if not self.gone:
+            self.stats.disconnects += 1
+        self.gone = True
+        self.stats.last_error = message
+        self.backoff.failed(time.monotonic())
+
+    def _try_reconnect(self, deadline: float) -> None:
+        now = time.monotonic()
+        if not self.backoff.ready(now):
+            wait = min(self.backoff.next_attempt, deadline) - now
+            if wait > 0:
+                time.sleep(wait)
+            if time.monotonic() < self.backoff.next_attempt:
+                raise DeviceGone(f"{self.camera_id}: camera gone; next reconnect attempt pending")
+        try:
+            self._reconnect()
+        except DriverError as exc:
+            self.backoff.failed(time.monotonic())
+            self.stats.last_error = str(exc)
+            raise DeviceGone(f"{self.camera_id}: reconnect failed: {exc}") from None
+        self.gone = False
+        self._consecutive_timeouts = 0
+        self.backoff.reset()
+        self.stats.reconnects += 1
+
+    def next_sequence(self) -> int:
+        seq = self._sequence
+        self._sequence += 1
+        return seq
+
+    # controls
+    def supported_controls(self) -> frozenset[str]:
+        return self.controls
+
+    def _check_control(self, name: str) -> None:
+        if name not in CONTROLS:
+            raise UnsupportedControl(f"unknown control {name!r}; known: {', '.join(CONTROLS)}")
+        if name not in self.supported_controls():
+            raise UnsupportedControl(f"{self.camera_id}: this driver does not support {name!r}")
+
+    def get_control(self, name: str) -> Any:
+        self._check_control(name)
+        return self._get_control(name)
+
+    def set_control(self, name: str, value: Any) -> None:
+        self._check_control(name)
+        self._set_control(name, value)
+
+    # to implement
+    def _open(self) -> None:
+        raise NotImplementedError
+
+    def _close(self) -> None:
+        raise NotImplementedError
+
+    def _start(self) -> None:
+        raise NotImplementedError
+
+    def _stop(self) -> None:
+        raise NotImplementedError
+
+    def _read(self, deadline: float) -> Frame:
+        raise NotImplementedError
+
+    def _reconnect(self) -> None:
+        """Reopen after :class:`DeviceGone` and restart acquisition if it was running."""
+        try:
+            self._close()
+        except DriverError:
+            pass
+        self._open()
+        if self.running:
+            self._start()
+
+    def _get_control(self, name: str) -> Any:
+        raise UnsupportedControl(f"{self.camera_id}: {name!r} cannot be read")
+
+    def _set_control(self, name: str, value: Any) -> None:
+        raise UnsupportedControl(f"{self.camera_id}: {name!r} cannot be set")

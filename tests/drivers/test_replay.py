@@ -1,0 +1,125 @@
+import time
+
+import numpy as np
+import pytest
+
+from drivers.base import CorruptFrame, DeviceGone, Driver, DriverError, FrameTimeout, UnsupportedControl
+from drivers.recording import RecordingWriter
+from drivers.replay import EndOfRecording, ReplayDriver
+from pipeline.optics import PRESETS
+
+
+@pytest.fixture
+def recording(tmp_path):
+    cam = PRESETS["paper-sim"].with_shape((8, 8))
+    with RecordingWriter(tmp_path / "rec", cam) as w:
+        for i in range(6):
+            w.add(np.full((8, 8), i), 0.05 * i, {"distance_mm": 200.0 + i, "codes": [f"c{i}"]})
+    return tmp_path / "rec"
+
+
+def read_all(driver, n, timeout=1.0):
+    out = []
+    for _ in range(n):
+        try:
+            out.append(driver.read(timeout))
+        except DriverError as exc:
+            out.append(exc)
+    return out
+
+
+def test_plays_frames_with_truth_at_the_recorded_pace(recording):
+    with ReplayDriver(recording) as d:
+        assert isinstance(d, Driver)
+        d.start()
+        t = time.monotonic()
+        frames = read_all(d, 6)
+        elapsed = time.monotonic() - t
+    assert [int(f.pixels[0, 0]) for f in frames] == [0, 1, 2, 3, 4, 5]
+    assert [f.sequence for f in frames] == list(range(6))
+    assert frames[3].truth["codes"] == ["c3"]
+    assert 0.2 <= elapsed < 0.6  # 5 intervals of 50 ms
+    assert not frames[0].pixels.flags.writeable
+    assert d.camera.shape == (8, 8)
+
+
+def test_end_of_recording_and_loop(recording):
+    with ReplayDriver(recording, fps=0) as d:
+        d.start()
+        read_all(d, 6)
+        with pytest.raises(EndOfRecording):
+            d.read(0.1)
+    with ReplayDriver(recording, fps=0, loop=True) as d:
+        d.start()
+        frames = read_all(d, 9)
+        assert [int(f.pixels[0, 0]) for f in frames] == [0, 1, 2, 3, 4, 5, 0, 1, 2]
+        assert frames[-1].sequence == 8
+
+
+def test_drop_and_corrupt_faults(recording):
+    faults = [{"kind": "drop", "at": 1}, {"kind": "corrupt", "at": 3}]
+    with ReplayDriver(recording, fps=0, faults=faults) as d:
+        d.start()
+        got = read_all(d, 4)
+    assert [int(g.pixels[0, 0]) if not isinstance(g, Exception) else "corrupt" for g in got] == [
+        0,
+        2,
+        "corrupt",
+        4,
+    ]
+    assert isinstance(got[2], CorruptFrame)
+    assert d.stats.dropped == 1 and d.stats.incomplete == 1 and d.stats.delivered == 3
+
+
+def test_stall_times_out_then_resumes(recording):
+    with ReplayDriver(recording, fps=100, faults=[{"kind": "stall", "at": 2, "duration_s": 0.3}]) as d:
+        d.start()
+        read_all(d, 2)
+        t = time.monotonic()
+        with pytest.raises(FrameTimeout):
+            d.read(0.1)
+        assert 0.09 <= time.monotonic() - t < 0.2  # never past the timeout
+        frame = d.read(1.0)
+        assert int(frame.pixels[0, 0]) == 2 and d.stats.timeouts == 1
+
+
+def test_disconnect_reconnects_with_backoff(recording):
+    with ReplayDriver(recording, fps=0, faults=[{"kind": "disconnect", "at": 1, "duration_s": 0.25}]) as d:
+        d.start()
+        d.read(1.0)
+        with pytest.raises(DeviceGone):
+            d.read(1.0)
+        t = time.monotonic()
+        frame = None
+        while frame is None and time.monotonic() - t < 3:
+            try:
+                frame = d.read(0.5)
+            except DeviceGone:
+                pass
+        assert frame is not None and int(frame.pixels[0, 0]) == 1
+        assert d.stats.disconnects == 1 and d.stats.reconnects == 1
+        assert time.monotonic() - t < 1.5
+
+
+def test_damaged_file_in_the_recording_is_a_corrupt_frame(recording):
+    (recording / "000002.png").write_bytes(b"garbage")
+    with ReplayDriver(recording, fps=0) as d:
+        d.start()
+        got = read_all(d, 4)
+    assert isinstance(got[2], CorruptFrame) and int(got[3].pixels[0, 0]) == 3
+
+
+def test_controls_and_bad_arguments(recording):
+    d = ReplayDriver(recording)
+    with pytest.raises(DriverError, match="not started"):
+        d.read(0.1)
+    d.set_control("frame_rate", 25)
+    assert d.get_control("frame_rate") == 25
+    with pytest.raises(UnsupportedControl, match="does not support 'exposure_us'"):
+        d.set_control("exposure_us", 100)
+    with pytest.raises(UnsupportedControl, match="unknown control"):
+        d.set_control("zoom", 2)
+    with pytest.raises(ValueError, match="fault kind"):
+        ReplayDriver(recording, faults=[{"kind": "explode", "at": 0}])
+    with pytest.raises(ValueError, match="duration_s"):
+        ReplayDriver(recording, faults=[{"kind": "stall", "at": 0}])
