@@ -9,7 +9,8 @@ Units: UVC's ``exposure_absolute`` counts 100 us steps, so ``exposure_us`` is di
 (:class:`ControlMap`; the default assumes The Imaging Source's 0.1 dB steps of the 37U
 series; check ``v4l2-ctl -l`` on the real camera). Exposure is set with auto exposure off.
 
-No V4L2 device exists on the test machines, so the capture object is a seam
+OpenCV (Apache 2.0) is already a dependency, so no V4L2 binding with its own licence is
+added. No V4L2 device exists on the test machines, so the capture object is a seam
 (``capture_factory``): the tests drive the conversion and control mapping with a fake one,
 and real-device tests skip without ``/dev/video*``.
 """
@@ -109,6 +110,10 @@ class V4L2Driver(BaseDriver):
     def _read(self, deadline: float) -> Frame:
         if self.cap is None:
             raise DeviceGone(f"{self.camera_id}: device not open")
+        # OpenCV's V4L2 backend waits in select() for this long: keep it inside our deadline
+        cv2 = self._cv2()
+        remaining_ms = max(1, int((deadline - time.monotonic()) * 1000))
+        self.cap.set(cv2.CAP_PROP_READ_TIMEOUT_MSEC, remaining_ms)
         ok, data = self.cap.read()
         if time.monotonic() > deadline:
             raise FrameTimeout(f"{self.camera_id}: no frame within the timeout")

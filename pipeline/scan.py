@@ -31,6 +31,10 @@ from .optics import CameraModel
 FloatArray = npt.NDArray[np.floating[Any]]
 
 
+#: Relative change of distance within which a previous reconstruction warm-starts ADMM.
+WARM_START_TOLERANCE = 0.02
+
+
 class InvalidFrameError(ValueError):
     """The frame cannot be scanned (wrong dimensionality, empty, non-finite values)."""
 
@@ -144,9 +148,12 @@ def scan(
     sequence: int | None = None,
     hint_mm: float | None = None,
     x0: FloatArray | None = None,
+    x0_distance_mm: float | None = None,
 ) -> ScanResult:
     """Scan one frame. ``hint_mm`` starts the focus search near a previous distance and
-    ``x0`` warm-starts the reconstruction (both for live streams).
+    ``x0`` warm-starts the reconstruction (both for live streams); with
+    ``x0_distance_mm`` (the distance ``x0`` was reconstructed at) it is used only when the
+    focused distance is within :data:`WARM_START_TOLERANCE` of it.
 
     BLAS runs single-threaded inside: its operands here are small (NoG's pooled SVD) or
     memory-bound, and OpenBLAS's spinning threads make a scan ~30x slower when another
@@ -154,7 +161,7 @@ def scan(
     The FFTs keep all cores.
     """
     with _blas_controller().limit(limits=1, user_api="blas"):
-        return _scan(frame, camera, options, sequence, hint_mm, x0)
+        return _scan(frame, camera, options, sequence, hint_mm, x0, x0_distance_mm)
 
 
 def _scan(
@@ -164,6 +171,7 @@ def _scan(
     sequence: int | None = None,
     hint_mm: float | None = None,
     x0: FloatArray | None = None,
+    x0_distance_mm: float | None = None,
 ) -> ScanResult:
     options = ScanOptions() if options is None else options
     timings: dict[str, float] = {}
@@ -200,6 +208,8 @@ def _scan(
 
     spectrum = normalise_measurement(data)
     warm = x0 if x0 is not None and x0.shape == data.shape else None
+    if warm is not None and x0_distance_mm is not None and abs(z - x0_distance_mm) > WARM_START_TOLERANCE * z:
+        warm = None  # the object moved: a cold start is better than a wrong image
     result = reconstruct(data, cam, z, options.admm, x0=warm, spectrum=spectrum)
     lap("admm")
 

@@ -4,6 +4,7 @@
 ``fzascan simulate SCENE.json`` render a frame of a scene with exactly its effects
 ``fzascan record --driver ...``  write a recording (sim, aravis, v4l2 or replay)
 ``fzascan devices``             list the cameras each driver can see
+``fzascan serve``               the live service (REST, websocket, SSE, kiosk page)
 
 Exit status: 0 when every input was processed (a frame without a code is a normal result),
 2 when any input could not be read or was invalid (each gets a one-line error on stderr and
@@ -97,6 +98,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sr.add_argument("--vary-payload", action="store_true", help="append the frame number to every payload")
     sr.add_argument("--out", type=Path, required=True)
+
+    sv = sub.add_parser("serve", help="run the live scanning service")
+    sv.add_argument("--driver", choices=("replay", "sim", "aravis", "v4l2"))
+    sv.add_argument("--source", help="recording directory (replay) or scene JSON (sim)")
+    sv.add_argument("--device", help="camera id (aravis) or device node (v4l2)")
+    sv.add_argument("--camera", help="preset or camera JSON (replay: the manifest's by default)")
+    sv.add_argument("--host")
+    sv.add_argument("--port", type=int)
+    sv.add_argument("--no-web", action="store_true", help="API only, no kiosk page (headless daemon)")
+    sv.add_argument("--log-format", choices=("text", "json"), help="default: json with --no-web, else text")
+    sv.add_argument("--env-file", type=Path, help="settings file of FZASCAN_* lines")
 
     sd = sub.add_parser("devices", help="list the cameras each driver can see")
     sd.add_argument(
@@ -352,6 +364,56 @@ def record_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_serve(args: argparse.Namespace) -> int:
+    import uvicorn
+    from pydantic import ValidationError
+
+    from service import logs
+    from service.app import create_app
+    from service.settings import Settings, format_errors
+
+    overrides: dict[str, Any] = {
+        k: v
+        for k, v in {
+            "driver": args.driver,
+            "source": args.source,
+            "device": args.device,
+            "camera": args.camera,
+            "host": args.host,
+            "port": args.port,
+        }.items()
+        if v is not None
+    }
+    if args.no_web:
+        overrides["web"] = False
+    if args.env_file is not None and not args.env_file.is_file():
+        raise CliError(f"{args.env_file}: no such settings file")
+    try:
+        settings = Settings(_env_file=args.env_file, **overrides)  # type: ignore[call-arg]
+    except (ValidationError, ValueError) as exc:
+        raise CliError(f"invalid settings: {format_errors(exc)}") from None
+    logs.configure(args.log_format or ("json" if not settings.web else "text"))
+    from drivers.base import DriverError
+    from drivers.recording import RecordingError
+    from service.results import JournalError
+
+    try:
+        app = create_app(settings)
+        if settings.web:
+            print(f"fzascan: kiosk page at http://{settings.host}:{settings.port}/", flush=True)
+        uvicorn.run(
+            app,
+            host=settings.host,
+            port=settings.port,
+            log_config=None,
+            ws="websockets-sansio",
+            timeout_graceful_shutdown=5,
+        )
+    except (DriverError, RecordingError, JournalError) as exc:
+        raise CliError(str(exc)) from None
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
@@ -363,6 +425,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return cmd_record(args)
         if args.command == "devices":
             return cmd_devices(args)
+        if args.command == "serve":
+            return cmd_serve(args)
     except CliError as exc:
         print(f"fzascan: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT

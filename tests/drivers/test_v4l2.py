@@ -83,6 +83,14 @@ def test_control_units():
             d.set_control("black_level", 4)
 
 
+def test_reads_never_wait_past_the_timeout():
+    cap = FakeCapture([np.zeros((2, 4), np.uint16)])
+    with driver(cap) as d:
+        d.start()
+        d.read(0.25)
+    assert 1 <= cap.props[cv2.CAP_PROP_READ_TIMEOUT_MSEC] <= 250
+
+
 def test_missing_device_and_end_of_stream():
     with pytest.raises(DeviceGone, match="cannot open"):
         driver(FakeCapture([], opened=False)).open()

@@ -1,0 +1,185 @@
+"""The FastAPI application: ``create_app(settings, driver)``.
+
+The lifespan owns the driver and the worker: it opens the driver, starts acquisition and the
+worker, and on shutdown stops both and closes the journal. Everything lives on
+``app.state.ctx`` (:class:`ServiceContext`), which the routes reach through dependencies.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+import json
+import logging
+import secrets
+from collections.abc import AsyncIterator
+from pathlib import Path
+from typing import Any
+
+from fastapi import Depends, FastAPI, HTTPException, Request, WebSocket
+from fastapi.responses import JSONResponse
+from fastapi.staticfiles import StaticFiles
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+
+from drivers.base import Driver
+from pipeline.optics import CameraModel, get_camera
+
+from .results import Broadcaster, Journal
+from .settings import Settings
+from .worker import Worker
+
+log = logging.getLogger("fzascan.service")
+WEB_DIR = Path(__file__).with_name("web")
+
+
+@dataclasses.dataclass
+class Metrics:
+    registry: CollectorRegistry
+    results: Counter
+    codes: Counter
+    scan_seconds: Histogram
+    clients: Gauge
+    dropped: Gauge
+    driver_fps: Gauge
+
+    @classmethod
+    def create(cls) -> Metrics:
+        r = CollectorRegistry()
+        return cls(
+            registry=r,
+            results=Counter("fzascan_results", "Scan results journaled", registry=r),
+            codes=Counter("fzascan_codes", "QR codes decoded", ["new"], registry=r),
+            scan_seconds=Histogram(
+                "fzascan_scan_seconds",
+                "Time per scan",
+                buckets=(0.05, 0.1, 0.2, 0.3, 0.5, 1, 2, 5),
+                registry=r,
+            ),
+            clients=Gauge("fzascan_stream_clients", "Connected streaming clients", registry=r),
+            dropped=Gauge("fzascan_frames_dropped", "Frames replaced before they were scanned", registry=r),
+            driver_fps=Gauge("fzascan_driver_fps", "Frames per second delivered by the driver", registry=r),
+        )
+
+
+@dataclasses.dataclass
+class ServiceContext:
+    settings: Settings
+    driver: Driver
+    camera: CameraModel
+    journal: Journal
+    worker: Worker
+    broadcaster: Broadcaster
+    metrics: Metrics
+
+
+def make_driver(settings: Settings) -> Driver:
+    """The driver the settings name."""
+    if settings.driver == "replay":
+        from drivers.replay import ReplayDriver
+
+        assert settings.source is not None
+        return ReplayDriver(settings.source, fps=settings.replay_fps, loop=settings.replay_loop)
+    if settings.driver == "sim":
+        from drivers.sim import SimDriver
+        from pipeline.sim import Scene
+
+        assert settings.source is not None
+        scene = Scene.from_dict(json.loads(Path(settings.source).read_text()))
+        return SimDriver(scene, fps=settings.replay_fps or 2.0)
+    if settings.driver == "aravis":
+        from drivers.aravis import AravisDriver
+
+        return AravisDriver(settings.device)
+    from drivers.v4l2 import V4L2Driver
+
+    return V4L2Driver(settings.device or "/dev/video0")
+
+
+def resolve_camera(settings: Settings, driver: Driver) -> CameraModel:
+    """The camera model: the setting if given, else the recording's, else the DFM preset."""
+    if settings.camera:
+        path = Path(settings.camera)
+        if path.suffix == ".json" and path.exists():
+            return get_camera(json.loads(path.read_text()))
+        return get_camera(settings.camera)
+    camera = getattr(driver, "camera", None)
+    return camera if isinstance(camera, CameraModel) else get_camera("dfm37ux178")
+
+
+def create_app(settings: Settings, driver: Driver | None = None) -> FastAPI:
+    """Build the app; ``driver`` overrides the one the settings name (tests, embedding)."""
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        drv = driver if driver is not None else make_driver(settings)
+        camera = resolve_camera(settings, drv)
+        journal = Journal(settings.journal_path)
+        loop = asyncio.get_running_loop()
+        broadcaster = Broadcaster(loop, settings.client_queue)
+        metrics = Metrics.create()
+
+        def publish(record: dict[str, Any]) -> None:
+            metrics.results.inc()
+            for code in record.get("codes", []):
+                metrics.codes.labels(new=str(bool(code.get("new"))).lower()).inc()
+            total = record.get("timings_ms", {}).get("total")
+            if total is not None:
+                metrics.scan_seconds.observe(total / 1000.0)
+            broadcaster.publish(record)
+
+        drv.open()
+        worker = Worker(
+            drv,
+            camera,
+            settings.scan_options(),
+            journal,
+            publish,
+            repeat_window_s=settings.repeat_window_s,
+            log_payloads=settings.log_payloads,
+            read_timeout_s=settings.read_timeout_s,
+        )
+        app.state.ctx = ServiceContext(settings, drv, camera, journal, worker, broadcaster, metrics)
+        worker.start()
+        log.info("serving %s with camera %s, journal %s", drv.camera_id, camera.name, settings.journal_path)
+        try:
+            yield
+        finally:
+            worker.stop()
+            drv.close()
+            journal.close()
+            log.info("stopped")
+
+    app = FastAPI(title="fzascan", version="0.1.0", lifespan=lifespan)
+
+    async def authorise(request: Request) -> None:
+        token = settings.token
+        if token is None:
+            return
+        header = request.headers.get("authorization", "")
+        if not secrets.compare_digest(header.encode(), f"Bearer {token.get_secret_value()}".encode()):
+            raise HTTPException(status_code=401, detail="missing or wrong bearer token")
+
+    async def authorise_ws(websocket: WebSocket) -> bool:
+        token = settings.token
+        if token is None:
+            return True
+        header = websocket.headers.get("authorization", "")
+        query = websocket.query_params.get("token", "")
+        expected = token.get_secret_value()
+        return secrets.compare_digest(header, f"Bearer {expected}") or secrets.compare_digest(query, expected)
+
+    from . import routes
+
+    app.include_router(routes.public)
+    app.include_router(routes.api, dependencies=[Depends(authorise)])
+    app.state.authorise_ws = authorise_ws
+    app.add_api_websocket_route("/ws/results", routes.ws_results)
+
+    @app.exception_handler(HTTPException)
+    async def http_error(request: Request, exc: HTTPException) -> JSONResponse:
+        return JSONResponse({"error": exc.detail}, status_code=exc.status_code, headers=exc.headers)
+
+    if settings.web:
+        app.mount("/", StaticFiles(directory=WEB_DIR, html=True), name="web")
+    return app

@@ -1,0 +1,136 @@
+"""Service settings: ``FZASCAN_*`` environment variables, an optional env file, defaults.
+
+Invalid settings are refused at start with a message naming the setting. Unsafe
+combinations are refused too: bound to anything but loopback, the service needs a token.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import math
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, SecretStr, field_validator, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from pipeline.admm import ADMMParams
+from pipeline.decode import DEFAULT_ORDER, check_decoders
+from pipeline.metrics import metric_names
+from pipeline.scan import ScanOptions
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+class Settings(BaseSettings):
+    """Everything ``fzascan serve`` can be told; each field is ``FZASCAN_<NAME>``."""
+
+    model_config = SettingsConfigDict(env_prefix="FZASCAN_", env_file=None, extra="forbid")
+
+    driver: Literal["replay", "sim", "aravis", "v4l2"] = "replay"
+    source: Path | None = Field(None, description="recording directory (replay) or scene JSON (sim)")
+    device: str | None = Field(None, description="camera id (aravis) or device node (v4l2)")
+    camera: str | None = Field(None, description="preset or camera JSON; replay defaults to the manifest's")
+    replay_fps: float | None = Field(None, ge=0, description="replay rate; unset: the recording's timestamps")
+    replay_loop: bool = True
+
+    z_min_mm: float = Field(100.0, gt=0)
+    z_max_mm: float = Field(400.0, gt=0)
+    focus: Literal["fast", "sweep"] = "fast"
+    metric: str = "wtn"
+    admm_iterations: int = Field(20, ge=0, le=1000)
+    admm_tau: float = Field(0.3, ge=0)
+    decoders: list[str] = Field(default_factory=lambda: list(DEFAULT_ORDER))
+    binning: int | Literal["auto"] = "auto"
+
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=0, le=65535)
+    token: SecretStr | None = None
+    web: bool = True
+
+    journal_path: Path = Path("fzascan-journal.sqlite3")
+    repeat_window_s: float = Field(10.0, ge=0, description="a payload seen again within this is a repeat")
+    log_payloads: bool = Field(False, description="log QR payloads in clear (default: a hash)")
+    client_queue: int = Field(256, ge=1, le=100_000, description="results buffered per streaming client")
+    max_upload_bytes: int = Field(64 * 1024 * 1024, ge=1024)
+    read_timeout_s: float = Field(2.0, gt=0)
+
+    @field_validator("metric")
+    @classmethod
+    def _metric(cls, v: str) -> str:
+        if v not in metric_names():
+            raise ValueError(f"unknown focus metric {v!r}; known: {', '.join(metric_names())}")
+        return v
+
+    @field_validator("decoders", mode="before")
+    @classmethod
+    def _decoders_from_text(cls, v: object) -> object:
+        return [s.strip() for s in v.split(",") if s.strip()] if isinstance(v, str) else v
+
+    @field_validator("decoders")
+    @classmethod
+    def _decoders(cls, v: list[str]) -> list[str]:
+        return list(check_decoders(v))
+
+    @field_validator("binning", mode="before")
+    @classmethod
+    def _binning(cls, v: object) -> object:
+        if isinstance(v, str) and v != "auto":
+            v = int(v)
+        if isinstance(v, int) and v < 1:
+            raise ValueError("binning must be 'auto' or an integer >= 1")
+        return v
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Settings:
+        if not (math.isfinite(self.z_min_mm) and self.z_min_mm < self.z_max_mm):
+            raise ValueError("z_min_mm must be smaller than z_max_mm")
+        if not is_loopback(self.host) and (self.token is None or len(self.token.get_secret_value()) < 16):
+            raise ValueError(f"host {self.host!r} is not loopback: set FZASCAN_TOKEN (16 characters or more)")
+        if self.driver in ("replay", "sim") and self.source is None:
+            raise ValueError(f"driver {self.driver!r} needs FZASCAN_SOURCE")
+        return self
+
+    def scan_options(self) -> ScanOptions:
+        return ScanOptions(
+            z_range_mm=(self.z_min_mm, self.z_max_mm),
+            focus=self.focus,
+            metric=self.metric,
+            admm=ADMMParams(tau=self.admm_tau, iterations=self.admm_iterations),
+            decoders=tuple(self.decoders),
+            binning=self.binning,
+            keep_images=True,
+        )
+
+
+#: Settings that ``PUT /config`` may change while the service runs.
+LIVE_SETTINGS = (
+    "z_min_mm",
+    "z_max_mm",
+    "focus",
+    "metric",
+    "admm_iterations",
+    "admm_tau",
+    "decoders",
+    "binning",
+    "repeat_window_s",
+)
+
+
+def format_errors(exc: Exception) -> str:
+    """One line naming each invalid setting (pydantic's ValidationError or a ValueError)."""
+    errors = getattr(exc, "errors", None)
+    if callable(errors):
+        parts = []
+        for e in errors():
+            loc = ".".join(str(x) for x in e.get("loc", ())) or "settings"
+            parts.append(f"{loc}: {e.get('msg')}")
+        return "; ".join(parts)
+    return str(exc)

@@ -1,0 +1,132 @@
+"""A real uvicorn on 127.0.0.1 (an ephemeral port) serving a real app, for the service tests."""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import socket
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import pytest
+import uvicorn
+
+from drivers.recording import RecordingWriter
+from pipeline.optics import PRESETS
+from pipeline.sim import Scene, render
+from service.app import create_app
+from service.settings import Settings
+
+PAYLOADS = [f"PAY-{i:02d}" for i in range(6)]
+
+
+def make_recording(root: Path, payloads: list[str] = PAYLOADS, distances=None) -> Path:
+    """A small recording: one QR code per frame, 0.2 s apart."""
+    distances = distances or [200.0 + 20 * i for i in range(len(payloads))]
+    with RecordingWriter(root, PRESETS["paper-sim"]) as w:
+        for i, (payload, z) in enumerate(zip(payloads, distances, strict=True)):
+            scene = Scene.from_dict(
+                {
+                    "camera": "paper-sim",
+                    "objects": [
+                        {
+                            "kind": "qr",
+                            "payload": payload,
+                            "version": 2,
+                            "ecc": "M",
+                            "side_mm": 200,
+                            "distance_mm": z,
+                        }
+                    ],
+                    "effects": [{"name": "gaussian_noise", "snr_db": 25}, {"name": "quantize", "bits": 12}],
+                    "seed": i,
+                }
+            )
+            frame, truth = render(scene)
+            w.add(frame, 0.2 * i, {"distance_mm": z, "codes": truth["codes"]})
+    return root
+
+
+@functools.lru_cache(maxsize=1)
+def _cached_recording(tmp_root: str) -> Path:
+    return make_recording(Path(tmp_root) / "rec")
+
+
+@pytest.fixture(scope="session")
+def recording(tmp_path_factory) -> Path:
+    return _cached_recording(str(tmp_path_factory.mktemp("recording")))
+
+
+class LiveServer:
+    def __init__(self, app, host: str = "127.0.0.1") -> None:
+        sock = socket.socket()
+        sock.bind((host, 0))
+        self.port = sock.getsockname()[1]
+        sock.close()
+        self.host = host
+        self.server = uvicorn.Server(
+            uvicorn.Config(
+                app,
+                host=host,
+                port=self.port,
+                log_level="warning",
+                ws="websockets-sansio",
+                timeout_graceful_shutdown=2,
+            )
+        )
+        self.thread = threading.Thread(target=self.server.run, daemon=True)
+
+    @property
+    def url(self) -> str:
+        return f"http://{self.host}:{self.port}"
+
+    @property
+    def ws_url(self) -> str:
+        return f"ws://{self.host}:{self.port}"
+
+    def __enter__(self) -> LiveServer:
+        self.thread.start()
+        deadline = time.monotonic() + 20
+        while not self.server.started:
+            if time.monotonic() > deadline or not self.thread.is_alive():
+                raise RuntimeError("uvicorn did not start")
+            time.sleep(0.02)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.server.should_exit = True
+        self.thread.join(20)
+
+
+@contextlib.contextmanager
+def live(settings: Settings, driver=None) -> Iterator[LiveServer]:
+    with LiveServer(create_app(settings, driver)) as server:
+        yield server
+
+
+def settings_for(recording: Path, tmp_path: Path, **kw) -> Settings:
+    base = {
+        "driver": "replay",
+        "source": recording,
+        "journal_path": tmp_path / "journal.sqlite3",
+        "replay_loop": False,
+    }
+    base.update(kw)
+    return Settings(**base)
+
+
+def wait_for(predicate, timeout: float = 30.0, interval: float = 0.05):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(interval)
+    raise AssertionError("condition not met in time")
+
+
+def health(server: LiveServer) -> dict:
+    return httpx.get(server.url + "/health", timeout=10).json()

@@ -1,0 +1,230 @@
+"""The live service against a real uvicorn on 127.0.0.1 with real websocket clients."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+import websockets
+
+from drivers.frame_files import write_frame
+from drivers.replay import ReplayDriver
+from service.settings import Settings
+from tests.service.conftest import PAYLOADS, health, live, settings_for, wait_for
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+async def collect(url: str, n: int, timeout: float = 60.0) -> list[dict]:
+    out = []
+    async with websockets.connect(url, max_size=2**24) as ws:
+        while len(out) < n:
+            out.append(json.loads(await asyncio.wait_for(ws.recv(), timeout)))
+    return out
+
+
+def test_every_frame_yields_a_result_with_the_right_payload(recording, tmp_path):
+    with live(settings_for(recording, tmp_path, replay_fps=2.0)) as server:
+        results = asyncio.run(collect(server.ws_url + "/ws/results?after=0", len(PAYLOADS)))
+        h = health(server)
+    texts = [[c["text"] for c in r["codes"]] for r in results]
+    assert texts == [[p] for p in PAYLOADS]
+    assert [r["id"] for r in results] == list(range(1, len(PAYLOADS) + 1))
+    assert all(r["codes"][0]["new"] for r in results)
+    for r in results:
+        assert abs(r["distance_mm"] - r["truth"]["distance_mm"]) / r["truth"]["distance_mm"] < 0.03
+    assert results[1]["live"]["focus_hint_mm"] == pytest.approx(results[0]["distance_mm"])
+    assert h["worker"]["frames_scanned"] == len(PAYLOADS) and h["worker"]["frames_dropped"] == 0
+
+
+def test_reconnect_with_after_gets_exactly_the_missed_results(recording, tmp_path):
+    with live(settings_for(recording, tmp_path, replay_fps=4.0)) as server:
+        first = asyncio.run(collect(server.ws_url + "/ws/results?after=0", 2))
+        wait_for(lambda: health(server)["last_result_id"] >= len(PAYLOADS))
+        rest = asyncio.run(collect(server.ws_url + f"/ws/results?after={first[-1]['id']}", len(PAYLOADS) - 2))
+    assert [r["id"] for r in first + rest] == list(range(1, len(PAYLOADS) + 1))
+
+
+def test_sse_resumes_after_an_id(recording, tmp_path):
+    with live(settings_for(recording, tmp_path, replay_fps=3.0)) as server:
+        wait_for(lambda: health(server)["last_result_id"] >= len(PAYLOADS))
+        ids = []
+        with httpx.stream("GET", server.url + "/events?after=3", timeout=10) as resp:
+            assert resp.headers["content-type"].startswith("text/event-stream")
+            for line in resp.iter_lines():
+                if line.startswith("id: "):
+                    ids.append(int(line[4:]))
+                if len(ids) == len(PAYLOADS) - 3:
+                    break
+    assert ids == list(range(4, len(PAYLOADS) + 1))
+
+
+def test_rest_results_and_preview(recording, tmp_path):
+    with live(settings_for(recording, tmp_path, replay_fps=3.0)) as server:
+        wait_for(lambda: health(server)["last_result_id"] >= 3)
+        page = httpx.get(server.url + "/results?after=1&limit=2").json()
+        assert [r["id"] for r in page["results"]] == [2, 3] and page["last_id"] == 3
+        assert httpx.get(server.url + "/results/2").json()["codes"][0]["text"] == PAYLOADS[1]
+        assert httpx.get(server.url + "/results/999").status_code == 404
+        assert httpx.get(server.url + "/results/latest").json()["id"] >= 3
+        png = httpx.get(server.url + "/frames/latest.png?stage=bp")
+        assert png.status_code == 200 and png.content.startswith(b"\x89PNG")
+        assert httpx.get(server.url + "/frames/latest.png?stage=x").status_code == 400
+        metrics = httpx.get(server.url + "/metrics").text
+        assert "fzascan_results_total" in metrics and "fzascan_scan_seconds_bucket" in metrics
+        assert httpx.get(server.url + "/").text.startswith("<!doctype html>")
+
+
+def test_config_is_validated_and_applied_live(recording, tmp_path):
+    with live(settings_for(recording, tmp_path, replay_fps=0)) as server:
+        assert httpx.get(server.url + "/config").json()["admm_iterations"] == 20
+        ok = httpx.put(server.url + "/config", json={"admm_iterations": 10, "focus": "sweep"})
+        assert ok.status_code == 200 and ok.json()["focus"] == "sweep"
+        bad = httpx.put(server.url + "/config", json={"z_min_mm": 500})
+        assert bad.status_code == 400 and "z_min_mm" in bad.json()["error"]
+        fixed = httpx.put(server.url + "/config", json={"port": 1})
+        assert fixed.status_code == 400 and "port" in fixed.json()["error"]
+        wait_for(lambda: httpx.get(server.url + "/results/latest").status_code == 200)
+        wait_for(lambda: httpx.get(server.url + "/results/latest").json()["focus"]["strategy"] == "sweep")
+
+
+def test_post_scan_good_and_bad_uploads(recording, tmp_path):
+    frame = tmp_path / "f.png"
+    from drivers.recording import read_recording
+
+    write_frame(frame, read_recording(recording).read(2))
+    with live(settings_for(recording, tmp_path, replay_fps=0, max_upload_bytes=1_000_000)) as server:
+        ok = httpx.post(
+            server.url + "/scan",
+            content=frame.read_bytes(),
+            headers={"content-type": "image/png"},
+            timeout=30,
+        )
+        assert ok.status_code == 200 and ok.json()["codes"][0]["text"] == PAYLOADS[2]
+        cases = [
+            (b"hello", "text/plain", 415),
+            (b"hello", "application/octet-stream", 415),
+            (frame.read_bytes(), "image/tiff", 415),
+            (
+                b"\x89PNG\r\n\x1a\n" + b"\x00" * 8 + b"\x00\x01\x00\x00\x00\x01\x00\x00" + b"\x00" * 40,
+                "image/png",
+                400,
+            ),
+            (b"\x89PNG\r\n\x1a\n" + b"\x00" * 100, "image/png", 400),
+            (b"\x00" * 2_000_000, "image/png", 413),
+        ]
+        for body, ctype, status in cases:
+            r = httpx.post(server.url + "/scan", content=body, headers={"content-type": ctype}, timeout=30)
+            assert r.status_code == status, (ctype, r.text)
+            assert "error" in r.json()
+        npy = tmp_path / "nan.npy"
+        np.save(npy, np.full((8, 8), np.nan))
+        r = httpx.post(
+            server.url + "/scan", content=npy.read_bytes(), headers={"content-type": "application/x-npy"}
+        )
+        assert r.status_code == 400 and "non-finite" in r.json()["error"]
+
+
+def test_token_guards_everything_but_health(recording, tmp_path):
+    token = "s3cret-token-0123456789"
+    with pytest.raises(ValueError, match="FZASCAN_TOKEN"):
+        Settings(driver="replay", source=recording, host="0.0.0.0")
+    s = settings_for(recording, tmp_path, replay_fps=0, token=token)
+    with live(s) as server:
+        assert httpx.get(server.url + "/health").status_code == 200
+        assert httpx.get(server.url + "/results").status_code == 401
+        auth = {"Authorization": f"Bearer {token}"}
+        assert httpx.get(server.url + "/results", headers=auth).status_code == 200
+
+        async def ws_denied() -> int:
+            try:
+                async with websockets.connect(server.ws_url + "/ws/results") as ws:
+                    await ws.recv()
+            except websockets.InvalidStatus as exc:  # refused at the handshake
+                return exc.response.status_code
+            return 0
+
+        assert asyncio.run(ws_denied()) == 403
+        got = asyncio.run(collect(server.ws_url + f"/ws/results?after=0&token={token}", 1))
+        assert got[0]["id"] == 1
+
+
+def test_faults_show_in_health_and_results_continue(recording, tmp_path):
+    faults = [
+        {"kind": "corrupt", "at": 1},
+        {"kind": "stall", "at": 2, "duration_s": 2.5},
+        {"kind": "disconnect", "at": 4, "duration_s": 0.5},
+    ]
+    driver = ReplayDriver(recording, fps=3.0, faults=faults)
+    with live(settings_for(recording, tmp_path, read_timeout_s=0.5), driver=driver) as server:
+        seen = []
+        wait_for(lambda: seen.append(health(server)) or seen[-1]["worker"]["state"] == "degraded", timeout=20)
+        final = wait_for(
+            lambda: (h := health(server))["worker"]["state"] == "ended" and h["last_result_id"] == 5 and h,
+            timeout=40,
+        )
+        results = httpx.get(server.url + "/results?after=0").json()["results"]
+    drv = final["driver"]
+    assert (
+        drv["incomplete"] == 1 and drv["timeouts"] >= 1 and drv["disconnects"] == 1 and drv["reconnects"] == 1
+    )
+    texts = [r["codes"][0]["text"] for r in results if r["codes"]]
+    assert texts == [p for i, p in enumerate(PAYLOADS) if i != 1]  # all but the corrupt frame
+
+
+def test_killed_server_loses_no_journaled_result(recording, tmp_path):
+    journal = tmp_path / "journal.sqlite3"
+    env = dict(os.environ, FZASCAN_JOURNAL_PATH=str(journal), FZASCAN_REPLAY_FPS="3", PYTHONPATH=str(ROOT))
+    port = 18000 + os.getpid() % 1000
+
+    def start() -> subprocess.Popen:
+        cmd = [
+            sys.executable,
+            "-m",
+            "service.cli",
+            "serve",
+            "--driver",
+            "replay",
+            "--source",
+            str(recording),
+            "--port",
+            str(port),
+            "--no-web",
+        ]
+        return subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT)
+
+    def get(path: str):
+        return httpx.get(f"http://127.0.0.1:{port}{path}", timeout=5)
+
+    proc = start()
+    try:
+        wait_for(lambda: _ok(get, "/health") and get("/health").json()["last_result_id"] >= 2, timeout=60)
+        seen = get("/results?after=0").json()["results"]
+        proc.send_signal(signal.SIGKILL)  # no shutdown at all
+        proc.wait(10)
+        proc = start()
+        wait_for(lambda: _ok(get, "/health"), timeout=60)
+        after = get("/results?after=0&limit=1000").json()["results"]
+    finally:
+        proc.kill()
+        proc.wait(10)
+    ids = [r["id"] for r in after]
+    assert ids == list(range(1, len(ids) + 1))  # monotonic, no gaps
+    by_id = {r["id"]: r for r in after}
+    for r in seen:
+        assert by_id[r["id"]]["codes"] == r["codes"]
+
+
+def _ok(get, path: str) -> bool:
+    try:
+        return get(path).status_code == 200
+    except httpx.HTTPError:
+        return False
