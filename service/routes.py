@@ -307,6 +307,7 @@ async def _send_results(websocket: WebSocket, after: int) -> None:
                 # a client that stops reading fills the socket; it must not hold its sender forever
                 await asyncio.wait_for(websocket.send_text(json.dumps(row)), SEND_TIMEOUT_S)
             except TimeoutError:
+                c.broadcaster.overflows += 1  # counted with the queue overflows: a dropped slow client
                 await websocket.close(
                     code=1013, reason="client too slow: send timed out; reconnect with after"
                 )

@@ -1,0 +1,41 @@
+"""The kiosk page in headless Chromium against a real server (Debian's chromium package)."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+
+import pytest
+
+from tests.service.conftest import PAYLOADS, health, live, settings_for, wait_for
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+FLAGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--window-size=1000,800",
+    "--virtual-time-budget=6000",
+]
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="chromium not installed")
+def test_kiosk_page_shows_the_last_code_live(recording, tmp_path):
+    with live(settings_for(recording, tmp_path, replay_fps=3.0)) as server:
+        wait_for(lambda: health(server)["last_result_id"] >= len(PAYLOADS), timeout=60)
+        base = [CHROMIUM, *FLAGS, f"--user-data-dir={tmp_path / 'profile'}"]
+        dom = subprocess.run(
+            [*base, "--dump-dom", server.url + "/"], capture_output=True, text=True, timeout=90
+        ).stdout
+        shot = tmp_path / "kiosk.png"
+        subprocess.run([*base, f"--screenshot={shot}", server.url + "/"], capture_output=True, timeout=90)
+    assert f'id="payload" class="payload">{PAYLOADS[-1]}<' in dom
+    assert 'class="conn conn-open"' in dom and ">live<" in dom
+    assert 'class="state state-new">new<' in dom
+    assert 'id="distance">' in dom and " mm<" in dom
+    assert shot.stat().st_size > 10_000 and shot.read_bytes().startswith(b"\x89PNG")
