@@ -9,10 +9,10 @@ from __future__ import annotations
 import ipaddress
 import math
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import Field, SecretStr, field_validator, model_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from pipeline.admm import ADMMParams
 from pipeline.decode import DEFAULT_ORDER, check_decoders
@@ -47,7 +47,8 @@ class Settings(BaseSettings):
     metric: str = "wtn"
     admm_iterations: int = Field(20, ge=0, le=1000)
     admm_tau: float = Field(0.3, ge=0)
-    decoders: list[str] = Field(default_factory=lambda: list(DEFAULT_ORDER))
+    # comma-separated in the environment (FZASCAN_DECODERS=zbar,wechat), not JSON
+    decoders: Annotated[list[str], NoDecode] = Field(default_factory=lambda: list(DEFAULT_ORDER))
     binning: int | Literal["auto"] = "auto"
 
     host: str = "127.0.0.1"

@@ -232,3 +232,19 @@ def test_devices_lists_the_fake_camera_only_when_asked(capsys):
     assert main(["devices", "--fake"]) == 0
     lines = [json.loads(x) for x in capsys.readouterr().out.strip().splitlines()]
     assert {"driver": "aravis", "id": "Fake_1"}.items() <= lines[0].items()
+
+
+def test_serve_refuses_invalid_settings_naming_them(tmp_path, capsys, monkeypatch):
+    monkeypatch.delenv("FZASCAN_SOURCE", raising=False)
+    assert main(["serve", "--driver", "replay"]) == 2
+    assert "FZASCAN_SOURCE" in capsys.readouterr().err
+    rec = Path(__file__).resolve().parents[2] / "service" / "samples" / "recording"
+    assert main(["serve", "--source", str(rec), "--host", "0.0.0.0"]) == 2
+    assert "FZASCAN_TOKEN" in capsys.readouterr().err
+    monkeypatch.setenv("FZASCAN_ADMM_ITERATIONS", "-3")
+    assert main(["serve", "--source", str(rec)]) == 2
+    assert "admm_iterations" in capsys.readouterr().err
+    monkeypatch.delenv("FZASCAN_ADMM_ITERATIONS")
+    monkeypatch.setenv("FZASCAN_DECODERS", "zbar,bogus")
+    assert main(["serve", "--source", str(rec)]) == 2
+    assert "unknown decoder" in capsys.readouterr().err
