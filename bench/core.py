@@ -40,7 +40,7 @@ from pipeline.backprop import BackPropagator
 from pipeline.operators import irfft2, rfft2
 from pipeline.optics import PRESETS
 from pipeline.scan import ScanOptions, scan
-from pipeline.sim import Scene, render
+from pipeline.sim import Scene, qr_scene, render
 
 NOISE = [{"name": "gaussian_noise", "snr_db": 25}, {"name": "quantize", "bits": 12}]
 
@@ -56,26 +56,9 @@ def machine() -> dict[str, Any]:
     }
 
 
-def qr_scene(camera: str, z: float, version: int, ecc: str, side_mm: float, seed: int) -> tuple[Scene, str]:
+def make_scene(camera: str, z: float, version: int, ecc: str, side_mm: float, seed: int) -> tuple[Scene, str]:
     payload = f"F{version}{ecc}{int(z)}-{seed % 100:02d}"  # fits a version 1-H symbol
-    scene = Scene.from_dict(
-        {
-            "camera": camera,
-            "objects": [
-                {
-                    "kind": "qr",
-                    "payload": payload,
-                    "version": version,
-                    "ecc": ecc,
-                    "side_mm": side_mm,
-                    "distance_mm": z,
-                }
-            ],
-            "effects": NOISE,
-            "seed": seed,
-        }
-    )
-    return scene, payload
+    return qr_scene(payload, z, version, ecc, side_mm, camera, NOISE, seed), payload
 
 
 def percent(values: list[bool] | list[float]) -> float:
@@ -91,7 +74,7 @@ def run_paper_sim(quick: bool, seed: int) -> dict[str, Any]:
         for ecc in "LMQH":
             for z in distances:
                 frame_seed = seed * 100_000 + version * 10_000 + "LMQH".index(ecc) * 1000 + z
-                scene, payload = qr_scene("paper-sim", float(z), version, ecc, 200.0, frame_seed)
+                scene, payload = make_scene("paper-sim", float(z), version, ecc, 200.0, frame_seed)
                 frame, _ = render(scene)
                 result = scan(frame, cam, options)
                 ref = sweep(BackPropagator(frame, cam), "wtn", (100.0, 400.0), 5.0)
@@ -155,7 +138,7 @@ def _best_of(fn: Any, repeats: int) -> list[float]:
 
 def run_speed(repeats: int, seed: int) -> dict[str, Any]:
     cam = PRESETS["paper-sim"]
-    scene, _ = qr_scene("paper-sim", 250.0, 3, "M", 200.0, seed)
+    scene, _ = make_scene("paper-sim", 250.0, 3, "M", 200.0, seed)
     frame, _ = render(scene)
     x = np.ascontiguousarray(frame, dtype=np.float32)
     spec = rfft2(x)
@@ -203,7 +186,9 @@ def run_dfm(quick: bool, seed: int) -> dict[str, Any]:
     rows = []
     for z in distances:
         for version in versions:
-            scene, payload = qr_scene("dfm37ux178", float(z), version, "M", 180.0, seed * 1000 + z + version)
+            scene, payload = make_scene(
+                "dfm37ux178", float(z), version, "M", 180.0, seed * 1000 + z + version
+            )
             frame, _ = render(scene)
             frame = frame.astype(np.uint16)
             result = scan(frame, cam, ScanOptions(keep_images=False))
@@ -249,7 +234,7 @@ def run_decoders_and_nog(quick: bool, seed: int) -> dict[str, Any]:
     for version in range(1, 7):
         for ecc in "LH" if quick else "LMQH":
             for z in distances:
-                scene, payload = qr_scene(
+                scene, payload = make_scene(
                     "paper-sim", float(z), version, ecc, 200.0, seed * 7919 + version * 97 + z
                 )
                 frame, _ = render(scene)

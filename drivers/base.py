@@ -295,18 +295,18 @@ class BaseDriver:
         self._check_control(name)
         self._set_control(name, value)
 
-    # to implement
+    # the device part; the defaults suit sources without a device to open (replay, sim)
     def _open(self) -> None:
-        raise NotImplementedError
+        pass
 
     def _close(self) -> None:
-        raise NotImplementedError
+        pass
 
     def _start(self) -> None:
-        raise NotImplementedError
+        pass
 
     def _stop(self) -> None:
-        raise NotImplementedError
+        pass
 
     def _read(self, deadline: float) -> Frame:
         raise NotImplementedError

@@ -85,17 +85,8 @@ class ReplayDriver(BaseDriver):
         self._blocked_until = 0.0
         self._fired: set[tuple[int, int]] = set()
 
-    def _open(self) -> None:
-        pass  # the recording was read and checked in __init__
-
-    def _close(self) -> None:
-        pass
-
     def _start(self) -> None:
         self._next_due = time.monotonic()
-
-    def _stop(self) -> None:
-        pass
 
     def _reconnect(self) -> None:
         if time.monotonic() < self._blocked_until:

@@ -27,17 +27,8 @@ class SimDriver(BaseDriver):
         self._next_due = 0.0
         self._index = 0
 
-    def _open(self) -> None:
-        pass
-
-    def _close(self) -> None:
-        pass
-
     def _start(self) -> None:
         self._next_due = time.monotonic()
-
-    def _stop(self) -> None:
-        pass
 
     def _read(self, deadline: float) -> Frame:
         if self._next_due > deadline:

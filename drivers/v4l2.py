@@ -101,11 +101,7 @@ class V4L2Driver(BaseDriver):
             self.cap.release()
         self.cap = None
 
-    def _start(self) -> None:
-        pass  # V4L2 streams from the first read
-
-    def _stop(self) -> None:
-        pass
+    # _start/_stop: nothing to do, V4L2 streams from the first read
 
     def _read(self, deadline: float) -> Frame:
         if self.cap is None:

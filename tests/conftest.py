@@ -7,7 +7,7 @@ import functools
 import numpy as np
 import pytest
 
-from pipeline.sim import Scene, render
+from pipeline.sim import qr_scene, render
 
 NOISY = ({"name": "gaussian_noise", "snr_db": 25}, {"name": "quantize", "bits": 12})
 
@@ -23,23 +23,7 @@ def qr_frame(
     side_mm: float = 200.0,
     seed: int = 1,
 ) -> np.ndarray:
-    scene = Scene.from_dict(
-        {
-            "camera": camera,
-            "objects": [
-                {
-                    "kind": "qr",
-                    "payload": payload,
-                    "version": version,
-                    "ecc": ecc,
-                    "side_mm": side_mm,
-                    "distance_mm": distance_mm,
-                }
-            ],
-            "effects": list(NOISY) if noisy else [],
-            "seed": seed,
-        }
-    )
+    scene = qr_scene(payload, distance_mm, version, ecc, side_mm, camera, NOISY if noisy else (), seed)
     frame, _ = render(scene)
     frame.setflags(write=False)
     return frame

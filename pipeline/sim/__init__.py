@@ -9,13 +9,14 @@ the Gabor zone-plate shadow), in floating point.
 from .effects import EFFECTS, validate_effects
 from .qr import qr_modules
 from .render import render, render_clean
-from .scene import Scene, SceneObject
+from .scene import Scene, SceneObject, qr_scene
 
 __all__ = [
     "EFFECTS",
     "Scene",
     "SceneObject",
     "qr_modules",
+    "qr_scene",
     "render",
     "render_clean",
     "validate_effects",

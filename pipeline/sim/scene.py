@@ -133,3 +133,22 @@ class Scene:
             "effects": [dict(e) for e in self.effects],
             "seed": self.seed,
         }
+
+
+def qr_scene(
+    payload: str,
+    distance_mm: float,
+    version: int | None = None,
+    ecc: str = "M",
+    side_mm: float = 200.0,
+    camera: str | Mapping[str, Any] | CameraModel = "paper-sim",
+    effects: Sequence[Mapping[str, Any]] = (),
+    seed: int = 0,
+) -> Scene:
+    """A scene of one centred QR symbol: the common case of tests, benchmarks and demos."""
+    obj = SceneObject(
+        kind="qr", distance_mm=distance_mm, side_mm=side_mm, payload=payload, version=version, ecc=ecc
+    )
+    return Scene(
+        camera=get_camera(camera), objects=(obj,), effects=tuple(dict(e) for e in effects), seed=seed
+    )
