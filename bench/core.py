@@ -275,7 +275,7 @@ def _run(args: argparse.Namespace) -> int:
     results: dict[str, Any] = {"machine": machine(), "seed": args.seed, "quick": args.quick}
     t0 = time.perf_counter()
     if "speed" in only:
-        s = results["speed"] = run_speed(3 if args.quick else 7, args.seed)
+        s = results["speed"] = run_speed(3 if args.quick else 15, args.seed)
         print("\n## Speed at 512 x 512 (paper-sim)")
         print("| quantity | value |\n|---|---|")
         print(f"| whole scan, median (fast focus, 20 ADMM its) | {s['scan_ms_median']:.0f} ms |")

@@ -196,80 +196,86 @@ def _solve(
     k_tv = (mu / denom).astype(rdtype)
     k_q = (eta * g * lap / denom).astype(rdtype)
     c_b, c_u = one / (one + eta), eta / (one + eta)
-    # sum_k ||d_k Z||^2 over the full spectrum is ||sqrt(w |D|^2) Z||^2 on the half spectrum
+    # The Fourier-side quantities are kept multiplied by sqrt(w |D|^2) (w: the half-spectrum
+    # Parseval weights), where sum_k ||d_k Z||^2 over the full spectrum is a plain BLAS dot;
+    # the x-step divides the weight out again through k_s (G, D real diagonal: it commutes).
     root_w = np.sqrt(half_spectrum_weights(shape, rdtype) * lap).astype(rdtype)
+    safe = np.where(root_w > 0, root_w, 1)
+    k_s = np.where(root_w > 0, k_q / safe, 0).astype(rdtype)
+    g_w = (g * root_w).astype(rdtype)
     asum, axpy, dot = scipy.linalg.blas.get_blas_funcs(("asum", "axpy", "dot"), dtype=rdtype)
-    (cdot,) = scipy.linalg.blas.get_blas_funcs(("dotc",), dtype=cdtype)
-    tmp = np.empty_like(problem.spectrum)
+    caxpy, cdot = scipy.linalg.blas.get_blas_funcs(("axpy", "dotc"), dtype=cdtype)
 
-    def dnorm2(z: ComplexArray) -> float:
-        np.multiply(z, root_w, out=tmp)
-        flat = tmp.reshape(-1)
-        return float(cdot(flat, flat).real)
+    def flat(a: Any) -> Any:
+        return a.reshape(-1)
 
-    b = problem.spectrum
+    def cnorm2(z: ComplexArray) -> float:
+        return float(cdot(flat(z), flat(z)).real)
+
+    b = (problem.spectrum * root_w).astype(cdtype)
     x = np.zeros(shape, dtype=rdtype) if x0 is None else np.ascontiguousarray(x0, dtype=rdtype)
     X = rfft2(x)
     X[0, 0] = 0.0
     state = state or {}
-    U = np.array(state.get("u_q", np.zeros_like(X)), dtype=cdtype)
+    U = np.array(state.get("u_q_weighted", np.zeros_like(X)), dtype=cdtype)
     uw = np.array(state.get("u_w", np.zeros((2, *shape), dtype=rdtype)), dtype=rdtype)
-    gx = g * X
+    gx = g_w * X
     err = b - gx
     R = c_b * err - c_u * U
     Q = gx + R
-    S = np.empty_like(X)
+    S = Q + U
+    tmp = np.empty_like(X)
     dxs = forward_difference(x)
     nrw = np.clip(dxs - uw, -thresh, thresh)  # clip(v); w = v - clip(v), -r_w = u_w + clip(v)
     w = dxs - uw - nrw
     w_old = np.empty_like(w)
-    zsum = np.empty_like(w)
+    zsum = w + uw
     dt = np.empty(shape, dtype=rdtype)
-    uw_flat, nrw_flat = uw.reshape(-1), nrw.reshape(-1)
+    f_uw, f_nrw, f_w, f_wold, f_dxs = flat(uw), flat(nrw), flat(w), flat(w_old), flat(dxs)
+    f_gx, f_R, f_Q, f_U = flat(gx), flat(R), flat(Q), flat(U)
 
     history: list[IterationStats] = []
     status = "max_iterations"
     iterations = 0
-    b_norm = math.sqrt(dnorm2(b)) or 1.0
+    b_norm = math.sqrt(cnorm2(b)) or 1.0
     for _ in range(params.iterations):
         x_prev = x
         # x-step: the prior's part takes one forward FFT, the solve is diagonal.
-        X = rfft2(forward_difference_adjoint(np.add(w, uw, out=zsum), out=dt))
+        X = rfft2(forward_difference_adjoint(zsum, out=dt))
         X *= k_tv
-        np.add(Q, U, out=S)
-        S *= k_q
-        X += S
+        np.multiply(S, k_s, out=tmp)
+        X += tmp
         X[0, 0] = 0.0
         x = irfft2(X, shape).astype(rdtype, copy=False)
-        # q-step and its multiplier, on the half spectrum
-        np.multiply(g, X, out=gx)
+        # q-step and its multiplier, on the (weighted) half spectrum
+        np.multiply(g_w, X, out=gx)
         np.subtract(b, gx, out=err)
-        fidelity = dnorm2(err)
-        np.multiply(U, -c_u / c_b, out=R)
-        R += err
-        R *= c_b
-        primal_q = dnorm2(R)
-        Q -= gx
-        Q -= R  # q_old - q_new
-        dual_q = dnorm2(Q)
+        fidelity = cnorm2(err)
+        np.multiply(err, c_b, out=R)
+        caxpy(f_U, f_R, a=-c_u)  # R = c_b (b - G X) - c_u U
+        primal_q = cnorm2(R)
+        caxpy(f_gx, f_Q, a=-1.0)
+        caxpy(f_R, f_Q, a=-1.0)  # q_old - q_new
+        dual_q = cnorm2(Q)
         np.add(gx, R, out=Q)
-        np.multiply(R, beta, out=S)
-        U += S
+        caxpy(f_R, f_U, a=beta)
+        np.add(Q, U, out=S)
         # w-step (soft threshold) and its multiplier, in space
         forward_difference(x, out=dxs)
         np.subtract(dxs, uw, out=nrw)
         np.clip(nrw, -thresh, thresh, out=nrw)
-        nrw += uw  # = -(w - D x)
+        axpy(f_uw, f_nrw, a=1.0)  # nrw = u_w + clip(v) = -(w - D x)
         w, w_old = w_old, w
+        f_w, f_wold = f_wold, f_w
         np.subtract(dxs, nrw, out=w)
-        w_old -= w
-        axpy(nrw_flat, uw_flat, a=-beta)
+        axpy(f_w, f_wold, a=-1.0)  # w_old - w
+        axpy(f_nrw, f_uw, a=-beta)
+        np.add(w, uw, out=zsum)
         iterations += 1
 
-        primal = math.sqrt(primal_q + float(dot(nrw_flat, nrw_flat)))
-        w_diff = w_old.reshape(-1)
-        dual = math.sqrt(float(eta) ** 2 * dual_q + float(mu) ** 2 * float(dot(w_diff, w_diff)))
-        objective = 0.5 * fidelity + params.tau * float(asum(dxs.reshape(-1)))
+        primal = math.sqrt(primal_q + float(dot(f_nrw, f_nrw)))
+        dual = math.sqrt(float(eta) ** 2 * dual_q + float(mu) ** 2 * float(dot(f_wold, f_wold)))
+        objective = 0.5 * fidelity + params.tau * float(asum(f_dxs))
         if not (math.isfinite(primal) and math.isfinite(dual) and math.isfinite(objective)):
             x = x_prev
             status = "non_finite"
@@ -278,7 +284,9 @@ def _solve(
         if primal <= params.tol * b_norm and dual <= params.tol * b_norm:
             status = "converged"
             break
-    return ADMMResult(x=x, history=history, status=status, iterations=iterations, state={"u_q": U, "u_w": uw})
+    return ADMMResult(
+        x=x, history=history, status=status, iterations=iterations, state={"u_q_weighted": U, "u_w": uw}
+    )
 
 
 def _norm2(a: FloatArray) -> float:

@@ -68,28 +68,36 @@ def laplacian_symbol(shape: tuple[int, int], dtype: npt.DTypeLike = np.float32) 
 
 
 def forward_difference(x: FloatArray, out: FloatArray | None = None) -> FloatArray:
-    """Periodic forward differences, stacked as ``(2, rows, cols)``: ``[D_y x, D_x x]``."""
+    """Periodic forward differences, stacked as ``(2, rows, cols)``: ``[D_y x, D_x x]``.
+
+    The x-part runs on the flattened array (one contiguous pass; the wrap of each row is
+    fixed afterwards on one column): this sits in every ADMM iteration.
+    """
+    x = np.ascontiguousarray(x)
     if out is None:
         out = np.empty((2, *x.shape), dtype=x.dtype)
     np.subtract(x[1:], x[:-1], out=out[0, :-1])
     np.subtract(x[:1], x[-1:], out=out[0, -1:])
-    np.subtract(x[:, 1:], x[:, :-1], out=out[1, :, :-1])
-    np.subtract(x[:, :1], x[:, -1:], out=out[1, :, -1:])
+    flat_x, flat_out = x.reshape(-1), out[1].reshape(-1)
+    np.subtract(flat_x[1:], flat_x[:-1], out=flat_out[:-1])
+    np.subtract(x[:, 0], x[:, -1], out=out[1, :, -1])
     return out
 
 
 def forward_difference_adjoint(g: FloatArray, out: FloatArray | None = None) -> FloatArray:
-    """Adjoint of :func:`forward_difference`: ``D_y^T g_y + D_x^T g_x`` (backward
-    differences with the sign flipped)."""
+    """Adjoint of :func:`forward_difference`: ``D_y^T g_y + D_x^T g_x``, i.e.
+    ``g_y[i-1, j] + g_x[i, j-1] - g_y[i, j] - g_x[i, j]`` with periodic indices."""
+    g = np.ascontiguousarray(g)
     gy, gx = g[0], g[1]
     if out is None:
         out = np.empty(gy.shape, dtype=g.dtype)
-    np.subtract(gy[:-1], gy[1:], out=out[1:])
-    np.subtract(gy[-1:], gy[:1], out=out[:1])
-    out[:, 1:] += gx[:, :-1]
-    out[:, 1:] -= gx[:, 1:]
-    out[:, :1] += gx[:, -1:]
-    out[:, :1] -= gx[:, :1]
+    np.add(gy, gx, out=out)
+    np.subtract(gy[:-1], out[1:], out=out[1:])
+    np.subtract(gy[-1:], out[:1], out=out[:1])
+    flat_out, flat_gx = out.reshape(-1), gx.reshape(-1)
+    flat_out[1:] += flat_gx[:-1]  # g_x[i, j-1]; at j = 0 this brought g_x[i-1, N-1] ...
+    out[:, 0] += gx[:, -1]  # ... where the periodic term is g_x[i, N-1]
+    out[1:, 0] -= gx[:-1, -1]
     return out
 
 
