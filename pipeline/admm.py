@@ -224,6 +224,12 @@ def _solve(
     R = c_b * err - c_u * U
     Q = gx + R
     S = Q + U
+    # S_k = (c_u - beta c_b) G X_k + (1 - (1 + beta) c_u) U_{k-1} + (1 + beta) c_b b: with
+    # eta = beta = 1 (the default) both coefficients vanish and the x-step's Fourier input is
+    # the constant b from the first update on, i.e. the split is then exactly the unsplit
+    # TV-ADMM with weight eta (tested against the general recurrence).
+    s_constant = math.isclose(params.eta, 1.0) and math.isclose(params.beta, 1.0) and x0 is None and not state
+    ks_b = k_s * b if s_constant else None
     tmp = np.empty_like(X)
     dxs = forward_difference(x)
     nrw = np.clip(dxs - uw, -thresh, thresh)  # clip(v); w = v - clip(v), -r_w = u_w + clip(v)
@@ -243,12 +249,15 @@ def _solve(
         # x-step: the prior's part takes one forward FFT, the solve is diagonal.
         X = rfft2(forward_difference_adjoint(zsum, out=dt))
         X *= k_tv
-        np.multiply(S, k_s, out=tmp)
-        X += tmp
+        if ks_b is not None and iterations > 0:  # S_0 = Q_0 + U_0 comes from the start point
+            X += ks_b
+        else:
+            np.multiply(S, k_s, out=tmp)
+            X += tmp
         X[0, 0] = 0.0
-        x = irfft2(X, shape).astype(rdtype, copy=False)
+        np.multiply(g_w, X, out=gx)  # before the inverse transform, which may reuse X
+        x = irfft2(X, shape, overwrite=True).astype(rdtype, copy=False)
         # q-step and its multiplier, on the (weighted) half spectrum
-        np.multiply(g_w, X, out=gx)
         np.subtract(b, gx, out=err)
         fidelity = cnorm2(err)
         np.multiply(err, c_b, out=R)
@@ -259,7 +268,8 @@ def _solve(
         dual_q = cnorm2(Q)
         np.add(gx, R, out=Q)
         caxpy(f_R, f_U, a=beta)
-        np.add(Q, U, out=S)
+        if ks_b is None:
+            np.add(Q, U, out=S)
         # w-step (soft threshold) and its multiplier, in space
         forward_difference(x, out=dxs)
         np.subtract(dxs, uw, out=nrw)

@@ -29,8 +29,9 @@ def rfft2(x: FloatArray) -> ComplexArray:
     return scipy.fft.rfft2(x, workers=FFT_WORKERS)
 
 
-def irfft2(x: ComplexArray, shape: tuple[int, int]) -> FloatArray:
-    return scipy.fft.irfft2(x, s=shape, workers=FFT_WORKERS)
+def irfft2(x: ComplexArray, shape: tuple[int, int], overwrite: bool = False) -> FloatArray:
+    """Inverse of :func:`rfft2`; ``overwrite=True`` lets the transform reuse ``x``'s memory."""
+    return scipy.fft.irfft2(x, s=shape, workers=FFT_WORKERS, overwrite_x=overwrite)
 
 
 def half_spectrum_weights(shape: tuple[int, int], dtype: npt.DTypeLike = np.float32) -> FloatArray:

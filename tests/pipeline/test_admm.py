@@ -98,3 +98,13 @@ def test_zero_frame_reconstructs_to_zero():
 def test_invalid_parameters(kwargs):
     with pytest.raises(ValueError):
         ADMMParams(**kwargs)
+
+
+def test_constant_fast_path_equals_the_general_recurrence():
+    # eta = beta = 1 takes the constant-input path; beta a hair below 1 the general one
+    frame = qr_frame(250.0, 3)
+    cam = PRESETS["paper-sim"]
+    fast = reconstruct(frame, cam, 250.0, ADMMParams(iterations=15))
+    general = reconstruct(frame, cam, 250.0, ADMMParams(iterations=15, beta=1.0 - 1e-6))
+    np.testing.assert_allclose(fast.x, general.x, atol=1e-4 * np.abs(general.x).max())
+    assert fast.history[-1].objective == pytest.approx(general.history[-1].objective, rel=1e-4)
