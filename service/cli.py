@@ -5,6 +5,7 @@
 ``fzascan record --driver ...``  write a recording (sim, aravis, v4l2 or replay)
 ``fzascan devices``             list the cameras each driver can see
 ``fzascan serve``               the live service (REST, websocket, SSE, kiosk page)
+``fzascan bench``               what accuracy costs in time (``fzascan bench --help``)
 
 Exit status: 0 when every input was processed (a frame without a code is a normal result),
 2 when any input could not be read or was invalid (each gets a one-line error on stderr and
@@ -109,6 +110,10 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--no-web", action="store_true", help="API only, no kiosk page (headless daemon)")
     sv.add_argument("--log-format", choices=("text", "json"), help="default: json with --no-web, else text")
     sv.add_argument("--env-file", type=Path, help="settings file of FZASCAN_* lines")
+
+    sub.add_parser(
+        "bench", help="what accuracy costs in time (tables, JSON, plots); see 'fzascan bench --help'"
+    )
 
     sd = sub.add_parser("devices", help="list the cameras each driver can see")
     sd.add_argument(
@@ -415,6 +420,11 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["bench"]:  # its own options, parsed by bench.suite
+        from bench.suite import main as bench_main
+
+        return bench_main(argv[1:])
     args = build_parser().parse_args(argv)
     try:
         if args.command == "scan":
@@ -427,6 +437,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             return cmd_devices(args)
         if args.command == "serve":
             return cmd_serve(args)
+
     except CliError as exc:
         print(f"fzascan: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT

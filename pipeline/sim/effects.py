@@ -16,7 +16,7 @@ parameters and impossible orders (``black_level`` before ``quantize``) are refus
 message naming them.
 
 Frame effects share a context: ``full_scale`` is the clean frame's maximum (the exposure
-reference that noise and the ADC refer to), ``units`` becomes ``"adu"`` after ``quantize``,
+reference that noise and the ADC refer to; ambient light raises it, as exposure control would), ``units`` becomes ``"adu"`` after ``quantize``,
 ``frame_index`` numbers frames of a recording (for ``exposure_drift``).
 """
 
@@ -256,7 +256,12 @@ def vignetting(
 def ambient_light(
     frame: FloatArray, rng: np.random.Generator, ctx: dict[str, Any], fraction: float
 ) -> FloatArray:
-    return frame + fraction * float(np.mean(frame))
+    extra = fraction * float(np.mean(frame))
+    # the camera's exposure is set for all the light it gets: the exposure reference rises
+    # with the ambient light, which then costs fringe contrast per code, not saturation
+    if ctx.get("units") == "signal":
+        ctx["full_scale"] = ctx["full_scale"] + extra
+    return frame + extra
 
 
 @_effect(

@@ -140,6 +140,13 @@ def test_ambient_light_adds_a_constant():
     np.testing.assert_allclose(amb - clean, 0.5 * clean.mean())
 
 
+def test_ambient_light_raises_the_exposure_reference_instead_of_saturating():
+    effects = [{"name": "ambient_light", "fraction": 1.0}, {"name": "quantize", "bits": 12}]
+    frame, _ = render(scene(effects))
+    assert frame.max() <= 0.9 * 4095 + 1 and np.count_nonzero(frame >= 4095) == 0
+    assert np.std(frame) > 5  # fringes survive, with fewer codes per fringe
+
+
 def test_shot_noise_variance_follows_the_signal():
     clean, _ = render_clean(scene())
     noisy, _ = render(scene([{"name": "shot_noise", "photons": 1000}]))
