@@ -29,7 +29,9 @@ def backprop_filter(
 ) -> FloatArray:
     """Unit-gain real BP filter on the half spectrum: the fringe part of the FZA transfer
     function (DC removed) divided by its peak gain ``r1'^2 / (2 p^2)``."""
-    g = transfer_function(camera, distance_mm, shape, dtype=dtype, include_dc=False)
+    # geometric even for a camera with a wavelength band: a diffraction-aware BP would apply
+    # the band's low-pass twice (measured in bench.suite's effects protocol)
+    g = transfer_function(camera, distance_mm, shape, dtype=dtype, include_dc=False, diffraction=False)
     g *= np.asarray(1.0 / fringe_gain(camera, distance_mm), dtype=g.dtype)
     g[0, 0] = 0.0  # the sampled fringe has a small mean; the pedestal carries no focus
     return g

@@ -57,6 +57,9 @@ class CameraModel:
     mask: ``"gabor"`` (sinusoidal zone plate, the paper's model) or ``"binary"``
         (the fabricated FZP; the reconstruction still uses the Gabor model).
     name: preset name or a free label.
+    wavelength_band_nm: the illumination band; when given, the transfer function includes
+        the mask's broadband Fresnel diffraction over d (:func:`diffraction_contrast`),
+        sampled every ``wavelength_step_nm``. Without it, the paper's geometric model.
     """
 
     pitch_mm: float
@@ -66,6 +69,8 @@ class CameraModel:
     bit_depth: int = 12
     mask: MaskKind = "gabor"
     name: str = "custom"
+    wavelength_band_nm: tuple[float, float] | None = None
+    wavelength_step_nm: float = 10.0
 
     def __post_init__(self) -> None:
         for field in ("pitch_mm", "zone_radius_mm", "mask_distance_mm"):
@@ -79,6 +84,15 @@ class CameraModel:
             raise ValueError(f"camera bit_depth must be in 1..32, got {self.bit_depth!r}")
         if self.mask not in ("gabor", "binary"):
             raise ValueError(f"camera mask must be 'gabor' or 'binary', got {self.mask!r}")
+        if self.wavelength_band_nm is not None:
+            band = tuple(float(v) for v in self.wavelength_band_nm)
+            if len(band) != 2 or not (0 < band[0] <= band[1] < 1e5):
+                raise ValueError(
+                    f"camera wavelength_band_nm must be [min, max] in nm, got {self.wavelength_band_nm!r}"
+                )
+            object.__setattr__(self, "wavelength_band_nm", band)
+        if not (math.isfinite(self.wavelength_step_nm) and self.wavelength_step_nm > 0):
+            raise ValueError(f"camera wavelength_step_nm must be positive, got {self.wavelength_step_nm!r}")
 
     # -- geometry ---------------------------------------------------------------------------
     def magnification(self, distance_mm: float) -> float:
@@ -145,6 +159,14 @@ class CameraModel:
             "shape": list(self.shape),
             "bit_depth": self.bit_depth,
             "mask": self.mask,
+            **(
+                {
+                    "wavelength_band_nm": list(self.wavelength_band_nm),
+                    "wavelength_step_nm": self.wavelength_step_nm,
+                }
+                if self.wavelength_band_nm is not None
+                else {}
+            ),
         }
 
     @classmethod
@@ -157,7 +179,7 @@ class CameraModel:
         missing = [k for k in required if k not in data]
         if missing:
             raise ValueError(f"camera description lacks {', '.join(missing)}")
-        known = {"name", "shape", "bit_depth", "mask", *required}
+        known = {"name", "shape", "bit_depth", "mask", "wavelength_band_nm", "wavelength_step_nm", *required}
         unknown = sorted(set(data) - known)
         if unknown:
             raise ValueError(f"camera description has unknown keys: {', '.join(unknown)}")
@@ -175,6 +197,13 @@ class CameraModel:
             kwargs["bit_depth"] = int(data["bit_depth"])
         if "mask" in data:
             kwargs["mask"] = data["mask"]
+        if data.get("wavelength_band_nm") is not None:
+            band = data["wavelength_band_nm"]
+            if not (isinstance(band, (list, tuple)) and len(band) == 2):
+                raise ValueError(f"camera wavelength_band_nm must be [min, max], got {band!r}")
+            kwargs["wavelength_band_nm"] = (float(band[0]), float(band[1]))
+        if "wavelength_step_nm" in data:
+            kwargs["wavelength_step_nm"] = float(data["wavelength_step_nm"])
         kwargs["name"] = str(data.get("name", "custom"))
         return cls(**kwargs)
 
@@ -238,6 +267,24 @@ def chirp_spectrum_1d(n: int, pitch_mm: float, shadow_radius_mm: float) -> npt.N
     return (math.sqrt(a2) / pitch_mm) * np.exp(1j * np.pi / 4) * np.exp(-1j * np.pi * a2 * u * u)
 
 
+def diffraction_contrast(
+    rho2: npt.NDArray[np.floating[Any]], band_nm: tuple[float, float], step_nm: float, length_mm: float
+) -> npt.NDArray[np.float64]:
+    """Band average of ``cos(pi lambda L rho^2)``: the fringe contrast left at spatial
+    frequency ``rho`` (``rho2 = rho^2``, cycles^2/mm^2) after Fresnel diffraction of the mask
+    over ``L = d (1 + d/z)`` for wavelengths ``band_nm`` sampled every ``step_nm``. The one
+    model of broadband diffraction, shared by the simulator and the reconstruction.
+
+    It is a function of ``rho^2`` alone, so it is tabulated once and interpolated.
+    """
+    lams = np.arange(band_nm[0], band_nm[1] + 1e-9, step_nm) * 1e-6  # nm -> mm
+    flat = np.asarray(rho2, dtype=np.float64).ravel()
+    top = float(flat.max()) if flat.size else 0.0
+    table_x = np.linspace(0.0, top, 4097)
+    table = np.mean(np.cos(np.pi * length_mm * lams[:, None] * table_x[None, :]), axis=0)
+    return np.interp(flat, table_x, table).reshape(np.shape(rho2))
+
+
 def transfer_function(
     camera: CameraModel,
     distance_mm: float,
@@ -245,6 +292,7 @@ def transfer_function(
     *,
     dtype: npt.DTypeLike = np.float32,
     include_dc: bool = True,
+    diffraction: bool = True,
 ) -> npt.NDArray[np.floating[Any]]:
     """Real rFFT-domain transfer function ``G`` of the Gabor FZA at ``distance_mm``.
 
@@ -263,6 +311,15 @@ def transfer_function(
     g = np.multiply.outer(cy.real.astype(dtype), cx.real.astype(dtype))
     g -= np.multiply.outer(cy.imag.astype(dtype), cx.imag.astype(dtype))
     g *= 0.5
+    if diffraction and camera.wavelength_band_nm is not None:
+        # a camera with an illumination band: the shadow's fringes lose contrast with
+        # frequency as the mask diffracts (see diffraction_contrast)
+        fy = np.fft.fftfreq(rows, d=camera.pitch_mm)[:, None]
+        fx = np.fft.rfftfreq(cols, d=camera.pitch_mm)[None, :]
+        length = camera.mask_distance_mm * camera.magnification(distance_mm)
+        g *= diffraction_contrast(
+            fy * fy + fx * fx, camera.wavelength_band_nm, camera.wavelength_step_nm, length
+        ).astype(g.dtype)
     if include_dc:
         g[0, 0] += 0.5 * rows * cols
     return g

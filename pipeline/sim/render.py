@@ -26,7 +26,7 @@ import scipy.fft
 import scipy.signal
 import scipy.special
 
-from ..optics import CameraModel
+from ..optics import CameraModel, diffraction_contrast
 from .effects import (
     ObjectConfig,
     OpticsConfig,
@@ -137,15 +137,9 @@ def chirp_vector(offsets_mm: FloatArray, a2: float, width_mm: float | None) -> C
 def _band_filter(a_shape: tuple[int, int], pitch: float, length_mm: float, ocfg: OpticsConfig) -> FloatArray:
     """Band average of ``cos(pi lambda L rho^2)`` on an rFFT grid."""
     assert ocfg.band_nm is not None
-    lo, hi = ocfg.band_nm
-    lams = np.arange(lo, hi + 1e-9, ocfg.band_step_nm) * 1e-6  # nm -> mm
     fy = np.fft.fftfreq(a_shape[0], d=pitch)[:, None]
     fx = np.fft.rfftfreq(a_shape[1], d=pitch)[None, :]
-    rho2 = fy * fy + fx * fx
-    out = np.zeros_like(rho2)
-    for lam in lams:
-        out += np.cos(np.pi * lam * length_mm * rho2)
-    return out / len(lams)
+    return diffraction_contrast(fy * fy + fx * fx, ocfg.band_nm, ocfg.band_step_nm, length_mm)
 
 
 def shadow_convolution(

@@ -124,3 +124,29 @@ def test_binning_scales_pitch_and_shape():
     assert cam.pitch_mm == pytest.approx(0.0096) and cam.shape == (512, 768)
     with pytest.raises(ValueError):
         cam.binned(0)
+
+
+def test_wavelength_band_makes_the_transfer_function_diffraction_aware():
+    base = {"pitch_mm": 0.01, "zone_radius_mm": 0.3, "mask_distance_mm": 2.5, "shape": [64, 64]}
+    geo = get_camera(base)
+    band = get_camera({**base, "wavelength_band_nm": [440, 700], "wavelength_step_nm": 20})
+    assert band.to_dict()["wavelength_band_nm"] == [440.0, 700.0]
+    assert get_camera(band.to_dict()) == band
+    from pipeline.optics import diffraction_contrast
+
+    z = 250.0
+    g_geo = transfer_function(geo, z, dtype=np.float64, include_dc=False)
+    g_band = transfer_function(band, z, dtype=np.float64, include_dc=False)
+    fy = np.fft.fftfreq(64, d=0.01)[:, None]
+    fx = np.fft.rfftfreq(64, d=0.01)[None, :]
+    contrast = diffraction_contrast(fy**2 + fx**2, (440.0, 700.0), 20.0, 2.5 * (1 + 2.5 / z))
+    np.testing.assert_allclose(g_band, g_geo * contrast, atol=1e-9 * np.abs(g_geo).max())
+    assert contrast[0, 0] == pytest.approx(1.0) and contrast.min() < 0.5  # it falls with frequency
+    np.testing.assert_allclose(
+        transfer_function(band, z, dtype=np.float64, diffraction=False),
+        transfer_function(geo, z, dtype=np.float64),
+    )
+    with pytest.raises(ValueError, match="wavelength_band_nm"):
+        get_camera({**base, "wavelength_band_nm": [700]})
+    with pytest.raises(ValueError, match="wavelength_band_nm"):
+        get_camera({**base, "wavelength_band_nm": [700, 440]})

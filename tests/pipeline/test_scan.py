@@ -87,3 +87,24 @@ def test_invalid_options():
         ScanOptions(focus="guess")
     with pytest.raises(ValueError):
         ScanOptions(binning=0)
+
+
+def test_diffraction_aware_camera_decodes_broadband_binary_mask_frames():
+    import dataclasses
+
+    from pipeline.sim import qr_scene, render
+
+    effects = [
+        {"name": "binary_mask"},
+        {"name": "broadband", "band_nm": [440, 700]},
+        {"name": "gaussian_noise", "snr_db": 25},
+        {"name": "quantize", "bits": 12},
+    ]
+    aware = dataclasses.replace(CAM, wavelength_band_nm=(440.0, 700.0))
+    geometric_ok = aware_ok = 0
+    for z, v in ((200.0, 6), (320.0, 4), (240.0, 6)):
+        payload = f"bb{v}"
+        frame, _ = render(qr_scene(payload, z, v, "M", 200.0, "paper-sim", effects, int(z) + v))
+        geometric_ok += payload in [c.text for c in scan(frame, CAM).codes]
+        aware_ok += payload in [c.text for c in scan(frame, aware).codes]
+    assert aware_ok == 3 and geometric_ok < aware_ok
