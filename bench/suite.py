@@ -17,13 +17,16 @@ stages      each stage's time, and each iterative stage against the floor of the
 
 Writes ``results.json`` (every number, machine, versions, seed), ``report.md`` (the tables) and
 two plots of the Pareto front: time per frame against recognition, and against distance
-error. Peers (PyHoloscope, LenslessPiCam) are not measured yet: see the report's last line.
+error.
+peers       PyHoloscope's focus search and LenslessPiCam's ADMM on the same frames, each in a
+            virtual environment of its own that the benchmark creates and caches.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import statistics
 import time
 from pathlib import Path
@@ -44,7 +47,7 @@ from pipeline.scan import ScanOptions, scan
 from pipeline.sim import qr_scene, render
 
 ITERATIONS = (5, 10, 20, 50)
-PROTOCOLS = ("paper", "autofocus", "resolution", "effects", "stages")
+PROTOCOLS = ("paper", "autofocus", "resolution", "effects", "stages", "peers")
 
 
 def _decoders() -> list[str]:
@@ -258,6 +261,113 @@ def run_stages(quick: bool, seed: int) -> dict[str, Any]:
     }
 
 
+# -- peers ---------------------------------------------------------------------------------
+def run_peers(quick: bool, seed: int) -> dict[str, Any]:
+    """PyHoloscope's focus search and LenslessPiCam's ADMM against ours, on the same frames."""
+    import tempfile
+
+    from bench import peers
+    from pipeline.optics import zone_pattern
+
+    cam = PRESETS["paper-sim"]
+    cases = [
+        (z, v)
+        for z in ((170, 260, 340) if quick else (150, 200, 250, 300, 350))
+        for v in ((2, 5) if quick else (1, 3, 6))
+    ]
+    out: dict[str, Any] = {"frames": len(cases)}
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        frames = []
+        for i, (z, v) in enumerate(cases):
+            scene, payload = make_scene("paper-sim", float(z), v, "M", 200.0, seed + 13 * i)
+            frame, _ = render(scene)
+            path = work / f"frame{i}.npy"
+            np.save(path, frame.astype(np.float32))
+            frames.append((path, payload, float(z), frame))
+        # ours, the reference
+        ours: dict[str, list[Any]] = {"err": [], "ms": [], "ok": [], "admm_ms": [], "z": []}
+        for _, payload, z, frame in frames:
+            t0 = time.perf_counter()
+            focus = fast_search(BackPropagator(frame, cam), "wtn", (100.0, 400.0))
+            ours["ms"].append(_ms(t0))
+            ours["err"].append(abs(focus.distance_mm - z) / z)
+            ours["z"].append(focus.distance_mm)
+            t0 = time.perf_counter()
+            r = reconstruct(frame, cam, focus.distance_mm, ADMMParams(iterations=20))
+            ours["admm_ms"].append(_ms(t0))
+            ours["ok"].append(payload in [c.text for c in decode(np.rot90(r.x, 2))])
+        out["ours"] = {
+            "focus_error_mean_pct": percent(ours["err"]),
+            "focus_ms": statistics.median(ours["ms"]),
+            "admm20_recognition_pct": percent(ours["ok"]),
+            "admm20_ms": statistics.median(ours["admm_ms"]),
+        }
+        # PyHoloscope: Fresnel propagation by lambda z is FZA back propagation at r1'^2
+        lam = 1e-3
+        depth_range = [
+            cam.shadow_zone_radius_mm(400.0) ** 2 / lam,
+            cam.shadow_zone_radius_mm(100.0) ** 2 / lam,
+        ]
+        methods = ["brenner", "sobel", "sobel_variance", "norm_var"]
+        try:
+            job = {
+                "frames": [{"file": str(p)} for p, *_ in frames],
+                "methods": methods,
+                "wavelength_mm": lam,
+                "pitch_mm": cam.pitch_mm,
+                "depth_range": depth_range,
+                "max_iter": 16,
+            }
+            ph: dict[str, Any] = {}
+            # as given (512 px of 10 um: its analytic Fresnel chirp is aliased, N < r1'^2/p^2),
+            # and 2x binned (256 px of 20 um: N >= r1'^2/p^2, the chirp is adequately sampled)
+            binned = []
+            for i, (_, _, _, frame) in enumerate(frames):
+                b = work / f"frame{i}-bin2.npy"
+                np.save(b, frame.reshape(256, 2, 256, 2).mean(axis=(1, 3)).astype(np.float32))
+                binned.append({"file": str(b)})
+            for label, job_frames, pitch in (
+                ("", job["frames"], cam.pitch_mm),
+                (", 2x binned", binned, 2 * cam.pitch_mm),
+            ):
+                res = peers.run("pyholoscope", {**job, "frames": job_frames, "pitch_mm": pitch}, work)
+                for m in methods:
+                    errs, ms = [], []
+                    for row, (_, _, z, _) in zip(res["rows"], frames, strict=True):
+                        z_found = cam.distance_from_shadow_radius(math.sqrt(row[m]["depth"] * lam))
+                        errs.append(abs(z_found - z) / z)
+                        ms.append(row[m]["ms"])
+                    ph[m + label] = {
+                        "focus_error_mean_pct": percent(errs),
+                        "focus_error_max_pct": 100 * max(errs),
+                        "focus_ms": statistics.median(ms),
+                    }
+            out["pyholoscope"] = ph
+        except peers.PeerUnavailable as exc:
+            out["pyholoscope"] = {"unavailable": str(exc)}
+        # LenslessPiCam: its ADMM with the FZA shadow as PSF, at our focused distance
+        try:
+            items = []
+            for i, (p, *_rest) in enumerate(frames):
+                psf = work / f"psf{i}.npy"
+                np.save(psf, zone_pattern(cam, ours["z"][i]).astype(np.float32))
+                items.append({"file": str(p), "psf": str(psf), "out": str(work / f"recon{i}.npy")})
+            res = peers.run("lensless", {"frames": items, "iterations": 20, "pad": False}, work)
+            ok = []
+            for item, (_, payload, _, _) in zip(items, frames, strict=True):
+                image = np.load(item["out"])
+                texts = [c.text for c in decode(np.rot90(image, 2))] + [c.text for c in decode(image)]
+                ok.append(payload in texts)
+            out["lensless"] = {
+                "admm20_recognition_pct": percent(ok),
+                "admm20_ms": statistics.median(r["ms"] for r in res["rows"]),
+            }
+        except peers.PeerUnavailable as exc:
+            out["lensless"] = {"unavailable": str(exc)}
+    return out
+
+
 # -- report --------------------------------------------------------------------------------
 def _pareto(points: list[tuple[str, float, float]], better_high: bool) -> list[str]:
     """Labels of the points no other point beats on both time and quality."""
@@ -412,10 +522,35 @@ def report(results: dict[str, Any]) -> str:
         lines.append(
             "| scan stages | " + ", ".join(f"{k} {v:.1f} ms" for k, v in s["scan_stages_ms"].items()) + " |"
         )
-    lines += [
-        "",
-        "Peers (PyHoloscope's focus search, LenslessPiCam's ADMM in their own virtual environments): not measured yet.",
-    ]
+    if "peers" in results:
+        pr = results["peers"]
+        lines += ["", f"## Peers on the same frames ({pr['frames']} frames, paper-sim, 25 dB)", ""]
+        lines += [
+            "| who | what | distance error mean (%) | recognition (%) | time (ms) |",
+            "|---|---|---|---|---|",
+        ]
+        o = pr["ours"]
+        lines.append(
+            f"| fzascan | W-T-N fast search | {o['focus_error_mean_pct']:.2f} | | {o['focus_ms']:.0f} |"
+        )
+        lines.append(
+            f"| fzascan | TV-ADMM, 20 iterations | | {o['admm20_recognition_pct']:.0f} | {o['admm20_ms']:.0f} |"
+        )
+        ph = pr["pyholoscope"]
+        if "unavailable" in ph:
+            lines.append(f"| PyHoloscope | not measured: {ph['unavailable']} | | | |")
+        else:
+            for m, v in ph.items():
+                lines.append(
+                    f"| PyHoloscope | find_focus, {m} | {v['focus_error_mean_pct']:.2f} | | {v['focus_ms']:.0f} |"
+                )
+        ll = pr["lensless"]
+        if "unavailable" in ll:
+            lines.append(f"| LenslessPiCam | not measured: {ll['unavailable']} | | | |")
+        else:
+            lines.append(
+                f"| LenslessPiCam | ADMM (default steps, circular), 20 iterations | | {ll['admm20_recognition_pct']:.0f} | {ll['admm20_ms']:.0f} |"
+            )
     return "\n".join(lines) + "\n"
 
 
@@ -443,8 +578,10 @@ def main(argv: list[str] | None = None) -> int:
                 results["resolution"] = run_resolution(args.quick, args.seed)
             elif name == "effects":
                 results["effects"] = run_effects(args.quick, args.seed)
-            else:
+            elif name == "stages":
                 results["stages"] = run_stages(args.quick, args.seed)
+            else:
+                results["peers"] = run_peers(args.quick, args.seed)
             print(f"{name}: {time.perf_counter() - t:.0f} s", flush=True)
     results["wall_s"] = time.perf_counter() - t0
     args.out.mkdir(parents=True, exist_ok=True)
