@@ -107,6 +107,9 @@ def run_paper(quick: bool, images: int, seed: int) -> dict[str, Any]:
             c: {str(z): percent(v) for z, v in per.items()} for c, per in by_distance.items()
         },
         "time_ms": {c: statistics.median(v) for c, v in cost_ms.items()},
+        "time_ms_p10_p90": {
+            c: [float(np.percentile(v, 10)), float(np.percentile(v, 90))] for c, v in cost_ms.items()
+        },
     }
 
 
@@ -144,6 +147,7 @@ def run_autofocus(quick: bool, seed: int) -> dict[str, Any]:
                 "error_max_pct": 100 * max(errs),
                 "planes_mean": float(np.mean([v[1] for v in vals])),
                 "time_ms": statistics.median(v[2] for v in vals),
+                "time_ms_p10_p90": [float(np.percentile([v[2] for v in vals], q)) for q in (10, 90)],
             }
     return {"frames": len(versions) * len(distances), "rows": out}
 
@@ -220,13 +224,19 @@ def run_effects(quick: bool, seed: int) -> dict[str, Any]:
 
 
 # -- stages --------------------------------------------------------------------------------
-def _median_ms(fn: Any, repeats: int) -> float:
+SPREAD: dict[str, list[float]] = {}
+
+
+def _median_ms(fn: Any, repeats: int, key: str | None = None) -> float:
+    """Median time of ``fn`` over ``repeats``; with ``key``, its min and max go to SPREAD."""
     fn()
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         fn()
         times.append(_ms(t0))
+    if key is not None:
+        SPREAD[key] = [min(times), max(times)]
     return statistics.median(times)
 
 
@@ -237,13 +247,15 @@ def run_stages(quick: bool, seed: int) -> dict[str, Any]:
     repeats = 5 if quick else 15
     x = np.ascontiguousarray(frame, dtype=np.float32)
     spec = rfft2(x)
-    fft_ms = _median_ms(lambda: (rfft2(x), irfft2(spec, x.shape)), repeats * 10) / 2  # one real FFT
+    fft_ms = (
+        _median_ms(lambda: (rfft2(x), irfft2(spec, x.shape)), repeats * 10, "fft_pair") / 2
+    )  # one real FFT
     bp = BackPropagator(frame, cam)
-    plane_ms = _median_ms(lambda: bp.refocus(250.0), repeats * 5)
+    plane_ms = _median_ms(lambda: bp.refocus(250.0), repeats * 5, "plane")
     metric_ms = {
         m: _median_ms(lambda m=m: M.METRICS[m](bp.refocus(250.0)), repeats) - plane_ms for m in ("tog", "nog")
     }
-    admm20 = _median_ms(lambda: reconstruct(frame, cam, 250.0, ADMMParams(iterations=20)), repeats)
+    admm20 = _median_ms(lambda: reconstruct(frame, cam, 250.0, ADMMParams(iterations=20)), repeats, "admm20")
     admm0 = _median_ms(lambda: reconstruct(frame, cam, 250.0, ADMMParams(iterations=0)), repeats)
     stage_rows = [scan(frame, cam, ScanOptions(keep_images=False)).timings_ms for _ in range(repeats)]
     stages = {k: statistics.median(r[k] for r in stage_rows) for k in stage_rows[0]}
@@ -258,6 +270,8 @@ def run_stages(quick: bool, seed: int) -> dict[str, Any]:
         "admm_iteration_over_two_ffts": it / (2 * fft_ms),
         "admm_iteration_over_four_ffts": it / (4 * fft_ms),
         "scan_stages_ms": stages,
+        "spread_ms_min_max": dict(SPREAD),
+        "scan_total_ms_min_max": [min(r["total"] for r in stage_rows), max(r["total"] for r in stage_rows)],
     }
 
 
@@ -441,12 +455,12 @@ def report(results: dict[str, Any]) -> str:
         p = results["paper"]
         names = [*_decoders(), "all"]
         lines += ["", f"## Recognition, paper-sim ({p['frames']} frames)", ""]
-        lines.append("| method | " + " | ".join(names) + " | time/frame (ms) |")
+        lines.append("| method | " + " | ".join(names) + " | time/frame, ms (p10-p90) |")
         lines.append("|---" * (len(names) + 2) + "|")
         for c, per in p["recognition_pct"].items():
-            lines.append(
-                f"| {c} | " + " | ".join(f"{per[n]:.1f}" for n in names) + f" | {p['time_ms'][c]:.0f} |"
-            )
+            lo, hi = p.get("time_ms_p10_p90", {}).get(c, (float("nan"), float("nan")))
+            cells = " | ".join(f"{per[n]:.1f}" for n in names)
+            lines.append(f"| {c} | {cells} | {p['time_ms'][c]:.0f} ({lo:.0f}-{hi:.0f}) |")
         lines += [
             "",
             "| distance (mm) | " + " | ".join(p["by_distance_pct"]) + " |",
@@ -522,6 +536,9 @@ def report(results: dict[str, Any]) -> str:
         lines.append(
             "| scan stages | " + ", ".join(f"{k} {v:.1f} ms" for k, v in s["scan_stages_ms"].items()) + " |"
         )
+        if "scan_total_ms_min_max" in s:
+            lo, hi = s["scan_total_ms_min_max"]
+            lines.append(f"| whole scan, min-max over repeats | {lo:.0f}-{hi:.0f} ms |")
     if "peers" in results:
         pr = results["peers"]
         lines += ["", f"## Peers on the same frames ({pr['frames']} frames, paper-sim, 25 dB)", ""]
