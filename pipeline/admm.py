@@ -143,9 +143,15 @@ def normalise_measurement(frame: FloatArray, dtype: npt.DTypeLike = np.float32) 
     with no fringe signal at all, which then stays all zero)."""
     work = np.array(frame, dtype=dtype)
     work -= work.mean(dtype=np.float64)  # see BackPropagator: keep the pedestal out of the FFT
-    spec = rfft2(work)
+    return normalise_spectrum(rfft2(work), work.shape)
+
+
+def normalise_spectrum(spectrum: ComplexArray, shape: tuple[int, int]) -> tuple[ComplexArray, float]:
+    """:func:`normalise_measurement` from the frame's half spectrum (a copy is scaled), so a
+    scan reuses the transform its back propagation already took."""
+    spec = np.array(spectrum, copy=True)
     spec[0, 0] = 0.0
-    scale = fringe_rms(spec, frame.shape)
+    scale = fringe_rms(spec, shape)
     if scale > 0 and math.isfinite(scale):
         spec *= np.asarray(1.0 / scale, dtype=spec.real.dtype)
     else:

@@ -22,7 +22,7 @@ import numpy as np
 import numpy.typing as npt
 from threadpoolctl import ThreadpoolController
 
-from .admm import ADMMParams, normalise_measurement, reconstruct
+from .admm import ADMMParams, normalise_spectrum, reconstruct
 from .autofocus import FocusResult, autofocus
 from .backprop import BackPropagator
 from .decode import DEFAULT_ORDER, Code, check_decoders, decode
@@ -206,7 +206,7 @@ def _scan(
     lap("focus")
     z = focus.distance_mm
 
-    spectrum = normalise_measurement(data)
+    spectrum = normalise_spectrum(propagator.spectrum, propagator.shape)  # the frame's FFT, taken once
     warm = x0 if x0 is not None and x0.shape == data.shape else None
     if warm is not None and x0_distance_mm is not None and abs(z - x0_distance_mm) > WARM_START_TOLERANCE * z:
         warm = None  # the object moved: a cold start is better than a wrong image

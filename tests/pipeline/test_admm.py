@@ -108,3 +108,16 @@ def test_constant_fast_path_equals_the_general_recurrence():
     general = reconstruct(frame, cam, 250.0, ADMMParams(iterations=15, beta=1.0 - 1e-6))
     np.testing.assert_allclose(fast.x, general.x, atol=1e-4 * np.abs(general.x).max())
     assert fast.history[-1].objective == pytest.approx(general.history[-1].objective, rel=1e-4)
+
+
+def test_normalising_a_spectrum_equals_normalising_the_frame():
+    from pipeline.admm import normalise_spectrum
+    from pipeline.backprop import BackPropagator
+
+    frame = qr_frame(230.0, 2)
+    a, sa = normalise_measurement(frame)
+    bp = BackPropagator(frame, PRESETS["paper-sim"])
+    b, sb = normalise_spectrum(bp.spectrum, bp.shape)
+    assert sa == pytest.approx(sb, rel=1e-5)
+    np.testing.assert_allclose(a, b, atol=1e-5 * np.abs(a).max())
+    assert bp.spectrum[1, 1] != b[1, 1]  # the propagator's spectrum is left alone
