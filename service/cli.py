@@ -6,6 +6,7 @@
 ``fzascan devices``             list the cameras each driver can see
 ``fzascan serve``               the live service (REST, websocket, SSE, kiosk page)
 ``fzascan bench``               what accuracy costs in time (``fzascan bench --help``)
+``fzascan calibrate``           the mask distance from frames at known distances
 
 Exit status: 0 when every input was processed (a frame without a code is a normal result),
 2 when any input could not be read or was invalid (each gets a one-line error on stderr and
@@ -114,6 +115,16 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser(
         "bench", help="what accuracy costs in time (tables, JSON, plots); see 'fzascan bench --help'"
     )
+
+    sc = sub.add_parser(
+        "calibrate", help="estimate the mask distance from frames of a target at known distances"
+    )
+    sc.add_argument(
+        "frames", nargs="+", metavar="FRAME:Z_MM", help="a frame file and its known distance in mm"
+    )
+    sc.add_argument("--camera", default="paper-sim", help="the camera to correct (preset or JSON)")
+    sc.add_argument("--fit-zone-radius", action="store_true", help="fit r1 too (needs two or more distances)")
+    sc.add_argument("-o", "--output", type=Path, required=True, help="camera JSON to write")
 
     sd = sub.add_parser("devices", help="list the cameras each driver can see")
     sd.add_argument(
@@ -369,6 +380,36 @@ def record_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from pipeline.calibrate import calibrate
+
+    camera = load_camera(args.camera)
+    frames, distances = [], []
+    for spec in args.frames:
+        path, sep, z = spec.rpartition(":")
+        try:
+            distance = float(z)
+        except ValueError:
+            distance = float("nan")
+        if not sep or not distance > 0:
+            raise CliError(f"{spec}: give each frame as FILE:DISTANCE_MM")
+        try:
+            frames.append(read_frame(path))
+        except FrameFileError as exc:
+            raise CliError(f"{path}: {exc}") from None
+        distances.append(distance)
+    try:
+        result = calibrate(frames, distances, camera, fit_zone_radius=args.fit_zone_radius)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    try:
+        args.output.write_text(json.dumps(result.camera.to_dict(), indent=2) + "\n")
+    except OSError as exc:
+        raise CliError(f"{args.output}: cannot write: {exc.strerror or exc}") from None
+    print(json.dumps(result.to_dict()))
+    return 0
+
+
 def cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
     from pydantic import ValidationError
@@ -437,6 +478,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return cmd_devices(args)
         if args.command == "serve":
             return cmd_serve(args)
+        if args.command == "calibrate":
+            return cmd_calibrate(args)
 
     except CliError as exc:
         print(f"fzascan: {exc}", file=sys.stderr)

@@ -248,3 +248,25 @@ def test_serve_refuses_invalid_settings_naming_them(tmp_path, capsys, monkeypatc
     monkeypatch.setenv("FZASCAN_DECODERS", "zbar,bogus")
     assert main(["serve", "--source", str(rec)]) == 2
     assert "unknown decoder" in capsys.readouterr().err
+
+
+def test_calibrate_writes_a_camera_that_scan_accepts(tmp_path, capsys):
+    from pipeline.sim import qr_scene, render
+
+    effects = [{"name": "mask_misalignment", "distance_error": 0.02}, {"name": "quantize", "bits": 12}]
+    specs = []
+    for z in (170, 230, 310):
+        frame, _ = render(qr_scene("C", float(z), 2, "M", 200.0, "paper-sim", effects, z))
+        write_frame(tmp_path / f"f{z}.png", frame)
+        specs.append(f"{tmp_path / f'f{z}.png'}:{z}")
+    out = tmp_path / "cam.json"
+    assert main(["calibrate", *specs, "-o", str(out)]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["mask_distance_mm"] == pytest.approx(2.55, rel=0.01)
+    assert json.loads(out.read_text())["mask_distance_mm"] == pytest.approx(report["mask_distance_mm"])
+    after, before = report["relative_distance_errors_after"], report["relative_distance_errors_before"]
+    assert sum(after) / 3 < sum(before) / 3 and sum(after) / 3 < 0.015
+    assert main(["scan", str(tmp_path / "f230.png"), "--camera", str(out), "--json"]) == 0
+    assert abs(json.loads(capsys.readouterr().out)["distance_mm"] - 230) / 230 < 0.03
+    assert main(["calibrate", str(tmp_path / "f230.png"), "-o", str(out)]) == 2
+    assert "FILE:DISTANCE_MM" in capsys.readouterr().err

@@ -1,0 +1,102 @@
+"""Calibration of the mask geometry from frames of a target at known distances.
+
+Autofocus measures the shadow's zone radius ``r1'``, not the distance: ``z`` follows from
+``r1' = (1 + d/z) r1``, so an error in the assumed mask distance ``d`` (or in ``r1``) biases
+every distance found. The relation is linear in ``1/z``,
+
+    r1'(z) = r1 + (r1 d) / z,
+
+so frames at two or more known distances determine both: a least-squares line through
+``(1/z_i, r1'_i)`` has intercept ``r1`` and slope ``r1 d``. The residuals of the fit say how
+well the model holds.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from .autofocus import fast_search
+from .backprop import BackPropagator
+from .optics import CameraModel
+
+
+@dataclasses.dataclass(frozen=True)
+class Calibration:
+    camera: CameraModel
+    zone_radius_mm: float
+    mask_distance_mm: float
+    shadow_radii_mm: tuple[float, ...]
+    residuals_mm: tuple[float, ...]
+    distance_errors_before: tuple[float, ...]
+    distance_errors_after: tuple[float, ...]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "zone_radius_mm": self.zone_radius_mm,
+            "mask_distance_mm": self.mask_distance_mm,
+            "shadow_radii_mm": list(self.shadow_radii_mm),
+            "fit_residuals_mm": list(self.residuals_mm),
+            "relative_distance_errors_before": list(self.distance_errors_before),
+            "relative_distance_errors_after": list(self.distance_errors_after),
+        }
+
+
+def measured_shadow_radius(
+    frame: npt.ArrayLike, camera: CameraModel, z_range_mm: tuple[float, float]
+) -> float:
+    """The shadow zone radius r1' that the W-T-N focus search finds in ``frame``."""
+    bp = BackPropagator(np.asarray(frame, dtype=np.float32), camera)
+    focus = fast_search(bp, "wtn", z_range_mm, tolerance=2e-4, max_refine_planes=14)
+    return camera.shadow_zone_radius_mm(focus.distance_mm)
+
+
+def calibrate(
+    frames: Sequence[npt.ArrayLike],
+    distances_mm: Sequence[float],
+    camera: CameraModel,
+    z_range_mm: tuple[float, float] = (80.0, 500.0),
+    fit_zone_radius: bool = False,
+) -> Calibration:
+    """Estimate the mask distance (and, with ``fit_zone_radius``, r1 too) from frames of a
+    target at known distances. With ``r1`` fixed (the mask's design value, usually known to
+    lithographic precision) one distance suffices; fitting both needs two or more."""
+    if len(frames) != len(distances_mm) or not frames:
+        raise ValueError("calibration needs as many known distances as frames, at least one")
+    z = np.asarray(distances_mm, dtype=np.float64)
+    if not np.all(np.isfinite(z) & (z > 0)):
+        raise ValueError("known distances must be positive numbers")
+    if fit_zone_radius and len(np.unique(z)) < 2:
+        raise ValueError("fitting r1 as well needs frames at two or more different distances")
+    radii = np.array([measured_shadow_radius(f, camera, z_range_mm) for f in frames])
+    inv_z = 1.0 / z
+    if fit_zone_radius:
+        slope, intercept = np.polyfit(inv_z, radii, 1)
+        r1 = float(intercept)
+        d = float(slope / intercept)
+    else:
+        r1 = camera.zone_radius_mm
+        # least squares of radii - r1 = (r1 d) / z with r1 fixed
+        d = float(np.dot(inv_z, radii - r1) / (r1 * np.dot(inv_z, inv_z)))
+    if not (math.isfinite(d) and d > 0 and math.isfinite(r1) and r1 > 0):
+        raise ValueError(f"the fit is not physical (d = {d:.4g} mm, r1 = {r1:.4g} mm): check the distances")
+    fitted = dataclasses.replace(
+        camera, zone_radius_mm=r1, mask_distance_mm=d, name=f"{camera.name}/calibrated"
+    )
+    residuals = radii - (r1 + r1 * d * inv_z)
+    before = [abs(camera.distance_from_shadow_radius(a) - zi) / zi for a, zi in zip(radii, z, strict=True)]
+    after = [abs(fitted.distance_from_shadow_radius(a) - zi) / zi for a, zi in zip(radii, z, strict=True)]
+    return Calibration(
+        camera=fitted,
+        zone_radius_mm=r1,
+        mask_distance_mm=d,
+        shadow_radii_mm=tuple(float(a) for a in radii),
+        residuals_mm=tuple(float(r) for r in residuals),
+        distance_errors_before=tuple(float(e) for e in before),
+        distance_errors_after=tuple(float(e) for e in after),
+    )

@@ -1,0 +1,44 @@
+import numpy as np
+import pytest
+
+from pipeline.calibrate import calibrate
+from pipeline.optics import PRESETS
+from pipeline.scan import scan
+from pipeline.sim import qr_scene, render
+
+CAM = PRESETS["paper-sim"]
+EFFECTS = [
+    {"name": "mask_misalignment", "distance_error": 0.02},
+    {"name": "gaussian_noise", "snr_db": 25},
+    {"name": "quantize", "bits": 12},
+]
+
+
+def frames(distances, version=3, seed=0):
+    return [
+        render(qr_scene("CAL", float(z), version, "M", 200.0, "paper-sim", EFFECTS, seed + z))[0]
+        for z in distances
+    ]
+
+
+def test_a_two_percent_error_in_d_is_calibrated_out():
+    zs = [160, 200, 240, 280, 320]
+    result = calibrate(frames(zs), zs, CAM)
+    assert result.mask_distance_mm == pytest.approx(2.5 * 1.02, rel=0.01)  # true d, not the model's
+    assert np.mean(result.distance_errors_after) < np.mean(result.distance_errors_before)
+    both = calibrate(frames(zs), zs, CAM, fit_zone_radius=True)
+    assert both.zone_radius_mm == pytest.approx(0.3, rel=0.01)
+    # held-out frames, another version, at other distances: within 1 % once calibrated
+    for z, frame in zip((180, 300), frames((180, 300), version=4, seed=1), strict=True):
+        before = abs(scan(frame, CAM).distance_mm - z) / z
+        after = abs(scan(frame, result.camera).distance_mm - z) / z
+        assert after < 0.01 and after < before
+
+
+def test_bad_calibration_inputs():
+    with pytest.raises(ValueError, match="as many"):
+        calibrate([], [], CAM)
+    with pytest.raises(ValueError, match="two or more"):
+        calibrate(frames([200]), [200], CAM, fit_zone_radius=True)
+    with pytest.raises(ValueError, match="positive"):
+        calibrate(frames([200]), [-1], CAM)
