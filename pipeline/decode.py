@@ -28,12 +28,21 @@ GrayImage = npt.NDArray[np.uint8]
 
 @dataclasses.dataclass(frozen=True)
 class Code:
+    """A decoded symbol; ``confirmed_by`` names the other decoders that read the same text
+    (see :func:`confirm`): independent agreement is the decode's confidence."""
+
     text: str
     decoder: str
     corners: tuple[tuple[float, float], ...] = ()
+    confirmed_by: tuple[str, ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
-        return {"text": self.text, "decoder": self.decoder, "corners": [list(p) for p in self.corners]}
+        return {
+            "text": self.text,
+            "decoder": self.decoder,
+            "corners": [list(p) for p in self.corners],
+            "confirmed_by": list(self.confirmed_by),
+        }
 
 
 def to_gray8(image: npt.ArrayLike, low_pct: float = 0.5, high_pct: float = 99.5) -> GrayImage:
@@ -191,3 +200,20 @@ def decode(
         if found:
             return list(found.values())
     return []
+
+
+def confirm(image: FloatArray | GrayImage, codes: Sequence[Code], decoders: Sequence[str]) -> list[Code]:
+    """Run the configured decoders that did not read ``codes`` on the same image and record
+    which of them read the same texts. Costs decodes only when something was decoded."""
+    if not codes:
+        return []
+    arr = np.asarray(image)
+    gray: GrayImage = np.ascontiguousarray(arr if arr.dtype == np.uint8 else to_gray8(arr))
+    readers: dict[str, set[str]] = {c.text: {c.decoder} for c in codes}
+    for name in decoders:
+        if all(name in r for r in readers.values()):
+            continue
+        for found in DECODERS[name](gray):
+            if found.text in readers:
+                readers[found.text].add(name)
+    return [dataclasses.replace(c, confirmed_by=tuple(sorted(readers[c.text] - {c.decoder}))) for c in codes]

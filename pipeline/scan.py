@@ -25,7 +25,7 @@ from threadpoolctl import ThreadpoolController
 from .admm import ADMMParams, normalise_spectrum, reconstruct
 from .autofocus import FocusResult, autofocus
 from .backprop import BackPropagator
-from .decode import DEFAULT_ORDER, Code, check_decoders, decode
+from .decode import DEFAULT_ORDER, Code, check_decoders, confirm, decode, to_gray8
 from .optics import CameraModel
 
 FloatArray = npt.NDArray[np.floating[Any]]
@@ -50,6 +50,7 @@ class ScanOptions:
     binning: int | str = "auto"
     decode_backprop: bool = False
     keep_images: bool = True
+    confirm: bool = True  # run the other decoders on a decoded image: their agreement is the confidence
 
     def __post_init__(self) -> None:
         z0, z1 = self.z_range_mm
@@ -214,7 +215,10 @@ def _scan(
     lap("admm")
 
     recon = np.rot90(result.x, 2)
-    codes = decode(recon, options.decoders)
+    gray = to_gray8(recon)
+    codes = decode(gray, options.decoders)
+    if options.confirm:
+        codes = confirm(gray, codes, options.decoders)
     lap("decode")
 
     bp_image: FloatArray | None = None

@@ -63,3 +63,13 @@ def test_decoder_configuration_is_checked():
         D.check_decoders(["zbar", "magic"])
     with pytest.raises(ValueError, match="at least one"):
         D.check_decoders([])
+
+
+def test_confirm_records_independent_agreement():
+    img = _rendered("agree")
+    codes = D.decode(img, decoders=("zbar", "wechat", "opencv"))
+    assert [c.decoder for c in codes] == ["zbar"] and codes[0].confirmed_by == ()
+    confirmed = D.confirm(img, codes, ("zbar", "wechat", "opencv"))
+    assert confirmed[0].confirmed_by == ("opencv", "wechat")
+    assert confirmed[0].to_dict()["confirmed_by"] == ["opencv", "wechat"]
+    assert D.confirm(img, [], ("zbar",)) == []
