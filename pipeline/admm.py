@@ -305,16 +305,6 @@ def _solve(
     )
 
 
-def _norm2(a: FloatArray) -> float:
-    flat = a.reshape(-1)
-    return float(np.dot(flat, flat))
-
-
-def _shrink(v: FloatArray, t: Any) -> FloatArray:
-    """Soft threshold ``sign(v) max(|v| - t, 0)`` as ``v - clip(v, -t, t)``."""
-    return v - np.clip(v, -t, t)
-
-
 def reconstruct(
     frame: FloatArray,
     camera: CameraModel,

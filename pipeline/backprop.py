@@ -67,8 +67,3 @@ class BackPropagator:
     def refocus(self, distance_mm: float) -> FloatArray:
         """The real BP image at ``distance_mm`` (same shape as the frame)."""
         return irfft2(self.spectrum * self.filter(distance_mm), self.shape)
-
-
-def backpropagate(frame: FloatArray, camera: CameraModel, distance_mm: float) -> FloatArray:
-    """One-off BP of ``frame`` to ``distance_mm``."""
-    return BackPropagator(frame, camera).refocus(distance_mm)

@@ -15,7 +15,6 @@ import dataclasses
 import functools
 import math
 import time
-from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -162,19 +161,18 @@ def scan(
     The FFTs keep all cores.
     """
     with _blas_controller().limit(limits=1, user_api="blas"):
-        return _scan(frame, camera, options, sequence, hint_mm, x0, x0_distance_mm)
+        return _scan(frame, camera, options or ScanOptions(), sequence, hint_mm, x0, x0_distance_mm)
 
 
 def _scan(
     frame: npt.ArrayLike,
     camera: CameraModel,
-    options: ScanOptions | None = None,
-    sequence: int | None = None,
-    hint_mm: float | None = None,
-    x0: FloatArray | None = None,
-    x0_distance_mm: float | None = None,
+    options: ScanOptions,
+    sequence: int | None,
+    hint_mm: float | None,
+    x0: FloatArray | None,
+    x0_distance_mm: float | None,
 ) -> ScanResult:
-    options = ScanOptions() if options is None else options
     timings: dict[str, float] = {}
     t = time.perf_counter()
 
@@ -253,9 +251,3 @@ def _scan(
         backprop=bp_image if options.keep_images else None,
         reconstruction=np.ascontiguousarray(recon) if options.keep_images else None,
     )
-
-
-def scan_many(
-    frames: Sequence[npt.ArrayLike], camera: CameraModel, options: ScanOptions | None = None
-) -> list[ScanResult]:
-    return [scan(f, camera, options, sequence=i) for i, f in enumerate(frames)]

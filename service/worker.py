@@ -196,9 +196,8 @@ class Worker:
         self.state.last_scan_ms = result.timings_ms.get("total")
         self.state.last_lag_s = now - frame.timestamp_s
         self._last_distance = result.distance_mm
-        self._last_recon = (
-            None if result.reconstruction is None else np.rot90(result.reconstruction, 2).copy()
-        )
+        # back in sensor orientation (a view; ADMM makes it contiguous when it warm-starts)
+        self._last_recon = None if result.reconstruction is None else np.rot90(result.reconstruction, 2)
         self._keep_previews(frame, result)
         record = self._record(frame, result, hint, now)
         try:
@@ -241,7 +240,7 @@ class Worker:
         return body
 
     def _keep_previews(self, frame: Frame, result: ScanResult) -> None:
-        images = {"raw": np.asarray(frame.pixels, dtype=np.float32)}
+        images = {"raw": frame.pixels}  # read-only; converted only when a preview is asked for
         if result.backprop is not None:
             images["bp"] = result.backprop
         if result.reconstruction is not None:
