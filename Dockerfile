@@ -14,7 +14,7 @@ RUN pip install --no-cache-dir '.[aravis]' \
  && apt-get purge -y gcc && apt-get autoremove -y
 RUN useradd --system --gid video fzascan && mkdir /data && chown fzascan /data
 USER fzascan
-ENV FZASCAN_JOURNAL_PATH=/data/journal.sqlite3
+ENV FZASCAN_JOURNAL_PATH=/data/journal.sqlite3 NUMBA_CACHE_DIR=/data/numba-cache
 EXPOSE 8000
 # binding 0.0.0.0 inside the container requires FZASCAN_TOKEN (see deploy/fzascan.env)
 CMD ["fzascan", "serve", "--no-web"]

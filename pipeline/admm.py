@@ -43,12 +43,11 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-import scipy.linalg.blas
 
+from . import kernels
 from .operators import (
     difference_symbols,
     forward_difference,
-    forward_difference_adjoint,
     half_spectrum_weights,
     irfft2,
     laplacian_symbol,
@@ -187,8 +186,9 @@ def _solve(
     # the update keeps that form. With R = c_b (B - G X) - c_u U, Q = G X + R and
     # U <- U + beta R, one array per quantity replaces one per difference direction, and
     # the x-step needs sum_k conj(d_k G) (q_k + u_q,k) = G |D|^2 (Q + U).
-    # Memory traffic, not arithmetic, bounds an iteration: every array is allocated once and
-    # updated in place; norms and the axpy go through BLAS.
+    # Memory traffic, not arithmetic, bounds an iteration: the elementwise work is two fused
+    # loops (pipeline.kernels), one over the spectrum and one over the image, between the
+    # two transforms; every array is allocated once.
     shape = problem.shape
     rdtype = problem.transfer.dtype
     cdtype = problem.spectrum.dtype
@@ -198,100 +198,59 @@ def _solve(
     g = problem.transfer
     lap = laplacian_symbol(shape, rdtype)
     denom = lap * (eta * g * g + mu)
-    denom[0, 0] = 1.0  # DC: x's mean is unobservable; its numerator is 0, so X[0, 0] = 0
+    denom[0, 0] = 1.0
     k_tv = (mu / denom).astype(rdtype)
+    k_tv[0, 0] = 0.0  # DC: x's mean is unobservable (differences remove it), X[0, 0] = 0
     k_q = (eta * g * lap / denom).astype(rdtype)
     c_b, c_u = one / (one + eta), eta / (one + eta)
     # The Fourier-side quantities are kept multiplied by sqrt(w |D|^2) (w: the half-spectrum
-    # Parseval weights), where sum_k ||d_k Z||^2 over the full spectrum is a plain BLAS dot;
-    # the x-step divides the weight out again through k_s (G, D real diagonal: it commutes).
+    # Parseval weights), where sum_k ||d_k Z||^2 over the full spectrum is a plain sum of
+    # squares; the x-step divides the weight out again through k_s (G, D real diagonal).
     root_w = np.sqrt(half_spectrum_weights(shape, rdtype) * lap).astype(rdtype)
     safe = np.where(root_w > 0, root_w, 1)
     k_s = np.where(root_w > 0, k_q / safe, 0).astype(rdtype)
     g_w = (g * root_w).astype(rdtype)
-    asum, axpy, dot = scipy.linalg.blas.get_blas_funcs(("asum", "axpy", "dot"), dtype=rdtype)
-    caxpy, cdot = scipy.linalg.blas.get_blas_funcs(("axpy", "dotc"), dtype=cdtype)
 
     def flat(a: Any) -> Any:
         return a.reshape(-1)
 
-    def cnorm2(z: ComplexArray) -> float:
-        return float(cdot(flat(z), flat(z)).real)
-
     b = (problem.spectrum * root_w).astype(cdtype)
-    x = np.zeros(shape, dtype=rdtype) if x0 is None else np.ascontiguousarray(x0, dtype=rdtype)
-    X = rfft2(x)
+    x = np.zeros(shape, dtype=rdtype) if x0 is None else np.array(x0, dtype=rdtype, order="C")
+    X = rfft2(x).astype(cdtype, copy=False)
     X[0, 0] = 0.0
     state = state or {}
     U = np.array(state.get("u_q_weighted", np.zeros_like(X)), dtype=cdtype)
     uw = np.array(state.get("u_w", np.zeros((2, *shape), dtype=rdtype)), dtype=rdtype)
-    gx = g_w * X
-    err = b - gx
-    R = c_b * err - c_u * U
-    Q = gx + R
-    S = Q + U
-    # S_k = (c_u - beta c_b) G X_k + (1 - (1 + beta) c_u) U_{k-1} + (1 + beta) c_b b: with
-    # eta = beta = 1 (the default) both coefficients vanish and the x-step's Fourier input is
-    # the constant b from the first update on, i.e. the split is then exactly the unsplit
-    # TV-ADMM with weight eta (tested against the general recurrence).
-    s_constant = math.isclose(params.eta, 1.0) and math.isclose(params.beta, 1.0) and x0 is None and not state
-    ks_b = k_s * b if s_constant else None
-    tmp = np.empty_like(X)
-    dxs = forward_difference(x)
-    nrw = np.clip(dxs - uw, -thresh, thresh)  # clip(v); w = v - clip(v), -r_w = u_w + clip(v)
-    w = dxs - uw - nrw
-    w_old = np.empty_like(w)
-    zsum = w + uw
+    Q = np.empty_like(X)
+    w = np.zeros((2, *shape), dtype=rdtype)
+    zsum = np.empty_like(w)
     dt = np.empty(shape, dtype=rdtype)
-    f_uw, f_nrw, f_w, f_wold, f_dxs = flat(uw), flat(nrw), flat(w), flat(w_old), flat(dxs)
-    f_gx, f_R, f_Q, f_U = flat(gx), flat(R), flat(Q), flat(U)
+    # The start point's splits, without moving the multipliers (beta = 0).
+    kernels.fourier_step(
+        flat(X), flat(k_tv), flat(k_s), flat(g_w), flat(b), flat(Q), flat(U), c_b, c_u, rdtype.type(0), False
+    )
+    kernels.prior_step(x, uw, w, zsum, thresh, rdtype.type(0))
 
     history: list[IterationStats] = []
     status = "max_iterations"
     iterations = 0
-    b_norm = math.sqrt(cnorm2(b)) or 1.0
+    b_norm = math.sqrt(float(np.vdot(b, b).real)) or 1.0
     for _ in range(params.iterations):
         x_prev = x
         # x-step: the prior's part takes one forward FFT, the solve is diagonal.
-        X = rfft2(forward_difference_adjoint(zsum, out=dt))
-        X *= k_tv
-        if ks_b is not None and iterations > 0:  # S_0 = Q_0 + U_0 comes from the start point
-            X += ks_b
-        else:
-            np.multiply(S, k_s, out=tmp)
-            X += tmp
-        X[0, 0] = 0.0
-        np.multiply(g_w, X, out=gx)  # before the inverse transform, which may reuse X
+        kernels.difference_adjoint(zsum, dt)
+        X = rfft2(dt)
+        fidelity, primal_q, dual_q = kernels.fourier_step(
+            flat(X), flat(k_tv), flat(k_s), flat(g_w), flat(b), flat(Q), flat(U), c_b, c_u, beta, True
+        )
         x = irfft2(X, shape, overwrite=True).astype(rdtype, copy=False)
-        # q-step and its multiplier, on the (weighted) half spectrum
-        np.subtract(b, gx, out=err)
-        fidelity = cnorm2(err)
-        np.multiply(err, c_b, out=R)
-        caxpy(f_U, f_R, a=-c_u)  # R = c_b (b - G X) - c_u U
-        primal_q = cnorm2(R)
-        caxpy(f_gx, f_Q, a=-1.0)
-        caxpy(f_R, f_Q, a=-1.0)  # q_old - q_new
-        dual_q = cnorm2(Q)
-        np.add(gx, R, out=Q)
-        caxpy(f_R, f_U, a=beta)
-        if ks_b is None:
-            np.add(Q, U, out=S)
         # w-step (soft threshold) and its multiplier, in space
-        forward_difference(x, out=dxs)
-        np.subtract(dxs, uw, out=nrw)
-        np.clip(nrw, -thresh, thresh, out=nrw)
-        axpy(f_uw, f_nrw, a=1.0)  # nrw = u_w + clip(v) = -(w - D x)
-        w, w_old = w_old, w
-        f_w, f_wold = f_wold, f_w
-        np.subtract(dxs, nrw, out=w)
-        axpy(f_w, f_wold, a=-1.0)  # w_old - w
-        axpy(f_nrw, f_uw, a=-beta)
-        np.add(w, uw, out=zsum)
+        tv, primal_w, dual_w = kernels.prior_step(x, uw, w, zsum, thresh, beta)
         iterations += 1
 
-        primal = math.sqrt(primal_q + float(dot(f_nrw, f_nrw)))
-        dual = math.sqrt(float(eta) ** 2 * dual_q + float(mu) ** 2 * float(dot(f_wold, f_wold)))
-        objective = 0.5 * fidelity + params.tau * float(asum(f_dxs))
+        primal = math.sqrt(primal_q + primal_w)
+        dual = math.sqrt(float(eta) ** 2 * dual_q + float(mu) ** 2 * dual_w)
+        objective = 0.5 * fidelity + params.tau * tv
         if not (math.isfinite(primal) and math.isfinite(dual) and math.isfinite(objective)):
             x = x_prev
             status = "non_finite"

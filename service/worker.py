@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from drivers.base import CorruptFrame, DeviceGone, Driver, DriverError, Frame, FrameTimeout
+from pipeline import kernels
 from pipeline.optics import CameraModel
 from pipeline.scan import InvalidFrameError, ScanOptions, ScanResult, scan
 
@@ -158,6 +159,7 @@ class Worker:
 
     # -- processing ------------------------------------------------------------------------
     def _process(self) -> None:
+        kernels.warm_up()  # compiled once per machine (numba's disk cache), loaded per start
         while not self._stop.is_set():
             frame = self.mailbox.get(0.2)
             if frame is None:

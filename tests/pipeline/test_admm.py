@@ -1,8 +1,16 @@
+import dataclasses
+
 import numpy as np
 import pytest
 
+from pipeline import kernels
 from pipeline.admm import ADMMParams, TVDeconvolution, normalise_measurement, reconstruct, solve_tv_admm
-from pipeline.operators import CircularConvolution
+from pipeline.operators import (
+    CircularConvolution,
+    forward_difference,
+    forward_difference_adjoint,
+    laplacian_symbol,
+)
 from pipeline.optics import PRESETS, CameraModel, fringe_gain, transfer_function
 from tests.conftest import qr_frame
 
@@ -100,14 +108,71 @@ def test_invalid_parameters(kwargs):
         ADMMParams(**kwargs)
 
 
-def test_constant_fast_path_equals_the_general_recurrence():
-    # eta = beta = 1 takes the constant-input path; beta a hair below 1 the general one
-    frame = qr_frame(250.0, 3)
-    cam = PRESETS["paper-sim"]
-    fast = reconstruct(frame, cam, 250.0, ADMMParams(iterations=15))
-    general = reconstruct(frame, cam, 250.0, ADMMParams(iterations=15, beta=1.0 - 1e-6))
-    np.testing.assert_allclose(fast.x, general.x, atol=1e-4 * np.abs(general.x).max())
-    assert fast.history[-1].objective == pytest.approx(general.history[-1].objective, rel=1e-4)
+def _paper_admm(problem, params, iterations):
+    """The paper's iteration written out plainly in space: q = D A x and w = D x as
+    (2, rows, cols) arrays, unscaled multipliers, the x-step solved in Fourier. Returns the
+    iterates; the solver (collapsed Fourier split, fused loops) must reproduce them."""
+    shape, g = problem.shape, problem.transfer
+    eta, mu, beta, tau = params.eta, params.mu, params.beta, params.tau
+    b = np.fft.irfft2(problem.spectrum, s=shape)
+
+    def conv(x):  # A
+        return np.fft.irfft2(g * np.fft.rfft2(x), s=shape)
+
+    diff, diff_t = forward_difference, forward_difference_adjoint  # D, D^T
+
+    lap = laplacian_symbol(shape, np.float64)
+    denom = lap * (eta * g * g + mu)
+    denom[0, 0] = 1.0
+    x = np.zeros(shape)
+    yq = np.zeros((2, *shape))
+    yw = np.zeros((2, *shape))
+    q = (diff(b) + eta * diff(conv(x)) - yq) / (1 + eta)
+    v = diff(x) - yw / mu
+    w = np.sign(v) * np.maximum(np.abs(v) - tau / mu, 0)
+    iterates = []
+    for _ in range(iterations):
+        num = g * np.fft.rfft2(diff_t(eta * q + yq)) + np.fft.rfft2(diff_t(mu * w + yw))
+        X = num / denom
+        X[0, 0] = 0.0
+        x = np.fft.irfft2(X, s=shape)
+        dax = diff(conv(x))
+        q = (diff(b) + eta * dax - yq) / (1 + eta)
+        yq = yq + beta * eta * (q - dax)
+        v = diff(x) - yw / mu
+        w = np.sign(v) * np.maximum(np.abs(v) - tau / mu, 0)
+        yw = yw + beta * mu * (w - diff(x))
+        iterates.append(x)
+    return iterates
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [{}, {"eta": 2.0, "beta": 1.3, "mu": 0.5}, {"eta": 0.3, "beta": 0.6, "mu": 3.0, "tau": 0.05}],
+)
+@pytest.mark.parametrize("shape", [(96, 96), (37, 50)])
+def test_solver_reproduces_the_paper_iteration(rng, kwargs, shape):
+    cam = dataclasses.replace(CAM, shape=shape)
+    x_true = rng.standard_normal(shape)
+    g = transfer_function(cam, 220.0, dtype=np.float64, include_dc=False) / fringe_gain(cam, 220.0)
+    b = CircularConvolution(g, shape)(x_true) + 0.1 * rng.standard_normal(shape)
+    params = ADMMParams(iterations=12, tol=0, **kwargs)
+    problem = TVDeconvolution(np.fft.rfft2(b), g, shape, params.tau)
+    result = solve_tv_admm(problem, params)
+    reference = _paper_admm(problem, params, params.iterations)
+    scale = np.abs(reference[-1]).max()
+    np.testing.assert_allclose(result.x, reference[-1], atol=1e-9 * scale)
+    # the recorded objective is the problem's objective at each iterate
+    for stats, x_k in zip(result.history, reference, strict=True):
+        assert stats.objective == pytest.approx(problem.objective(x_k), rel=1e-9)
+
+
+def test_fused_difference_adjoint_equals_the_operator(rng):
+    for shape in [(1, 1), (1, 7), (6, 1), (5, 8), (64, 33)]:
+        g = rng.standard_normal((2, *shape))
+        out = np.empty(shape)
+        kernels.difference_adjoint(g, out)
+        np.testing.assert_allclose(out, forward_difference_adjoint(g), atol=1e-12)
 
 
 def test_normalising_a_spectrum_equals_normalising_the_frame():

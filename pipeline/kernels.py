@@ -1,0 +1,159 @@
+"""Fused loops of one ADMM iteration, compiled by numba.
+
+An ADMM iteration is two FFTs plus elementwise updates. Written as numpy expressions those
+updates are about twenty passes over frame-sized arrays (every temporary is written and read
+back), and on a 2-core machine they cost more than the transforms. Each function here makes
+one pass instead and accumulates the residual norms on the way (in float64 whatever the
+array precision). The maths is in :mod:`pipeline.admm`; ``tests/pipeline/test_admm.py``
+checks these loops against a plain numpy transcription of the paper's iteration.
+
+The compiled code is cached on disk (``NUMBA_CACHE_DIR`` or ``__pycache__``) and releases
+the GIL, so the capture thread keeps running while a frame is reconstructed. No fast-math:
+the solver must see a NaN or an infinity to stop on it.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numba
+import numpy as np
+
+# Reassociation only (so that the norm reductions vectorise): no "nnan"/"ninf" flags.
+_FASTMATH = {"reassoc", "contract"}
+_jit = numba.njit(cache=True, nogil=True, error_model="numpy", fastmath=_FASTMATH)
+_inline = numba.njit(cache=True, nogil=True, inline="always", fastmath=_FASTMATH)
+
+
+@_inline
+def _shrink_update(d: Any, u: Any, w_old: Any, thresh: Any, beta: Any) -> tuple[Any, Any, Any, Any]:
+    """One component of the w-step: new ``w``, new ``u_w``, residual ``w - d``, change of w.
+    The clip is written as two selects, which vectorise (``min``/``max`` do not)."""
+    v = d - u
+    clipped = v if v < thresh else thresh
+    clipped = clipped if clipped > -thresh else -thresh
+    w_new = v - clipped
+    r = w_new - d
+    return w_new, u + beta * r, r, w_old - w_new
+
+
+@_inline
+def _prior_pixel(
+    dy: Any, dx: Any, u_w: Any, w: Any, z: Any, i: int, j: int, thresh: Any, beta: Any
+) -> tuple[Any, Any, Any]:
+    wy, uy, ry, cy = _shrink_update(dy, u_w[0, i, j], w[0, i, j], thresh, beta)
+    wx, ux, rx, cx = _shrink_update(dx, u_w[1, i, j], w[1, i, j], thresh, beta)
+    w[0, i, j] = wy
+    w[1, i, j] = wx
+    u_w[0, i, j] = uy
+    u_w[1, i, j] = ux
+    z[0, i, j] = wy + uy
+    z[1, i, j] = wx + ux
+    return abs(dy) + abs(dx), ry * ry + rx * rx, cy * cy + cx * cx
+
+
+@_jit
+def fourier_step(
+    X: Any,
+    k_tv: Any,
+    k_s: Any,
+    g_w: Any,
+    b: Any,
+    Q: Any,
+    U: Any,
+    c_b: Any,
+    c_u: Any,
+    beta: Any,
+    form_x: bool,
+) -> tuple[float, float, float]:
+    """x-step's diagonal solve and the fidelity split's q- and multiplier updates.
+
+    All arrays are flat views of the (weighted) half spectrum. With ``form_x`` the input
+    ``X`` holds ``F = rfft2(D^T (w + u_w))`` and becomes ``k_tv F + k_s (Q + U)``; without,
+    ``X`` is used as it is (the start point). Then, with ``G X`` weighted as ``g_w X``::
+
+        R = c_b (b - G X) - c_u U,   Q <- G X + R,   U <- U + beta R
+
+    Returns ``(||b - G X||^2, ||R||^2, ||Q_old - Q_new||^2)``.
+    """
+    fidelity = 0.0
+    primal = 0.0
+    dual = 0.0
+    for k in range(X.size):
+        q = Q[k]
+        u = U[k]
+        if form_x:
+            xk = X[k] * k_tv[k] + k_s[k] * (q + u)
+            X[k] = xk
+        else:
+            xk = X[k]
+        gx = g_w[k] * xk
+        err = b[k] - gx
+        r = c_b * err - c_u * u
+        q_new = gx + r
+        dq = q - q_new
+        fidelity += err.real * err.real + err.imag * err.imag
+        primal += r.real * r.real + r.imag * r.imag
+        dual += dq.real * dq.real + dq.imag * dq.imag
+        Q[k] = q_new
+        U[k] = u + beta * r
+    return fidelity, primal, dual
+
+
+@_jit
+def prior_step(x: Any, u_w: Any, w: Any, z: Any, thresh: Any, beta: Any) -> tuple[float, float, float]:
+    """w-step (soft threshold of ``D x - u_w``) and its multiplier, with ``D x`` formed on
+    the fly (periodic forward differences, ``[D_y x, D_x x]`` as in
+    :func:`pipeline.operators.forward_difference`)::
+
+        v = D x - u_w,   w <- v - clip(v, -t, t),   u_w <- u_w + beta (w - D x),
+        z <- w + u_w     (the x-step's next input)
+
+    ``x`` is ``(rows, cols)``; ``u_w``, ``w`` and ``z`` are ``(2, rows, cols)``, updated in
+    place. Returns ``(||D x||_1, ||w - D x||^2, ||w_old - w_new||^2)``.
+    """
+    rows, cols = x.shape
+    tv = 0.0
+    primal = 0.0
+    dual = 0.0
+    for i in range(rows):
+        i1 = i + 1 if i + 1 < rows else 0
+        # inner columns in one branch-free loop (it vectorises), the periodic column after it
+        for j in range(cols - 1):
+            here = x[i, j]
+            t, p, d = _prior_pixel(x[i1, j] - here, x[i, j + 1] - here, u_w, w, z, i, j, thresh, beta)
+            tv += t
+            primal += p
+            dual += d
+        j = cols - 1
+        here = x[i, j]
+        t, p, d = _prior_pixel(x[i1, j] - here, x[i, 0] - here, u_w, w, z, i, j, thresh, beta)
+        tv += t
+        primal += p
+        dual += d
+    return tv, primal, dual
+
+
+@_jit
+def difference_adjoint(g: Any, out: Any) -> None:
+    """``out = D_y^T g_y + D_x^T g_x`` with periodic indices, as
+    :func:`pipeline.operators.forward_difference_adjoint` (tested equal)."""
+    rows, cols = out.shape
+    for i in range(rows):
+        i0 = i - 1 if i > 0 else rows - 1
+        for j in range(cols):
+            j0 = j - 1 if j > 0 else cols - 1
+            out[i, j] = g[0, i0, j] - g[0, i, j] + g[1, i, j0] - g[1, i, j]
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) every kernel for float32 and float64, so the first
+    frame a service scans does not pay for it."""
+    for real, cplx in ((np.float32, np.complex64), (np.float64, np.complex128)):
+        spec = np.zeros(4, dtype=cplx)
+        weights = np.zeros(4, dtype=real)
+        fourier_step(spec, weights, weights, weights, spec, spec.copy(), spec.copy(), 0.5, 0.5, 1.0, True)
+        x = np.zeros((2, 2), dtype=real)
+        stack = np.zeros((2, 2, 2), dtype=real)
+        prior_step(x, stack, stack.copy(), stack.copy(), 0.1, 1.0)
+        difference_adjoint(stack, x)
