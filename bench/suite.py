@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 from threadpoolctl import threadpool_limits
 
+from bench import realistic
 from bench.core import NOISE, machine, make_scene, percent
 from pipeline import metrics as M
 from pipeline.admm import ADMMParams, normalise_measurement, reconstruct
@@ -47,7 +48,7 @@ from pipeline.scan import ScanOptions, scan
 from pipeline.sim import qr_scene, render
 
 ITERATIONS = (5, 10, 20, 50)
-PROTOCOLS = ("paper", "autofocus", "resolution", "effects", "stages", "peers")
+PROTOCOLS = ("paper", "autofocus", "resolution", "effects", "realistic", "stages", "peers")
 
 
 def _decoders() -> list[str]:
@@ -518,6 +519,14 @@ def report(results: dict[str, Any]) -> str:
         lines += ["| effect | recognition (%) | distance error mean (%) |", "|---|---|---|"]
         for k, v in e["rows"].items():
             lines.append(f"| {k} | {v['recognition_pct']:.0f} | {v['error_mean_pct']:.2f} |")
+    if "realistic" in results:
+        r = results["realistic"]
+        lines += ["", "## Realistic held-out scenes (bench.realistic)", ""]
+        lines.append(
+            "Binary mask, 440-700 nm, monitor pixels, ambient light 0.5, d 2 % long, mask 50 um off "
+            f"centre, 12-bit; QR v1-6 at {r['distances_mm'][0]}-{r['distances_mm'][-1]} mm."
+        )
+        lines += realistic.report_lines(r)
     if "stages" in results:
         s = results["stages"]
         lines += ["", "## Stages against their FFT floor (512 x 512)", ""]
@@ -595,6 +604,8 @@ def main(argv: list[str] | None = None) -> int:
                 results["resolution"] = run_resolution(args.quick, args.seed)
             elif name == "effects":
                 results["effects"] = run_effects(args.quick, args.seed)
+            elif name == "realistic":
+                results["realistic"] = realistic.run(args.quick, args.seed)
             elif name == "stages":
                 results["stages"] = run_stages(args.quick, args.seed)
             else:

@@ -29,9 +29,13 @@ def backprop_filter(
 ) -> FloatArray:
     """Unit-gain real BP filter on the half spectrum: the fringe part of the FZA transfer
     function (DC removed) divided by its peak gain ``r1'^2 / (2 p^2)``."""
-    # geometric even for a camera with a wavelength band: a diffraction-aware BP would apply
-    # the band's low-pass twice (measured in bench.suite's effects protocol)
-    g = transfer_function(camera, distance_mm, shape, dtype=dtype, include_dc=False, diffraction=False)
+    # For a camera with an illumination band this is the diffraction-aware transfer function:
+    # BP is then the matched filter of the true shadow, and the band's low-pass, applied a
+    # second time, keeps out the noise at frequencies the diffracted fringes no longer carry.
+    # Measured on bench.realistic's frames (binary mask, 440-700 nm, 5 mm W-T-N sweep, true
+    # d): mean distance error 7.7 % -> 2.0 % at 25 dB and 17.6 % -> 3.0 % with shot noise at
+    # 2e5 photons, against the geometric filter (whose gross misfocus came from noise).
+    g = transfer_function(camera, distance_mm, shape, dtype=dtype, include_dc=False)
     g *= np.asarray(1.0 / fringe_gain(camera, distance_mm), dtype=g.dtype)
     g[0, 0] = 0.0  # the sampled fringe has a small mean; the pedestal carries no focus
     return g

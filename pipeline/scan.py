@@ -25,6 +25,7 @@ from .admm import ADMMParams, normalise_spectrum, reconstruct
 from .autofocus import FocusResult, autofocus
 from .backprop import BackPropagator
 from .decode import DEFAULT_ORDER, Code, check_decoders, confirm, decode, to_gray8
+from .noise import estimate_noise
 from .optics import CameraModel
 
 FloatArray = npt.NDArray[np.floating[Any]]
@@ -229,7 +230,9 @@ def _scan(
         lap("decode_backprop")
 
     last = result.history[-1] if result.history else None
+    noise = estimate_noise(propagator.spectrum, propagator.shape, cam, data)
     quality = {
+        "noise": noise.to_dict(),
         "admm_status": result.status,
         "admm_iterations": result.iterations,
         "warm_start": warm is not None,

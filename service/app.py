@@ -138,6 +138,8 @@ def create_app(settings: Settings, driver: Driver | None = None) -> FastAPI:
             repeat_window_s=settings.repeat_window_s,
             log_payloads=settings.log_payloads,
             read_timeout_s=settings.read_timeout_s,
+            accumulate_frames=settings.accumulate_frames,
+            motion_threshold=settings.motion_threshold,
         )
         app.state.ctx = ServiceContext(settings, drv, camera, journal, worker, broadcaster, metrics)
         worker.start()

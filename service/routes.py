@@ -218,7 +218,7 @@ async def put_config(request: Request) -> dict[str, Any]:
     except (ValidationError, ValueError) as exc:
         raise HTTPException(400, format_errors(exc)) from None
     c.settings = new
-    c.worker.update_options(options, new.repeat_window_s)
+    c.worker.update_options(options, new.repeat_window_s, new.accumulate_frames, new.motion_threshold)
     return {k: getattr(new, k) for k in LIVE_SETTINGS}
 
 

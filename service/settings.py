@@ -62,6 +62,12 @@ class Settings(BaseSettings):
     client_queue: int = Field(256, ge=1, le=100_000, description="results buffered per streaming client")
     max_upload_bytes: int = Field(64 * 1024 * 1024, ge=1024)
     read_timeout_s: float = Field(2.0, gt=0)
+    accumulate_frames: int = Field(
+        4, ge=1, le=64, description="average up to this many frames of a still scene (1: off)"
+    )
+    motion_threshold: float = Field(
+        1.5, gt=1.0, description="motion statistic above which the accumulation restarts (still: ~1)"
+    )
 
     @field_validator("metric")
     @classmethod
@@ -122,6 +128,8 @@ LIVE_SETTINGS = (
     "decoders",
     "binning",
     "repeat_window_s",
+    "accumulate_frames",
+    "motion_threshold",
 )
 
 

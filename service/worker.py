@@ -24,6 +24,7 @@ import numpy as np
 
 from drivers.base import CorruptFrame, DeviceGone, Driver, DriverError, Frame, FrameTimeout
 from pipeline import kernels
+from pipeline.accumulate import FrameAccumulator
 from pipeline.optics import CameraModel
 from pipeline.scan import InvalidFrameError, ScanOptions, ScanResult, scan
 
@@ -86,6 +87,8 @@ class Worker:
         repeat_window_s: float = 10.0,
         log_payloads: bool = False,
         read_timeout_s: float = 2.0,
+        accumulate_frames: int = 1,
+        motion_threshold: float = 1.5,
     ) -> None:
         self.driver = driver
         self.camera = camera
@@ -97,6 +100,7 @@ class Worker:
         self.read_timeout_s = read_timeout_s
         self.state = WorkerState()
         self.mailbox = Mailbox()
+        self.accumulator = FrameAccumulator(accumulate_frames, motion_threshold)
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._last_distance: float | None = None
@@ -121,10 +125,21 @@ class Worker:
             t.join(timeout_s)
         self.state.state = "stopped"
 
-    def update_options(self, options: ScanOptions, repeat_window_s: float) -> None:
+    def update_options(
+        self,
+        options: ScanOptions,
+        repeat_window_s: float,
+        accumulate_frames: int | None = None,
+        motion_threshold: float | None = None,
+    ) -> None:
         with self._lock:
             self.options = options
             self.repeats.window_s = repeat_window_s
+            if accumulate_frames is not None or motion_threshold is not None:
+                self.accumulator = FrameAccumulator(
+                    accumulate_frames or self.accumulator.max_frames,
+                    motion_threshold or self.accumulator.threshold,
+                )
 
     # -- capture ---------------------------------------------------------------------------
     def _capture(self) -> None:
@@ -178,10 +193,14 @@ class Worker:
         """Scan one frame, journal the result and return the journaled record."""
         with self._lock:
             options = self.options
+            accumulator = self.accumulator
         hint = self._last_distance
         try:
+            # the running mean of a still scene (the frame itself when accumulation is off
+            # or the scene moved); a frame that is not an image is refused by scan below
+            stack = accumulator.add(frame.pixels) if frame.pixels.ndim == 2 else None
             result = scan(
-                frame.pixels,
+                frame.pixels if stack is None else stack.frame,
                 self.camera,
                 options,
                 sequence=frame.sequence,
@@ -202,6 +221,8 @@ class Worker:
         self._last_recon = None if result.reconstruction is None else np.rot90(result.reconstruction, 2)
         self._keep_previews(frame, result)
         record = self._record(frame, result, hint, now)
+        if stack is not None:
+            record["live"].update(stack.to_dict())
         try:
             stored = self.journal.append(record)
         except JournalError as exc:

@@ -5,9 +5,10 @@ from __future__ import annotations
 import shutil
 import subprocess
 
+import httpx
 import pytest
 
-from tests.service.conftest import PAYLOADS, health, live, settings_for, wait_for
+from tests.service.conftest import PAYLOADS, live, settings_for, wait_for
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 FLAGS = [
@@ -25,9 +26,18 @@ FLAGS = [
 
 
 @pytest.mark.skipif(CHROMIUM is None, reason="chromium not installed")
+def latest_texts(server) -> list[str]:
+    response = httpx.get(server.url + "/results/latest", timeout=5)
+    if response.status_code != 200:
+        return []
+    return [c["text"] for c in response.json()["codes"]]
+
+
 def test_kiosk_page_shows_the_last_code_live(recording, tmp_path):
     with live(settings_for(recording, tmp_path, replay_fps=3.0)) as server:
-        wait_for(lambda: health(server)["last_result_id"] >= len(PAYLOADS), timeout=60)
+        # the latest result must be the last frame's (earlier frames may be dropped when a
+        # scan is slower than the replay: the mailbox keeps the newest)
+        wait_for(lambda: latest_texts(server) == [PAYLOADS[-1]], timeout=60)
         base = [CHROMIUM, *FLAGS, f"--user-data-dir={tmp_path / 'profile'}"]
         dom = subprocess.run(
             [*base, "--dump-dom", server.url + "/"], capture_output=True, text=True, timeout=90

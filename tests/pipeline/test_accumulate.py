@@ -1,0 +1,85 @@
+import dataclasses
+
+import numpy as np
+import pytest
+
+from pipeline.accumulate import FrameAccumulator, motion_statistic
+from pipeline.noise import estimate_noise
+from pipeline.operators import rfft2
+from pipeline.optics import PRESETS
+from pipeline.sim import qr_scene, render
+
+CAM = PRESETS["paper-sim"]
+
+
+def frames(snr_db: float, seeds, **change):
+    effects = [{"name": "gaussian_noise", "snr_db": snr_db}, {"name": "quantize", "bits": 12}]
+    out = []
+    for seed in seeds:
+        scene = qr_scene("STILL", 250.0, 3, "M", 200.0, "paper-sim", effects, seed)
+        if change:
+            scene = dataclasses.replace(scene, objects=(dataclasses.replace(scene.objects[0], **change),))
+        out.append(render(scene)[0])
+    return out
+
+
+def test_motion_statistic_is_one_for_white_noise_at_any_level(rng):
+    for sigma in (1e-3, 1.0, 1e4):
+        assert motion_statistic(sigma * rng.standard_normal((300, 410))) == pytest.approx(1.0, abs=0.06)
+    assert motion_statistic(np.zeros((64, 64))) == 0.0
+
+
+@pytest.mark.parametrize("snr_db", [25.0, 3.0])
+def test_still_frames_accumulate_and_a_moved_code_resets(snr_db):
+    still = frames(snr_db, range(1, 7))
+    moved = frames(snr_db, [9], center_mm=(2.0, 0.0))[0]
+    acc = FrameAccumulator(max_frames=4)
+    counts = [acc.add(f).frames for f in still]
+    assert counts == [1, 2, 3, 4, 4, 4]
+    out = acc.add(moved)
+    assert out.reset == "motion" and out.frames == 1 and out.motion > 1.5
+    np.testing.assert_array_equal(out.frame, moved.astype(np.float32))
+    with pytest.raises(ValueError):
+        out.frame[0, 0] = 1  # read-only
+
+
+def test_accumulating_raises_the_estimated_snr_by_the_frame_count():
+    still = frames(10.0, range(1, 5))
+    acc = FrameAccumulator(max_frames=4)
+    for f in still:
+        mean = acc.add(f).frame
+    one = estimate_noise(rfft2(still[0] - still[0].mean()), still[0].shape, CAM)
+    four = estimate_noise(rfft2(mean - mean.mean()), mean.shape, CAM)
+    assert four.sigma == pytest.approx(one.sigma / 2, rel=0.1)  # sigma / sqrt(4)
+    assert four.snr_db - one.snr_db == pytest.approx(10 * np.log10(4), abs=1.0)
+
+
+def test_a_distance_change_is_motion_and_a_level_change_is_not():
+    base = frames(25.0, [1])[0]
+    nearer = frames(25.0, [2], distance_mm=255.0)[0]
+    acc = FrameAccumulator(max_frames=3)
+    acc.add(base)
+    assert acc.add(base + 40.0 + np.random.default_rng(3).normal(0, 1e-3, base.shape)).reset is None
+    assert acc.add(nearer).reset == "motion"
+
+
+def test_shape_change_resets_and_one_frame_turns_accumulation_off():
+    acc = FrameAccumulator(max_frames=4)
+    acc.add(np.zeros((32, 32)))
+    assert acc.add(np.zeros((32, 40))).reset == "frame shape changed"
+    off = FrameAccumulator(max_frames=1)
+    assert [off.add(np.ones((8, 8))).frames for _ in range(3)] == [1, 1, 1]
+    with pytest.raises(ValueError):
+        FrameAccumulator(max_frames=0)
+    with pytest.raises(ValueError):
+        FrameAccumulator(threshold=1.0)
+
+
+def test_non_finite_frames_do_not_poison_the_mean():
+    acc = FrameAccumulator(max_frames=4)
+    acc.add(np.ones((64, 64)))
+    bad = np.ones((64, 64))
+    bad[3, 3] = np.nan
+    assert acc.add(bad).reset == "motion"  # scan refuses this frame itself
+    good = acc.add(np.ones((64, 64)))
+    assert good.reset == "motion" and np.all(np.isfinite(good.frame))
