@@ -9,6 +9,13 @@ every distance found. The relation is linear in ``1/z``,
 so frames at two or more known distances determine both: a least-squares line through
 ``(1/z_i, r1'_i)`` has intercept ``r1`` and slope ``r1 d``. The residuals of the fit say how
 well the model holds.
+
+The mask's lateral offset ``m`` moves the shadow of a point at lateral position ``X`` to
+``m (1 + d/z) - X d/z`` on the sensor: reconstructions are translated by it, which costs
+nothing in decoding (the model is shift-invariant) but misplaces the code. With the target
+centred on the optical axis (``X = 0``), the centre ``c`` of the decoded code in the
+reconstruction (sensor orientation, about the pixel grid's centre ``(N - 1) / 2``) gives
+``m = c / (1 + d/z)``; the median over the frames that decode is reported.
 """
 
 from __future__ import annotations
@@ -35,6 +42,7 @@ class Calibration:
     residuals_mm: tuple[float, ...]
     distance_errors_before: tuple[float, ...]
     distance_errors_after: tuple[float, ...]
+    mask_offset_mm: tuple[float, float] | None = None  # (x, y); None when no frame decoded
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -44,6 +52,7 @@ class Calibration:
             "fit_residuals_mm": list(self.residuals_mm),
             "relative_distance_errors_before": list(self.distance_errors_before),
             "relative_distance_errors_after": list(self.distance_errors_after),
+            "mask_offset_mm": None if self.mask_offset_mm is None else list(self.mask_offset_mm),
         }
 
 
@@ -54,6 +63,29 @@ def measured_shadow_radius(
     bp = BackPropagator(np.asarray(frame, dtype=np.float32), camera)
     focus = fast_search(bp, "wtn", z_range_mm, tolerance=2e-4, max_refine_planes=14)
     return camera.shadow_zone_radius_mm(focus.distance_mm)
+
+
+def measured_mask_offset(
+    frame: npt.ArrayLike, camera: CameraModel, distance_mm: float
+) -> tuple[float, float] | None:
+    """Mask offset ``(x, y)`` in mm from one frame of an on-axis code at ``distance_mm``
+    (see the module docstring), or ``None`` if no code decodes there."""
+    from .scan import ScanOptions, scan  # scan imports autofocus; keep this module light
+
+    options = ScanOptions(
+        z_range_mm=(0.995 * distance_mm, 1.005 * distance_mm), keep_images=False, confirm=False
+    )
+    result = scan(frame, camera, options)
+    if not result.codes:
+        return None
+    rows, cols = np.asarray(frame).shape[0] // result.binning, np.asarray(frame).shape[1] // result.binning
+    corners = np.asarray(result.codes[0].corners, dtype=np.float64)
+    col, row = corners.mean(axis=0)
+    # the decoded image is rotated by 180 degrees from the sensor's orientation
+    x_px, y_px = (cols - 1) - col - (cols - 1) / 2, (rows - 1) - row - (rows - 1) / 2
+    pitch = camera.pitch_mm * result.binning
+    mag = camera.magnification(distance_mm)
+    return (x_px * pitch / mag, y_px * pitch / mag)
 
 
 def calibrate(
@@ -91,6 +123,9 @@ def calibrate(
     residuals = radii - (r1 + r1 * d * inv_z)
     before = [abs(camera.distance_from_shadow_radius(a) - zi) / zi for a, zi in zip(radii, z, strict=True)]
     after = [abs(fitted.distance_from_shadow_radius(a) - zi) / zi for a, zi in zip(radii, z, strict=True)]
+    offsets = [measured_mask_offset(f, fitted, float(zi)) for f, zi in zip(frames, z, strict=True)]
+    found = np.array([o for o in offsets if o is not None])
+    offset = None if found.size == 0 else (float(np.median(found[:, 0])), float(np.median(found[:, 1])))
     return Calibration(
         camera=fitted,
         zone_radius_mm=r1,
@@ -99,4 +134,5 @@ def calibrate(
         residuals_mm=tuple(float(r) for r in residuals),
         distance_errors_before=tuple(float(e) for e in before),
         distance_errors_after=tuple(float(e) for e in after),
+        mask_offset_mm=offset,
     )

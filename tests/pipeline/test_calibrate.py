@@ -35,6 +35,22 @@ def test_a_two_percent_error_in_d_is_calibrated_out():
         assert after < 0.01 and after < before
 
 
+def test_the_mask_offset_is_measured_from_decoded_codes():
+    effects = [
+        {"name": "mask_misalignment", "shift_mm": [0.05, -0.03], "distance_error": 0.02},
+        {"name": "gaussian_noise", "snr_db": 25},
+    ]
+    zs = [200, 300]
+    shots = [render(qr_scene("OFF", float(z), 3, "H", 150.0, "paper-sim", effects, z))[0] for z in zs]
+    result = calibrate(shots, zs, CAM)
+    assert result.mask_offset_mm is not None
+    # one reconstruction pixel is 10 um; decoders place corners to about half a pixel
+    np.testing.assert_allclose(result.mask_offset_mm, (0.05, -0.03), atol=0.008)
+    assert result.to_dict()["mask_offset_mm"] == list(result.mask_offset_mm)
+    centred = calibrate(frames([250]), [250], CAM)
+    np.testing.assert_allclose(centred.mask_offset_mm, (0.0, 0.0), atol=0.008)
+
+
 def test_bad_calibration_inputs():
     with pytest.raises(ValueError, match="as many"):
         calibrate([], [], CAM)
