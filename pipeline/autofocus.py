@@ -17,6 +17,24 @@ Strategies
 
 Each plane costs one multiply and one inverse real FFT (:class:`BackPropagator`) plus the
 metric; planes are cached, so no distance is evaluated twice.
+
+Noise
+-----
+The BP filter's passband grows with distance (its support is the fringe square of half-width
+``N p / (2 r1'^2)``), so the metrics of white noise alone rise towards the far end of the
+range, and at low signal-to-noise that trend, not the object, makes the peak (near, large
+codes "focused" at 400 mm). Given a ``reference`` (:class:`NoiseTrend`: the expected metrics of a white-noise frame
+of the frame's estimated noise level, fitted across the range), every plane is scored as the
+frame's metric minus the reference's at the same distance, which removes the trend.
+Measured on bench.realistic's frames (fast search, W-T-N, true d, 54 frames): mean distance
+error 17.0 % -> 5.0 % with shot noise at 5e4 photons (SNR about -2 dB); 2.95 -> 2.88 % at
+2e5 photons; 2.00 -> 2.04 % at 25 dB. It costs 7 extra planes, so the scan uses it only
+below :data:`pipeline.scan.NOISE_CORRECTED_FOCUS_DB`.
+
+:func:`noise_excess` says how far the focused plane's metrics exceed noise alone:
+``(m(frame) - m(reference)) / m(reference)`` at the focused distance, about 0 (within 0.01)
+for a frame of pure noise; the focus is *noise-explained* when every base metric's excess is
+below :data:`NOISE_EXPLAINED_EXCESS`.
 """
 
 from __future__ import annotations
@@ -51,6 +69,16 @@ class FocusResult:
     strategy: str
     metric: str
     fallback: str | None = None
+    noise_corrected: bool = False
+    #: per base metric, the excess of the focused plane over noise alone (see noise_excess)
+    signal_excess: dict[str, float] | None = None
+
+    @property
+    def noise_explained(self) -> bool | None:
+        """True when noise alone could have produced the focused plane's sharpness."""
+        if not self.signal_excess:
+            return None
+        return all(not v >= NOISE_EXPLAINED_EXCESS for v in self.signal_excess.values())
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -59,6 +87,11 @@ class FocusResult:
             "metric": self.metric,
             "planes_evaluated": self.planes_evaluated,
             "fallback": self.fallback,
+            "noise_corrected": self.noise_corrected,
+            "signal_excess": None
+            if self.signal_excess is None
+            else {k: round(v, 4) if math.isfinite(v) else None for k, v in self.signal_excess.items()},
+            "noise_explained": self.noise_explained,
             "curve": {
                 "distance_mm": [float(z) for z in self.distances_mm],
                 "score": [float(s) for s in self.scores],
@@ -66,20 +99,81 @@ class FocusResult:
         }
 
 
-class PlaneScorer:
-    """Base-metric values of back-propagated planes, cached per distance."""
+#: Below this excess over noise alone (every base metric) a focus is noise-explained; pure
+#: noise frames give |excess| < 0.01, the hardest decodable frames of bench.realistic >= 0.03.
+NOISE_EXPLAINED_EXCESS = 0.02
 
-    def __init__(self, propagator: BackPropagator, metric: str) -> None:
+
+class NoisePlanes:
+    """Base metrics of a noise-only frame's back propagation, plane by plane."""
+
+    def __init__(self, reference: BackPropagator, metric: str) -> None:
+        self.reference = reference
+        self.bases = M.base_metrics(metric)
+        self.cache: dict[float, dict[str, float]] = {}
+
+    def values(self, distance_mm: float) -> dict[str, float]:
+        key = float(distance_mm)
+        if key not in self.cache:
+            self.cache[key] = M.evaluate(self.bases, self.reference.refocus(key))
+        return self.cache[key]
+
+
+class NoiseTrend(NoisePlanes):
+    """The expected metrics of noise alone across a search range: the noise frame scored on
+    ``planes`` planes uniform in ``s`` and fitted by a polynomial of ``degree`` in ``s``.
+
+    One noise realisation's curve fluctuates as much as the frame's own noise does, and
+    subtracting it plane by plane doubles that jitter; the fit keeps the trend (the growing
+    passband) and drops the jitter. Measured (fast search, bench.realistic shot noise at 5e4
+    photons, 54 frames): mean distance error 17.0 % uncorrected, 10.1 % against the raw noise
+    planes, 5.0 % against the fitted trend; at 25 dB 2.00, 2.21 and 2.04 %.
+    """
+
+    def __init__(
+        self,
+        reference: BackPropagator,
+        metric: str,
+        z_range_mm: tuple[float, float],
+        planes: int = 7,
+        degree: int = 2,
+    ) -> None:
+        super().__init__(reference, metric)
+        z_min, z_max = z_range_mm
+        _check_range(z_min, z_max)
+        self.d = reference.camera.mask_distance_mm
+        s = np.linspace(_s_of_z(self.d, z_max), _s_of_z(self.d, z_min), planes)
+        samples = [NoisePlanes.values(self, _z_of_s(self.d, float(si))) for si in s]
+        self.planes = planes
+        self.fits = {b: np.polyfit(s, [v[b] for v in samples], min(degree, planes - 1)) for b in self.bases}
+
+    def values(self, distance_mm: float) -> dict[str, float]:
+        s = float(_s_of_z(self.d, distance_mm))
+        return {b: float(np.polyval(fit, s)) for b, fit in self.fits.items()}
+
+
+class PlaneScorer:
+    """Base-metric values of back-propagated planes, cached per distance; with a
+    ``reference`` (noise alone), each value is the frame's minus the reference's."""
+
+    def __init__(self, propagator: BackPropagator, metric: str, reference: NoisePlanes | None = None) -> None:
         self.propagator = propagator
         self.metric = metric
         self.bases = M.base_metrics(metric)
+        self.reference = reference
         self.cache: dict[float, dict[str, float]] = {}
+        self.raw: dict[float, dict[str, float]] = {}
 
     def __call__(self, distance_mm: float) -> dict[str, float]:
         key = float(distance_mm)
         if key not in self.cache:
-            plane = self.propagator.refocus(key)
-            self.cache[key] = M.evaluate(self.bases, plane)
+            values = M.evaluate(self.bases, self.propagator.refocus(key))
+            self.raw[key] = values
+            if self.reference is None:
+                self.cache[key] = values
+            else:
+                ref = self.reference.values(key)
+                self.cache[key] = {b: values[b] - ref[b] for b in values}
         return self.cache[key]
 
     def curve(self, distances: npt.ArrayLike) -> dict[str, FloatArray]:
@@ -89,6 +183,17 @@ class PlaneScorer:
     def evaluated(self) -> tuple[FloatArray, dict[str, FloatArray]]:
         zs = np.array(sorted(self.cache))
         return zs, self.curve(zs)
+
+
+def noise_excess(scorer: PlaneScorer, distance_mm: float) -> dict[str, float]:
+    """``(m(frame) - m(noise)) / |m(noise)|`` per base metric at ``distance_mm`` (the scorer
+    needs a reference); NaN where the reference's metric is 0 (a zero-noise frame)."""
+    if scorer.reference is None:
+        raise ValueError("noise_excess needs a scorer with a noise reference")
+    scorer(distance_mm)
+    raw = scorer.raw[float(distance_mm)]
+    ref = scorer.reference.values(distance_mm)
+    return {b: (raw[b] - ref[b]) / abs(ref[b]) if ref[b] != 0 else float("nan") for b in raw}
 
 
 def _check_range(z_min: float, z_max: float) -> None:
@@ -110,19 +215,22 @@ def sweep(
     z_range_mm: tuple[float, float] = (100.0, 400.0),
     step_mm: float = 5.0,
     scorer: PlaneScorer | None = None,
+    reference: NoisePlanes | None = None,
 ) -> FocusResult:
     """The exhaustive reference search on a regular grid of distances."""
-    scorer = PlaneScorer(propagator, metric) if scorer is None else scorer
+    scorer = PlaneScorer(propagator, metric, reference) if scorer is None else scorer
     zs = sweep_distances(*z_range_mm, step_mm)
     scores = M.combine(metric, scorer.curve(zs))
     best = int(np.argmax(scores))
     return FocusResult(
+        signal_excess=None if scorer.reference is None else noise_excess(scorer, float(zs[best])),
         distance_mm=float(zs[best]),
         distances_mm=zs,
         scores=scores,
         planes_evaluated=len(scorer.cache),
         strategy="sweep",
         metric=metric,
+        noise_corrected=scorer.reference is not None,
     )
 
 
@@ -153,6 +261,7 @@ def fast_search(
     ambiguity: float = 0.9,
     fallback_step_mm: float = 5.0,
     hint_mm: float | None = None,
+    reference: NoisePlanes | None = None,
 ) -> FocusResult:
     """Coarse grid in ``s = (1 + d/z)^2``, then bounded Brent; falls back to the sweep.
 
@@ -163,7 +272,7 @@ def fast_search(
     z_min, z_max = z_range_mm
     _check_range(z_min, z_max)
     d = propagator.camera.mask_distance_mm
-    scorer = PlaneScorer(propagator, metric)
+    scorer = PlaneScorer(propagator, metric, reference)
     if hint_mm is not None and z_min < hint_mm < z_max:
         near = (max(z_min, hint_mm / 1.1), min(z_max, hint_mm * 1.1))
         result = _fast_in(scorer, metric, near, 5, max_refine_planes, tolerance, ambiguity, d)
@@ -198,6 +307,7 @@ def _fast_in(
     def finish(z: float, fallback: str | None) -> FocusResult:
         zs, curves = scorer.evaluated()
         return FocusResult(
+            signal_excess=None if scorer.reference is None else noise_excess(scorer, z),
             distance_mm=z,
             distances_mm=zs,
             scores=M.combine(metric, curves, bounds),
@@ -205,6 +315,7 @@ def _fast_in(
             strategy="fast",
             metric=metric,
             fallback=fallback,
+            noise_corrected=scorer.reference is not None,
         )
 
     span = float(np.max(coarse) - np.min(coarse))
@@ -249,10 +360,13 @@ def autofocus(
     z_range_mm: tuple[float, float] = (100.0, 400.0),
     step_mm: float = 5.0,
     hint_mm: float | None = None,
+    reference: NoisePlanes | None = None,
 ) -> FocusResult:
     """Dispatch to :func:`sweep` or :func:`fast_search`."""
     if strategy == "sweep":
-        return sweep(propagator, metric, z_range_mm, step_mm)
+        return sweep(propagator, metric, z_range_mm, step_mm, reference=reference)
     if strategy == "fast":
-        return fast_search(propagator, metric, z_range_mm, fallback_step_mm=step_mm, hint_mm=hint_mm)
+        return fast_search(
+            propagator, metric, z_range_mm, fallback_step_mm=step_mm, hint_mm=hint_mm, reference=reference
+        )
     raise ValueError(f"unknown focus strategy {strategy!r}; known: sweep, fast")

@@ -97,3 +97,14 @@ def estimate_noise(
     else:
         snr_db = math.inf
     return NoiseEstimate(sigma, rms, snr_db, method, count)
+
+
+def noise_frame(
+    shape: tuple[int, int], sigma: float, dtype: npt.DTypeLike = np.float32, seed: int = 0
+) -> FloatArray:
+    """White Gaussian noise of ``sigma`` (a fixed seed: the same frame gives the same focus),
+    the reference the focus search compares a frame's sharpness with."""
+    rng = np.random.default_rng(seed)
+    return rng.standard_normal(shape, dtype=np.float32).astype(dtype, copy=False) * np.asarray(
+        sigma, dtype=dtype
+    )

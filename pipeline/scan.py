@@ -22,10 +22,10 @@ import numpy.typing as npt
 from threadpoolctl import ThreadpoolController
 
 from .admm import ADMMParams, normalise_spectrum, reconstruct
-from .autofocus import FocusResult, autofocus
+from .autofocus import FocusResult, NoisePlanes, NoiseTrend, PlaneScorer, autofocus, noise_excess
 from .backprop import BackPropagator
 from .decode import DEFAULT_ORDER, Code, check_decoders, confirm, decode, to_gray8
-from .noise import estimate_noise
+from .noise import NoiseEstimate, estimate_noise, noise_frame
 from .optics import CameraModel
 
 FloatArray = npt.NDArray[np.floating[Any]]
@@ -33,6 +33,27 @@ FloatArray = npt.NDArray[np.floating[Any]]
 
 #: Relative change of distance within which a previous reconstruction warm-starts ADMM.
 WARM_START_TOLERANCE = 0.02
+#: Below this estimated SNR (dB) the focus search scores each plane against noise alone
+#: (pipeline.autofocus, "Noise"); above it the correction changes nothing measurable and
+#: would double the cost of every plane.
+NOISE_CORRECTED_FOCUS_DB = 10.0
+#: Smallest share of signal in the normalised measurement that the TV weight is scaled to.
+MIN_SIGNAL_SHARE = 0.3
+
+
+def signal_share(noise: NoiseEstimate) -> float:
+    """``sqrt(signal variance / fringe variance)``: the part of the normalised measurement
+    (divided by the noisy fringe RMS) that is signal. ADMM's ``tau`` is meant relative to the
+    signal, so the scan multiplies it by this share: noise inflates the normalising RMS and
+    would otherwise raise the effective regularisation as the light falls. Measured
+    (bench.realistic optics at the true distance, 30 frames per row; decoded % for tau 0.1 /
+    0.2 / 0.3): 25 dB 100/100/100, shot 2e5 photons (+4 dB) 100/100/97, 5e4 (-2 dB)
+    73/80/70, 2e4 (-6 dB) 43/33/30; the share maps 0.3 to 0.30, 0.26, 0.19 and 0.14.
+    """
+    if not (math.isfinite(noise.sigma) and noise.fringe_rms > 0):
+        return 1.0
+    share2 = 1.0 - (noise.sigma / noise.fringe_rms) ** 2
+    return max(MIN_SIGNAL_SHARE, math.sqrt(max(share2, 0.0)))
 
 
 class InvalidFrameError(ValueError):
@@ -51,6 +72,7 @@ class ScanOptions:
     decode_backprop: bool = False
     keep_images: bool = True
     confirm: bool = True  # run the other decoders on a decoded image: their agreement is the confidence
+    noise_scaled_tau: bool = True  # tau relative to the signal, not to signal + noise (signal_share)
 
     def __post_init__(self) -> None:
         z0, z1 = self.z_range_mm
@@ -196,13 +218,31 @@ def _scan(
     lap("bin")
 
     propagator = BackPropagator(data, cam)
+    noise = estimate_noise(propagator.spectrum, propagator.shape, cam, data)
+    reference = (
+        BackPropagator(noise_frame(data.shape, noise.sigma), cam)
+        if math.isfinite(noise.sigma) and noise.sigma > 0
+        else None
+    )
     lap("fft")
-    if options.focus == "fast":
-        focus = autofocus(
-            propagator, "fast", options.metric, options.z_range_mm, options.sweep_step_mm, hint_mm=hint_mm
-        )
-    else:
-        focus = autofocus(propagator, "sweep", options.metric, options.z_range_mm, options.sweep_step_mm)
+    corrected = (
+        NoiseTrend(reference, options.metric, options.z_range_mm)
+        if reference is not None and noise.snr_db < NOISE_CORRECTED_FOCUS_DB
+        else None
+    )
+    focus = autofocus(
+        propagator,
+        options.focus,
+        options.metric,
+        options.z_range_mm,
+        options.sweep_step_mm,
+        hint_mm=hint_mm if options.focus == "fast" else None,
+        reference=corrected,
+    )
+    if focus.signal_excess is None and reference is not None:
+        planes = NoisePlanes(reference, options.metric)
+        excess = noise_excess(PlaneScorer(propagator, options.metric, planes), focus.distance_mm)
+        focus = dataclasses.replace(focus, signal_excess=excess)
     lap("focus")
     z = focus.distance_mm
 
@@ -210,7 +250,10 @@ def _scan(
     warm = x0 if x0 is not None and x0.shape == data.shape else None
     if warm is not None and x0_distance_mm is not None and abs(z - x0_distance_mm) > WARM_START_TOLERANCE * z:
         warm = None  # the object moved: a cold start is better than a wrong image
-    result = reconstruct(data, cam, z, options.admm, x0=warm, spectrum=spectrum)
+    admm = options.admm
+    if options.noise_scaled_tau:
+        admm = dataclasses.replace(admm, tau=admm.tau * signal_share(noise))
+    result = reconstruct(data, cam, z, admm, x0=warm, spectrum=spectrum)
     lap("admm")
 
     recon = np.rot90(result.x, 2)
@@ -230,11 +273,11 @@ def _scan(
         lap("decode_backprop")
 
     last = result.history[-1] if result.history else None
-    noise = estimate_noise(propagator.spectrum, propagator.shape, cam, data)
     quality = {
         "noise": noise.to_dict(),
         "admm_status": result.status,
         "admm_iterations": result.iterations,
+        "tau": admm.tau,
         "warm_start": warm is not None,
         "objective": None if last is None else last.objective,
         "primal_residual": None if last is None else last.primal_residual,

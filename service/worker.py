@@ -216,9 +216,13 @@ class Worker:
         self.state.frames_scanned += 1
         self.state.last_scan_ms = result.timings_ms.get("total")
         self.state.last_lag_s = now - frame.timestamp_s
-        self._last_distance = result.distance_mm
-        # back in sensor orientation (a view; ADMM makes it contiguous when it warm-starts)
-        self._last_recon = None if result.reconstruction is None else np.rot90(result.reconstruction, 2)
+        if result.focus.noise_explained:
+            # noise alone could have made this focus: do not steer the next frame with it
+            self._last_distance, self._last_recon = None, None
+        else:
+            self._last_distance = result.distance_mm
+            # back in sensor orientation (a view; ADMM makes it contiguous when it warm-starts)
+            self._last_recon = None if result.reconstruction is None else np.rot90(result.reconstruction, 2)
         self._keep_previews(frame, result)
         record = self._record(frame, result, hint, now)
         if stack is not None:
