@@ -1,24 +1,27 @@
 """Held-out realistic scenes: what the idealised model loses on real optics, and what
 modelling diffraction, noise and calibration buys back.
 
-    .venv/bin/python -m bench.realistic [--quick] [--out DIR] [--seed N]
+    .venv/bin/python -m bench.realistic [--quick] [--out DIR] [--seed N] [--setup NAME]
 
 Scenes (issue 8's acceptance set): the ``paper-sim`` geometry with a binary mask, broadband
 light 440-700 nm, the code shown on a monitor (0.25 mm pixels, 80 % fill), ambient light at
 half the signal, the true mask distance 2 % longer than the model's, the mask shifted by
 50 um, 12-bit quantisation; QR versions 1-6 (ECC cycling L/M/Q/H), 200 mm symbols,
-150-350 mm (10 mm steps; ``--quick``: 25 mm). Two noise conditions: Gaussian noise at 25 dB
-against the fringe signal, and shot noise at 2e5 photons full scale.
+150-350 mm (10 mm steps; ``--quick``: 25 mm). Noise: Gaussian at 25 dB against the fringe
+signal, shot noise at 2e5 photons full scale (the acceptance conditions), and shot noise at
+5e4 photons. The same optics on the product camera (``dfm37ux178``, full 3072 x 2048
+sensor, 18 cm codes, shot noise of 2e5 photons per 4 x 4 binned pixel, 25 mm steps;
+``--quick``: 50 mm) say what the figures are on the real sensor's larger aperture.
 
 Each frame is scanned by cameras that know more and more of the optics:
 
 geometric     the paper's model (Gabor plate, no band), nominal d
 aware         binary mask and the 440-700 nm band in the camera model, nominal d
-calibrated    as ``aware``, with d (and the mask offset) from ``fzascan calibrate`` on
-              separate frames of a target at 200, 250 and 300 mm
+calibrated    as ``aware``, with d from ``fzascan calibrate`` on separate frames (two
+              codes at each of 160, 205, 250, 295 and 340 mm)
 
-Reported per camera and noise condition: ADMM and BP recognition, distance error (mean and
-max), time per frame. Prints tables and writes ``results.json``.
+Reported per camera and noise condition: ADMM and BP recognition, distance error (mean, signed
+median, p90, max), time per frame. Prints tables and writes ``results.json``.
 """
 
 from __future__ import annotations
@@ -51,80 +54,142 @@ OPTICS = [
 NOISE = {
     "gaussian-25dB": [{"name": "gaussian_noise", "snr_db": 25}],
     "shot-2e5": [{"name": "shot_noise", "photons": 2e5}],
+    # four times less light than the acceptance condition: where noise-aware focus matters
+    "shot-5e4": [{"name": "shot_noise", "photons": 5e4}],
 }
 ADC = [{"name": "quantize", "bits": 12}]
-CALIBRATION_DISTANCES_MM = (200.0, 250.0, 300.0)
+#: The calibration target: two codes at each of five known distances (per-frame focus errors
+#: of a few % depend on the code, and average out over the set).
+CALIBRATION_DISTANCES_MM = (160.0, 205.0, 250.0, 295.0, 340.0)
+CALIBRATION_VERSIONS = (2, 4)
 
 
-def effects(noise: str) -> list[dict[str, Any]]:
-    return [*OPTICS, *NOISE[noise], *ADC]
+@dataclasses.dataclass(frozen=True)
+class Setup:
+    """A camera geometry with its code size, distance step and noise conditions."""
+
+    preset: str
+    side_mm: float
+    step_mm: int
+    quick_step_mm: int
+    noise: dict[str, list[dict[str, Any]]]
 
 
-def cameras() -> dict[str, CameraModel]:
-    base = PRESETS["paper-sim"]
-    aware = dataclasses.replace(base, mask="binary", wavelength_band_nm=BAND_NM, name="paper-sim/aware")
+SETUPS = {
+    # the acceptance set: the paper's geometry
+    "paper-sim": Setup("paper-sim", 200.0, 10, 25, NOISE),
+    # the product: the full DFM 37UX178 sensor, 18 cm codes as in the paper's experiment; 2e5
+    # photons per 4 x 4 binned pixel is 1.25e4 per 2.4 um pixel
+    "dfm37ux178": Setup(
+        "dfm37ux178", 180.0, 25, 50, {"shot-2e5-per-4x4": [{"name": "shot_noise", "photons": 1.25e4}]}
+    ),
+}
+
+
+def effects(noise: str, setup: Setup = SETUPS["paper-sim"]) -> list[dict[str, Any]]:
+    return [*OPTICS, *setup.noise[noise], *ADC]
+
+
+def cameras(preset: str = "paper-sim") -> dict[str, CameraModel]:
+    base = PRESETS[preset]
+    aware = dataclasses.replace(base, mask="binary", wavelength_band_nm=BAND_NM, name=f"{preset}/aware")
     return {"geometric": base, "aware": aware}
 
 
-def calibration_frames(noise: str, seed: int) -> list[np.ndarray]:
-    frames = []
+def calibration_frames(
+    noise: str, seed: int, setup: Setup = SETUPS["paper-sim"]
+) -> tuple[list[np.ndarray], list[float]]:
+    frames, distances = [], []
     for i, z in enumerate(CALIBRATION_DISTANCES_MM):
-        scene = qr_scene(f"CAL-{i}", z, 3, "H", 200.0, "paper-sim", effects(noise), seed + 7919 * (i + 1))
-        frames.append(render(scene)[0])
-    return frames
+        for version in CALIBRATION_VERSIONS:
+            scene = qr_scene(
+                f"CAL-{i}-{version}",
+                z,
+                version,
+                "H",
+                setup.side_mm,
+                setup.preset,
+                effects(noise, setup),
+                seed + 7919 * (i + 1) + version,
+            )
+            frames.append(render(scene)[0])
+            distances.append(z)
+    return frames, distances
 
 
-def run(quick: bool, seed: int) -> dict[str, Any]:
-    distances = list(range(150, 351, 25 if quick else 10))
-    results: dict[str, Any] = {"distances_mm": distances, "conditions": {}}
-    for noise in NOISE:
-        cams = cameras()
-        t = time.perf_counter()
-        cal = calibrate(calibration_frames(noise, seed), CALIBRATION_DISTANCES_MM, cams["aware"])
-        cal_s = time.perf_counter() - t
-        cams["calibrated"] = cal.camera
-        rows = []
-        for version in range(1, 7):
-            for k, z in enumerate(distances):
-                ecc = "LMQH"[(version + k) % 4]
-                frame_seed = seed * 100_000 + version * 1000 + z
-                payload = f"R{version}{ecc}{z}-{frame_seed % 97:02d}"
-                frame, _ = render(
-                    qr_scene(payload, float(z), version, ecc, 200.0, "paper-sim", effects(noise), frame_seed)
-                )
-                for name, cam in cams.items():
-                    result = scan(frame, cam, ScanOptions(decode_backprop=True, keep_images=False))
-                    rows.append(
-                        {
-                            "camera": name,
-                            "version": version,
-                            "ecc": ecc,
-                            "distance_mm": z,
-                            "found_mm": result.distance_mm,
-                            "admm_ok": payload in [c.text for c in result.codes],
-                            "bp_ok": payload in [c.text for c in result.backprop_codes or []],
-                            "scan_ms": result.timings_ms["total"]
-                            - result.timings_ms.get("decode_backprop", 0.0),
-                            "snr_db": result.quality["noise"]["snr_db"],
-                        }
-                    )
-        summary = {}
-        for name in cams:
-            mine = [r for r in rows if r["camera"] == name]
-            err = [abs(r["found_mm"] - r["distance_mm"]) / r["distance_mm"] for r in mine]
-            summary[name] = {
-                "frames": len(mine),
-                "admm_pct": percent([r["admm_ok"] for r in mine]),
-                "bp_pct": percent([r["bp_ok"] for r in mine]),
-                "distance_error_pct": {"mean": percent(err), "max": 100 * max(err)},
-                "scan_ms_median": statistics.median(r["scan_ms"] for r in mine),
-            }
-        results["conditions"][noise] = {
-            "calibration": {**cal.to_dict(), "seconds": cal_s},
-            "summary": summary,
-            "rows": rows,
-        }
+def run(quick: bool, seed: int, setups: tuple[str, ...] = tuple(SETUPS)) -> dict[str, Any]:
+    results: dict[str, Any] = {"conditions": {}}
+    for setup_name in setups:
+        setup = SETUPS[setup_name]
+        distances = list(range(150, 351, setup.quick_step_mm if quick else setup.step_mm))
+        for noise in setup.noise:
+            results["conditions"][f"{setup_name}/{noise}"] = run_condition(setup, noise, distances, seed)
     return results
+
+
+def run_condition(setup: Setup, noise: str, distances: list[int], seed: int) -> dict[str, Any]:
+    cams = cameras(setup.preset)
+    t = time.perf_counter()
+    cal = calibrate(*calibration_frames(noise, seed, setup), cams["aware"])
+    cal_s = time.perf_counter() - t
+    cams["calibrated"] = cal.camera
+    rows = []
+    for version in range(1, 7):
+        for k, z in enumerate(distances):
+            ecc = "LMQH"[(version + k) % 4]
+            frame_seed = seed * 100_000 + version * 1000 + z
+            payload = f"R{version}{ecc}{z}-{frame_seed % 97:02d}"
+            scene = qr_scene(
+                payload,
+                float(z),
+                version,
+                ecc,
+                setup.side_mm,
+                setup.preset,
+                effects(noise, setup),
+                frame_seed,
+            )
+            frame, _ = render(scene)
+            for name, cam in cams.items():
+                result = scan(frame, cam, ScanOptions(decode_backprop=True, keep_images=False))
+                rows.append(
+                    {
+                        "camera": name,
+                        "version": version,
+                        "ecc": ecc,
+                        "distance_mm": z,
+                        "found_mm": result.distance_mm,
+                        "admm_ok": payload in [c.text for c in result.codes],
+                        "bp_ok": payload in [c.text for c in result.backprop_codes or []],
+                        "scan_ms": result.timings_ms["total"] - result.timings_ms.get("decode_backprop", 0.0),
+                        "snr_db": result.quality["noise"]["snr_db"],
+                        "noise_explained": result.focus.noise_explained,
+                    }
+                )
+    summary = {}
+    for name in cams:
+        mine = [r for r in rows if r["camera"] == name]
+        signed = [(r["found_mm"] - r["distance_mm"]) / r["distance_mm"] for r in mine]
+        err = [abs(e) for e in signed]
+        summary[name] = {
+            "frames": len(mine),
+            "admm_pct": percent([r["admm_ok"] for r in mine]),
+            "bp_pct": percent([r["bp_ok"] for r in mine]),
+            "distance_error_pct": {
+                "mean": percent(err),
+                "median_signed": 100 * float(np.median(signed)),
+                "p90": 100 * float(np.percentile(err, 90)),
+                "max": 100 * max(err),
+            },
+            "scan_ms_median": statistics.median(r["scan_ms"] for r in mine),
+        }
+    return {
+        "distances_mm": distances,
+        "side_mm": setup.side_mm,
+        "calibration": {**cal.to_dict(), "seconds": cal_s},
+        "summary": summary,
+        "rows": rows,
+    }
 
 
 def report_lines(results: dict[str, Any]) -> list[str]:
@@ -132,17 +197,20 @@ def report_lines(results: dict[str, Any]) -> list[str]:
     lines: list[str] = []
     for noise, cond in results["conditions"].items():
         cal = cond["calibration"]
+        zs = cond["distances_mm"]
         lines += [
             "",
-            f"### {noise}: calibrated d = {cal['mask_distance_mm']:.3f} mm (true 2.550, model 2.500)",
+            f"### {noise}, {cond['side_mm']:.0f} mm codes at {zs[0]}-{zs[-1]} mm: calibrated d = "
+            f"{cal['mask_distance_mm']:.3f} mm (true 2.550, model 2.500)",
             "",
-            "| camera | ADMM % | BP % | distance error mean / max % | scan ms |",
+            "| camera | ADMM % | BP % | distance error: mean / median (signed) / p90 / max % | scan ms |",
             "|---|---|---|---|---|",
         ]
         for name, s in cond["summary"].items():
             e = s["distance_error_pct"]
             lines.append(
-                f"| {name} | {s['admm_pct']:.1f} | {s['bp_pct']:.1f} | {e['mean']:.2f} / {e['max']:.2f} "
+                f"| {name} | {s['admm_pct']:.1f} | {s['bp_pct']:.1f} "
+                f"| {e['mean']:.2f} / {e['median_signed']:+.2f} / {e['p90']:.1f} / {e['max']:.1f} "
                 f"| {s['scan_ms_median']:.0f} |"
             )
     return lines
@@ -153,9 +221,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--out", type=Path, default=Path("bench-out/realistic"))
     parser.add_argument("--seed", type=int, default=3)
+    parser.add_argument("--setup", choices=tuple(SETUPS), action="append", help="only these geometries")
     args = parser.parse_args(argv)
     t = time.perf_counter()
-    results = run(args.quick, args.seed)
+    results = run(args.quick, args.seed, tuple(args.setup or SETUPS))
     results.update(machine=machine(), seed=args.seed, quick=args.quick, seconds=time.perf_counter() - t)
     print("\n".join(report_lines(results)))
     args.out.mkdir(parents=True, exist_ok=True)

@@ -524,7 +524,7 @@ def report(results: dict[str, Any]) -> str:
         lines += ["", "## Realistic held-out scenes (bench.realistic)", ""]
         lines.append(
             "Binary mask, 440-700 nm, monitor pixels, ambient light 0.5, d 2 % long, mask 50 um off "
-            f"centre, 12-bit; QR v1-6 at {r['distances_mm'][0]}-{r['distances_mm'][-1]} mm."
+            "centre, 12-bit; QR v1-6."
         )
         lines += realistic.report_lines(r)
     if "stages" in results:

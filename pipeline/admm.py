@@ -38,6 +38,7 @@ which case the last finite iterate is returned with status ``"non_finite"``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Any
 
@@ -128,13 +129,21 @@ class TVDeconvolution:
 def fringe_rms(spectrum: ComplexArray, shape: tuple[int, int], low_cut: int = 2) -> float:
     """RMS of the band-passed measurement: frequencies within ``low_cut`` bins of DC (the
     pedestal, vignetting, ambient gradients) excluded, by Parseval on the half spectrum."""
-    rows, _ = shape
-    weights = half_spectrum_weights(shape, np.float64)
-    power = weights * np.abs(spectrum.astype(np.complex128)) ** 2
+    rows, cols = shape
+    power = np.abs(spectrum.astype(np.complex128)) ** 2
+    return math.sqrt(float(np.vdot(_band_weights(rows, cols, low_cut), power)) / (rows * cols))
+
+
+@functools.lru_cache(maxsize=8)
+def _band_weights(rows: int, cols: int, low_cut: int) -> FloatArray:
+    """Parseval weights of the half spectrum, zero within ``low_cut`` bins of DC (cached:
+    every scan asks for the same grid)."""
+    weights = np.broadcast_to(half_spectrum_weights((rows, cols), np.float64), (rows, cols // 2 + 1))
     ky = np.minimum(np.arange(rows), rows - np.arange(rows))[:, None]
-    kx = np.arange(spectrum.shape[1])[None, :]
-    power = np.where(np.hypot(ky, kx) <= low_cut, 0.0, power)
-    return math.sqrt(float(np.sum(power)) / (rows * shape[1]))
+    kx = np.arange(cols // 2 + 1)[None, :]
+    out = np.where(np.hypot(ky, kx) <= low_cut, 0.0, weights)
+    out.flags.writeable = False
+    return out
 
 
 def normalise_measurement(frame: FloatArray, dtype: npt.DTypeLike = np.float32) -> tuple[ComplexArray, float]:

@@ -21,6 +21,7 @@ it, so that ``snr_db`` of a frame simulated at 25 dB reads about 25.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Any
 
@@ -104,7 +105,11 @@ def noise_frame(
 ) -> FloatArray:
     """White Gaussian noise of ``sigma`` (a fixed seed: the same frame gives the same focus),
     the reference the focus search compares a frame's sharpness with."""
-    rng = np.random.default_rng(seed)
-    return rng.standard_normal(shape, dtype=np.float32).astype(dtype, copy=False) * np.asarray(
-        sigma, dtype=dtype
-    )
+    return _unit_noise((int(shape[0]), int(shape[1])), seed) * np.asarray(sigma, dtype=dtype)
+
+
+@functools.lru_cache(maxsize=4)
+def _unit_noise(shape: tuple[int, int], seed: int) -> FloatArray:
+    out = np.random.default_rng(seed).standard_normal(shape, dtype=np.float32)
+    out.flags.writeable = False
+    return out

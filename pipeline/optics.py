@@ -33,6 +33,7 @@ tests check.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Mapping
 from typing import Any, Literal
@@ -314,15 +315,56 @@ def transfer_function(
     if diffraction and camera.wavelength_band_nm is not None:
         # a camera with an illumination band: the shadow's fringes lose contrast with
         # frequency as the mask diffracts (see diffraction_contrast)
-        fy = np.fft.fftfreq(rows, d=camera.pitch_mm)[:, None]
-        fx = np.fft.rfftfreq(cols, d=camera.pitch_mm)[None, :]
         length = camera.mask_distance_mm * camera.magnification(distance_mm)
-        g *= diffraction_contrast(
-            fy * fy + fx * fx, camera.wavelength_band_nm, camera.wavelength_step_nm, length
-        ).astype(g.dtype)
+        g *= _contrast_on_grid(
+            rows, cols, camera.pitch_mm, camera.wavelength_band_nm, camera.wavelength_step_nm, length
+        ).astype(g.dtype, copy=False)
     if include_dc:
         g[0, 0] += 0.5 * rows * cols
     return g
+
+
+#: Samples of the contrast table over [0, 2 d rho_max^2] (phase steps of ~2e-3 rad at 700 nm
+#: on a 10 um grid; the nearest sample's error is below 1e-3).
+_TABLE_SAMPLES = 1 << 15
+
+
+@functools.lru_cache(maxsize=4)
+def _rho2_grid(rows: int, cols: int, pitch_mm: float) -> npt.NDArray[np.float64]:
+    fy = np.fft.fftfreq(rows, d=pitch_mm)[:, None]
+    fx = np.fft.rfftfreq(cols, d=pitch_mm)[None, :]
+    out = fy * fy + fx * fx
+    out.flags.writeable = False
+    return out
+
+
+@functools.lru_cache(maxsize=8)
+def _contrast_table(band_nm: tuple[float, float], step_nm: float, top: float) -> npt.NDArray[np.float32]:
+    """:func:`diffraction_contrast` as a function of ``t = L rho^2`` on ``[0, top]``."""
+    lams = np.arange(band_nm[0], band_nm[1] + 1e-9, step_nm) * 1e-6
+    t = np.linspace(0.0, top, _TABLE_SAMPLES)
+    table = np.zeros(_TABLE_SAMPLES)
+    for lam in lams:  # one wavelength at a time: no (wavelengths x samples) temporary
+        table += np.cos(np.pi * lam * t)
+    out = (table / len(lams)).astype(np.float32)
+    out.flags.writeable = False
+    return out
+
+
+def _contrast_on_grid(
+    rows: int, cols: int, pitch_mm: float, band_nm: tuple[float, float], step_nm: float, length_mm: float
+) -> npt.NDArray[np.float32]:
+    """The band's fringe contrast on the half-spectrum grid for ``L = length_mm``: one table
+    per camera (``t = L rho^2`` covers every distance beyond d, where L < 2 d), then a
+    nearest-sample lookup per plane instead of interpolating a fresh table (3 ms -> 0.5 ms a
+    plane at 512 x 512)."""
+    rho2 = _rho2_grid(rows, cols, pitch_mm)
+    top = 2.0 * length_mm * float(rho2.max()) if length_mm > 0 else 1.0
+    # quantise the table's range so that nearby distances share one table
+    top = 2.0 ** math.ceil(math.log2(max(top, 1e-12)))
+    table = _contrast_table(tuple(band_nm), float(step_nm), top)  # type: ignore[arg-type]
+    idx = np.rint(rho2 * (length_mm * (_TABLE_SAMPLES - 1) / top)).astype(np.intp)
+    return table[np.minimum(idx, _TABLE_SAMPLES - 1)]
 
 
 def fringe_gain(camera: CameraModel, distance_mm: float) -> float:

@@ -139,8 +139,13 @@ def test_wavelength_band_makes_the_transfer_function_diffraction_aware():
     g_band = transfer_function(band, z, dtype=np.float64, include_dc=False)
     fy = np.fft.fftfreq(64, d=0.01)[:, None]
     fx = np.fft.rfftfreq(64, d=0.01)[None, :]
-    contrast = diffraction_contrast(fy**2 + fx**2, (440.0, 700.0), 20.0, 2.5 * (1 + 2.5 / z))
-    np.testing.assert_allclose(g_band, g_geo * contrast, atol=1e-9 * np.abs(g_geo).max())
+    length = 2.5 * (1 + 2.5 / z)
+    contrast = diffraction_contrast(fy**2 + fx**2, (440.0, 700.0), 20.0, length)
+    # the band average itself, summed directly: both tabulations agree with it to 2e-3
+    lams = np.arange(440.0, 700.0 + 1e-9, 20.0) * 1e-6
+    exact = np.mean([np.cos(np.pi * lam * length * (fy**2 + fx**2)) for lam in lams], axis=0)
+    np.testing.assert_allclose(contrast, exact, atol=2e-3)
+    np.testing.assert_allclose(g_band, g_geo * exact, atol=2e-3 * np.abs(g_geo).max())
     assert contrast[0, 0] == pytest.approx(1.0) and contrast.min() < 0.5  # it falls with frequency
     np.testing.assert_allclose(
         transfer_function(band, z, dtype=np.float64, diffraction=False),
