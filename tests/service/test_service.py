@@ -92,6 +92,11 @@ def test_config_is_validated_and_applied_live(recording, tmp_path):
         assert bad.status_code == 400 and "z_min_mm" in bad.json()["error"]
         fixed = httpx.put(server.url + "/config", json={"port": 1})
         assert fixed.status_code == 400 and "port" in fixed.json()["error"]
+        still = httpx.put(server.url + "/config", json={"accumulate_frames": 2, "motion_threshold": 2.0})
+        assert still.status_code == 200 and still.json()["accumulate_frames"] == 2
+        accumulator = server.server.config.app.state.ctx.worker.accumulator
+        assert (accumulator.max_frames, accumulator.threshold) == (2, 2.0)
+        assert httpx.put(server.url + "/config", json={"motion_threshold": 0.5}).status_code == 400
         wait_for(lambda: httpx.get(server.url + "/results/latest").status_code == 200)
         wait_for(lambda: httpx.get(server.url + "/results/latest").json()["focus"]["strategy"] == "sweep")
 
