@@ -17,8 +17,8 @@ Each frame is scanned by cameras that know more and more of the optics:
 
 geometric     the paper's model (Gabor plate, no band), nominal d
 aware         binary mask and the 440-700 nm band in the camera model, nominal d
-calibrated    as ``aware``, with d from ``fzascan calibrate`` on separate frames (two
-              codes at each of 160, 205, 250, 295 and 340 mm)
+calibrated    as ``aware``, with d from ``fzascan calibrate`` on separate frames (QR
+              v1-6 at each of 180, 250 and 320 mm, other payloads and noise)
 
 Reported per camera and noise condition: ADMM and BP recognition, distance error (mean, signed
 median, p90, max), time per frame. Prints tables and writes ``results.json``.
@@ -58,10 +58,11 @@ NOISE = {
     "shot-5e4": [{"name": "shot_noise", "photons": 5e4}],
 }
 ADC = [{"name": "quantize", "bits": 12}]
-#: The calibration target: two codes at each of five known distances (per-frame focus errors
-#: of a few % depend on the code, and average out over the set).
-CALIBRATION_DISTANCES_MM = (160.0, 205.0, 250.0, 295.0, 340.0)
-CALIBRATION_VERSIONS = (2, 4)
+#: The calibration set: every version at three known distances, payloads and noise of their
+#: own (per-frame focus errors of a few % depend on the code; calibrating on codes like the
+#: ones scanned averages that out).
+CALIBRATION_DISTANCES_MM = (180.0, 250.0, 320.0)
+CALIBRATION_VERSIONS = (1, 2, 3, 4, 5, 6)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,15 +103,11 @@ def calibration_frames(
     frames, distances = [], []
     for i, z in enumerate(CALIBRATION_DISTANCES_MM):
         for version in CALIBRATION_VERSIONS:
+            ecc = "LMQH"[(version + i) % 4]
+            payload = f"CAL-{i}-{version}{ecc}"
+            cal_seed = seed + 7919 * (i + 1) + version
             scene = qr_scene(
-                f"CAL-{i}-{version}",
-                z,
-                version,
-                "H",
-                setup.side_mm,
-                setup.preset,
-                effects(noise, setup),
-                seed + 7919 * (i + 1) + version,
+                payload, z, version, ecc, setup.side_mm, setup.preset, effects(noise, setup), cal_seed
             )
             frames.append(render(scene)[0])
             distances.append(z)

@@ -59,9 +59,15 @@ class Calibration:
 def measured_shadow_radius(
     frame: npt.ArrayLike, camera: CameraModel, z_range_mm: tuple[float, float]
 ) -> float:
-    """The shadow zone radius r1' that the W-T-N focus search finds in ``frame``."""
-    bp = BackPropagator(np.asarray(frame, dtype=np.float32), camera)
-    focus = fast_search(bp, "wtn", z_range_mm, tolerance=2e-4, max_refine_planes=14)
+    """The shadow zone radius r1' that the W-T-N focus search finds in ``frame``, with the
+    scan's noise correction at low SNR (uncorrected, noise pulls it towards the far end and
+    biases d low: measured 2.42 mm instead of 2.55 at 5e4 photons)."""
+    from .scan import noise_references  # scan imports this module's neighbours; keep it light
+
+    data = np.asarray(frame, dtype=np.float32)
+    bp = BackPropagator(data, camera)
+    _, _, trend = noise_references(bp, data, "wtn", z_range_mm)
+    focus = fast_search(bp, "wtn", z_range_mm, tolerance=2e-4, max_refine_planes=14, reference=trend)
     return camera.shadow_zone_radius_mm(focus.distance_mm)
 
 

@@ -123,6 +123,23 @@ class ScanResult:
         return out
 
 
+def noise_references(
+    propagator: BackPropagator, frame: FloatArray, metric: str, z_range_mm: tuple[float, float]
+) -> tuple[NoiseEstimate, BackPropagator | None, NoiseTrend | None]:
+    """The frame's noise estimate, the back propagation of a noise-only frame of that level
+    (``None`` for a noise-free frame), and the fitted noise trend the focus search scores
+    against when the SNR is below :data:`NOISE_CORRECTED_FOCUS_DB` (else ``None``)."""
+    cam = propagator.camera
+    noise = estimate_noise(propagator.spectrum, propagator.shape, cam, frame)
+    reference = None
+    if math.isfinite(noise.sigma) and noise.sigma > 0:
+        reference = BackPropagator(noise_frame(propagator.shape, noise.sigma), cam)
+    corrected = None
+    if reference is not None and noise.snr_db < NOISE_CORRECTED_FOCUS_DB:
+        corrected = NoiseTrend(reference, metric, z_range_mm)
+    return noise, reference, corrected
+
+
 def validate_frame(frame: npt.ArrayLike) -> FloatArray:
     """The frame as float32, or :class:`InvalidFrameError` saying why it cannot be."""
     arr = np.asarray(frame)
@@ -218,18 +235,8 @@ def _scan(
     lap("bin")
 
     propagator = BackPropagator(data, cam)
-    noise = estimate_noise(propagator.spectrum, propagator.shape, cam, data)
-    reference = (
-        BackPropagator(noise_frame(data.shape, noise.sigma), cam)
-        if math.isfinite(noise.sigma) and noise.sigma > 0
-        else None
-    )
+    noise, reference, corrected = noise_references(propagator, data, options.metric, options.z_range_mm)
     lap("fft")
-    corrected = (
-        NoiseTrend(reference, options.metric, options.z_range_mm)
-        if reference is not None and noise.snr_db < NOISE_CORRECTED_FOCUS_DB
-        else None
-    )
     focus = autofocus(
         propagator,
         options.focus,
