@@ -72,6 +72,8 @@ class FocusResult:
     noise_corrected: bool = False
     #: per base metric, the excess of the focused plane over noise alone (see noise_excess)
     signal_excess: dict[str, float] | None = None
+    #: the base metrics of the focused plane itself (not normalised, no reference subtracted)
+    peak_metrics: dict[str, float] | None = None
 
     @property
     def noise_explained(self) -> bool | None:
@@ -185,15 +187,22 @@ class PlaneScorer:
         return zs, self.curve(zs)
 
 
+def excess_over_noise(values: dict[str, float], noise_values: dict[str, float]) -> dict[str, float]:
+    """``(m(frame) - m(noise)) / |m(noise)|`` per base metric; NaN where the noise's metric
+    is 0 (a zero-noise frame)."""
+    return {
+        b: (values[b] - noise_values[b]) / abs(noise_values[b]) if noise_values[b] != 0 else float("nan")
+        for b in values
+    }
+
+
 def noise_excess(scorer: PlaneScorer, distance_mm: float) -> dict[str, float]:
-    """``(m(frame) - m(noise)) / |m(noise)|`` per base metric at ``distance_mm`` (the scorer
-    needs a reference); NaN where the reference's metric is 0 (a zero-noise frame)."""
+    """:func:`excess_over_noise` of the plane at ``distance_mm`` against the scorer's
+    reference (which it needs)."""
     if scorer.reference is None:
         raise ValueError("noise_excess needs a scorer with a noise reference")
     scorer(distance_mm)
-    raw = scorer.raw[float(distance_mm)]
-    ref = scorer.reference.values(distance_mm)
-    return {b: (raw[b] - ref[b]) / abs(ref[b]) if ref[b] != 0 else float("nan") for b in raw}
+    return excess_over_noise(scorer.raw[float(distance_mm)], scorer.reference.values(distance_mm))
 
 
 def _check_range(z_min: float, z_max: float) -> None:
@@ -224,6 +233,7 @@ def sweep(
     best = int(np.argmax(scores))
     return FocusResult(
         signal_excess=None if scorer.reference is None else noise_excess(scorer, float(zs[best])),
+        peak_metrics=scorer.raw[float(zs[best])],
         distance_mm=float(zs[best]),
         distances_mm=zs,
         scores=scores,
@@ -305,9 +315,11 @@ def _fast_in(
     best = int(np.argmax(coarse))
 
     def finish(z: float, fallback: str | None) -> FocusResult:
+        scorer(z)  # an evaluated plane: cached
         zs, curves = scorer.evaluated()
         return FocusResult(
             signal_excess=None if scorer.reference is None else noise_excess(scorer, z),
+            peak_metrics=scorer.raw[float(z)],
             distance_mm=z,
             distances_mm=zs,
             scores=M.combine(metric, curves, bounds),

@@ -22,7 +22,7 @@ import numpy.typing as npt
 from threadpoolctl import ThreadpoolController
 
 from .admm import ADMMParams, normalise_spectrum, reconstruct
-from .autofocus import FocusResult, NoisePlanes, NoiseTrend, PlaneScorer, autofocus, noise_excess
+from .autofocus import FocusResult, NoisePlanes, NoiseTrend, autofocus, excess_over_noise
 from .backprop import BackPropagator
 from .decode import DEFAULT_ORDER, Code, check_decoders, confirm, decode, to_gray8
 from .noise import NoiseEstimate, estimate_noise, noise_frame
@@ -246,10 +246,10 @@ def _scan(
         hint_mm=hint_mm if options.focus == "fast" else None,
         reference=corrected,
     )
-    if focus.signal_excess is None and reference is not None:
-        planes = NoisePlanes(reference, options.metric)
-        excess = noise_excess(PlaneScorer(propagator, options.metric, planes), focus.distance_mm)
-        focus = dataclasses.replace(focus, signal_excess=excess)
+    if focus.signal_excess is None and reference is not None and focus.peak_metrics is not None:
+        # one plane of noise alone at the focused distance (the frame's plane is in peak_metrics)
+        noise_values = NoisePlanes(reference, options.metric).values(focus.distance_mm)
+        focus = dataclasses.replace(focus, signal_excess=excess_over_noise(focus.peak_metrics, noise_values))
     lap("focus")
     z = focus.distance_mm
 
