@@ -59,9 +59,7 @@ def motion_statistic(difference: npt.ArrayLike) -> float:
     """``16 var(block means) / var(finest diagonal detail)`` of a frame difference (see the
     module docstring); 1 for white noise, 0 for an all-zero difference."""
     d = np.asarray(difference, dtype=np.float64)
-    rows, cols = d.shape
-    r0, c0 = max(0, (rows - CROP) // 2), max(0, (cols - CROP) // 2)
-    d = d[r0 : r0 + CROP, c0 : c0 + CROP]
+    d = d[_central_crop(d.shape)]
     rows, cols = (d.shape[0] // BLOCK) * BLOCK, (d.shape[1] // BLOCK) * BLOCK
     if rows < 2 * BLOCK or cols < 2 * BLOCK:
         return 0.0 if not np.any(d) else float("inf")  # too small to tell: any change is motion
@@ -89,15 +87,20 @@ class FrameAccumulator:
         self.max_frames = int(max_frames)
         self.threshold = float(threshold)
         self._mean: FloatArray | None = None
+        self._scratch: FloatArray | None = None
         self._count = 0
 
     def reset(self) -> None:
-        self._mean, self._count = None, 0
+        self._mean, self._scratch, self._count = None, None, 0
 
     def add(self, frame: npt.ArrayLike) -> Accumulated:
-        x = np.asarray(frame, dtype=np.float32)
+        """Fold ``frame`` in and return what to scan. The returned mean is a read-only view,
+        valid until the next ``add``. Frame-sized work: one pass to compare (on the central
+        crop only) and three in-place passes to update; no frame-sized allocation after the
+        first frame."""
+        x = np.asarray(frame)
         if self.max_frames == 1:
-            return Accumulated(x, 1, None, None)
+            return Accumulated(x, 1, None, None)  # type: ignore[arg-type]
         reason: str | None = None
         motion: float | None = None
         if self._mean is None:
@@ -105,16 +108,26 @@ class FrameAccumulator:
         elif self._mean.shape != x.shape:
             reason = "frame shape changed"
         else:
-            diff = x - self._mean
-            motion = motion_statistic(diff)
+            crop = _central_crop(x.shape)
+            motion = motion_statistic(x[crop].astype(np.float64) - self._mean[crop])
             if not motion <= self.threshold:  # NaN counts as motion
                 reason = "motion"
         if self._mean is None or reason is not None:
-            self._mean = x.astype(np.float32, copy=True)
+            self._mean = np.array(x, dtype=np.float32)
+            self._scratch = np.empty_like(self._mean)
             self._count = 1
         else:
+            assert self._scratch is not None
             self._count = min(self._count + 1, self.max_frames)
-            self._mean += diff * np.float32(1.0 / self._count)
+            np.subtract(x, self._mean, out=self._scratch, dtype=np.float32)
+            self._scratch *= np.float32(1.0 / self._count)
+            self._mean += self._scratch
         view = self._mean.view()
         view.flags.writeable = False
         return Accumulated(view, self._count, motion, reason)
+
+
+def _central_crop(shape: tuple[int, ...]) -> tuple[slice, slice]:
+    rows, cols = shape[0], shape[1]
+    r0, c0 = max(0, (rows - CROP) // 2), max(0, (cols - CROP) // 2)
+    return slice(r0, r0 + CROP), slice(c0, c0 + CROP)
