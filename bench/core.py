@@ -85,7 +85,8 @@ def run_paper_sim(quick: bool, seed: int) -> dict[str, Any]:
                         "distance_mm": z,
                         "admm_ok": payload in [c.text for c in result.codes],
                         "bp_ok": payload in [c.text for c in (result.backprop_codes or [])],
-                        "fast_distance_mm": result.distance_mm,
+                        "fast_distance_mm": result.focus.distance_mm,
+                        "refined_distance_mm": result.distance_mm,
                         "fast_planes": result.focus.planes_evaluated,
                         "fast_strategy": result.focus.strategy,
                         "sweep_distance_mm": ref.distance_mm,
@@ -94,6 +95,7 @@ def run_paper_sim(quick: bool, seed: int) -> dict[str, Any]:
                     }
                 )
     fast_err = [abs(r["fast_distance_mm"] - r["distance_mm"]) / r["distance_mm"] for r in rows]
+    refined_err = [abs(r["refined_distance_mm"] - r["distance_mm"]) / r["distance_mm"] for r in rows]
     sweep_err = [abs(r["sweep_distance_mm"] - r["distance_mm"]) / r["distance_mm"] for r in rows]
     by_distance = {
         z: {
@@ -112,6 +114,7 @@ def run_paper_sim(quick: bool, seed: int) -> dict[str, Any]:
         "bp_recognition_pct": percent([r["bp_ok"] for r in rows]),
         "sweep_wtn_error_pct": {"mean": percent(sweep_err), "max": 100 * max(sweep_err)},
         "fast_wtn_error_pct": {"mean": percent(fast_err), "max": 100 * max(fast_err)},
+        "refined_error_pct": {"mean": percent(refined_err), "max": 100 * max(refined_err)},
         "fast_planes": {
             "mean": float(np.mean([r["fast_planes"] for r in rows])),
             "max": max(r["fast_planes"] for r in rows),
@@ -293,6 +296,9 @@ def _run(args: argparse.Namespace) -> int:
         )
         print(
             f"| fast search distance error, mean / max | {p['fast_wtn_error_pct']['mean']:.2f} / {p['fast_wtn_error_pct']['max']:.2f} % |"
+        )
+        print(
+            f"| refined by the decoded code's shadow, mean / max | {p['refined_error_pct']['mean']:.2f} / {p['refined_error_pct']['max']:.2f} % |"
         )
         print(
             f"| fast search planes, mean / max | {p['fast_planes']['mean']:.1f} / {p['fast_planes']['max']} |"

@@ -156,6 +156,7 @@ def run_condition(setup: Setup, noise: str, distances: list[int], seed: int) -> 
                         "ecc": ecc,
                         "distance_mm": z,
                         "found_mm": result.distance_mm,
+                        "focus_mm": result.focus.distance_mm,
                         "admm_ok": payload in [c.text for c in result.codes],
                         "bp_ok": payload in [c.text for c in result.backprop_codes or []],
                         "scan_ms": result.timings_ms["total"] - result.timings_ms.get("decode_backprop", 0.0),
@@ -168,6 +169,7 @@ def run_condition(setup: Setup, noise: str, distances: list[int], seed: int) -> 
         mine = [r for r in rows if r["camera"] == name]
         signed = [(r["found_mm"] - r["distance_mm"]) / r["distance_mm"] for r in mine]
         err = [abs(e) for e in signed]
+        focus_err = [abs(r["focus_mm"] - r["distance_mm"]) / r["distance_mm"] for r in mine]
         summary[name] = {
             "frames": len(mine),
             "admm_pct": percent([r["admm_ok"] for r in mine]),
@@ -177,6 +179,7 @@ def run_condition(setup: Setup, noise: str, distances: list[int], seed: int) -> 
                 "median_signed": 100 * float(np.median(signed)),
                 "p90": 100 * float(np.percentile(err, 90)),
                 "max": 100 * max(err),
+                "focus_search_mean": percent(focus_err),
             },
             "scan_ms_median": statistics.median(r["scan_ms"] for r in mine),
         }
@@ -200,14 +203,16 @@ def report_lines(results: dict[str, Any]) -> list[str]:
             f"### {noise}, {cond['side_mm']:.0f} mm codes at {zs[0]}-{zs[-1]} mm: calibrated d = "
             f"{cal['mask_distance_mm']:.3f} mm (true 2.550, model 2.500)",
             "",
-            "| camera | ADMM % | BP % | distance error: mean / median (signed) / p90 / max % | scan ms |",
-            "|---|---|---|---|---|",
+            "| camera | ADMM % | BP % | distance error: mean / median (signed) / p90 / max % "
+            "| focus search alone, mean % | scan ms |",
+            "|---|---|---|---|---|---|",
         ]
         for name, s in cond["summary"].items():
             e = s["distance_error_pct"]
             lines.append(
                 f"| {name} | {s['admm_pct']:.1f} | {s['bp_pct']:.1f} "
                 f"| {e['mean']:.2f} / {e['median_signed']:+.2f} / {e['p90']:.1f} / {e['max']:.1f} "
+                f"| {e['focus_search_mean']:.2f} "
                 f"| {s['scan_ms_median']:.0f} |"
             )
     return lines

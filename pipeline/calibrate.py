@@ -28,8 +28,6 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from .autofocus import fast_search
-from .backprop import BackPropagator
 from .optics import CameraModel
 
 
@@ -59,16 +57,14 @@ class Calibration:
 def measured_shadow_radius(
     frame: npt.ArrayLike, camera: CameraModel, z_range_mm: tuple[float, float]
 ) -> float:
-    """The shadow zone radius r1' that the W-T-N focus search finds in ``frame``, with the
-    scan's noise correction at low SNR (uncorrected, noise pulls it towards the far end and
-    biases d low: measured 2.42 mm instead of 2.55 at 5e4 photons)."""
-    from .scan import noise_references  # scan imports this module's neighbours; keep it light
+    """The shadow zone radius r1' that a scan finds in ``frame``: the distance it reports
+    (refined by the decoded code's shadow, the W-T-N focus search's with noise correction
+    when no code decodes) mapped back through the camera. Calibrating with the scan's own
+    estimate makes the fitted d absorb exactly the bias the scan has."""
+    from .scan import ScanOptions, scan  # scan imports this module's neighbours; keep it light
 
-    data = np.asarray(frame, dtype=np.float32)
-    bp = BackPropagator(data, camera)
-    _, _, trend = noise_references(bp, data, "wtn", z_range_mm)
-    focus = fast_search(bp, "wtn", z_range_mm, tolerance=2e-4, max_refine_planes=14, reference=trend)
-    return camera.shadow_zone_radius_mm(focus.distance_mm)
+    options = ScanOptions(z_range_mm=z_range_mm, keep_images=False, confirm=False)
+    return camera.shadow_zone_radius_mm(scan(frame, camera, options).distance_mm)
 
 
 def measured_mask_offset(

@@ -27,6 +27,7 @@ from .backprop import BackPropagator
 from .decode import DEFAULT_ORDER, Code, check_decoders, confirm, decode, to_gray8
 from .noise import NoiseEstimate, estimate_noise, noise_frame
 from .optics import CameraModel
+from .refine import refine_distance
 
 FloatArray = npt.NDArray[np.floating[Any]]
 
@@ -73,6 +74,7 @@ class ScanOptions:
     keep_images: bool = True
     confirm: bool = True  # run the other decoders on a decoded image: their agreement is the confidence
     noise_scaled_tau: bool = True  # tau relative to the signal, not to signal + noise (signal_share)
+    refine_distance: bool = True  # fit the decoded code's shadow to the frame (pipeline.refine)
 
     def __post_init__(self) -> None:
         z0, z1 = self.z_range_mm
@@ -89,7 +91,9 @@ class ScanOptions:
 class ScanResult:
     """What a scan found in one frame.
 
-    ``distance_mm`` is the focused distance; ``codes`` the decoded QR codes (corners in the
+    ``distance_mm`` is the distance refined by fitting the decoded code's shadow
+    (``quality["distance_refinement"]``) or, without a code, the focus search's
+    (``focus.distance_mm``); ``codes`` the decoded QR codes (corners in the
     coordinates of ``reconstruction``); ``quality`` numbers describing the focus and the
     solver; ``timings_ms`` per stage. Images are kept for previews unless disabled.
     """
@@ -270,6 +274,13 @@ def _scan(
         codes = confirm(gray, codes, options.decoders)
     lap("decode")
 
+    refinement = None
+    if options.refine_distance and codes:
+        refinement = refine_distance(data, cam, recon, codes[0], z)
+        if refinement is not None:
+            z = refinement.distance_mm
+        lap("refine")
+
     bp_image: FloatArray | None = None
     bp_codes: list[Code] | None = None
     if options.keep_images or options.decode_backprop:
@@ -290,6 +301,7 @@ def _scan(
         "primal_residual": None if last is None else last.primal_residual,
         "dual_residual": None if last is None else last.dual_residual,
         "fringe_rms": spectrum[1],
+        "distance_refinement": None if refinement is None else refinement.to_dict(),
     }
     timings["total"] = round(sum(timings.values()), 3)
     return ScanResult(

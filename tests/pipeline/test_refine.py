@@ -1,0 +1,69 @@
+"""Distance refinement by fitting the decoded code's shadow (pipeline.refine)."""
+
+import dataclasses
+
+import numpy as np
+
+from pipeline.decode import Code
+from pipeline.optics import PRESETS
+from pipeline.refine import code_object, refine_distance
+from pipeline.scan import ScanOptions, scan
+from pipeline.sim import qr_scene, render
+
+BAND = (440.0, 700.0)
+TRUE_D = dataclasses.replace(
+    PRESETS["paper-sim"], mask="binary", wavelength_band_nm=BAND, mask_distance_mm=2.55
+)
+EFFECTS = [
+    {"name": "binary_mask"},
+    {"name": "broadband", "band_nm": list(BAND)},
+    {"name": "mask_misalignment", "shift_mm": [0.05, 0.0], "distance_error": 0.02},
+    {"name": "display_pixels", "pitch_mm": 0.25, "fill": 0.8},
+    {"name": "ambient_light", "fraction": 0.5},
+    {"name": "gaussian_noise", "snr_db": 25},
+    {"name": "quantize", "bits": 12},
+]
+
+
+def test_the_shadow_fit_removes_most_of_the_focus_search_bias():
+    # frames whose focus search errs by 4-7 % (bench.realistic optics, the true d)
+    focus, refined = [], []
+    for version, z in [(1, 200), (1, 250), (2, 250), (3, 250)]:
+        scene = qr_scene(
+            f"K{version}{z}",
+            float(z),
+            version,
+            "LMQH"[version % 4],
+            200.0,
+            "paper-sim",
+            EFFECTS,
+            version * 1000 + z + 7,
+        )
+        result = scan(render(scene)[0], TRUE_D, ScanOptions(confirm=False))
+        assert result.codes and result.quality["distance_refinement"] is not None
+        assert result.quality["distance_refinement"]["start_mm"] == result.focus.distance_mm
+        focus.append(abs(result.focus.distance_mm - z) / z)
+        refined.append(abs(result.distance_mm - z) / z)
+    assert np.mean(refined) < 0.5 * np.mean(focus)
+    assert max(refined) < 0.04
+
+
+def test_without_refinement_the_distance_is_the_focus_searchs():
+    scene = qr_scene("PLAIN", 250.0, 2, "M", 200.0, "paper-sim", EFFECTS[-2:], 3)
+    result = scan(render(scene)[0], PRESETS["paper-sim"], ScanOptions(confirm=False, refine_distance=False))
+    assert result.codes and result.distance_mm == result.focus.distance_mm
+    assert result.quality["distance_refinement"] is None
+
+
+def test_code_object_needs_corners_and_area():
+    image = np.zeros((64, 64))
+    image[20:40, 20:40] = 1.0
+    assert code_object(image, Code("x", "zbar", ())) is None
+    assert code_object(image, Code("x", "zbar", ((10, 10), (11, 10), (11, 11), (10, 11)))) is None
+    obj = code_object(image, Code("x", "zbar", ((22, 22), (37, 22), (37, 37), (22, 37))))
+    assert obj is not None and set(np.unique(obj)) <= {0.0, 1.0}
+    assert obj[30, 30] == 1.0 and obj[5, 5] == 0.0  # bright inside, dark beyond the widened corners
+    no_fit = refine_distance(
+        np.zeros((64, 64)), PRESETS["paper-sim"].with_shape((64, 64)), image, Code("x", "zbar", ()), 200.0
+    )
+    assert no_fit is None
