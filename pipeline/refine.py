@@ -48,13 +48,16 @@ MIN_CODE_PIXELS = 64
 
 @dataclasses.dataclass(frozen=True)
 class Refinement:
-    """The refined distance, where the search started, the model evaluations it took and
-    the normalised correlation of the frame with the fitted model (1: a perfect fit)."""
+    """The refined distance, where the search started, the model evaluations it took, the
+    normalised correlation of the frame with the fitted model (1: a perfect fit), and
+    whether it is accepted: a fit that ends on the bound of its search has no interior
+    optimum (measured: a small noise-free code at 310 mm ran to +5 %) and is not used."""
 
     distance_mm: float
     start_mm: float
     evaluations: int
     correlation: float
+    accepted: bool = True
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -62,6 +65,7 @@ class Refinement:
             "start_mm": self.start_mm,
             "evaluations": self.evaluations,
             "correlation": round(self.correlation, 4),
+            "accepted": self.accepted,
         }
 
 
@@ -149,4 +153,6 @@ def refine_distance(
     fit = -float(opt.fun)
     if not (math.isfinite(fit) and fit > 0):
         return None
-    return Refinement(d / (math.sqrt(float(opt.x)) - 1.0), start_mm, evaluations, math.sqrt(fit))
+    s_lo, s_hi = s_of(start_mm * (1.0 + span)), s_of(start_mm * (1.0 - span))
+    interior = min(float(opt.x) - s_lo, s_hi - float(opt.x)) > 2.0 * xatol
+    return Refinement(d / (math.sqrt(float(opt.x)) - 1.0), start_mm, evaluations, math.sqrt(fit), interior)

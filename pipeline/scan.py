@@ -277,7 +277,7 @@ def _scan(
     refinement = None
     if options.refine_distance and codes:
         refinement = refine_distance(data, cam, recon, codes[0], z)
-        if refinement is not None:
+        if refinement is not None and refinement.accepted:
             z = refinement.distance_mm
         lap("refine")
 
