@@ -20,7 +20,10 @@ focus search's distance.
 
 Measured on bench.realistic's frames (binary mask, 440-700 nm, monitor pixels, ambient light,
 true d, 30 frames): mean distance error 2.40 % -> 1.00 % at 25 dB and 2.19 % -> 1.35 % with
-shot noise at 2e5 photons; about 46 ms (8-15 model evaluations) at 512 x 512.
+shot noise at 2e5 photons; about 46 ms (8-15 model evaluations) at 512 x 512. The fit has
+an error floor of about 1 % of its own (binarisation, the object's edges): on the paper's
+ideal frames (Gabor mask, no band; bench.core, 504 frames) the focus search's 0.78 % mean is
+better than the fit's 1.01 %, so the scan refines by default only for cameras with a band.
 """
 
 from __future__ import annotations

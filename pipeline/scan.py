@@ -74,7 +74,11 @@ class ScanOptions:
     keep_images: bool = True
     confirm: bool = True  # run the other decoders on a decoded image: their agreement is the confidence
     noise_scaled_tau: bool = True  # tau relative to the signal, not to signal + noise (signal_share)
-    refine_distance: bool = True  # fit the decoded code's shadow to the frame (pipeline.refine)
+    # fit the decoded code's shadow to the frame (pipeline.refine); None: only for cameras with
+    # a wavelength band, where the focus search scatters by ~2 % and the fit brings it to ~1 %
+    # (bench.realistic); on the paper's ideal frames the search's 0.78 % beats the fit's 1.01 %
+    # (bench.core, 504 frames)
+    refine_distance: bool | None = None
 
     def __post_init__(self) -> None:
         z0, z1 = self.z_range_mm
@@ -275,7 +279,10 @@ def _scan(
     lap("decode")
 
     refinement = None
-    if options.refine_distance and codes:
+    refine = options.refine_distance
+    if refine is None:
+        refine = camera.wavelength_band_nm is not None
+    if refine and codes:
         refinement = refine_distance(data, cam, recon, codes[0], z)
         if refinement is not None and refinement.accepted:
             z = refinement.distance_mm
