@@ -54,40 +54,47 @@ class Calibration:
         }
 
 
-def measured_shadow_radius(
+@dataclasses.dataclass(frozen=True)
+class FrameMeasurement:
+    """What one scan of a calibration frame says: the shadow zone radius r1' at the distance
+    the scan reports, and the decoded code's centre in pixels of the sensor's orientation,
+    about the pixel grid's centre, at the scan's binning (``None`` if no code decoded)."""
+
+    shadow_radius_mm: float
+    code_centre_px: tuple[float, float] | None
+    binning: int
+
+
+def measure_frame(
     frame: npt.ArrayLike, camera: CameraModel, z_range_mm: tuple[float, float]
-) -> float:
-    """The shadow zone radius r1' that a scan finds in ``frame``: the distance it reports
-    (refined by the decoded code's shadow, the W-T-N focus search's with noise correction
-    when no code decodes) mapped back through the camera. Calibrating with the scan's own
-    estimate makes the fitted d absorb exactly the bias the scan has."""
+) -> FrameMeasurement:
+    """Scan ``frame`` once. The distance is the scan's own (refined by the decoded code's
+    shadow for band cameras, the W-T-N focus search's with noise correction otherwise), so the
+    fitted d absorbs exactly the bias the scan has."""
     from .scan import ScanOptions, scan  # scan imports this module's neighbours; keep it light
 
-    options = ScanOptions(z_range_mm=z_range_mm, keep_images=False, confirm=False)
-    return camera.shadow_zone_radius_mm(scan(frame, camera, options).distance_mm)
-
-
-def measured_mask_offset(
-    frame: npt.ArrayLike, camera: CameraModel, distance_mm: float
-) -> tuple[float, float] | None:
-    """Mask offset ``(x, y)`` in mm from one frame of an on-axis code at ``distance_mm``
-    (see the module docstring), or ``None`` if no code decodes there."""
-    from .scan import ScanOptions, scan  # scan imports autofocus; keep this module light
-
-    options = ScanOptions(
-        z_range_mm=(0.995 * distance_mm, 1.005 * distance_mm), keep_images=False, confirm=False
-    )
-    result = scan(frame, camera, options)
-    if not result.codes:
-        return None
-    rows, cols = np.asarray(frame).shape[0] // result.binning, np.asarray(frame).shape[1] // result.binning
-    corners = np.asarray(result.codes[0].corners, dtype=np.float64)
-    col, row = corners.mean(axis=0)
+    result = scan(frame, camera, ScanOptions(z_range_mm=z_range_mm, keep_images=False, confirm=False))
+    radius = camera.shadow_zone_radius_mm(result.distance_mm)
+    if not result.codes or not result.codes[0].corners:
+        return FrameMeasurement(radius, None, result.binning)
+    shape = np.asarray(frame).shape
+    rows, cols = shape[0] // result.binning, shape[1] // result.binning
+    col, row = np.asarray(result.codes[0].corners, dtype=np.float64).mean(axis=0)
     # the decoded image is rotated by 180 degrees from the sensor's orientation
-    x_px, y_px = (cols - 1) - col - (cols - 1) / 2, (rows - 1) - row - (rows - 1) / 2
-    pitch = camera.pitch_mm * result.binning
-    mag = camera.magnification(distance_mm)
-    return (x_px * pitch / mag, y_px * pitch / mag)
+    centre = ((cols - 1) - col - (cols - 1) / 2, (rows - 1) - row - (rows - 1) / 2)
+    return FrameMeasurement(radius, centre, result.binning)
+
+
+def mask_offset(
+    measurement: FrameMeasurement, camera: CameraModel, distance_mm: float
+) -> tuple[float, float] | None:
+    """Mask offset ``(x, y)`` in mm from an on-axis code at ``distance_mm`` (see the module
+    docstring), or ``None`` if no code decoded."""
+    if measurement.code_centre_px is None:
+        return None
+    scale = camera.pitch_mm * measurement.binning / camera.magnification(distance_mm)
+    x_px, y_px = measurement.code_centre_px
+    return (x_px * scale, y_px * scale)
 
 
 def calibrate(
@@ -107,7 +114,8 @@ def calibrate(
         raise ValueError("known distances must be positive numbers")
     if fit_zone_radius and len(np.unique(z)) < 2:
         raise ValueError("fitting r1 as well needs frames at two or more different distances")
-    radii = np.array([measured_shadow_radius(f, camera, z_range_mm) for f in frames])
+    measured = [measure_frame(f, camera, z_range_mm) for f in frames]
+    radii = np.array([m.shadow_radius_mm for m in measured])
     inv_z = 1.0 / z
     if fit_zone_radius:
         slope, intercept = np.polyfit(inv_z, radii, 1)
@@ -125,7 +133,7 @@ def calibrate(
     residuals = radii - (r1 + r1 * d * inv_z)
     before = [abs(camera.distance_from_shadow_radius(a) - zi) / zi for a, zi in zip(radii, z, strict=True)]
     after = [abs(fitted.distance_from_shadow_radius(a) - zi) / zi for a, zi in zip(radii, z, strict=True)]
-    offsets = [measured_mask_offset(f, fitted, float(zi)) for f, zi in zip(frames, z, strict=True)]
+    offsets = [mask_offset(m, fitted, float(zi)) for m, zi in zip(measured, z, strict=True)]
     found = np.array([o for o in offsets if o is not None])
     offset = None if found.size == 0 else (float(np.median(found[:, 0])), float(np.median(found[:, 1])))
     return Calibration(
