@@ -66,6 +66,17 @@ def fringe_limit(camera: CameraModel, shape: tuple[int, int]) -> float:
     return half_diag / camera.zone_radius_mm**2
 
 
+@functools.lru_cache(maxsize=8)
+def _noise_band(rows: int, cols: int, pitch_mm: float, limit: float) -> npt.NDArray[np.bool_]:
+    """Half-spectrum bins beyond the fringe limit (cached: every frame of a stream asks for
+    the same grid)."""
+    fy = np.fft.fftfreq(rows, d=pitch_mm)[:, None]
+    fx = np.fft.rfftfreq(cols, d=pitch_mm)[None, :]
+    band = (fy * fy + fx * fx) > (FRINGE_MARGIN * limit) ** 2
+    band.flags.writeable = False
+    return band
+
+
 def estimate_noise(
     spectrum: ComplexArray, shape: tuple[int, int], camera: CameraModel, frame: FloatArray | None = None
 ) -> NoiseEstimate:
@@ -74,9 +85,7 @@ def estimate_noise(
     rows, cols = shape
     n = rows * cols
     rms = fringe_rms(spectrum, shape)
-    fy = np.fft.fftfreq(rows, d=camera.pitch_mm)[:, None]
-    fx = np.fft.rfftfreq(cols, d=camera.pitch_mm)[None, :]
-    band = (fy * fy + fx * fx) > (FRINGE_MARGIN * fringe_limit(camera, shape)) ** 2
+    band = _noise_band(rows, cols, camera.pitch_mm, fringe_limit(camera, shape))
     count = int(np.count_nonzero(band))
     if count >= MIN_NOISE_BINS:
         power = np.abs(spectrum[band].astype(np.complex128)) ** 2
