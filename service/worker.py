@@ -135,11 +135,10 @@ class Worker:
         with self._lock:
             self.options = options
             self.repeats.window_s = repeat_window_s
-            if accumulate_frames is not None or motion_threshold is not None:
-                self.accumulator = FrameAccumulator(
-                    accumulate_frames or self.accumulator.max_frames,
-                    motion_threshold or self.accumulator.threshold,
-                )
+            frames = self.accumulator.max_frames if accumulate_frames is None else accumulate_frames
+            threshold = self.accumulator.threshold if motion_threshold is None else motion_threshold
+            if (frames, threshold) != (self.accumulator.max_frames, self.accumulator.threshold):
+                self.accumulator = FrameAccumulator(frames, threshold)  # a new one starts empty
 
     # -- capture ---------------------------------------------------------------------------
     def _capture(self) -> None:
