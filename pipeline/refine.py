@@ -4,26 +4,33 @@ Sharpness metrics on back-propagated planes peak a few per cent away from the tr
 by an amount that depends on the code (its size, its layout, how its shadow is cut by the
 sensor's edge) and grows with broadband diffraction; noise-free frames show it as well, and
 every metric tried agrees with it. Once a code has decoded, the object is known far better
-than any metric knows it: inside the decoder's corners (widened to take in the quiet zone)
-the reconstruction binarised by Otsu's threshold is the code's module pattern, and outside
-it the object is taken as dark. The distance is then the one whose shadow of that object
+than any metric knows it: its module grid, located in the reconstruction to a fraction of a
+pixel (pipeline.qrgrid), is the code's pattern, and outside the grid (quiet zone and two more
+modules) the object is taken as dark. The distance is then the one whose shadow of that object
 best explains the frame:
 
-    z* = argmax_z  <b, m(z)>^2 / ||m(z)||^2,    m(z) = crop(T_z * pad(o)) - mean
+    z* = argmax_z max_a  <b, m(z, a)>^2 / ||m(z, a)||^2,
+    m(z, a) = crop(T_z * pad(o + a do/da)) - mean
 
-with ``b`` the frame about its mean and ``T_z`` the camera's zone pattern (its diffraction
-model included). The convolution is linear, on a grid padded to twice the frame and cropped
-back, because the real shadow of an off-centre point is cut by the sensor's edge and not
-wrapped around it as the circular model of ADMM assumes: that cut is one of the biases of
-the metrics. The search is a bounded Brent in ``s = (1 + d/z)^2`` within ``span`` of the
-focus search's distance.
+with ``b`` the frame about its mean, ``T_z`` the camera's zone pattern (its diffraction model
+included), ``o`` the drawn grid and ``do/da`` its derivative with respect to the grid's scale
+about its centre. The scale is fitted because the frame barely tells it from the distance: a
+grid drawn 0.37 % too large (half a pixel at each corner of a 250 px code, what the alignment
+on a reconstruction 1 % out of focus gave) moved the fitted distance by 5 %; linearised, the
+best ``a`` for each z is a 2 x 2 least-squares solve (bounded by :data:`MAX_SCALE_CHANGE`).
+The convolution is linear, on a grid padded to twice the frame and cropped back, because the
+real shadow of an off-centre point is cut by the sensor's edge and not wrapped around it as
+the circular model of ADMM assumes: that cut is one of the biases of the metrics. The search
+is a bounded Brent in ``s = (1 + d/z)^2`` within ``span`` (12 %) of the focus search's
+distance. Where no grid is found (a symbol too small, corners off), the reconstruction's
+pixels thresholded inside the widened corners stand in, without the scale term.
 
 Measured on bench.realistic's frames (binary mask, 440-700 nm, monitor pixels, ambient light,
-true d, 30 frames): mean distance error 2.40 % -> 1.00 % at 25 dB and 2.19 % -> 1.35 % with
-shot noise at 2e5 photons; about 46 ms (8-15 model evaluations) at 512 x 512. The fit has
-an error floor of about 1 % of its own (binarisation, the object's edges): on the paper's
-ideal frames (Gabor mask, no band; bench.core, 504 frames) the focus search's 0.78 % mean is
-better than the fit's 1.01 %, so the scan refines by default only for cameras with a band.
+true d, 54 frames, QR v1-6 at 150-350 mm in 25 mm steps): mean distance error from the focus
+search's 1.98 % to 0.44 % at 25 dB and from 2.41 % to 0.46 % with shot noise at 2e5 photons
+(max 1.7 and 2.0 %). With shot noise, thresholded pixels as the object gave 1.40 % (within
+5 %), the aligned grid without its scale 0.79 %; at 25 dB the grid without its scale 0.86 %
+and the simulator's own object 0.39 %.
 """
 
 from __future__ import annotations
@@ -40,11 +47,16 @@ import scipy.optimize
 from .decode import Code, to_gray8
 from .operators import irfft2, rfft2
 from .optics import CameraModel, transfer_function
+from .qrgrid import locate
 
 FloatArray = npt.NDArray[np.floating[Any]]
 
 #: The decoder's corners are the symbol's; the quiet zone (4 modules) lies beyond them.
 QUIET_ZONE_EXPAND = 1.5
+#: The module grid's scale is fitted with the distance, within +-MAX_SCALE_CHANGE of the grid
+#: located in the reconstruction, linearised with a central difference of +-SCALE_STEP.
+MAX_SCALE_CHANGE = 0.01
+SCALE_STEP = 0.004
 #: Smallest code region (pixels) worth fitting.
 MIN_CODE_PIXELS = 64
 
@@ -61,6 +73,8 @@ class Refinement:
     evaluations: int
     correlation: float
     accepted: bool = True
+    object: str = "modules"
+    object_scale: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -69,14 +83,35 @@ class Refinement:
             "evaluations": self.evaluations,
             "correlation": round(self.correlation, 4),
             "accepted": self.accepted,
+            "object": self.object,
+            "object_scale": round(self.object_scale, 5),
         }
 
 
-def code_object(
+def code_object(reconstruction: FloatArray, code: Code) -> tuple[list[FloatArray], str] | None:
+    """The decoded code as objects to fit, in the reconstruction's orientation, and how they
+    were made: ``"modules"``, its module grid located in the reconstruction
+    (pipeline.qrgrid), drawn with area integration, with the derivative of that drawing with
+    respect to the grid's scale about its centre; ``"pixels"``, where no grid is found, the
+    reconstruction's pixels thresholded (:func:`pixel_object`) and no derivative. ``None``
+    without corners or area."""
+    grid = locate(reconstruction, code.corners) if len(code.corners) == 4 else None
+    if grid is not None:
+        h = SCALE_STEP
+        shape = reconstruction.shape
+        drawn = grid.render(shape)
+        slope = (grid.scaled(1.0 + h).render(shape) - grid.scaled(1.0 - h).render(shape)) / np.float32(2 * h)
+        return [drawn, slope], "modules"
+    obj = pixel_object(reconstruction, code)
+    return None if obj is None else ([obj], "pixels")
+
+
+def pixel_object(
     reconstruction: FloatArray, code: Code, expand: float = QUIET_ZONE_EXPAND
 ) -> FloatArray | None:
-    """The decoded code's module pattern (1 bright, 0 dark) in the reconstruction's
-    orientation, dark outside the widened corners; ``None`` without corners or area."""
+    """The reconstruction inside the decoder's corners widened by ``expand`` (to take in the
+    quiet zone) binarised by Otsu's threshold (1 bright, 0 dark), dark outside; ``None``
+    without corners or area."""
     if len(code.corners) < 3:
         return None
     corners = np.asarray(code.corners, dtype=np.float64)
@@ -94,13 +129,36 @@ def code_object(
     return ((gray > threshold) & inside).astype(np.float32)
 
 
+def _best_fit(models: FloatArray, b: FloatArray, b_norm2: float) -> tuple[float, float]:
+    """Largest normalised correlation of ``b`` with ``m0 + a m1`` (``|a| <= MAX_SCALE_CHANGE``;
+    just ``m0`` when ``models`` has one row), and that ``a``: the least-squares projection of
+    ``b`` on the models' span, or the bound where the free optimum lies beyond it."""
+    m0 = models[0]
+    if models.shape[0] == 1:
+        den = float(m0 @ m0)
+        return ((float(b @ m0) ** 2 / (den * b_norm2)) if den > 0 else 0.0), 0.0
+    gram = models @ models.T
+    y = models @ b
+    try:
+        coef = np.linalg.solve(gram, y)
+    except np.linalg.LinAlgError:
+        coef = np.array([0.0, 0.0])
+    a = float(coef[1] / coef[0]) if coef[0] != 0 else math.inf
+    if abs(a) <= MAX_SCALE_CHANGE and math.isfinite(float(coef @ y)):
+        return float(coef @ y) / b_norm2, a
+    a = math.copysign(MAX_SCALE_CHANGE, a) if math.isfinite(a) else 0.0
+    m = m0 + a * models[1]
+    den = float(m @ m)
+    return ((float(b @ m) ** 2 / (den * b_norm2)) if den > 0 else 0.0), a
+
+
 def refine_distance(
     frame: FloatArray,
     camera: CameraModel,
     reconstruction: FloatArray,
     code: Code,
     start_mm: float,
-    span: float = 0.05,
+    span: float = 0.12,
     tolerance: float = 2e-4,
     max_evaluations: int = 20,
 ) -> Refinement | None:
@@ -110,52 +168,62 @@ def refine_distance(
     scan's, rotated by 180 degrees from the sensor); ``camera`` has the frame's pitch and
     shape. ``None`` when the code gives no object to fit.
     """
-    obj = code_object(reconstruction, code)
-    if obj is None:
+    made = code_object(reconstruction, code)
+    if made is None:
         return None
-    obj = np.ascontiguousarray(np.rot90(obj, 2))  # back to the sensor's orientation
+    objects, kind = made
     rows, cols = frame.shape
     padded = (2 * rows, 2 * cols)
     r0, c0 = rows // 2, cols // 2
-    canvas = np.zeros(padded, dtype=np.float32)
-    canvas[r0 : r0 + rows, c0 : c0 + cols] = obj
-    spectrum = rfft2(canvas)
+    spectra = []
+    for obj in objects:
+        canvas = np.zeros(padded, dtype=np.float32)
+        canvas[r0 : r0 + rows, c0 : c0 + cols] = np.rot90(obj, 2)  # back to the sensor's orientation
+        spectra.append(rfft2(canvas))
     wide = camera.with_shape(padded)
-    b = np.asarray(frame, dtype=np.float64)
+    b = np.asarray(frame, dtype=np.float64).ravel()
     b = b - b.mean()
-    b_norm2 = float(np.vdot(b, b))
+    b_norm2 = float(b @ b)
     d = camera.mask_distance_mm
     evaluations = 0
-
-    def model(z: float) -> FloatArray:
-        g = transfer_function(wide, z, padded, dtype=np.float32, include_dc=False)
-        m = irfft2(spectrum * g, padded)[r0 : r0 + rows, c0 : c0 + cols].astype(np.float64)
-        return m - m.mean()
+    scales: dict[float, float] = {}
 
     def negative_fit(s: float) -> float:
         nonlocal evaluations
         evaluations += 1
-        m = model(d / (math.sqrt(s) - 1.0))
-        den = float(np.vdot(m, m))
-        if not (den > 0 and b_norm2 > 0):
+        z = d / (math.sqrt(s) - 1.0)
+        g = transfer_function(wide, z, padded, dtype=np.float32, include_dc=False)
+        models = np.empty((len(spectra), rows * cols))
+        for k, spectrum in enumerate(spectra):
+            m = irfft2(spectrum * g, padded)[r0 : r0 + rows, c0 : c0 + cols].astype(np.float64).ravel()
+            models[k] = m - m.mean()
+        if not b_norm2 > 0:
             return 0.0
-        num = float(np.vdot(b, m))
-        return -(num * num) / (den * b_norm2)
+        fit, scales[s] = _best_fit(models, b, b_norm2)
+        return -fit
 
     def s_of(z: float) -> float:
         return (1.0 + d / z) ** 2
 
     s0 = s_of(start_mm)
     xatol = tolerance * 2.0 * (math.sqrt(s0) - 1.0) / math.sqrt(s0) * s0
+    s_lo, s_hi = s_of(start_mm * (1.0 + span)), s_of(start_mm * (1.0 - span))
     opt = scipy.optimize.minimize_scalar(
         negative_fit,
-        bounds=(s_of(start_mm * (1.0 + span)), s_of(start_mm * (1.0 - span))),
+        bounds=(s_lo, s_hi),
         method="bounded",
         options={"xatol": xatol, "maxiter": max_evaluations},
     )
     fit = -float(opt.fun)
     if not (math.isfinite(fit) and fit > 0):
         return None
-    s_lo, s_hi = s_of(start_mm * (1.0 + span)), s_of(start_mm * (1.0 - span))
     interior = min(float(opt.x) - s_lo, s_hi - float(opt.x)) > 2.0 * xatol
-    return Refinement(d / (math.sqrt(float(opt.x)) - 1.0), start_mm, evaluations, math.sqrt(fit), interior)
+    return Refinement(
+        d / (math.sqrt(float(opt.x)) - 1.0),
+        start_mm,
+        evaluations,
+        math.sqrt(fit),
+        interior,
+        kind,
+        scales.get(float(opt.x), 0.0),
+    )

@@ -3,10 +3,11 @@
 import dataclasses
 
 import numpy as np
+import pytest
 
 from pipeline.decode import Code
 from pipeline.optics import PRESETS
-from pipeline.refine import code_object, refine_distance
+from pipeline.refine import MAX_SCALE_CHANGE, _best_fit, code_object, refine_distance
 from pipeline.scan import ScanOptions, scan
 from pipeline.sim import qr_scene, render
 
@@ -41,11 +42,31 @@ def test_the_shadow_fit_removes_most_of_the_focus_search_bias():
         )
         result = scan(render(scene)[0], TRUE_D, ScanOptions(confirm=False))
         assert result.codes and result.quality["distance_refinement"] is not None
-        assert result.quality["distance_refinement"]["start_mm"] == result.focus.distance_mm
+        refinement = result.quality["distance_refinement"]
+        assert refinement["start_mm"] == result.focus.distance_mm
+        assert refinement["object"] == "modules" and abs(refinement["object_scale"]) <= MAX_SCALE_CHANGE
         focus.append(abs(result.focus.distance_mm - z) / z)
         refined.append(abs(result.distance_mm - z) / z)
-    assert np.mean(refined) < 0.5 * np.mean(focus)
-    assert max(refined) < 0.04
+    # measured: focus 7.2, 4.4, 3.9, 5.3 %; refined 1.5, 1.7, 0.5, 0.1 %
+    assert np.mean(refined) < 0.25 * np.mean(focus)
+    assert max(refined) < 0.025
+
+
+def test_best_fit_projects_on_the_scale_derivative_within_its_bound():
+    rng = np.random.default_rng(0)
+    m0, m1 = rng.normal(size=(2, 500))
+    m0 -= m0.mean()
+    m1 -= m1.mean()
+    models = np.stack([m0, m1])
+    for a in (0.0, 0.004, -0.007):
+        b = 3.0 * (m0 + a * m1)
+        fit, found = _best_fit(models, b, float(b @ b))
+        assert fit == pytest.approx(1.0) and found == pytest.approx(a, abs=1e-9)
+    b = m0 + 0.05 * m1  # beyond the bound: the bound, and a worse fit than the free one
+    fit, found = _best_fit(models, b, float(b @ b))
+    assert found == MAX_SCALE_CHANGE and 0.9 < fit < 1.0
+    fit, found = _best_fit(models[:1], b, float(b @ b))  # no derivative: plain correlation
+    assert found == 0.0 and fit == pytest.approx(float(b @ m0) ** 2 / float(m0 @ m0) / float(b @ b))
 
 
 def test_without_refinement_the_distance_is_the_focus_searchs():
@@ -60,8 +81,11 @@ def test_code_object_needs_corners_and_area():
     image[20:40, 20:40] = 1.0
     assert code_object(image, Code("x", "zbar", ())) is None
     assert code_object(image, Code("x", "zbar", ((10, 10), (11, 10), (11, 11), (10, 11)))) is None
-    obj = code_object(image, Code("x", "zbar", ((22, 22), (37, 22), (37, 37), (22, 37))))
-    assert obj is not None and set(np.unique(obj)) <= {0.0, 1.0}
+    # a bright square has no QR function patterns: the thresholded pixels stand in
+    made = code_object(image, Code("x", "zbar", ((22, 22), (37, 22), (37, 37), (22, 37))))
+    assert made is not None and made[1] == "pixels" and len(made[0]) == 1
+    obj = made[0][0]
+    assert set(np.unique(obj)) <= {0.0, 1.0}
     assert obj[30, 30] == 1.0 and obj[5, 5] == 0.0  # bright inside, dark beyond the widened corners
     no_fit = refine_distance(
         np.zeros((64, 64)), PRESETS["paper-sim"].with_shape((64, 64)), image, Code("x", "zbar", ()), 200.0
