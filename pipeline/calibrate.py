@@ -41,6 +41,7 @@ class Calibration:
     distance_errors_before: tuple[float, ...]
     distance_errors_after: tuple[float, ...]
     mask_offset_mm: tuple[float, float] | None = None  # (x, y); None when no frame decoded
+    frames_fitted: tuple[int, ...] = ()  # the frames the fit used (see _frames_to_fit)
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -51,18 +52,21 @@ class Calibration:
             "relative_distance_errors_before": list(self.distance_errors_before),
             "relative_distance_errors_after": list(self.distance_errors_after),
             "mask_offset_mm": None if self.mask_offset_mm is None else list(self.mask_offset_mm),
+            "frames_fitted": list(self.frames_fitted),
         }
 
 
 @dataclasses.dataclass(frozen=True)
 class FrameMeasurement:
     """What one scan of a calibration frame says: the shadow zone radius r1' at the distance
-    the scan reports, and the decoded code's centre in pixels of the sensor's orientation,
-    about the pixel grid's centre, at the scan's binning (``None`` if no code decoded)."""
+    the scan reports, the decoded code's centre in pixels of the sensor's orientation, about
+    the pixel grid's centre, at the scan's binning (``None`` if no code decoded), and whether
+    that distance comes from the shadow fit of the decoded code (pipeline.refine)."""
 
     shadow_radius_mm: float
     code_centre_px: tuple[float, float] | None
     binning: int
+    refined: bool = False  # the distance is the decoded code's shadow fit, not the focus search's
 
 
 def measure_frame(
@@ -75,14 +79,16 @@ def measure_frame(
 
     result = scan(frame, camera, ScanOptions(z_range_mm=z_range_mm, keep_images=False, confirm=False))
     radius = camera.shadow_zone_radius_mm(result.distance_mm)
+    fit = result.quality.get("distance_refinement")
+    refined = bool(fit and fit["accepted"])
     if not result.codes or not result.codes[0].corners:
-        return FrameMeasurement(radius, None, result.binning)
+        return FrameMeasurement(radius, None, result.binning, refined)
     shape = np.asarray(frame).shape
     rows, cols = shape[0] // result.binning, shape[1] // result.binning
     col, row = np.asarray(result.codes[0].corners, dtype=np.float64).mean(axis=0)
     # the decoded image is rotated by 180 degrees from the sensor's orientation
     centre = ((cols - 1) - col - (cols - 1) / 2, (rows - 1) - row - (rows - 1) / 2)
-    return FrameMeasurement(radius, centre, result.binning)
+    return FrameMeasurement(radius, centre, result.binning, refined)
 
 
 def mask_offset(
@@ -117,14 +123,15 @@ def calibrate(
     measured = [measure_frame(f, camera, z_range_mm) for f in frames]
     radii = np.array([m.shadow_radius_mm for m in measured])
     inv_z = 1.0 / z
+    used = _frames_to_fit(measured, z, fit_zone_radius)
     if fit_zone_radius:
-        slope, intercept = np.polyfit(inv_z, radii, 1)
+        slope, intercept = np.polyfit(inv_z[used], radii[used], 1)
         r1 = float(intercept)
         d = float(slope / intercept)
     else:
         r1 = camera.zone_radius_mm
         # least squares of radii - r1 = (r1 d) / z with r1 fixed
-        d = float(np.dot(inv_z, radii - r1) / (r1 * np.dot(inv_z, inv_z)))
+        d = float(np.dot(inv_z[used], radii[used] - r1) / (r1 * np.dot(inv_z[used], inv_z[used])))
     if not (math.isfinite(d) and d > 0 and math.isfinite(r1) and r1 > 0):
         raise ValueError(f"the fit is not physical (d = {d:.4g} mm, r1 = {r1:.4g} mm): check the distances")
     fitted = dataclasses.replace(
@@ -145,4 +152,18 @@ def calibrate(
         distance_errors_before=tuple(float(e) for e in before),
         distance_errors_after=tuple(float(e) for e in after),
         mask_offset_mm=offset,
+        frames_fitted=tuple(int(i) for i in used),
     )
+
+
+def _frames_to_fit(
+    measured: Sequence[FrameMeasurement], z: npt.NDArray[np.float64], fit_zone_radius: bool
+) -> npt.NDArray[np.intp]:
+    """The frames whose distance is the decoded code's shadow fit, when they suffice for the
+    fit (one frame; two distances with ``fit_zone_radius``), else all frames. A focus search
+    errs by 2-5 % a frame against the fit's ~0.5 % (bench.realistic): at 5e4 photons, where 5
+    of the 18 calibration frames did not decode, fitting every frame put d at 2.613 mm, the 13
+    fitted ones at 2.540 (true 2.550)."""
+    refined = np.flatnonzero([m.refined for m in measured])
+    enough = refined.size >= 1 and (not fit_zone_radius or np.unique(z[refined]).size >= 2)
+    return refined if enough else np.arange(len(measured))

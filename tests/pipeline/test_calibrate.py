@@ -1,7 +1,9 @@
+import dataclasses
+
 import numpy as np
 import pytest
 
-from pipeline.calibrate import calibrate
+from pipeline.calibrate import FrameMeasurement, _frames_to_fit, calibrate
 from pipeline.optics import PRESETS
 from pipeline.scan import scan
 from pipeline.sim import qr_scene, render
@@ -63,3 +65,29 @@ def test_bad_calibration_inputs():
         calibrate(frames([200]), [200], CAM, fit_zone_radius=True)
     with pytest.raises(ValueError, match="positive"):
         calibrate(frames([200]), [-1], CAM)
+
+
+def test_frames_with_a_fitted_distance_are_preferred_when_they_suffice():
+    def m(refined):
+        return FrameMeasurement(0.31, None, 1, refined)
+
+    z = np.array([180.0, 180.0, 250.0, 320.0])
+    np.testing.assert_array_equal(_frames_to_fit([m(True), m(False), m(True), m(False)], z, False), [0, 2])
+    np.testing.assert_array_equal(_frames_to_fit([m(False)] * 4, z, False), [0, 1, 2, 3])
+    # r1 as well needs two distances among them; one is not enough, so every frame is used
+    np.testing.assert_array_equal(_frames_to_fit([m(True), m(True), m(False), m(False)], z, True), [0, 1, 2, 3])
+    np.testing.assert_array_equal(_frames_to_fit([m(True), m(False), m(False), m(True)], z, True), [0, 3])
+
+
+def test_an_undecoded_frame_does_not_pull_a_band_camera_calibration():
+    # a band camera refines decoded frames' distances; a frame without a code (here a blank
+    # one, whose focus search lands anywhere) is left out of the fit when others decoded
+    band = dataclasses.replace(CAM, mask="binary", wavelength_band_nm=(440.0, 700.0))
+    optics = [{"name": "binary_mask"}, {"name": "broadband", "band_nm": [440, 700]}, *EFFECTS]
+    zs = [200, 260]
+    shots = [render(qr_scene("BAND", float(z), 2, "M", 200.0, "paper-sim", optics, z))[0] for z in zs]
+    blank = np.random.default_rng(0).normal(2000.0, 20.0, shots[0].shape)
+    result = calibrate([*shots, blank], [*zs, 230], band)
+    assert result.frames_fitted == (0, 1)
+    assert result.to_dict()["frames_fitted"] == [0, 1]
+    assert result.mask_distance_mm == pytest.approx(2.55, rel=0.01)
