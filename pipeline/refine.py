@@ -18,7 +18,7 @@ about its centre. The scale is fitted because the frame barely tells it from the
 grid drawn 0.37 % too large (half a pixel at each corner of a 250 px code, what the alignment
 on a reconstruction 1 % out of focus gave) moved the fitted distance by 5 %; linearised, the
 best ``a`` for each z is a 2 x 2 least-squares solve (bounded by :data:`MAX_SCALE_CHANGE`).
-The convolution is linear, on a grid padded to twice the frame and cropped back, because the
+The convolution is linear, on a grid padded to (at least) twice the frame and cropped back, because the
 real shadow of an off-centre point is cut by the sensor's edge and not wrapped around it as
 the circular model of ADMM assumes: that cut is one of the biases of the metrics. The search
 is a bounded Brent in ``s = (1 + d/z)^2`` within ``span`` (12 %) of the focus search's
@@ -30,7 +30,9 @@ true d, 54 frames, QR v1-6 at 150-350 mm in 25 mm steps): mean distance error fr
 search's 1.98 % to 0.44 % at 25 dB and from 2.41 % to 0.46 % with shot noise at 2e5 photons
 (max 1.7 and 2.0 %). With shot noise, thresholded pixels as the object gave 1.40 % (within
 5 %), the aligned grid without its scale 0.79 %; at 25 dB the grid without its scale 0.86 %
-and the simulator's own object 0.39 %.
+and the simulator's own object 0.39 %. On the paper's ideal frames (Gabor mask, no band,
+25 dB; 216 of bench.core's) the fit takes the focus search's 1.06 % mean error to 0.21 %
+(max 4.5 -> 2.5 %), so every scan refines by default; about 90 ms a decoded frame.
 """
 
 from __future__ import annotations
@@ -42,10 +44,11 @@ from typing import Any
 import cv2
 import numpy as np
 import numpy.typing as npt
+import scipy.fft
 import scipy.optimize
 
 from .decode import Code, to_gray8
-from .operators import irfft2, rfft2
+from .operators import FFT_WORKERS, rfft2
 from .optics import CameraModel, transfer_function
 from .qrgrid import locate
 
@@ -173,7 +176,9 @@ def refine_distance(
         return None
     objects, kind = made
     rows, cols = frame.shape
-    padded = (2 * rows, 2 * cols)
+    # at least twice the frame, of a size the FFT factors well: the DFM's binned 409 x 614
+    # would pad to 818 x 1228 (primes 409 and 307), an inverse FFT 4.5x slower than 864 x 1250
+    padded = (scipy.fft.next_fast_len(2 * rows, real=True), scipy.fft.next_fast_len(2 * cols, real=True))
     r0, c0 = rows // 2, cols // 2
     spectra = []
     for obj in objects:
@@ -188,15 +193,25 @@ def refine_distance(
     evaluations = 0
     scales: dict[float, float] = {}
 
+    product = np.empty_like(spectra[0])
+    models = np.empty((len(spectra), rows * cols))
+
+    def model(spectrum: Any, g: Any) -> FloatArray:
+        """crop(irfft2(spectrum g)): the inverse along the columns in full, then along the
+        rows only for the frame's rows (three quarters of a full inverse transform)."""
+        np.multiply(spectrum, g, out=product)
+        half = scipy.fft.ifft(product, axis=0, workers=FFT_WORKERS, overwrite_x=True)[r0 : r0 + rows]
+        return scipy.fft.irfft(half, n=padded[1], axis=1, workers=FFT_WORKERS)[:, c0 : c0 + cols]
+
     def negative_fit(s: float) -> float:
         nonlocal evaluations
         evaluations += 1
         z = d / (math.sqrt(s) - 1.0)
         g = transfer_function(wide, z, padded, dtype=np.float32, include_dc=False)
-        models = np.empty((len(spectra), rows * cols))
         for k, spectrum in enumerate(spectra):
-            m = irfft2(spectrum * g, padded)[r0 : r0 + rows, c0 : c0 + cols].astype(np.float64).ravel()
-            models[k] = m - m.mean()
+            m = models[k]
+            m[:] = model(spectrum, g).ravel()
+            m -= m.mean()
         if not b_norm2 > 0:
             return 0.0
         fit, scales[s] = _best_fit(models, b, b_norm2)

@@ -74,11 +74,10 @@ class ScanOptions:
     keep_images: bool = True
     confirm: bool = True  # run the other decoders on a decoded image: their agreement is the confidence
     noise_scaled_tau: bool = True  # tau relative to the signal, not to signal + noise (signal_share)
-    # fit the decoded code's shadow to the frame (pipeline.refine); None: only for cameras with
-    # a wavelength band, where the focus search scatters by ~2 % and the fit brings it to ~1 %
-    # (bench.realistic); on the paper's ideal frames the search's 0.78 % beats the fit's 1.01 %
-    # (bench.core, 504 frames)
-    refine_distance: bool | None = None
+    # fit the decoded code's shadow to the frame (pipeline.refine): mean distance error 1.06 ->
+    # 0.21 % on the paper's ideal frames (216 of bench.core's), 2.0-2.4 -> 0.44-0.46 % on
+    # bench.realistic's, for ~90 ms per decoded frame at 512 x 512
+    refine_distance: bool = True
 
     def __post_init__(self) -> None:
         z0, z1 = self.z_range_mm
@@ -279,10 +278,7 @@ def _scan(
     lap("decode")
 
     refinement = None
-    refine = options.refine_distance
-    if refine is None:
-        refine = camera.wavelength_band_nm is not None
-    if refine and codes:
+    if options.refine_distance and codes:
         refinement = refine_distance(data, cam, recon, codes[0], z)
         if refinement is not None and refinement.accepted:
             z = refinement.distance_mm
