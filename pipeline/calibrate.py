@@ -85,9 +85,11 @@ def measure_frame(
         return FrameMeasurement(radius, None, result.binning, refined)
     shape = np.asarray(frame).shape
     rows, cols = shape[0] // result.binning, shape[1] // result.binning
+    r0, c0, w_rows, w_cols = result.window
     col, row = np.asarray(result.codes[0].corners, dtype=np.float64).mean(axis=0)
-    # the decoded image is rotated by 180 degrees from the sensor's orientation
-    centre = ((cols - 1) - col - (cols - 1) / 2, (rows - 1) - row - (rows - 1) / 2)
+    # the decoded image is rotated by 180 degrees from the sensor's orientation, and covers
+    # the scan's window of the binned frame
+    centre = (c0 + (w_cols - 1) - col - (cols - 1) / 2, r0 + (w_rows - 1) - row - (rows - 1) / 2)
     return FrameMeasurement(radius, centre, result.binning, refined)
 
 

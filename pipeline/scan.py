@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+import scipy.fft
 from threadpoolctl import ThreadpoolController
 
 from .admm import ADMMParams, normalise_spectrum, reconstruct
@@ -108,6 +109,7 @@ class ScanResult:
     quality: dict[str, Any]
     timings_ms: dict[str, float]
     binning: int
+    window: tuple[int, int, int, int] = (0, 0, 0, 0)  # (row, col, rows, cols) scanned, binned pixels
     backprop_codes: list[Code] | None = None
     backprop: FloatArray | None = dataclasses.field(default=None, repr=False)
     reconstruction: FloatArray | None = dataclasses.field(default=None, repr=False)
@@ -123,6 +125,7 @@ class ScanResult:
             "focus": focus,
             "quality": self.quality,
             "binning": self.binning,
+            "window": list(self.window),
             "timings_ms": self.timings_ms,
         }
         if self.backprop_codes is not None:
@@ -183,6 +186,27 @@ def bin_frame(frame: FloatArray, factor: int) -> FloatArray:
     return block.mean(axis=(1, 3), dtype=np.float32)
 
 
+#: Largest share of a side :func:`fast_window` gives up for an FFT-friendly size.
+FAST_WINDOW_LOSS = 0.03
+
+
+def fast_window(shape: tuple[int, int], max_loss: float = FAST_WINDOW_LOSS) -> tuple[int, int, int, int]:
+    """The centred window ``(row, col, rows, cols)`` whose sides are the largest sizes that
+    the FFT factors into 2, 3 and 5 within ``max_loss`` of the frame's (else the side is kept).
+    Every FFT of a scan runs on it: the DFM's full sensor binned 5x is 409 x 614 (409 and 307
+    are primes), where a forward and inverse transform take 7.0 ms; on 405 x 600, 1.8 ms."""
+    out = []
+    for n in shape:
+        k = n
+        while k > 1 and scipy.fft.next_fast_len(k, real=True) != k:
+            k -= 1
+        if n - k > max_loss * n:
+            k = n
+        out.append(((n - k) // 2, k))
+    (r0, rows), (c0, cols) = out
+    return r0, c0, rows, cols
+
+
 @functools.lru_cache(maxsize=1)
 def _blas_controller() -> ThreadpoolController:
     return ThreadpoolController()
@@ -238,6 +262,8 @@ def _scan(
     )
     factor = max(1, min(factor, min(shape)))
     data = bin_frame(data, factor)
+    r0, c0, rows, cols = fast_window(data.shape)
+    data = data[r0 : r0 + rows, c0 : c0 + cols]
     cam = camera.binned(factor).with_shape(data.shape)
     lap("bin")
 
@@ -315,6 +341,7 @@ def _scan(
         quality=quality,
         timings_ms=timings,
         binning=factor,
+        window=(r0, c0, rows, cols),
         backprop_codes=bp_codes,
         backprop=bp_image if options.keep_images else None,
         reconstruction=np.ascontiguousarray(recon) if options.keep_images else None,

@@ -102,7 +102,10 @@ def test_random_frames_property(rows, cols, dtype, seed):
         frame = rng.integers(0, top + 1, (rows, cols)).astype(dtype)
     result = scan(frame, CAM, ScanOptions(admm=ADMMParams(iterations=5), binning=1))
     _finite_result(result)
-    assert result.reconstruction.shape == (rows, cols) and result.codes == []
+    r0, c0, w_rows, w_cols = result.window
+    assert result.reconstruction.shape == (w_rows, w_cols) and result.codes == []
+    assert 0 <= rows - w_rows <= 0.03 * rows and 0 <= cols - w_cols <= 0.03 * cols
+    assert r0 == (rows - w_rows) // 2 and c0 == (cols - w_cols) // 2
 
 
 def test_object_beyond_the_range():

@@ -5,7 +5,7 @@ import pytest
 
 from pipeline.admm import ADMMParams
 from pipeline.optics import PRESETS
-from pipeline.scan import InvalidFrameError, ScanOptions, auto_binning, bin_frame, scan
+from pipeline.scan import InvalidFrameError, ScanOptions, auto_binning, bin_frame, fast_window, scan
 from tests.conftest import qr_frame
 
 CAM = PRESETS["paper-sim"]
@@ -78,6 +78,19 @@ def test_auto_binning_follows_the_zone_plate_limit():
     assert factor == int(dfm.sampling_ratio(400.0) // 3072) == 5
     binned = bin_frame(np.ones((2048, 3072), np.float32), factor)
     assert binned.shape == (409, 614)
+
+
+def test_the_scan_runs_on_the_largest_fft_friendly_centred_window():
+    assert fast_window((409, 614)) == (2, 7, 405, 600)  # the DFM binned 5x: primes 409 and 307
+    assert fast_window((512, 512)) == (0, 0, 512, 512)
+    assert fast_window((509, 509)) == (4, 4, 500, 500)
+    assert fast_window((7, 7)) == (0, 0, 7, 7)  # 6 would give up 14 %: kept
+    assert fast_window((1, 1)) == (0, 0, 1, 1)
+    frame = qr_frame(250.0, 3, "M", "WINDOW")[:509, :509]
+    result = scan(frame, CAM, ScanOptions(confirm=False))
+    assert result.window == (4, 4, 500, 500) and result.to_dict()["window"] == [4, 4, 500, 500]
+    assert result.reconstruction is not None and result.reconstruction.shape == (500, 500)
+    assert [c.text for c in result.codes] == ["WINDOW"]
 
 
 def test_invalid_options():
