@@ -105,8 +105,8 @@ def run_paper_sim(quick: bool, seed: int) -> dict[str, Any]:
         for z in distances
     }
     stages = {
-        s: statistics.median(r["timings_ms"][s] for r in rows)
-        for s in ("bin", "fft", "focus", "admm", "decode")
+        s: statistics.median(r["timings_ms"].get(s, 0.0) for r in rows)
+        for s in ("bin", "fft", "focus", "admm", "decode", "refine")
     }
     return {
         "frames": len(rows),
