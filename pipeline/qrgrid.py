@@ -89,8 +89,8 @@ def _corner_homography(quad: FloatArray, n: int) -> FloatArray:
     to image pixel coordinates (pixel centres at integers; the decoders' corners lie on the
     symbol's outer edge, half a pixel before the first pixel's centre)."""
     q = QUIET_ZONE
-    src = np.float32([[q, q], [q + n, q], [q + n, q + n], [q, q + n]])
-    return cv2.getPerspectiveTransform(src, np.float32(quad - 0.5)).astype(np.float64)
+    src = np.array([[q, q], [q + n, q], [q + n, q + n], [q, q + n]], dtype=np.float32)
+    return np.asarray(cv2.getPerspectiveTransform(src, (quad - 0.5).astype(np.float32)), dtype=np.float64)
 
 
 def sample_centres(image: FloatArray, homography: FloatArray, m: int) -> FloatArray:
@@ -102,7 +102,11 @@ def sample_centres(image: FloatArray, homography: FloatArray, m: int) -> FloatAr
     pts = np.stack([uu.ravel(), vv.ravel()], axis=1).reshape(-1, 1, 2)
     xy = cv2.perspectiveTransform(pts, homography).reshape(2 * m, 2 * m, 2).astype(np.float32)
     samples = cv2.remap(
-        np.asarray(image, np.float32), xy[..., 0], xy[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+        np.asarray(image, np.float32),
+        xy[..., 0],
+        xy[..., 1],
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REPLICATE,
     )
     return samples.reshape(m, 2, m, 2).mean(axis=(1, 3))
 
@@ -144,14 +148,15 @@ class ModuleGrid:
         # pixel k of the module array covers module coordinates [k, k + 1]: a nearest lookup
         # through this warp is the module under each point, edges exact
         to_modules = np.array([[1.0, 0, 0.5], [0, 1.0, 0.5], [0, 0, 1]])
-        corners = cv2.perspectiveTransform(
-            np.float64([[[0, 0]], [[m, 0]], [[m, m]], [[0, m]]]), self.homography
-        ).reshape(4, 2)
-        x0 = max(int(math.floor(corners[:, 0].min())) - 1, 0)
-        y0 = max(int(math.floor(corners[:, 1].min())) - 1, 0)
-        x1 = min(int(math.ceil(corners[:, 0].max())) + 2, cols)
-        y1 = min(int(math.ceil(corners[:, 1].max())) + 2, rows)
+        square = np.array([[[0, 0]], [[m, 0]], [[m, m]], [[0, m]]], dtype=np.float64)
+        corners = np.asarray(cv2.perspectiveTransform(square, self.homography)).reshape(4, 2)
         out = np.zeros(shape, np.float32)
+        if not np.all(np.isfinite(corners)):
+            return out
+        x0 = max(math.floor(corners[:, 0].min()) - 1, 0)
+        y0 = max(math.floor(corners[:, 1].min()) - 1, 0)
+        x1 = min(math.ceil(corners[:, 0].max()) + 2, cols)
+        y1 = min(math.ceil(corners[:, 1].max()) + 2, rows)
         if x1 <= x0 or y1 <= y0:
             return out
         s = supersample
@@ -170,9 +175,7 @@ class ModuleGrid:
         return out
 
 
-def _modules(
-    image: FloatArray, homography: FloatArray, n: int, turn: int
-) -> tuple[FloatArray, float]:
+def _modules(image: FloatArray, homography: FloatArray, n: int, turn: int) -> tuple[FloatArray, float]:
     """Thresholded modules (function patterns set) and the pattern correlation."""
     q = QUIET_ZONE
     samples = sample_centres(image, homography, n + 2 * q)
@@ -240,8 +243,7 @@ def _align(image: FloatArray, modules: FloatArray, homography: FloatArray) -> tu
             warp,
             cv2.MOTION_HOMOGRAPHY,
             (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, ALIGN_ITERATIONS, 1e-5),
-            None,
-            5,
+            None,  # no mask; the overload without a filter size smooths with a 5 x 5 Gaussian
         )
     except cv2.error:
         return homography, None

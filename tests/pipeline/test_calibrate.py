@@ -75,7 +75,9 @@ def test_frames_with_a_fitted_distance_are_preferred_when_they_suffice():
     np.testing.assert_array_equal(_frames_to_fit([m(True), m(False), m(True), m(False)], z, False), [0, 2])
     np.testing.assert_array_equal(_frames_to_fit([m(False)] * 4, z, False), [0, 1, 2, 3])
     # r1 as well needs two distances among them; one is not enough, so every frame is used
-    np.testing.assert_array_equal(_frames_to_fit([m(True), m(True), m(False), m(False)], z, True), [0, 1, 2, 3])
+    np.testing.assert_array_equal(
+        _frames_to_fit([m(True), m(True), m(False), m(False)], z, True), [0, 1, 2, 3]
+    )
     np.testing.assert_array_equal(_frames_to_fit([m(True), m(False), m(False), m(True)], z, True), [0, 3])
 
 

@@ -6,7 +6,7 @@ import pytest
 import scipy.ndimage
 import segno
 
-from pipeline.qrgrid import QUIET_ZONE, function_patterns, locate, symbol_size
+from pipeline.qrgrid import QUIET_ZONE, ModuleGrid, function_patterns, locate, symbol_size
 from pipeline.sim.qr import rasterize_cells
 
 
@@ -69,17 +69,21 @@ def test_locate_finds_version_modules_and_corners_to_a_fraction_of_a_pixel(versi
 
 def test_render_integrates_module_areas():
     version = 1
-    image, corners, cells = drawn(version, 3.0, (40.0, 40.0), shape=(160, 160))
+    image, corners, _ = drawn(version, 3.0, (40.0, 40.0), shape=(160, 160))
     grid = locate(image, corners + 0.5)
     assert grid is not None
     # a grid 2 px a module, its modules on whole pixels: the drawing is the modules exactly
     m = grid.modules.shape[0]
-    exact = type(grid)(grid.version, grid.modules, np.diag([2.0, 2.0, 1.0]) + [[0, 0, 9.5], [0, 0, 9.5], [0, 0, 0]], 1.0, 1.0)
+    exact = ModuleGrid(
+        grid.version, grid.modules, np.array([[2.0, 0, 9.5], [0, 2.0, 9.5], [0, 0, 1]]), 1.0, 1.0
+    )
     out = exact.render((2 * m + 20, 2 * m + 20))
     np.testing.assert_allclose(out[10 : 10 + 2 * m, 10 : 10 + 2 * m], np.kron(grid.modules, np.ones((2, 2))))
     assert out[:10].sum() == 0 and out[:, :10].sum() == 0
     # half a pixel further: each border pixel is half covered
-    shifted = type(grid)(grid.version, grid.modules, exact.homography + [[0, 0, 0.5], [0, 0, 0], [0, 0, 0]], 1.0, 1.0)
+    shifted = ModuleGrid(
+        grid.version, grid.modules, np.array([[2.0, 0, 10.0], [0, 2.0, 9.5], [0, 0, 1]]), 1.0, 1.0
+    )
     out = shifted.render((2 * m + 20, 2 * m + 20), supersample=4)
     assert out.sum() == pytest.approx(4.0 * grid.modules.sum(), rel=1e-6)
     # scaling about the centre keeps the centre and scales the drawn area
@@ -94,6 +98,8 @@ def test_locate_declines_what_is_not_a_symbol():
     assert locate(noise, square) is None  # no function patterns
     assert locate(noise, square[:3]) is None
     assert locate(noise, [(20.0, 20.0), (float("nan"), 20.0), (100.0, 100.0), (20.0, 100.0)]) is None
-    assert locate(noise, [(20.0, 20.0), (40.0, 20.0), (40.0, 40.0), (20.0, 40.0)]) is None  # under 1.5 px a module
+    assert (
+        locate(noise, [(20.0, 20.0), (40.0, 20.0), (40.0, 40.0), (20.0, 40.0)]) is None
+    )  # under 1.5 px a module
     flat = np.zeros((128, 128))
     assert locate(flat, square) is None
