@@ -72,8 +72,8 @@ class FrameMeasurement:
 def measure_frame(
     frame: npt.ArrayLike, camera: CameraModel, z_range_mm: tuple[float, float]
 ) -> FrameMeasurement:
-    """Scan ``frame`` once. The distance is the scan's own (refined by the decoded code's
-    shadow for band cameras, the W-T-N focus search's with noise correction otherwise), so the
+    """Scan ``frame`` once. The distance is the scan's own (fitted from the decoded code's
+    shadow, or the W-T-N focus search's, noise-corrected, where no code decoded), so the
     fitted d absorbs exactly the bias the scan has."""
     from .scan import ScanOptions, scan  # scan imports this module's neighbours; keep it light
 
