@@ -140,6 +140,7 @@ def create_app(settings: Settings, driver: Driver | None = None) -> FastAPI:
             read_timeout_s=settings.read_timeout_s,
             accumulate_frames=settings.accumulate_frames,
             motion_threshold=settings.motion_threshold,
+            lossless=settings.driver == "replay" and settings.replay_lossless,
         )
         app.state.ctx = ServiceContext(settings, drv, camera, journal, worker, broadcaster, metrics)
         worker.start()

@@ -40,6 +40,9 @@ class Settings(BaseSettings):
     camera: str | None = Field(None, description="preset or camera JSON; replay defaults to the manifest's")
     replay_fps: float | None = Field(None, ge=0, description="replay rate; unset: the recording's timestamps")
     replay_loop: bool = True
+    # every replayed frame is scanned: the replay waits for the worker instead of the worker
+    # keeping only the newest frame (offline analysis of a recording; live cameras never wait)
+    replay_lossless: bool = False
 
     z_min_mm: float = Field(100.0, gt=0)
     z_max_mm: float = Field(400.0, gt=0)

@@ -45,7 +45,7 @@ class Mailbox:
         with self._cond:
             replaced = self._item is not None
             self._item = item
-            self._cond.notify()
+            self._cond.notify_all()
             return replaced
 
     def get(self, timeout_s: float) -> Frame | None:
@@ -53,7 +53,16 @@ class Mailbox:
             if self._item is None and not self._closed:
                 self._cond.wait(timeout_s)
             item, self._item = self._item, None
+            self._cond.notify_all()
             return item
+
+    def wait_empty(self, timeout_s: float) -> bool:
+        """Wait until the slot has been taken (or the mailbox closed); whether it is empty."""
+        with self._cond:
+            return (
+                self._cond.wait_for(lambda: self._item is None or self._closed, timeout_s)
+                and self._item is None
+            )
 
     def close(self) -> None:
         with self._cond:
@@ -89,8 +98,13 @@ class Worker:
         read_timeout_s: float = 2.0,
         accumulate_frames: int = 1,
         motion_threshold: float = 1.5,
+        lossless: bool = False,
     ) -> None:
+        """``lossless``: capture waits until the previous frame has been taken for scanning, so
+        no frame is ever replaced (a replay of a recording for offline analysis or tests; a
+        live camera would fall behind the scene, so it keeps only the newest frame)."""
         self.driver = driver
+        self.lossless = lossless
         self.camera = camera
         self.options = options
         self.journal = journal
@@ -145,6 +159,8 @@ class Worker:
         from drivers.replay import EndOfRecording
 
         while not self._stop.is_set():
+            if self.lossless and not self.mailbox.wait_empty(0.2):
+                continue
             try:
                 frame = self.driver.read(self.read_timeout_s)
             except EndOfRecording as exc:

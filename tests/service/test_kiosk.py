@@ -36,7 +36,7 @@ def latest_texts(server) -> list[str]:
 def test_kiosk_page_shows_the_last_code_live(recording, tmp_path):
     with live(settings_for(recording, tmp_path, replay_fps=3.0)) as server:
         # the latest result must be the last frame's (earlier frames may be dropped when a
-        # scan is slower than the replay: the mailbox keeps the newest)
+        # scan is slower than the replay: the mailbox keeps the newest, as on a kiosk)
         wait_for(lambda: latest_texts(server) == [PAYLOADS[-1]], timeout=60)
         base = [CHROMIUM, *FLAGS, f"--user-data-dir={tmp_path / 'profile'}"]
         dom = subprocess.run(

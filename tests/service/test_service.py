@@ -32,7 +32,7 @@ async def collect(url: str, n: int, timeout: float = 60.0) -> list[dict]:
 
 
 def test_every_frame_yields_a_result_with_the_right_payload(recording, tmp_path):
-    with live(settings_for(recording, tmp_path, replay_fps=2.0)) as server:
+    with live(settings_for(recording, tmp_path, replay_fps=2.0, replay_lossless=True)) as server:
         results = asyncio.run(collect(server.ws_url + "/ws/results?after=0", len(PAYLOADS)))
         h = health(server)
     texts = [[c["text"] for c in r["codes"]] for r in results]
@@ -45,8 +45,11 @@ def test_every_frame_yields_a_result_with_the_right_payload(recording, tmp_path)
     assert h["worker"]["frames_scanned"] == len(PAYLOADS) and h["worker"]["frames_dropped"] == 0
 
 
+# The tests that expect a result for every frame replay losslessly: a scan takes 220-300 ms on
+# these 2-core machines, and a live worker keeps only the newest frame, so at 2-4 fps a loaded
+# machine would drop frames (measured: 2 fps failed with both cores busy).
 def test_reconnect_with_after_gets_exactly_the_missed_results(recording, tmp_path):
-    with live(settings_for(recording, tmp_path, replay_fps=4.0)) as server:
+    with live(settings_for(recording, tmp_path, replay_fps=4.0, replay_lossless=True)) as server:
         first = asyncio.run(collect(server.ws_url + "/ws/results?after=0", 2))
         wait_for(lambda: health(server)["last_result_id"] >= len(PAYLOADS))
         rest = asyncio.run(collect(server.ws_url + f"/ws/results?after={first[-1]['id']}", len(PAYLOADS) - 2))
@@ -54,7 +57,7 @@ def test_reconnect_with_after_gets_exactly_the_missed_results(recording, tmp_pat
 
 
 def test_sse_resumes_after_an_id(recording, tmp_path):
-    with live(settings_for(recording, tmp_path, replay_fps=3.0)) as server:
+    with live(settings_for(recording, tmp_path, replay_fps=3.0, replay_lossless=True)) as server:
         wait_for(lambda: health(server)["last_result_id"] >= len(PAYLOADS))
         ids = []
         with httpx.stream("GET", server.url + "/events?after=3", timeout=10) as resp:
@@ -68,7 +71,7 @@ def test_sse_resumes_after_an_id(recording, tmp_path):
 
 
 def test_rest_results_and_preview(recording, tmp_path):
-    with live(settings_for(recording, tmp_path, replay_fps=3.0)) as server:
+    with live(settings_for(recording, tmp_path, replay_fps=3.0, replay_lossless=True)) as server:
         wait_for(lambda: health(server)["last_result_id"] >= 3)
         page = httpx.get(server.url + "/results?after=1&limit=2").json()
         assert [r["id"] for r in page["results"]] == [2, 3] and page["last_id"] == 3
@@ -169,7 +172,8 @@ def test_faults_show_in_health_and_results_continue(recording, tmp_path):
         {"kind": "disconnect", "at": 4, "duration_s": 0.5},
     ]
     driver = ReplayDriver(recording, fps=3.0, faults=faults)
-    with live(settings_for(recording, tmp_path, read_timeout_s=0.5), driver=driver) as server:
+    settings = settings_for(recording, tmp_path, read_timeout_s=0.5, replay_lossless=True)
+    with live(settings, driver=driver) as server:
         seen = []
         wait_for(lambda: seen.append(health(server)) or seen[-1]["worker"]["state"] == "degraded", timeout=20)
         final = wait_for(
