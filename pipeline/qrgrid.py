@@ -132,7 +132,7 @@ class ModuleGrid:
     modules: FloatArray = dataclasses.field(repr=False)
     homography: FloatArray = dataclasses.field(repr=False)
     pattern_correlation: float
-    alignment: float | None
+    alignment: float | None  # None: the decoder's corners, unaligned (see locate)
 
     def scaled(self, factor: float) -> ModuleGrid:
         """The grid scaled by ``factor`` about its centre (in module coordinates)."""
@@ -218,11 +218,21 @@ def locate(image: npt.ArrayLike, corners: npt.ArrayLike, max_version: int = 40) 
         return None
     _, version, turn = best
     n = symbol_size(version)
-    homography = _corner_homography(quad, n)
-    modules, _ = _modules(img, homography, n, turn)
-    homography, alignment = _align(img, modules, homography)
-    modules, corr = _modules(img, homography, n, turn)
-    return ModuleGrid(version, modules, homography, corr, alignment)
+    start = _corner_homography(quad, n)
+    modules, start_corr = _modules(img, start, n, turn)
+    homography, alignment = _align(img, modules, start)
+    if alignment is not None:
+        aligned_modules, corr = _modules(img, homography, n, turn)
+        # an alignment that moved a corner by more than a module from the decoder's found
+        # something else (the decoders place corners to about a pixel): keep the corners
+        q = QUIET_ZONE
+        square = np.array([[[q, q]], [[q + n, q]], [[q + n, q + n]], [[q, q + n]]], dtype=np.float64)
+        moved = np.linalg.norm(
+            cv2.perspectiveTransform(square, homography) - cv2.perspectiveTransform(square, start), axis=2
+        )
+        if float(moved.max()) <= edge / n:
+            return ModuleGrid(version, aligned_modules, homography, corr, alignment)
+    return ModuleGrid(version, modules, start, start_corr, None)
 
 
 def _align(image: FloatArray, modules: FloatArray, homography: FloatArray) -> tuple[FloatArray, float | None]:

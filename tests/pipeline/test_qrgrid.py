@@ -103,3 +103,22 @@ def test_locate_declines_what_is_not_a_symbol():
     )  # under 1.5 px a module
     flat = np.zeros((128, 128))
     assert locate(flat, square) is None
+
+
+def test_an_alignment_that_runs_off_by_more_than_a_module_is_not_used(monkeypatch):
+    import pipeline.qrgrid as qrgrid
+
+    image, corners, _ = drawn(3, 4.37, (21.3, 17.8), seed=3)
+    honest = locate(image, corners + 0.5)
+    assert honest is not None and honest.alignment is not None
+
+    def runaway(img, modules, start):  # what a bad ECC optimum looks like: 1.2 modules over
+        shift = np.array([[1.0, 0, 1.2 * 4.37], [0, 1.0, 0], [0, 0, 1.0]])
+        return shift @ start, 0.9
+
+    monkeypatch.setattr(qrgrid, "_align", runaway)
+    kept = locate(image, corners + 0.5)
+    assert kept is not None and kept.alignment is None
+    np.testing.assert_allclose(
+        kept.homography, qrgrid._corner_homography(qrgrid.order_corners(corners + 0.5), 29)
+    )
