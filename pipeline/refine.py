@@ -32,7 +32,11 @@ search's 1.98 % to 0.44 % at 25 dB and from 2.41 % to 0.46 % with shot noise at 
 5 %), the aligned grid without its scale 0.79 %; at 25 dB the grid without its scale 0.86 %
 and the simulator's own object 0.39 %. On the paper's ideal frames (Gabor mask, no band,
 25 dB; 216 of bench.core's) the fit takes the focus search's 1.06 % mean error to 0.21 %
-(max 4.5 -> 2.5 %), so every scan refines by default; about 90 ms a decoded frame.
+(max 4.5 -> 2.5 %), so every scan refines by default; about 80 ms a decoded frame. With the
+true object the fit's own floor on binary-mask frames (up to 1.7 %, noise-free) is the mask's
+3rd and 5th harmonics, which the camera's transfer function leaves out; putting them in the fit
+lowered that floor to 0.1 % but not the scan's mean with the located grid (0.44 -> 0.43 %), so
+they are left out.
 """
 
 from __future__ import annotations
