@@ -75,9 +75,9 @@ class ScanOptions:
     keep_images: bool = True
     confirm: bool = True  # run the other decoders on a decoded image: their agreement is the confidence
     noise_scaled_tau: bool = True  # tau relative to the signal, not to signal + noise (signal_share)
-    # fit the decoded code's shadow to the frame (pipeline.refine): mean distance error 1.06 ->
-    # 0.21 % on the paper's ideal frames (216 of bench.core's), 2.0-2.4 -> 0.44-0.46 % on
-    # bench.realistic's, for ~90 ms per decoded frame at 512 x 512
+    # fit the decoded code's shadow to the frame (pipeline.refine): mean distance error 0.78 ->
+    # 0.18 % on the paper's ideal frames (bench.core's 504), about 2 -> 0.45 % on
+    # bench.realistic's, for ~80 ms per decoded frame at 512 x 512
     refine_distance: bool = True
 
     def __post_init__(self) -> None:

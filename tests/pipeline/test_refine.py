@@ -5,25 +5,19 @@ import dataclasses
 import numpy as np
 import pytest
 
+from bench.realistic import BAND_NM, effects
 from pipeline.decode import Code
 from pipeline.optics import PRESETS
 from pipeline.refine import MAX_SCALE_CHANGE, _best_fit, code_object, refine_distance
 from pipeline.scan import ScanOptions, scan
 from pipeline.sim import qr_scene, render
 
-BAND = (440.0, 700.0)
 TRUE_D = dataclasses.replace(
-    PRESETS["paper-sim"], mask="binary", wavelength_band_nm=BAND, mask_distance_mm=2.55
+    PRESETS["paper-sim"], mask="binary", wavelength_band_nm=BAND_NM, mask_distance_mm=2.55
 )
-EFFECTS = [
-    {"name": "binary_mask"},
-    {"name": "broadband", "band_nm": list(BAND)},
-    {"name": "mask_misalignment", "shift_mm": [0.05, 0.0], "distance_error": 0.02},
-    {"name": "display_pixels", "pitch_mm": 0.25, "fill": 0.8},
-    {"name": "ambient_light", "fraction": 0.5},
-    {"name": "gaussian_noise", "snr_db": 25},
-    {"name": "quantize", "bits": 12},
-]
+# bench.realistic's held-out optics (binary mask, 440-700 nm, d 2 % long, mask 50 um off,
+# monitor pixels, ambient light) at 25 dB, 12-bit
+EFFECTS = effects("gaussian-25dB")
 
 
 def test_the_shadow_fit_removes_most_of_the_focus_search_bias():
