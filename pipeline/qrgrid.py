@@ -84,12 +84,25 @@ def order_corners(corners: npt.ArrayLike) -> FloatArray:
     return c[np.argsort(np.arctan2(c[:, 1] - centre[1], c[:, 0] - centre[0]))]
 
 
+def _symbol_corners(n: int) -> FloatArray:
+    """The symbol's outer corners in module coordinates (the quiet zone before them), in the
+    turning order of :func:`order_corners`."""
+    q = QUIET_ZONE
+    return np.array([[q, q], [q + n, q], [q + n, q + n], [q, q + n]], dtype=np.float64)
+
+
+def _pixels_to_modules(per_module: int) -> FloatArray:
+    """Homography from the pixels of a module image drawn ``per_module`` pixels a module
+    (pixel k covers module coordinates [k, k + 1] / per_module) to module coordinates."""
+    u = 1.0 / per_module
+    return np.array([[u, 0, 0.5 * u], [0, u, 0.5 * u], [0, 0, 1.0]])
+
+
 def _corner_homography(quad: FloatArray, n: int) -> FloatArray:
     """Module coordinates (x right, y down; the symbol from ``QUIET_ZONE`` to ``QUIET_ZONE + n``)
     to image pixel coordinates (pixel centres at integers; the decoders' corners lie on the
     symbol's outer edge, half a pixel before the first pixel's centre)."""
-    q = QUIET_ZONE
-    src = np.array([[q, q], [q + n, q], [q + n, q + n], [q, q + n]], dtype=np.float32)
+    src = _symbol_corners(n).astype(np.float32)
     return np.asarray(cv2.getPerspectiveTransform(src, (quad - 0.5).astype(np.float32)), dtype=np.float64)
 
 
@@ -147,7 +160,7 @@ class ModuleGrid:
         m = self.modules.shape[0]
         # pixel k of the module array covers module coordinates [k, k + 1]: a nearest lookup
         # through this warp is the module under each point, edges exact
-        to_modules = np.array([[1.0, 0, 0.5], [0, 1.0, 0.5], [0, 0, 1]])
+        to_modules = _pixels_to_modules(1)
         square = np.array([[[0, 0]], [[m, 0]], [[m, m]], [[0, m]]], dtype=np.float64)
         corners = np.asarray(cv2.perspectiveTransform(square, self.homography)).reshape(4, 2)
         out = np.zeros(shape, np.float32)
@@ -225,8 +238,7 @@ def locate(image: npt.ArrayLike, corners: npt.ArrayLike, max_version: int = 40) 
         aligned_modules, corr = _modules(img, homography, n, turn)
         # an alignment that moved a corner by more than a module from the decoder's found
         # something else (the decoders place corners to about a pixel): keep the corners
-        q = QUIET_ZONE
-        square = np.array([[[q, q]], [[q + n, q]], [[q + n, q + n]], [[q, q + n]]], dtype=np.float64)
+        square = _symbol_corners(n).reshape(4, 1, 2)
         moved = np.linalg.norm(
             cv2.perspectiveTransform(square, homography) - cv2.perspectiveTransform(square, start), axis=2
         )
@@ -239,7 +251,7 @@ def _align(image: FloatArray, modules: FloatArray, homography: FloatArray) -> tu
     """ECC alignment of the module image to ``image``, starting from ``homography``."""
     up = ALIGN_UPSAMPLE
     template = np.kron(modules, np.ones((up, up), np.float32))
-    to_modules = np.array([[1 / up, 0, 0.5 / up], [0, 1 / up, 0.5 / up], [0, 0, 1]])
+    to_modules = _pixels_to_modules(up)
     warp = (homography @ to_modules).astype(np.float32)
     warp /= warp[2, 2]
     std = float(image.std())
@@ -247,7 +259,7 @@ def _align(image: FloatArray, modules: FloatArray, homography: FloatArray) -> tu
         return homography, None
     target = ((image - image.mean()) / std).astype(np.float32)
     try:
-        cc, warp = cv2.findTransformECC(
+        cc, found = cv2.findTransformECC(
             template,
             target,
             warp,
@@ -257,7 +269,7 @@ def _align(image: FloatArray, modules: FloatArray, homography: FloatArray) -> tu
         )
     except cv2.error:
         return homography, None
-    aligned = warp.astype(np.float64) @ np.linalg.inv(to_modules)
+    aligned = np.asarray(found, dtype=np.float64) @ np.linalg.inv(to_modules)
     if not np.all(np.isfinite(aligned)):
         return homography, None
     return aligned / aligned[2, 2], float(cc)

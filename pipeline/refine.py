@@ -102,7 +102,7 @@ def code_object(reconstruction: FloatArray, code: Code) -> tuple[list[FloatArray
     respect to the grid's scale about its centre; ``"pixels"``, where no grid is found, the
     reconstruction's pixels thresholded (:func:`pixel_object`) and no derivative. ``None``
     without corners or area."""
-    grid = locate(reconstruction, code.corners) if len(code.corners) == 4 else None
+    grid = locate(reconstruction, code.corners)
     if grid is not None:
         h = SCALE_STEP
         shape = reconstruction.shape
@@ -193,6 +193,8 @@ def refine_distance(
     b = np.asarray(frame, dtype=np.float64).ravel()
     b = b - b.mean()
     b_norm2 = float(b @ b)
+    if not b_norm2 > 0:
+        return None  # a flat frame: no shadow to fit
     d = camera.mask_distance_mm
     evaluations = 0
     scales: dict[float, float] = {}
@@ -216,8 +218,6 @@ def refine_distance(
             m = models[k]
             m[:] = model(spectrum, g).ravel()
             m -= m.mean()
-        if not b_norm2 > 0:
-            return 0.0
         fit, scales[s] = _best_fit(models, b, b_norm2)
         return -fit
 
