@@ -99,17 +99,20 @@ class Worker:
         accumulate_frames: int = 1,
         motion_threshold: float = 1.5,
         lossless: bool = False,
+        repeats: RepeatTracker | None = None,
     ) -> None:
         """``lossless``: capture waits until the previous frame has been taken for scanning, so
         no frame is ever replaced (a replay of a recording for offline analysis or tests; a
-        live camera would fall behind the scene, so it keeps only the newest frame)."""
+        live camera would fall behind the scene, so it keeps only the newest frame).
+        ``repeats``: the repeat tracker (for example one restored from the journal, so a
+        restart does not mark a payload seen moments ago as new); a fresh one by default."""
         self.driver = driver
         self.lossless = lossless
         self.camera = camera
         self.options = options
         self.journal = journal
         self.publish = publish
-        self.repeats = RepeatTracker(repeat_window_s)
+        self.repeats = repeats if repeats is not None else RepeatTracker(repeat_window_s)
         self.log_payloads = log_payloads
         self.read_timeout_s = read_timeout_s
         self.state = WorkerState()
@@ -131,6 +134,10 @@ class Worker:
             t = threading.Thread(target=target, name=name, daemon=True)
             t.start()
             self._threads.append(t)
+
+    def threads_alive(self) -> dict[str, bool]:
+        """Whether each of the worker's threads still runs (name -> alive), for health checks."""
+        return {t.name: t.is_alive() for t in self._threads}
 
     def stop(self, timeout_s: float = 10.0) -> None:
         self._stop.set()
