@@ -17,12 +17,19 @@ Supported (GenICam PFNC names; aliases in :data:`ALIASES`):
 
 Rows may be padded (``stride_bytes``). :func:`subtract_black` removes the black level in a
 wide integer type, clipping at zero. Every conversion is tested with known bytes.
+
+Copies: a camera buffer goes back to its stream as soon as it is unpacked, so each format
+makes exactly one pass that writes the frame's own array, read straight from the buffer
+through a strided view (no intermediate copy, no temporaries): the 12-bit packings by a
+compiled loop (:func:`_unpack12`, numba, cached on disk like :mod:`pipeline.kernels`), the
+16-bit formats by one ``astype``/shift. ``bench/capture.py`` measures it on full frames.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
+import numba
 import numpy as np
 import numpy.typing as npt
 
@@ -82,6 +89,50 @@ def _rows(
     return data[: stride * height].reshape(height, stride)[:, :row_bytes]
 
 
+@numba.njit(cache=True, nogil=True)
+def _unpack12(rows: Any, out: Any, pfnc: bool) -> None:  # pragma: no cover - compiled
+    """Two 12-bit pixels from each 3 bytes of ``rows`` (uint8, ``(h, >= ceil(1.5 w))``, any
+    strides) into ``out`` (uint16, ``(h, w)``): PFNC ``Mono12p`` when ``pfnc`` (LSB first),
+    else GigE Vision ``Mono12Packed``; an odd width's last pixel uses the first 2 bytes of
+    the last triple."""
+    height, width = out.shape
+    pairs = width // 2
+    for y in range(height):
+        r = rows[y]
+        o = out[y]
+        for i in range(pairs):
+            b0 = np.uint16(r[3 * i])
+            b1 = np.uint16(r[3 * i + 1])
+            b2 = np.uint16(r[3 * i + 2])
+            if pfnc:
+                o[2 * i] = b0 | ((b1 & 0x0F) << 8)
+                o[2 * i + 1] = (b1 >> 4) | (b2 << 4)
+            else:
+                o[2 * i] = (b0 << 4) | (b1 & 0x0F)
+                o[2 * i + 1] = (b2 << 4) | (b1 >> 4)
+        if width % 2:
+            b0 = np.uint16(r[3 * pairs])
+            b1 = np.uint16(r[3 * pairs + 1])
+            o[width - 1] = (b0 | ((b1 & 0x0F) << 8)) if pfnc else ((b0 << 4) | (b1 & 0x0F))
+
+
+@numba.njit(cache=True, nogil=True)
+def _bayer_cells(mosaic: Any, out: Any) -> None:  # pragma: no cover - compiled
+    """``out[i, j]`` = the sum of the mosaic's 2 x 2 cell ``(2i, 2j)`` (one pass; numpy's
+    ``reshape(...).sum(axis=(1, 3))`` took 41 ms on a full 8-bit frame)."""
+    h2, w2 = out.shape
+    for i in range(h2):
+        r0 = mosaic[2 * i]
+        r1 = mosaic[2 * i + 1]
+        for j in range(w2):
+            out[i, j] = (
+                np.uint32(r0[2 * j])
+                + np.uint32(r0[2 * j + 1])
+                + np.uint32(r1[2 * j])
+                + np.uint32(r1[2 * j + 1])
+            )
+
+
 def unpack(
     buffer: bytes | memoryview | npt.NDArray[Any],
     width: int,
@@ -89,7 +140,8 @@ def unpack(
     pixel_format: str,
     stride_bytes: int | None = None,
 ) -> IntArray:
-    """Decode a buffer into a ``(height, width)`` array (``(height//2, width//2)`` for Bayer)."""
+    """Decode a buffer into a new ``(height, width)`` array (``(height//2, width//2)`` for
+    Bayer) that shares no memory with ``buffer``."""
     if width < 1 or height < 1:
         raise PixelFormatError(f"image size must be positive, got {width} x {height}")
     name = canonical(pixel_format)
@@ -98,33 +150,32 @@ def unpack(
     if name == "Mono8":
         return rows.copy()
     if name in ("Mono10", "Mono12", "Mono16", "Mono12Msb"):
-        words = np.ascontiguousarray(rows).view("<u2").astype(np.uint16)
+        words = _words(rows, height, width)
         if name == "Mono12Msb":
-            return words >> 4
+            return words >> 4  # the one pass: shift into a new array
+        out = words.astype(np.uint16, copy=True)
         top = (1 << BITS[name]) - 1
-        if name != "Mono16" and words.max(initial=0) > top:
+        if name != "Mono16" and out.max(initial=0) > top:
             raise PixelFormatError(f"{name} data has values above {top}: MSB-aligned? try Mono12Msb")
-        return words
+        return out
     if name in ("Mono12Packed", "Mono12p"):
-        pad = (-rows.shape[1]) % 3
-        triples = np.pad(rows, ((0, 0), (0, pad))).reshape(height, -1, 3).astype(np.uint16)
-        b0, b1, b2 = triples[..., 0], triples[..., 1], triples[..., 2]
-        if name == "Mono12Packed":
-            p0 = (b0 << 4) | (b1 & 0x0F)
-            p1 = (b2 << 4) | (b1 >> 4)
-        else:
-            p0 = b0 | ((b1 & 0x0F) << 8)
-            p1 = (b1 >> 4) | (b2 << 4)
-        out = np.empty((height, 2 * p0.shape[1]), dtype=np.uint16)
-        out[:, 0::2], out[:, 1::2] = p0, p1
-        return out[:, :width]
+        out12 = np.empty((height, width), dtype=np.uint16)
+        _unpack12(rows, out12, name == "Mono12p")
+        return out12
     # Bayer: 2 x 2 sum of the mosaic in a wide type
-    mosaic = rows.copy() if BAYER[name] == 8 else np.ascontiguousarray(rows).view("<u2")
+    mosaic = rows if BAYER[name] == 8 else _words(rows, height, width)
     h2, w2 = height // 2, width // 2
     if h2 == 0 or w2 == 0:
         raise PixelFormatError(f"a Bayer image needs at least 2 x 2 pixels, got {width} x {height}")
-    cells = mosaic[: 2 * h2, : 2 * w2].astype(np.uint32).reshape(h2, 2, w2, 2)
-    return cells.sum(axis=(1, 3), dtype=np.uint32)
+    out32 = np.empty((h2, w2), dtype=np.uint32)
+    _bayer_cells(mosaic, out32)
+    return out32
+
+
+def _words(rows: npt.NDArray[np.uint8], height: int, width: int) -> npt.NDArray[np.uint16]:
+    """The rows as little-endian 16-bit words: a view of the buffer (each row is contiguous,
+    so numpy reinterprets the last axis in place, padded rows included)."""
+    return rows.view("<u2").reshape(height, width)
 
 
 def subtract_black(pixels: IntArray, black_level: int) -> IntArray:

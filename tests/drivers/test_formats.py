@@ -82,3 +82,52 @@ def test_low_nibble_histogram_tells_msb_alignment():
     msb = np.arange(0, 4096, dtype=np.uint16) << 4
     assert low_nibble_histogram(msb)[1:].sum() == 0
     assert low_nibble_histogram(np.arange(4096, dtype=np.uint16))[1:].sum() > 0
+
+
+def _pack12(pixels: np.ndarray, pfnc: bool, stride: int) -> bytes:
+    """Pack 12-bit rows by the formats' definitions (per pixel pair, in Python)."""
+    out = bytearray()
+    for row in pixels.tolist():
+        if len(row) % 2:
+            row = [*row, 0]
+        line = bytearray()
+        for p0, p1 in zip(row[0::2], row[1::2], strict=True):
+            if pfnc:
+                line += bytes([p0 & 0xFF, (p0 >> 8) | ((p1 & 0xF) << 4), p1 >> 4])
+            else:
+                line += bytes([p0 >> 4, ((p1 & 0xF) << 4) | (p0 & 0xF), p1 >> 4])
+        out += line + bytes(stride - len(line))
+    return bytes(out)
+
+
+@pytest.mark.parametrize("fmt", ["Mono12p", "Mono12Packed"])
+@pytest.mark.parametrize("width", [2, 7, 64])
+def test_12_bit_packings_round_trip_random_frames(fmt, width):
+    rng = np.random.default_rng(width)
+    pixels = rng.integers(0, 4096, size=(5, width), dtype=np.uint16)
+    stride = (width * 3 + 1) // 2 + 3  # padded rows
+    buf = _pack12(pixels, fmt == "Mono12p", stride)
+    # the last row's padding may be missing from a buffer
+    out = unpack(buf[: len(buf) - 3], width, 5, fmt, stride_bytes=stride)
+    np.testing.assert_array_equal(out, pixels)
+    assert out.dtype == np.uint16 and out.flags.c_contiguous
+
+
+@pytest.mark.parametrize("fmt", ["Mono8", "Mono12Msb", "Mono16", "Mono12p", "BayerRG16"])
+def test_unpacked_frames_own_their_memory(fmt):
+    """The camera's buffer is recycled at once: nothing delivered may alias it."""
+    buf = np.zeros(4 * 12 * 4, dtype=np.uint8)
+    out = unpack(buf, 12, 4, fmt)
+    assert not np.shares_memory(out, buf)
+    buf[:] = 0xFF
+    assert int(np.asarray(out).max()) == 0
+
+
+def test_sixteen_bit_rows_at_odd_strides():
+    # 2 pixels of 16 bits + 1 padding byte: the second row starts on an odd address
+    buf = bytes([0x34, 0x12, 0x02, 0x00, 0xEE, 0x78, 0x56, 0x04, 0x00, 0xEE])
+    np.testing.assert_array_equal(unpack(buf, 2, 2, "Mono16", stride_bytes=5), [[0x1234, 2], [0x5678, 4]])
+    np.testing.assert_array_equal(
+        unpack(bytes([0x40, 0x00, 0x80, 0x00, 0xEE, 0xF0, 0xFF, 0x10, 0x00, 0xEE]), 2, 2, "Mono12Msb", 5),
+        [[4, 8], [0xFFF, 1]],
+    )
