@@ -27,6 +27,7 @@ from pipeline.optics import CameraModel, get_camera
 
 from .results import Broadcaster, Journal
 from .settings import Settings
+from .uploads import UploadPool
 from .worker import Worker
 
 log = logging.getLogger("fzascan.service")
@@ -71,6 +72,7 @@ class ServiceContext:
     worker: Worker
     broadcaster: Broadcaster
     metrics: Metrics
+    uploads: UploadPool
 
 
 def make_driver(settings: Settings) -> Driver:
@@ -118,6 +120,13 @@ def create_app(settings: Settings, driver: Driver | None = None) -> FastAPI:
         loop = asyncio.get_running_loop()
         broadcaster = Broadcaster(loop, settings.client_queue)
         metrics = Metrics.create()
+        fleet = None  # results to NATS JetStream, read from the journal (service/fleet.py)
+        if settings.nats_url is not None:
+            from .fleet import FleetConfig, FleetPublisher
+
+            fleet = FleetPublisher(journal, FleetConfig.from_settings(settings, drv.camera_id))
+            fleet.register_metrics(metrics.registry)
+        app.state.fleet = fleet
 
         def publish(record: dict[str, Any]) -> None:
             metrics.results.inc()
@@ -127,6 +136,8 @@ def create_app(settings: Settings, driver: Driver | None = None) -> FastAPI:
             if total is not None:
                 metrics.scan_seconds.observe(total / 1000.0)
             broadcaster.publish(record)
+            if fleet is not None:
+                fleet.notify()  # never waits: the publisher reads the journal itself
 
         drv.open()
         worker = Worker(
@@ -142,13 +153,19 @@ def create_app(settings: Settings, driver: Driver | None = None) -> FastAPI:
             motion_threshold=settings.motion_threshold,
             lossless=settings.driver == "replay" and settings.replay_lossless,
         )
-        app.state.ctx = ServiceContext(settings, drv, camera, journal, worker, broadcaster, metrics)
+        uploads = UploadPool(settings.upload_workers, settings.upload_queue, settings.upload_timeout_s)
+        app.state.ctx = ServiceContext(settings, drv, camera, journal, worker, broadcaster, metrics, uploads)
+        if fleet is not None:
+            fleet.start()
         worker.start()
         log.info("serving %s with camera %s, journal %s", drv.camera_id, camera.name, settings.journal_path)
         try:
             yield
         finally:
+            uploads.close()
             worker.stop()
+            if fleet is not None:
+                fleet.stop()
             drv.close()
             journal.close()
             log.info("stopped")

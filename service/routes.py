@@ -8,31 +8,27 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import io
 import json
-import struct
-import tempfile
 import time
-from pathlib import Path
+from collections.abc import AsyncIterator
 from typing import Annotated, Any
 
 import cv2
-import numpy as np
 from fastapi import APIRouter, HTTPException, Query, Request, WebSocket, WebSocketDisconnect
 from fastapi.responses import Response, StreamingResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from pydantic import ValidationError
+from starlette.datastructures import UploadFile
+from starlette.formparsers import MultiPartException, MultiPartParser
 
-from drivers.frame_files import FrameFileError, read_frame
 from pipeline.decode import to_gray8
-from pipeline.scan import InvalidFrameError, scan
 
 from .settings import LIVE_SETTINGS, Settings, format_errors
+from .uploads import UploadRefused, check_declared, sniff
 
 public = APIRouter()
 api = APIRouter()
 
-MAX_SIDE = 8192  # pixels; more than any sensor here
 SEND_TIMEOUT_S = 5.0  # a streaming client that accepts nothing for this long is dropped
 PREVIEW_SIDE = 512
 UPLOAD_TYPES = {
@@ -71,9 +67,12 @@ async def health(request: Request) -> dict[str, Any]:
             "last_scan_ms": w.last_scan_ms,
             "since_last_result_s": None if w.last_result_s is None else now - w.last_result_s,
         },
+        "uploads": c.uploads.stats(),
         "clients": len(c.broadcaster.subscribers),
         "client_overflows": c.broadcaster.overflows,
         "last_result_id": c.journal.last_id(),
+        # the NATS JetStream publisher (service/fleet.py): broker state and publish lag
+        "fleet": fleet.health() if (fleet := getattr(request.app.state, "fleet", None)) else None,
     }
 
 
@@ -112,38 +111,34 @@ async def result(request: Request, result_id: int) -> dict[str, Any]:
     return row
 
 
-def _sniff(body: bytes) -> str | None:
-    if body.startswith(b"\x89PNG\r\n\x1a\n"):
-        return ".png"
-    if body[:4] in (b"II*\x00", b"MM\x00*"):
-        return ".tiff"
-    if body.startswith(b"\x93NUMPY"):
-        return ".npy"
-    return None
+async def _read_bounded(request: Request, limit: int) -> bytes:
+    chunks, size = [], 0
+    async for chunk in request.stream():
+        size += len(chunk)
+        if size > limit:
+            raise HTTPException(413, f"upload larger than {limit} bytes")
+        chunks.append(chunk)
+    return b"".join(chunks)
 
 
-def _check_dimensions(body: bytes, suffix: str) -> None:
-    """Refuse absurd sizes from the header, before any decoder allocates them."""
-    if suffix == ".png" and len(body) >= 24:
-        width, height = struct.unpack(">II", body[16:24])
-        if not (0 < width <= MAX_SIDE and 0 < height <= MAX_SIDE):
-            raise HTTPException(400, f"image of {width} x {height} pixels; at most {MAX_SIDE} per side")
-    if suffix == ".npy":
-        try:
-            f = io.BytesIO(body)
-            version = np.lib.format.read_magic(f)
-            reader = (
-                np.lib.format.read_array_header_1_0
-                if version == (1, 0)
-                else np.lib.format.read_array_header_2_0
-            )
-            shape, _, _ = reader(f)
-        except (ValueError, OSError, SyntaxError):
-            raise HTTPException(400, "not a valid .npy file") from None
-        if len(shape) != 2 or not all(0 < n <= MAX_SIDE for n in shape):
-            raise HTTPException(
-                400, f"array of shape {tuple(shape)}; a 2-D frame of at most {MAX_SIDE} per side"
-            )
+async def _multipart_frame(request: Request, body: bytes) -> tuple[bytes, str]:
+    """The frame part of a multipart/form-data body (field ``frame``, or its only file)."""
+
+    async def once() -> AsyncIterator[bytes]:
+        yield body
+
+    try:
+        form = await MultiPartParser(request.headers, once(), max_files=1, max_fields=8).parse()
+    except (MultiPartException, ValueError, KeyError) as exc:
+        raise HTTPException(400, f"invalid multipart body: {exc}".splitlines()[0][:200]) from None
+    files = [v for v in form.values() if isinstance(v, UploadFile)]
+    part = form.get("frame") if isinstance(form.get("frame"), UploadFile) else (files[0] if files else None)
+    if not isinstance(part, UploadFile):
+        raise HTTPException(400, "multipart body without a file part; send it as field 'frame'")
+    data = await part.read()
+    await form.close()
+    ctype = (part.content_type or "application/octet-stream").split(";")[0].strip().lower()
+    return data, ctype if ctype in UPLOAD_TYPES else "application/octet-stream"
 
 
 @api.post("/scan")
@@ -154,18 +149,16 @@ async def scan_upload(request: Request) -> dict[str, Any]:
     if declared is not None and declared.isdigit() and int(declared) > limit:
         raise HTTPException(413, f"upload larger than {limit} bytes")
     ctype = request.headers.get("content-type", "application/octet-stream").split(";")[0].strip().lower()
-    if ctype not in UPLOAD_TYPES:
+    if ctype not in UPLOAD_TYPES and ctype != "multipart/form-data":
         raise HTTPException(
-            415, f"unsupported content type {ctype!r}; send image/png, image/tiff or application/x-npy"
+            415,
+            f"unsupported content type {ctype[:64]!r}; send image/png, image/tiff, application/x-npy "
+            "or multipart/form-data",
         )
-    chunks, size = [], 0
-    async for chunk in request.stream():
-        size += len(chunk)
-        if size > limit:
-            raise HTTPException(413, f"upload larger than {limit} bytes")
-        chunks.append(chunk)
-    body = b"".join(chunks)
-    suffix = _sniff(body)
+    body = await _read_bounded(request, limit)
+    if ctype == "multipart/form-data":
+        body, ctype = await _multipart_frame(request, body)
+    suffix = sniff(body)
     expected = UPLOAD_TYPES[ctype]
     if suffix is None or (expected is not None and suffix != expected):
         raise HTTPException(
@@ -174,22 +167,14 @@ async def scan_upload(request: Request) -> dict[str, Any]:
             if suffix is None
             else "content type and body disagree",
         )
-    _check_dimensions(body, suffix)
     camera, options = c.camera, c.worker.options
-
-    def work() -> dict[str, Any]:
-        with tempfile.TemporaryDirectory() as tmp:
-            path = Path(tmp) / f"upload{suffix}"
-            path.write_bytes(body)
-            frame = read_frame(path)
-        out = scan(frame, camera, options).to_dict()
-        out.pop("sequence", None)
-        return out
-
+    max_pixels = c.settings.max_upload_pixels or camera.shape[0] * camera.shape[1]
     try:
-        return await asyncio.to_thread(work)
-    except (FrameFileError, InvalidFrameError) as exc:
-        raise HTTPException(400, str(exc)) from None
+        shape = check_declared(body, suffix, max_pixels)
+        return await c.uploads.run(body, suffix, shape, camera, options, request.is_disconnected)
+    except UploadRefused as exc:
+        headers = None if exc.retry_after_s is None else {"Retry-After": str(int(exc.retry_after_s))}
+        raise HTTPException(exc.status, exc.message, headers=headers) from None
 
 
 @api.get("/config")

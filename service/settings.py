@@ -72,6 +72,55 @@ class Settings(BaseSettings):
         1.5, gt=1.0, description="motion statistic above which the accumulation restarts (still: ~1)"
     )
 
+    # -- limits (README "Service limits") --------------------------------------------------
+    max_upload_pixels: int | None = Field(
+        None, ge=64, le=8192 * 8192, description="pixels an upload may declare; unset: the camera's frame"
+    )
+    upload_workers: int = Field(2, ge=1, le=64, description="upload scans at a time, each in its own process")
+    upload_queue: int = Field(2, ge=0, le=1000, description="uploads waiting for a worker; more get 503")
+    upload_timeout_s: float = Field(20.0, gt=0, le=3600, description="time budget of one upload scan")
+
+    # -- fleet: every journaled result to NATS JetStream (service/fleet.py); off without a URL --
+    nats_url: str | None = Field(
+        None, description="NATS server URL(s), comma-separated; unset: no publishing"
+    )
+    nats_stream: str = Field(
+        "FZASCAN", description="JetStream stream; created (subjects fzascan.>) if missing"
+    )
+    nats_retention: Literal["limits", "interest", "workqueue"] = "limits"
+    nats_max_age_s: float | None = Field(None, gt=0, description="age limit of a stream the service creates")
+    nats_duplicate_window_s: float = Field(
+        120.0, gt=0, description="de-duplication window of a created stream"
+    )
+    site: str | None = Field(None, description="subject token for the site; default: the host name")
+    camera_name: str | None = Field(None, description="subject token for the camera; default: from its id")
+    nats_user: str | None = None
+    nats_password: SecretStr | None = None
+    nats_token: SecretStr | None = None
+    nats_nkey_seed: Path | None = Field(None, description="NKey seed file")
+    nats_creds: Path | None = Field(None, description="user credentials (.creds) file")
+    nats_tls_ca: Path | None = Field(None, description="CA bundle for a TLS broker")
+    nats_tls_cert: Path | None = Field(None, description="client certificate (mutual TLS)")
+    nats_tls_key: Path | None = Field(None, description="client key (mutual TLS)")
+    nats_reconnect_wait_s: float = Field(2.0, gt=0, le=60)
+    nats_ack_timeout_s: float = Field(5.0, gt=0, le=120)
+
+    @model_validator(mode="after")
+    def _nats_consistent(self) -> Settings:
+        if self.nats_url is None:
+            return self
+        if any(c in self.nats_stream for c in " .*>/\\\t") or not self.nats_stream:
+            raise ValueError(f"nats_stream {self.nats_stream!r} is not a valid stream name")
+        if (self.nats_user is None) != (self.nats_password is None):
+            raise ValueError("nats_user and nats_password go together")
+        if (self.nats_tls_cert is None) != (self.nats_tls_key is None):
+            raise ValueError("nats_tls_cert and nats_tls_key go together")
+        for name in ("nats_nkey_seed", "nats_creds", "nats_tls_ca", "nats_tls_cert", "nats_tls_key"):
+            path = getattr(self, name)
+            if path is not None and not Path(path).is_file():
+                raise ValueError(f"{name}: {path} is not a file")
+        return self
+
     @field_validator("metric")
     @classmethod
     def _metric(cls, v: str) -> str:

@@ -1,0 +1,335 @@
+"""Scanning uploaded frames (``POST /scan``) with bounded work.
+
+An upload is checked in three steps, each before anything larger than the body is allocated:
+
+1. **Declared size.** The size every accepted format declares in its header is read and
+   refused above the pixel cap: PNG from its IHDR chunk, which must be the first chunk (a
+   chunk placed before it, or a second IHDR before the image data, would let the decoder see
+   another size than the one checked); TIFF from every page's ImageWidth/ImageLength tags,
+   walking the whole IFD chain (a frame is one page, so a second page is refused too);
+   ``.npy`` from its header's shape and dtype. Decoding then happens in memory and the
+   decoder's own header size must agree with the one checked.
+2. **A bounded pool.** Scans run in their own worker processes (:class:`UploadPool`, pebble's
+   process pool): at most ``workers`` at a time plus ``queue`` waiting; more answer 503 with
+   ``Retry-After``. Processes, not threads, because a scan cannot be interrupted inside numpy
+   and numba: a scan over its time budget, or one whose client has gone, is stopped by ending
+   its process (pebble then starts a fresh one). It also keeps uploads off the live worker's
+   GIL and off the event loop's thread pool.
+3. **No server detail in errors.** Frames are decoded from memory, never from a temporary
+   file, so no message can name a server path.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import io
+import math
+import multiprocessing
+import struct
+import threading
+from concurrent.futures import CancelledError
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from pipeline.optics import CameraModel
+from pipeline.scan import InvalidFrameError, ScanOptions, scan
+
+MAX_SIDE = 8192  # pixels per side; more than any sensor here
+
+
+class UploadRefused(Exception):
+    """An upload refused with an HTTP status and a one-line reason (no server detail)."""
+
+    def __init__(self, status: int, message: str, retry_after_s: float | None = None) -> None:
+        super().__init__(status, message, retry_after_s)
+        self.status = status
+        self.message = message
+        self.retry_after_s = retry_after_s
+
+
+def sniff(body: bytes) -> str | None:
+    """The format a body's magic bytes name: ``.png``, ``.tiff``, ``.npy`` or None."""
+    if body.startswith(b"\x89PNG\r\n\x1a\n"):
+        return ".png"
+    if body[:4] in (b"II*\x00", b"MM\x00*", b"II+\x00", b"MM\x00+"):
+        return ".tiff"
+    if body.startswith(b"\x93NUMPY"):
+        return ".npy"
+    return None
+
+
+# -- declared sizes ------------------------------------------------------------------------
+def _png_shape(body: bytes) -> tuple[int, int]:
+    """(rows, columns) from IHDR, which must be the first chunk and the only one before IDAT."""
+    if len(body) < 33 or body[12:16] != b"IHDR" or struct.unpack(">I", body[8:12])[0] != 13:
+        raise UploadRefused(400, "not a valid PNG: its first chunk must be IHDR")
+    width, height = struct.unpack(">II", body[16:24])
+    pos = 33  # 8 signature + 4 length + 4 type + 13 data + 4 CRC
+    while pos + 8 <= len(body):
+        length = struct.unpack(">I", body[pos : pos + 4])[0]
+        kind = body[pos + 4 : pos + 8]
+        if kind == b"IHDR":
+            raise UploadRefused(400, "not a valid PNG: more than one IHDR chunk")
+        if kind in (b"IDAT", b"IEND"):
+            break
+        pos += 12 + length
+    return height, width
+
+
+def _tiff_shapes(body: bytes, max_pages: int = 1) -> list[tuple[int, int, int]]:
+    """(rows, columns, samples per pixel) of every page, from the IFD chain's tags.
+
+    Classic TIFF (magic 42: 2-byte entry counts, 12-byte entries, 4-byte offsets) and BigTIFF
+    (43: 8-byte counts, 20-byte entries, 8-byte offsets). A loop in the chain, an offset out
+    of the body or more than ``max_pages`` pages is refused."""
+    if len(body) < 8:
+        raise UploadRefused(400, "not a valid TIFF: truncated header")
+    e = "<" if body[:2] == b"II" else ">"
+    magic = struct.unpack(e + "H", body[2:4])[0]
+    big = magic == 43
+    if big:
+        if len(body) < 16:
+            raise UploadRefused(400, "not a valid TIFF: truncated header")
+        offset = struct.unpack(e + "Q", body[8:16])[0]
+        count_fmt, count_size, entry_size, off_fmt, off_size = "Q", 8, 20, "Q", 8
+    else:
+        offset = struct.unpack(e + "I", body[4:8])[0]
+        count_fmt, count_size, entry_size, off_fmt, off_size = "H", 2, 12, "I", 4
+    value_size = off_size
+    # type -> (struct code, bytes): SHORT, LONG, LONG8 (BigTIFF)
+    kinds = {3: ("H", 2), 4: ("I", 4), 16: ("Q", 8)}
+    pages: list[tuple[int, int, int]] = []
+    seen: set[int] = set()
+    while offset:
+        if offset in seen or offset + count_size > len(body):
+            raise UploadRefused(400, "not a valid TIFF: bad page offset")
+        if len(pages) >= max_pages:
+            raise UploadRefused(400, f"a frame TIFF has at most {max_pages} page(s)")
+        seen.add(offset)
+        n = struct.unpack(e + count_fmt, body[offset : offset + count_size])[0]
+        start = offset + count_size
+        end = start + n * entry_size
+        if end + off_size > len(body):
+            raise UploadRefused(400, "not a valid TIFF: truncated page directory")
+        tags: dict[int, int] = {}
+        for i in range(n):
+            entry = body[start + i * entry_size : start + (i + 1) * entry_size]
+            tag, kind = struct.unpack(e + "HH", entry[:4])
+            if tag not in (256, 257, 277) or kind not in kinds:
+                continue
+            code, size = kinds[kind]
+            if size > value_size:
+                continue
+            value = entry[4 + (8 if big else 4) :]
+            tags[tag] = struct.unpack(e + code, value[:size])[0]
+        if 256 not in tags or 257 not in tags:
+            raise UploadRefused(400, "not a valid TIFF: a page without ImageWidth/ImageLength")
+        pages.append((tags[257], tags[256], tags.get(277, 1)))
+        offset = struct.unpack(e + off_fmt, body[end : end + off_size])[0]
+    if not pages:
+        raise UploadRefused(400, "not a valid TIFF: no page")
+    return pages
+
+
+def _npy_header(body: bytes) -> tuple[tuple[int, ...], np.dtype[Any]]:
+    try:
+        f = io.BytesIO(body)
+        version = np.lib.format.read_magic(f)
+        reader = (
+            np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+        )
+        shape, _, dtype = reader(f)
+    except (ValueError, OSError, SyntaxError):
+        raise UploadRefused(400, "not a valid .npy file") from None
+    return tuple(shape), dtype
+
+
+def check_declared(body: bytes, suffix: str, max_pixels: int) -> tuple[int, int]:
+    """The frame's (rows, columns) as its header declares them; refuses what exceeds the
+    caps (``max_pixels`` in all, :data:`MAX_SIDE` per side) before any decoder runs."""
+    if suffix == ".png":
+        shape = _png_shape(body)
+    elif suffix == ".tiff":
+        rows, cols, samples = _tiff_shapes(body)[0]
+        if samples != 1:
+            raise UploadRefused(400, f"a frame is single-channel; this TIFF has {samples} samples per pixel")
+        shape = (rows, cols)
+    else:
+        dims, dtype = _npy_header(body)
+        if len(dims) != 2:
+            raise UploadRefused(400, f"array of shape {dims}; a frame is 2-D")
+        if dtype.kind not in "uif" or dtype.itemsize > 8:
+            raise UploadRefused(400, f"a frame holds integers or floats, not {dtype}")
+        shape = (int(dims[0]), int(dims[1]))
+    rows, cols = shape
+    if not (0 < rows <= MAX_SIDE and 0 < cols <= MAX_SIDE) or rows * cols > max_pixels:
+        raise UploadRefused(
+            413, f"frame of {cols} x {rows} pixels; at most {max_pixels} pixels and {MAX_SIDE} per side"
+        )
+    return rows, cols
+
+
+# -- decoding (in the pool's process) ------------------------------------------------------
+def decode(body: bytes, suffix: str, shape: tuple[int, int]) -> npt.NDArray[Any]:
+    """Decode a checked upload from memory; the decoder must see the size that was checked."""
+    try:
+        if suffix == ".npy":
+            arr = np.load(io.BytesIO(body), allow_pickle=False)
+        elif suffix == ".tiff":
+            import tifffile
+
+            with tifffile.TiffFile(io.BytesIO(body)) as tif:
+                page = tif.pages.first
+                if tuple(page.shape[:2]) != shape:
+                    raise UploadRefused(400, "the TIFF's page is not the size its tags declare")
+                arr = page.asarray()
+        else:
+            arr = _decode_png(body, shape)
+    except UploadRefused:
+        raise
+    except Exception as exc:  # the decoders raise many types for corrupt data
+        raise UploadRefused(400, f"cannot decode frame: {type(exc).__name__}") from None
+    arr = np.asarray(arr)
+    if arr.ndim == 3 and arr.shape[2] == 1:
+        arr = arr[:, :, 0]
+    if arr.ndim != 2:
+        raise UploadRefused(400, f"frame must be single-channel 2-D, got shape {arr.shape}")
+    if not (np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)):
+        raise UploadRefused(400, f"frame must hold numbers, got dtype {arr.dtype}")
+    return arr
+
+
+def _decode_png(body: bytes, shape: tuple[int, int]) -> npt.NDArray[Any]:
+    from PIL import Image
+
+    with Image.open(io.BytesIO(body), formats=["PNG"]) as im:
+        if (im.height, im.width) != shape:  # before load(): nothing allocated yet
+            raise UploadRefused(400, "the PNG's image is not the size its IHDR declares")
+        im.load()
+        if im.mode in ("I;16", "I;16B", "I;16L", "I"):
+            return np.asarray(im).astype(np.uint16 if im.mode.startswith("I;16") else np.int32)
+        if im.mode in ("L", "1"):
+            return np.asarray(im.convert("L"))
+        if im.mode == "P" and len(set(im.getpalette() or [])) <= 1:
+            return np.asarray(im)
+        raise UploadRefused(400, f"frame PNG must be 8- or 16-bit greyscale, got mode {im.mode}")
+
+
+def scan_upload(
+    body: bytes, suffix: str, shape: tuple[int, int], camera: CameraModel, options: ScanOptions
+) -> dict[str, Any]:
+    """Decode and scan one upload (runs in a pool process); the result as the REST API gives it."""
+    frame = decode(body, suffix, shape)
+    try:
+        out = scan(frame, camera, options).to_dict()
+    except InvalidFrameError as exc:
+        raise UploadRefused(400, str(exc)) from None
+    out.pop("sequence", None)
+    return out
+
+
+def _warm_up() -> None:
+    from pipeline import kernels
+
+    kernels.warm_up()
+
+
+# -- the pool --------------------------------------------------------------------------------
+class UploadPool:
+    """At most ``workers`` upload scans at a time in their own processes, ``queue`` more
+    waiting; each scan gets ``timeout_s`` once it starts. Created on first use, so a service
+    that never gets an upload starts no process."""
+
+    def __init__(self, workers: int, queue: int, timeout_s: float) -> None:
+        self.workers = workers
+        self.capacity = workers + queue
+        self.timeout_s = timeout_s
+        self.in_flight = 0
+        self.refused_busy = 0
+        self.timed_out = 0
+        self.abandoned = 0
+        self._pool: Any = None
+        self._lock = threading.Lock()
+
+    def _get_pool(self) -> Any:
+        with self._lock:
+            if self._pool is None:
+                from pebble import ProcessPool
+
+                # spawn: the service has threads (worker, uvicorn) that a fork would copy mid-state
+                self._pool = ProcessPool(
+                    max_workers=self.workers,
+                    initializer=_warm_up,
+                    context=multiprocessing.get_context("spawn"),
+                )
+            return self._pool
+
+    def retry_after_s(self) -> int:
+        return max(1, math.ceil(self.timeout_s / 2))
+
+    async def run(
+        self,
+        body: bytes,
+        suffix: str,
+        shape: tuple[int, int],
+        camera: CameraModel,
+        options: ScanOptions,
+        client_gone: Any,
+        poll_s: float = 0.25,
+    ) -> dict[str, Any]:
+        """Scan in the pool; ``client_gone`` is an async callable polled every ``poll_s``: when it
+        says the client has gone, the scan's process is ended."""
+        if self.in_flight >= self.capacity:
+            self.refused_busy += 1
+            raise UploadRefused(503, "upload pool full; retry later", self.retry_after_s())
+        self.in_flight += 1
+        try:
+            pool = await asyncio.to_thread(self._get_pool) if self._pool is None else self._pool
+            future = pool.schedule(
+                scan_upload, (body, suffix, shape, camera, options), timeout=self.timeout_s
+            )
+            waiter = asyncio.wrap_future(future)
+            while True:
+                done, _ = await asyncio.wait({waiter}, timeout=poll_s)
+                if done:
+                    break
+                if await client_gone():
+                    self.abandoned += 1
+                    future.cancel()  # pebble ends the process running it
+                    raise UploadRefused(499, "client went away")
+            try:
+                return waiter.result()
+            except TimeoutError:
+                self.timed_out += 1
+                raise UploadRefused(
+                    503, f"scan exceeded its time budget of {self.timeout_s:g} s", self.retry_after_s()
+                ) from None
+            except CancelledError:
+                raise UploadRefused(503, "scan cancelled", self.retry_after_s()) from None
+            except UploadRefused:
+                raise
+            except Exception as exc:  # a crash in the scan's process (killed, out of memory)
+                raise UploadRefused(500, f"scan failed: {type(exc).__name__}") from None
+        finally:
+            self.in_flight -= 1
+
+    def stats(self) -> dict[str, Any]:
+        return {
+            "workers": self.workers,
+            "capacity": self.capacity,
+            "in_flight": self.in_flight,
+            "refused_busy": self.refused_busy,
+            "timed_out": self.timed_out,
+            "abandoned": self.abandoned,
+            "timeout_s": self.timeout_s,
+        }
+
+    def close(self, timeout_s: float = 2.0) -> None:
+        """End the pool's processes without waiting for running scans beyond ``timeout_s``."""
+        with self._lock:
+            pool, self._pool = self._pool, None
+        if pool is not None:
+            pool.stop()
+            pool.join(timeout_s)
