@@ -22,7 +22,7 @@ import numpy.typing as npt
 import scipy.fft
 from threadpoolctl import ThreadpoolController
 
-from .admm import ADMMParams, normalise_spectrum, reconstruct
+from .admm import ADMMParams, ADMMResult, normalise_spectrum, reconstruct
 from .autofocus import FocusResult, NoisePlanes, NoiseTrend, autofocus, excess_over_noise
 from .backprop import BackPropagator
 from .decode import DEFAULT_ORDER, Code, check_decoders, confirm, decode, to_gray8
@@ -113,6 +113,11 @@ class ScanResult:
     backprop_codes: list[Code] | None = None
     backprop: FloatArray | None = dataclasses.field(default=None, repr=False)
     reconstruction: FloatArray | None = dataclasses.field(default=None, repr=False)
+    #: where ``distance_mm`` comes from: "refined" (this frame's shadow fit), "focus" (this
+    #: frame's focus search) or "tracked" (carried from an earlier frame of a live stream)
+    distance_source: str = "focus"
+    #: how a live scan found its result ("full" for :func:`scan`; see pipeline.live)
+    path: str = "full"
 
     def to_dict(self, include_curve: bool = True) -> dict[str, Any]:
         focus = self.focus.to_dict()
@@ -121,6 +126,8 @@ class ScanResult:
         out: dict[str, Any] = {
             "sequence": self.sequence,
             "distance_mm": self.distance_mm,
+            "distance_source": self.distance_source,
+            "path": self.path,
             "codes": [c.to_dict() for c in self.codes],
             "focus": focus,
             "quality": self.quality,
@@ -139,15 +146,26 @@ def noise_references(
     """The frame's noise estimate, the back propagation of a noise-only frame of that level
     (``None`` for a noise-free frame), and the fitted noise trend the focus search scores
     against when the SNR is below :data:`NOISE_CORRECTED_FOCUS_DB` (else ``None``)."""
-    cam = propagator.camera
-    noise = estimate_noise(propagator.spectrum, propagator.shape, cam, frame)
-    reference = None
+    noise = estimate_noise(propagator.spectrum, propagator.shape, propagator.camera, frame)
+    reference = noise_reference(propagator, noise)
+    return noise, reference, noise_trend(reference, noise, metric, z_range_mm)
+
+
+def noise_reference(propagator: BackPropagator, noise: NoiseEstimate) -> BackPropagator | None:
+    """The back propagation of a noise-only frame at the estimated level (``None`` when the
+    frame is noise-free or the level unknown)."""
     if math.isfinite(noise.sigma) and noise.sigma > 0:
-        reference = BackPropagator(noise_frame(propagator.shape, noise.sigma), cam)
-    corrected = None
+        return BackPropagator(noise_frame(propagator.shape, noise.sigma), propagator.camera)
+    return None
+
+
+def noise_trend(
+    reference: BackPropagator | None, noise: NoiseEstimate, metric: str, z_range_mm: tuple[float, float]
+) -> NoiseTrend | None:
+    """The noise trend the focus search scores against below :data:`NOISE_CORRECTED_FOCUS_DB`."""
     if reference is not None and noise.snr_db < NOISE_CORRECTED_FOCUS_DB:
-        corrected = NoiseTrend(reference, metric, z_range_mm)
-    return noise, reference, corrected
+        return NoiseTrend(reference, metric, z_range_mm)
+    return None
 
 
 def validate_frame(frame: npt.ArrayLike) -> FloatArray:
@@ -235,24 +253,62 @@ def scan(
         return _scan(frame, camera, options or ScanOptions(), sequence, hint_mm, x0, x0_distance_mm)
 
 
-def _scan(
-    frame: npt.ArrayLike,
-    camera: CameraModel,
-    options: ScanOptions,
-    sequence: int | None,
-    hint_mm: float | None,
-    x0: FloatArray | None,
-    x0_distance_mm: float | None,
-) -> ScanResult:
-    timings: dict[str, float] = {}
-    t = time.perf_counter()
+class StageTimer:
+    """Milliseconds per stage, each stage timed from the end of the previous one."""
 
-    def lap(stage: str) -> None:
-        nonlocal t
+    def __init__(self) -> None:
+        self.timings_ms: dict[str, float] = {}
+        self._t = time.perf_counter()
+
+    def lap(self, stage: str) -> None:
         now = time.perf_counter()
-        timings[stage] = round((now - t) * 1e3, 3)
-        t = now
+        self.timings_ms[stage] = round(self.timings_ms.get(stage, 0.0) + (now - self._t) * 1e3, 3)
+        self._t = now
 
+    def total(self) -> dict[str, float]:
+        out = dict(self.timings_ms)
+        out["total"] = round(sum(out.values()), 3)
+        return out
+
+
+@dataclasses.dataclass
+class PreparedFrame:
+    """A frame ready for focusing: binned, cut to its FFT-friendly window, transformed once,
+    with its noise estimate. Every later stage of a scan (full or live) starts from this.
+    The noise references the focus search needs are built on first use (a frame that ends
+    early, a blank one in a live stream, never pays for them)."""
+
+    data: FloatArray
+    camera: CameraModel  # binned and shaped to ``data``
+    binning: int
+    window: tuple[int, int, int, int]
+    propagator: BackPropagator
+    noise: NoiseEstimate
+    metric: str
+    z_range_mm: tuple[float, float]
+    timer: StageTimer
+
+    @functools.cached_property
+    def reference(self) -> BackPropagator | None:
+        return noise_reference(self.propagator, self.noise)
+
+    @functools.cached_property
+    def corrected(self) -> NoiseTrend | None:
+        return noise_trend(self.reference, self.noise, self.metric, self.z_range_mm)
+
+    def admm_params(self, options: ScanOptions, iterations: int | None = None) -> ADMMParams:
+        """The scan's ADMM parameters: ``tau`` relative to the signal when the options say so."""
+        admm = options.admm
+        if options.noise_scaled_tau:
+            admm = dataclasses.replace(admm, tau=admm.tau * signal_share(self.noise))
+        if iterations is not None:
+            admm = dataclasses.replace(admm, iterations=iterations)
+        return admm
+
+
+def prepare(frame: npt.ArrayLike, camera: CameraModel, options: ScanOptions) -> PreparedFrame:
+    """Validate, bin, window and transform a frame, and estimate its noise."""
+    timer = StageTimer()
     data = validate_frame(frame)
     shape = (int(data.shape[0]), int(data.shape[1]))
     factor = (
@@ -265,84 +321,113 @@ def _scan(
     r0, c0, rows, cols = fast_window(data.shape)
     data = data[r0 : r0 + rows, c0 : c0 + cols]
     cam = camera.binned(factor).with_shape(data.shape)
-    lap("bin")
-
+    timer.lap("bin")
     propagator = BackPropagator(data, cam)
-    noise, reference, corrected = noise_references(propagator, data, options.metric, options.z_range_mm)
-    lap("fft")
+    noise = estimate_noise(propagator.spectrum, propagator.shape, cam, data)
+    timer.lap("fft")
+    return PreparedFrame(
+        data, cam, factor, (r0, c0, rows, cols), propagator, noise, options.metric, options.z_range_mm, timer
+    )
+
+
+def focus_prepared(prep: PreparedFrame, options: ScanOptions, hint_mm: float | None) -> FocusResult:
+    """The focus search on a prepared frame, with the focused plane's excess over noise."""
     focus = autofocus(
-        propagator,
+        prep.propagator,
         options.focus,
         options.metric,
         options.z_range_mm,
         options.sweep_step_mm,
         hint_mm=hint_mm if options.focus == "fast" else None,
-        reference=corrected,
+        reference=prep.corrected,
     )
-    if focus.signal_excess is None and reference is not None and focus.peak_metrics is not None:
+    if focus.signal_excess is None and prep.reference is not None and focus.peak_metrics is not None:
         # one plane of noise alone at the focused distance (the frame's plane is in peak_metrics)
-        noise_values = NoisePlanes(reference, options.metric).values(focus.distance_mm)
+        noise_values = NoisePlanes(prep.reference, options.metric).values(focus.distance_mm)
         focus = dataclasses.replace(focus, signal_excess=excess_over_noise(focus.peak_metrics, noise_values))
-    lap("focus")
-    z = focus.distance_mm
+    prep.timer.lap("focus")
+    return focus
 
-    spectrum = normalise_spectrum(propagator.spectrum, propagator.shape)  # the frame's FFT, taken once
+
+def _scan(
+    frame: npt.ArrayLike,
+    camera: CameraModel,
+    options: ScanOptions,
+    sequence: int | None,
+    hint_mm: float | None,
+    x0: FloatArray | None,
+    x0_distance_mm: float | None,
+) -> ScanResult:
+    prep = prepare(frame, camera, options)
+    focus = focus_prepared(prep, options, hint_mm)
+    z = focus.distance_mm
+    data, cam = prep.data, prep.camera
+
+    spectrum = normalise_spectrum(
+        prep.propagator.spectrum, prep.propagator.shape
+    )  # the frame's FFT, taken once
     warm = x0 if x0 is not None and x0.shape == data.shape else None
     if warm is not None and x0_distance_mm is not None and abs(z - x0_distance_mm) > WARM_START_TOLERANCE * z:
         warm = None  # the object moved: a cold start is better than a wrong image
-    admm = options.admm
-    if options.noise_scaled_tau:
-        admm = dataclasses.replace(admm, tau=admm.tau * signal_share(noise))
+    admm = prep.admm_params(options)
     result = reconstruct(data, cam, z, admm, x0=warm, spectrum=spectrum)
-    lap("admm")
+    prep.timer.lap("admm")
 
     recon = np.rot90(result.x, 2)
     gray = to_gray8(recon)
     codes = decode(gray, options.decoders)
     if options.confirm:
         codes = confirm(gray, codes, options.decoders)
-    lap("decode")
+    prep.timer.lap("decode")
 
     refinement = None
     if options.refine_distance and codes:
         refinement = refine_distance(data, cam, recon, codes[0], z)
         if refinement is not None and refinement.accepted:
             z = refinement.distance_mm
-        lap("refine")
+        prep.timer.lap("refine")
 
     bp_image: FloatArray | None = None
     bp_codes: list[Code] | None = None
     if options.keep_images or options.decode_backprop:
-        bp_image = np.rot90(propagator.refocus(z), 2)
+        bp_image = np.rot90(prep.propagator.refocus(z), 2)
     if options.decode_backprop:
         assert bp_image is not None
         bp_codes = decode(bp_image, options.decoders)
-        lap("decode_backprop")
+        prep.timer.lap("decode_backprop")
 
-    last = result.history[-1] if result.history else None
-    quality = {
-        "noise": noise.to_dict(),
-        "admm_status": result.status,
-        "admm_iterations": result.iterations,
-        "tau": admm.tau,
-        "warm_start": warm is not None,
-        "objective": None if last is None else last.objective,
-        "primal_residual": None if last is None else last.primal_residual,
-        "dual_residual": None if last is None else last.dual_residual,
-        "fringe_rms": spectrum[1],
-        "distance_refinement": None if refinement is None else refinement.to_dict(),
-    }
-    timings["total"] = round(sum(timings.values()), 3)
+    quality = solver_quality(prep, result, admm, warm is not None, spectrum[1])
+    quality["distance_refinement"] = None if refinement is None else refinement.to_dict()
     return ScanResult(
         sequence=sequence,
         distance_mm=z,
         codes=codes,
         focus=focus,
         quality=quality,
-        timings_ms=timings,
-        binning=factor,
-        window=(r0, c0, rows, cols),
+        timings_ms=prep.timer.total(),
+        binning=prep.binning,
+        window=prep.window,
         backprop_codes=bp_codes,
         backprop=bp_image if options.keep_images else None,
         reconstruction=np.ascontiguousarray(recon) if options.keep_images else None,
+        distance_source="refined" if refinement is not None and refinement.accepted else "focus",
     )
+
+
+def solver_quality(
+    prep: PreparedFrame, result: ADMMResult | None, admm: ADMMParams, warm: bool, fringe_rms: float
+) -> dict[str, Any]:
+    """The ``quality`` record of a scan: noise estimate and the solver's last iteration."""
+    last = None if result is None or not result.history else result.history[-1]
+    return {
+        "noise": prep.noise.to_dict(),
+        "admm_status": None if result is None else result.status,
+        "admm_iterations": 0 if result is None else result.iterations,
+        "tau": admm.tau,
+        "warm_start": warm,
+        "objective": None if last is None else last.objective,
+        "primal_residual": None if last is None else last.primal_residual,
+        "dual_residual": None if last is None else last.dual_residual,
+        "fringe_rms": fringe_rms,
+        "distance_refinement": None,
+    }

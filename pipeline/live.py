@@ -1,0 +1,294 @@
+"""Live scanning: each frame of a stream reuses what the previous frames found.
+
+A camera delivers 30-60 frames a second, mostly of the same scene: no code, or the same code
+at the same distance. :func:`scan` pays the whole cold pipeline for every frame (a focus
+search of 13-16 planes, 20 ADMM iterations, every decoder, the shadow fit). Here each frame
+takes the cheapest path that can give the full scan's answer, and falls back within the
+same frame to the next one when it does not:
+
+``blank``
+    The frame's fringe band holds nothing above its own noise (the noise estimate every
+    scan makes anyway, :mod:`pipeline.noise`, on the accumulated frame): there is no
+    shadow to focus, so no code can decode. ``snr_db`` below :attr:`LiveOptions.blank_snr_db`
+    ends the scan after the transform. A frame with any code that decodes has a fringe
+    signal well above the noise floor (even single frames at 5e4 photons read about -2 dB).
+``tracked``
+    A code decoded in an earlier frame and the scene has not moved since (the accumulator's
+    motion test, :mod:`pipeline.accumulate`): ADMM at the track's distance, warm-started from
+    its reconstruction, with :attr:`LiveOptions.tracked_iterations` iterations, and the
+    first decoder only. Accepted only if it reads the tracked text; else the frame goes on
+    as ``cold``.
+``bp``
+    Focus search (near the track's distance when there is one), then the primary decoder on
+    the back propagation alone, before any ADMM: often enough at moderate noise, and then
+    the frame is done at the cost of the search.
+``full``
+    ADMM at the found focus with every decoder, as :func:`scan`.
+
+The shadow fit that refines the distance (:mod:`pipeline.refine`) is not on this path: a
+frame's result carries the focus search's distance or, when tracked, the best distance the
+track knows (``distance_source`` says which), and :func:`refine_job` gives the work that
+refines it, to be run off the critical path; its outcome updates the track
+(:meth:`Track.with_refinement`), so the same code's later results carry the refined
+distance. Nothing here holds a thread or a lock: the caller (the service's worker) decides
+where each piece runs and serialises track updates.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from .admm import normalise_spectrum, reconstruct
+from .autofocus import FocusResult
+from .decode import Code, decode, to_gray8
+from .optics import CameraModel
+from .refine import Refinement, refine_distance
+from .scan import (
+    WARM_START_TOLERANCE,
+    FloatArray,
+    PreparedFrame,
+    ScanOptions,
+    ScanResult,
+    focus_prepared,
+    prepare,
+    solver_quality,
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class LiveOptions:
+    """``blank_snr_db``: fringe SNR below which a frame counts as blank (no shadow to
+    focus); ``tracked_iterations``: ADMM iterations of a tracked frame (warm-started);
+    ``backprop_first``: try the primary decoder on the back propagation before ADMM."""
+
+    blank_snr_db: float = -12.0
+    tracked_iterations: int = 5
+    backprop_first: bool = True
+
+    def __post_init__(self) -> None:
+        if self.tracked_iterations < 1:
+            raise ValueError(f"tracked_iterations must be >= 1, got {self.tracked_iterations}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Track:
+    """What the stream's earlier frames found: the decoded texts, the distance to scan at
+    (``distance_source`` "refined" once a shadow fit landed, else "focus"), the frame that
+    distance was measured on, and the reconstruction to warm-start from (sensor orientation)."""
+
+    texts: frozenset[str]
+    distance_mm: float
+    distance_source: str
+    distance_sequence: int | None
+    focus_distance_mm: float
+    recon: FloatArray | None = dataclasses.field(default=None, repr=False, compare=False)
+
+    def with_refinement(self, refinement: Refinement, sequence: int | None) -> Track:
+        """The track after a shadow fit of one of its frames (ignored unless accepted)."""
+        if not refinement.accepted:
+            return self
+        return dataclasses.replace(
+            self,
+            distance_mm=refinement.distance_mm,
+            distance_source="refined",
+            distance_sequence=sequence,
+        )
+
+
+@dataclasses.dataclass
+class LiveScan:
+    """One live frame's result and, when it decoded something new to the track, the state the
+    caller should adopt (``track``; ``None`` means: drop the track) and the refinement work
+    to run later (``refine``; returns the refinement of this frame's first code)."""
+
+    result: ScanResult
+    track: Track | None
+    refine: Callable[[], Refinement | None] | None = None
+
+
+def _empty_focus(prep: PreparedFrame, options: ScanOptions, z: float, strategy: str) -> FocusResult:
+    return FocusResult(
+        distance_mm=z,
+        distances_mm=np.array([z]),
+        scores=np.array([0.0]),
+        planes_evaluated=0,
+        strategy=strategy,
+        metric=options.metric,
+    )
+
+
+def _result(
+    prep: PreparedFrame,
+    options: ScanOptions,
+    sequence: int | None,
+    *,
+    distance_mm: float,
+    distance_source: str,
+    codes: list[Code],
+    focus: FocusResult,
+    path: str,
+    quality: dict[str, Any],
+    recon: FloatArray | None,
+    bp: FloatArray | None,
+) -> ScanResult:
+    return ScanResult(
+        sequence=sequence,
+        distance_mm=distance_mm,
+        codes=codes,
+        focus=focus,
+        quality=quality,
+        timings_ms=prep.timer.total(),
+        binning=prep.binning,
+        window=prep.window,
+        backprop=bp if options.keep_images else None,
+        reconstruction=None if recon is None or not options.keep_images else np.ascontiguousarray(recon),
+        distance_source=distance_source,
+        path=path,
+    )
+
+
+def refine_job(
+    prep: PreparedFrame, options: ScanOptions, z: float, code: Code, recon: FloatArray | None
+) -> Callable[[], Refinement | None]:
+    """The shadow fit of ``code`` in this frame, as a callable to run off the critical path.
+    A frame decoded on its back propagation has no reconstruction yet: the job makes it
+    (the fit locates the symbol's module grid in the ADMM image, not in the twin-image BP)."""
+    data, cam = prep.data, prep.camera
+
+    def run() -> Refinement | None:
+        image = recon
+        if image is None:
+            spectrum = normalise_spectrum(prep.propagator.spectrum, prep.propagator.shape)
+            image = np.rot90(reconstruct(data, cam, z, prep.admm_params(options), spectrum=spectrum).x, 2)
+        return refine_distance(data, cam, image, code, z)
+
+    return run
+
+
+def scan_live(
+    frame: npt.ArrayLike,
+    camera: CameraModel,
+    options: ScanOptions,
+    live: LiveOptions,
+    track: Track | None,
+    moved: bool,
+    sequence: int | None = None,
+) -> LiveScan:
+    """Scan one frame of a stream given the stream's ``track`` (``None``: nothing tracked) and
+    whether the scene ``moved`` since the previous frame (see the module docstring)."""
+    prep = prepare(frame, camera, options)
+    noise = prep.noise
+    if noise.snr_db < live.blank_snr_db:
+        z = track.distance_mm if track is not None else float(np.sqrt(np.prod(options.z_range_mm)))
+        quality = solver_quality(prep, None, options.admm, False, noise.fringe_rms)
+        return LiveScan(
+            _result(
+                prep,
+                options,
+                sequence,
+                distance_mm=z,
+                distance_source="none",
+                codes=[],
+                focus=_empty_focus(prep, options, z, "blank"),
+                path="blank",
+                quality=quality,
+                recon=None,
+                bp=None,
+            ),
+            None,
+        )
+    spectrum = normalise_spectrum(prep.propagator.spectrum, prep.propagator.shape)
+    primary = options.decoders[:1]
+
+    if track is not None and not moved:
+        z = track.distance_mm
+        warm = track.recon if track.recon is not None and track.recon.shape == prep.data.shape else None
+        admm = prep.admm_params(options, live.tracked_iterations if warm is not None else None)
+        solved = reconstruct(prep.data, prep.camera, z, admm, x0=warm, spectrum=spectrum)
+        prep.timer.lap("admm")
+        recon = np.rot90(solved.x, 2)
+        codes = decode(to_gray8(recon), primary, fallbacks=())
+        prep.timer.lap("decode")
+        if any(c.text in track.texts for c in codes):
+            quality = solver_quality(prep, solved, admm, warm is not None, spectrum[1])
+            new_track = dataclasses.replace(track, recon=np.rot90(recon, 2))
+            return LiveScan(
+                _result(
+                    prep,
+                    options,
+                    sequence,
+                    distance_mm=z,
+                    distance_source="tracked",
+                    codes=codes,
+                    focus=_empty_focus(prep, options, z, "tracked"),
+                    path="tracked",
+                    quality=quality,
+                    recon=recon,
+                    bp=None,
+                ),
+                new_track,
+            )
+
+    hint = None if track is None else track.distance_mm
+    focus = focus_prepared(prep, options, hint)
+    z = focus.distance_mm
+    bp: FloatArray | None = None
+    if live.backprop_first:
+        bp = np.rot90(prep.propagator.refocus(z), 2)
+        codes = decode(to_gray8(bp), primary, fallbacks=())
+        prep.timer.lap("decode_backprop")
+        if codes:
+            quality = solver_quality(prep, None, options.admm, False, spectrum[1])
+            new_track = Track(frozenset(c.text for c in codes), z, "focus", sequence, z, None)
+            return LiveScan(
+                _result(
+                    prep,
+                    options,
+                    sequence,
+                    distance_mm=z,
+                    distance_source="focus",
+                    codes=codes,
+                    focus=focus,
+                    path="bp",
+                    quality=quality,
+                    recon=None,
+                    bp=bp,
+                ),
+                new_track,
+                refine_job(prep, options, z, codes[0], None) if options.refine_distance else None,
+            )
+
+    warm = None
+    if track is not None and track.recon is not None and track.recon.shape == prep.data.shape:
+        if abs(z - track.distance_mm) <= WARM_START_TOLERANCE * z:
+            warm = track.recon
+    admm = prep.admm_params(options)
+    solved = reconstruct(prep.data, prep.camera, z, admm, x0=warm, spectrum=spectrum)
+    prep.timer.lap("admm")
+    recon = np.rot90(solved.x, 2)
+    codes = decode(to_gray8(recon), options.decoders)
+    prep.timer.lap("decode")
+    quality = solver_quality(prep, solved, admm, warm is not None, spectrum[1])
+    result = _result(
+        prep,
+        options,
+        sequence,
+        distance_mm=z,
+        distance_source="focus",
+        codes=codes,
+        focus=focus,
+        path="full",
+        quality=quality,
+        recon=recon,
+        bp=bp,
+    )
+    if not codes:
+        return LiveScan(result, None)
+    new_track = Track(frozenset(c.text for c in codes), z, "focus", sequence, z, np.rot90(recon, 2))
+    job = refine_job(prep, options, z, codes[0], recon) if options.refine_distance else None
+    return LiveScan(result, new_track, job)
