@@ -20,6 +20,10 @@ two plots of the Pareto front: time per frame against recognition, and against d
 error.
 peers       PyHoloscope's focus search and LenslessPiCam's ADMM on the same frames, each in a
             virtual environment of its own that the benchmark creates and caches.
+live        scripted recordings (paper-sim, and the full DFM sensor as .npy) replayed in real
+            time through ``fzascan serve`` to a websocket client: time from a code entering the
+            view to its first result, results per second, latency, frames scanned, CPU
+            (``bench.live``; quick: each recording once, full: paper-sim with three seeds).
 """
 
 from __future__ import annotations
@@ -35,7 +39,7 @@ from typing import Any
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from bench import realistic
+from bench import live, realistic
 from bench.core import NOISE, machine, make_scene, percent
 from pipeline import metrics as M
 from pipeline.admm import ADMMParams, normalise_measurement, reconstruct
@@ -48,7 +52,7 @@ from pipeline.scan import ScanOptions, scan
 from pipeline.sim import qr_scene, render
 
 ITERATIONS = (5, 10, 20, 50)
-PROTOCOLS = ("paper", "autofocus", "resolution", "effects", "realistic", "stages", "peers")
+PROTOCOLS = ("paper", "autofocus", "resolution", "effects", "realistic", "stages", "peers", "live")
 
 
 def _decoders() -> list[str]:
@@ -577,6 +581,9 @@ def report(results: dict[str, Any]) -> str:
             lines.append(
                 f"| LenslessPiCam | ADMM (default steps, circular), 20 iterations | | {ll['admm20_recognition_pct']:.0f} | {ll['admm20_ms']:.0f} |"
             )
+    if "live" in results:
+        lines += ["", "## Live scanning, end to end (bench.live)", ""]
+        lines += live.report_lines(results["live"])
     return "\n".join(lines) + "\n"
 
 
@@ -608,6 +615,8 @@ def main(argv: list[str] | None = None) -> int:
                 results["realistic"] = realistic.run(args.quick, args.seed)
             elif name == "stages":
                 results["stages"] = run_stages(args.quick, args.seed)
+            elif name == "live":
+                results["live"] = live.run(args.quick, args.seed, args.out / "live-recordings")
             else:
                 results["peers"] = run_peers(args.quick, args.seed)
             print(f"{name}: {time.perf_counter() - t:.0f} s", flush=True)

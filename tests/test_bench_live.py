@@ -1,0 +1,85 @@
+"""bench.live end to end on a tiny recording: a real ``fzascan serve`` subprocess, a real
+websocket client. Its figures are not asserted (it is no timed test): only that the harness
+measured real things and that its bookkeeping is right."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+
+from bench import live
+from bench.core import NOISE, machine
+from bench.suite import report
+from pipeline.sim import qr_scene, render
+
+TINY = live.RecordingSpec(
+    "tiny",
+    "paper-sim",
+    200.0,
+    ".png",
+    # the lead-in covers the service's start (kernels loaded while the replay runs, today)
+    segments=(live.Segment(3.0), live.Segment(2.0, "A", 220.0, version=2), live.Segment(2.0, "B", 280.0)),
+    fps=15.0,
+)
+
+
+def test_noise_is_the_simulators():
+    """The recordings' float32 noise path is gaussian_noise then quantize of the simulator."""
+    assert NOISE == [
+        {"name": "gaussian_noise", "snr_db": live.SNR_DB},
+        {"name": "quantize", "bits": live.BITS},
+    ]
+    adu, sigma = live.clean_adu("paper-sim", "LIVE-T", 240.0, 3, 200.0)
+    ref = render(qr_scene("LIVE-T", 240.0, 3, "M", 200.0, "paper-sim", NOISE, 77))[0]
+    mine = live.noisy_frame(adu, sigma, np.random.default_rng(78))
+    assert mine.dtype == np.uint16 and mine.max() <= 2**live.BITS - 1
+    # same clean frame in ADU, same noise level (quantisation included)
+    assert abs(float(np.mean(ref - adu))) < 0.05 and abs(float(np.mean(mine - adu))) < 0.05
+    assert abs(np.std(mine - adu) / np.std(ref - adu) - 1) < 0.02
+
+
+def test_entries_follow_the_truth():
+    truths = [
+        {"t_s": i / 10, "codes": c, "labels": c} for i, c in enumerate([[], ["x"], ["x"], [], ["y"], ["z"]])
+    ]
+    truths[1]["distance_mm"] = 200.0
+    entries = live.entries_of(truths)
+    assert [(e["payload"], e["enter"], e["exit"]) for e in entries] == [("x", 1, 3), ("y", 4, 5), ("z", 5, 6)]
+    assert entries[0]["t_enter_s"] == 0.1 and entries[0]["z_enter_mm"] == 200.0
+
+
+def test_live_benchmark_end_to_end(tmp_path):
+    r = live.run_recording(TINY, 4242, tmp_path / "recordings")
+    frames = round(7.0 * TINY.fps)
+    assert r["recording"]["frames"] == frames and not r["recording"]["cached"]
+    assert r["service"]["env"]["FZASCAN_REPLAY_LOSSLESS"] == "false"
+    assert r["results_received"] > 0 and r["results_live"] > 0, r.get("error")
+    # the scripted codes were read, by the real service, and nothing else was
+    assert [e["label"] for e in r["entries"]] == ["A", "B"]
+    assert r["codes_missed"] == 0 and r["decoded_wrong"] == 0
+    for e in r["entries"]:
+        assert math.isfinite(e["time_to_first_result_ms"]) and e["time_to_first_result_ms"] > 0
+        assert e["results_decoded"] >= 1 and e["decoded_per_s"] > 0
+    assert math.isfinite(r["entry_to_first_result_ms_median"])
+    for q in ("p50", "p95"):
+        assert math.isfinite(r["latency_ms"][q]) and r["latency_ms"][q] > 0
+    assert r["latency_ms"]["p95"] >= r["latency_ms"]["p50"]
+    assert r["frames_recorded"] == r["frames_delivered"] == frames
+    assert 0 < r["frames_scanned_pct"] <= 100
+    assert r["frames_dropped"] + r["results_received"] <= frames
+    assert r["health_final"]["status"] == "ended"
+    rows = r["distance_errors"]
+    assert rows and all(math.isfinite(x["error_pct"]) for x in rows)
+    assert {x["truth_mm"] for x in rows} <= {220.0, 280.0}
+    assert math.isfinite(r["distance_error_pct"]["mean_abs"])
+    assert math.isfinite(r["server_cpu_cores"]) and r["server_cpu_cores"] > 0
+    assert r["scan_ms_median"]["total"] > 0
+    # the second time the recording comes from the cache
+    assert live.make_recording(TINY, 4242, tmp_path / "recordings")[1]["cached"]
+    # JSON and the suite's report take it
+    results = {"machine": machine(), "seed": 1, "quick": True, "wall_s": 1.0}
+    results["live"] = json.loads(json.dumps({"recordings": {"tiny": r}}))
+    text = report(results)
+    assert "## Live scanning, end to end" in text and "| tiny: codes missed / decoded wrong | 0 / 0 |" in text
