@@ -7,18 +7,66 @@ camera, or inside a network namespace of its own as the tests do.
 
 Feature names differ between cameras (``ExposureTime`` vs ``ExposureTimeAbs``, ``Gain`` vs
 ``GainRaw``), so the controls go through ``ArvCamera``'s own methods wherever it has them.
-Frames are copied out of the stream's buffers, which go straight back to the stream.
+
+What a USB3 Vision camera such as the DFM 37UX178 needs on Debian 12's Aravis 0.8.26 (see
+deploy/README.md for the kernel and udev side):
+
+- **Link speed.** A full frame at 30-60 fps needs SuperSpeed; on a USB 2 link (480 Mbit/s)
+  payloads arrive short (``SIZE_MISMATCH``). The link speed is read from sysfs at open
+  (``link_speed_probe``, a seam) and a slower link is refused or warned about
+  (``link_policy``).
+- **Settings before streaming.** Binning, pixel format, region and rate change the payload,
+  so they are applied at open in that order, and a change while streaming stops the stream,
+  applies it and restarts with buffers of the new size.
+- **Asynchronous USB transfers** became Aravis's default only in 0.8.28: set here
+  (``uv_set_usb_mode``) wherever the device is a USB3 Vision one.
+- **Buffers.** At least 8 in flight; each goes back to the stream the moment its frame is
+  unpacked (one copy, :mod:`drivers.formats`), since a stream left without buffers
+  underruns and then times out. Buffers that did not arrive whole are counted (incomplete,
+  failed) and dropped, never delivered.
+- **Timestamps** are the host's: The Imaging Source's cameras count device time in
+  microseconds where GenICam says nanoseconds, so a frame's time is its buffer's arrival on
+  the host (Aravis's system timestamp) on the monotonic clock.
+- **Reconnect.** Unplugging or losing control (``control-lost``) marks the camera gone; reads
+  reopen it with backoff and restore every setting.
+- **Throughput cap** (``DeviceLinkThroughputLimit``), for a camera sharing a controller.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 from .base import BaseDriver, CorruptFrame, DeviceGone, DriverError, Frame, FrameTimeout, UnsupportedControl
 from .formats import PixelFormatError, canonical, packed_row_bytes, unpack
+from .usb import SUPERSPEED_MBPS, link_speed_mbps, speed_name
+
+log = logging.getLogger("fzascan.drivers.aravis")
+
+#: At least this many buffers in flight (Aravis itself keeps 8 USB transfers of 1 MiB queued).
+MIN_BUFFERS = 8
+#: The order settings are applied in: each bounds the ones after it (binning the region,
+#: format and region the payload and so the rate).
+SETTING_ORDER = (
+    "binning",
+    "pixel_format",
+    "roi",
+    "frame_rate",
+    "exposure_us",
+    "gain_db",
+    "black_level",
+    "throughput_limit_bps",
+    "trigger",
+)
+#: Settings that change the payload: applied with the stream stopped.
+PAYLOAD_SETTINGS = frozenset({"binning", "pixel_format", "roi"})
+#: Buffer statuses that mean data went missing on the way; the others not listed as success
+#: mean the buffer was given up (aborted, cleared, unknown).
+INCOMPLETE_STATUSES = frozenset({"timeout", "missing-packets", "wrong-packet-id", "size-mismatch", "filling"})
 
 #: PFNC codes of the pixel formats :mod:`drivers.formats` unpacks.
 PFNC = {
@@ -67,45 +115,159 @@ def list_devices(allow_gige: bool = False, fake: bool = False) -> list[dict[str,
                 "id": aravis.get_device_id(i) or "",
                 "vendor": aravis.get_device_vendor(i) or "",
                 "model": aravis.get_device_model(i) or "",
+                "serial": aravis.get_device_serial_nbr(i) or "",
                 "protocol": aravis.get_device_protocol(i) or "",
             }
         )
     return out
 
 
+class LinkTooSlow(DriverError):
+    """The camera's USB link is slower than SuperSpeed (and the policy says refuse)."""
+
+
+def check_link(camera_id: str, mbps: float | None, policy: str) -> str | None:
+    """A warning when the link is slower than SuperSpeed (:class:`LinkTooSlow` under the
+    ``refuse`` policy); ``None`` when it is fast enough or there is no USB link."""
+    if mbps is None or mbps >= SUPERSPEED_MBPS or policy == "off":
+        return None
+    message = (
+        f"{camera_id}: USB link is {speed_name(mbps)} ({mbps:g} Mbit/s); the camera needs SuperSpeed "
+        f"({SUPERSPEED_MBPS:g} Mbit/s) for full frames: plug it into a USB 3 port (blue) with a USB 3 cable, "
+        "without a USB 2 hub between"
+    )
+    if policy == "refuse":
+        raise LinkTooSlow(message)
+    return message
+
+
 class AravisDriver(BaseDriver):
-    controls = frozenset({"exposure_us", "gain_db", "black_level", "frame_rate", "roi", "pixel_format"})
+    """A GenICam camera by Aravis id (``device_id``) or serial number (``serial``).
+
+    ``pixel_format``, ``roi``, ``binning``, ``frame_rate``, ``exposure_us``, ``gain_db`` and
+    ``throughput_limit_bps`` given here are applied at open, before any streaming.
+    ``fake=True`` lets a serial number find Aravis's fake camera (serial ``1``).
+    ``link_policy``: ``refuse`` (default) or ``warn`` on a USB link slower than SuperSpeed,
+    ``off`` to skip the check. ``link_speed_probe(protocol, serial)`` gives the link speed in
+    Mbit/s (``None``: not on USB); ``camera_factory(device_id)`` opens the camera. Both are
+    seams for tests: the fake camera has no USB link.
+    """
+
+    controls = frozenset(
+        {
+            "exposure_us",
+            "gain_db",
+            "black_level",
+            "frame_rate",
+            "roi",
+            "pixel_format",
+            "binning",
+            "throughput_limit_bps",
+            "trigger",
+        }
+    )
     gone_after_timeouts = 3
 
-    def __init__(self, device_id: str | None = None, buffers: int = 4, allow_gige: bool = False) -> None:
-        super().__init__(camera_id=device_id or "aravis:first")
-        if buffers < 2:
-            raise ValueError("the stream needs at least 2 buffers")
+    def __init__(
+        self,
+        device_id: str | None = None,
+        buffers: int = MIN_BUFFERS,
+        allow_gige: bool = False,
+        *,
+        serial: str | None = None,
+        fake: bool = False,
+        pixel_format: str | None = None,
+        roi: tuple[int, int, int, int] | None = None,
+        binning: tuple[int, int] | None = None,
+        frame_rate: float | None = None,
+        exposure_us: float | None = None,
+        gain_db: float | None = None,
+        throughput_limit_bps: int | None = None,
+        link_policy: str = "refuse",
+        link_speed_probe: Callable[[str, str], float | None] = link_speed_mbps,
+        camera_factory: Callable[[str | None], Any] | None = None,
+    ) -> None:
+        if device_id and serial:
+            raise ValueError("give a device id or a serial number, not both")
+        super().__init__(camera_id=device_id or (f"aravis:serial:{serial}" if serial else "aravis:first"))
+        if buffers < MIN_BUFFERS:
+            raise ValueError(f"the stream needs at least {MIN_BUFFERS} buffers, got {buffers}")
+        if link_policy not in ("refuse", "warn", "off"):
+            raise ValueError(f"link_policy must be refuse, warn or off, got {link_policy!r}")
         self.device_id = device_id
+        self.serial = serial
         self.buffers = buffers
         self.allow_gige = allow_gige
-        self.fake = bool(device_id and device_id.startswith("Fake_"))
+        self.fake = fake or bool(device_id and device_id.startswith("Fake_"))
+        self.link_policy = link_policy
+        self.link_speed_probe = link_speed_probe
+        self.camera_factory = camera_factory
+        self.link_warning: str | None = None
+        self.usb_mode: str | None = None
         self.cam: Any = None
         self.stream: Any = None
+        self.protocol = ""
         self._lost = threading.Event()
+        self._underruns_before = 0  # from streams already closed
         self._settings: dict[str, Any] = {}
+        initial = {
+            "binning": binning,
+            "pixel_format": pixel_format,
+            "roi": roi,
+            "frame_rate": frame_rate,
+            "exposure_us": exposure_us,
+            "gain_db": gain_db,
+            "throughput_limit_bps": throughput_limit_bps,
+        }
+        self._settings.update({k: v for k, v in initial.items() if v is not None})
 
     # -- device --------------------------------------------------------------------------
+    def _resolve(self, aravis: Any) -> tuple[str | None, str, str]:
+        """(device id to open, protocol, serial) for the configured id or serial number."""
+        aravis.update_device_list()
+        for i in range(aravis.get_n_devices()):
+            dev_id = aravis.get_device_id(i)
+            dev_serial = aravis.get_device_serial_nbr(i) or ""
+            if (self.serial is not None and dev_serial == self.serial) or (
+                self.serial is None and (self.device_id is None or dev_id == self.device_id)
+            ):
+                return dev_id, aravis.get_device_protocol(i) or "", dev_serial
+        if self.serial is not None:
+            raise DeviceGone(
+                f"{self.camera_id}: no camera with serial number {self.serial} (fzascan devices lists them)"
+            )
+        return self.device_id, "", ""
+
     def _open(self) -> None:
         aravis = load_aravis(self.allow_gige, self.fake)
         self._aravis = aravis
         from gi.repository import GLib
 
+        device_id, self.protocol, serial = self._resolve(aravis)
+        self.stats.link_mbps = self.link_speed_probe(self.protocol, serial)
+        self.link_warning = check_link(self.camera_id, self.stats.link_mbps, self.link_policy)
+        if self.link_warning:
+            log.warning("%s", self.link_warning)
+            self.stats.last_error = self.link_warning
         try:
-            self.cam = aravis.Camera.new(self.device_id)
+            self.cam = (self.camera_factory or aravis.Camera.new)(device_id)
         except GLib.Error as exc:
             raise DeviceGone(f"{self.camera_id}: cannot open camera: {exc.message}") from None
         self._lost.clear()
         self.cam.get_device().connect("control-lost", lambda *_: self._lost.set())
-        if self.device_id is None:
+        if self.device_id is None and self.serial is None:
             self.camera_id = f"{self.cam.get_vendor_name()}-{self.cam.get_model_name()}-{self.cam.get_device_serial_number()}"
-        for name, value in self._settings.items():  # a reopened camera gets its settings back
-            self._apply(name, value)
+        self._configure_device(self.cam)
+        if self.cam.is_uv_device():
+            # asynchronous transfers: Aravis's default only from 0.8.28 on
+            self.cam.uv_set_usb_mode(aravis.UvUsbMode.ASYNC)
+            self.usb_mode = "async"
+        for name in SETTING_ORDER:  # a reopened camera gets its settings back
+            if name in self._settings:
+                self._apply(name, self._settings[name])
+
+    def _configure_device(self, cam: Any) -> None:
+        """Called once the camera is open, before any setting; a hook for benchmarks."""
 
     def _close(self) -> None:
         self.stream = None
@@ -120,7 +282,8 @@ class AravisDriver(BaseDriver):
             payload = self.cam.get_payload()
             for _ in range(self.buffers):
                 self.stream.push_buffer(aravis.Buffer.new_allocate(payload))
-            self.cam.set_acquisition_mode(aravis.AcquisitionMode.CONTINUOUS)
+            if self._settings.get("trigger", "off") == "off":
+                self.cam.set_acquisition_mode(aravis.AcquisitionMode.CONTINUOUS)
             self.cam.start_acquisition()
         except GLib.Error as exc:
             raise DeviceGone(f"{self.camera_id}: cannot start acquisition: {exc.message}") from None
@@ -133,49 +296,93 @@ class AravisDriver(BaseDriver):
                 self.cam.stop_acquisition()
             except GLib.Error:
                 pass  # a camera that is gone is stopped
+        self._collect_stream_statistics()
         self.stream = None
+
+    def _collect_stream_statistics(self) -> None:
+        """Aravis's own count of underruns (0.8.26 undercounts them; fixed in 0.8.29)."""
+        if self.stream is not None:
+            self._underruns_before += self._stream_underruns()
+            self.stats.underruns = self._underruns_before
 
     def _read(self, deadline: float) -> Frame:
         if self._lost.is_set() or self.cam is None:
             raise DeviceGone(f"{self.camera_id}: camera control lost")
+        ok_status = self._aravis.BufferStatus.SUCCESS
         while True:
             remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise FrameTimeout(f"{self.camera_id}: no complete frame within the timeout")
             buf = self.stream.timeout_pop_buffer(max(0, int(remaining * 1e6)))
             if buf is None:
                 if self._lost.is_set():
                     raise DeviceGone(f"{self.camera_id}: camera control lost")
                 raise FrameTimeout(f"{self.camera_id}: no frame within the timeout")
+            arrived = time.monotonic()
+            status = buf.get_status()
+            if status != ok_status:
+                self.stream.push_buffer(buf)  # straight back: the camera needs it
+                nick = status.value_nick
+                if nick in INCOMPLETE_STATUSES:
+                    self.stats.incomplete += 1
+                else:
+                    self.stats.failed += 1
+                self.stats.last_error = f"{self.camera_id}: buffer {buf.get_frame_id()} dropped ({nick})"
+                continue
+            self.stats.completed += 1
+            if self.stream.get_n_buffers()[0] == 0:
+                self.stats.starved += 1  # every buffer is out: the camera has nowhere to write
             try:
-                status = buf.get_status()
-                if status != self._aravis.BufferStatus.SUCCESS:
-                    raise CorruptFrame(
-                        f"{self.camera_id}: buffer {buf.get_frame_id()} incomplete ({status.value_nick})"
-                    )
-                fmt = PFNC.get(buf.get_image_pixel_format())
-                if fmt is None:
-                    raise CorruptFrame(
-                        f"{self.camera_id}: unsupported pixel format 0x{buf.get_image_pixel_format():08x}"
-                    )
-                width, height = buf.get_image_width(), buf.get_image_height()
-                padding = buf.get_image_padding()
-                x_pad = padding[0] if isinstance(padding, tuple) else padding.x_padding
-                data = buf.get_data()
-                try:
-                    stride = packed_row_bytes(fmt, width) + int(x_pad)  # x padding: bytes after each line
-                    pixels = unpack(data, width, height, fmt, stride_bytes=stride)
-                except PixelFormatError as exc:
-                    raise CorruptFrame(f"{self.camera_id}: {exc}") from None
+                pixels, fmt = self._unpack(buf)
             finally:
                 self.stream.push_buffer(buf)
+            self.stats.unpacked_in(time.monotonic() - arrived)
+            self._update_underruns()
             return Frame(
                 pixels=pixels,
                 sequence=self.next_sequence(),
-                timestamp_s=time.monotonic(),
+                timestamp_s=self._host_time(buf, arrived),
                 camera_id=self.camera_id,
                 pixel_format=fmt,
                 exposure_us=self._settings.get("exposure_us"),
                 gain_db=self._settings.get("gain_db"),
             )
+
+    def _unpack(self, buf: Any) -> tuple[Any, str]:
+        fmt = PFNC.get(buf.get_image_pixel_format())
+        if fmt is None:
+            raise CorruptFrame(
+                f"{self.camera_id}: unsupported pixel format 0x{buf.get_image_pixel_format():08x}"
+            )
+        width, height = buf.get_image_width(), buf.get_image_height()
+        padding = buf.get_image_padding()
+        x_pad = padding[0] if isinstance(padding, tuple) else padding.x_padding
+        try:
+            stride = packed_row_bytes(fmt, width) + int(x_pad)  # x padding: bytes after each line
+            return unpack(buf.get_data(), width, height, fmt, stride_bytes=stride), fmt
+        except PixelFormatError as exc:
+            raise CorruptFrame(f"{self.camera_id}: {exc}") from None
+
+    def _update_underruns(self) -> None:
+        self.stats.underruns = self._underruns_before + self._stream_underruns()
+
+    def _stream_underruns(self) -> int:
+        # ArvStream's generic counters by name (ArvGvStream overrides get_statistics())
+        try:
+            return int(self.stream.get_info_uint64_by_name("n_underruns"))
+        except (TypeError, ValueError, AttributeError):
+            return 0
+
+    @staticmethod
+    def _host_time(buf: Any, popped: float) -> float:
+        """The buffer's arrival on the host, on the monotonic clock: Aravis stamps it with the
+        wall clock in ns (``system_timestamp``); taken when plausible, else the pop time."""
+        stamp_ns = buf.get_system_timestamp()
+        if stamp_ns:
+            age_s = (time.time_ns() - stamp_ns) / 1e9
+            if 0.0 <= age_s < 10.0:
+                return popped - age_s
+        return popped
 
     # -- controls ------------------------------------------------------------------------
     def supported_controls(self) -> frozenset[str]:
@@ -190,7 +397,19 @@ class AravisDriver(BaseDriver):
             out.discard("frame_rate")
         if not self.cam.is_feature_available("BlackLevel"):
             out.discard("black_level")
+        if not self.cam.is_binning_available():
+            out.discard("binning")
+        if not self._throughput_available():
+            out.discard("throughput_limit_bps")
+        if not self.cam.is_feature_available("TriggerMode"):
+            out.discard("trigger")
         return frozenset(out)
+
+    def _throughput_available(self) -> bool:
+        cam = self.cam
+        if cam.is_uv_device() and cam.uv_is_bandwidth_control_available():
+            return True
+        return bool(cam.is_feature_available("DeviceLinkThroughputLimit"))
 
     def _require_open(self) -> None:
         if self.cam is None:
@@ -210,12 +429,33 @@ class AravisDriver(BaseDriver):
         if name == "roi":
             r = cam.get_region()
             return (r.x, r.y, r.width, r.height) if hasattr(r, "x") else tuple(r)
+        if name == "binning":
+            b = cam.get_binning()
+            return (b.dx, b.dy) if hasattr(b, "dx") else tuple(b)
+        if name == "throughput_limit_bps":
+            if cam.is_uv_device() and cam.uv_is_bandwidth_control_available():
+                return cam.uv_get_bandwidth()
+            return cam.get_integer("DeviceLinkThroughputLimit")
+        if name == "trigger":
+            return self._settings.get("trigger", "off")
         return cam.get_pixel_format_as_string()
 
     def _set_control(self, name: str, value: Any) -> None:
         self._require_open()
-        self._apply(name, value)
-        self._settings[name] = value
+        restart = self.running and name in PAYLOAD_SETTINGS
+        if restart:  # the payload changes: new buffers of the new size
+            self._stop()
+        try:
+            self._apply(name, value)
+            self._settings[name] = value
+        finally:
+            if restart:
+                self._start()
+
+    def software_trigger(self) -> None:
+        """One frame, with ``trigger`` set to ``software``."""
+        self._require_open()
+        self.cam.software_trigger()
 
     def _apply(self, name: str, value: Any) -> None:
         from gi.repository import GLib
@@ -245,12 +485,57 @@ class AravisDriver(BaseDriver):
             elif name == "roi":
                 x, y, w, h = (int(v) for v in value)
                 cam.set_region(x, y, w, h)
+                got = self._get_control("roi")
+                if tuple(got) != (x, y, w, h):
+                    raise UnsupportedControl(
+                        f"{self.camera_id}: asked for region {(x, y, w, h)}, the camera set {got}"
+                    )
+            elif name == "binning":
+                dx, dy = (int(v) for v in value)
+                if dx < 1 or dy < 1:
+                    raise UnsupportedControl(f"{self.camera_id}: binning must be >= 1, got {value!r}")
+                cam.set_binning(dx, dy)
             elif name == "pixel_format":
                 fmt = canonical(str(value))
                 if fmt not in cam.dup_available_pixel_formats_as_strings():
                     raise UnsupportedControl(f"{self.camera_id}: the camera has no pixel format {fmt}")
                 cam.set_pixel_format_from_string(fmt)
+            elif name == "throughput_limit_bps":
+                self._apply_throughput(int(value))
+            elif name == "trigger":
+                self._apply_trigger(str(value))
         except GLib.Error as exc:
             raise UnsupportedControl(f"{self.camera_id}: cannot set {name}: {exc.message}") from None
         except (TypeError, ValueError, PixelFormatError) as exc:
             raise UnsupportedControl(f"{self.camera_id}: bad value for {name}: {exc}") from None
+
+    def _apply_throughput(self, limit_bps: int) -> None:
+        cam = self.cam
+        if limit_bps <= 0:
+            raise UnsupportedControl(
+                f"{self.camera_id}: throughput limit must be > 0 bytes/s, got {limit_bps}"
+            )
+        if cam.is_uv_device() and cam.uv_is_bandwidth_control_available():
+            cam.uv_set_bandwidth(limit_bps)  # DeviceLinkThroughputLimit(Mode) for USB3 Vision
+            return
+        if not cam.is_feature_available("DeviceLinkThroughputLimit"):
+            raise UnsupportedControl(f"{self.camera_id}: the camera has no DeviceLinkThroughputLimit")
+        if cam.is_feature_available("DeviceLinkThroughputLimitMode"):
+            cam.set_string("DeviceLinkThroughputLimitMode", "On")
+        lo, hi = cam.get_integer_bounds("DeviceLinkThroughputLimit")
+        if not lo <= limit_bps <= hi:
+            raise UnsupportedControl(f"{self.camera_id}: throughput limit must be in [{lo}, {hi}] bytes/s")
+        cam.set_integer("DeviceLinkThroughputLimit", limit_bps)
+
+    def _apply_trigger(self, mode: str) -> None:
+        cam = self.cam
+        if mode not in ("off", "software", "hardware"):
+            raise UnsupportedControl(
+                f"{self.camera_id}: trigger must be off, software or hardware, got {mode!r}"
+            )
+        if mode == "off":
+            cam.clear_triggers()
+        elif mode == "software":
+            cam.set_trigger("Software")
+        else:
+            cam.set_trigger("Line1")

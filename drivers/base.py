@@ -30,6 +30,9 @@ CONTROLS = {
     "frame_rate": "acquisition frame rate, frames per second",
     "roi": "region of interest (x, y, width, height), pixels",
     "pixel_format": "pixel format name (Mono8, Mono12, Mono16, Mono12Packed, ...)",
+    "binning": "sensor binning (horizontal, vertical), pixels per output pixel",
+    "throughput_limit_bps": "device link throughput limit, bytes per second",
+    "trigger": "trigger mode: off (free running), software or hardware",
 }
 
 
@@ -83,7 +86,16 @@ class Frame:
 
 @dataclasses.dataclass
 class DriverStats:
-    """Acquisition statistics; ``fps`` is measured over the last frames delivered."""
+    """Acquisition statistics; ``fps`` is measured over the last frames delivered.
+
+    The stream counters are for drivers with a buffer stream (Aravis): ``completed``
+    buffers arrived whole, ``incomplete`` ones lost data on the way (missing packets,
+    timeout, size mismatch), ``failed`` ones were aborted or cleared, ``underruns`` counts
+    the frames the camera had no free buffer for (as the library reports it) and
+    ``starved`` the reads that found no buffer queued for the camera. Non-successful
+    buffers are dropped, never delivered. ``unpack_ms`` is the mean time to turn a buffer
+    into a frame over the last frames, ``link_mbps`` the measured USB link speed.
+    """
 
     delivered: int = 0
     dropped: int = 0
@@ -91,12 +103,25 @@ class DriverStats:
     timeouts: int = 0
     disconnects: int = 0
     reconnects: int = 0
+    completed: int = 0
+    failed: int = 0
+    underruns: int = 0
+    starved: int = 0
+    link_mbps: float | None = None
     last_error: str | None = None
     _times: deque[float] = dataclasses.field(default_factory=lambda: deque(maxlen=32), repr=False)
+    _unpack_s: deque[float] = dataclasses.field(default_factory=lambda: deque(maxlen=32), repr=False)
 
     def delivered_at(self, t: float) -> None:
         self.delivered += 1
         self._times.append(t)
+
+    def unpacked_in(self, seconds: float) -> None:
+        self._unpack_s.append(seconds)
+
+    @property
+    def unpack_ms(self) -> float | None:
+        return 1e3 * sum(self._unpack_s) / len(self._unpack_s) if self._unpack_s else None
 
     @property
     def fps(self) -> float:
@@ -113,6 +138,12 @@ class DriverStats:
             "timeouts": self.timeouts,
             "disconnects": self.disconnects,
             "reconnects": self.reconnects,
+            "completed": self.completed,
+            "failed": self.failed,
+            "underruns": self.underruns,
+            "starved": self.starved,
+            "unpack_ms": None if self.unpack_ms is None else round(self.unpack_ms, 3),
+            "link_mbps": self.link_mbps,
             "fps": round(self.fps, 3),
             "last_error": self.last_error,
         }

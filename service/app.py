@@ -43,6 +43,13 @@ class Metrics:
     clients: Gauge
     dropped: Gauge
     driver_fps: Gauge
+    driver_buffers: Gauge
+
+    def observe_driver(self, stats: dict[str, Any]) -> None:
+        """The driver's rate and its stream counters (``DriverStats.to_dict()``) at scrape time."""
+        self.driver_fps.set(stats["fps"])
+        for outcome in ("completed", "incomplete", "failed", "underruns", "starved"):
+            self.driver_buffers.labels(outcome=outcome).set(stats.get(outcome, 0))
 
     @classmethod
     def create(cls) -> Metrics:
@@ -60,6 +67,12 @@ class Metrics:
             clients=Gauge("fzascan_stream_clients", "Connected streaming clients", registry=r),
             dropped=Gauge("fzascan_frames_dropped", "Frames replaced before they were scanned", registry=r),
             driver_fps=Gauge("fzascan_driver_fps", "Frames per second delivered by the driver", registry=r),
+            driver_buffers=Gauge(
+                "fzascan_driver_buffers",
+                "Camera stream buffers since start, by outcome (non-completed ones are dropped)",
+                ["outcome"],
+                registry=r,
+            ),
         )
 
 

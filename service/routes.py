@@ -50,7 +50,7 @@ async def health(request: Request) -> dict[str, Any]:
     now = time.monotonic()
     stats = c.driver.stats.to_dict()
     c.metrics.dropped.set(w.frames_dropped)
-    c.metrics.driver_fps.set(stats["fps"])
+    c.metrics.observe_driver(stats)
     status = "ok" if w.state == "running" else w.state
     return {
         "status": status,
@@ -81,7 +81,7 @@ async def metrics(request: Request) -> Response:
     c = ctx(request)
     c.metrics.clients.set(len(c.broadcaster.subscribers))
     c.metrics.dropped.set(c.worker.state.frames_dropped)
-    c.metrics.driver_fps.set(c.driver.stats.fps)
+    c.metrics.observe_driver(c.driver.stats.to_dict())
     return Response(generate_latest(c.metrics.registry), media_type=CONTENT_TYPE_LATEST)
 
 

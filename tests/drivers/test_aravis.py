@@ -91,3 +91,226 @@ def test_gige_camera_vanishes_and_returns_inside_a_namespace():
     assert out["reconnect_s"] is not None and out["reconnect_s"] < 2.0
     assert out["exposure_after"] == pytest.approx(2000.0)  # settings survive the reopen
     assert out["stats"]["reconnects"] >= 1 and out["stats"]["disconnects"] >= 1
+
+
+# -- the production behaviours, on the fake camera and through the seams ---------------------
+import itertools  # noqa: E402
+import time  # noqa: E402
+
+from drivers.aravis import MIN_BUFFERS, LinkTooSlow  # noqa: E402
+from drivers.base import DeviceGone  # noqa: E402
+from drivers.usb import link_speed_mbps  # noqa: E402
+
+
+def test_open_by_serial_number():
+    with AravisDriver(serial="1", fake=True) as d:
+        d.start()
+        assert d.read(2.0).pixels.ndim == 2
+    with pytest.raises(DeviceGone, match="no camera with serial number 424242"):
+        AravisDriver(serial="424242", fake=True).open()
+
+
+@pytest.mark.parametrize("policy", ["refuse", "warn"])
+def test_a_usb2_link_is_refused_or_warned_about(policy):
+    probes = []
+
+    def usb2(protocol, serial):
+        probes.append((protocol, serial))
+        return 480.0
+
+    d = AravisDriver("Fake_1", link_policy=policy, link_speed_probe=usb2)
+    if policy == "refuse":
+        with pytest.raises(LinkTooSlow, match=r"High Speed \(USB 2\) \(480 Mbit/s\).*USB 3 port"):
+            d.open()
+        assert not d.is_open
+    else:
+        with d:
+            assert d.stats.to_dict()["link_mbps"] == 480.0
+            assert "480 Mbit/s" in d.link_warning
+    assert probes == [("Fake", "1")]
+
+
+def test_a_superspeed_link_passes_and_the_fake_has_none():
+    with AravisDriver("Fake_1", link_speed_probe=lambda p, s: 5000.0) as d:
+        assert d.link_warning is None and d.stats.link_mbps == 5000.0
+    with AravisDriver("Fake_1") as d:  # the real probe: the fake camera is not on USB
+        assert d.stats.link_mbps is None
+
+
+def test_link_speed_from_sysfs(tmp_path):
+    dev = tmp_path / "bus/usb/devices/2-1"
+    (dev / "power").mkdir(parents=True)
+    for name, value in {
+        "idVendor": "199e",
+        "idProduct": "9428",
+        "serial": "49810524",
+        "speed": "480",
+    }.items():
+        (dev / name).write_text(value + "\n")
+    (tmp_path / "bus/usb/devices/2-1:1.0").mkdir()  # an interface, not a device
+    assert link_speed_mbps("USB3Vision", "49810524", sys_root=tmp_path) == 480.0
+    assert link_speed_mbps("USB3Vision", "1", sys_root=tmp_path) is None
+    assert link_speed_mbps("GigEVision", "49810524", sys_root=tmp_path) is None
+
+
+def test_settings_are_applied_before_streaming_and_a_new_region_restarts_the_stream():
+    with AravisDriver(
+        "Fake_1",
+        pixel_format="Mono16",
+        binning=(2, 2),
+        roi=(0, 0, 320, 240),
+        frame_rate=25.0,
+        exposure_us=3000,
+    ) as d:
+        assert d.get_control("binning") == (2, 2)
+        assert d.get_control("roi") == (0, 0, 320, 240)
+        assert d.get_control("pixel_format") == "Mono16"
+        assert d.get_control("frame_rate") == pytest.approx(25.0)
+        d.start()
+        first = d.read(2.0)
+        d.set_control("roi", (0, 0, 160, 120))
+        later = [d.read(2.0) for _ in range(3)]
+    assert first.pixels.shape == (240, 320) and first.pixel_format == "Mono16"
+    assert later[-1].pixels.shape == (120, 160)
+
+
+def test_at_least_eight_buffers():
+    with pytest.raises(ValueError, match="at least 8"):
+        AravisDriver("Fake_1", buffers=4)
+    with AravisDriver("Fake_1", frame_rate=5.0) as d:
+        d.start()
+        n_in, n_out = d.stream.get_n_buffers()
+        assert n_in + n_out >= MIN_BUFFERS - 1  # one may be filling
+
+
+def test_incomplete_buffers_are_counted_and_dropped():
+    """A buffer smaller than the payload comes back SIZE_MISMATCH (what a USB 2 link does)."""
+    with AravisDriver("Fake_1", roi=(0, 0, 64, 48), frame_rate=50.0) as d:
+        d.start()
+        for _ in range(3):
+            d.stream.push_buffer(Aravis.Buffer.new_allocate(64))
+        frames = [d.read(2.0) for _ in range(12)]
+        stats = d.stats.to_dict()
+    assert all(f.pixels.shape == (48, 64) for f in frames)
+    assert stats["incomplete"] >= 3 and stats["failed"] == 0
+    assert stats["completed"] == stats["delivered"] == 12
+    assert "size-mismatch" in stats["last_error"]
+
+
+def test_frames_carry_host_arrival_times():
+    with AravisDriver("Fake_1", roi=(0, 0, 64, 48), frame_rate=20.0) as d:
+        d.start()
+        time.sleep(0.4)  # frames queue up: popped together, they arrived 50 ms apart
+        frames = [d.read(2.0) for _ in range(5)]
+        now = time.monotonic()
+    stamps = [f.timestamp_s for f in frames]
+    assert all(now - 2.0 < t <= now for t in stamps)
+    gaps = [b - a for a, b in itertools.pairwise(stamps)]
+    assert all(0.025 < g < 0.1 for g in gaps), gaps
+    assert d.stats.unpack_ms is not None and d.stats.unpack_ms >= 0
+
+
+def test_control_lost_reopens_with_backoff_and_keeps_settings():
+    with AravisDriver("Fake_1", roi=(0, 0, 64, 48), frame_rate=30.0, exposure_us=4000) as d:
+        d.start()
+        d.read(2.0)
+        d.cam.get_device().emit("control-lost")
+        with pytest.raises(DeviceGone, match="control lost"):
+            d.read(1.0)
+        assert d.gone and d.stats.disconnects == 1
+        deadline = time.monotonic() + 5
+        frame = None
+        while frame is None and time.monotonic() < deadline:
+            try:
+                frame = d.read(1.0)
+            except DeviceGone:
+                pass
+        assert frame is not None and frame.pixels.shape == (48, 64)
+        assert d.stats.reconnects == 1 and not d.gone
+        assert d.get_control("exposure_us") == pytest.approx(4000)
+
+
+def test_throughput_cap_needs_the_feature():
+    with AravisDriver("Fake_1") as d:
+        assert "throughput_limit_bps" not in d.supported_controls()
+        with pytest.raises(UnsupportedControl, match="does not support 'throughput_limit_bps'"):
+            d.set_control("throughput_limit_bps", 200_000_000)
+    with pytest.raises(UnsupportedControl, match="no DeviceLinkThroughputLimit"):
+        AravisDriver("Fake_1", throughput_limit_bps=200_000_000).open()
+
+
+class UsbCameraView:
+    """The fake camera, seen as a USB3 Vision one (the part Aravis decides by device type)."""
+
+    def __init__(self, cam):
+        self._cam = cam
+        self.usb_modes = []
+        self.bandwidths = []
+
+    def __getattr__(self, name):
+        return getattr(self._cam, name)
+
+    def is_uv_device(self):
+        return True
+
+    def uv_set_usb_mode(self, mode):
+        self.usb_modes.append(mode)
+
+    def uv_is_bandwidth_control_available(self):
+        return True
+
+    def uv_set_bandwidth(self, bps):
+        self.bandwidths.append(bps)
+
+
+def test_usb3_vision_cameras_get_async_transfers_and_the_throughput_cap():
+    views = []
+
+    def factory(device_id):
+        views.append(UsbCameraView(Aravis.Camera.new(device_id)))
+        return views[-1]
+
+    with AravisDriver("Fake_1", camera_factory=factory, throughput_limit_bps=250_000_000) as d:
+        d.start()
+        d.read(2.0)
+        assert d.usb_mode == "async"
+    assert views[0].usb_modes == [Aravis.UvUsbMode.ASYNC]
+    assert views[0].bandwidths == [250_000_000]
+
+
+def test_trigger_modes_set_the_genicam_features():
+    # (the in-process fake stream free-runs whatever the trigger says; the features are real)
+    with AravisDriver("Fake_1", roi=(0, 0, 64, 48)) as d:
+        d.set_control("trigger", "software")
+        assert d.cam.get_string("TriggerMode") == "On" and d.cam.get_string("TriggerSource") == "Software"
+        assert d.get_control("trigger") == "software"
+        d.start()
+        d.software_trigger()
+        assert d.read(2.0).pixels.shape == (48, 64)
+        d.set_control("trigger", "off")
+        assert d.cam.get_string("TriggerMode") == "Off"
+        with pytest.raises(UnsupportedControl, match="off, software or hardware"):
+            d.set_control("trigger", "sometimes")
+
+
+def test_the_service_reports_the_stream_counters(tmp_path):
+    import httpx
+
+    from service.settings import Settings
+    from tests.service.conftest import live, wait_for
+
+    driver = AravisDriver("Fake_1", roi=(0, 0, 256, 256), frame_rate=20.0)
+    settings = Settings(driver="aravis", camera="paper-sim", journal_path=tmp_path / "j.sqlite3", web=False)
+    with live(settings, driver) as server:
+        wait_for(lambda: driver.stream is not None, timeout=10)  # the worker starts the stream
+        driver.stream.push_buffer(Aravis.Buffer.new_allocate(64))  # one short buffer: incomplete
+
+        def counted():
+            h = httpx.get(server.url + "/health", timeout=10).json()["driver"]
+            return h if h["completed"] >= 3 and h["incomplete"] >= 1 else None
+
+        h = wait_for(counted, timeout=20)
+        metrics = httpx.get(server.url + "/metrics", timeout=10).text
+    assert {"completed", "incomplete", "failed", "underruns", "starved", "unpack_ms", "link_mbps"} <= set(h)
+    assert 'fzascan_driver_buffers{outcome="incomplete"}' in metrics
+    assert 'fzascan_driver_buffers{outcome="completed"}' in metrics
