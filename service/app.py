@@ -14,6 +14,7 @@ import json
 import logging
 import secrets
 from collections.abc import AsyncIterator
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -86,6 +87,31 @@ class ServiceContext:
     broadcaster: Broadcaster
     metrics: Metrics
     uploads: UploadPool
+    journal_pool: ThreadPoolExecutor  # journal reads for clients: not asyncio's default pool
+
+
+class ServiceApp(FastAPI):
+    """FastAPI that puts the connection's asyncio transport in the ASGI scope
+    (``fzascan.transport``), so a route can abort a connection whose peer stopped reading: a
+    graceful close waits for the peer to drain the buffer first. Uvicorn's ``send`` is a
+    method of the object that owns the transport (its HTTP cycle or websocket protocol); this
+    runs before any middleware wraps it. Other servers leave it unset."""
+
+    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+        if scope["type"] in ("http", "websocket"):
+            transport = getattr(getattr(send, "__self__", None), "transport", None)
+            if transport is not None and hasattr(transport, "abort"):
+                scope["fzascan.transport"] = transport
+        await super().__call__(scope, receive, send)
+
+
+def server_options(settings: Settings) -> dict[str, Any]:
+    """Keyword arguments for ``uvicorn.Config``/``uvicorn.run`` that bound the server itself."""
+    return {
+        "limit_concurrency": settings.max_connections,
+        "timeout_graceful_shutdown": 5,
+        "ws": "websockets-sansio",
+    }
 
 
 def make_driver(settings: Settings) -> Driver:
@@ -167,7 +193,10 @@ def create_app(settings: Settings, driver: Driver | None = None) -> FastAPI:
             lossless=settings.driver == "replay" and settings.replay_lossless,
         )
         uploads = UploadPool(settings.upload_workers, settings.upload_queue, settings.upload_timeout_s)
-        app.state.ctx = ServiceContext(settings, drv, camera, journal, worker, broadcaster, metrics, uploads)
+        journal_pool = ThreadPoolExecutor(settings.journal_threads, thread_name_prefix="fzascan-journal")
+        app.state.ctx = ServiceContext(
+            settings, drv, camera, journal, worker, broadcaster, metrics, uploads, journal_pool
+        )
         if fleet is not None:
             fleet.start()
         worker.start()
@@ -176,6 +205,7 @@ def create_app(settings: Settings, driver: Driver | None = None) -> FastAPI:
             yield
         finally:
             uploads.close()
+            journal_pool.shutdown(wait=False, cancel_futures=True)
             worker.stop()
             if fleet is not None:
                 fleet.stop()
@@ -183,7 +213,7 @@ def create_app(settings: Settings, driver: Driver | None = None) -> FastAPI:
             journal.close()
             log.info("stopped")
 
-    app = FastAPI(title="fzascan", version="0.1.0", lifespan=lifespan)
+    app = ServiceApp(title="fzascan", version="0.1.0", lifespan=lifespan)
 
     async def authorise(request: Request) -> None:
         token = settings.token

@@ -133,6 +133,17 @@ def build_parser() -> argparse.ArgumentParser:
         help="also discover GigE Vision cameras (broadcasts on every interface)",
     )
     sd.add_argument("--fake", action="store_true", help="include Aravis's fake camera")
+
+    st = sub.add_parser("tail", help="follow results from NATS JetStream as JSON lines")
+    st.add_argument("--nats", required=True, metavar="URL", help="server URL(s), comma-separated")
+    st.add_argument("--stream", default="FZASCAN")
+    st.add_argument("--subject", default="fzascan.*.*.results", help="subject, wildcards allowed")
+    st.add_argument("--after", type=_positive_int, default=0, help="skip results with this id or less")
+    st.add_argument("--new", action="store_true", help="only results published from now on")
+    st.add_argument("--count", type=_positive_int, help="stop after this many results")
+    st.add_argument("--creds", help="credentials file (user/password/token: FZASCAN_NATS_* variables)")
+    st.add_argument("--nkey-seed", help="NKey seed file")
+    st.add_argument("--tls-ca", help="CA bundle of a TLS broker")
     return parser
 
 
@@ -415,7 +426,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
     from service import logs
-    from service.app import create_app
+    from service.app import create_app, server_options
     from service.settings import Settings, format_errors
 
     overrides: dict[str, Any] = {
@@ -452,11 +463,46 @@ def cmd_serve(args: argparse.Namespace) -> int:
             host=settings.host,
             port=settings.port,
             log_config=None,
-            ws="websockets-sansio",
-            timeout_graceful_shutdown=5,
+            **server_options(settings),  # connection limit, websocket implementation, shutdown bound
         )
     except (DriverError, RecordingError, JournalError) as exc:
         raise CliError(str(exc)) from None
+    return 0
+
+
+def cmd_tail(args: argparse.Namespace) -> int:
+    import asyncio
+    import os
+
+    import nats.errors
+
+    from service.fleet import FleetConfig, follow
+
+    config = FleetConfig(
+        servers=tuple(s.strip() for s in args.nats.split(",") if s.strip()),
+        stream=args.stream,
+        subject=args.subject,
+        user=os.environ.get("FZASCAN_NATS_USER"),
+        password=os.environ.get("FZASCAN_NATS_PASSWORD"),
+        token=os.environ.get("FZASCAN_NATS_TOKEN"),
+        creds_file=args.creds,
+        nkey_seed_file=args.nkey_seed,
+        tls_ca_file=args.tls_ca,
+    )
+    shown = 0
+
+    def show(record: dict[str, Any]) -> bool:
+        nonlocal shown
+        print(json.dumps(record), flush=True)
+        shown += 1
+        return args.count is None or shown < args.count
+
+    if args.count == 0:
+        return 0
+    try:
+        asyncio.run(follow(config, args.subject, show, after_id=args.after, new_only=args.new))
+    except (OSError, TimeoutError, nats.errors.Error) as exc:
+        raise CliError(f"tail: {config.scrub(f'{type(exc).__name__}: {exc}')}") from None
     return 0
 
 
@@ -480,6 +526,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return cmd_serve(args)
         if args.command == "calibrate":
             return cmd_calibrate(args)
+        if args.command == "tail":
+            return cmd_tail(args)
 
     except CliError as exc:
         print(f"fzascan: {exc}", file=sys.stderr)

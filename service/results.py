@@ -85,6 +85,53 @@ class Journal:
         latest = self.latest()
         return 0 if latest is None else int(latest["id"])
 
+    # -- outbox cursors: consumers that resume from the journal (the NATS publisher) ----------
+    def _outbox_tables(self) -> None:
+        """Created on first use, so a journal that never had a consumer stays as it was."""
+        self._db.execute(
+            "CREATE TABLE IF NOT EXISTS cursors (name TEXT PRIMARY KEY, last_id INTEGER NOT NULL)"
+        )
+        self._db.execute("CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL)")
+
+    def cursor(self, name: str) -> int:
+        """The last result id consumer ``name`` has durably handed on (0: none yet)."""
+        with self._lock:
+            try:
+                self._outbox_tables()
+                row = self._db.execute("SELECT last_id FROM cursors WHERE name = ?", (name,)).fetchone()
+            except sqlite3.Error as exc:
+                raise JournalError(f"{self.path}: cannot read cursor {name!r}: {exc}") from None
+        return 0 if row is None else int(row[0])
+
+    def set_cursor(self, name: str, last_id: int) -> None:
+        with self._lock:
+            try:
+                self._outbox_tables()
+                self._db.execute(
+                    "INSERT INTO cursors (name, last_id) VALUES (?, ?) "
+                    "ON CONFLICT(name) DO UPDATE SET last_id = excluded.last_id",
+                    (name, int(last_id)),
+                )
+            except sqlite3.Error as exc:
+                raise JournalError(f"{self.path}: cannot write cursor {name!r}: {exc}") from None
+
+    def installation_id(self) -> str:
+        """A random id made once per journal: with a result id it names a result uniquely
+        across kiosks (a new journal restarts result ids, so it gets a new installation id)."""
+        import uuid
+
+        with self._lock:
+            try:
+                self._outbox_tables()
+                self._db.execute(
+                    "INSERT OR IGNORE INTO meta (key, value) VALUES ('installation_id', ?)",
+                    (uuid.uuid4().hex,),
+                )
+                row = self._db.execute("SELECT value FROM meta WHERE key = 'installation_id'").fetchone()
+            except sqlite3.Error as exc:
+                raise JournalError(f"{self.path}: cannot read the installation id: {exc}") from None
+        return str(row[0])
+
     def close(self) -> None:
         with self._lock:
             self._db.close()
@@ -148,6 +195,7 @@ class Broadcaster:
         self.queue_size = queue_size
         self.subscribers: set[Subscriber] = set()
         self.overflows = 0
+        self.refused = 0  # subscriptions refused at max_stream_clients (counted by the routes)
 
     def subscribe(self) -> Subscriber:
         sub = Subscriber(self.queue_size)

@@ -15,9 +15,11 @@ from typing import Annotated, Any
 
 import cv2
 from fastapi import APIRouter, HTTPException, Query, Request, WebSocket, WebSocketDisconnect
+from fastapi import Path as FastPath
 from fastapi.responses import Response, StreamingResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from pydantic import ValidationError
+from pydantic_core import to_json
 from starlette.datastructures import UploadFile
 from starlette.formparsers import MultiPartException, MultiPartParser
 
@@ -29,7 +31,6 @@ from .uploads import UploadRefused, check_declared, sniff
 public = APIRouter()
 api = APIRouter()
 
-SEND_TIMEOUT_S = 5.0  # a streaming client that accepts nothing for this long is dropped
 PREVIEW_SIDE = 512
 UPLOAD_TYPES = {
     "image/png": ".png",
@@ -85,27 +86,40 @@ async def metrics(request: Request) -> Response:
     return Response(generate_latest(c.metrics.registry), media_type=CONTENT_TYPE_LATEST)
 
 
+MAX_ID = 2**63 - 1  # SQLite's INTEGER; a larger id is a client error, never a 500
+
+
+async def in_journal_pool(c: Any, fn: Any, *args: Any) -> Any:
+    """Run a journal call on the journal's own executor: never on the event loop's thread
+    (it waits on the worker's FULL-sync writes) and never on asyncio's default pool, which
+    anything else may fill."""
+    return await asyncio.get_running_loop().run_in_executor(c.journal_pool, fn, *args)
+
+
 @api.get("/results")
 async def results(
     request: Request,
-    after: Annotated[int, Query(ge=0)] = 0,
+    after: Annotated[int, Query(ge=0, le=MAX_ID)] = 0,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
 ) -> dict[str, Any]:
-    rows = ctx(request).journal.after(after, limit)
+    c = ctx(request)
+    rows = await in_journal_pool(c, c.journal.after, after, limit)
     return {"results": rows, "last_id": rows[-1]["id"] if rows else after}
 
 
 @api.get("/results/latest")
 async def latest(request: Request) -> dict[str, Any]:
-    row = ctx(request).journal.latest()
+    c = ctx(request)
+    row = await in_journal_pool(c, c.journal.latest)
     if row is None:
         raise HTTPException(404, "no result yet")
     return row
 
 
 @api.get("/results/{result_id}")
-async def result(request: Request, result_id: int) -> dict[str, Any]:
-    row = ctx(request).journal.get(result_id)
+async def result(request: Request, result_id: Annotated[int, FastPath(ge=0, le=MAX_ID)]) -> dict[str, Any]:
+    c = ctx(request)
+    row = await in_journal_pool(c, c.journal.get, result_id)
     if row is None:
         raise HTTPException(404, f"no result {result_id}")
     return row
@@ -232,90 +246,193 @@ async def latest_focus(request: Request) -> dict[str, Any]:
     return focus
 
 
-async def _stream(request_ctx: Any, after: int) -> Any:
-    """Results after ``after`` from the journal, then live ones; ``None`` ends the stream."""
-    sub = request_ctx.broadcaster.subscribe()
-    try:
-        last = after
-        while True:  # catch up from the journal first; the subscription holds what comes meanwhile
-            rows = await asyncio.to_thread(request_ctx.journal.after, last, 500)
-            for row in rows:
+HEARTBEAT = object()  # what _stream yields when nothing came for heartbeat_s
+OVERFLOW = None  # what _stream yields when the client's queue overflowed
+
+
+def strict_json(row: Any) -> str:
+    """JSON as the REST API writes it (pydantic's encoder): NaN and infinities become null,
+    never the ``NaN`` that ``json.dumps`` writes and ``JSON.parse`` refuses."""
+    return to_json(row, inf_nan_mode="null").decode()
+
+
+async def _stream(c: Any, after: int, sub: Any, heartbeat_s: float | None = None) -> Any:
+    """Results after ``after`` from the journal, then live ones from ``sub``; yields
+    :data:`OVERFLOW` (and ends) when the client overflowed, :data:`HEARTBEAT` after
+    ``heartbeat_s`` without a result."""
+    last = after
+    while True:  # catch up from the journal first; the subscription holds what comes meanwhile
+        rows = await in_journal_pool(c, c.journal.after, last, 500)
+        for row in rows:
+            yield row
+            last = row["id"]
+        if len(rows) < 500:
+            break
+    while True:
+        try:
+            batch = await asyncio.wait_for(sub.next_batch(), heartbeat_s)
+        except TimeoutError:
+            yield HEARTBEAT
+            continue
+        if not batch:
+            yield OVERFLOW
+            return
+        for row in batch:
+            if row.get("id") is None or row["id"] > last:
                 yield row
-                last = row["id"]
-            if len(rows) < 500:
-                break
-        while True:
-            batch = await sub.next_batch()
-            if not batch:
-                yield None  # overflowed
-                return
-            for row in batch:
-                if row.get("id") is None or row["id"] > last:
-                    yield row
-                    if row.get("id") is not None:
-                        last = row["id"]
-    finally:
-        request_ctx.broadcaster.unsubscribe(sub)
+                if row.get("id") is not None:
+                    last = row["id"]
+
+
+def _subscribe(c: Any) -> Any:
+    """A new streaming subscription, or None when ``max_stream_clients`` are connected."""
+    if len(c.broadcaster.subscribers) >= c.settings.max_stream_clients:
+        c.broadcaster.refused += 1
+        return None
+    return c.broadcaster.subscribe()
+
+
+def _abort(scope: Any) -> None:
+    """Drop a connection at once (RST), without flushing what the peer never read: a stalled
+    peer would hold a graceful close forever. The transport is put in the scope by the app's
+    outermost middleware; without it uvicorn's own close timer remains."""
+    transport = scope.get("fzascan.transport")
+    if transport is not None:
+        transport.abort()
 
 
 async def ws_results(websocket: WebSocket, after: int = 0) -> None:
     if not await websocket.app.state.authorise_ws(websocket):
         await websocket.close(code=1008, reason="missing or wrong token")
         return
-    await websocket.accept()
-    sender = asyncio.create_task(_send_results(websocket, max(0, after)))
-    try:
-        # the client sends nothing; reading is how a disconnect is noticed at once, so the
-        # sender does not wait on a dead socket for the next result
-        while True:
-            message = await websocket.receive()
-            if message["type"] == "websocket.disconnect":
-                break
-    except (WebSocketDisconnect, RuntimeError):
-        pass
-    finally:
-        sender.cancel()
-        with contextlib.suppress(asyncio.CancelledError, Exception):
-            await sender
-
-
-async def _send_results(websocket: WebSocket, after: int) -> None:
+    if not 0 <= after <= MAX_ID:
+        await websocket.close(code=1008, reason=f"after must be in 0..{MAX_ID}")  # 403 at the handshake
+        return
     c = websocket.app.state.ctx
+    sub = _subscribe(c)
+    if sub is None:
+        await websocket.close(code=1013, reason="too many streaming clients")  # 403 at the handshake
+        return
     try:
-        async for row in _stream(c, after):
-            if row is None:
-                await websocket.close(
-                    code=1013, reason="client too slow: queue overflowed; reconnect with after"
+        await websocket.accept(subprotocol=getattr(websocket.state, "subprotocol", None))
+        sender = asyncio.create_task(_send_results(websocket, c, after, sub))
+        try:
+            # the client sends nothing; reading is how a disconnect is noticed at once, so the
+            # sender does not wait on a dead socket for the next result
+            while not sender.done():
+                receiver = asyncio.ensure_future(websocket.receive())
+                await asyncio.wait({receiver, sender}, return_when=asyncio.FIRST_COMPLETED)
+                if not receiver.done():
+                    receiver.cancel()
+                    break
+                if receiver.result()["type"] == "websocket.disconnect":
+                    break
+        except (WebSocketDisconnect, RuntimeError):
+            pass
+        finally:
+            sender.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await sender
+    finally:
+        c.broadcaster.unsubscribe(sub)
+
+
+async def _close_or_abort(websocket: WebSocket, c: Any, code: int, reason: str) -> None:
+    """Close with a timeout: a close frame queues behind whatever a stalled client never
+    read, so after ``stream_close_timeout_s`` the connection is aborted instead."""
+    try:
+        await asyncio.wait_for(websocket.close(code=code, reason=reason), c.settings.stream_close_timeout_s)
+    except (TimeoutError, RuntimeError, WebSocketDisconnect):
+        _abort(websocket.scope)
+
+
+async def _send_results(websocket: WebSocket, c: Any, after: int, sub: Any) -> None:
+    timeout_s = c.settings.stream_send_timeout_s
+    stream = _stream(c, after, sub)
+    try:
+        async for row in stream:
+            if row is OVERFLOW:
+                c.broadcaster.unsubscribe(sub)
+                await _close_or_abort(
+                    websocket, c, 1013, "client too slow: queue overflowed; reconnect with after"
                 )
                 return
             try:
                 # a client that stops reading fills the socket; it must not hold its sender forever
-                await asyncio.wait_for(websocket.send_text(json.dumps(row)), SEND_TIMEOUT_S)
+                await asyncio.wait_for(websocket.send_text(strict_json(row)), timeout_s)
             except TimeoutError:
                 c.broadcaster.overflows += 1  # counted with the queue overflows: a dropped slow client
-                await websocket.close(
-                    code=1013, reason="client too slow: send timed out; reconnect with after"
+                c.broadcaster.unsubscribe(sub)
+                await _close_or_abort(
+                    websocket, c, 1013, "client too slow: send timed out; reconnect with after"
                 )
                 return
-    except (WebSocketDisconnect, RuntimeError):
+    except (WebSocketDisconnect, RuntimeError, OSError):
         return
+    finally:
+        await stream.aclose()
+
+
+class _TimedStreamingResponse(StreamingResponse):
+    """A streaming response whose every write must finish within ``send_timeout_s``; a
+    client that stops reading is aborted (``on_timeout`` is told first)."""
+
+    def __init__(self, content: Any, send_timeout_s: float, on_timeout: Any, **kw: Any) -> None:
+        super().__init__(content, **kw)
+        self.send_timeout_s = send_timeout_s
+        self.on_timeout = on_timeout
+
+    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+        async def timed_send(message: Any) -> None:
+            try:
+                await asyncio.wait_for(send(message), self.send_timeout_s)
+            except TimeoutError:
+                self.on_timeout()
+                _abort(scope)
+                raise OSError("client too slow: send timed out") from None
+
+        with contextlib.suppress(OSError):
+            await super().__call__(scope, receive, timed_send)
 
 
 @api.get("/events")
-async def events(request: Request, after: Annotated[int, Query(ge=0)] = 0) -> StreamingResponse:
+async def events(request: Request, after: Annotated[int, Query(ge=0, le=MAX_ID)] = 0) -> Response:
     c = ctx(request)
     header_id = request.headers.get("last-event-id")
-    if header_id and header_id.isdigit():
+    if header_id:
+        if not (header_id.isascii() and header_id.isdigit() and int(header_id) <= MAX_ID):
+            raise HTTPException(400, f"Last-Event-ID must be a result id in 0..{MAX_ID}")
         after = max(after, int(header_id))
+    sub = _subscribe(c)
+    if sub is None:
+        raise HTTPException(503, "too many streaming clients", headers={"Retry-After": "5"})
+
+    def dropped() -> None:
+        c.broadcaster.overflows += 1
+        c.broadcaster.unsubscribe(sub)
 
     async def gen() -> Any:
-        async for row in _stream(c, after):
-            if row is None:
-                yield "event: overflow\ndata: {}\n\n"
-                return
-            yield f"id: {row.get('id')}\ndata: {json.dumps(row)}\n\n"
+        stream = _stream(c, after, sub, heartbeat_s=c.settings.sse_heartbeat_s)
+        try:
+            async for row in stream:
+                if row is OVERFLOW:
+                    yield "event: overflow\ndata: {}\n\n"
+                    return
+                if row is HEARTBEAT:
+                    yield ": heartbeat\n\n"  # an SSE comment: keeps proxies open, finds dead peers
+                    continue
+                yield f"id: {row.get('id')}\ndata: {strict_json(row)}\n\n"
+        finally:
+            await stream.aclose()
+            c.broadcaster.unsubscribe(sub)
 
-    return StreamingResponse(gen(), media_type="text/event-stream", headers={"Cache-Control": "no-store"})
+    return _TimedStreamingResponse(
+        gen(),
+        c.settings.stream_send_timeout_s,
+        dropped,
+        media_type="text/event-stream",
+        headers={"Cache-Control": "no-store"},
+    )
 
 
 __all__ = ["api", "public", "ws_results"]

@@ -90,7 +90,7 @@ class Settings(BaseSettings):
     nats_retention: Literal["limits", "interest", "workqueue"] = "limits"
     nats_max_age_s: float | None = Field(None, gt=0, description="age limit of a stream the service creates")
     nats_duplicate_window_s: float = Field(
-        120.0, gt=0, description="de-duplication window of a created stream"
+        120.0, ge=0.1, description="de-duplication window of a created stream"
     )
     site: str | None = Field(None, description="subject token for the site; default: the host name")
     camera_name: str | None = Field(None, description="subject token for the camera; default: from its id")

@@ -17,7 +17,7 @@ import uvicorn
 from drivers.recording import RecordingWriter
 from pipeline.optics import PRESETS
 from pipeline.sim import Scene, render
-from service.app import create_app
+from service.app import create_app, server_options
 from service.settings import Settings
 
 PAYLOADS = [f"PAY-{i:02d}" for i in range(6)]
@@ -104,6 +104,16 @@ class LiveServer:
 @contextlib.contextmanager
 def live(settings: Settings, driver=None) -> Iterator[LiveServer]:
     with LiveServer(create_app(settings, driver)) as server:
+        yield server
+
+
+@contextlib.contextmanager
+def live_server(settings: Settings, driver=None) -> Iterator[LiveServer]:
+    """Like :func:`live`, with uvicorn bounded as ``fzascan serve`` bounds it."""
+    server = LiveServer(create_app(settings, driver))
+    for name, value in server_options(settings).items():
+        setattr(server.server.config, name, value)
+    with server:
         yield server
 
 

@@ -7,6 +7,10 @@ is named after the attack it repels.
 
 from __future__ import annotations
 
+import asyncio
+import base64
+import json
+import os
 import socket
 import struct
 import threading
@@ -17,10 +21,12 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
+import websockets
 
 from drivers.frame_files import write_frame
 from drivers.recording import read_recording
-from tests.service.conftest import PAYLOADS, health, live, settings_for, wait_for
+from service.results import Journal
+from tests.service.conftest import PAYLOADS, health, live, live_server, settings_for, wait_for
 
 
 # -- helpers: hand-made files whose headers lie -----------------------------------------------
@@ -226,3 +232,184 @@ def test_corrupt_upload_errors_show_no_server_path(upload_server, body, ctype):
     assert r.status_code == 400
     error = r.json()["error"]
     assert "tmp" not in error and "upload." not in error and "/" not in error.replace("8- or 16-bit", "")
+
+
+# == streams =================================================================================
+def fill_journal(path: Path, n: int, pad: int = 4000, **extra) -> None:
+    """A journal that already holds ``n`` results of about ``pad`` bytes each (a backlog a
+    client catches up on: enough to fill any socket buffer at once)."""
+    journal = Journal(path)
+    for i in range(n):
+        journal.append({"codes": [], "distance_mm": 200.0 + i, "pad": "x" * pad, **extra})
+    journal.close()
+
+
+def strict_loads(text: str):
+    def refuse(name):
+        raise ValueError(f"not JSON: {name}")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+def stalled_socket(server, request: bytes) -> socket.socket:
+    """A client that sends ``request`` and then never reads (a tiny receive buffer)."""
+    sock = socket.socket()
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    sock.connect(("127.0.0.1", server.port))
+    sock.sendall(request)
+    return sock
+
+
+def ws_handshake(server, path: str, extra: str = "") -> bytes:
+    key = base64.b64encode(os.urandom(16)).decode()
+    return (
+        f"GET {path} HTTP/1.1\r\nHost: 127.0.0.1:{server.port}\r\nUpgrade: websocket\r\n"
+        f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n{extra}\r\n"
+    ).encode()
+
+
+def open_connections(server) -> int:
+    return len(server.server.server_state.connections)
+
+
+def stream_settings(recording, tmp_path, **kw):
+    return settings_for(
+        recording, tmp_path, replay_fps=0, stream_send_timeout_s=0.5, stream_close_timeout_s=0.5, **kw
+    )
+
+
+def test_stalled_websocket_client_is_unsubscribed_and_aborted(recording, tmp_path):
+    fill_journal(tmp_path / "journal.sqlite3", 400, pad=60_000)
+    with live(stream_settings(recording, tmp_path)) as server:
+        c = ctx_of(server)
+        sock = stalled_socket(server, ws_handshake(server, "/ws/results?after=0"))
+        try:
+            wait_for(lambda: c.broadcaster.overflows >= 1, timeout=10)
+            t0 = time.monotonic()
+            # close frame stuck behind the unread backlog: aborted after the close timeout
+            wait_for(lambda: not c.broadcaster.subscribers and open_connections(server) == 0, timeout=5)
+            assert time.monotonic() - t0 < 3
+        finally:
+            sock.close()
+
+
+def test_stalled_sse_client_is_dropped_within_its_send_timeout(recording, tmp_path):
+    fill_journal(tmp_path / "journal.sqlite3", 400, pad=60_000)
+    with live(stream_settings(recording, tmp_path)) as server:
+        c = ctx_of(server)
+        request = f"GET /events?after=0 HTTP/1.1\r\nHost: 127.0.0.1:{server.port}\r\n\r\n".encode()
+        sock = stalled_socket(server, request)
+        try:
+            wait_for(lambda: c.broadcaster.subscribers, timeout=5)
+            wait_for(lambda: not c.broadcaster.subscribers and open_connections(server) == 0, timeout=5)
+            assert c.broadcaster.overflows >= 1
+        finally:
+            sock.close()
+
+
+def test_idle_sse_stream_gets_heartbeats(recording, tmp_path):
+    with live(settings_for(recording, tmp_path, replay_fps=0, sse_heartbeat_s=0.2)) as server:
+        wait_for(lambda: health(server)["worker"]["state"] == "ended", timeout=60)
+        last = health(server)["last_result_id"]
+        beats = 0
+        with httpx.stream("GET", server.url + f"/events?after={last}", timeout=5) as resp:
+            for line in resp.iter_lines():
+                beats += line.startswith(":")
+                if beats == 3:
+                    break
+    assert beats == 3
+
+
+def test_non_finite_numbers_reach_websocket_and_sse_as_strict_json(recording, tmp_path):
+    fill_journal(tmp_path / "journal.sqlite3", 1, pad=1, sharpness=float("nan"), gain=float("inf"))
+    with live(settings_for(recording, tmp_path, replay_fps=0)) as server:
+
+        async def first_ws() -> str:
+            async with websockets.connect(server.ws_url + "/ws/results?after=0") as ws:
+                return await asyncio.wait_for(ws.recv(), 10)
+
+        ws_row = strict_loads(asyncio.run(first_ws()))
+        with httpx.stream("GET", server.url + "/events?after=0", timeout=10) as resp:
+            data = next(line[6:] for line in resp.iter_lines() if line.startswith("data: "))
+        rest = strict_loads(httpx.get(server.url + "/results/1").text)
+    for row in (ws_row, strict_loads(data), rest):
+        assert row["sharpness"] is None and row["gain"] is None
+
+
+@pytest.mark.parametrize(
+    "path", ["/results?after=100000000000000000000", "/results/100000000000000000000", "/events?after=10**20"]
+)
+def test_huge_result_ids_get_4xx_not_500(upload_server, path):
+    r = httpx.get(upload_server.url + path.replace("10**20", str(10**20)), timeout=10)
+    assert 400 <= r.status_code < 500, r.text
+
+
+def test_huge_last_event_id_gets_400(upload_server):
+    r = httpx.get(upload_server.url + "/events", headers={"last-event-id": str(10**20)}, timeout=10)
+    assert r.status_code == 400
+
+
+def test_websocket_with_a_huge_after_is_refused_at_the_handshake(upload_server):
+    async def status() -> int:
+        try:
+            async with websockets.connect(upload_server.ws_url + f"/ws/results?after={10**20}") as ws:
+                await asyncio.wait_for(ws.recv(), 3)
+        except websockets.InvalidStatus as exc:
+            return exc.response.status_code
+        return 0
+
+    assert asyncio.run(status()) == 403
+
+
+def test_subscriber_flood_beyond_the_cap_is_refused(recording, tmp_path):
+    with live(settings_for(recording, tmp_path, replay_fps=0, max_stream_clients=2)) as server:
+
+        async def flood() -> tuple[int, int]:
+            kept = [await websockets.connect(server.ws_url + "/ws/results?after=0") for _ in range(2)]
+            try:
+                try:
+                    async with websockets.connect(server.ws_url + "/ws/results?after=0") as ws:
+                        await asyncio.wait_for(ws.recv(), 3)
+                    ws_status = 0
+                except websockets.InvalidStatus as exc:
+                    ws_status = exc.response.status_code
+                async with httpx.AsyncClient() as client:
+                    sse = await client.get(server.url + "/events?after=0", timeout=5)
+                return ws_status, sse.status_code
+            finally:
+                for ws in kept:
+                    await ws.close()
+
+        ws_status, sse_status = asyncio.run(flood())
+    assert ws_status == 403 and sse_status == 503
+
+
+def test_saturated_default_thread_pool_does_not_starve_new_streams(recording, tmp_path):
+    fill_journal(tmp_path / "journal.sqlite3", 3, pad=10)
+    with live(settings_for(recording, tmp_path, replay_fps=0)) as server:
+        loop = ctx_of(server).broadcaster.loop
+        release = threading.Event()
+        # whatever else fills asyncio's default executor (here: 32 blocked jobs)
+        for _ in range(32):
+            loop.call_soon_threadsafe(loop.run_in_executor, None, release.wait, 30)
+        try:
+            t0 = time.monotonic()
+            with httpx.stream("GET", server.url + "/events?after=0", timeout=10) as resp:
+                next(line for line in resp.iter_lines() if line.startswith("data: "))
+            sse_first_s = time.monotonic() - t0
+            r = httpx.get(server.url + "/results?after=0", timeout=10)
+        finally:
+            release.set()
+    assert sse_first_s < 3 and r.status_code == 200
+
+
+def test_more_connections_than_the_limit_get_503(recording, tmp_path):
+    with live_server(settings_for(recording, tmp_path, replay_fps=0, max_connections=4)) as server:
+        held = [stalled_socket(server, ws_handshake(server, "/ws/results?after=0")) for _ in range(4)]
+        try:
+            wait_for(lambda: open_connections(server) >= 4, timeout=5)
+            r = httpx.get(server.url + "/results", timeout=5)
+        finally:
+            for sock in held:
+                sock.close()
+    assert r.status_code == 503

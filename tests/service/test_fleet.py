@@ -1,0 +1,421 @@
+"""Results to NATS JetStream, against a real ``nats-server -js`` on 127.0.0.1.
+
+The broker runs in a temporary store directory on a free port, started (and killed, and
+restarted on the same port and store) by the fixture; the service is a real uvicorn.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+from service.fleet import CURSOR, FleetConfig, FleetPublisher, redact_url, results_subject, subject_token
+from service.results import Journal
+from service.settings import Settings
+from tests.service.conftest import PAYLOADS, health, live, settings_for, wait_for
+
+nats = pytest.importorskip("nats")
+ROOT = Path(__file__).resolve().parents[2]
+NATS_SERVER = shutil.which("nats-server") or shutil.which("nats-server", path="/usr/sbin:/usr/local/bin")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class Broker:
+    """One ``nats-server -js`` process on loopback; ``kill`` and ``start`` keep port and store."""
+
+    def __init__(self, store: Path, *extra: str) -> None:
+        self.port = free_port()
+        self.store = store
+        self.extra = extra
+        self.proc: subprocess.Popen[bytes] | None = None
+
+    @property
+    def url(self) -> str:
+        return f"nats://127.0.0.1:{self.port}"
+
+    def start(self) -> Broker:
+        assert NATS_SERVER is not None
+        self.proc = subprocess.Popen(
+            [
+                NATS_SERVER,
+                "-js",
+                "-a",
+                "127.0.0.1",
+                "-p",
+                str(self.port),
+                "-sd",
+                str(self.store),
+                *self.extra,
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        deadline = time.monotonic() + 15
+        while True:
+            try:
+                with socket.create_connection(("127.0.0.1", self.port), timeout=0.5) as s:
+                    if s.recv(4).startswith(b"INFO"):
+                        return self
+            except OSError:
+                pass
+            if time.monotonic() > deadline or self.proc.poll() is not None:
+                raise RuntimeError("nats-server did not start")
+            time.sleep(0.05)
+
+    def kill(self) -> None:
+        """SIGKILL: the broker gets no chance to say goodbye."""
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGKILL)
+            self.proc.wait(10)
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.kill()
+
+
+@pytest.fixture
+def broker(tmp_path):
+    if NATS_SERVER is None:
+        pytest.skip("nats-server is not installed (.ci/setup installs Debian's)")
+    b = Broker(tmp_path / "nats-store").start()
+    try:
+        yield b
+    finally:
+        b.stop()
+
+
+def stream_messages(url: str, stream: str = "FZASCAN", **auth) -> list[tuple[str, dict, dict]]:
+    """Every message stored in ``stream``: (subject, headers, record), in stream order."""
+
+    async def read() -> list[tuple[str, dict, dict]]:
+        nc = await nats.connect(url, **auth)
+        try:
+            js = nc.jetstream()
+            info = await js.stream_info(stream)
+            out = []
+            for seq in range(info.state.first_seq, info.state.last_seq + 1):
+                msg = await js.get_msg(stream, seq)
+                out.append((msg.subject, dict(msg.headers or {}), json.loads(msg.data)))
+            return out
+        finally:
+            await nc.close()
+
+    return asyncio.run(read())
+
+
+def stream_config(url: str, stream: str = "FZASCAN"):
+    async def read():
+        nc = await nats.connect(url)
+        try:
+            return (await nc.jetstream().stream_info(stream)).config
+        finally:
+            await nc.close()
+
+    return asyncio.run(read())
+
+
+def publisher(journal: Journal, url: str, **kw) -> FleetPublisher:
+    cfg = {
+        "servers": (url,),
+        "stream": "FZASCAN",
+        "subject": results_subject("test-site", "cam"),
+        "reconnect_wait_s": 0.2,
+        "ack_timeout_s": 1.0,
+    }
+    cfg.update(kw)
+    return FleetPublisher(journal, FleetConfig(**cfg))
+
+
+def fill(journal: Journal, n: int, fleet: FleetPublisher | None = None) -> list[int]:
+    ids = []
+    for i in range(n):
+        ids.append(journal.append({"codes": [], "n": i})["id"])
+        if fleet is not None:
+            fleet.notify()
+    return ids
+
+
+# -- subjects and secrets -------------------------------------------------------------------
+def test_subject_tokens_cannot_add_levels_or_wildcards():
+    assert subject_token("kiosk 7.north") == "kiosk-7-north"
+    assert subject_token("a.b*c>d/e#f+g") == "a-b-c-d-e-f-g"
+    assert subject_token("replay:/tmp/rec") == "replay-tmp-rec"
+    assert subject_token("...") == "unknown" and subject_token("Fake_1") == "Fake_1"
+    assert results_subject("site.a", "cam>") == "fzascan.site-a.cam.results"
+
+
+def test_urls_and_errors_lose_their_credentials():
+    assert redact_url("nats://fz:hunter2@broker:4222") == "nats://***@broker:4222"
+    cfg = FleetConfig(
+        servers=("nats://x",), stream="S", subject="s", user="fz", password="pw-SECRET", token="tk-SECRET"
+    )
+    assert "SECRET" not in cfg.scrub("auth failed for pw-SECRET / tk-SECRET at nats://fz:pw-SECRET@h")
+    assert "SECRET" not in repr(cfg)
+
+
+def test_nats_settings_are_checked(tmp_path, recording):
+    with pytest.raises(ValueError, match="nats_user and nats_password"):
+        settings_for(recording, tmp_path, nats_url="nats://127.0.0.1:1", nats_user="fz")
+    with pytest.raises(ValueError, match="nats_creds"):
+        settings_for(recording, tmp_path, nats_url="nats://127.0.0.1:1", nats_creds=tmp_path / "none.creds")
+    with pytest.raises(ValueError, match="stream name"):
+        settings_for(recording, tmp_path, nats_url="nats://127.0.0.1:1", nats_stream="A.B")
+    assert settings_for(recording, tmp_path).nats_url is None  # off by default
+
+
+# -- the service end to end -----------------------------------------------------------------
+def fleet_settings(recording: Path, tmp_path: Path, url: str, **kw) -> Settings:
+    base = {
+        "nats_url": url,
+        "site": "kiosk 7.north",
+        "nats_reconnect_wait_s": 0.2,
+        "nats_ack_timeout_s": 1.0,
+        "replay_lossless": True,
+        "replay_fps": 0,
+        "accumulate_frames": 1,
+    }
+    base.update(kw)
+    return settings_for(recording, tmp_path, **base)
+
+
+def done(server, results: int) -> dict | None:
+    """Health once ``results`` are journaled and every one is acknowledged."""
+    h = health(server)
+    return h if h["last_result_id"] == results and h["fleet"]["lag_results"] == 0 else None
+
+
+def test_every_result_reaches_the_stream_once_in_order_and_a_restart_resumes(recording, tmp_path, broker):
+    settings = fleet_settings(recording, tmp_path, broker.url)
+    subject = f"fzascan.kiosk-7-north.{subject_token('replay:' + str(recording))}.results"
+    with live(settings) as server:
+        h = wait_for(lambda: done(server, len(PAYLOADS)), timeout=90)
+        metrics = httpx.get(server.url + "/metrics", timeout=10).text
+    assert h["fleet"]["state"] == "connected" and h["fleet"]["subject"] == subject
+    assert h["fleet"]["published"] == len(PAYLOADS) and h["fleet"]["duplicates"] == 0
+    assert "fzascan_nats_connected 1.0" in metrics and "fzascan_nats_publish_lag_results 0.0" in metrics
+
+    stored = stream_messages(broker.url)
+    installation = Journal(settings.journal_path).installation_id()
+    assert [r["id"] for _, _, r in stored] == list(range(1, len(PAYLOADS) + 1))
+    rows = Journal(settings.journal_path).after(0, 1000)  # what REST and the websocket send
+    assert [r for _, _, r in stored] == rows
+    assert [[c["text"] for c in r["codes"]] for _, _, r in stored] == [[p] for p in PAYLOADS]
+    assert all(s == subject and h["Nats-Msg-Id"] == f"{installation}:{r['id']}" for s, h, r in stored)
+    config = stream_config(broker.url)
+    assert config.subjects == ["fzascan.>"] and config.storage == "file" and config.retention == "limits"
+    assert Journal(settings.journal_path).cursor(CURSOR) == len(PAYLOADS)
+
+    # restarted: the replay scans the recording again; only the new results are sent
+    with live(settings) as server:
+        h = wait_for(lambda: done(server, 2 * len(PAYLOADS)), timeout=90)
+    assert h["fleet"]["cursor"] == 2 * len(PAYLOADS)
+    assert h["fleet"]["published"] == len(PAYLOADS) and h["fleet"]["duplicates"] == 0
+    assert [r["id"] for _, _, r in stream_messages(broker.url)] == list(range(1, 2 * len(PAYLOADS) + 1))
+
+    # an operator's first check: fzascan tail prints them as JSON lines, --after like the websocket
+    out = subprocess.run(
+        [sys.executable, "-m", "service.cli", "tail", "--nats", broker.url, "--after", "9", "--count", "3"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=ROOT,
+        check=True,
+    )
+    assert [json.loads(line)["id"] for line in out.stdout.splitlines()] == [10, 11, 12]
+
+
+def test_broker_killed_mid_stream_the_worker_keeps_its_rate_and_nothing_is_lost(recording, tmp_path, broker):
+    # a live replay at a fixed rate the worker easily keeps; results are counted in equal
+    # windows with the broker up and down
+    settings = fleet_settings(recording, tmp_path, broker.url, replay_fps=2.0, replay_loop=True)
+    window_s = 5.0
+
+    def journaled(server) -> int:
+        return health(server)["last_result_id"]
+
+    with live(settings) as server:
+        wait_for(lambda: journaled(server) >= 2, timeout=60)
+        t0, n0 = time.monotonic(), journaled(server)
+        time.sleep(window_s)
+        up = (journaled(server) - n0) / (time.monotonic() - t0)
+        acked_before = health(server)["fleet"]["cursor"]
+        broker.kill()
+        wait_for(lambda: health(server)["fleet"]["state"] in ("disconnected", "error"), timeout=10)
+        t1, n1 = time.monotonic(), journaled(server)
+        time.sleep(window_s)
+        down = (journaled(server) - n1) / (time.monotonic() - t1)
+        during = health(server)
+        broker.start()
+        wait_for(
+            lambda: (h := health(server))["fleet"]["state"] == "connected" and h["fleet"]["lag_results"] == 0
+        )
+        after = health(server)
+    assert acked_before >= 2 and up > 1.0
+    assert down >= 0.75 * up, (up, down)  # the worker did not wait for the broker
+    assert during["fleet"]["lag_results"] >= 5 and during["worker"]["frames_dropped"] == 0
+    assert after["fleet"]["reconnects"] >= 1 and after["fleet"]["cursor"] >= n1 + 5
+    cursor = Journal(settings.journal_path).cursor(CURSOR)  # saved when the service stopped
+    ids = [r["id"] for _, _, r in stream_messages(broker.url)]
+    assert cursor >= after["fleet"]["cursor"] and ids == list(range(1, cursor + 1))  # all, once, in order
+
+
+# -- the publisher on its own ---------------------------------------------------------------
+def test_publisher_survives_repeated_kills_without_loss_or_duplicates(tmp_path, broker):
+    journal = Journal(tmp_path / "j.sqlite3")
+    fleet = publisher(journal, broker.url)
+    fleet.start()
+    stop = threading.Event()
+
+    def produce() -> None:  # results keep coming at about 100 a second, whatever the broker does
+        while not stop.is_set():
+            fill(journal, 1, fleet)
+            time.sleep(0.01)
+
+    producer = threading.Thread(target=produce)
+    producer.start()
+    try:
+        for _ in range(3):
+            target = fleet.state.published + 20  # publishing again after the last restart
+            wait_for(lambda t=target: fleet.state.published >= t, timeout=20)
+            broker.kill()
+            time.sleep(1.0)
+            broker.start()
+        time.sleep(0.5)
+    finally:
+        stop.set()
+        producer.join()
+    wait_for(lambda: fleet.lag()[0] == 0, timeout=30)
+    fleet.stop()
+    last = journal.last_id()
+    ids = [r["id"] for _, _, r in stream_messages(broker.url)]
+    assert ids == list(range(1, last + 1)) and last > 150
+    assert fleet.state.reconnects >= 3 and journal.cursor(CURSOR) == last
+
+
+def test_restart_publishes_only_after_the_cursor(tmp_path, broker):
+    journal = Journal(tmp_path / "j.sqlite3")
+    fleet = publisher(journal, broker.url)
+    fill(journal, 10)
+    fleet.start()
+    wait_for(lambda: fleet.lag()[0] == 0)
+    fleet.stop()
+    assert journal.cursor(CURSOR) == 10
+    fill(journal, 5)  # journaled while the service was down
+    again = publisher(journal, broker.url)
+    assert again.state.cursor == 10
+    again.start()
+    wait_for(lambda: again.lag()[0] == 0)
+    again.stop()
+    assert again.state.published == 5 and again.state.duplicates == 0  # nothing sent twice
+    assert [r["id"] for _, _, r in stream_messages(broker.url)] == list(range(1, 16))
+
+
+def test_acknowledgement_lost_is_not_stored_twice_even_outside_the_duplicate_window(tmp_path, broker):
+    # the cursor lags what the stream holds (a crash before the cursor was saved); with a
+    # 100 ms duplicate window (the least JetStream takes) only the subject's last message can tell what is already stored
+    journal = Journal(tmp_path / "j.sqlite3")
+    fill(journal, 8)
+    first = publisher(journal, broker.url, duplicate_window_s=0.1)
+    first.start()
+    wait_for(lambda: first.lag()[0] == 0)
+    first.stop()
+    journal.set_cursor(CURSOR, 3)
+    time.sleep(0.3)  # past the window: JetStream no longer knows these ids
+    again = publisher(journal, broker.url)
+    again.start()
+    fill(journal, 2, again)
+    wait_for(lambda: again.lag()[0] == 0)
+    again.stop()
+    assert [r["id"] for _, _, r in stream_messages(broker.url)] == list(range(1, 11))
+    assert again.state.published == 2
+
+
+def test_an_operator_created_stream_is_used_as_it_is(tmp_path, broker):
+    async def create() -> None:
+        from nats.js import api
+
+        nc = await nats.connect(broker.url)
+        js = nc.jetstream()
+        await js.add_stream(
+            name="PAYMENTS", subjects=["fzascan.shop-1.>"], storage=api.StorageType.MEMORY, max_msgs=1000
+        )
+        await nc.close()
+
+    asyncio.run(create())
+    journal = Journal(tmp_path / "j.sqlite3")
+    fill(journal, 4)
+    fleet = publisher(journal, broker.url, stream="PAYMENTS", subject=results_subject("shop-1", "cam"))
+    fleet.start()
+    wait_for(lambda: fleet.lag()[0] == 0)
+    fleet.stop()
+    config = stream_config(broker.url, "PAYMENTS")
+    assert config.subjects == ["fzascan.shop-1.>"] and config.storage == "memory"  # untouched
+    assert not fleet.state.stream_created
+    assert [r["id"] for _, _, r in stream_messages(broker.url, "PAYMENTS")] == [1, 2, 3, 4]
+
+
+def test_credentials_are_used_and_kept_out_of_logs_and_health(tmp_path, caplog):
+    if NATS_SERVER is None:
+        pytest.skip("nats-server is not installed")
+    secret = "s3cret-Pa55word"
+    b = Broker(tmp_path / "store", "--user", "kiosk", "--pass", secret).start()
+    try:
+        journal = Journal(tmp_path / "j.sqlite3")
+        fill(journal, 3)
+        caplog.set_level(logging.DEBUG)
+        wrong = publisher(journal, f"nats://kiosk:wrong-{secret}@127.0.0.1:{b.port}")
+        wrong.start()
+        wait_for(lambda: wrong.state.last_error is not None, timeout=15)
+        wrong_health = json.dumps(wrong.health())
+        wrong.stop()
+        assert wrong.state.published == 0 and "uthoriz" in (wrong.state.last_error or "")
+
+        right = publisher(journal, b.url, user="kiosk", password=secret)
+        right.start()
+        wait_for(lambda: right.lag()[0] == 0, timeout=15)
+        right_health = json.dumps(right.health())
+        right.stop()
+        assert [r["id"] for _, _, r in stream_messages(b.url, user="kiosk", password=secret)] == [1, 2, 3]
+    finally:
+        b.stop()
+    logged = caplog.text
+    assert secret not in logged and secret not in wrong_health and secret not in right_health
+    assert "127.0.0.1" in logged  # the logs still say where it publishes
+
+
+def test_no_broker_at_all_costs_the_worker_nothing(tmp_path):
+    # a URL where nothing listens: notify returns at once, results pile up in the journal
+    journal = Journal(tmp_path / "j.sqlite3")
+    fleet = publisher(journal, f"nats://127.0.0.1:{free_port()}")
+    fleet.start()
+    try:
+        t = time.perf_counter()
+        fill(journal, 200, fleet)
+        per_result_s = (time.perf_counter() - t) / 200
+        time.sleep(0.5)
+        h = fleet.health()
+    finally:
+        fleet.stop()
+    assert h["state"] in ("connecting", "disconnected") and h["lag_results"] == 200 and h["cursor"] == 0
+    assert per_result_s < 0.05  # a journal append plus a wake-up, never a network wait
