@@ -475,6 +475,7 @@ def analyse(
                 "latency_ms": rec.get("latency_ms"),
                 "scan_ms": (rec.get("timings_ms") or {}).get("total"),
                 "timings_ms": rec.get("timings_ms") or {},
+                "path": str((rec.get("live") or {}).get("path", "scan")),
                 "id": rec.get("id"),
             }
         )
@@ -559,6 +560,9 @@ def analyse(
     else:
         server_cores = machine_cores = math.nan
     stages = sorted({k for m in msgs for k in m["timings_ms"]})
+    paths: dict[str, list[dict[str, Any]]] = {}
+    for m in msgs:
+        paths.setdefault(m["path"], []).append(m)
     return {
         "results_received": len(msgs),
         "results_live": len(live),
@@ -607,6 +611,17 @@ def analyse(
         },
         "scan_ms_median": {
             s: _median([m["timings_ms"][s] for m in msgs if s in m["timings_ms"]]) for s in stages
+        },
+        "scan_stage_results_pct": {
+            s: 100.0 * sum(s in m["timings_ms"] for m in msgs) / len(msgs) for s in stages
+        },
+        "paths": {
+            p: {
+                "results": len(ms),
+                "in_view": sum(bool(truths[m["index"]].get("codes")) for m in ms),
+                "scan_ms_median": _median([m["scan_ms"] for m in ms if m["scan_ms"] is not None]),
+            }
+            for p, ms in sorted(paths.items(), key=lambda kv: -len(kv[1]))
         },
         "server_cpu_cores": server_cores,
         "machine_cpu_cores_busy": machine_cores,
@@ -760,8 +775,10 @@ def table_lines(results: dict[str, Any]) -> list[str]:
             f"| {label}: codes missed / decoded wrong | {r['codes_missed']} / {r['decoded_wrong']} | 0 / 0 |",
             f"| {label}: server CPU (whole machine busy) | {_f(r['server_cpu_cores'], '.2f')} cores "
             f"({_f(r['machine_cpu_cores_busy'], '.2f')} of {os.cpu_count()}) | both cores |",
-            f"| {label}: scan time per result, median | {_f(r['scan_ms_median'].get('total'), unit=' ms')} "
-            f"({_stages_text(r['scan_ms_median'])}) | |",
+            f"| {label}: scan time per result, median (by path: median x results) | "
+            f"{_f(r['scan_ms_median'].get('total'), unit=' ms')} ("
+            + ", ".join(f"{p} {_f(v['scan_ms_median'])} x {v['results']}" for p, v in r["paths"].items())
+            + ") | |",
         ]
     c = results.get("cold_scan")
     if c:
@@ -791,11 +808,13 @@ def report_lines(results: dict[str, Any]) -> list[str]:
     for label, r in results["recordings"].items():
         if "error" in r:
             continue
+        lead = r["client_connected_after_first_capture_s"]
         if r["latency_source"] != "frame.captured_s":
             notes.append(f"{label}: * results carry no `frame.captured_s`: {r['clock']}")
         notes.append(
             f"{label}: load average {r['loadavg_start_end'][0]:.1f} -> {r['loadavg_start_end'][1]:.1f}; "
-            f"client connected {r['client_connected_after_first_capture_s']:+.2f} s after the first capture; "
+            f"server start to first capture {r['server_start_to_first_capture_s']:.1f} s; client connected "
+            f"{abs(lead):.2f} s {'after' if lead > 0 else 'before'} the first capture; "
             f"statuses seen {', '.join(r['statuses_seen'])}; {r['end_reason']}"
         )
     if notes:
