@@ -79,6 +79,20 @@ class Settings(BaseSettings):
     upload_workers: int = Field(2, ge=1, le=64, description="upload scans at a time, each in its own process")
     upload_queue: int = Field(2, ge=0, le=1000, description="uploads waiting for a worker; more get 503")
     upload_timeout_s: float = Field(20.0, gt=0, le=3600, description="time budget of one upload scan")
+    max_connections: int = Field(
+        128, ge=4, le=100_000, description="open connections uvicorn serves; more get 503"
+    )
+    max_stream_clients: int = Field(
+        64, ge=1, le=100_000, description="websocket + SSE subscribers; more are refused"
+    )
+    stream_send_timeout_s: float = Field(
+        5.0, gt=0, le=600, description="a streaming client that takes nothing for this long is dropped"
+    )
+    stream_close_timeout_s: float = Field(
+        2.0, gt=0, le=600, description="a dropped client's close handshake; then the connection is aborted"
+    )
+    sse_heartbeat_s: float = Field(15.0, gt=0, le=3600, description="SSE comment sent after this long idle")
+    journal_threads: int = Field(4, ge=1, le=64, description="threads reading the journal for clients")
 
     # -- fleet: every journaled result to NATS JetStream (service/fleet.py); off without a URL --
     nats_url: str | None = Field(
