@@ -12,7 +12,6 @@ import contextlib
 import dataclasses
 import json
 import logging
-import secrets
 from collections.abc import AsyncIterator
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -27,6 +26,14 @@ from drivers.base import Driver
 from pipeline.optics import CameraModel, get_camera
 
 from .results import Broadcaster, Journal
+from .security import (
+    SUBPROTOCOL,
+    HostOriginGuard,
+    default_hosts,
+    install_log_scrubber,
+    same_secret,
+    subprotocol_token,
+)
 from .settings import Settings
 from .uploads import UploadPool
 from .worker import Worker
@@ -153,6 +160,7 @@ def create_app(settings: Settings, driver: Driver | None = None) -> FastAPI:
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        install_log_scrubber()  # after uvicorn has configured its loggers
         drv = driver if driver is not None else make_driver(settings)
         camera = resolve_camera(settings, drv)
         journal = Journal(settings.journal_path)
@@ -220,17 +228,26 @@ def create_app(settings: Settings, driver: Driver | None = None) -> FastAPI:
         if token is None:
             return
         header = request.headers.get("authorization", "")
-        if not secrets.compare_digest(header.encode(), f"Bearer {token.get_secret_value()}".encode()):
+        if not same_secret(header, f"Bearer {token.get_secret_value()}"):
             raise HTTPException(status_code=401, detail="missing or wrong bearer token")
 
     async def authorise_ws(websocket: WebSocket) -> bool:
         token = settings.token
         if token is None:
+        """Token from ``Authorization``, the ``fzascan.bearer.`` subprotocol (browsers) or, for
+        old clients, ``?token=`` (scrubbed from the logs); the subprotocol to answer with."""
+        offered = [p.strip() for p in websocket.headers.get("sec-websocket-protocol", "").split(",")]
+        websocket.state.subprotocol = SUBPROTOCOL if SUBPROTOCOL in offered else None
             return True
-        header = websocket.headers.get("authorization", "")
-        query = websocket.query_params.get("token", "")
         expected = token.get_secret_value()
-        return secrets.compare_digest(header, f"Bearer {expected}") or secrets.compare_digest(query, expected)
+        header = websocket.headers.get("authorization", "")
+        offered_token = subprotocol_token(offered)
+        query = websocket.query_params.get("token")
+        return (
+            same_secret(header, f"Bearer {expected}")
+            or (offered_token is not None and same_secret(offered_token, expected))
+            or (query is not None and same_secret(query, expected))
+        )
 
     from . import routes
 
@@ -245,4 +262,9 @@ def create_app(settings: Settings, driver: Driver | None = None) -> FastAPI:
 
     if settings.web:
         app.mount("/", StaticFiles(directory=WEB_DIR, html=True), name="web")
+    app.add_middleware(
+        HostOriginGuard,
+        hosts=settings.allowed_hosts or default_hosts(settings.host),
+        origins=settings.allowed_origins,
+    )
     return app

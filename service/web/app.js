@@ -66,12 +66,20 @@
     refreshPreview();
   }
 
+  function base64url(text) {
+    const bytes = new TextEncoder().encode(text);
+    let bin = "";
+    bytes.forEach((b) => { bin += String.fromCharCode(b); });
+    return btoa(bin).replace(/\+/g, "-").replace(/\//g, "_").replace(/=+$/, "");
+  }
+
   function connect() {
     const proto = location.protocol === "https:" ? "wss:" : "ws:";
-    let url = proto + "//" + location.host + "/ws/results?after=" + lastId;
-    if (token) url += "&token=" + encodeURIComponent(token);
+    const url = proto + "//" + location.host + "/ws/results?after=" + lastId;
+    // the token travels as a subprotocol, never in the URL (URLs end up in access logs)
+    const protocols = token ? ["fzascan", "fzascan.bearer." + base64url(token)] : ["fzascan"];
     setConn("connecting", "connecting…");
-    const ws = new WebSocket(url);
+    const ws = new WebSocket(url, protocols);
     ws.onopen = () => { retry = 500; setConn("open", "live"); };
     ws.onmessage = (ev) => show(JSON.parse(ev.data));
     ws.onclose = (ev) => {

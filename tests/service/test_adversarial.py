@@ -9,10 +9,13 @@ from __future__ import annotations
 
 import asyncio
 import base64
+import contextlib
 import json
+import logging
 import os
 import socket
 import struct
+import subprocess
 import threading
 import time
 import zlib
@@ -27,6 +30,9 @@ from drivers.frame_files import write_frame
 from drivers.recording import read_recording
 from service.results import Journal
 from tests.service.conftest import PAYLOADS, health, live, live_server, settings_for, wait_for
+from tests.service.test_kiosk import CHROMIUM, FLAGS
+
+KIOSK_FLAGS = [CHROMIUM, *FLAGS]
 
 
 # -- helpers: hand-made files whose headers lie -----------------------------------------------
@@ -413,3 +419,130 @@ def test_more_connections_than_the_limit_get_503(recording, tmp_path):
             for sock in held:
                 sock.close()
     assert r.status_code == 503
+
+
+# == authentication and origin ===============================================================
+TOKEN = "s3cret-token-0123456789"
+
+
+class LogCapture(logging.Handler):
+    def __init__(self) -> None:
+        super().__init__(logging.DEBUG)
+        self.lines: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.lines.append(record.getMessage())
+
+
+@contextlib.contextmanager
+def uvicorn_logs():
+    """Every line uvicorn and the service log while inside (access logs included)."""
+    capture = LogCapture()
+    names = ("uvicorn.access", "uvicorn.error", "fzascan", "")
+    loggers = [logging.getLogger(n) for n in names]
+    levels = [lg.level for lg in loggers]
+    for lg in loggers[:3]:
+        lg.setLevel(logging.INFO)
+        lg.addHandler(capture)
+    try:
+        yield capture
+    finally:
+        for lg, level in zip(loggers, levels, strict=True):
+            lg.setLevel(level)
+            lg.removeHandler(capture)
+
+
+def bearer_subprotocols(token: str) -> list[str]:
+    encoded = base64.urlsafe_b64encode(token.encode()).decode().rstrip("=")
+    return ["fzascan", f"fzascan.bearer.{encoded}"]
+
+
+async def ws_status(url: str, **kw) -> int:
+    """101 when the websocket opened (and gave a first message), else the refusal's status."""
+    try:
+        async with websockets.connect(url, **kw) as ws:
+            await asyncio.wait_for(ws.recv(), 20)
+            return 101
+    except websockets.InvalidStatus as exc:
+        return exc.response.status_code
+
+
+def test_query_string_token_never_reaches_the_logs(recording, tmp_path):
+    with live(settings_for(recording, tmp_path, replay_fps=0, token=TOKEN)) as server, uvicorn_logs() as logs:
+        httpx.get(server.url + f"/results?token={TOKEN}", timeout=5)
+        assert asyncio.run(ws_status(server.ws_url + f"/ws/results?after=0&token={TOKEN}")) == 101
+        time.sleep(0.2)
+    assert any("/ws/results" in line for line in logs.lines)  # the lines were logged ...
+    assert not any(TOKEN in line for line in logs.lines)  # ... without the token
+
+
+def test_browser_token_as_websocket_subprotocol_opens_the_stream(recording, tmp_path):
+    with live(settings_for(recording, tmp_path, replay_fps=0, token=TOKEN)) as server:
+        url = server.ws_url + "/ws/results?after=0"
+        ok = asyncio.run(ws_status(url, subprotocols=bearer_subprotocols(TOKEN)))
+        wrong = asyncio.run(ws_status(url, subprotocols=bearer_subprotocols(TOKEN + "x")))
+    assert (ok, wrong) == (101, 403)
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="chromium not installed")
+def test_kiosk_page_with_a_token_keeps_it_out_of_the_logs(recording, tmp_path):
+    with (
+        live(settings_for(recording, tmp_path, replay_fps=3.0, token=TOKEN)) as server,
+        uvicorn_logs() as logs,
+    ):
+        auth = {"Authorization": f"Bearer {TOKEN}"}
+        wait_for(
+            lambda: httpx.get(server.url + "/results/latest", headers=auth).status_code == 200, timeout=60
+        )
+        dom = subprocess.run(
+            [
+                *KIOSK_FLAGS,
+                f"--user-data-dir={tmp_path / 'profile'}",
+                "--dump-dom",
+                server.url + f"/#token={TOKEN}",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=90,
+        ).stdout
+    assert 'class="conn conn-open"' in dom and 'id="payload" class="payload">PAY-' in dom
+    assert any("/ws/results" in line for line in logs.lines)
+    assert not any(TOKEN in line for line in logs.lines)
+
+
+def test_non_ascii_token_gets_401_not_500(recording, tmp_path):
+    with live(settings_for(recording, tmp_path, replay_fps=0, token=TOKEN)) as server:
+        r = httpx.get(
+            server.url + "/results", headers={"authorization": "Bearer s3cr\xe9t".encode("latin-1")}
+        )
+        url = server.ws_url + "/ws/results?after=0"
+        query = asyncio.run(ws_status(url + "&token=%C3%A9t%C3%A9"))
+        header = asyncio.run(ws_status(url, additional_headers={"authorization": "Bearer \xe9t\xe9"}))
+    assert r.status_code == 401 and query == 403 and header == 403
+
+
+@pytest.mark.parametrize("method", ["GET /results", "POST /scan", "GET /health"])
+def test_dns_rebinding_host_is_refused_without_a_token(upload_server, frame_png, method):
+    verb, path = method.split()
+    r = httpx.request(
+        verb,
+        upload_server.url + path,
+        headers={"host": f"evil.example:{upload_server.port}"},
+        content=frame_png,
+    )
+    assert r.status_code == 400 and r.json()["error"] == "host not allowed"
+
+
+def test_cross_site_page_cannot_read_the_stream_or_start_scans(upload_server, frame_png):
+    evil = {"origin": "http://evil.example"}
+    own = {"origin": f"http://127.0.0.1:{upload_server.port}"}
+    # a cross-site fetch without a content type is a "simple request": no preflight
+    scan = httpx.post(
+        upload_server.url + "/scan", content=frame_png, headers={**evil, "content-type": "text/plain"}
+    )
+    read = httpx.get(upload_server.url + "/results", headers=evil)
+    url = upload_server.ws_url + "/ws/results?after=0"
+    ws_evil = asyncio.run(ws_status(url, origin="http://evil.example"))
+    ws_own = asyncio.run(ws_status(url, origin=own["origin"]))
+    assert scan.status_code == 403 and read.status_code == 403 and ws_evil == 403
+    assert httpx.get(upload_server.url + "/results", headers=own).status_code == 200 and ws_own == 101
