@@ -232,12 +232,12 @@ def create_app(settings: Settings, driver: Driver | None = None) -> FastAPI:
             raise HTTPException(status_code=401, detail="missing or wrong bearer token")
 
     async def authorise_ws(websocket: WebSocket) -> bool:
-        token = settings.token
-        if token is None:
         """Token from ``Authorization``, the ``fzascan.bearer.`` subprotocol (browsers) or, for
         old clients, ``?token=`` (scrubbed from the logs); the subprotocol to answer with."""
         offered = [p.strip() for p in websocket.headers.get("sec-websocket-protocol", "").split(",")]
         websocket.state.subprotocol = SUBPROTOCOL if SUBPROTOCOL in offered else None
+        token = settings.token
+        if token is None:
             return True
         expected = token.get_secret_value()
         header = websocket.headers.get("authorization", "")
@@ -260,11 +260,11 @@ def create_app(settings: Settings, driver: Driver | None = None) -> FastAPI:
     async def http_error(request: Request, exc: HTTPException) -> JSONResponse:
         return JSONResponse({"error": exc.detail}, status_code=exc.status_code, headers=exc.headers)
 
-    if settings.web:
-        app.mount("/", StaticFiles(directory=WEB_DIR, html=True), name="web")
     app.add_middleware(
         HostOriginGuard,
         hosts=settings.allowed_hosts or default_hosts(settings.host),
         origins=settings.allowed_origins,
     )
+    if settings.web:
+        app.mount("/", StaticFiles(directory=WEB_DIR, html=True), name="web")
     return app
