@@ -14,7 +14,7 @@ image's pixel coordinates (x, y). Payloads are sensitive: nothing here logs them
 from __future__ import annotations
 
 import dataclasses
-import functools
+import threading
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -75,9 +75,16 @@ def decode_zbar(gray: GrayImage) -> list[Code]:
     return out
 
 
-@functools.lru_cache(maxsize=1)
+#: OpenCV's detector objects keep state between calls and are not safe to share between
+#: threads: each thread that decodes builds its own, once.
+_thread_decoders = threading.local()
+
+
 def _wechat() -> Any:
-    return cv2.wechat_qrcode.WeChatQRCode()
+    detector = getattr(_thread_decoders, "wechat", None)
+    if detector is None:
+        detector = _thread_decoders.wechat = cv2.wechat_qrcode.WeChatQRCode()
+    return detector
 
 
 def decode_wechat(gray: GrayImage) -> list[Code]:
@@ -90,9 +97,11 @@ def decode_wechat(gray: GrayImage) -> list[Code]:
     return out
 
 
-@functools.lru_cache(maxsize=1)
 def _opencv() -> Any:
-    return cv2.QRCodeDetector()
+    detector = getattr(_thread_decoders, "opencv", None)
+    if detector is None:
+        detector = _thread_decoders.opencv = cv2.QRCodeDetector()
+    return detector
 
 
 def decode_opencv(gray: GrayImage) -> list[Code]:

@@ -6,12 +6,14 @@ applied to all of them in the tests. The algorithms in :mod:`pipeline.admm` work
 symbols directly (everything here is shift-invariant), and these operators are the reference
 they are tested against.
 
-All transforms go through :func:`rfft2` / :func:`irfft2` (scipy.fft, all cores): the frame
-and the object are real, and the FZA kernel is real and even, so the half spectrum suffices.
+All transforms go through :func:`rfft2` / :func:`irfft2` (scipy.fft, all cores unless the
+calling thread set its own count with :func:`set_thread_fft_workers`): the frame and the
+object are real, and the FZA kernel is real and even, so the half spectrum suffices.
 """
 
 from __future__ import annotations
 
+import threading
 from typing import Any
 
 import numpy as np
@@ -21,17 +23,33 @@ import scipy.fft
 FloatArray = npt.NDArray[np.floating[Any]]
 ComplexArray = npt.NDArray[np.complexfloating[Any, Any]]
 
-#: scipy.fft worker count; -1 means all cores.
+#: scipy.fft worker count of a thread that set none; -1 means all cores.
 FFT_WORKERS = -1
+
+_thread = threading.local()
+
+
+def set_thread_fft_workers(workers: int | None) -> None:
+    """The FFT worker count of every transform the calling thread makes from now on
+    (``None``: back to :data:`FFT_WORKERS`). A service that scans two frames at once on two
+    cores gives each scanning thread one worker, once, when the thread starts: a count set
+    per call would be a process-wide state that overlapping scans race on."""
+    _thread.workers = workers
+
+
+def fft_workers() -> int:
+    """The calling thread's FFT worker count."""
+    workers = getattr(_thread, "workers", None)
+    return FFT_WORKERS if workers is None else int(workers)
 
 
 def rfft2(x: FloatArray) -> ComplexArray:
-    return scipy.fft.rfft2(x, workers=FFT_WORKERS)
+    return scipy.fft.rfft2(x, workers=fft_workers())
 
 
 def irfft2(x: ComplexArray, shape: tuple[int, int], overwrite: bool = False) -> FloatArray:
     """Inverse of :func:`rfft2`; ``overwrite=True`` lets the transform reuse ``x``'s memory."""
-    return scipy.fft.irfft2(x, s=shape, workers=FFT_WORKERS, overwrite_x=overwrite)
+    return scipy.fft.irfft2(x, s=shape, workers=fft_workers(), overwrite_x=overwrite)
 
 
 def half_spectrum_weights(shape: tuple[int, int], dtype: npt.DTypeLike = np.float32) -> FloatArray:

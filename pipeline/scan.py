@@ -226,8 +226,15 @@ def fast_window(shape: tuple[int, int], max_loss: float = FAST_WINDOW_LOSS) -> t
 
 
 @functools.lru_cache(maxsize=1)
-def _blas_controller() -> ThreadpoolController:
-    return ThreadpoolController()
+def single_threaded_blas() -> None:
+    """Limit BLAS to one thread in this process, once (later calls do nothing).
+
+    Its operands in a scan are small (NoG's pooled SVD) or memory-bound, and OpenBLAS's
+    spinning threads make a scan many times slower when another process or thread competes
+    for the cores (measured at 30x on 2 cores). The limit is process-wide state, so it is set
+    once and kept, never entered and restored around each scan: two overlapping scans
+    would race, one restoring the other's limit while it runs."""
+    ThreadpoolController().limit(limits=1, user_api="blas")
 
 
 def scan(
@@ -244,13 +251,11 @@ def scan(
     ``x0_distance_mm`` (the distance ``x0`` was reconstructed at) it is used only when the
     focused distance is within :data:`WARM_START_TOLERANCE` of it.
 
-    BLAS runs single-threaded inside: its operands here are small (NoG's pooled SVD) or
-    memory-bound, and OpenBLAS's spinning threads make a scan ~30x slower when another
-    process or thread competes for the cores (measured: 8 s instead of 0.25 s on 2 cores).
-    The FFTs keep all cores.
+    The first scan limits the process's BLAS to one thread (:func:`single_threaded_blas`);
+    the FFTs use the calling thread's worker count (:func:`pipeline.operators.fft_workers`).
     """
-    with _blas_controller().limit(limits=1, user_api="blas"):
-        return _scan(frame, camera, options or ScanOptions(), sequence, hint_mm, x0, x0_distance_mm)
+    single_threaded_blas()
+    return _scan(frame, camera, options or ScanOptions(), sequence, hint_mm, x0, x0_distance_mm)
 
 
 class StageTimer:

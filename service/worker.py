@@ -1,14 +1,32 @@
-"""The background worker: capture thread -> one-slot mailbox -> processing thread.
+"""The background worker: capture thread -> one-slot mailbox -> scan threads -> publisher.
 
-The capture thread reads the driver and puts each frame in a one-slot mailbox; a newer frame
-replaces one not yet processed (counted as dropped, never silently). The processing thread
-scans the latest frame, starting the focus search near the distance the previous frame
-found and warm-starting the reconstruction from its image when the distance barely moved
-(both said in the result), then journals the result and broadcasts it.
+Threads and what each owns:
 
-Driver faults (timeouts, corrupt frames, a vanished camera) are counted and shown in the
-health state; acquisition goes on after recovery. Logs name payloads by hash unless
-``log_payloads`` is set.
+``fzascan-capture``
+    First waits until every scan thread is warm (compiled kernels, FFT plans,
+    transfer-function caches, each thread's own decoder objects, from a simulated frame of
+    the camera's size), then starts the driver: ``state`` is ``starting`` until then, so
+    ``/health`` says so and no frame waits behind a cold cache. Then it reads the driver and puts each frame, stamped with the wall and monotonic clocks at
+    delivery, in a one-slot mailbox; a newer frame replaces one not yet taken (counted as
+    dropped, never silently). In lossless mode it waits for the slot to empty instead.
+``fzascan-scan-<i>``
+    ``scan_workers`` of them, so that two frames are in flight on two cores (numba kernels,
+    the FFTs, OpenCV and zbar release the GIL). Taking a frame is serialised: the frame gets
+    a ticket, is folded into the still-scene accumulator, and is given the current track, in
+    frame order. Each thread sets its FFT worker count once, when it starts.
+``fzascan-publish``
+    Takes finished scans in ticket order, so results leave in frame order and the journal's
+    ids stay monotonic: updates the track, journals the record (before any client sees it),
+    broadcasts it.
+``fzascan-refine``
+    Fits the decoded code's shadow to refine its distance (:mod:`pipeline.refine`) off the
+    critical path; only the newest job waits. The outcome updates the track, so the same
+    code's later results carry the refined distance (``distance_source``).
+
+Each frame takes the cheapest live path that gives the full scan's answer (see
+:mod:`pipeline.live`). Driver faults (timeouts, corrupt frames, a vanished camera) are counted
+and shown in the health state; acquisition goes on after recovery. Logs name payloads by
+hash unless ``log_payloads`` is set.
 """
 
 from __future__ import annotations
@@ -24,13 +42,26 @@ import numpy as np
 
 from drivers.base import CorruptFrame, DeviceGone, Driver, DriverError, Frame, FrameTimeout
 from pipeline import kernels
-from pipeline.accumulate import FrameAccumulator
+from pipeline.accumulate import Accumulated, FrameAccumulator
+from pipeline.live import LiveOptions, LiveScan, Track, scan_live
+from pipeline.operators import set_thread_fft_workers
 from pipeline.optics import CameraModel
-from pipeline.scan import InvalidFrameError, ScanOptions, ScanResult, scan
+from pipeline.refine import Refinement
+from pipeline.scan import InvalidFrameError, ScanOptions, ScanResult
 
 from .results import Journal, JournalError, RepeatTracker, payload_hash
 
 log = logging.getLogger("fzascan.worker")
+
+
+@dataclasses.dataclass(frozen=True)
+class Captured:
+    """A frame as the capture thread received it: wall-clock (``time.time()``) and monotonic
+    times of delivery, so latency is measured from the moment the driver handed it over."""
+
+    frame: Frame
+    wall_s: float
+    mono_s: float
 
 
 class Mailbox:
@@ -38,17 +69,17 @@ class Mailbox:
 
     def __init__(self) -> None:
         self._cond = threading.Condition()
-        self._item: Frame | None = None
+        self._item: Captured | None = None
         self._closed = False
 
-    def put(self, item: Frame) -> bool:
+    def put(self, item: Captured) -> bool:
         with self._cond:
             replaced = self._item is not None
             self._item = item
             self._cond.notify_all()
             return replaced
 
-    def get(self, timeout_s: float) -> Frame | None:
+    def get(self, timeout_s: float) -> Captured | None:
         with self._cond:
             if self._item is None and not self._closed:
                 self._cond.wait(timeout_s)
@@ -83,6 +114,30 @@ class WorkerState:
     last_result_s: float | None = None
     last_lag_s: float | None = None
     last_scan_ms: float | None = None
+    last_latency_ms: float | None = None
+    warm_up_s: float | None = None
+    refinements: int = 0
+    paths: dict[str, int] = dataclasses.field(default_factory=dict)
+
+
+@dataclasses.dataclass
+class _Job:
+    """A frame taken for scanning, with everything fixed at take time (in frame order)."""
+
+    ticket: int
+    captured: Captured
+    pixels: np.ndarray | None  # what to scan (the accumulated mean, a private copy); None: not 2-D
+    stack: Accumulated | None
+    track: Track | None
+    options: ScanOptions
+
+
+@dataclasses.dataclass
+class _Outcome:
+    job: _Job
+    scan: LiveScan | None = None
+    error: str | None = None
+    invalid: bool = False
 
 
 class Worker:
@@ -100,50 +155,139 @@ class Worker:
         motion_threshold: float = 1.5,
         lossless: bool = False,
         repeats: RepeatTracker | None = None,
+        scan_workers: int = 2,
+        live: LiveOptions | None = None,
+        warm_up: bool = True,
     ) -> None:
         """``lossless``: capture waits until the previous frame has been taken for scanning, so
         no frame is ever replaced (a replay of a recording for offline analysis or tests; a
         live camera would fall behind the scene, so it keeps only the newest frame).
         ``repeats``: the repeat tracker (for example one restored from the journal, so a
-        restart does not mark a payload seen moments ago as new); a fresh one by default."""
+        restart does not mark a payload seen moments ago as new); a fresh one by default.
+        ``scan_workers``: frames scanned at once (one per core). ``warm_up``: scan a simulated
+        frame in every scan thread before the driver starts."""
+        if scan_workers < 1:
+            raise ValueError(f"scan_workers must be >= 1, got {scan_workers}")
         self.driver = driver
         self.lossless = lossless
         self.camera = camera
         self.options = options
+        self.live = live or LiveOptions()
         self.journal = journal
         self.publish = publish
         self.repeats = repeats if repeats is not None else RepeatTracker(repeat_window_s)
         self.log_payloads = log_payloads
         self.read_timeout_s = read_timeout_s
+        self.scan_workers = int(scan_workers)
+        self.warm_up = warm_up
         self.state = WorkerState()
         self.mailbox = Mailbox()
         self.accumulator = FrameAccumulator(accumulate_frames, motion_threshold)
-        self._stop = threading.Event()
-        self._threads: list[threading.Thread] = []
-        self._last_distance: float | None = None
-        self._last_recon: np.ndarray | None = None
         self.latest_images: dict[str, np.ndarray] = {}
         self.latest_focus: dict[str, Any] | None = None
-        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._lock = threading.Lock()  # options, accumulator, track, state counters
+        self._take_lock = threading.Lock()  # frame order: ticket, accumulation, track snapshot
+        self._track: Track | None = None
+        self._motion = FrameAccumulator(2, motion_threshold)  # the motion test alone
+        self._tickets = 0
+        self._done_cond = threading.Condition()
+        self._done: dict[int, _Outcome] = {}
+        self._next_out = 0
+        self._refine_cond = threading.Condition()
+        self._refine_job: tuple[Callable[[], Refinement | None], Track, int | None] | None = None
 
     # -- lifecycle -------------------------------------------------------------------------
     def start(self) -> None:
-        self.driver.start()
-        self.state.state = "running"
-        for target, name in ((self._capture, "fzascan-capture"), (self._process, "fzascan-scan")):
-            t = threading.Thread(target=target, name=name, daemon=True)
-            t.start()
-            self._threads.append(t)
+        """Start warming up in the background; capture starts once every scan thread is warm."""
+        self._spawn(self._startup, "fzascan-capture")
+
+    def _spawn(self, target: Callable[..., None], name: str, *args: Any) -> None:
+        t = threading.Thread(target=target, args=args, name=name, daemon=True)
+        t.start()
+        self._threads.append(t)
+
+    def _startup(self) -> None:
+        t0 = time.monotonic()
+        kernels.warm_up()  # compiled once per machine (numba's disk cache), loaded per start
+        warm = [threading.Event() for _ in range(self.scan_workers)]
+        frame = self._warm_up_frame() if self.warm_up else None
+        for i in range(self.scan_workers):
+            self._spawn(self._scan_loop, f"fzascan-scan-{i}", frame, warm[i])
+        self._spawn(self._publish_loop, "fzascan-publish")
+        self._spawn(self._refine_loop, "fzascan-refine")
+        for event in warm:
+            while not event.wait(0.2):
+                if self._stop.is_set():
+                    return
+        self.state.warm_up_s = round(time.monotonic() - t0, 3)
+        if self._stop.is_set():
+            return
+        try:
+            self.driver.start()
+        except Exception as exc:  # the health state says why nothing arrives
+            self.state.state = "degraded"
+            self.state.last_error = f"driver start failed: {type(exc).__name__}: {exc}"
+            log.exception("driver start failed")
+        else:
+            self.state.state = "running"
+        log.info("warm in %.2f s; capturing", self.state.warm_up_s)
+        self._capture()
+
+    def _warm_up_frame(self) -> np.ndarray | None:
+        """A simulated frame of the camera's size with one code, so the warm-up scan walks
+        every stage (focus, decode, ADMM, the shadow fit) on the real array sizes."""
+        from pipeline.sim import qr_scene, render
+
+        try:
+            z = float(np.sqrt(np.prod(self.options.z_range_mm)))
+            scene = qr_scene(
+                "FZASCAN WARM-UP",
+                z,
+                2,
+                "M",
+                200.0,
+                self.camera,
+                [{"name": "gaussian_noise", "snr_db": 25}],
+                1,
+            )
+            return np.asarray(render(scene)[0], dtype=np.float32)
+        except Exception:  # a camera the simulator cannot model: warm up on the first frames
+            log.exception("no warm-up frame for camera %s", self.camera.name)
+            return None
+
+    def _warm_thread(self, frame: np.ndarray | None) -> None:
+        if frame is None:
+            return
+        with self._lock:
+            options = self.options
+        try:
+            cold = dataclasses.replace(self.live, backprop_first=False)
+            first = scan_live(frame, self.camera, options, cold, None, True)
+            if first.refine is not None:
+                first.refine()
+            if first.track is not None:
+                scan_live(frame, self.camera, options, self.live, first.track, False)
+            scan_live(frame, self.camera, options, self.live, None, True)
+        except Exception:
+            log.exception("warm-up scan failed")
 
     def threads_alive(self) -> dict[str, bool]:
-        """Whether each of the worker's threads still runs (name -> alive), for health checks."""
+        """Whether each of the worker's threads still runs (name -> alive), for health checks.
+        The capture thread ends normally with a recording (``state`` is then ``ended``)."""
         return {t.name: t.is_alive() for t in self._threads}
 
     def stop(self, timeout_s: float = 10.0) -> None:
         self._stop.set()
         self.mailbox.close()
-        for t in self._threads:
-            t.join(timeout_s)
+        with self._done_cond:
+            self._done_cond.notify_all()
+        with self._refine_cond:
+            self._refine_cond.notify_all()
+        deadline = time.monotonic() + timeout_s
+        for t in list(self._threads):
+            t.join(max(0.0, deadline - time.monotonic()))
         self.state.state = "stopped"
 
     def update_options(
@@ -160,6 +304,7 @@ class Worker:
             threshold = self.accumulator.threshold if motion_threshold is None else motion_threshold
             if (frames, threshold) != (self.accumulator.max_frames, self.accumulator.threshold):
                 self.accumulator = FrameAccumulator(frames, threshold)  # a new one starts empty
+            self._track = None  # the next frame is scanned afresh with the new settings
 
     # -- capture ---------------------------------------------------------------------------
     def _capture(self) -> None:
@@ -188,87 +333,215 @@ class Worker:
                 log.exception("unexpected capture error")
                 time.sleep(0.1)
                 continue
+            captured = Captured(frame, time.time(), time.monotonic())
             self.state.state = "running"
             self.state.frames_captured += 1
-            self.state.last_frame_s = time.monotonic()
-            if self.mailbox.put(frame):
+            self.state.last_frame_s = captured.mono_s
+            if self.mailbox.put(captured):
                 self.state.frames_dropped += 1
 
-    # -- processing ------------------------------------------------------------------------
-    def _process(self) -> None:
-        kernels.warm_up()  # compiled once per machine (numba's disk cache), loaded per start
-        while not self._stop.is_set():
-            frame = self.mailbox.get(0.2)
-            if frame is None:
-                continue
-            try:
-                record = self.process(frame)
-            except Exception as exc:  # keep serving; the fault is in /health
-                self.state.scan_errors += 1
-                self.state.last_error = f"scan failed: {type(exc).__name__}: {exc}"
-                log.exception("scan failed for frame %s", frame.sequence)
-                continue
-            if record is not None:
-                self.publish(record)
-
-    def process(self, frame: Frame) -> dict[str, Any] | None:
-        """Scan one frame, journal the result and return the journaled record."""
+    # -- scanning --------------------------------------------------------------------------
+    def _take(self, captured: Captured) -> _Job:
+        """Ticket, accumulation and track snapshot for one frame; the caller holds
+        ``_take_lock`` from the mailbox on, so tickets follow frame order."""
+        ticket = self._tickets
+        self._tickets += 1
         with self._lock:
-            options = self.options
-            accumulator = self.accumulator
-        hint = self._last_distance
+            options, accumulator, track = self.options, self.accumulator, self._track
+            if accumulator.max_frames == 1 and self._motion.threshold != accumulator.threshold:
+                self._motion = FrameAccumulator(2, accumulator.threshold)
+        pixels = captured.frame.pixels
+        stack = None
+        scan_pixels = None  # a frame that is not 2-D is refused by the scan with a clear error
         try:
-            # the running mean of a still scene (the frame itself when accumulation is off
-            # or the scene moved); a frame that is not an image is refused by scan below
-            stack = accumulator.add(frame.pixels) if frame.pixels.ndim == 2 else None
-            result = scan(
-                frame.pixels if stack is None else stack.frame,
-                self.camera,
-                options,
-                sequence=frame.sequence,
-                hint_mm=hint,
-                x0=self._last_recon,
-                x0_distance_mm=hint,
+            if pixels.ndim == 2:
+                # the running mean of a still scene (the frame itself when accumulation is off
+                # or the scene moved); a private copy, since the next frame updates the mean
+                stack = accumulator.add(pixels)
+                scan_pixels = stack.frame if stack.frame is pixels else np.array(stack.frame)
+                if accumulator.max_frames == 1:
+                    # no accumulation, but the tracked path still needs the motion test
+                    probe = self._motion.add(pixels)
+                    stack = dataclasses.replace(stack, motion=probe.motion, reset=probe.reset)
+        except Exception as exc:  # the frame is still scanned (and refused there if invalid)
+            log.warning("accumulation skipped for frame %s: %s", captured.frame.sequence, exc)
+            stack, scan_pixels = None, None
+        return _Job(ticket, captured, scan_pixels, stack, track, options)
+
+    def _scan_job(self, job: _Job) -> _Outcome:
+        stack = job.stack
+        # a first frame, a restarted accumulation or no motion test: the scene may have moved
+        moved = stack is None or stack.motion is None or stack.reset is not None
+        pixels = job.pixels if job.pixels is not None else job.captured.frame.pixels
+        try:
+            result = scan_live(
+                pixels, self.camera, job.options, self.live, job.track, moved, job.captured.frame.sequence
             )
         except InvalidFrameError as exc:
+            return _Outcome(job, error=f"frame {job.captured.frame.sequence}: {exc}", invalid=True)
+        except Exception as exc:  # keep serving; the fault is in /health
+            log.exception("scan failed for frame %s", job.captured.frame.sequence)
+            return _Outcome(job, error=f"scan failed: {type(exc).__name__}: {exc}")
+        return _Outcome(job, scan=result)
+
+    def _scan_loop(self, warm_frame: np.ndarray | None, warm: threading.Event) -> None:
+        # one FFT worker per scanning thread when several scan at once: set once, here
+        set_thread_fft_workers(1 if self.scan_workers > 1 else None)
+        self._warm_thread(warm_frame)
+        warm.set()
+        while not self._stop.is_set():
+            with self._take_lock:
+                captured = self.mailbox.get(0.2)
+                if captured is None:
+                    continue
+                job = self._take(captured)
+            outcome = self._scan_job(job)
+            with self._done_cond:
+                self._done[job.ticket] = outcome
+                self._done_cond.notify_all()
+
+    def _scanning(self) -> bool:
+        return any(t.is_alive() for t in self._threads if t.name.startswith("fzascan-scan"))
+
+    def _publish_loop(self) -> None:
+        while True:
+            with self._done_cond:
+                while self._next_out not in self._done:
+                    # stopping: publish what is scanned, wait for no scan that has ended
+                    if self._stop.is_set() and (self._next_out >= self._tickets or not self._scanning()):
+                        return
+                    self._done_cond.wait(0.2)
+                outcome = self._done.pop(self._next_out)
+                self._next_out += 1
+            try:
+                record = self._finish(outcome)
+            except Exception as exc:  # never let one record end the publisher
+                self.state.scan_errors += 1
+                self.state.last_error = f"publish failed: {type(exc).__name__}: {exc}"
+                log.exception("publishing frame %s failed", outcome.job.captured.frame.sequence)
+                continue
+            if record is not None:
+                try:
+                    self.publish(record)
+                except Exception:
+                    log.exception("broadcast of result %s failed", record.get("id"))
+
+    def process(self, frame: Frame) -> dict[str, Any] | None:
+        """Scan one frame now, in the calling thread, journal the result and return the
+        journaled record (the refinement it asks for is run at once). For offline use and
+        tests; the running service uses the threads."""
+        with self._take_lock:
+            job = self._take(Captured(frame, time.time(), time.monotonic()))
+        outcome = self._scan_job(job)
+        with self._done_cond:
+            self._next_out = max(self._next_out, job.ticket + 1)
+        record = self._finish(outcome)
+        pending = self._pop_refine()
+        if pending is not None:
+            self._run_refine(*pending)
+        return record
+
+    def _finish(self, outcome: _Outcome) -> dict[str, Any] | None:
+        """Track update, journal and counters for one finished scan (in frame order)."""
+        job = outcome.job
+        frame = job.captured.frame
+        if outcome.scan is None:
             self.state.scan_errors += 1
-            self.state.last_error = f"frame {frame.sequence}: {exc}"
+            self.state.last_error = outcome.error
             return None
+        live = outcome.scan
+        result = live.result
+        self._adopt_track(live)
         now = time.monotonic()
-        self.state.frames_scanned += 1
-        self.state.last_scan_ms = result.timings_ms.get("total")
-        self.state.last_lag_s = now - frame.timestamp_s
-        if result.focus.noise_explained:
-            # noise alone could have made this focus: do not steer the next frame with it
-            self._last_distance, self._last_recon = None, None
-        else:
-            self._last_distance = result.distance_mm
-            # back in sensor orientation (a view; ADMM makes it contiguous when it warm-starts)
-            self._last_recon = None if result.reconstruction is None else np.rot90(result.reconstruction, 2)
+        state = self.state
+        state.frames_scanned += 1
+        state.paths[result.path] = state.paths.get(result.path, 0) + 1
+        state.last_scan_ms = result.timings_ms.get("total")
+        state.last_lag_s = now - job.captured.mono_s
         self._keep_previews(frame, result)
-        record = self._record(frame, result, hint, now)
-        if stack is not None:
-            record["live"].update(stack.to_dict())
+        record = self._record(job, result, now)
+        record["latency_ms"] = round((time.monotonic() - job.captured.mono_s) * 1e3, 2)
         try:
             stored = self.journal.append(record)
         except JournalError as exc:
-            self.state.journal_errors += 1
-            self.state.last_error = str(exc)
+            state.journal_errors += 1
+            state.last_error = str(exc)
             log.error("result of frame %s not journaled: %s", frame.sequence, exc)
             stored = {"id": None, **record}  # still broadcast: never dropped silently
-        self.state.last_result_s = now
+        state.last_result_s = now
+        state.last_latency_ms = record["latency_ms"]
         for code in result.codes:
             shown = code.text if self.log_payloads else f"sha256:{payload_hash(code.text)}"
             log.info(
-                "decoded %s (result %s, frame %s, %.0f mm)",
+                "decoded %s (result %s, frame %s, %.0f mm, %s)",
                 shown,
                 stored["id"],
                 frame.sequence,
                 result.distance_mm,
+                result.path,
             )
+        if live.refine is not None and live.track is not None:
+            self._submit_refine(live.refine, live.track, frame.sequence)
         return stored
 
-    def _record(self, frame: Frame, result: ScanResult, hint: float | None, now: float) -> dict[str, Any]:
+    def _adopt_track(self, live: LiveScan) -> None:
+        result = live.result
+        with self._lock:
+            current = self._track
+            if live.track is None:
+                self._track = None  # no code (or a blank frame): the next code is scanned afresh
+            elif result.path == "tracked":
+                # keep what refinements taught the current track; take the new reconstruction
+                if current is not None and current.texts == live.track.texts:
+                    self._track = dataclasses.replace(current, recon=live.track.recon)
+                else:
+                    self._track = live.track
+            else:
+                self._track = live.track  # a fresh measurement of the scene
+
+    # -- refinement ------------------------------------------------------------------------
+    def _submit_refine(self, job: Callable[[], Refinement | None], track: Track, sequence: int) -> None:
+        with self._refine_cond:
+            self._refine_job = (job, track, sequence)  # only the newest waits
+            self._refine_cond.notify_all()
+
+    def _pop_refine(self) -> tuple[Callable[[], Refinement | None], Track, int | None] | None:
+        with self._refine_cond:
+            pending, self._refine_job = self._refine_job, None
+            return pending
+
+    def _refine_loop(self) -> None:
+        set_thread_fft_workers(1 if self.scan_workers > 1 else None)
+        while not self._stop.is_set():
+            with self._refine_cond:
+                if self._refine_job is None:
+                    self._refine_cond.wait(0.2)
+            pending = self._pop_refine()
+            if pending is not None:
+                self._run_refine(*pending)
+
+    def _run_refine(self, job: Callable[[], Refinement | None], track: Track, sequence: int | None) -> None:
+        try:
+            refinement = job()
+        except Exception:
+            log.exception("distance refinement of frame %s failed", sequence)
+            return
+        if refinement is None:
+            return
+        with self._lock:
+            self.state.refinements += 1
+            current = self._track
+            # only onto the measurement it refines: a newer one (the code moved) wins
+            if (
+                current is not None
+                and current.texts == track.texts
+                and current.distance_sequence == track.distance_sequence
+            ):
+                self._track = current.with_refinement(refinement, sequence)
+
+    # -- records ---------------------------------------------------------------------------
+    def _record(self, job: _Job, result: ScanResult, now: float) -> dict[str, Any]:
+        frame = job.captured.frame
         body = result.to_dict(include_curve=True)
         codes = []
         for code in body["codes"]:
@@ -281,8 +554,16 @@ class Worker:
             "pixel_format": frame.pixel_format,
             "exposure_us": frame.exposure_us,
             "gain_db": frame.gain_db,
+            "captured_s": job.captured.wall_s,
         }
-        body["live"] = {"focus_hint_mm": hint, "warm_start": result.quality.get("warm_start", False)}
+        track = job.track
+        body["live"] = {
+            "path": result.path,
+            "focus_hint_mm": None if track is None else track.distance_mm,
+            "warm_start": result.quality.get("warm_start", False),
+        }
+        if job.stack is not None:
+            body["live"].update(job.stack.to_dict())
         if frame.truth is not None:
             body["truth"] = dict(frame.truth)
         body.pop("sequence", None)

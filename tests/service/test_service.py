@@ -8,6 +8,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import httpx
@@ -41,8 +42,19 @@ def test_every_frame_yields_a_result_with_the_right_payload(recording, tmp_path)
     assert all(r["codes"][0]["new"] for r in results)
     for r in results:
         assert abs(r["distance_mm"] - r["truth"]["distance_mm"]) / r["truth"]["distance_mm"] < 0.03
-    assert results[1]["live"]["focus_hint_mm"] == pytest.approx(results[0]["distance_mm"])
+    # the second frame's search started near the first one's distance (its focus search, or
+    # the shadow fit's refinement of it when that landed first)
+    hint = results[1]["live"]["focus_hint_mm"]
+    assert hint is not None and abs(hint - results[0]["distance_mm"]) / results[0]["distance_mm"] < 0.03
     assert h["worker"]["frames_scanned"] == len(PAYLOADS) and h["worker"]["frames_dropped"] == 0
+    # every result says when its frame was captured and how long it took to be journaled
+    received = time.time()
+    for r in results:
+        assert r["distance_source"] in ("focus", "refined", "tracked")
+        assert 0 < r["latency_ms"] < 30_000
+        assert received - 120 < r["frame"]["captured_s"] < received
+    captured = [r["frame"]["captured_s"] for r in results]
+    assert captured == sorted(captured)
 
 
 # The tests that expect a result for every frame replay losslessly: a scan takes 220-300 ms on
