@@ -199,6 +199,8 @@ def create_app(settings: Settings, driver: Driver | None = None) -> FastAPI:
             accumulate_frames=settings.accumulate_frames,
             motion_threshold=settings.motion_threshold,
             lossless=settings.driver == "replay" and settings.replay_lossless,
+            scan_workers=settings.scan_workers,
+            live=settings.live_options(),
         )
         uploads = UploadPool(settings.upload_workers, settings.upload_queue, settings.upload_timeout_s)
         journal_pool = ThreadPoolExecutor(settings.journal_threads, thread_name_prefix="fzascan-journal")

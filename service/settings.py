@@ -16,6 +16,7 @@ from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from pipeline.admm import ADMMParams
 from pipeline.decode import DEFAULT_ORDER, check_decoders
+from pipeline.live import LiveOptions
 from pipeline.metrics import metric_names
 from pipeline.scan import ScanOptions
 
@@ -71,6 +72,15 @@ class Settings(BaseSettings):
     motion_threshold: float = Field(
         1.5, gt=1.0, description="motion statistic above which the accumulation restarts (still: ~1)"
     )
+    # -- live scanning (service/worker.py, pipeline/live.py) --------------------------------
+    scan_workers: int = Field(2, ge=1, le=16, description="frames scanned at once (one per core)")
+    live_tracked_iterations: int = Field(
+        5, ge=1, le=100, description="ADMM iterations of a frame that re-reads a tracked code (warm-started)"
+    )
+    live_blank_snr_db: float = Field(
+        -12.0, ge=-60.0, le=10.0, description="fringe SNR below which a frame is blank (not focused)"
+    )
+    live_backprop_first: bool = Field(True, description="try the first decoder on the back propagation before ADMM")
 
     # -- limits (README "Service limits") --------------------------------------------------
     max_upload_pixels: int | None = Field(
@@ -180,6 +190,13 @@ class Settings(BaseSettings):
         if self.driver in ("replay", "sim") and self.source is None:
             raise ValueError(f"driver {self.driver!r} needs FZASCAN_SOURCE")
         return self
+
+    def live_options(self) -> LiveOptions:
+        return LiveOptions(
+            blank_snr_db=self.live_blank_snr_db,
+            tracked_iterations=self.live_tracked_iterations,
+            backprop_first=self.live_backprop_first,
+        )
 
     def scan_options(self) -> ScanOptions:
         return ScanOptions(
