@@ -56,6 +56,7 @@ from .scan import (
     ScanResult,
     focus_prepared,
     prepare,
+    single_threaded_blas,
     solver_quality,
 )
 
@@ -181,6 +182,7 @@ def scan_live(
 ) -> LiveScan:
     """Scan one frame of a stream given the stream's ``track`` (``None``: nothing tracked) and
     whether the scene ``moved`` since the previous frame (see the module docstring)."""
+    single_threaded_blas()
     prep = prepare(frame, camera, options)
     noise = prep.noise
     if noise.snr_db < live.blank_snr_db:
