@@ -134,6 +134,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sd.add_argument("--fake", action="store_true", help="include Aravis's fake camera")
 
+    sdr = sub.add_parser("doctor", help="check the camera install (udev, usbfs, link, formats, ...)")
+    sdr.add_argument("--json", action="store_true", help="one JSON list of the checks")
+
     st = sub.add_parser("tail", help="follow results from NATS JetStream as JSON lines")
     st.add_argument("--nats", required=True, metavar="URL", help="server URL(s), comma-separated")
     st.add_argument("--stream", default="FZASCAN")
@@ -344,9 +347,19 @@ def cmd_devices(args: argparse.Namespace) -> int:
             print(json.dumps({"driver": "aravis", **dev}))
     except DriverError as exc:
         print(f"fzascan: aravis: {exc}", file=sys.stderr)
+    from drivers.v4l2 import describe_device
+
     for node in v4l2_devices():
-        print(json.dumps({"driver": "v4l2", "id": node}))
+        print(json.dumps({"driver": "v4l2", **describe_device(node)}))
     return 0
+
+
+def cmd_doctor(args: argparse.Namespace) -> int:
+    from service import doctor
+
+    results = doctor.run(doctor.Host())
+    print(json.dumps(doctor.to_json(results)) if args.json else doctor.render(results))
+    return doctor.exit_status(results)
 
 
 def record_sim(args: argparse.Namespace) -> int:
@@ -522,6 +535,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return cmd_record(args)
         if args.command == "devices":
             return cmd_devices(args)
+        if args.command == "doctor":
+            return cmd_doctor(args)
         if args.command == "serve":
             return cmd_serve(args)
         if args.command == "calibrate":

@@ -1,0 +1,436 @@
+"""``fzascan doctor``: what a first install of the DFM 37UX178 gets wrong, one check each,
+with the fix for each that fails.
+
+Every check reads the machine through :class:`Host` (sysfs, /etc, /dev, imports, the clock),
+so the tests lay out a machine of their own. A check passes, fails or is skipped because
+what it needs is missing (a camera); the exit status is 0 only when every check passes.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import dataclasses
+import grp
+import math
+import os
+import stat
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from drivers.usb import SUPERSPEED_MBPS, TIS_VENDOR, UsbDevice, find_devices, speed_name
+
+RULE_NAME = "99-fzascan-camera.rules"
+RULE_DIRS = ("etc/udev/rules.d", "lib/udev/rules.d", "usr/lib/udev/rules.d")
+#: 8 stream buffers of a full 16-bit frame (3072 x 2048 x 2 bytes = 12 MiB) and Aravis's own
+#: 8 USB transfers of 1 MiB, in MiB: the least usbfs must allow for one camera.
+USBFS_NEED_MB = math.ceil(8 * 3072 * 2048 * 2 / 2**20 + 8)
+USBFS_RECOMMENDED_MB = 1000
+#: pixel formats that keep the sensor's 12 bits (USB3 Vision names and V4L2 FOURCCs)
+DEEP_FORMATS = frozenset(
+    {
+        "Mono12",
+        "Mono12p",
+        "Mono12Packed",
+        "Mono16",
+        "BayerRG12",
+        "BayerRG16",
+        "BayerGR16",
+        "BayerGB16",
+        "BayerBG16",
+    }
+    | {"Y16 ", "Y12 ", "RG16", "GR16", "GB16", "BYR2"}
+)
+TIME_ERROR = 5  # adjtimex(2): the clock is not synchronised
+
+
+@dataclasses.dataclass(frozen=True)
+class Result:
+    name: str
+    status: str  # "ok", "fail" or "skip"
+    detail: str
+    fix: str = ""
+
+    @property
+    def passed(self) -> bool:
+        return self.status == "ok"
+
+
+def _adjtimex_state() -> int:
+    """adjtimex(2) with no change: the kernel's clock state (TIME_ERROR when unsynchronised)."""
+    libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+    buf = ctypes.create_string_buffer(512)  # struct timex is 208 bytes on x86-64; modes = 0
+    return int(libc.adjtimex(buf))
+
+
+def _import_pygobject() -> str:
+    import gi
+
+    return str(gi.__version__)
+
+
+def _import_aravis() -> str:
+    import gi
+
+    gi.require_version("Aravis", "0.8")
+    from gi.repository import Aravis
+
+    Aravis.disable_interface("GigEVision")  # never broadcast from a diagnosis
+    return "0.8"
+
+
+def _aravis_formats(serial: str) -> list[str]:
+    """The pixel formats of the USB3 Vision camera with this serial number."""
+    from drivers.aravis import AravisDriver
+
+    with AravisDriver(serial=serial, link_policy="off") as d:
+        return list(d.cam.dup_available_pixel_formats_as_strings())
+
+
+def _v4l2_formats(node: str) -> list[str]:
+    from drivers.v4l2 import describe_device
+
+    info = describe_device(node)
+    if "error" in info:
+        raise OSError(info["error"])
+    return [f["fourcc"] for f in info["formats"]]
+
+
+def _default_journal() -> Path:
+    try:
+        from .settings import Settings
+
+        return Path(Settings().journal_path)
+    except Exception:
+        return Path("fzascan-journal.sqlite3")
+
+
+def _default_numba_cache() -> Path:
+    env = os.environ.get("NUMBA_CACHE_DIR")
+    if env:
+        return Path(env)
+    import pipeline
+
+    return Path(pipeline.__file__).parent / "__pycache__"  # numba's in-tree cache
+
+
+@dataclasses.dataclass
+class Host:
+    """The machine as the checks see it; every field is a seam."""
+
+    root: Path = Path("/")
+    access: Callable[[Path, int], bool] = os.access
+    groups: Callable[[], list[str]] = lambda: [grp.getgrgid(g).gr_name for g in os.getgroups()]
+    group_name: Callable[[int], str] = lambda gid: grp.getgrgid(gid).gr_name
+    import_pygobject: Callable[[], str] = _import_pygobject
+    import_aravis: Callable[[], str] = _import_aravis
+    aravis_formats: Callable[[str], list[str]] = _aravis_formats
+    v4l2_formats: Callable[[str], list[str]] = _v4l2_formats
+    clock_state: Callable[[], int] = _adjtimex_state
+    wall_time: Callable[[], float] = time.time
+    numba_cache: Callable[[], Path] = _default_numba_cache
+    journal_path: Callable[[], Path] = _default_journal
+
+    def path(self, absolute: str) -> Path:
+        return self.root / absolute.lstrip("/")
+
+    def cameras(self) -> list[UsbDevice]:
+        return find_devices(TIS_VENDOR, sys_root=self.path("/sys"))
+
+    def video_nodes(self, cam: UsbDevice) -> list[str]:
+        """The /dev/video* nodes of this USB device (its interfaces' video4linux children)."""
+        nodes = []
+        for v in sorted(cam.sysfs.glob("*:*/video4linux/video*")):
+            nodes.append(f"/dev/{v.name}")
+        return nodes
+
+
+def _writeable_dir(directory: Path) -> str | None:
+    """None when a file can be created in ``directory`` (made if missing), else why not."""
+    target = directory.resolve()
+    try:
+        target.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=target, prefix=".fzascan-doctor-"):
+            pass
+    except OSError as exc:
+        return exc.strerror or str(exc)
+    return None
+
+
+# -- the checks ----------------------------------------------------------------------------
+def check_udev_installed(host: Host) -> Result:
+    name = "udev rule installed"
+    for d in RULE_DIRS:
+        for rule in sorted(host.path(d).glob("*.rules")) if host.path(d).is_dir() else []:
+            try:
+                text = rule.read_text()
+            except OSError:
+                continue
+            if f'ATTR{{idVendor}}=="{TIS_VENDOR}"' in text or f'ATTRS{{idVendor}}=="{TIS_VENDOR}"' in text:
+                return Result(name, "ok", f"/{d}/{rule.name}")
+    return Result(
+        name,
+        "fail",
+        f"no udev rule for USB vendor {TIS_VENDOR} in /etc/udev/rules.d",
+        f"sudo install -m 644 deploy/{RULE_NAME} /etc/udev/rules.d/ && sudo udevadm control --reload "
+        "&& sudo udevadm trigger",
+    )
+
+
+def check_camera_present(host: Host) -> Result:
+    cams = host.cameras()
+    if not cams:
+        return Result(
+            "camera connected",
+            "fail",
+            f"no The Imaging Source camera on USB (vendor 0x{TIS_VENDOR})",
+            f"plug the camera in (USB 3 port); `lsusb -d {TIS_VENDOR}:` should list it",
+        )
+    names = ", ".join(f"{c.product}{' (37U)' if c.is_37u else ''} serial {c.serial or '?'}" for c in cams)
+    return Result("camera connected", "ok", names)
+
+
+def check_udev_applied(host: Host) -> Result:
+    name = "udev rule applied"
+    cams = host.cameras()
+    if not cams:
+        return Result(name, "skip", "no camera to check")
+    problems = []
+    for c in cams:
+        if c.power_control != "on":
+            problems.append(f"{c.sysfs.name}: USB autosuspend is {c.power_control!r} (the rule sets 'on')")
+        node = host.path(str(c.node))
+        try:
+            st = node.stat()
+        except OSError as exc:
+            problems.append(f"{c.node}: {exc.strerror}")
+            continue
+        group = host.group_name(st.st_gid)
+        if group != "video" or (st.st_mode & 0o060) != 0o060:
+            problems.append(
+                f"{c.node}: group {group}, mode {stat.filemode(st.st_mode)} (the rule sets video, rw)"
+            )
+    if problems:
+        return Result(
+            name,
+            "fail",
+            "; ".join(problems),
+            "sudo udevadm control --reload && sudo udevadm trigger --subsystem-match=usb, or unplug and replug",
+        )
+    return Result(name, "ok", "autosuspend off, device nodes group video rw")
+
+
+def check_permissions(host: Host) -> Result:
+    name = "device permissions"
+    cams = host.cameras()
+    if not cams:
+        return Result(name, "skip", "no camera to check")
+    denied = []
+    for c in cams:
+        for node in [str(c.node), *host.video_nodes(c)]:
+            if not host.access(host.path(node), os.R_OK | os.W_OK):
+                denied.append(node)
+    if denied:
+        member = "video" in host.groups()
+        fix = (
+            "the nodes are not group video rw: apply the udev rule (see 'udev rule applied')"
+            if member
+            else "sudo usermod -aG video $USER, then log out and in again (the service runs as Group=video)"
+        )
+        return Result(name, "fail", f"cannot read and write {', '.join(denied)}", fix)
+    return Result(name, "ok", "the camera's nodes are readable and writeable")
+
+
+def check_usbfs_memory(host: Host) -> Result:
+    name = "usbfs memory"
+    fix = (
+        f"echo {USBFS_RECOMMENDED_MB} | sudo tee /sys/module/usbcore/parameters/usbfs_memory_mb; "
+        f"permanently: usbcore.usbfs_memory_mb={USBFS_RECOMMENDED_MB} on the kernel command line (deploy/README.md)"
+    )
+    path = host.path("/sys/module/usbcore/parameters/usbfs_memory_mb")
+    try:
+        mb = int(path.read_text().strip())
+    except FileNotFoundError:
+        return Result(
+            name, "fail", "no usbcore parameters here (no USB support in this kernel or container)", fix
+        )
+    except (OSError, ValueError) as exc:
+        return Result(name, "fail", f"cannot read usbfs_memory_mb: {exc}", fix)
+    if mb == 0:
+        return Result(name, "ok", "unlimited (0)")
+    if mb < USBFS_NEED_MB:
+        return Result(name, "fail", f"{mb} MB, one camera's stream needs >= {USBFS_NEED_MB} MB", fix)
+    return Result(name, "ok", f"{mb} MB")
+
+
+def check_link_speed(host: Host) -> Result:
+    name = "link speed"
+    cams = host.cameras()
+    if not cams:
+        return Result(name, "skip", "no camera to check")
+    slow = [c for c in cams if c.speed_mbps is None or c.speed_mbps < SUPERSPEED_MBPS]
+    if slow:
+        detail = "; ".join(
+            f"{c.sysfs.name}: {speed_name(c.speed_mbps) if c.speed_mbps else 'unknown speed'}" for c in slow
+        )
+        return Result(
+            name,
+            "fail",
+            detail,
+            "plug the camera into a USB 3 port (blue) with a USB 3 cable and no USB 2 hub between",
+        )
+    return Result(name, "ok", ", ".join(f"{c.sysfs.name}: {speed_name(c.speed_mbps or 0)}" for c in cams))
+
+
+def check_formats(host: Host) -> Result:
+    name = "camera formats"
+    cams = host.cameras()
+    if not cams:
+        return Result(name, "skip", "no camera to check")
+    seen: dict[str, list[str]] = {}
+    errors = []
+    for c in cams:
+        nodes = host.video_nodes(c)
+        try:
+            seen[f"{c.serial} (USB3 Vision)" if not nodes else nodes[0]] = (
+                host.v4l2_formats(nodes[0]) if nodes else host.aravis_formats(c.serial)
+            )
+        except Exception as exc:
+            errors.append(f"{c.serial}: {exc}")
+    if errors:
+        return Result(name, "fail", "; ".join(errors), "see the other checks (permissions, Aravis) first")
+    shallow = {k: v for k, v in seen.items() if not DEEP_FORMATS & set(v)}
+    detail = "; ".join(f"{k}: {', '.join(v) or 'none'}" for k, v in seen.items())
+    if shallow:
+        return Result(
+            name,
+            "fail",
+            f"no 12- or 16-bit format: {detail}",
+            "update the camera firmware or switch it to its 16-bit (Y16) mode; 8-bit data loses the fringes' low bits",
+        )
+    return Result(name, "ok", detail)
+
+
+def check_pygobject(host: Host) -> Result:
+    try:
+        version = host.import_pygobject()
+    except Exception as exc:
+        return Result(
+            "PyGObject importable",
+            "fail",
+            f"{type(exc).__name__}: {exc}",
+            "pip install 'fzascan[aravis]' (PyGObject < 3.51 on Debian 12; building it needs "
+            "libgirepository1.0-dev and libcairo2-dev)",
+        )
+    return Result("PyGObject importable", "ok", f"gi {version}")
+
+
+def check_aravis(host: Host) -> Result:
+    try:
+        version = host.import_aravis()
+    except Exception as exc:
+        return Result(
+            "Aravis importable",
+            "fail",
+            f"{type(exc).__name__}: {exc}",
+            "sudo apt-get install gir1.2-aravis-0.8 libaravis-0.8-0 (and aravis-tools for arv-tool-0.8)",
+        )
+    return Result("Aravis importable", "ok", f"Aravis {version} typelib")
+
+
+def check_numba_cache(host: Host) -> Result:
+    where = host.numba_cache()
+    why = _writeable_dir(where)
+    if why:
+        return Result(
+            "numba cache writeable",
+            "fail",
+            f"{where}: {why} (every start would compile the ADMM loops again)",
+            "set NUMBA_CACHE_DIR to a directory the service user can write (deploy/fzascan.env: "
+            "/var/lib/fzascan/numba-cache)",
+        )
+    return Result("numba cache writeable", "ok", str(where))
+
+
+def check_journal_dir(host: Host) -> Result:
+    journal = host.journal_path()
+    why = _writeable_dir(journal.parent)
+    if why:
+        return Result(
+            "journal directory writeable",
+            "fail",
+            f"{journal.parent}: {why}",
+            "sudo install -d -o fzascan -g video /var/lib/fzascan, or set FZASCAN_JOURNAL_PATH to a writeable place",
+        )
+    return Result("journal directory writeable", "ok", str(journal.parent.resolve()))
+
+
+def check_clock(host: Host) -> Result:
+    name = "clock"
+    fix = "sudo timedatectl set-ntp true (systemd-timesyncd or chrony): results carry wall-clock times"
+    now = host.wall_time()
+    if now < 1_704_067_200:  # 2024-01-01: a clock that was never set
+        return Result(
+            name, "fail", f"the wall clock reads {time.strftime('%Y-%m-%d', time.gmtime(now))}", fix
+        )
+    try:
+        state = host.clock_state()
+    except OSError as exc:
+        return Result(name, "fail", f"adjtimex: {exc}", fix)
+    if state == TIME_ERROR or state < 0:
+        return Result(name, "fail", "the kernel reports the clock unsynchronised", fix)
+    return Result(name, "ok", f"synchronised, {time.strftime('%Y-%m-%d %H:%M:%S UTC', time.gmtime(now))}")
+
+
+CHECKS: Sequence[Callable[[Host], Result]] = (
+    check_udev_installed,
+    check_camera_present,
+    check_udev_applied,
+    check_permissions,
+    check_usbfs_memory,
+    check_link_speed,
+    check_formats,
+    check_pygobject,
+    check_aravis,
+    check_numba_cache,
+    check_journal_dir,
+    check_clock,
+)
+
+
+def run(host: Host | None = None) -> list[Result]:
+    host = host or Host()
+    out = []
+    for check in CHECKS:
+        try:
+            out.append(check(host))
+        except Exception as exc:
+            out.append(
+                Result(
+                    check.__name__.removeprefix("check_").replace("_", " "), "fail", f"check crashed: {exc}"
+                )
+            )
+    return out
+
+
+def render(results: list[Result]) -> str:
+    width = max(len(r.name) for r in results)
+    lines = []
+    for r in results:
+        lines.append(f"{r.status.upper():4}  {r.name:<{width}}  {r.detail}")
+        if r.fix and not r.passed:
+            lines.append(f"{'':4}  {'':<{width}}  fix: {r.fix}")
+    passed = sum(r.passed for r in results)
+    lines.append(f"{passed} of {len(results)} checks pass")
+    return "\n".join(lines)
+
+
+def exit_status(results: list[Result]) -> int:
+    return 0 if all(r.passed for r in results) else 1
+
+
+def to_json(results: list[Result]) -> list[dict[str, Any]]:
+    return [dataclasses.asdict(r) for r in results]

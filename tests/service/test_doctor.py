@@ -1,0 +1,184 @@
+"""``fzascan doctor``'s checks on a machine laid out in a temporary directory (sysfs, /etc,
+/dev), with the imports, the clock and the camera's format list behind the Host seam."""
+
+import dataclasses
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+from service import doctor
+from service.doctor import Host
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def machine(tmp_path: Path, **overrides) -> Host:
+    """A machine where everything is right: a 37U camera at SuperSpeed, the rule installed and
+    applied, usbfs raised, imports working, the clock synchronised."""
+    root = tmp_path / "root"
+    shutil.rmtree(root, ignore_errors=True)  # a fresh machine each call
+    dev = root / "sys/bus/usb/devices/2-1"
+    (dev / "power").mkdir(parents=True)
+    values = {"idVendor": "199e", "idProduct": "9428", "serial": "49810524", "speed": "5000", "busnum": "2"}
+    for name, value in {**values, "devnum": "5"}.items():
+        (dev / name).write_text(value + "\n")
+    (dev / "power/control").write_text("on\n")
+    (dev / "2-1:1.0/video4linux/video0").mkdir(parents=True)
+    usbcore = root / "sys/module/usbcore/parameters"
+    usbcore.mkdir(parents=True)
+    (usbcore / "usbfs_memory_mb").write_text("1000\n")
+    (root / "etc/udev/rules.d").mkdir(parents=True)
+    shutil.copy(ROOT / "deploy/99-fzascan-camera.rules", root / "etc/udev/rules.d")
+    node = root / "dev/bus/usb/002/005"
+    node.parent.mkdir(parents=True)
+    node.touch(mode=0o660)
+    node.chmod(0o660)
+    (root / "dev/video0").touch()
+    host = Host(
+        root=root,
+        access=lambda path, mode: True,
+        groups=lambda: ["video"],
+        group_name=lambda gid: "video",
+        import_pygobject=lambda: "3.50.2",
+        import_aravis=lambda: "0.8",
+        aravis_formats=lambda serial: ["Mono8", "Mono16"],
+        v4l2_formats=lambda node: ["GREY", "Y16 "],
+        clock_state=lambda: 0,
+        wall_time=lambda: 1.8e9,
+        numba_cache=lambda: tmp_path / "numba-cache",
+        journal_path=lambda: tmp_path / "state/journal.sqlite3",
+    )
+    return dataclasses.replace(host, **overrides)
+
+
+def by_name(results):
+    return {r.name: r for r in results}
+
+
+def test_a_machine_set_up_right_passes_every_check(tmp_path):
+    results = doctor.run(machine(tmp_path))
+    assert [r.status for r in results] == ["ok"] * len(doctor.CHECKS), doctor.render(results)
+    assert doctor.exit_status(results) == 0
+    text = doctor.render(results)
+    assert "12 of 12 checks pass" in text and "fix:" not in text
+    assert "/dev/video0: GREY, Y16" in by_name(results)["camera formats"].detail
+
+
+def _break(tmp_path, what):
+    host = machine(tmp_path)
+    root = host.root
+    dev = root / "sys/bus/usb/devices/2-1"
+    if what == "rule missing":
+        (root / "etc/udev/rules.d/99-fzascan-camera.rules").unlink()
+    elif what == "autosuspend":
+        (dev / "power/control").write_text("auto\n")
+    elif what == "node mode":
+        (root / "dev/bus/usb/002/005").chmod(0o600)
+    elif what == "not in video":
+        host = dataclasses.replace(host, access=lambda p, m: False, groups=lambda: ["users"])
+    elif what == "usbfs default":
+        (root / "sys/module/usbcore/parameters/usbfs_memory_mb").write_text("16\n")
+    elif what == "usb2 link":
+        (dev / "speed").write_text("480\n")
+    elif what == "8-bit only":
+        host = dataclasses.replace(host, v4l2_formats=lambda node: ["GREY", "YUYV"])
+    elif what == "no pygobject":
+        host = dataclasses.replace(host, import_pygobject=_raise(ModuleNotFoundError("No module named 'gi'")))
+    elif what == "no aravis":
+        host = dataclasses.replace(host, import_aravis=_raise(ValueError("Namespace Aravis not available")))
+    elif what == "numba cache":
+        (tmp_path / "a-file").write_text("")  # a directory below a file cannot exist
+        host = dataclasses.replace(host, numba_cache=lambda: tmp_path / "a-file/numba")
+    elif what == "journal":
+        (tmp_path / "a-file").write_text("")
+        host = dataclasses.replace(host, journal_path=lambda: tmp_path / "a-file/journal.sqlite3")
+    elif what == "unsynchronised":
+        host = dataclasses.replace(host, clock_state=lambda: doctor.TIME_ERROR)
+    elif what == "clock never set":
+        host = dataclasses.replace(host, wall_time=lambda: 86400.0)
+    return host
+
+
+def _raise(exc):
+    def f():
+        raise exc
+
+    return f
+
+
+BREAKAGES = {
+    "rule missing": ("udev rule installed", "sudo install -m 644 deploy/99-fzascan-camera.rules"),
+    "autosuspend": ("udev rule applied", "udevadm trigger"),
+    "node mode": ("udev rule applied", "udevadm trigger"),
+    "not in video": ("device permissions", "usermod -aG video"),
+    "usbfs default": ("usbfs memory", "usbcore.usbfs_memory_mb=1000"),
+    "usb2 link": ("link speed", "USB 3 port"),
+    "8-bit only": ("camera formats", "16-bit"),
+    "no pygobject": ("PyGObject importable", "fzascan[aravis]"),
+    "no aravis": ("Aravis importable", "gir1.2-aravis-0.8"),
+    "numba cache": ("numba cache writeable", "NUMBA_CACHE_DIR"),
+    "journal": ("journal directory writeable", "FZASCAN_JOURNAL_PATH"),
+    "unsynchronised": ("clock", "timedatectl set-ntp true"),
+    "clock never set": ("clock", "timedatectl set-ntp true"),
+}
+
+
+@pytest.mark.parametrize("what", list(BREAKAGES))
+def test_each_fault_fails_its_own_check_with_a_fix(tmp_path, what):
+    check, fix = BREAKAGES[what]
+    results = doctor.run(_break(tmp_path, what))
+    failed = {r.name for r in results if not r.passed}
+    assert failed == {check}, doctor.render(results)
+    assert fix in by_name(results)[check].fix
+    assert doctor.exit_status(results) == 1
+    assert f"fix: {by_name(results)[check].fix}" in doctor.render(results)
+
+
+def test_details_name_what_was_measured(tmp_path):
+    assert "480 Mbit/s" not in by_name(doctor.run(machine(tmp_path)))["link speed"].detail
+    r = by_name(doctor.run(_break(tmp_path, "usb2 link")))["link speed"]
+    assert "High Speed (USB 2)" in r.detail
+    r = by_name(doctor.run(_break(tmp_path, "usbfs default")))["usbfs memory"]
+    assert r.detail.startswith("16 MB") and str(doctor.USBFS_NEED_MB) in r.detail
+    r = by_name(doctor.run(_break(tmp_path, "node mode")))["udev rule applied"]
+    assert "-rw-------" in r.detail
+
+
+def test_usbfs_zero_means_unlimited(tmp_path):
+    host = machine(tmp_path)
+    (host.root / "sys/module/usbcore/parameters/usbfs_memory_mb").write_text("0\n")
+    assert by_name(doctor.run(host))["usbfs memory"].status == "ok"
+
+
+def test_without_a_camera_the_camera_checks_are_skipped_and_doctor_fails(tmp_path):
+    host = machine(tmp_path)
+    shutil.rmtree(host.root / "sys/bus/usb/devices/2-1")
+    results = by_name(doctor.run(host))
+    assert results["camera connected"].status == "fail"
+    assert {
+        results[n].status for n in ("udev rule applied", "device permissions", "link speed", "camera formats")
+    } == {"skip"}
+    assert doctor.exit_status(list(results.values())) == 1
+
+
+def test_a_usb3_vision_camera_lists_its_formats_through_aravis(tmp_path):
+    host = machine(
+        tmp_path, aravis_formats=lambda serial: ["Mono8", "Mono12p"] if serial == "49810524" else []
+    )
+    shutil.rmtree(host.root / "sys/bus/usb/devices/2-1/2-1:1.0")  # no UVC interface: USB3 Vision mode
+    r = by_name(doctor.run(host))["camera formats"]
+    assert r.status == "ok" and "Mono12p" in r.detail
+
+
+def test_the_cli_prints_every_check_and_exits_by_them(tmp_path, capsys, monkeypatch):
+    from service import cli
+
+    monkeypatch.setattr(doctor, "Host", lambda: machine(tmp_path))
+    assert cli.main(["doctor"]) == 0
+    assert "12 of 12 checks pass" in capsys.readouterr().out
+    monkeypatch.setattr(doctor, "Host", lambda: _break(tmp_path, "usb2 link"))
+    assert cli.main(["doctor", "--json"]) == 1
+    rows = json.loads(capsys.readouterr().out)
+    assert {r["name"]: r["status"] for r in rows}["link speed"] == "fail"
