@@ -26,19 +26,21 @@ frame is a uniform scene at the first code's mean level with that code's noise. 
 are cached under ``OUT/recordings`` by their parameters and seed. Every frame's truth carries
 ``frame_index`` and ``t_s``, which the service copies into its result.
 
-Time zero is the capture of the recording's first frame (the replay starts with the worker;
-the service has no start signal): ``min(frame.captured_s - t_s)`` over the results, or, for
-results without ``frame.captured_s``, ``min(created_s - t_s - timings_ms.total)`` (marked
-"estimated"). A code enters the view at time zero plus the ``t_s`` of the first frame whose
-truth holds it. Reported per recording: time from each entry to the client's first result
-with that payload (each, and the median); results per second of frames in which a code is in
-view (and of those that decoded it); capture-to-client latency (receive wall time minus
-``frame.captured_s``) p50/p95 over results sent live (not the backlog of a late connect);
-frames scanned (results / frames delivered) and dropped (``/health``); each result's distance
-error against its frame's truth; codes missed and decoded wrong; the server's CPU use
-(``/proc/PID/stat`` user + system over the recording's span) and the whole machine's. Also
-the cold ``fzascan scan`` figure: the median over fresh 512 x 512 frames, no hint, per stage,
-in this process after a warm-up scan (and a few of the DFM recording's frames).
+Time zero is the capture of the recording's first frame (the replay starts when the worker
+starts capturing; the service has no start signal, and says ``starting`` in ``/health`` while
+it warms up): ``min(frame.captured_s - t_s)`` over the results, or, for results without
+``frame.captured_s``, ``min(created_s - t_s - timings_ms.total)`` (marked "estimated"). A
+code enters the view at time zero plus the ``t_s`` of the first frame whose truth holds it.
+Reported per recording: time from each entry to the client's first result with that payload
+(each, and the median); results per second of frames in which a code is in view (and of those
+that decoded it); capture-to-client latency (receive wall time minus ``frame.captured_s``)
+p50/p95 over results sent live (not the backlog of a late connect); frames scanned (results /
+frames delivered) and dropped (``/health``); each result's distance error against its frame's
+truth; codes missed and decoded wrong; results by live path; the server's CPU use (user +
+system of ``/proc/PID/stat``, child processes included, over the recording's span) and the
+whole machine's. Also the cold ``fzascan scan`` figure: the median over fresh 512 x 512
+frames, no hint, per stage, in this process after a warm-up scan (and a few of the DFM
+recording's frames).
 
 Prints the table of issue 13 (measure | value | target) and writes ``results.json`` and
 ``report.md``. The figures depend on what else the machine runs: results carry the load.
@@ -268,11 +270,32 @@ def free_port() -> int:
 CLOCK_TICK_S = 1.0 / os.sysconf("SC_CLK_TCK")
 
 
-def process_cpu_s(pid: int) -> float:
-    """User + system CPU seconds of process ``pid`` (all its threads)."""
+def _stat_fields(pid: int | str) -> list[str]:
     stat = Path(f"/proc/{pid}/stat").read_text()
-    fields = stat[stat.rindex(")") + 2 :].split()  # the name may hold spaces
-    return (int(fields[11]) + int(fields[12])) * CLOCK_TICK_S
+    return stat[stat.rindex(")") + 2 :].split()  # the name may hold spaces
+
+
+def process_cpu_s(pid: int) -> float:
+    """User + system CPU seconds of process ``pid`` (all its threads), with those of its live
+    descendants (scan processes, if the service uses any) and of the children it reaped."""
+    parents: dict[int, int] = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            with contextlib.suppress(OSError, IndexError, ValueError):
+                parents[int(entry.name)] = int(_stat_fields(entry.name)[1])
+    tree, frontier = {pid}, [pid]
+    while frontier:
+        parent = frontier.pop()
+        for child, ppid in parents.items():
+            if ppid == parent and child not in tree:
+                tree.add(child)
+                frontier.append(child)
+    total = 0
+    for p in tree:
+        with contextlib.suppress(OSError, IndexError, ValueError):
+            f = _stat_fields(p)
+            total += int(f[11]) + int(f[12]) + (int(f[13]) + int(f[14]) if p == pid else 0)
+    return total * CLOCK_TICK_S
 
 
 def machine_busy_s() -> float:
@@ -496,6 +519,7 @@ def analyse(
     live = [m for m in msgs if m["live"]]
 
     entries = entries_of(truths)
+    labels = {e["payload"]: e["label"] for e in entries}
     for e in entries:
         hits = [m for m in msgs if m["index"] >= e["enter"] and e["payload"] in m["texts"]]
         first = min(hits, key=lambda m: m["recv_s"], default=None)
@@ -602,6 +626,21 @@ def analyse(
         },
         "statuses_seen": sorted(cap.statuses, key=lambda s: cap.statuses[s]),
         "distance_errors": distance_rows,
+        # every result in receive order: frame, seconds after time zero, path, what it read
+        "timeline": [
+            {
+                "frame": m["index"],
+                "recv_after_t0_s": round(m["recv_s"] - t0, 4),
+                "latency_ms": round(m["latency_client_ms"], 1),
+                "scan_ms": m["scan_ms"],
+                "path": m["path"],
+                "read": [labels.get(t, "?") for t in m["texts"]],
+                "truth": truths[m["index"]].get("labels", []),
+                "distance_mm": m["distance_mm"],
+                "distance_source": m["distance_source"],
+            }
+            for m in sorted(msgs, key=lambda m: m["recv_s"])
+        ],
         "distance_error_pct": {
             "decoded_results": len(decoded_err),
             "mean_abs": float(np.mean(np.abs(decoded_err))) if decoded_err else math.nan,
