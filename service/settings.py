@@ -103,6 +103,11 @@ class Settings(BaseSettings):
     )
     sse_heartbeat_s: float = Field(15.0, gt=0, le=3600, description="SSE comment sent after this long idle")
     journal_threads: int = Field(4, ge=1, le=64, description="threads reading the journal for clients")
+    # comma-separated in the environment; empty: the bind address and the loopback names
+    # ("*" when bound to every interface, where the token is required)
+    allowed_hosts: Annotated[list[str], NoDecode] = Field(default_factory=list)
+    # origins (scheme://host:port) allowed beside the service's own page; empty: none
+    allowed_origins: Annotated[list[str], NoDecode] = Field(default_factory=list)
 
     # -- fleet: every journaled result to NATS JetStream (service/fleet.py); off without a URL --
     nats_url: str | None = Field(
@@ -113,11 +118,6 @@ class Settings(BaseSettings):
     )
     nats_retention: Literal["limits", "interest", "workqueue"] = "limits"
     nats_max_age_s: float | None = Field(None, gt=0, description="age limit of a stream the service creates")
-    # comma-separated in the environment; empty: the bind address and the loopback names
-    # ("*" when bound to every interface, where the token is required)
-    allowed_hosts: Annotated[list[str], NoDecode] = Field(default_factory=list)
-    # origins (scheme://host:port) allowed beside the service's own page; empty: none
-    allowed_origins: Annotated[list[str], NoDecode] = Field(default_factory=list)
     nats_duplicate_window_s: float = Field(
         120.0, ge=0.1, description="de-duplication window of a created stream"
     )
@@ -162,6 +162,11 @@ class Settings(BaseSettings):
     def _decoders_from_text(cls, v: object) -> object:
         return [s.strip() for s in v.split(",") if s.strip()] if isinstance(v, str) else v
 
+    @field_validator("allowed_hosts", "allowed_origins", mode="before")
+    @classmethod
+    def _list_from_text(cls, v: object) -> object:
+        return [s.strip() for s in v.split(",") if s.strip()] if isinstance(v, str) else v
+
     @field_validator("decoders")
     @classmethod
     def _decoders(cls, v: list[str]) -> list[str]:
@@ -172,11 +177,6 @@ class Settings(BaseSettings):
     def _binning(cls, v: object) -> object:
         if isinstance(v, str) and v != "auto":
             v = int(v)
-    @field_validator("allowed_hosts", "allowed_origins", mode="before")
-    @classmethod
-    def _list_from_text(cls, v: object) -> object:
-        return [s.strip() for s in v.split(",") if s.strip()] if isinstance(v, str) else v
-
         if isinstance(v, int) and v < 1:
             raise ValueError("binning must be 'auto' or an integer >= 1")
         return v
