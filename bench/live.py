@@ -625,6 +625,8 @@ def analyse(
             **{k: worker.get(k) for k in ("frames_captured", "frames_scanned")},
         },
         "statuses_seen": sorted(cap.statuses, key=lambda s: cap.statuses[s]),
+        # when /health first said each status, seconds after the first capture (0.2 s polls)
+        "status_first_seen_after_t0_s": {k: round(v - t0, 3) for k, v in cap.statuses.items()},
         "distance_errors": distance_rows,
         # every result in receive order: frame, seconds after time zero, path, what it read
         "timeline": [

@@ -616,7 +616,7 @@ def main(argv: list[str] | None = None) -> int:
             elif name == "stages":
                 results["stages"] = run_stages(args.quick, args.seed)
             elif name == "live":
-                results["live"] = live.run(args.quick, args.seed, args.out / "live-recordings")
+                results["live"] = live.run(args.quick, args.seed, args.out / "recordings")
             else:
                 results["peers"] = run_peers(args.quick, args.seed)
             print(f"{name}: {time.perf_counter() - t:.0f} s", flush=True)
