@@ -57,13 +57,8 @@ def _positive_int(text: str) -> int:
     return value
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="fzascan", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", required=True)
-
-    sp = sub.add_parser("scan", help="scan frame files for QR codes")
-    sp.add_argument("frames", nargs="+", metavar="FRAME", help="PNG (8/16-bit), TIFF or .npy frame")
-    sp.add_argument("--camera", default="paper-sim", help="preset name or camera JSON file")
+def _add_scan_options(sp: argparse.ArgumentParser) -> None:
+    """The scan settings ``scan`` and ``batch`` share (``batch`` must scan as ``scan`` does)."""
     sp.add_argument("--z-range-mm", nargs=2, type=float, metavar=("MIN", "MAX"), default=(100.0, 400.0))
     sp.add_argument("--focus", choices=("fast", "sweep"), default="fast")
     sp.add_argument("--metric", default="wtn", help="focus metric (default: wtn)")
@@ -75,6 +70,16 @@ def build_parser() -> argparse.ArgumentParser:
         default=",".join(DEFAULT_ORDER),
         help=f"comma-separated order from {', '.join(DECODERS)}",
     )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="fzascan", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    sp = sub.add_parser("scan", help="scan frame files for QR codes")
+    sp.add_argument("frames", nargs="+", metavar="FRAME", help="PNG (8/16-bit), TIFF or .npy frame")
+    sp.add_argument("--camera", default="paper-sim", help="preset name or camera JSON file")
+    _add_scan_options(sp)
     sp.add_argument("--json", action="store_true", help="one JSON object per frame and line")
     sp.add_argument("--save-dir", type=Path, help="write backprop, reconstruction and focus-curve PNGs")
 
@@ -147,6 +152,16 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--creds", help="credentials file (user/password/token: FZASCAN_NATS_* variables)")
     st.add_argument("--nkey-seed", help="NKey seed file")
     st.add_argument("--tls-ca", help="CA bundle of a TLS broker")
+
+    sb = sub.add_parser("batch", help="scan recordings and frame folders on Dask (JSON lines, resumable)")
+    sb.add_argument(
+        "sources", nargs="+", metavar="SOURCE", help="recording folder, folder of frames or frame"
+    )
+    sb.add_argument("--out", type=Path, required=True, help="JSON lines; frames already in it are skipped")
+    sb.add_argument("--camera", help="preset or camera JSON (default: the manifest's, else paper-sim)")
+    sb.add_argument("--workers", type=_positive_int, help="local worker processes (default: one per core)")
+    sb.add_argument("--scheduler", metavar="ADDRESS", help="an existing Dask scheduler, e.g. tcp://host:8786")
+    _add_scan_options(sb)
     return parser
 
 
@@ -519,6 +534,60 @@ def cmd_tail(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_batch(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from service.batch import BatchError, expand_sources, make_client, pending, run_batch, summarise
+
+    if args.workers is not None and args.scheduler is not None:
+        raise CliError("--workers is for the local cluster; an existing scheduler has its own")
+    if args.workers == 0:
+        raise CliError("--workers must be at least 1")
+    options = dataclasses.replace(_scan_options(args), keep_images=False)  # none travel back
+    camera = load_camera(args.camera) if args.camera else None
+    tasks, source_errors = expand_sources(args.sources, camera, PRESETS["paper-sim"])
+    for message in source_errors:
+        print(f"fzascan: {message}", file=sys.stderr)
+    try:
+        # nothing left to scan (a finished batch run again): no cluster to start
+        client, cluster = (
+            make_client(args.workers, args.scheduler) if pending(tasks, args.out) else (None, None)
+        )
+        try:
+            run = run_batch(
+                tasks,
+                options,
+                args.out,
+                client,
+                on_error=lambda line: print(f"fzascan: {line['file']}: {line['error']}", file=sys.stderr),
+            )
+        finally:
+            if client is not None:
+                client.close()
+            if cluster is not None:
+                cluster.close()
+        summary = summarise(tasks, args.out)
+    except BatchError as exc:
+        raise CliError(str(exc)) from None
+    rate = run.scanned / run.scan_s if run.scan_s > 0 else 0.0
+    print(
+        f"{args.out}: {run.scanned} frames scanned ({run.skipped} already there, {run.errors} errors) "
+        f"on {run.workers} workers in {run.scan_s:.1f} s ({rate:.2f} frames/s)",
+        flush=True,
+    )
+    if summary is not None:
+        d = summary["distance_error_pct"]
+        dist = (
+            "no distance"
+            if d is None
+            else f"distance error mean {d['mean']:.2f} %, median {d['median']:.2f} %, max {d['max']:.2f} %"
+        )
+        print(
+            f"truth: {summary['frames_with_truth']} frames, recognition {summary['recognition_pct']:.1f} %, {dist}"
+        )
+    return EXIT_BAD_INPUT if run.errors or source_errors else 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["bench"]:  # its own options, parsed by bench.suite
@@ -543,6 +612,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return cmd_calibrate(args)
         if args.command == "tail":
             return cmd_tail(args)
+        if args.command == "batch":
+            return cmd_batch(args)
 
     except CliError as exc:
         print(f"fzascan: {exc}", file=sys.stderr)
