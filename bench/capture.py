@@ -11,7 +11,8 @@ scanned and dropped (the one-slot mailbox replaces unscanned frames by design), 
 driver's unpack time per frame, and the CPU this process used (all its threads: Aravis's
 stream thread, the driver's copy, the scans) in cores. Then, with the scan still running,
 it times one frame's unpack plus the scan's own float conversion and binning
-(``pipeline.scan.validate_frame`` and ``bin_frame`` at the DFM's automatic factor) on a
+(``pipeline.scan.validate_frame`` and ``bin_frame`` at the DFM's automatic factor for
+the frame's shape) on a
 buffer of that format, and does the same for ``Mono12p``, which the fake does not offer.
 
 The fake camera's sensor is 2048 x 2048; its sensor-width register is raised to 3072 before
@@ -116,8 +117,8 @@ def unpack_bin_ms(pixel_format: str, repeats: int) -> dict[str, float]:
     buf = rng.integers(0, 256, size=size, dtype=np.uint8)
     if pixel_format == "Mono16":
         buf.view("<u2")[:] &= 0x0FFF
-    factor = auto_binning(PRESETS["dfm37ux178"], (HEIGHT, WIDTH), 400.0)
-    unpack(buf, WIDTH, HEIGHT, pixel_format)  # compile / load the cached kernels
+    shape = unpack(buf, WIDTH, HEIGHT, pixel_format).shape  # (compiles or loads the kernels)
+    factor = auto_binning(PRESETS["dfm37ux178"], shape, 400.0)  # a Bayer plane is half size
     t_unpack, t_total = [], []
     for _ in range(repeats):
         t0 = time.perf_counter()

@@ -61,7 +61,7 @@ def _read(path: Path) -> str | None:
 
 def find_devices(vendor: str = TIS_VENDOR, sys_root: Path = Path("/sys")) -> list[UsbDevice]:
     """Every USB device of ``vendor`` (interfaces such as ``2-1:1.0`` are skipped)."""
-    out = []
+    out: list[UsbDevice] = []
     base = sys_root / "bus" / "usb" / "devices"
     if not base.is_dir():
         return out

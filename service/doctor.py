@@ -86,8 +86,12 @@ def _aravis_formats(serial: str) -> list[str]:
     """The pixel formats of the USB3 Vision camera with this serial number."""
     from drivers.aravis import AravisDriver
 
-    with AravisDriver(serial=serial, link_policy="off") as d:
-        return list(d.cam.dup_available_pixel_formats_as_strings())
+    driver = AravisDriver(serial=serial, link_policy="off")
+    driver.open()
+    try:
+        return list(driver.cam.dup_available_pixel_formats_as_strings())
+    finally:
+        driver.close()
 
 
 def _v4l2_formats(node: str) -> list[str]:
