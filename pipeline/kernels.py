@@ -1,4 +1,4 @@
-"""Fused loops of one ADMM iteration, compiled by numba.
+"""Fused loops of one ADMM iteration and of the focus metrics' gradient, compiled by numba.
 
 An ADMM iteration is two FFTs plus elementwise updates. Written as numpy expressions those
 updates are about twenty passes over frame-sized arrays (every temporary is written and read
@@ -146,6 +146,31 @@ def difference_adjoint(g: Any, out: Any) -> None:
             out[i, j] = g[0, i0, j] - g[0, i, j] + g[1, i, j0] - g[1, i, j]
 
 
+@_jit
+def gradient_statistics(img: Any, pool: int, pooled: Any) -> tuple[float, float]:
+    """One pass over an image's backward-difference gradient ``g_x, g_y`` on the interior:
+    returns ``(sum sqrt(E), sum E)`` with ``E = g_x^2 + g_y^2`` (float64), and adds the
+    ``pool x pool`` block sums of ``E`` into ``pooled`` (shape ``((rows - 1) // pool,
+    (cols - 1) // pool)``; blocks beyond it are left out, as :func:`pipeline.metrics._sum_pool`
+    crops). The metrics TOG and NoG of one plane then cost one read of the plane."""
+    rows, cols = img.shape
+    prow, pcol = pooled.shape
+    s_mag = 0.0
+    s_e = 0.0
+    for i in range(1, rows):
+        ip = (i - 1) // pool
+        for j in range(1, cols):
+            gx = np.float64(img[i, j]) - np.float64(img[i, j - 1])
+            gy = np.float64(img[i, j]) - np.float64(img[i - 1, j])
+            e = gx * gx + gy * gy
+            s_e += e
+            s_mag += np.sqrt(e)
+            jp = (j - 1) // pool
+            if ip < prow and jp < pcol:
+                pooled[ip, jp] += e
+    return s_mag, s_e
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel for float32 and float64, so the first
     frame a service scans does not pay for it."""
@@ -157,3 +182,4 @@ def warm_up() -> None:
         stack = np.zeros((2, 2, 2), dtype=real)
         prior_step(x, stack, stack.copy(), stack.copy(), 0.1, 1.0)
         difference_adjoint(stack, x)
+        gradient_statistics(x, 1, np.zeros((1, 1)))

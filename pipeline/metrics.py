@@ -35,6 +35,7 @@ magnitude), the usual additions from the microscopy autofocus literature.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -42,6 +43,8 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 import scipy.linalg
+
+from . import kernels
 
 FloatArray = npt.NDArray[np.floating[Any]]
 Metric = Callable[[FloatArray], float]
@@ -91,15 +94,49 @@ def sum_modulus_difference(img: FloatArray) -> float:
     return float(np.sum(np.abs(gx), dtype=np.float64) + np.sum(np.abs(gy), dtype=np.float64))
 
 
+def _nog_pool(shape: tuple[int, int]) -> int:
+    """NoG's pooling factor for an image: at least :data:`NOG_POOL`, and enough that the SVD
+    never exceeds :data:`NOG_MAX_SIDE`, so the cost stays O(n^2) for the pooling plus a
+    bounded SVD whatever the frame size."""
+    side = max(shape[0] - 1, shape[1] - 1)
+    return max(NOG_POOL, -(-side // NOG_MAX_SIDE))
+
+
+def gradient_statistics(img: FloatArray, pool: int) -> tuple[float, float, FloatArray]:
+    """``(mean sqrt(E), mean E, E sum-pooled by pool)`` of the gradient energy image ``E``, in
+    one compiled pass (:func:`pipeline.kernels.gradient_statistics`), float64 throughout."""
+    rows, cols = img.shape
+    pool = max(1, min(pool, rows - 1, cols - 1))
+    pooled = np.zeros(((rows - 1) // pool, (cols - 1) // pool), dtype=np.float64)
+    s_mag, s_e = kernels.gradient_statistics(np.ascontiguousarray(img), pool, pooled)
+    n = (rows - 1) * (cols - 1)
+    return s_mag / n, s_e / n, pooled
+
+
+def _tamura(mean_mag: float, mean_e: float) -> float:
+    """``sqrt(std / mean)`` of the gradient magnitude from its first two moments
+    (``mean(|g|^2) = mean(E)``)."""
+    if not mean_mag > 0.0:
+        return 0.0
+    std = math.sqrt(max(mean_e - mean_mag * mean_mag, 0.0))
+    return math.sqrt(std / mean_mag)
+
+
 def tamura_of_gradient(img: FloatArray) -> float:
     if min(img.shape) < 2:
         return 0.0
-    mag = np.sqrt(_gradient_energy(img))
-    mean = float(np.mean(mag, dtype=np.float64))
-    if not mean > 0.0:
-        return 0.0
-    std = float(np.std(mag, dtype=np.float64))
-    return float(np.sqrt(std / mean))
+    mean_mag, mean_e, _ = gradient_statistics(img, max(img.shape))
+    return _tamura(mean_mag, mean_e)
+
+
+def tamura_and_nuclear_norm_of_gradient(img: FloatArray) -> tuple[float, float]:
+    """TOG and NoG of one image from one pass over its gradient (the W-T-N pair)."""
+    if min(img.shape) < 2:
+        return 0.0, 0.0
+    pool = _nog_pool(img.shape)
+    mean_mag, mean_e, pooled = gradient_statistics(img, pool)
+    pool = max(1, min(pool, img.shape[0] - 1, img.shape[1] - 1))
+    return _tamura(mean_mag, mean_e), nuclear_norm(pooled) / pool
 
 
 def _sum_pool(img: FloatArray, factor: int) -> FloatArray:
@@ -113,24 +150,25 @@ def _sum_pool(img: FloatArray, factor: int) -> FloatArray:
 
 
 def nuclear_norm(matrix: FloatArray) -> float:
-    """Sum of singular values (LAPACK gesdd, values only)."""
+    """Sum of singular values (LAPACK gesdd, values only, in float64: as fast as float32 at
+    these sizes and without its rounding)."""
     if matrix.size == 0 or not np.any(matrix):
         return 0.0
-    return float(np.sum(scipy.linalg.svdvals(matrix, check_finite=False), dtype=np.float64))
+    m = np.asarray(matrix, dtype=np.float64)
+    return float(np.sum(scipy.linalg.svdvals(m, check_finite=False), dtype=np.float64))
 
 
 def nuclear_norm_of_gradient(img: FloatArray, pool: int | None = None) -> float:
     """``||E||_*`` of the gradient energy image, ``E`` sum-pooled by ``pool`` (default
-    :data:`NOG_POOL`) and divided by ``pool`` so that the value keeps its scale."""
+    :func:`_nog_pool`) and divided by ``pool`` so that the value keeps its scale."""
     if min(img.shape) < 2:
         return 0.0
-    energy = _gradient_energy(img)
-    if pool is None:
-        # at least NOG_POOL, and enough that the SVD never exceeds NOG_MAX_SIDE: the cost
-        # stays O(n^2) for the pooling plus a bounded SVD, whatever the frame size
-        pool = max(NOG_POOL, -(-max(energy.shape) // NOG_MAX_SIDE))
-    pool = max(1, min(pool, min(energy.shape)))
-    return nuclear_norm(_sum_pool(energy, pool)) / pool
+    pool = _nog_pool(img.shape) if pool is None else pool
+    pool = max(1, min(pool, img.shape[0] - 1, img.shape[1] - 1))
+    if pool == 1:
+        return nuclear_norm(_gradient_energy(img))
+    _, _, pooled = gradient_statistics(img, pool)
+    return nuclear_norm(pooled) / pool
 
 
 def nuclear_norm_of_gradient_exact(img: FloatArray) -> float:
@@ -210,8 +248,14 @@ def base_metrics(name: str) -> tuple[str, ...]:
 
 
 def evaluate(names: tuple[str, ...], img: FloatArray) -> dict[str, float]:
-    """Evaluate base metrics on one image."""
-    return {n: METRICS[n](img) for n in names}
+    """Evaluate base metrics on one image (TOG and NoG together from one gradient pass)."""
+    out: dict[str, float] = {}
+    if "tog" in names and "nog" in names and METRICS["tog"] is tamura_of_gradient:
+        out["tog"], out["nog"] = tamura_and_nuclear_norm_of_gradient(img)
+    for n in names:
+        if n not in out:
+            out[n] = METRICS[n](img)
+    return out
 
 
 def minmax(values: npt.ArrayLike, lo: float | None = None, hi: float | None = None) -> FloatArray:
