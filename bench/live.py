@@ -620,6 +620,7 @@ def analyse(
         "frames_dropped": worker.get("frames_dropped"),
         "driver_dropped": driver.get("dropped"),
         "scan_errors": worker.get("scan_errors"),
+        "last_error": worker.get("last_error"),
         "health_final": {
             "status": h.get("status"),
             **{k: worker.get(k) for k in ("frames_captured", "frames_scanned")},
@@ -813,7 +814,8 @@ def table_lines(results: dict[str, Any]) -> list[str]:
             f"| {label}: distance error of decoded results, mean abs / signed median / max | "
             f"{_f(d['mean_abs'], '.2f')} / {_f(d['median_signed'], '+.2f')} / {_f(d['max_abs'], '.2f', ' %')} "
             f"({d['decoded_results']} results) | as bench.core |",
-            f"| {label}: codes missed / decoded wrong | {r['codes_missed']} / {r['decoded_wrong']} | 0 / 0 |",
+            f"| {label}: codes missed / decoded wrong (scan errors) | {r['codes_missed']} / {r['decoded_wrong']} "
+            f"({r['scan_errors']}) | 0 / 0 (0) |",
             f"| {label}: server CPU (whole machine busy) | {_f(r['server_cpu_cores'], '.2f')} cores "
             f"({_f(r['machine_cpu_cores_busy'], '.2f')} of {os.cpu_count()}) | both cores |",
             f"| {label}: scan time per result, median (by path: median x results) | "
@@ -850,6 +852,10 @@ def report_lines(results: dict[str, Any]) -> list[str]:
         if "error" in r:
             continue
         lead = r["client_connected_after_first_capture_s"]
+        if r.get("scan_errors"):
+            notes.append(
+                f"{label}: the service reported {r['scan_errors']} scan errors, the last: {r['last_error']}"
+            )
         if r["latency_source"] != "frame.captured_s":
             notes.append(f"{label}: * results carry no `frame.captured_s`: {r['clock']}")
         notes.append(

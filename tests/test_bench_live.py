@@ -58,7 +58,7 @@ def test_live_benchmark_end_to_end(tmp_path):
     assert r["results_received"] > 0 and r["results_live"] > 0, r.get("error")
     # the scripted codes were read, by the real service, and nothing else was
     assert [e["label"] for e in r["entries"]] == ["A", "B"]
-    assert r["codes_missed"] == 0 and r["decoded_wrong"] == 0
+    assert r["codes_missed"] == 0 and r["decoded_wrong"] == 0 and r["scan_errors"] == 0, r["last_error"]
     for e in r["entries"]:
         assert math.isfinite(e["time_to_first_result_ms"]) and e["time_to_first_result_ms"] > 0
         assert e["results_decoded"] >= 1 and e["decoded_per_s"] > 0
@@ -82,4 +82,7 @@ def test_live_benchmark_end_to_end(tmp_path):
     results = {"machine": machine(), "seed": 1, "quick": True, "wall_s": 1.0}
     results["live"] = json.loads(json.dumps({"recordings": {"tiny": r}}))
     text = report(results)
-    assert "## Live scanning, end to end" in text and "| tiny: codes missed / decoded wrong | 0 / 0 |" in text
+    assert (
+        "## Live scanning, end to end" in text
+        and "| tiny: codes missed / decoded wrong (scan errors) | 0 / 0 (0) |" in text
+    )
