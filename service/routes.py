@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import json
 import time
 from collections.abc import AsyncIterator
 from typing import Annotated, Any
@@ -25,6 +24,8 @@ from starlette.formparsers import MultiPartException, MultiPartParser
 
 from pipeline.decode import to_gray8
 
+from .live_config import MAX_BODY_BYTES as MAX_CONFIG_BYTES
+from .live_config import ConfigError, parse_change, validate_change
 from .settings import LIVE_SETTINGS, Settings, format_errors
 from .uploads import UploadRefused, check_declared, sniff
 
@@ -199,25 +200,25 @@ async def get_config(request: Request) -> dict[str, Any]:
 
 @api.put("/config")
 async def put_config(request: Request) -> dict[str, Any]:
+    """Change live settings; on any error the running configuration stays as it was."""
     c = ctx(request)
     try:
-        change = await request.json()
-    except json.JSONDecodeError:
-        raise HTTPException(400, "the body must be a JSON object") from None
-    if not isinstance(change, dict):
-        raise HTTPException(400, "the body must be a JSON object")
-    fixed = sorted(set(change) - set(LIVE_SETTINGS))
+        body = await _read_bounded(request, MAX_CONFIG_BYTES)
+        change = parse_change(body)
+    except ConfigError as exc:
+        raise HTTPException(400, str(exc)) from None
+    fixed = sorted(set(change) & (set(Settings.model_fields) - set(LIVE_SETTINGS)))
     if fixed:
         raise HTTPException(400, f"not changeable while running: {', '.join(fixed)}")
-    current = c.settings.model_dump()
-    current.update(change)
+    current = {k: getattr(c.settings, k) for k in LIVE_SETTINGS}
     try:
-        new = Settings.model_validate(current)
+        live = validate_change(current, change)
+        new = c.settings.model_copy(update=live.model_dump())
         options = new.scan_options()
     except (ValidationError, ValueError) as exc:
         raise HTTPException(400, format_errors(exc)) from None
-    c.settings = new
     c.worker.update_options(options, new.repeat_window_s, new.accumulate_frames, new.motion_threshold)
+    c.settings = new
     return {k: getattr(new, k) for k in LIVE_SETTINGS}
 
 

@@ -546,3 +546,55 @@ def test_cross_site_page_cannot_read_the_stream_or_start_scans(upload_server, fr
     ws_own = asyncio.run(ws_status(url, origin=own["origin"]))
     assert scan.status_code == 403 and read.status_code == 403 and ws_evil == 403
     assert httpx.get(upload_server.url + "/results", headers=own).status_code == 200 and ws_own == 101
+
+
+# == live configuration ======================================================================
+@pytest.fixture()
+def config_server(recording, tmp_path):
+    with live(settings_for(recording, tmp_path, replay_fps=0)) as server:
+        yield server
+
+
+BAD_CONFIG_BODIES = {
+    "a sweep of 20000 planes": b'{"z_max_mm": 1e5}',
+    "a distance of 1e-300 mm": b'{"z_min_mm": 1e-300}',
+    "tau of 1e300": b'{"admm_tau": 1e300}',
+    "tau of Infinity": b'{"admm_tau": Infinity}',
+    "tau of NaN": b'{"admm_tau": NaN}',
+    "5000 iterations": b'{"admm_iterations": 5000}',
+    "binning 10000": b'{"binning": 10000}',
+    "an unknown key": b'{"z_min_mm": 120, "turbo": true}',
+    "a non-UTF-8 body": b'{"focus": "\xff\xfe"}',
+    "100000-deep JSON": b"[" * 100_000 + b"]" * 100_000,
+    "a JSON list": b"[1, 2]",
+}
+
+
+@pytest.mark.parametrize("attack", list(BAD_CONFIG_BODIES))
+def test_out_of_range_or_malformed_config_is_refused_and_the_old_one_kept(config_server, attack):
+    c = ctx_of(config_server)
+    before = httpx.get(config_server.url + "/config").json()
+    options = c.worker.options
+    r = httpx.put(
+        config_server.url + "/config",
+        content=BAD_CONFIG_BODIES[attack],
+        headers={"content-type": "application/json"},
+        timeout=10,
+    )
+    assert r.status_code in (400, 413), r.text
+    assert httpx.get(config_server.url + "/config").json() == before
+    assert c.worker.options is options
+
+
+def test_live_config_model_covers_exactly_the_live_settings():
+    from service.live_config import LiveConfig
+    from service.settings import LIVE_SETTINGS
+
+    assert set(LiveConfig.model_fields) == set(LIVE_SETTINGS)
+
+
+def test_a_valid_change_still_applies_after_refused_ones(config_server):
+    assert httpx.put(config_server.url + "/config", json={"z_max_mm": 1e5}).status_code == 400
+    ok = httpx.put(config_server.url + "/config", json={"z_min_mm": 150, "z_max_mm": 350, "admm_tau": 0.2})
+    assert ok.status_code == 200 and ok.json()["z_max_mm"] == 350
+    assert ctx_of(config_server).worker.options.z_range_mm == (150, 350)

@@ -1,0 +1,107 @@
+"""``PUT /config``: what may change while the service runs, and within which bounds.
+
+The environment's :class:`~service.settings.Settings` check types; a live change must also stay
+within what the camera and the method handle, because a bad value reaches the running worker
+at once. The bounds, and why:
+
+- distances 10-2000 mm: the shadow's magnification ``1 + d/z`` must differ from 1 by more than
+  the pixel pitch resolves (d is a few mm; at 2 m it is ~0.1 %), and nearer than 10 mm the
+  paraxial model of the mask's shadow fails. The span also bounds the reference sweep's planes
+  (``span / 5 mm`` <= 398), so no change can make a frame cost thousands of planes.
+- ADMM 0-200 iterations, tau 0-10: the scan's tau is relative to the normalised signal (a
+  fraction of it), and 200 iterations is ten times the default.
+- binning 1-16: past 16 the DFM frame is under 200 pixels a side, and 8x already loses codes.
+- repeat window up to a day, accumulation 1-64 frames, motion threshold 1-100 (still ~1).
+
+Every number must be finite (no NaN, no Infinity, which JSON cannot even read back), and an
+unknown key is an error (``extra="forbid"``). The old configuration stays in force on any
+error: nothing is assigned until the whole change has been validated.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from pipeline.decode import check_decoders
+from pipeline.metrics import metric_names
+
+MAX_BODY_BYTES = 16 * 1024  # a configuration change is a few hundred bytes
+
+
+class ConfigError(ValueError):
+    """A refused configuration change (the message names the setting)."""
+
+
+class LiveConfig(BaseModel):
+    """The settings ``PUT /config`` may change, with the bounds the module docstring gives."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    z_min_mm: float = Field(ge=10.0, le=2000.0)
+    z_max_mm: float = Field(ge=10.0, le=2000.0)
+    focus: Literal["fast", "sweep"]
+    metric: str
+    admm_iterations: int = Field(ge=0, le=200)
+    admm_tau: float = Field(ge=0.0, le=10.0)
+    decoders: Annotated[list[str], Field(min_length=1, max_length=8)]
+    binning: int | Literal["auto"]
+    repeat_window_s: float = Field(ge=0.0, le=86_400.0)
+    accumulate_frames: int = Field(ge=1, le=64)
+    motion_threshold: float = Field(gt=1.0, le=100.0)
+
+    @field_validator("metric")
+    @classmethod
+    def _metric(cls, v: str) -> str:
+        if v not in metric_names():
+            raise ValueError(f"unknown focus metric; known: {', '.join(metric_names())}")
+        return v
+
+    @field_validator("decoders")
+    @classmethod
+    def _decoders(cls, v: list[str]) -> list[str]:
+        return list(check_decoders(v))
+
+    @field_validator("binning")
+    @classmethod
+    def _binning(cls, v: int | str) -> int | str:
+        if isinstance(v, int) and not 1 <= v <= 16:
+            raise ValueError("binning must be 'auto' or 1..16")
+        return v
+
+    @model_validator(mode="after")
+    def _range(self) -> LiveConfig:
+        if not self.z_min_mm < self.z_max_mm:
+            raise ValueError("z_min_mm must be smaller than z_max_mm")
+        return self
+
+
+def _refuse_constant(name: str) -> Any:
+    raise ConfigError(f"{name} is not a JSON number")
+
+
+def parse_change(body: bytes) -> dict[str, Any]:
+    """The JSON object in ``body``: UTF-8, strict JSON (no NaN/Infinity), bounded in size and
+    depth (the size bounds the depth; a RecursionError is a refusal too)."""
+    if len(body) > MAX_BODY_BYTES:
+        raise ConfigError(f"a configuration change is at most {MAX_BODY_BYTES} bytes")
+    try:
+        text = body.decode("utf-8")
+    except UnicodeDecodeError:
+        raise ConfigError("the body must be UTF-8 JSON") from None
+    try:
+        change = json.loads(text, parse_constant=_refuse_constant)
+    except RecursionError:
+        raise ConfigError("the body is nested too deeply") from None
+    except json.JSONDecodeError:
+        raise ConfigError("the body must be a JSON object") from None
+    if not isinstance(change, dict):
+        raise ConfigError("the body must be a JSON object")
+    return change
+
+
+def validate_change(current: dict[str, Any], change: dict[str, Any]) -> LiveConfig:
+    """The whole live configuration after ``change``; raises pydantic's ValidationError."""
+    return LiveConfig.model_validate({**current, **change})
