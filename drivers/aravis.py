@@ -442,14 +442,16 @@ class AravisDriver(BaseDriver):
 
     def _set_control(self, name: str, value: Any) -> None:
         self._require_open()
-        restart = self.running and name in PAYLOAD_SETTINGS
-        if restart:  # the payload changes: new buffers of the new size
-            self._stop()
-        try:
+        if not (self.running and name in PAYLOAD_SETTINGS):
             self._apply(name, value)
             self._settings[name] = value
-        finally:
-            if restart:
+            return
+        with self._lock:  # not while a read holds the stream (it returns within its timeout)
+            self._stop()  # the payload changes: new buffers of the new size
+            try:
+                self._apply(name, value)
+                self._settings[name] = value
+            finally:
                 self._start()
 
     def software_trigger(self) -> None:

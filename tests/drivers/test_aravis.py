@@ -314,3 +314,36 @@ def test_the_service_reports_the_stream_counters(tmp_path):
     assert {"completed", "incomplete", "failed", "underruns", "starved", "unpack_ms", "link_mbps"} <= set(h)
     assert 'fzascan_driver_buffers{outcome="incomplete"}' in metrics
     assert 'fzascan_driver_buffers{outcome="completed"}' in metrics
+
+
+def test_a_region_change_while_another_thread_reads():
+    """The worker reads in its own thread while /config changes the region: the stream is
+    rebuilt under the driver's lock, so a read never meets a half-replaced stream."""
+    import threading
+
+    from drivers.base import DriverError
+
+    shapes, crashes = [], []
+    with AravisDriver("Fake_1", roi=(0, 0, 96, 64), frame_rate=100.0) as d:
+        d.start()
+        stop = threading.Event()
+
+        def reader():
+            while not stop.is_set():
+                try:
+                    shapes.append(d.read(1.0).pixels.shape)
+                except DriverError:
+                    pass
+                except Exception as exc:  # what the lock prevents
+                    crashes.append(repr(exc))
+
+        t = threading.Thread(target=reader)
+        t.start()
+        for roi in [(0, 0, 64, 48), (0, 0, 128, 32), (0, 0, 80, 40)] * 3:
+            d.set_control("roi", roi)
+            time.sleep(0.05)
+        time.sleep(0.3)
+        stop.set()
+        t.join(5)
+    assert crashes == []
+    assert shapes[-1] == (40, 80)
