@@ -344,7 +344,14 @@ async def _connect(url: str, proc: subprocess.Popen[bytes], deadline: float) -> 
             await asyncio.sleep(0.02)
 
 
-async def _session(port: int, proc: subprocess.Popen[bytes], frames: int, duration_s: float) -> Capture:
+def _poll(port: int, pid: int) -> tuple[dict[str, Any] | None, float, float, float]:
+    """``/health``, then the wall time and the CPU counters (in a thread: the /proc scan must
+    not delay the event loop's receive timestamps)."""
+    health = get_health(port)
+    return health, time.time(), process_cpu_s(pid), machine_busy_s()
+
+
+async def _session(port: int, proc: subprocess.Popen[bytes], duration_s: float) -> Capture:
     cap = Capture(loadavg_start=os.getloadavg())
     ws = await _connect(f"ws://127.0.0.1:{port}/ws/results?after=0", proc, time.monotonic() + 120)
     cap.connected_s = time.time()
@@ -361,9 +368,8 @@ async def _session(port: int, proc: subprocess.Popen[bytes], frames: int, durati
     hard_deadline = time.monotonic() + duration_s + 120.0
     try:
         while True:
-            health = await asyncio.to_thread(get_health, port)
-            now = time.time()
-            cap.samples.append((now, process_cpu_s(proc.pid), machine_busy_s()))
+            health, now, server_cpu, machine_cpu = await asyncio.to_thread(_poll, port, proc.pid)
+            cap.samples.append((now, server_cpu, machine_cpu))
             if health is not None:
                 cap.health = health
                 cap.statuses.setdefault(str(health.get("status")), now)
@@ -396,7 +402,7 @@ async def _session(port: int, proc: subprocess.Popen[bytes], frames: int, durati
     return cap
 
 
-def replay(recording: Path, frames: int, duration_s: float, work: Path) -> tuple[Capture, dict[str, Any]]:
+def replay(recording: Path, duration_s: float, work: Path) -> tuple[Capture, dict[str, Any]]:
     """Serve ``recording`` live in a subprocess and receive every result by websocket."""
     port = free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("FZASCAN_")}  # defaults only
@@ -426,7 +432,7 @@ def replay(recording: Path, frames: int, duration_s: float, work: Path) -> tuple
         spawned = time.time()
         proc = subprocess.Popen(cmd, env=env, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
         try:
-            cap = asyncio.run(_session(port, proc, frames, duration_s))
+            cap = asyncio.run(_session(port, proc, duration_s))
             cap.spawned_s = spawned
         except BaseException:
             tail = log_path.read_text(errors="replace")[-2000:]
@@ -739,7 +745,7 @@ def run_recording(spec: RecordingSpec, seed: int, cache_dir: Path) -> dict[str, 
     path, info = make_recording(spec, seed, cache_dir)
     truths = [dict(f.truth or {}) for f in read_recording(path).frames]
     with tempfile.TemporaryDirectory(prefix="fzascan-live-") as tmp:
-        cap, settings = replay(path, len(truths), info["duration_s"], Path(tmp))
+        cap, settings = replay(path, info["duration_s"], Path(tmp))
     out = analyse(cap, truths, spec.fps, info["duration_s"])
     return {"recording": {**info, "path": str(path)}, "service": settings, **out}
 

@@ -50,6 +50,53 @@ def test_entries_follow_the_truth():
     assert entries[0]["t_enter_s"] == 0.1 and entries[0]["z_enter_mm"] == 200.0
 
 
+def test_analysis_of_known_messages():
+    """Time zero, entries, latency, rates and wrong reads from messages made by hand."""
+    fps, t0 = 10.0, 1000.0
+    codes = [[], ["x"], ["x"], ["x"], [], ["y"]]
+    truths = [
+        {"frame_index": i, "t_s": i / fps, "codes": c, "labels": c, "distance_mm": 200.0 if c else None}
+        for i, c in enumerate(codes)
+    ]
+
+    def message(index: int, read: list[str], lag_s: float, recv_after_s: float, distance_mm: float) -> tuple:
+        captured = t0 + index / fps + lag_s
+        record = {
+            "id": index + 1,
+            "created_s": captured + 0.01,
+            "codes": [{"text": t} for t in read],
+            "distance_mm": distance_mm,
+            "distance_source": "focus",
+            "frame": {"captured_s": captured},
+            "timings_ms": {"total": 5.0},
+            "live": {"path": "full"},
+            "truth": truths[index],
+        }
+        return captured + recv_after_s, record
+
+    cap = live.Capture(connected_s=t0 - 1.0, spawned_s=t0 - 3.0)
+    cap.messages = [
+        message(0, [], 0.0, 0.02, 250.0),
+        message(2, ["x"], 0.01, 0.05, 202.0),  # x entered at frame 1: first read 0.16 s later
+        message(3, ["x"], 0.0, 0.05, 198.0),
+        message(4, ["x"], 0.0, 0.05, 250.0),  # x has left: a wrong read
+        message(5, [], 0.0, 0.03, 210.0),  # y never read: missed
+    ]
+    cap.health = {"worker": {"frames_dropped": 1}, "driver": {"delivered": 6}}
+    r = live.analyse(cap, truths, fps, 0.6)
+    assert r["clock"] == "frame.captured_s" and r["results_received"] == r["results_live"] == 5
+    x, y = r["entries"]
+    assert (x["label"], x["enter"], x["exit"], y["label"], y["enter"]) == ("x", 1, 4, "y", 5)
+    assert abs(x["time_to_first_result_ms"] - 160.0) < 1e-6 and y["time_to_first_result_ms"] is None
+    assert r["codes_missed"] == 1 and r["decoded_wrong"] == 1
+    assert abs(x["results_per_s"] - 2 / 0.3) < 1e-9 and x["results_decoded"] == 2
+    assert abs(r["latency_ms"]["p50"] - 50.0) < 1e-6 and abs(r["capture_lag_ms_p50_max"][1] - 10.0) < 1e-6
+    assert abs(r["frames_scanned_pct"] - 100 * 5 / 6) < 1e-9
+    errors = sorted(e["error_pct"] for e in r["distance_errors"] if e["decoded"])
+    assert errors == [-1.0, 1.0] and r["distance_error_pct"]["mean_abs"] == 1.0
+    assert [m["read"] for m in r["timeline"]] == [[], ["x"], ["x"], ["x"], []]
+
+
 def test_live_benchmark_end_to_end(tmp_path):
     r = live.run_recording(TINY, 4242, tmp_path / "recordings")
     frames = round(7.0 * TINY.fps)
