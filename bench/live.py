@@ -534,6 +534,12 @@ def analyse(
         e["time_to_first_result_ms"] = None if first is None else 1e3 * (first["recv_s"] - enter_wall)
         e["first_result_frame"] = None if first is None else first["index"]
         e["first_result_in_view"] = None if first is None else first["index"] < e["exit"]
+        z_first = None if first is None else truths[first["index"]].get("distance_mm")
+        e["first_result_distance_error_pct"] = (
+            100.0 * (first["distance_mm"] - z_first) / z_first
+            if first is not None and z_first and isinstance(first["distance_mm"], (int, float))
+            else None
+        )
         in_view = [m for m in msgs if e["enter"] <= m["index"] < e["exit"]]
         seconds = (e["exit"] - e["enter"]) / fps
         e["in_view_s"] = seconds
