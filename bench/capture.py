@@ -3,7 +3,9 @@
 
     .venv/bin/python -m bench.capture [--seconds 6] [--rates 30 60] [--formats Mono8 ...] [--out DIR]
 
-For each format and rate it starts the real app (``create_app`` on uvicorn, 127.0.0.1, the
+For each format and rate it first reads the stream alone for a few seconds (what the fake
+camera and the driver deliver on this machine with nothing else running here), then starts
+the real app (``create_app`` on uvicorn, 127.0.0.1, the
 DFM camera model, scanning every frame it can), lets it warm up, and over ``seconds``
 reports from ``/health`` (once the worker has warmed up): frames the driver delivered, the stream's incomplete, failed and
 underrun buffers and the reads that found every buffer out (starved), frames the worker
@@ -137,7 +139,29 @@ def unpack_bin_ms(pixel_format: str, repeats: int) -> dict[str, float]:
     }
 
 
+def driver_alone(pixel_format: str, fps: float, seconds: float) -> dict[str, float]:
+    """The same stream read in a loop with nothing else in this process: what the fake
+    camera and the driver deliver on this machine before any scanning."""
+    driver = FullSensorFake(
+        "Fake_1", pixel_format=pixel_format, roi=(0, 0, WIDTH, HEIGHT), frame_rate=fps, link_policy="off"
+    )
+    with driver:
+        driver.start()
+        t_end = time.monotonic() + 1.0
+        while time.monotonic() < t_end:  # the first buffers queue up during the start
+            driver.read(2.0)
+        n0, c0, t0 = driver.stats.delivered, cpu_s(), time.monotonic()
+        while time.monotonic() - t0 < seconds:
+            driver.read(2.0)
+        span = time.monotonic() - t0
+        return {
+            "alone_fps": round((driver.stats.delivered - n0) / span, 2),
+            "alone_cpu_cores": round((cpu_s() - c0) / span, 2),
+        }
+
+
 def run_one(pixel_format: str, fps: float, seconds: float, warmup_s: float, repeats: int) -> dict[str, Any]:
+    alone = driver_alone(pixel_format, fps, min(seconds, 3.0))
     driver = FullSensorFake(
         "Fake_1", pixel_format=pixel_format, roi=(0, 0, WIDTH, HEIGHT), frame_rate=fps, link_policy="off"
     )
@@ -176,6 +200,7 @@ def run_one(pixel_format: str, fps: float, seconds: float, warmup_s: float, repe
         "driver_unpack_ms": d1["unpack_ms"],
         "cpu_cores": round((c1 - c0) / span, 2),
         "loadavg_1min": load,
+        **alone,
         **{k: round(v, 2) if isinstance(v, float) else v for k, v in beside.items()},
     }
 
@@ -206,13 +231,14 @@ def main(argv: list[str] | None = None) -> int:
 
     print(f"\n## Capture: fake camera at {WIDTH} x {HEIGHT}, the live service scanning (DFM model)\n")
     print(
-        "| format | fps set | delivered fps | incomplete | failed | underruns | starved | scanned | "
-        "mailbox dropped | unpack ms (driver) | unpack + bin ms (median / max) | CPU cores |"
+        "| format | fps set | driver alone fps | delivered fps | incomplete | failed | underruns | starved | "
+        "scanned | mailbox dropped | unpack ms (driver) | unpack + bin ms (median / max) | CPU cores |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
-            f"| {r['format']} | {r['fps_set']:g} | {r['delivered_fps']:.1f} | {r['incomplete']} | {r['failed']} | "
+            f"| {r['format']} | {r['fps_set']:g} | {r['alone_fps']:.1f} | {r['delivered_fps']:.1f} | "
+            f"{r['incomplete']} | {r['failed']} | "
             f"{r['underruns']} | {r['starved']} | {r['scanned']} | {r['mailbox_dropped']} | "
             f"{r['driver_unpack_ms']} | {r['unpack_bin_ms_median']:.1f} / {r['unpack_bin_ms_max']:.1f} | "
             f"{r['cpu_cores']:.2f} |"
