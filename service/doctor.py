@@ -103,6 +103,15 @@ def _v4l2_formats(node: str) -> list[str]:
     return [f["fourcc"] for f in info["formats"]]
 
 
+def _v4l2_controls(node: str) -> list[str]:
+    from drivers.v4l2 import describe_device
+
+    info = describe_device(node)
+    if "error" in info:
+        raise OSError(info["error"])
+    return [c["name"] for c in info["controls"]]
+
+
 def _default_journal() -> Path:
     try:
         from .settings import Settings
@@ -133,6 +142,7 @@ class Host:
     import_aravis: Callable[[], str] = _import_aravis
     aravis_formats: Callable[[str], list[str]] = _aravis_formats
     v4l2_formats: Callable[[str], list[str]] = _v4l2_formats
+    v4l2_controls: Callable[[str], list[str]] = _v4l2_controls
     clock_state: Callable[[], int] = _adjtimex_state
     wall_time: Callable[[], float] = time.time
     numba_cache: Callable[[], Path] = _default_numba_cache
@@ -318,6 +328,36 @@ def check_formats(host: Host) -> Result:
     return Result(name, "ok", detail)
 
 
+def check_uvc_extension(host: Host) -> Result:
+    """The 37U's own controls (exposure in us, gain in dB/100, trigger) exist on V4L2 only
+    once tiscamera's extension-unit mapping is loaded into uvcvideo."""
+    name = "UVC extension controls"
+    cams = host.cameras()
+    if not cams:
+        return Result(name, "skip", "no camera to check")
+    missing, found = [], []
+    for c in cams:
+        nodes = host.video_nodes(c)
+        if not nodes:
+            found.append(f"{c.serial}: USB3 Vision mode (GenICam features, no mapping needed)")
+            continue
+        names = host.v4l2_controls(nodes[0])
+        wanted = ("Exposure Time (us)", "Gain (dB/100)", "Trigger Mode")
+        absent = [w for w in wanted if w not in names]
+        (missing if absent else found).append(
+            f"{nodes[0]}: " + (f"no {', '.join(absent)}" if absent else "mapped")
+        )
+    if missing:
+        return Result(
+            name,
+            "fail",
+            "; ".join(missing) + " (exposure falls back to 100 us steps, gain to device units, no trigger)",
+            "install tiscamera's tcam-uvc-extension-loader and run it with usb37.json for this node "
+            "(its udev rule does it on plug-in)",
+        )
+    return Result(name, "ok", "; ".join(found))
+
+
 def check_pygobject(host: Host) -> Result:
     try:
         version = host.import_pygobject()
@@ -397,6 +437,7 @@ CHECKS: Sequence[Callable[[Host], Result]] = (
     check_usbfs_memory,
     check_link_speed,
     check_formats,
+    check_uvc_extension,
     check_pygobject,
     check_aravis,
     check_numba_cache,

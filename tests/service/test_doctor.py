@@ -45,6 +45,7 @@ def machine(tmp_path: Path, **overrides) -> Host:
         import_aravis=lambda: "0.8",
         aravis_formats=lambda serial: ["Mono8", "Mono16"],
         v4l2_formats=lambda node: ["GREY", "Y16 "],
+        v4l2_controls=lambda node: ["Gain", "Exposure Time (us)", "Gain (dB/100)", "Trigger Mode"],
         clock_state=lambda: 0,
         wall_time=lambda: 1.8e9,
         numba_cache=lambda: tmp_path / "numba-cache",
@@ -62,7 +63,7 @@ def test_a_machine_set_up_right_passes_every_check(tmp_path):
     assert [r.status for r in results] == ["ok"] * len(doctor.CHECKS), doctor.render(results)
     assert doctor.exit_status(results) == 0
     text = doctor.render(results)
-    assert "12 of 12 checks pass" in text and "fix:" not in text
+    assert "13 of 13 checks pass" in text and "fix:" not in text
     assert "/dev/video0: GREY, Y16" in by_name(results)["camera formats"].detail
 
 
@@ -84,6 +85,8 @@ def _break(tmp_path, what):
         (dev / "speed").write_text("480\n")
     elif what == "8-bit only":
         host = dataclasses.replace(host, v4l2_formats=lambda node: ["GREY", "YUYV"])
+    elif what == "no extension":
+        host = dataclasses.replace(host, v4l2_controls=lambda node: ["Gain", "Exposure Time, Absolute"])
     elif what == "no pygobject":
         host = dataclasses.replace(host, import_pygobject=_raise(ModuleNotFoundError("No module named 'gi'")))
     elif what == "no aravis":
@@ -116,6 +119,7 @@ BREAKAGES = {
     "usbfs default": ("usbfs memory", "usbcore.usbfs_memory_mb=1000"),
     "usb2 link": ("link speed", "USB 3 port"),
     "8-bit only": ("camera formats", "16-bit"),
+    "no extension": ("UVC extension controls", "tcam-uvc-extension-loader"),
     "no pygobject": ("PyGObject importable", "fzascan[aravis]"),
     "no aravis": ("Aravis importable", "gir1.2-aravis-0.8"),
     "numba cache": ("numba cache writeable", "NUMBA_CACHE_DIR"),
@@ -168,8 +172,12 @@ def test_a_usb3_vision_camera_lists_its_formats_through_aravis(tmp_path):
         tmp_path, aravis_formats=lambda serial: ["Mono8", "Mono12p"] if serial == "49810524" else []
     )
     shutil.rmtree(host.root / "sys/bus/usb/devices/2-1/2-1:1.0")  # no UVC interface: USB3 Vision mode
-    r = by_name(doctor.run(host))["camera formats"]
-    assert r.status == "ok" and "Mono12p" in r.detail
+    results = by_name(doctor.run(host))
+    assert results["camera formats"].status == "ok" and "Mono12p" in results["camera formats"].detail
+    assert (
+        results["UVC extension controls"].status == "ok"
+        and "USB3 Vision" in results["UVC extension controls"].detail
+    )
 
 
 def test_the_cli_prints_every_check_and_exits_by_them(tmp_path, capsys, monkeypatch):
@@ -177,7 +185,7 @@ def test_the_cli_prints_every_check_and_exits_by_them(tmp_path, capsys, monkeypa
 
     monkeypatch.setattr(doctor, "Host", lambda: machine(tmp_path))
     assert cli.main(["doctor"]) == 0
-    assert "12 of 12 checks pass" in capsys.readouterr().out
+    assert "13 of 13 checks pass" in capsys.readouterr().out
     monkeypatch.setattr(doctor, "Host", lambda: _break(tmp_path, "usb2 link"))
     assert cli.main(["doctor", "--json"]) == 1
     rows = json.loads(capsys.readouterr().out)
