@@ -25,6 +25,7 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 from drivers.base import Driver
 from pipeline.optics import CameraModel, get_camera
 
+from .health import HealthWatch
 from .results import Broadcaster, Journal
 from .security import (
     SUBPROTOCOL,
@@ -95,6 +96,7 @@ class ServiceContext:
     metrics: Metrics
     uploads: UploadPool
     journal_pool: ThreadPoolExecutor  # journal reads for clients: not asyncio's default pool
+    health: HealthWatch
 
 
 class ServiceApp(FastAPI):
@@ -205,7 +207,16 @@ def create_app(settings: Settings, driver: Driver | None = None) -> FastAPI:
         uploads = UploadPool(settings.upload_workers, settings.upload_queue, settings.upload_timeout_s)
         journal_pool = ThreadPoolExecutor(settings.journal_threads, thread_name_prefix="fzascan-journal")
         app.state.ctx = ServiceContext(
-            settings, drv, camera, journal, worker, broadcaster, metrics, uploads, journal_pool
+            settings,
+            drv,
+            camera,
+            journal,
+            worker,
+            broadcaster,
+            metrics,
+            uploads,
+            journal_pool,
+            HealthWatch(settings.health_stale_s, settings.health_window_s, settings.health_error_burst),
         )
         if fleet is not None:
             fleet.start()
@@ -216,7 +227,7 @@ def create_app(settings: Settings, driver: Driver | None = None) -> FastAPI:
         finally:
             uploads.close()
             journal_pool.shutdown(wait=False, cancel_futures=True)
-            worker.stop()
+            worker.stop(settings.shutdown_timeout_s)  # a hung driver read or scan must not hold shutdown
             if fleet is not None:
                 fleet.stop()
             drv.close()

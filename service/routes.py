@@ -53,9 +53,13 @@ async def health(request: Request) -> dict[str, Any]:
     stats = c.driver.stats.to_dict()
     c.metrics.dropped.set(w.frames_dropped)
     c.metrics.observe_driver(stats)
-    status = "ok" if w.state == "running" else w.state
+    problems = c.health.problems(c.worker, now)
+    status = w.state
+    if w.state == "running":
+        status = "degraded" if problems else "ok"
     return {
         "status": status,
+        "problems": problems,
         "driver": {"id": c.driver.camera_id, "gone": bool(getattr(c.driver, "gone", False)), **stats},
         "worker": {
             "state": w.state,

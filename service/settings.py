@@ -103,6 +103,16 @@ class Settings(BaseSettings):
     )
     sse_heartbeat_s: float = Field(15.0, gt=0, le=3600, description="SSE comment sent after this long idle")
     journal_threads: int = Field(4, ge=1, le=64, description="threads reading the journal for clients")
+    health_stale_s: float = Field(
+        30.0, gt=0, le=86_400, description="frames without a result for this long: /health degraded"
+    )
+    health_window_s: float = Field(60.0, gt=0, le=86_400, description="window of the scan-error check")
+    health_error_burst: int = Field(
+        5, ge=1, le=1_000_000, description="scan errors within health_window_s that make /health degraded"
+    )
+    shutdown_timeout_s: float = Field(
+        3.0, gt=0, le=600, description="how long shutdown waits for the worker's threads"
+    )
     # comma-separated in the environment; empty: the bind address and the loopback names
     # ("*" when bound to every interface, where the token is required)
     allowed_hosts: Annotated[list[str], NoDecode] = Field(default_factory=list)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import base64
 import contextlib
+import dataclasses
 import json
 import logging
 import os
@@ -28,6 +29,7 @@ import websockets
 
 from drivers.frame_files import write_frame
 from drivers.recording import read_recording
+from drivers.replay import ReplayDriver
 from service.results import Journal
 from tests.service.conftest import PAYLOADS, health, live, live_server, settings_for, wait_for
 from tests.service.test_kiosk import CHROMIUM, FLAGS
@@ -598,3 +600,83 @@ def test_a_valid_change_still_applies_after_refused_ones(config_server):
     ok = httpx.put(config_server.url + "/config", json={"z_min_mm": 150, "z_max_mm": 350, "admm_tau": 0.2})
     assert ok.status_code == 200 and ok.json()["z_max_mm"] == 350
     assert ctx_of(config_server).worker.options.z_range_mm == (150, 350)
+
+
+# == health ==================================================================================
+class NaNReplay(ReplayDriver):
+    """A camera whose frames are all NaN: every scan fails, no result ever comes."""
+
+    def read(self, timeout_s: float):
+        frame = super().read(timeout_s)
+        return dataclasses.replace(frame, pixels=np.full(frame.pixels.shape, np.nan))
+
+
+class DyingReplay(ReplayDriver):
+    """A driver whose read ends its calling thread after two frames (a BaseException that no
+    ``except Exception`` catches, as a C extension's fatal error or a stray SystemExit would)."""
+
+    def __init__(self, *a, **kw) -> None:
+        super().__init__(*a, **kw)
+        self.reads = 0
+
+    def read(self, timeout_s: float):
+        self.reads += 1
+        if self.reads > 2:
+            raise SystemExit("driver thread ends")
+        return super().read(timeout_s)
+
+
+class HangingReplay(ReplayDriver):
+    """A driver whose read hangs far past its timeout after the first frame (a wedged USB read)."""
+
+    def __init__(self, *a, **kw) -> None:
+        super().__init__(*a, **kw)
+        self.reads = 0
+        self.release = threading.Event()
+
+    def read(self, timeout_s: float):
+        self.reads += 1
+        if self.reads > 1:
+            self.release.wait(60)
+        return super().read(timeout_s)
+
+
+def test_frames_that_never_give_a_result_make_health_degraded(recording, tmp_path):
+    s = settings_for(recording, tmp_path, replay_loop=True, health_stale_s=1.0, health_error_burst=3)
+    with live(s, driver=NaNReplay(recording, fps=10.0, loop=True)) as server:
+        h = wait_for(
+            lambda: (h := health(server))["status"] == "degraded" and len(h["problems"]) >= 2 and h, 60
+        )
+    assert h["worker"]["scan_errors"] >= 3 and h["last_result_id"] == 0
+    assert any("no result" in p for p in h["problems"]) and any("scan errors" in p for p in h["problems"])
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")  # the thread dies on purpose
+def test_a_dead_worker_thread_makes_health_degraded(recording, tmp_path):
+    driver = DyingReplay(recording, fps=5.0, loop=True)
+    with live(settings_for(recording, tmp_path, replay_loop=True), driver=driver) as server:
+        h = wait_for(lambda: (h := health(server))["status"] == "degraded" and h, timeout=60)
+    assert any("fzascan-capture" in p for p in h["problems"])
+
+
+def test_healthy_service_reports_ok_without_problems(recording, tmp_path):
+    s = settings_for(recording, tmp_path, replay_fps=2.0, replay_loop=True, replay_lossless=True)
+    with live(s) as server:
+        wait_for(lambda: health(server)["last_result_id"] >= 2, timeout=60)
+        h = health(server)
+    assert h["status"] == "ok" and h["problems"] == []
+
+
+def test_a_hung_driver_read_does_not_hold_shutdown(recording, tmp_path):
+    driver = HangingReplay(recording, fps=5.0, loop=True)
+    s = settings_for(recording, tmp_path, replay_loop=True, shutdown_timeout_s=1.0)
+    server = live(s, driver=driver)
+    running = server.__enter__()
+    try:
+        wait_for(lambda: driver.reads > 1, timeout=60)
+    finally:
+        t0 = time.monotonic()
+        server.__exit__(None, None, None)
+        shutdown_s = time.monotonic() - t0
+        driver.release.set()
+    assert not running.thread.is_alive() and shutdown_s < 6
