@@ -109,7 +109,17 @@ class LiveScan:
 
     result: ScanResult
     track: Track | None
-    refine: Callable[[], Refinement | None] | None = None
+    refine: Callable[[], Refined] | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class Refined:
+    """What a refinement job gives: the shadow fit (``None`` when the grid could not be
+    located) and the reconstruction it fitted against, in sensor orientation (a frame
+    decoded on its back propagation has none until the job makes it)."""
+
+    refinement: Refinement | None
+    recon: FloatArray
 
 
 def _empty_focus(prep: PreparedFrame, options: ScanOptions, z: float, strategy: str) -> FocusResult:
@@ -155,18 +165,18 @@ def _result(
 
 def refine_job(
     prep: PreparedFrame, options: ScanOptions, z: float, code: Code, recon: FloatArray | None
-) -> Callable[[], Refinement | None]:
+) -> Callable[[], Refined]:
     """The shadow fit of ``code`` in this frame, as a callable to run off the critical path.
     A frame decoded on its back propagation has no reconstruction yet: the job makes it
     (the fit locates the symbol's module grid in the ADMM image, not in the twin-image BP)."""
     data, cam = prep.data, prep.camera
 
-    def run() -> Refinement | None:
+    def run() -> Refined:
         image = recon
         if image is None:
             spectrum = normalise_spectrum(prep.propagator.spectrum, prep.propagator.shape)
             image = np.rot90(reconstruct(data, cam, z, prep.admm_params(options), spectrum=spectrum).x, 2)
-        return refine_distance(data, cam, image, code, z)
+        return Refined(refine_distance(data, cam, image, code, z), np.rot90(image, 2))
 
     return run
 
@@ -294,3 +304,31 @@ def scan_live(
     new_track = Track(frozenset(c.text for c in codes), z, "focus", sequence, z, np.rot90(recon, 2))
     job = refine_job(prep, options, z, codes[0], recon) if options.refine_distance else None
     return LiveScan(result, new_track, job)
+
+
+def next_track(current: Track | None, live: LiveScan) -> Track | None:
+    """The stream's track after a frame's live scan (frames taken in order): dropped when the
+    frame showed no code, refreshed by a new measurement, and, when the frame re-read the
+    tracked code, the current track (with what refinements taught it) with the new
+    reconstruction to warm-start from."""
+    if live.track is None:
+        return None
+    if live.result.path == "tracked" and current is not None and current.texts == live.track.texts:
+        return dataclasses.replace(current, recon=live.track.recon)
+    return live.track
+
+
+def refined_track(
+    current: Track | None, measured: Track, refined: Refined, sequence: int | None
+) -> Track | None:
+    """The track after the shadow fit of the frame whose measurement ``measured`` is: applied
+    only while the track still stems from that measurement (a newer one, after the code
+    moved, wins over an older frame's fit). A track without a reconstruction to warm-start
+    from takes the job's."""
+    if current is None or current.texts != measured.texts:
+        return current
+    if current.distance_sequence != measured.distance_sequence:
+        return current
+    if current.recon is None:
+        current = dataclasses.replace(current, recon=refined.recon)
+    return current if refined.refinement is None else current.with_refinement(refined.refinement, sequence)

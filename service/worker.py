@@ -43,10 +43,9 @@ import numpy as np
 from drivers.base import CorruptFrame, DeviceGone, Driver, DriverError, Frame, FrameTimeout
 from pipeline import kernels
 from pipeline.accumulate import Accumulated, FrameAccumulator
-from pipeline.live import LiveOptions, LiveScan, Track, scan_live
+from pipeline.live import LiveOptions, LiveScan, Refined, Track, next_track, refined_track, scan_live
 from pipeline.operators import set_thread_fft_workers
 from pipeline.optics import CameraModel
-from pipeline.refine import Refinement
 from pipeline.scan import InvalidFrameError, ScanOptions, ScanResult
 
 from .results import Journal, JournalError, RepeatTracker, payload_hash
@@ -196,7 +195,7 @@ class Worker:
         self._done: dict[int, _Outcome] = {}
         self._next_out = 0
         self._refine_cond = threading.Condition()
-        self._refine_job: tuple[Callable[[], Refinement | None], Track, int | None] | None = None
+        self._refine_job: tuple[Callable[[], Refined], Track, int | None] | None = None
 
     # -- lifecycle -------------------------------------------------------------------------
     def start(self) -> None:
@@ -485,27 +484,16 @@ class Worker:
         return stored
 
     def _adopt_track(self, live: LiveScan) -> None:
-        result = live.result
         with self._lock:
-            current = self._track
-            if live.track is None:
-                self._track = None  # no code (or a blank frame): the next code is scanned afresh
-            elif result.path == "tracked":
-                # keep what refinements taught the current track; take the new reconstruction
-                if current is not None and current.texts == live.track.texts:
-                    self._track = dataclasses.replace(current, recon=live.track.recon)
-                else:
-                    self._track = live.track
-            else:
-                self._track = live.track  # a fresh measurement of the scene
+            self._track = next_track(self._track, live)
 
     # -- refinement ------------------------------------------------------------------------
-    def _submit_refine(self, job: Callable[[], Refinement | None], track: Track, sequence: int) -> None:
+    def _submit_refine(self, job: Callable[[], Refined], track: Track, sequence: int) -> None:
         with self._refine_cond:
             self._refine_job = (job, track, sequence)  # only the newest waits
             self._refine_cond.notify_all()
 
-    def _pop_refine(self) -> tuple[Callable[[], Refinement | None], Track, int | None] | None:
+    def _pop_refine(self) -> tuple[Callable[[], Refined], Track, int | None] | None:
         with self._refine_cond:
             pending, self._refine_job = self._refine_job, None
             return pending
@@ -520,24 +508,16 @@ class Worker:
             if pending is not None:
                 self._run_refine(*pending)
 
-    def _run_refine(self, job: Callable[[], Refinement | None], track: Track, sequence: int | None) -> None:
+    def _run_refine(self, job: Callable[[], Refined], track: Track, sequence: int | None) -> None:
         try:
-            refinement = job()
+            refined = job()
         except Exception:
             log.exception("distance refinement of frame %s failed", sequence)
             return
-        if refinement is None:
-            return
         with self._lock:
-            self.state.refinements += 1
-            current = self._track
-            # only onto the measurement it refines: a newer one (the code moved) wins
-            if (
-                current is not None
-                and current.texts == track.texts
-                and current.distance_sequence == track.distance_sequence
-            ):
-                self._track = current.with_refinement(refinement, sequence)
+            if refined.refinement is not None:
+                self.state.refinements += 1
+            self._track = refined_track(self._track, track, refined, sequence)
 
     # -- records ---------------------------------------------------------------------------
     def _record(self, job: _Job, result: ScanResult, now: float) -> dict[str, Any]:

@@ -1,0 +1,142 @@
+"""The live paths (pipeline.live) against the full scan on a recorded sequence."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from pipeline.accumulate import FrameAccumulator
+from pipeline.live import LiveOptions, LiveScan, Refined, Track, next_track, refined_track, scan_live
+from pipeline.optics import PRESETS
+from pipeline.refine import Refinement
+from pipeline.scan import ScanOptions, scan
+from tests.conftest import qr_frame
+
+CAM = PRESETS["paper-sim"]
+OPTIONS = ScanOptions(keep_images=False, confirm=False)
+
+
+def blank_frame(seed: int, like: np.ndarray) -> np.ndarray:
+    """No code in view: the level of a code frame and sensor noise of the same strength."""
+    rng = np.random.default_rng(seed)
+    return np.full(like.shape, float(like.mean())) + rng.normal(0.0, 0.02 * float(like.std()), like.shape)
+
+
+def sequence() -> list[tuple[np.ndarray, str | None, float | None]]:
+    """blank, code A still, A moved in depth, code B still, blank (fresh noise each frame)."""
+    a = qr_frame(200.0, 3, "M", "LIVE-A", seed=11)
+    frames: list[tuple[np.ndarray, str | None, float | None]] = []
+    frames += [(blank_frame(s, a), None, None) for s in range(2)]
+    frames += [(qr_frame(200.0, 3, "M", "LIVE-A", seed=20 + s), "LIVE-A", 200.0) for s in range(4)]
+    frames += [(qr_frame(240.0, 3, "M", "LIVE-A", seed=30 + s), "LIVE-A", 240.0) for s in range(2)]
+    frames += [(qr_frame(300.0, 4, "Q", "LIVE-B", seed=40 + s), "LIVE-B", 300.0) for s in range(3)]
+    frames += [(blank_frame(50 + s, a), None, None) for s in range(2)]
+    return frames
+
+
+def run_live(frames, live: LiveOptions | None = None) -> list[tuple[LiveScan, np.ndarray]]:
+    """Frames in order through the accumulator and the live paths, the track carried as the
+    service's worker carries it, each refinement applied before the next frame."""
+    acc = FrameAccumulator(4, 1.5)
+    track: Track | None = None
+    out = []
+    for seq, (frame, _, _) in enumerate(frames):
+        stack = acc.add(frame)
+        pixels = np.array(stack.frame)
+        moved = stack.motion is None or stack.reset is not None
+        result = scan_live(pixels, CAM, OPTIONS, live or LiveOptions(), track, moved, seq)
+        track = next_track(track, result)
+        if result.refine is not None and result.track is not None:
+            track = refined_track(track, result.track, result.refine(), seq)
+        out.append((result, pixels))
+    return out
+
+
+@pytest.fixture(scope="module")
+def live_run():
+    frames = sequence()
+    return frames, run_live(frames)
+
+
+def test_live_paths_give_the_full_scans_codes_on_a_recorded_sequence(live_run):
+    frames, results = live_run
+    for (_frame, truth, _), (live, pixels) in zip(frames, results, strict=True):
+        full = scan(pixels, CAM, OPTIONS)
+        live_texts = {c.text for c in live.result.codes}
+        assert live_texts == {c.text for c in full.codes}, (live.result.path, truth)
+        assert live_texts == (set() if truth is None else {truth})
+
+
+def test_each_kind_of_frame_takes_its_path(live_run):
+    _frames, results = live_run
+    paths = [live.result.path for live, _ in results]
+    # blank frames end after the transform; the first frame of a code is found by the focus
+    # search (decoded on the back propagation or after ADMM); still frames re-read the track
+    assert paths[:2] == ["blank", "blank"] and paths[-2:] == ["blank", "blank"]
+    assert paths[2] in ("bp", "full") and paths[3:6] == ["tracked"] * 3
+    assert paths[6] in ("bp", "full")  # moved in depth: focused afresh near the old distance
+    assert paths[8] in ("bp", "full") and "tracked" in paths[9:11]
+    for live, _ in results:
+        if live.result.path == "blank":
+            assert live.track is None and live.result.focus.planes_evaluated == 0
+            assert set(live.result.timings_ms) == {"bin", "fft", "total"}
+
+
+def test_tracked_results_carry_the_refined_distance(live_run):
+    frames, results = live_run
+    for (_, truth, z_true), (live, _) in zip(frames, results, strict=True):
+        r = live.result
+        if truth is None:
+            assert r.distance_source == "none"
+            continue
+        assert r.distance_source in ("focus", "tracked")
+        # the focus search's peak sits a few per cent off (this v3 code at 240 mm: +3.5 %, as
+        # in the full scan's search); a tracked frame carries the shadow fit of the code's
+        # first frame, to the full scan's precision
+        assert abs(r.distance_mm - z_true) / z_true < (0.05 if r.distance_source == "focus" else 0.01)
+    tracked = [live.result for live, _ in results if live.result.path == "tracked"]
+    assert tracked and all(r.quality["admm_iterations"] <= LiveOptions().tracked_iterations for r in tracked)
+
+
+def test_the_moved_code_is_refocused_not_carried(live_run):
+    """A code that moved in depth is measured again: its result is not the old distance."""
+    _frames, results = live_run
+    moved = results[6][0].result
+    assert moved.path in ("bp", "full") and abs(moved.distance_mm - 240.0) / 240.0 < 0.05
+    assert abs(results[5][0].result.distance_mm - 200.0) / 200.0 < 0.01  # the track before it
+
+
+def test_a_stale_refinement_does_not_overwrite_a_newer_measurement():
+    old = Track(frozenset({"X"}), 200.0, "focus", 3, 200.0)
+    new = Track(frozenset({"X"}), 240.0, "focus", 7, 240.0)
+    recon = np.zeros((4, 4), np.float32)
+    fit = Refinement(distance_mm=201.0, start_mm=200.0, evaluations=9, correlation=0.9)
+    assert refined_track(new, old, Refined(fit, recon), 3) is new  # frame 3's fit after frame 7's focus
+    adopted = refined_track(old, old, Refined(fit, recon), 3)
+    assert adopted is not None and adopted.distance_mm == 201.0 and adopted.distance_source == "refined"
+    assert adopted.recon is recon  # a track decoded on its back propagation takes the job's image
+    rejected = refined_track(old, old, Refined(dataclasses.replace(fit, accepted=False), recon), 3)
+    assert rejected is not None and rejected.distance_mm == 200.0
+    assert refined_track(None, old, Refined(fit, recon), 3) is None
+
+
+def test_noise_only_frames_never_decode_at_any_level():
+    like = qr_frame(250.0, 2, "M", "ref", seed=3)
+    for seed, scale in enumerate((0.0, 1e-3, 0.05, 1.0, 5.0)):
+        frame = blank_frame(100 + seed, like) if scale else np.full(like.shape, 500.0)
+        if scale:
+            frame = float(like.mean()) + (frame - float(like.mean())) * scale / 0.02
+        result = scan_live(frame, CAM, OPTIONS, LiveOptions(), None, True, seed).result
+        assert result.codes == [] and np.isfinite(result.distance_mm)
+
+
+def test_a_lost_code_drops_the_track_and_a_wrong_track_is_not_reported():
+    """A tracked text the frame does not show is never reported: the frame is scanned afresh."""
+    frame = qr_frame(220.0, 2, "M", "REAL", seed=5)
+    ghost = Track(frozenset({"GHOST"}), 220.0, "refined", 0, 220.0)
+    result = scan_live(frame, CAM, OPTIONS, LiveOptions(), ghost, False, 1)
+    assert [c.text for c in result.result.codes] == ["REAL"]
+    assert result.result.path in ("bp", "full") and result.track is not None
+    assert result.track.texts == {"REAL"}
