@@ -117,6 +117,8 @@ class WorkerState:
     warm_up_s: float | None = None
     refinements: int = 0
     paths: dict[str, int] = dataclasses.field(default_factory=dict)
+    in_flight: int = 0  # frames being scanned now
+    max_in_flight: int = 0
 
 
 @dataclasses.dataclass
@@ -394,7 +396,11 @@ class Worker:
                 if captured is None:
                     continue
                 job = self._take(captured)
+                self.state.in_flight += 1
+                self.state.max_in_flight = max(self.state.max_in_flight, self.state.in_flight)
             outcome = self._scan_job(job)
+            with self._take_lock:
+                self.state.in_flight -= 1
             with self._done_cond:
                 self._done[job.ticket] = outcome
                 self._done_cond.notify_all()

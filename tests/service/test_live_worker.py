@@ -1,0 +1,144 @@
+"""The worker's threads: warm before capture, two frames in flight, results in frame order."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+
+from drivers.base import DriverStats, Frame, FrameTimeout
+from pipeline.optics import PRESETS
+from pipeline.scan import ScanOptions
+from service.results import Journal
+from service.worker import Worker
+from tests.conftest import qr_frame
+
+CAM = PRESETS["paper-sim"]
+
+
+class ListDriver:
+    """Frames from a list, as fast as they are asked for; ``start`` can be held back."""
+
+    camera_id = "list"
+
+    def __init__(self, frames: list[np.ndarray], hold_start: threading.Event | None = None) -> None:
+        self.frames = frames
+        self.stats = DriverStats()
+        self.hold_start = hold_start
+        self.started_after_warm_up: bool | None = None
+        self.worker: Worker | None = None
+        self._next = 0
+
+    def open(self) -> None: ...
+    def close(self) -> None: ...
+    def stop(self) -> None: ...
+
+    def start(self) -> None:
+        assert self.worker is not None
+        self.started_after_warm_up = self.worker.state.warm_up_s is not None
+        if self.hold_start is not None:
+            self.hold_start.wait(30)
+
+    def read(self, timeout_s: float) -> Frame:
+        if self._next >= len(self.frames):
+            time.sleep(timeout_s)  # as a camera that shows nothing more
+            raise FrameTimeout("no more frames")
+        pixels = self.frames[self._next]
+        self._next += 1
+        return Frame(pixels, self._next - 1, time.monotonic(), self.camera_id, "Mono16")
+
+
+def wait_for(cond, timeout: float = 60.0) -> None:
+    t_end = time.monotonic() + timeout
+    while not cond():
+        assert time.monotonic() < t_end, "timed out"
+        time.sleep(0.02)
+
+
+def make_worker(driver: ListDriver, tmp_path, published: list, **kw) -> Worker:
+    worker = Worker(
+        driver,  # type: ignore[arg-type]
+        CAM,
+        ScanOptions(keep_images=False, confirm=False),
+        Journal(tmp_path / "j.sqlite3"),
+        published.append,
+        **kw,
+    )
+    driver.worker = worker
+    return worker
+
+
+def test_two_scan_threads_publish_in_frame_order_with_monotonic_ids(tmp_path):
+    """Slow frames (a new code each: focus search, ADMM) alternate with blank ones (ended after
+    the transform), so the second thread finishes before the first: results must still
+    leave in frame order."""
+    codes = [qr_frame(180.0 + 30 * i, 2, "M", f"ORDER-{i}", seed=60 + i) for i in range(4)]
+    blank = np.full(codes[0].shape, float(codes[0].mean()), np.float32)
+    frames = []
+    for i, code in enumerate(codes):
+        noise = np.random.default_rng(i).normal(0, 0.5, blank.shape).astype(np.float32)
+        frames += [code, blank + noise]
+    published: list = []
+    driver = ListDriver(frames)
+    worker = make_worker(driver, tmp_path, published, scan_workers=2, lossless=True, accumulate_frames=1)
+    worker.start()
+    try:
+        wait_for(lambda: len(published) == len(frames))
+    finally:
+        worker.stop()
+    assert [r["frame"]["sequence"] for r in published] == list(range(len(frames)))
+    assert [r["id"] for r in published] == list(range(1, len(frames) + 1))
+    texts = [[c["text"] for c in r["codes"]] for r in published]
+    assert texts == [t for i in range(4) for t in ([f"ORDER-{i}"], [])]
+    assert worker.state.max_in_flight == 2  # both threads scanned at once
+    assert worker.state.paths.get("blank") == 4
+    assert all(r["latency_ms"] > 0 for r in published)
+    assert [r["frame"]["captured_s"] for r in published] == sorted(
+        r["frame"]["captured_s"] for r in published
+    )
+
+
+def test_health_says_starting_until_warm_and_capture_waits_for_it(tmp_path):
+    hold = threading.Event()
+    published: list = []
+    driver = ListDriver([qr_frame(250.0, 2, "M", "WARM", seed=70)], hold_start=hold)
+    worker = make_worker(driver, tmp_path, published)
+    worker.start()
+    try:
+        wait_for(lambda: driver.started_after_warm_up is not None)
+        # the driver is started only once every scan thread is warm; until it runs, starting
+        assert driver.started_after_warm_up is True and worker.state.state == "starting"
+        assert worker.state.frames_captured == 0
+        hold.set()
+        wait_for(lambda: len(published) == 1)
+        assert worker.state.state == "running"
+        assert [c["text"] for c in published[0]["codes"]] == ["WARM"]
+        # warm: the first frame's scan did not pay for compiling, plans or decoder set-up
+        alive = worker.threads_alive()
+        assert alive and all(alive.values()), alive
+    finally:
+        hold.set()
+        worker.stop()
+    assert not any(worker.threads_alive().values())
+
+
+def test_a_still_code_is_tracked_and_its_distance_refined_off_the_critical_path(tmp_path):
+    frames = [qr_frame(230.0, 3, "M", "TRACK", seed=80 + s) for s in range(8)]
+    published: list = []
+    driver = ListDriver(frames)
+    worker = make_worker(driver, tmp_path, published, scan_workers=1, lossless=True, accumulate_frames=4)
+    worker.start()
+    try:
+        wait_for(lambda: len(published) == len(frames))
+    finally:
+        worker.stop()
+    assert all([c["text"] for c in r["codes"]] == ["TRACK"] for r in published)
+    paths = [r["live"]["path"] for r in published]
+    assert paths[0] in ("bp", "full") and "tracked" in paths[1:]
+    assert worker.state.refinements >= 1
+    refined = [r for r in published if r["live"]["path"] == "tracked" and r["distance_source"] == "tracked"]
+    assert refined, paths
+    # after the fit landed, the tracked distance is the shadow fit's, not the focus search's
+    last = published[-1]
+    assert abs(last["distance_mm"] - 230.0) / 230.0 < 0.01
