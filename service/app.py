@@ -26,7 +26,8 @@ from drivers.base import Driver
 from pipeline.optics import CameraModel, get_camera
 
 from .health import HealthWatch
-from .results import Broadcaster, Journal
+from .results import Broadcaster, Journal, RepeatTracker, load_payload_key, set_payload_key
+from .retention import Retention
 from .security import (
     SUBPROTOCOL,
     HostOriginGuard,
@@ -97,6 +98,7 @@ class ServiceContext:
     uploads: UploadPool
     journal_pool: ThreadPoolExecutor  # journal reads for clients: not asyncio's default pool
     health: HealthWatch
+    retention: Retention
 
 
 class ServiceApp(FastAPI):
@@ -166,6 +168,14 @@ def create_app(settings: Settings, driver: Driver | None = None) -> FastAPI:
         drv = driver if driver is not None else make_driver(settings)
         camera = resolve_camera(settings, drv)
         journal = Journal(settings.journal_path)
+        # logs name payloads by an HMAC under this installation's key (beside the journal), and
+        # the repeat state comes back from the journal: a restart never calls a code seen
+        # within the window new
+        set_payload_key(load_payload_key(settings.journal_path))
+        repeats = RepeatTracker.from_journal(journal, settings.repeat_window_s)
+        retention = Retention(
+            journal, settings.retention_days, settings.retention_max_mb, settings.retention_interval_s
+        )
         loop = asyncio.get_running_loop()
         broadcaster = Broadcaster(loop, settings.client_queue)
         metrics = Metrics.create()
@@ -203,6 +213,7 @@ def create_app(settings: Settings, driver: Driver | None = None) -> FastAPI:
             lossless=settings.driver == "replay" and settings.replay_lossless,
             scan_workers=settings.scan_workers,
             live=settings.live_options(),
+            repeats=repeats,
         )
         uploads = UploadPool(settings.upload_workers, settings.upload_queue, settings.upload_timeout_s)
         journal_pool = ThreadPoolExecutor(settings.journal_threads, thread_name_prefix="fzascan-journal")
@@ -217,10 +228,12 @@ def create_app(settings: Settings, driver: Driver | None = None) -> FastAPI:
             uploads,
             journal_pool,
             HealthWatch(settings.health_stale_s, settings.health_window_s, settings.health_error_burst),
+            retention,
         )
         if fleet is not None:
             fleet.start()
         worker.start()
+        retention.start()
         log.info("serving %s with camera %s, journal %s", drv.camera_id, camera.name, settings.journal_path)
         try:
             yield
@@ -230,6 +243,7 @@ def create_app(settings: Settings, driver: Driver | None = None) -> FastAPI:
             worker.stop(settings.shutdown_timeout_s)  # a hung driver read or scan must not hold shutdown
             if fleet is not None:
                 fleet.stop()
+            retention.stop()
             drv.close()
             journal.close()
             log.info("stopped")

@@ -8,14 +8,22 @@ Each streaming client has its own bounded queue, filled from the worker thread t
 event loop; a client whose queue overflows is marked and disconnected by its own sender, so
 it never slows the worker or the other clients.
 
-Payloads are sensitive: :func:`payload_hash` is what logs carry.
+Payloads are sensitive: :func:`payload_hash` is what logs carry, an HMAC keyed by a
+per-installation secret kept beside the journal (:func:`load_payload_key`): an unsalted hash of
+a short payload is reversed by guessing (the bundled recording's 8 payloads fell to 3 200
+guesses). The journal is trimmed by age and size (:meth:`Journal.trim`), in small batches so
+the worker's writes never wait long.
 """
 
 from __future__ import annotations
 
 import asyncio
 import hashlib
+import hmac
 import json
+import math
+import os
+import secrets
 import sqlite3
 import threading
 import time
@@ -24,9 +32,41 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
+# until the service loads the installation's key, a random one per process: hashes then
+# correlate only within one run, and are never a plain (guessable) SHA-256
+_payload_key = secrets.token_bytes(32)
+
 
 def payload_hash(text: str) -> str:
-    return hashlib.sha256(text.encode("utf-8", "surrogatepass")).hexdigest()[:12]
+    """16 hex digits of HMAC-SHA256(installation key, payload): the same payload gives the same
+    name in every log line and across restarts, and nobody without the key can test guesses."""
+    digest = hmac.new(_payload_key, text.encode("utf-8", "surrogatepass"), hashlib.sha256)
+    return digest.hexdigest()[:16]
+
+
+def set_payload_key(key: bytes) -> None:
+    global _payload_key
+    _payload_key = bytes(key)
+
+
+def load_payload_key(journal_path: str | Path) -> bytes:
+    """The installation's payload key: ``<journal>.key`` beside the journal (32 random bytes,
+    hex, mode 0600), created on first use. An unreadable key file stops the service: a new key
+    would silently rename every payload in the logs."""
+    path = Path(journal_path)
+    path = path.with_name(path.name + ".key")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        except FileExistsError:
+            return bytes.fromhex(path.read_text().strip())
+        with os.fdopen(fd, "w") as f:
+            key = secrets.token_bytes(32)
+            f.write(key.hex() + "\n")
+        return key
+    except (OSError, ValueError) as exc:
+        raise JournalError(f"{path}: cannot read or create the payload key: {exc}") from None
 
 
 class JournalError(RuntimeError):
@@ -48,6 +88,8 @@ class Journal:
                 "CREATE TABLE IF NOT EXISTS results (id INTEGER PRIMARY KEY AUTOINCREMENT, "
                 "created_s REAL NOT NULL, record TEXT NOT NULL)"
             )
+            # retention by age and the repeat state's restore read by time
+            self._db.execute("CREATE INDEX IF NOT EXISTS results_created ON results (created_s)")
         except (OSError, sqlite3.Error) as exc:
             raise JournalError(f"{self.path}: cannot open the journal: {exc}") from None
 
@@ -84,6 +126,70 @@ class Journal:
     def last_id(self) -> int:
         latest = self.latest()
         return 0 if latest is None else int(latest["id"])
+
+    def payloads_since(self, created_s: float) -> list[tuple[float, str]]:
+        """(time, text) of every decoded code journaled at or after ``created_s``."""
+        out = []
+        for row in self._rows(
+            "SELECT id, created_s, record FROM results WHERE created_s >= ? ORDER BY id", (created_s,)
+        ):
+            for code in row.get("codes") or []:
+                if isinstance(code, dict) and isinstance(code.get("text"), str):
+                    out.append((float(row["created_s"]), code["text"]))
+        return out
+
+    # -- retention ------------------------------------------------------------------------------
+    def data_bytes(self) -> int:
+        """Bytes of the database's pages in use (freed pages are reused, not counted)."""
+        with self._lock:
+            pages = self._db.execute("PRAGMA page_count").fetchone()[0]
+            free = self._db.execute("PRAGMA freelist_count").fetchone()[0]
+            size = self._db.execute("PRAGMA page_size").fetchone()[0]
+        return int((pages - free) * size)
+
+    def _delete_batch(self, where: str, args: tuple[Any, ...], batch: int) -> int:
+        """Delete up to ``batch`` of the oldest rows matching ``where``, never the newest row
+        (so the last id survives any trim); the lock is held for one batch only."""
+        with self._lock:
+            try:
+                cur = self._db.execute(
+                    "DELETE FROM results WHERE id IN (SELECT id FROM results WHERE "
+                    f"{where} AND id < (SELECT MAX(id) FROM results) ORDER BY id LIMIT ?)",
+                    (*args, batch),
+                )
+            except sqlite3.Error as exc:
+                raise JournalError(f"{self.path}: cannot trim the journal: {exc}") from None
+        return max(cur.rowcount, 0)
+
+    def _unpublished_floor(self) -> int:
+        """The lowest id a journal consumer (the outbox cursors) has handed on; rows above it
+        are kept by the age limit (the size limit still applies: a full disk is worse)."""
+        with self._lock:
+            has = self._db.execute(
+                "SELECT 1 FROM sqlite_master WHERE type='table' AND name='cursors'"
+            ).fetchone()
+            row = self._db.execute("SELECT MIN(last_id) FROM cursors").fetchone() if has else None
+        return 2**63 - 1 if row is None or row[0] is None else int(row[0])
+
+    def trim(self, max_age_s: float | None, max_bytes: int | None, batch: int = 200) -> dict[str, int]:
+        """Delete results older than ``max_age_s`` and then the oldest until the data fits in
+        ``max_bytes``, ``batch`` rows per transaction; how many went for each reason."""
+        by_age = by_size = 0
+        if max_age_s is not None:
+            cutoff, floor = time.time() - max_age_s, self._unpublished_floor()
+            while (n := self._delete_batch("created_s < ? AND id <= ?", (cutoff, floor), batch)) > 0:
+                by_age += n
+        if max_bytes is not None:
+            while self.data_bytes() > max_bytes and (n := self._delete_batch("1", (), batch)) > 0:
+                by_size += n
+        return {"by_age": by_age, "by_size": by_size}
+
+    def summary(self) -> dict[str, Any]:
+        """Rows, the oldest row's time and the data size (a full count: for the retention pass,
+        not for every request)."""
+        with self._lock:
+            rows, oldest = self._db.execute("SELECT COUNT(*), MIN(created_s) FROM results").fetchone()
+        return {"rows": int(rows), "oldest_created_s": oldest, "data_bytes": self.data_bytes()}
 
     # -- outbox cursors: consumers that resume from the journal (the NATS publisher) ----------
     def _outbox_tables(self) -> None:
@@ -144,6 +250,18 @@ class RepeatTracker:
     def __init__(self, window_s: float) -> None:
         self.window_s = window_s
         self._seen: dict[str, float] = {}
+
+    @classmethod
+    def from_journal(cls, journal: Journal, window_s: float) -> RepeatTracker:
+        """A tracker that remembers every payload journaled within the last ``window_s``, so a
+        restart (even after ``kill -9``) does not call a code seen moments ago new. Journal
+        times are wall-clock; they are mapped onto this process's monotonic clock."""
+        tracker = cls(window_s)
+        offset = time.monotonic() - time.time()
+        for created_s, text in journal.payloads_since(time.time() - window_s):
+            key = payload_hash(text)
+            tracker._seen[key] = max(tracker._seen.get(key, -math.inf), created_s + offset)
+        return tracker
 
     def check(self, text: str, now: float) -> bool:
         """True when ``text`` is new (not seen within the window); records the sighting."""

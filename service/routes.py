@@ -74,6 +74,7 @@ async def health(request: Request) -> dict[str, Any]:
             "since_last_result_s": None if w.last_result_s is None else now - w.last_result_s,
         },
         "uploads": c.uploads.stats(),
+        "retention": c.retention.stats(),
         "clients": len(c.broadcaster.subscribers),
         "client_overflows": c.broadcaster.overflows,
         "last_result_id": c.journal.last_id(),

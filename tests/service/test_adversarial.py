@@ -11,10 +11,13 @@ import asyncio
 import base64
 import contextlib
 import dataclasses
+import hashlib
+import hmac
 import json
 import logging
 import os
 import socket
+import sqlite3
 import struct
 import subprocess
 import threading
@@ -30,7 +33,7 @@ import websockets
 from drivers.frame_files import write_frame
 from drivers.recording import read_recording
 from drivers.replay import ReplayDriver
-from service.results import Journal
+from service.results import Journal, load_payload_key
 from tests.service.conftest import PAYLOADS, health, live, live_server, settings_for, wait_for
 from tests.service.test_kiosk import CHROMIUM, FLAGS
 
@@ -651,7 +654,9 @@ def test_frames_that_never_give_a_result_make_health_degraded(recording, tmp_pat
     assert any("no result" in p for p in h["problems"]) and any("scan errors" in p for p in h["problems"])
 
 
-@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")  # the thread dies on purpose
+@pytest.mark.filterwarnings(
+    "ignore::pytest.PytestUnhandledThreadExceptionWarning"
+)  # the thread dies on purpose
 def test_a_dead_worker_thread_makes_health_degraded(recording, tmp_path):
     driver = DyingReplay(recording, fps=5.0, loop=True)
     with live(settings_for(recording, tmp_path, replay_loop=True), driver=driver) as server:
@@ -680,3 +685,70 @@ def test_a_hung_driver_read_does_not_hold_shutdown(recording, tmp_path):
         shutdown_s = time.monotonic() - t0
         driver.release.set()
     assert not running.thread.is_alive() and shutdown_s < 6
+
+
+# == restarts and payloads at rest ===========================================================
+def lossless(recording, tmp_path, **kw):
+    return settings_for(recording, tmp_path, replay_fps=4.0, replay_lossless=True, **kw)
+
+
+def journaled_codes(server) -> list[dict]:
+    rows = httpx.get(server.url + "/results?after=0&limit=1000", timeout=10).json()["results"]
+    return [{"id": r["id"], **code} for r in rows for code in r["codes"]]
+
+
+def test_restart_does_not_mark_a_payload_seen_within_the_window_new(recording, tmp_path):
+    n = len(PAYLOADS)
+    with live(lossless(recording, tmp_path, repeat_window_s=600)) as server:
+        wait_for(lambda: health(server)["last_result_id"] >= n, timeout=90)
+    # a restart as after kill -9: nothing but the journal survives
+    with live(lossless(recording, tmp_path, repeat_window_s=600)) as server:
+        wait_for(lambda: health(server)["last_result_id"] >= 2 * n, timeout=90)
+        codes = journaled_codes(server)
+    first, second = [c for c in codes if c["id"] <= n], [c for c in codes if c["id"] > n]
+    assert [c["text"] for c in first] == PAYLOADS and all(c["new"] for c in first)
+    assert [c["text"] for c in second] == PAYLOADS and not any(c["new"] for c in second)
+
+
+def test_log_payload_hashes_cannot_be_reversed_by_guessing(recording, tmp_path):
+    with live(lossless(recording, tmp_path)) as server, uvicorn_logs() as logs:
+        wait_for(lambda: health(server)["last_result_id"] >= len(PAYLOADS), timeout=90)
+    key_file = tmp_path / "journal.sqlite3.key"
+    assert key_file.stat().st_mode & 0o777 == 0o600
+    key = bytes.fromhex(key_file.read_text().strip())
+    text = "\n".join(logs.lines)
+    for payload in PAYLOADS:
+        assert payload not in text
+        assert hashlib.sha256(payload.encode()).hexdigest()[:12] not in text  # the old, guessable name
+        assert hmac.new(key, payload.encode(), hashlib.sha256).hexdigest()[:16] in text
+    assert load_payload_key(tmp_path / "journal.sqlite3") == key  # the same names after a restart
+
+
+def fill_aged_journal(path: Path, old: int, new: int, age_s: float, pad: int) -> None:
+    Journal(path).close()
+    db = sqlite3.connect(path)
+    now = time.time()
+    with db:
+        db.executemany(
+            "INSERT INTO results (created_s, record) VALUES (?, ?)",
+            [
+                (now - age_s if i < old else now, json.dumps({"codes": [], "pad": "x" * pad}))
+                for i in range(old + new)
+            ],
+        )
+    db.close()
+
+
+def test_journal_grows_no_further_than_its_age_and_size_limits(recording, tmp_path):
+    fill_aged_journal(tmp_path / "journal.sqlite3", old=300, new=300, age_s=40 * 86_400, pad=20_000)
+    s = lossless(recording, tmp_path, retention_days=30, retention_max_mb=2, retention_interval_s=0.2)
+    with live(s) as server:
+        wait_for(lambda: health(server)["last_result_id"] >= 600 + len(PAYLOADS), timeout=90)
+        wait_for(lambda: health(server)["retention"]["passes"] >= 2, timeout=10)
+        kept = httpx.get(server.url + "/results?after=0&limit=1000", timeout=10).json()["results"]
+        retention = health(server)["retention"]
+    assert retention["deleted_by_age"] == 300 and retention["deleted_by_size"] > 0
+    assert retention["data_mb"] <= 2.0 and retention["oldest_age_s"] < 86_400
+    ids = [r["id"] for r in kept]
+    assert ids == sorted(ids) and ids[-1] == 600 + len(PAYLOADS)  # the newest are kept, in order
+    assert [c["text"] for r in kept[-len(PAYLOADS) :] for c in r["codes"]] == PAYLOADS
