@@ -228,8 +228,10 @@ class AravisDriver(BaseDriver):
         for i in range(aravis.get_n_devices()):
             dev_id = aravis.get_device_id(i)
             dev_serial = aravis.get_device_serial_nbr(i) or ""
+            # Aravis opens a camera by its id, physical id or address as well
+            names = {dev_id, aravis.get_device_physical_id(i), aravis.get_device_address(i)}
             if (self.serial is not None and dev_serial == self.serial) or (
-                self.serial is None and (self.device_id is None or dev_id == self.device_id)
+                self.serial is None and (self.device_id is None or self.device_id in names)
             ):
                 return dev_id, aravis.get_device_protocol(i) or "", dev_serial
         if self.serial is not None:
@@ -244,6 +246,8 @@ class AravisDriver(BaseDriver):
         from gi.repository import GLib
 
         device_id, self.protocol, serial = self._resolve(aravis)
+        if self.serial is not None and device_id:
+            self.camera_id = device_id
         self.stats.link_mbps = self.link_speed_probe(self.protocol, serial)
         self.link_warning = check_link(self.camera_id, self.stats.link_mbps, self.link_policy)
         if self.link_warning:

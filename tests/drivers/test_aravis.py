@@ -106,6 +106,7 @@ def test_open_by_serial_number():
     with AravisDriver(serial="1", fake=True) as d:
         d.start()
         assert d.read(2.0).pixels.ndim == 2
+        assert d.camera_id == "Fake_1"
     with pytest.raises(DeviceGone, match="no camera with serial number 424242"):
         AravisDriver(serial="424242", fake=True).open()
 
