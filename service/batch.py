@@ -44,6 +44,18 @@ FRAME_SUFFIXES = (".png", ".tif", ".tiff", ".npy")
 IN_FLIGHT_PER_WORKER = 4
 
 
+#: Dask settings of the local workers. Dask starts workers with ``MALLOC_TRIM_THRESHOLD_``
+#: set, which also freezes glibc's mmap threshold at 128 kB: every frame-sized array is then a
+#: fresh mmap whose pages fault in zeroed, and a worker spent 356 ms of CPU per paper-sim frame
+#: where the same scan in a plain process spends 253 (one worker each, same machine). A scan's
+#: memory is frame-sized and steady, so there is nothing to trim. The statistical profiler
+#: (a stack sample every 10 ms) is off for the same reason.
+LOCAL_WORKER_CONFIG = {
+    "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
+    "distributed.worker.profile.enabled": False,
+}
+
+
 class BatchError(ValueError):
     """A batch that cannot start (bad sources, an unreachable scheduler, an unusable output)."""
 
@@ -206,15 +218,18 @@ def make_client(workers: int | None, scheduler: str | None) -> tuple[Any, Any]:
             return Client(scheduler, timeout="20s"), None
         except (OSError, TimeoutError) as exc:
             raise BatchError(f"scheduler {scheduler}: {exc}") from None
+    import dask
+
     n = workers or os.cpu_count() or 1
-    cluster = LocalCluster(
-        n_workers=n,
-        threads_per_worker=1,
-        processes=True,
-        host="127.0.0.1",
-        dashboard_address=None,
-        silence_logs=logging.WARNING,
-    )
+    with dask.config.set(LOCAL_WORKER_CONFIG):  # read by the nannies as they spawn the workers
+        cluster = LocalCluster(
+            n_workers=n,
+            threads_per_worker=1,
+            processes=True,
+            host="127.0.0.1",
+            dashboard_address=None,
+            silence_logs=logging.WARNING,
+        )
     return Client(cluster), cluster
 
 
