@@ -419,3 +419,36 @@ def test_no_broker_at_all_costs_the_worker_nothing(tmp_path):
         fleet.stop()
     assert h["state"] in ("connecting", "disconnected") and h["lag_results"] == 200 and h["cursor"] == 0
     assert per_result_s < 0.05  # a journal append plus a wake-up, never a network wait
+
+
+def test_mqtt_clients_get_the_results_through_the_brokers_mqtt_listener(tmp_path):
+    # the README's MQTT route: nats-server's own MQTT 3.1.1 listener, a paho-mqtt subscriber
+    mqtt = pytest.importorskip("paho.mqtt.client")
+    if NATS_SERVER is None:
+        pytest.skip("nats-server is not installed")
+    mqtt_port = free_port()
+    conf = tmp_path / "nats.conf"
+    conf.write_text(f"server_name: fzascan-test\nmqtt {{ listen: 127.0.0.1:{mqtt_port} }}\n")
+    b = Broker(tmp_path / "store", "-c", str(conf)).start()
+    got: list[tuple[str, dict]] = []
+    subscribed = threading.Event()
+    client = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2, client_id="home-assistant")
+    client.on_subscribe = lambda *a: subscribed.set()
+    client.on_message = lambda c, u, msg: got.append((msg.topic, json.loads(msg.payload)))
+    try:
+        client.connect("127.0.0.1", mqtt_port)  # the listeners are up once NATS's is
+        client.loop_start()
+        client.subscribe("fzascan/+/+/results", qos=1)
+        assert subscribed.wait(10)
+        journal = Journal(tmp_path / "j.sqlite3")
+        fleet = publisher(journal, b.url, subject=results_subject("shop-1", "door"))
+        fleet.start()
+        fill(journal, 3, fleet)
+        wait_for(lambda: len(got) == 3, timeout=20)
+        fleet.stop()
+    finally:
+        client.loop_stop()
+        client.disconnect()
+        b.stop()
+    assert [t for t, _ in got] == ["fzascan/shop-1/door/results"] * 3
+    assert [r["id"] for _, r in got] == [1, 2, 3]
