@@ -452,3 +452,25 @@ def test_mqtt_clients_get_the_results_through_the_brokers_mqtt_listener(tmp_path
         b.stop()
     assert [t for t, _ in got] == ["fzascan/shop-1/door/results"] * 3
     assert [r["id"] for _, r in got] == [1, 2, 3]
+
+
+def test_a_result_larger_than_the_brokers_max_payload_is_reported_by_id_and_the_rest_go_on(tmp_path, caplog):
+    if NATS_SERVER is None:
+        pytest.skip("nats-server is not installed")
+    conf = tmp_path / "nats.conf"
+    conf.write_text("max_payload: 4096\n")
+    b = Broker(tmp_path / "store", "-c", str(conf)).start()
+    try:
+        journal = Journal(tmp_path / "j.sqlite3")
+        journal.append({"codes": [], "n": 0})
+        journal.append({"codes": [], "n": 1, "curve": ["x" * 10] * 1000})  # ~14 kB
+        journal.append({"codes": [], "n": 2})
+        fleet = publisher(journal, b.url)
+        fleet.start()
+        wait_for(lambda: fleet.lag()[0] == 0, timeout=20)
+        fleet.stop()
+        ids = [r["id"] for _, _, r in stream_messages(b.url)]
+    finally:
+        b.stop()
+    assert ids == [1, 3] and fleet.state.rejected == 1 and fleet.state.published == 2
+    assert "result 2 " in caplog.text and "max_payload" in caplog.text  # said, by id
