@@ -171,6 +171,28 @@ def gradient_statistics(img: Any, pool: int, pooled: Any) -> tuple[float, float]
     return s_mag, s_e
 
 
+@_jit
+def block_mean(src: Any, factor: int, out: Any) -> None:
+    """``out[i, j]`` = mean of ``src``'s ``factor x factor`` block ``(i, j)`` (float64 sums),
+    read straight from the sensor's integer array: binning the full DFM frame is one pass
+    over its 12 MB instead of a float copy, a check and a reduction of 25 MB each."""
+    rows, cols = out.shape
+    scale = 1.0 / (factor * factor)
+    for i in range(rows):
+        for j in range(cols):
+            out[i, j] = 0.0
+        for di in range(factor):
+            r = i * factor + di
+            for j in range(cols):
+                acc = 0.0
+                c0 = j * factor
+                for dj in range(factor):
+                    acc += np.float64(src[r, c0 + dj])
+                out[i, j] += acc
+        for j in range(cols):
+            out[i, j] *= scale
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel for float32 and float64, so the first
     frame a service scans does not pay for it."""
@@ -183,3 +205,8 @@ def warm_up() -> None:
         prior_step(x, stack, stack.copy(), stack.copy(), 0.1, 1.0)
         difference_adjoint(stack, x)
         gradient_statistics(x, 1, np.zeros((1, 1)))
+    for dtype in (np.uint8, np.uint16, np.float32, np.float64):
+        for writeable in (True, False):  # drivers hand frames over read-only
+            src = np.zeros((2, 2), dtype=dtype)
+            src.flags.writeable = writeable
+            block_mean(src, 2, np.zeros((1, 1), dtype=np.float32))

@@ -14,7 +14,8 @@ same frame to the next one when it does not:
     signal well above the noise floor (even single frames at 5e4 photons read about -2 dB).
 ``tracked``
     A code decoded in an earlier frame and the scene has not moved since (the accumulator's
-    motion test, :mod:`pipeline.accumulate`): ADMM at the track's distance, warm-started from
+    motion test, :mod:`pipeline.accumulate`, and a three-plane focus check for motion in
+    depth, :func:`still_in_focus`): ADMM at the track's distance, warm-started from
     its reconstruction, with :attr:`LiveOptions.tracked_iterations` iterations, and the
     first decoder only. Accepted only if it reads the tracked text; else the frame goes on
     as ``cold``.
@@ -43,8 +44,9 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from . import metrics as M
 from .admm import normalise_spectrum, reconstruct
-from .autofocus import FocusResult
+from .autofocus import FocusResult, PlaneScorer
 from .decode import Code, decode, to_gray8
 from .optics import CameraModel
 from .refine import Refinement, refine_distance
@@ -65,15 +67,19 @@ from .scan import (
 class LiveOptions:
     """``blank_snr_db``: fringe SNR below which a frame counts as blank (no shadow to
     focus); ``tracked_iterations``: ADMM iterations of a tracked frame (warm-started);
-    ``backprop_first``: try the primary decoder on the back propagation before ADMM."""
+    ``backprop_first``: try the primary decoder on the back propagation before ADMM;
+    ``depth_check``: relative step of the tracked path's three-plane focus check (0: off)."""
 
     blank_snr_db: float = -12.0
     tracked_iterations: int = 5
     backprop_first: bool = True
+    depth_check: float = 0.02
 
     def __post_init__(self) -> None:
         if self.tracked_iterations < 1:
             raise ValueError(f"tracked_iterations must be >= 1, got {self.tracked_iterations}")
+        if not 0.0 <= self.depth_check < 0.5:
+            raise ValueError(f"depth_check must lie in [0, 0.5), got {self.depth_check}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -163,6 +169,22 @@ def _result(
     )
 
 
+def still_in_focus(prep: PreparedFrame, metric: str, focus_mm: float, step: float) -> bool:
+    """Whether the plane the track was focused at is still the sharpest of it and its two
+    neighbours a relative ``step`` nearer and farther.
+
+    The motion test on the frame difference sees a code move sideways, but hardly in depth:
+    a depth change rescales the zone pattern by ``d/z`` of it (a 10 % move at 250 mm: 0.1 %),
+    which only the frame's outer fringes show. Three back propagations do see it: the check
+    compares the focus metric at the tracked focus with the planes beside it, the same
+    normalised composite as the search. The tracked distance is then within about half a
+    step of the code's, or the frame is focused afresh."""
+    planes = [focus_mm / (1.0 + step), focus_mm, focus_mm * (1.0 + step)]
+    scorer = PlaneScorer(prep.propagator, metric)
+    curve = M.combine(metric, scorer.curve(planes))
+    return bool(curve[1] >= curve[0] and curve[1] >= curve[2])
+
+
 def refine_job(
     prep: PreparedFrame, options: ScanOptions, z: float, code: Code, recon: FloatArray | None
 ) -> Callable[[], Refined]:
@@ -217,6 +239,9 @@ def scan_live(
     spectrum = normalise_spectrum(prep.propagator.spectrum, prep.propagator.shape)
     primary = options.decoders[:1]
 
+    if track is not None and not moved and live.depth_check > 0:
+        moved = not still_in_focus(prep, options.metric, track.focus_distance_mm, live.depth_check)
+        prep.timer.lap("focus")
     if track is not None and not moved:
         z = track.distance_mm
         warm = track.recon if track.recon is not None and track.recon.shape == prep.data.shape else None

@@ -22,6 +22,7 @@ import numpy.typing as npt
 import scipy.fft
 from threadpoolctl import ThreadpoolController
 
+from . import kernels
 from .admm import ADMMParams, ADMMResult, normalise_spectrum, reconstruct
 from .autofocus import FocusResult, NoisePlanes, NoiseTrend, autofocus, excess_over_noise
 from .backprop import BackPropagator
@@ -168,8 +169,10 @@ def noise_trend(
     return None
 
 
-def validate_frame(frame: npt.ArrayLike) -> FloatArray:
-    """The frame as float32, or :class:`InvalidFrameError` saying why it cannot be."""
+def check_frame(frame: npt.ArrayLike) -> npt.NDArray[Any]:
+    """The frame as a 2-D real array, no copy (a trailing channel axis of one is dropped), or
+    :class:`InvalidFrameError` saying why it cannot be scanned. Integer frames (what cameras
+    give) are finite by construction; float frames are checked here."""
     arr = np.asarray(frame)
     if arr.ndim == 3 and arr.shape[2] == 1:
         arr = arr[:, :, 0]
@@ -179,11 +182,19 @@ def validate_frame(frame: npt.ArrayLike) -> FloatArray:
         raise InvalidFrameError("frame is empty")
     if not (np.issubdtype(arr.dtype, np.number) or arr.dtype == np.bool_) or np.iscomplexobj(arr):
         raise InvalidFrameError(f"frame must hold real numbers, got dtype {arr.dtype}")
-    out = arr.astype(np.float32)
-    if not np.isfinite(out).all():
-        bad = int(np.count_nonzero(~np.isfinite(out)))
-        raise InvalidFrameError(f"frame has {bad} non-finite pixel values (NaN, inf or overflow)")
-    return out
+    if arr.dtype == np.bool_:
+        arr = arr.view(np.uint8)
+    if np.issubdtype(arr.dtype, np.floating):
+        finite = np.isfinite(arr.astype(np.float32, copy=False))
+        if not finite.all():
+            bad = int(np.count_nonzero(~finite))
+            raise InvalidFrameError(f"frame has {bad} non-finite pixel values (NaN, inf or overflow)")
+    return arr
+
+
+def validate_frame(frame: npt.ArrayLike) -> FloatArray:
+    """The frame as float32, or :class:`InvalidFrameError` saying why it cannot be."""
+    return np.asarray(check_frame(frame), dtype=np.float32)
 
 
 def auto_binning(camera: CameraModel, shape: tuple[int, int], z_max_mm: float) -> int:
@@ -193,15 +204,18 @@ def auto_binning(camera: CameraModel, shape: tuple[int, int], z_max_mm: float) -
     return max(1, math.floor(ratio))
 
 
-def bin_frame(frame: FloatArray, factor: int) -> FloatArray:
-    """Mean over ``factor x factor`` blocks (the frame cropped to a multiple of the factor)."""
-    if factor <= 1:
-        return frame
-    rows, cols = (frame.shape[0] // factor) * factor, (frame.shape[1] // factor) * factor
-    if rows == 0 or cols == 0:
-        return frame
-    block = frame[:rows, :cols].reshape(rows // factor, factor, cols // factor, factor)
-    return block.mean(axis=(1, 3), dtype=np.float32)
+def bin_frame(frame: npt.NDArray[Any], factor: int) -> FloatArray:
+    """Mean over ``factor x factor`` blocks as float32 (the frame cropped to a multiple of
+    the factor), in one compiled pass from any real dtype (:func:`pipeline.kernels.block_mean`)."""
+    arr = np.asarray(frame)
+    rows, cols = arr.shape[0] // factor, arr.shape[1] // factor
+    if factor <= 1 or rows == 0 or cols == 0:
+        return np.asarray(arr, dtype=np.float32)
+    if arr.dtype not in (np.uint8, np.uint16, np.float32, np.float64):
+        arr = arr.astype(np.float64)
+    out = np.empty((rows, cols), dtype=np.float32)
+    kernels.block_mean(arr, factor, out)
+    return out
 
 
 #: Largest share of a side :func:`fast_window` gives up for an FFT-friendly size.
@@ -314,7 +328,7 @@ class PreparedFrame:
 def prepare(frame: npt.ArrayLike, camera: CameraModel, options: ScanOptions) -> PreparedFrame:
     """Validate, bin, window and transform a frame, and estimate its noise."""
     timer = StageTimer()
-    data = validate_frame(frame)
+    data = check_frame(frame)
     shape = (int(data.shape[0]), int(data.shape[1]))
     factor = (
         auto_binning(camera, shape, options.z_range_mm[1])

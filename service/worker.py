@@ -46,7 +46,7 @@ from pipeline.accumulate import Accumulated, FrameAccumulator
 from pipeline.live import LiveOptions, LiveScan, Refined, Track, next_track, refined_track, scan_live
 from pipeline.operators import set_thread_fft_workers
 from pipeline.optics import CameraModel
-from pipeline.scan import InvalidFrameError, ScanOptions, ScanResult
+from pipeline.scan import InvalidFrameError, ScanOptions, ScanResult, auto_binning, bin_frame, check_frame
 
 from .results import Journal, JournalError, RepeatTracker, payload_hash
 
@@ -127,10 +127,12 @@ class _Job:
 
     ticket: int
     captured: Captured
-    pixels: np.ndarray | None  # what to scan (the accumulated mean, a private copy); None: not 2-D
+    pixels: np.ndarray | None  # what to scan: the binned frame's running mean, a private copy
     stack: Accumulated | None
     track: Track | None
-    options: ScanOptions
+    options: ScanOptions  # binning=1: the frame is binned at take time
+    binning: int = 1
+    error: str | None = None  # the frame cannot be scanned (said in the health state)
 
 
 @dataclasses.dataclass
@@ -264,13 +266,17 @@ class Worker:
         with self._lock:
             options = self.options
         try:
+            # the same arrays as live frames: binned as at take time, then every path
+            factor = self._binning(frame.shape, options)
+            pixels, camera = bin_frame(frame, factor), self.camera.binned(factor)
+            options = dataclasses.replace(options, binning=1)
             cold = dataclasses.replace(self.live, backprop_first=False)
-            first = scan_live(frame, self.camera, options, cold, None, True)
+            first = scan_live(pixels, camera, options, cold, None, True)
             if first.refine is not None:
                 first.refine()
             if first.track is not None:
-                scan_live(frame, self.camera, options, self.live, first.track, False)
-            scan_live(frame, self.camera, options, self.live, None, True)
+                scan_live(pixels, camera, options, self.live, first.track, False)
+            scan_live(pixels, camera, options, self.live, None, True)
         except Exception:
             log.exception("warm-up scan failed")
 
@@ -343,47 +349,66 @@ class Worker:
 
     # -- scanning --------------------------------------------------------------------------
     def _take(self, captured: Captured) -> _Job:
-        """Ticket, accumulation and track snapshot for one frame; the caller holds
-        ``_take_lock`` from the mailbox on, so tickets follow frame order."""
+        """Ticket, binning, accumulation and track snapshot for one frame; the caller holds
+        ``_take_lock`` from the mailbox on, so tickets follow frame order.
+
+        The frame is binned first (to the factor the scan would choose), so that the
+        accumulator, its motion test and the private copy each job needs work on the small
+        frame: on the full DFM sensor that is 0.25 instead of 6.3 million pixels a pass."""
         ticket = self._tickets
         self._tickets += 1
         with self._lock:
             options, accumulator, track = self.options, self.accumulator, self._track
             if accumulator.max_frames == 1 and self._motion.threshold != accumulator.threshold:
                 self._motion = FrameAccumulator(2, accumulator.threshold)
-        pixels = captured.frame.pixels
-        stack = None
-        scan_pixels = None  # a frame that is not 2-D is refused by the scan with a clear error
+        job = _Job(ticket, captured, None, None, track, options)
         try:
-            if pixels.ndim == 2:
-                # the running mean of a still scene (the frame itself when accumulation is off
-                # or the scene moved); a private copy, since the next frame updates the mean
-                stack = accumulator.add(pixels)
-                scan_pixels = stack.frame if stack.frame is pixels else np.array(stack.frame)
-                if accumulator.max_frames == 1:
-                    # no accumulation, but the tracked path still needs the motion test
-                    probe = self._motion.add(pixels)
-                    stack = dataclasses.replace(stack, motion=probe.motion, reset=probe.reset)
-        except Exception as exc:  # the frame is still scanned (and refused there if invalid)
-            log.warning("accumulation skipped for frame %s: %s", captured.frame.sequence, exc)
-            stack, scan_pixels = None, None
-        return _Job(ticket, captured, scan_pixels, stack, track, options)
+            raw = check_frame(captured.frame.pixels)
+            job.binning = self._binning(raw.shape, options)
+            pixels = bin_frame(raw, job.binning)
+            job.options = dataclasses.replace(options, binning=1)
+        except InvalidFrameError as exc:
+            job.error = f"frame {captured.frame.sequence}: {exc}"
+            return job
+        # the running mean of a still scene (the frame itself when accumulation is off or
+        # the scene moved); a private copy, since the next frame updates the mean in place
+        stack = accumulator.add(pixels)
+        job.pixels = stack.frame if stack.frame is pixels else np.array(stack.frame)
+        if accumulator.max_frames == 1:
+            # no accumulation, but the tracked path still needs the motion test
+            probe = self._motion.add(pixels)
+            stack = dataclasses.replace(stack, motion=probe.motion, reset=probe.reset)
+        job.stack = stack
+        return job
+
+    def _binning(self, shape: tuple[int, ...], options: ScanOptions) -> int:
+        """The bin factor the scan would choose for a frame of this shape."""
+        rows, cols = int(shape[0]), int(shape[1])
+        factor = (
+            auto_binning(self.camera, (rows, cols), options.z_range_mm[1])
+            if options.binning == "auto"
+            else int(options.binning)
+        )
+        return max(1, min(factor, rows, cols))
 
     def _scan_job(self, job: _Job) -> _Outcome:
+        if job.error is not None or job.pixels is None:
+            return _Outcome(job, error=job.error or "frame not taken", invalid=True)
         stack = job.stack
         # a first frame, a restarted accumulation or no motion test: the scene may have moved
         moved = stack is None or stack.motion is None or stack.reset is not None
-        pixels = job.pixels if job.pixels is not None else job.captured.frame.pixels
+        camera = self.camera.binned(job.binning)
         try:
-            result = scan_live(
-                pixels, self.camera, job.options, self.live, job.track, moved, job.captured.frame.sequence
+            live = scan_live(
+                job.pixels, camera, job.options, self.live, job.track, moved, job.captured.frame.sequence
             )
         except InvalidFrameError as exc:
             return _Outcome(job, error=f"frame {job.captured.frame.sequence}: {exc}", invalid=True)
         except Exception as exc:  # keep serving; the fault is in /health
             log.exception("scan failed for frame %s", job.captured.frame.sequence)
             return _Outcome(job, error=f"scan failed: {type(exc).__name__}: {exc}")
-        return _Outcome(job, scan=result)
+        live.result.binning = job.binning  # the binning done here, before the scan
+        return _Outcome(job, scan=live)
 
     def _scan_loop(self, warm_frame: np.ndarray | None, warm: threading.Event) -> None:
         # one FFT worker per scanning thread when several scan at once: set once, here

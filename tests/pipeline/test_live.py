@@ -140,3 +140,17 @@ def test_a_lost_code_drops_the_track_and_a_wrong_track_is_not_reported():
     assert [c.text for c in result.result.codes] == ["REAL"]
     assert result.result.path in ("bp", "full") and result.track is not None
     assert result.track.texts == {"REAL"}
+
+
+def test_the_depth_check_sees_a_code_that_moved_in_depth():
+    """The frame-difference motion test hardly sees depth; the three-plane check does."""
+    from pipeline.live import still_in_focus
+    from pipeline.scan import focus_prepared, prepare
+
+    here = prepare(qr_frame(250.0, 3, "M", "DEPTH", seed=90), CAM, OPTIONS)
+    found = focus_prepared(here, OPTIONS, None).distance_mm
+    assert still_in_focus(here, OPTIONS.metric, found, 0.02)
+    moved = prepare(qr_frame(275.0, 3, "M", "DEPTH", seed=91), CAM, OPTIONS)
+    assert not still_in_focus(moved, OPTIONS.metric, found, 0.02)
+    nearer = prepare(qr_frame(225.0, 3, "M", "DEPTH", seed=92), CAM, OPTIONS)
+    assert not still_in_focus(nearer, OPTIONS.metric, found, 0.02)

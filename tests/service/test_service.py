@@ -42,10 +42,13 @@ def test_every_frame_yields_a_result_with_the_right_payload(recording, tmp_path)
     assert all(r["codes"][0]["new"] for r in results)
     for r in results:
         assert abs(r["distance_mm"] - r["truth"]["distance_mm"]) / r["truth"]["distance_mm"] < 0.03
-    # the second frame's search started near the first one's distance (its focus search, or
-    # the shadow fit's refinement of it when that landed first)
-    hint = results[1]["live"]["focus_hint_mm"]
-    assert hint is not None and abs(hint - results[0]["distance_mm"]) / results[0]["distance_mm"] < 0.03
+    # later frames' searches started near an earlier result's distance (its focus search, or
+    # the shadow fit's refinement of it when that landed first); with two frames in flight,
+    # a frame may be taken before the previous one's result is out
+    hinted = [(i, r["live"]["focus_hint_mm"]) for i, r in enumerate(results) if r["live"]["focus_hint_mm"]]
+    assert hinted and results[0]["live"]["focus_hint_mm"] is None
+    for i, hint in hinted:
+        assert any(abs(hint - r["distance_mm"]) / r["distance_mm"] < 0.03 for r in results[:i])
     assert h["worker"]["frames_scanned"] == len(PAYLOADS) and h["worker"]["frames_dropped"] == 0
     # every result says when its frame was captured and how long it took to be journaled
     received = time.time()
