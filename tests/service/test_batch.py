@@ -214,3 +214,34 @@ def test_summary_counts_recognition_and_distance_from_the_lines(tmp_path):
     ] == pytest.approx(3.0)
     assert read_done(out) == {("r", 0, "a"), ("r", 1, "b"), ("r", 2, "c"), (None, None, "d")}
     assert np.isfinite(s["distance_error_pct"]["median"])
+
+
+def test_progress_is_a_bar_on_a_terminal_and_plain_lines_when_piped():
+    import fcntl
+    import io
+    import select
+    import struct
+    import termios
+
+    from service.batch import Progress
+
+    piped = io.StringIO()
+    p = Progress(20, piped)
+    for _ in range(20):
+        p.update(errors=0)
+    p.close()
+    assert piped.getvalue().splitlines()[-1] == "fzascan batch: 20/20 frames, 0 errors"
+    assert len(piped.getvalue().splitlines()) == 10  # a line per tenth, no bar
+    master, slave = os.openpty()
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 100, 0, 0))  # a 100-column terminal
+    with open(slave, "w") as tty, open(master, "rb", buffering=0) as screen:
+        bar = Progress(5, tty)
+        for _ in range(5):
+            bar.update(errors=1)
+        bar.close()
+        tty.flush()
+        chunks = []
+        while select.select([screen], [], [], 0.2)[0]:
+            chunks.append(screen.read(65536))
+        drawn = b"".join(chunks).decode()
+    assert "5/5" in drawn and "\r" in drawn and "frame" in drawn and "fzascan batch:" not in drawn
