@@ -40,7 +40,7 @@ from pipeline.optics import CameraModel
 from pipeline.scan import ScanOptions
 
 FRAME_SUFFIXES = (".png", ".tif", ".tiff", ".npy")
-#: tasks in flight per worker: enough to keep every worker busy while results travel back
+#: tasks in flight per worker thread: enough to keep each busy while results travel back
 IN_FLIGHT_PER_WORKER = 4
 
 
@@ -248,8 +248,9 @@ def run_batch(
     assert client is not None, "frames to scan need a Dask client"
     from distributed import as_completed
 
-    workers = max(1, len(client.scheduler_info(n_workers=-1).get("workers", {})))
-    window = IN_FLIGHT_PER_WORKER * workers
+    nthreads = client.nthreads()  # worker -> threads; an operator's workers may have several
+    workers = max(1, len(nthreads))
+    window = IN_FLIGHT_PER_WORKER * max(workers, sum(nthreads.values()))
     progress = Progress(len(todo), progress_stream or sys.stderr)
     errors = 0
     t0 = time.perf_counter()

@@ -156,7 +156,7 @@ def dask_cluster(tmp_path):
 
         deadline = time.monotonic() + 60
         with Client(address, timeout="60s") as client:
-            while len(client.scheduler_info(n_workers=-1)["workers"]) < 2:
+            while len(client.nthreads()) < 2:
                 assert time.monotonic() < deadline, "the dask workers did not register"
                 time.sleep(0.2)
         yield address
