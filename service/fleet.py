@@ -535,8 +535,15 @@ async def follow(
 
     # a broker that is not there at the start is an error at once; once connected, a broker
     # restart is waited for (nats-py reads the option at each reconnect)
+    async def quiet(exc: Exception) -> None:  # the caller reports the failure, scrubbed, once
+        log.debug("%s", config.scrub(f"{type(exc).__name__}: {exc}"))
+
     nc = await nats.connect(
-        **config.connect_options(), name="fzascan tail", max_reconnect_attempts=1, reconnect_time_wait=0.5
+        **config.connect_options(),
+        name="fzascan tail",
+        max_reconnect_attempts=1,
+        reconnect_time_wait=0.5,
+        error_cb=quiet,
     )
     nc.options["max_reconnect_attempts"] = -1
     try:

@@ -474,3 +474,23 @@ def test_a_result_larger_than_the_brokers_max_payload_is_reported_by_id_and_the_
         b.stop()
     assert ids == [1, 3] and fleet.state.rejected == 1 and fleet.state.published == 2
     assert "result 2 " in caplog.text and "max_payload" in caplog.text  # said, by id
+
+
+def test_tail_without_a_broker_is_one_line_without_the_password():
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "service.cli",
+            "tail",
+            "--nats",
+            f"nats://op:pw-SECRET@127.0.0.1:{free_port()}",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=ROOT,
+    )
+    assert out.returncode == 2 and out.stdout == ""
+    assert out.stderr.startswith("fzascan: tail: ") and len(out.stderr.splitlines()) == 1
+    assert "SECRET" not in out.stderr
