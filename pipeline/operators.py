@@ -6,13 +6,15 @@ applied to all of them in the tests. The algorithms in :mod:`pipeline.admm` work
 symbols directly (everything here is shift-invariant), and these operators are the reference
 they are tested against.
 
-All transforms go through :func:`rfft2` / :func:`irfft2` (scipy.fft, all cores unless the
-calling thread set its own count with :func:`set_thread_fft_workers`): the frame and the
-object are real, and the FZA kernel is real and even, so the half spectrum suffices.
+All transforms go through :func:`rfft2` / :func:`irfft2` (scipy.fft's interface, backed by
+:data:`FFT_BACKEND`; all cores unless the calling thread set its own count with
+:func:`set_thread_fft_workers`): the frame and the object are real, and the FZA kernel is
+real and even, so the half spectrum suffices.
 """
 
 from __future__ import annotations
 
+import os
 import threading
 from typing import Any
 
@@ -27,6 +29,36 @@ ComplexArray = npt.NDArray[np.complexfloating[Any, Any]]
 FFT_WORKERS = -1
 
 _thread = threading.local()
+
+
+def _load_backend(name: str) -> tuple[str, Any]:
+    """The FFT implementation: ``mkl`` (Intel MKL through mkl_fft's scipy.fft interface),
+    ``pocketfft`` (scipy's own) or ``auto`` (MKL where it is installed, else pocketfft)."""
+    if name not in ("auto", "mkl", "pocketfft"):
+        raise ValueError(f"unknown FFT backend {name!r}; known: auto, mkl, pocketfft")
+    if name in ("auto", "mkl"):
+        try:
+            import mkl_fft.interfaces.scipy_fft as mkl_scipy_fft
+
+            return "mkl", mkl_scipy_fft
+        except ImportError:
+            if name == "mkl":
+                raise
+    return "pocketfft", scipy.fft
+
+
+#: Which FFT runs every transform of a scan: the environment's ``FZASCAN_FFT_BACKEND``
+#: (default ``auto``). On the 2-core x86 development machine MKL's transforms took half the
+#: time of pocketfft's at these sizes (``python -m bench.fft`` measures both).
+FFT_BACKEND, _fft = _load_backend(os.environ.get("FZASCAN_FFT_BACKEND", "auto"))
+
+
+def set_fft_backend(name: str) -> str:
+    """Switch the FFT implementation for the whole process (``auto``, ``mkl``, ``pocketfft``);
+    returns the one now in use. For benchmarks and tests: a service sets it before it starts."""
+    global FFT_BACKEND, _fft
+    FFT_BACKEND, _fft = _load_backend(name)
+    return FFT_BACKEND
 
 
 def set_thread_fft_workers(workers: int | None) -> None:
@@ -44,12 +76,22 @@ def fft_workers() -> int:
 
 
 def rfft2(x: FloatArray) -> ComplexArray:
-    return scipy.fft.rfft2(x, workers=fft_workers())
+    return _fft.rfft2(x, workers=fft_workers())  # type: ignore[no-any-return]
 
 
 def irfft2(x: ComplexArray, shape: tuple[int, int], overwrite: bool = False) -> FloatArray:
     """Inverse of :func:`rfft2`; ``overwrite=True`` lets the transform reuse ``x``'s memory."""
-    return scipy.fft.irfft2(x, s=shape, workers=fft_workers(), overwrite_x=overwrite)
+    return _fft.irfft2(x, s=shape, workers=fft_workers(), overwrite_x=overwrite)  # type: ignore[no-any-return]
+
+
+def ifft(x: ComplexArray, axis: int, overwrite: bool = False) -> ComplexArray:
+    """Complex inverse transform along one axis."""
+    return _fft.ifft(x, axis=axis, workers=fft_workers(), overwrite_x=overwrite)  # type: ignore[no-any-return]
+
+
+def irfft(x: ComplexArray, n: int, axis: int) -> FloatArray:
+    """Real inverse transform of ``n`` points along one axis."""
+    return _fft.irfft(x, n=n, axis=axis, workers=fft_workers())  # type: ignore[no-any-return]
 
 
 def half_spectrum_weights(shape: tuple[int, int], dtype: npt.DTypeLike = np.float32) -> FloatArray:

@@ -52,7 +52,7 @@ import scipy.fft
 import scipy.optimize
 
 from .decode import Code, to_gray8
-from .operators import fft_workers, rfft2
+from .operators import ifft, irfft, rfft2
 from .optics import CameraModel, transfer_function
 from .qrgrid import locate
 
@@ -206,8 +206,8 @@ def refine_distance(
         """crop(irfft2(spectrum g)): the inverse along the columns in full, then along the
         rows only for the frame's rows (three quarters of a full inverse transform)."""
         np.multiply(spectrum, g, out=product)
-        half = scipy.fft.ifft(product, axis=0, workers=fft_workers(), overwrite_x=True)[r0 : r0 + rows]
-        return scipy.fft.irfft(half, n=padded[1], axis=1, workers=fft_workers())[:, c0 : c0 + cols]
+        half = ifft(product, axis=0, overwrite=True)[r0 : r0 + rows]
+        return irfft(half, n=padded[1], axis=1)[:, c0 : c0 + cols]
 
     def negative_fit(s: float) -> float:
         nonlocal evaluations
