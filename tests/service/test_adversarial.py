@@ -571,6 +571,7 @@ BAD_CONFIG_BODIES = {
     "an unknown key": b'{"z_min_mm": 120, "turbo": true}',
     "a non-UTF-8 body": b'{"focus": "\xff\xfe"}',
     "100000-deep JSON": b"[" * 100_000 + b"]" * 100_000,
+    "5000-deep JSON within the size bound": b'{"focus": ' + b"[" * 5000 + b"]" * 5000 + b"}",
     "a JSON list": b"[1, 2]",
 }
 
