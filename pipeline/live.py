@@ -26,19 +26,20 @@ same frame to the next one when it does not:
 ``full``
     ADMM at the found focus with every decoder, as :func:`scan`.
 
-The shadow fit that refines the distance (:mod:`pipeline.refine`) is not on this path: a
-frame's result carries the focus search's distance or, when tracked, the best distance the
-track knows (``distance_source`` says which), and :func:`refine_job` gives the work that
-refines it, to be run off the critical path; its outcome updates the track
-(:meth:`Track.with_refinement`), so the same code's later results carry the refined
-distance. Nothing here holds a thread or a lock: the caller (the service's worker) decides
+The shadow fit that refines the distance (:mod:`pipeline.refine`) and the decoders'
+cross-check (:func:`pipeline.decode.confirm`, which never changes a text, only says who else
+read it) are not on this path: a frame's result carries the focus search's distance or, when
+tracked, the best distance the track knows (``distance_source`` says which), and
+:func:`refine_job` gives that work, to be run off the critical path; its outcome updates the
+track (:func:`refined_track`), so the same code's later results carry the refined distance
+and ``confirmed_by``. Nothing here holds a thread or a lock: the caller (the service's worker) decides
 where each piece runs and serialises track updates.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
@@ -47,7 +48,7 @@ import numpy.typing as npt
 from . import metrics as M
 from .admm import normalise_spectrum, reconstruct
 from .autofocus import FocusResult, PlaneScorer
-from .decode import Code, decode, to_gray8
+from .decode import Code, confirm, decode, to_gray8
 from .optics import CameraModel
 from .refine import Refinement, refine_distance
 from .scan import (
@@ -94,6 +95,8 @@ class Track:
     distance_sequence: int | None
     focus_distance_mm: float
     recon: FloatArray | None = dataclasses.field(default=None, repr=False, compare=False)
+    #: text -> the other decoders that read it (the cross-check, run off the critical path)
+    confirmed_by: Mapping[str, tuple[str, ...]] = dataclasses.field(default_factory=dict, compare=False)
 
     def with_refinement(self, refinement: Refinement, sequence: int | None) -> Track:
         """The track after a shadow fit of one of its frames (ignored unless accepted)."""
@@ -121,11 +124,14 @@ class LiveScan:
 @dataclasses.dataclass(frozen=True)
 class Refined:
     """What a refinement job gives: the shadow fit (``None`` when the grid could not be
-    located) and the reconstruction it fitted against, in sensor orientation (a frame
-    decoded on its back propagation has none until the job makes it)."""
+    located or the fit is off), the reconstruction it fitted against, in sensor orientation
+    (a frame decoded on its back propagation has none until the job makes it), and the
+    frame's codes with the decoders' cross-check (``confirmed_by``), when the options ask
+    for it."""
 
     refinement: Refinement | None
     recon: FloatArray
+    confirmed: tuple[Code, ...] = ()
 
 
 def _empty_focus(prep: PreparedFrame, options: ScanOptions, z: float, strategy: str) -> FocusResult:
@@ -186,11 +192,16 @@ def still_in_focus(prep: PreparedFrame, metric: str, focus_mm: float, step: floa
 
 
 def refine_job(
-    prep: PreparedFrame, options: ScanOptions, z: float, code: Code, recon: FloatArray | None
-) -> Callable[[], Refined]:
-    """The shadow fit of ``code`` in this frame, as a callable to run off the critical path.
-    A frame decoded on its back propagation has no reconstruction yet: the job makes it
-    (the fit locates the symbol's module grid in the ADMM image, not in the twin-image BP)."""
+    prep: PreparedFrame, options: ScanOptions, z: float, codes: list[Code], recon: FloatArray | None
+) -> Callable[[], Refined] | None:
+    """The work a new measurement leaves for later, as a callable to run off the critical
+    path: the shadow fit of its first code (``options.refine_distance``) and the decoders'
+    cross-check of its codes (``options.confirm``), which only adds confidence to a text
+    already read. A frame decoded on its back propagation has no reconstruction yet: the job
+    makes it (the fit locates the symbol's module grid in the ADMM image, not in the
+    twin-image BP). ``None`` when the options ask for neither."""
+    if not codes or not (options.refine_distance or options.confirm):
+        return None
     data, cam = prep.data, prep.camera
 
     def run() -> Refined:
@@ -198,7 +209,9 @@ def refine_job(
         if image is None:
             spectrum = normalise_spectrum(prep.propagator.spectrum, prep.propagator.shape)
             image = np.rot90(reconstruct(data, cam, z, prep.admm_params(options), spectrum=spectrum).x, 2)
-        return Refined(refine_distance(data, cam, image, code, z), np.rot90(image, 2))
+        fit = refine_distance(data, cam, image, codes[0], z) if options.refine_distance else None
+        checked = tuple(confirm(to_gray8(image), codes, options.decoders)) if options.confirm else ()
+        return Refined(fit, np.rot90(image, 2), checked)
 
     return run
 
@@ -252,6 +265,7 @@ def scan_live(
         codes = decode(to_gray8(recon), primary, fallbacks=())
         prep.timer.lap("decode")
         if any(c.text in track.texts for c in codes):
+            codes = [dataclasses.replace(c, confirmed_by=track.confirmed_by.get(c.text, ())) for c in codes]
             quality = solver_quality(prep, solved, admm, warm is not None, spectrum[1])
             new_track = dataclasses.replace(track, recon=np.rot90(recon, 2))
             return LiveScan(
@@ -297,7 +311,7 @@ def scan_live(
                     bp=bp,
                 ),
                 new_track,
-                refine_job(prep, options, z, codes[0], None) if options.refine_distance else None,
+                refine_job(prep, options, z, codes, None),
             )
 
     warm = None
@@ -327,7 +341,7 @@ def scan_live(
     if not codes:
         return LiveScan(result, None)
     new_track = Track(frozenset(c.text for c in codes), z, "focus", sequence, z, np.rot90(recon, 2))
-    job = refine_job(prep, options, z, codes[0], recon) if options.refine_distance else None
+    job = refine_job(prep, options, z, codes, recon)
     return LiveScan(result, new_track, job)
 
 
@@ -356,4 +370,8 @@ def refined_track(
         return current
     if current.recon is None:
         current = dataclasses.replace(current, recon=refined.recon)
+    if refined.confirmed:
+        current = dataclasses.replace(
+            current, confirmed_by={c.text: c.confirmed_by for c in refined.confirmed}
+        )
     return current if refined.refinement is None else current.with_refinement(refined.refinement, sequence)

@@ -154,3 +154,18 @@ def test_the_depth_check_sees_a_code_that_moved_in_depth():
     assert not still_in_focus(moved, OPTIONS.metric, found, 0.02)
     nearer = prepare(qr_frame(225.0, 3, "M", "DEPTH", seed=92), CAM, OPTIONS)
     assert not still_in_focus(nearer, OPTIONS.metric, found, 0.02)
+
+
+def test_the_cross_check_runs_in_the_job_and_reaches_the_tracked_results():
+    options = ScanOptions(keep_images=False, confirm=True)
+    frames = [qr_frame(260.0, 2, "M", "CHECKED", seed=95 + s) for s in range(2)]
+    first = scan_live(frames[0], CAM, options, LiveOptions(), None, True, 0)
+    assert first.refine is not None and first.track is not None
+    assert all(c.confirmed_by == () for c in first.result.codes)  # not on the critical path
+    refined = first.refine()
+    assert refined.confirmed and set(refined.confirmed[0].confirmed_by) >= {"wechat"}
+    track = refined_track(first.track, first.track, refined, 0)
+    assert track is not None
+    second = scan_live(frames[1], CAM, options, LiveOptions(), track, False, 1)
+    assert second.result.path == "tracked"
+    assert second.result.codes[0].confirmed_by == refined.confirmed[0].confirmed_by
