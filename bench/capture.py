@@ -12,9 +12,9 @@ underrun buffers and the reads that found every buffer out (starved), frames the
 scanned and dropped (the one-slot mailbox replaces unscanned frames by design), the
 driver's unpack time per frame, and the CPU this process used (all its threads: Aravis's
 stream thread, the driver's copy, the scans) in cores. Then, with the scan still running,
-it times one frame's unpack plus the scan's own float conversion and binning
-(``pipeline.scan.validate_frame`` and ``bin_frame`` at the DFM's automatic factor for
-the frame's shape) on a
+it times one frame's unpack plus the worker's own check and binning
+(``pipeline.scan.check_frame`` and ``bin_frame``, straight from the integers, at the DFM's
+automatic factor for the frame's shape) on a
 buffer of that format, and does the same for ``Mono12p``, which the fake does not offer.
 
 The fake camera's sensor is 2048 x 2048; its sensor-width register is raised to 3072 before
@@ -42,7 +42,7 @@ from bench.core import machine
 from drivers.aravis import AravisDriver, load_aravis
 from drivers.formats import packed_row_bytes, unpack
 from pipeline.optics import PRESETS
-from pipeline.scan import auto_binning, bin_frame, validate_frame
+from pipeline.scan import auto_binning, bin_frame, check_frame
 
 WIDTH, HEIGHT = 3072, 2048
 
@@ -113,7 +113,7 @@ def loadavg() -> float:
 
 
 def unpack_bin_ms(pixel_format: str, repeats: int) -> dict[str, float]:
-    """One full frame's unpack + float conversion + binning, as the scan does it (ms)."""
+    """One full frame's unpack + check + binning, as the worker does it (ms)."""
     rng = np.random.default_rng(0)
     size = packed_row_bytes(pixel_format, WIDTH) * HEIGHT
     buf = rng.integers(0, 256, size=size, dtype=np.uint8)
@@ -126,7 +126,7 @@ def unpack_bin_ms(pixel_format: str, repeats: int) -> dict[str, float]:
         t0 = time.perf_counter()
         pixels = unpack(buf, WIDTH, HEIGHT, pixel_format)
         t1 = time.perf_counter()
-        bin_frame(validate_frame(pixels), factor)
+        bin_frame(check_frame(pixels), factor)  # as the worker does it
         t2 = time.perf_counter()
         t_unpack.append(1e3 * (t1 - t0))
         t_total.append(1e3 * (t2 - t0))

@@ -11,7 +11,8 @@ Supported (GenICam PFNC names; aliases in :data:`ALIASES`):
 ``Mono12p``               PFNC LSB-first packing: ``p0 = b0 | (b1 & 0xF) << 8``,
                           ``p1 = b1 >> 4 | b2 << 4``
 ``Bayer??8``/``Bayer??16`` a colour sensor's mosaic, reduced on purpose to one mono plane
-                          by 2 x 2 binning (sum of the four sites of each cell): the FZA
+                          by 2 x 2 binning (sum of the four sites of each cell, uint16
+                          for 8-bit mosaics, uint32 for 16-bit ones): the FZA
                           reconstruction wants intensity, and the cell is the Bayer sensor's
                           natural mono pixel
 
@@ -167,9 +168,10 @@ def unpack(
     h2, w2 = height // 2, width // 2
     if h2 == 0 or w2 == 0:
         raise PixelFormatError(f"a Bayer image needs at least 2 x 2 pixels, got {width} x {height}")
-    out32 = np.empty((h2, w2), dtype=np.uint32)
-    _bayer_cells(mosaic, out32)
-    return out32
+    # an 8-bit cell sums to at most 1020: uint16, which the scan bins without a float copy
+    cells = np.empty((h2, w2), dtype=np.uint16 if BAYER[name] == 8 else np.uint32)
+    _bayer_cells(mosaic, cells)
+    return cells
 
 
 def _words(rows: npt.NDArray[np.uint8], height: int, width: int) -> npt.NDArray[np.uint16]:

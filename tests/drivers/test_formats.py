@@ -49,6 +49,8 @@ def test_bayer8_reduces_to_a_2x2_sum(fmt):
     out = unpack(mosaic.tobytes(), 4, 2, fmt)
     np.testing.assert_array_equal(out, [[1 + 2 + 5 + 6, 3 + 4 + 7 + 8]])
     assert bits_per_pixel(fmt) == 10
+    full = unpack(np.full(16, 255, np.uint8).tobytes(), 4, 4, fmt)
+    assert full.dtype == np.uint16 and int(full.max()) == 4 * 255  # no wrap-around in 16 bits
 
 
 def test_bayer16_sums_in_a_wide_type():
