@@ -42,7 +42,7 @@ from collections.abc import Callable
 from typing import Any
 
 from .base import BaseDriver, CorruptFrame, DeviceGone, DriverError, Frame, FrameTimeout, UnsupportedControl
-from .formats import PixelFormatError, canonical, packed_row_bytes, unpack
+from .formats import BAYER, PixelFormatError, canonical, packed_row_bytes, unpack
 from .usb import SUPERSPEED_MBPS, link_speed_mbps, speed_name
 
 log = logging.getLogger("fzascan.drivers.aravis")
@@ -350,7 +350,14 @@ class AravisDriver(BaseDriver):
                 pixel_format=fmt,
                 exposure_us=self._settings.get("exposure_us"),
                 gain_db=self._settings.get("gain_db"),
+                sensor_binning=self._sensor_binning(fmt),
             )
+
+    def _sensor_binning(self, fmt: str) -> int:
+        dx, dy = self._settings.get("binning", (1, 1))
+        if int(dx) != int(dy):
+            log.warning("%s: binning %s x %s is not square; frames report %s", self.camera_id, dx, dy, dx)
+        return int(dx) * (2 if fmt in BAYER else 1)
 
     def _unpack(self, buf: Any) -> tuple[Any, str]:
         fmt = PFNC.get(buf.get_image_pixel_format())

@@ -62,6 +62,10 @@ class Frame:
 
     ``timestamp_s`` is monotonic (``time.monotonic()`` at arrival, or the recording's time
     for replays). ``truth`` is the ground truth a recording carries, if any.
+    ``sensor_binning`` is how many sensor pixels along each side one frame pixel spans: the
+    camera's own binning times 2 for a Bayer mosaic reduced to one plane. A consumer that
+    models the optics needs the camera at that binning (``CameraModel.binned``): the pixel
+    pitch grows with it.
     """
 
     pixels: npt.NDArray[Any]
@@ -72,6 +76,7 @@ class Frame:
     exposure_us: float | None = None
     gain_db: float | None = None
     truth: Mapping[str, Any] | None = None
+    sensor_binning: int = 1
 
     def __post_init__(self) -> None:
         pixels = np.asarray(self.pixels)

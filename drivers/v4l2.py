@@ -49,7 +49,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from .base import BaseDriver, CorruptFrame, DeviceGone, DriverError, Frame, FrameTimeout, UnsupportedControl
-from .formats import PixelFormatError, unpack
+from .formats import BAYER, PixelFormatError, unpack
 
 
 class CaptureLike(Protocol):
@@ -391,6 +391,7 @@ class V4L2Driver(BaseDriver):
             pixel_format="Mono12" if shifted else self.pixel_format,
             exposure_us=self._settings.get("exposure_us"),
             gain_db=self._settings.get("gain_db"),
+            sensor_binning=2 if self.pixel_format in BAYER else 1,
         )
 
     def convert(self, data: np.ndarray) -> np.ndarray:

@@ -173,6 +173,17 @@ def test_settings_are_applied_before_streaming_and_a_new_region_restarts_the_str
         later = [d.read(2.0) for _ in range(3)]
     assert first.pixels.shape == (240, 320) and first.pixel_format == "Mono16"
     assert later[-1].pixels.shape == (120, 160)
+    assert first.sensor_binning == 2  # each pixel spans 2 x 2 sensor pixels: the pitch doubles
+
+
+def test_a_bayer_plane_reports_its_binning():
+    with AravisDriver("Fake_1", pixel_format="BayerRG8", roi=(0, 0, 64, 48)) as d:
+        d.start()
+        f = d.read(2.0)
+    assert f.pixels.shape == (24, 32) and f.sensor_binning == 2
+    with AravisDriver("Fake_1", pixel_format="BayerRG8", binning=(2, 2), roi=(0, 0, 64, 48)) as d:
+        d.start()
+        assert d.read(2.0).sensor_binning == 4
 
 
 def test_at_least_eight_buffers():

@@ -168,6 +168,7 @@ def test_raw_byte_rows_are_unpacked_with_the_reported_size():
         d.start()
         f = d.read(1.0)
     np.testing.assert_array_equal(f.pixels, [[10 + 20 + 50 + 60, 30 + 40 + 70 + 80]])
+    assert f.sensor_binning == 2  # one plane pixel per 2 x 2 mosaic cell
 
 
 def test_the_37u_controls_in_their_own_units():
