@@ -230,9 +230,17 @@ def scan_upload(
     return out
 
 
-def _warm_up() -> None:
+UPLOAD_NICENESS = 10  # uploads yield the cores to the live camera's scans
+
+
+def _init_upload_process() -> None:
+    """Each pool process runs at a lower CPU priority than the service (the live stream is
+    what the kiosk is for; an upload flood must not starve it) and loads the compiled kernels."""
+    import os
+
     from pipeline import kernels
 
+    os.nice(UPLOAD_NICENESS)
     kernels.warm_up()
 
 
@@ -261,7 +269,7 @@ class UploadPool:
                 # spawn: the service has threads (worker, uvicorn) that a fork would copy mid-state
                 self._pool = ProcessPool(
                     max_workers=self.workers,
-                    initializer=_warm_up,
+                    initializer=_init_upload_process,
                     context=multiprocessing.get_context("spawn"),
                 )
             return self._pool

@@ -178,7 +178,9 @@ def test_npy_declaring_a_huge_string_dtype_is_refused(upload_server):
     assert r.status_code == 400 and "integers or floats" in r.json()["error"]
 
 
-def test_flood_of_uploads_beyond_the_pool_gets_503_with_retry_after(recording, tmp_path, frame_png):
+def test_flood_of_uploads_beyond_the_pool_gets_503_and_cannot_outrank_the_live_stream(
+    recording, tmp_path, frame_png
+):
     s = settings_for(recording, tmp_path, replay_fps=0, upload_workers=1, upload_queue=0)
     with live(s) as server:
         first: list[httpx.Response] = []
@@ -187,8 +189,22 @@ def test_flood_of_uploads_beyond_the_pool_gets_503_with_retry_after(recording, t
         wait_for(lambda: ctx_of(server).uploads.in_flight == 1, timeout=10, interval=0.005)
         second = post(server, frame_png)
         t.join(60)
+        # the pool's processes yield the cores to the live stream's scans
+        niceness = {os.getpriority(os.PRIO_PROCESS, pid) for pid in child_pids()}
     assert second.status_code == 503 and int(second.headers["retry-after"]) >= 1
     assert first[0].status_code == 200 and first[0].json()["codes"][0]["text"] == PAYLOADS[2]
+    assert niceness == {os.getpriority(os.PRIO_PROCESS, 0) + 10}
+
+
+def child_pids() -> list[int]:
+    """This process's spawned multiprocessing children (the upload pool's workers)."""
+    pids = []
+    for task in Path("/proc/self/task").iterdir():
+        for pid in (task / "children").read_text().split():
+            with contextlib.suppress(OSError):
+                if "spawn_main" in Path(f"/proc/{pid}/cmdline").read_text():
+                    pids.append(int(pid))
+    return pids
 
 
 def test_upload_scan_over_its_time_budget_is_stopped(recording, tmp_path, frame_png):
