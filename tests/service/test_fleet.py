@@ -494,3 +494,86 @@ def test_tail_without_a_broker_is_one_line_without_the_password():
     assert out.returncode == 2 and out.stdout == ""
     assert out.stderr.startswith("fzascan: tail: ") and len(out.stderr.splitlines()) == 1
     assert "SECRET" not in out.stderr
+
+
+def test_tls_broker_is_trusted_through_the_ca_file_only(tmp_path):
+    import ssl
+
+    openssl = shutil.which("openssl")
+    if NATS_SERVER is None or openssl is None:
+        pytest.skip("needs nats-server and openssl")
+
+    def run(*args: str) -> None:
+        subprocess.run([openssl, *args], cwd=tmp_path, check=True, capture_output=True, timeout=60)
+
+    run(
+        "req",
+        "-x509",
+        "-newkey",
+        "rsa:2048",
+        "-nodes",
+        "-keyout",
+        "ca.key",
+        "-out",
+        "ca.pem",
+        "-days",
+        "2",
+        "-subj",
+        "/CN=fzascan test CA",
+    )
+    run(
+        "req",
+        "-newkey",
+        "rsa:2048",
+        "-nodes",
+        "-keyout",
+        "srv.key",
+        "-out",
+        "srv.csr",
+        "-subj",
+        "/CN=127.0.0.1",
+    )
+    (tmp_path / "san.ext").write_text("subjectAltName=IP:127.0.0.1\n")
+    run(
+        "x509",
+        "-req",
+        "-in",
+        "srv.csr",
+        "-CA",
+        "ca.pem",
+        "-CAkey",
+        "ca.key",
+        "-CAcreateserial",
+        "-out",
+        "srv.pem",
+        "-days",
+        "2",
+        "-extfile",
+        "san.ext",
+    )
+    b = Broker(
+        tmp_path / "store",
+        "--tls",
+        "--tlscert",
+        str(tmp_path / "srv.pem"),
+        "--tlskey",
+        str(tmp_path / "srv.key"),
+    )
+    b.start()
+    url = f"tls://127.0.0.1:{b.port}"
+    try:
+        journal = Journal(tmp_path / "j.sqlite3")
+        fill(journal, 2)
+        untrusted = publisher(journal, url)  # the system's CAs do not know this broker
+        untrusted.start()
+        wait_for(lambda: untrusted.state.last_error is not None, timeout=15)
+        untrusted.stop()
+        assert untrusted.state.published == 0 and "CERTIFICATE_VERIFY_FAILED" in untrusted.state.last_error
+        trusted = publisher(journal, url, tls_ca_file=str(tmp_path / "ca.pem"))
+        trusted.start()
+        wait_for(lambda: trusted.lag()[0] == 0, timeout=15)
+        trusted.stop()
+        context = ssl.create_default_context(cafile=str(tmp_path / "ca.pem"))
+        assert [r["id"] for _, _, r in stream_messages(url, tls=context)] == [1, 2]
+    finally:
+        b.stop()
