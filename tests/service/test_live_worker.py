@@ -28,6 +28,7 @@ class ListDriver:
         self.hold_start = hold_start
         self.started_after_warm_up: bool | None = None
         self.worker: Worker | None = None
+        self.finished = threading.Event()  # set by the test before it stops the worker
         self._next = 0
 
     def open(self) -> None: ...
@@ -42,7 +43,7 @@ class ListDriver:
 
     def read(self, timeout_s: float) -> Frame:
         if self._next >= len(self.frames):
-            time.sleep(timeout_s)  # as a camera that shows nothing more
+            self.finished.wait(timeout_s)  # as a camera that shows nothing more
             raise FrameTimeout("no more frames")
         pixels = self.frames[self._next]
         self._next += 1
@@ -86,6 +87,7 @@ def test_two_scan_threads_publish_in_frame_order_with_monotonic_ids(tmp_path):
     try:
         wait_for(lambda: len(published) == len(frames))
     finally:
+        driver.finished.set()
         worker.stop()
     assert [r["frame"]["sequence"] for r in published] == list(range(len(frames)))
     assert [r["id"] for r in published] == list(range(1, len(frames) + 1))
@@ -103,7 +105,7 @@ def test_health_says_starting_until_warm_and_capture_waits_for_it(tmp_path):
     hold = threading.Event()
     published: list = []
     driver = ListDriver([qr_frame(250.0, 2, "M", "WARM", seed=70)], hold_start=hold)
-    worker = make_worker(driver, tmp_path, published)
+    worker = make_worker(driver, tmp_path, published, read_timeout_s=60.0)
     worker.start()
     try:
         wait_for(lambda: driver.started_after_warm_up is not None)
@@ -119,6 +121,7 @@ def test_health_says_starting_until_warm_and_capture_waits_for_it(tmp_path):
         assert alive and all(alive.values()), alive
     finally:
         hold.set()
+        driver.finished.set()
         worker.stop()
     assert not any(worker.threads_alive().values())
 
@@ -132,6 +135,7 @@ def test_a_still_code_is_tracked_and_its_distance_refined_off_the_critical_path(
     try:
         wait_for(lambda: len(published) == len(frames))
     finally:
+        driver.finished.set()
         worker.stop()
     assert all([c["text"] for c in r["codes"]] == ["TRACK"] for r in published)
     paths = [r["live"]["path"] for r in published]
