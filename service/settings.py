@@ -114,10 +114,10 @@ class Settings(BaseSettings):
         3.0, gt=0, le=600, description="how long shutdown waits for the worker's threads"
     )
     retention_days: float | None = Field(
-        30.0, gt=0, description="results older than this are deleted from the journal (unset: kept)"
+        30.0, gt=0, description="results older than this many days are deleted from the journal"
     )
     retention_max_mb: float | None = Field(
-        1024.0, ge=1, description="the journal's data is trimmed, oldest first, to this size (unset: no limit)"
+        1024.0, ge=1, description="the journal's data is trimmed, oldest first, to this many MiB"
     )
     retention_interval_s: float = Field(600.0, ge=0.05, le=86_400, description="time between retention passes")
     # comma-separated in the environment; empty: the bind address and the loopback names
