@@ -131,7 +131,8 @@ class _Job:
     stack: Accumulated | None
     track: Track | None
     options: ScanOptions  # binning=1: the frame is binned at take time
-    binning: int = 1
+    binning: int = 1  # frame pixels per scanned pixel (a side), binned at take time
+    sensor_binning: int = 1  # sensor pixels per frame pixel (the camera's binning, Bayer)
     error: str | None = None  # the frame cannot be scanned (said in the health state)
 
 
@@ -364,7 +365,9 @@ class Worker:
         job = _Job(ticket, captured, None, None, track, options)
         try:
             raw = check_frame(captured.frame.pixels)
-            job.binning = self._binning(raw.shape, options)
+            # a frame the camera binned (or a Bayer plane) has coarser pixels than the sensor
+            job.sensor_binning = max(1, int(captured.frame.sensor_binning))
+            job.binning = self._binning(raw.shape, options, job.sensor_binning)
             pixels = bin_frame(raw, job.binning)
             job.options = dataclasses.replace(options, binning=1)
         except InvalidFrameError as exc:
@@ -381,11 +384,12 @@ class Worker:
         job.stack = stack
         return job
 
-    def _binning(self, shape: tuple[int, ...], options: ScanOptions) -> int:
-        """The bin factor the scan would choose for a frame of this shape."""
+    def _binning(self, shape: tuple[int, ...], options: ScanOptions, sensor_binning: int = 1) -> int:
+        """The bin factor the scan would choose for a frame of this shape whose pixels span
+        ``sensor_binning`` sensor pixels a side."""
         rows, cols = int(shape[0]), int(shape[1])
         factor = (
-            auto_binning(self.camera, (rows, cols), options.z_range_mm[1])
+            auto_binning(self.camera.binned(sensor_binning), (rows, cols), options.z_range_mm[1])
             if options.binning == "auto"
             else int(options.binning)
         )
@@ -397,7 +401,7 @@ class Worker:
         stack = job.stack
         # a first frame, a restarted accumulation or no motion test: the scene may have moved
         moved = stack is None or stack.motion is None or stack.reset is not None
-        camera = self.camera.binned(job.binning)
+        camera = self.camera.binned(job.sensor_binning * job.binning)
         try:
             live = scan_live(
                 job.pixels, camera, job.options, self.live, job.track, moved, job.captured.frame.sequence
@@ -407,7 +411,7 @@ class Worker:
         except Exception as exc:  # keep serving; the fault is in /health
             log.exception("scan failed for frame %s", job.captured.frame.sequence)
             return _Outcome(job, error=f"scan failed: {type(exc).__name__}: {exc}")
-        live.result.binning = job.binning  # the binning done here, before the scan
+        live.result.binning = job.binning  # the binning done here, before the scan (frame pixels)
         return _Outcome(job, scan=live)
 
     def _scan_loop(self, warm_frame: np.ndarray | None, warm: threading.Event) -> None:

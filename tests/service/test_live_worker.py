@@ -146,3 +146,43 @@ def test_a_still_code_is_tracked_and_its_distance_refined_off_the_critical_path(
     # after the fit landed, the tracked distance is the shadow fit's, not the focus search's
     last = published[-1]
     assert abs(last["distance_mm"] - 230.0) / 230.0 < 0.01
+
+
+def test_a_frame_the_camera_binned_is_scanned_at_its_coarser_pitch(tmp_path):
+    """A 2x2-binned frame (or a Bayer plane) has pixels twice the sensor's pitch: the worker
+    models the optics at that pitch (``Frame.sensor_binning``), or the distance is wrong."""
+    import dataclasses
+
+    from pipeline.scan import bin_frame
+    from pipeline.sim import qr_scene, render
+
+    fine = dataclasses.replace(CAM, pitch_mm=CAM.pitch_mm / 2, shape=(1024, 1024), name="paper-sim/2")
+    scene = qr_scene("BINNED", 240.0, 3, "M", 200.0, fine, [{"name": "gaussian_noise", "snr_db": 25}], 4)
+    binned = bin_frame(render(scene)[0], 2)  # what the camera's own 2x2 binning delivers
+
+    class BinnedDriver(ListDriver):
+        def read(self, timeout_s: float) -> Frame:
+            frame = super().read(timeout_s)
+            return dataclasses.replace(frame, sensor_binning=2)
+
+    published: list = []
+    driver = BinnedDriver([binned])
+    worker = Worker(
+        driver,  # type: ignore[arg-type]
+        fine,  # the sensor's own camera model
+        ScanOptions(keep_images=False, confirm=False),
+        Journal(tmp_path / "j.sqlite3"),
+        published.append,
+        read_timeout_s=60.0,
+        warm_up=False,
+    )
+    driver.worker = worker
+    worker.start()
+    try:
+        wait_for(lambda: len(published) == 1)
+    finally:
+        driver.finished.set()
+        worker.stop()
+    record = published[0]
+    assert [c["text"] for c in record["codes"]] == ["BINNED"]
+    assert abs(record["distance_mm"] - 240.0) / 240.0 < 0.05
