@@ -507,7 +507,7 @@ def run_stalled(tmp: Path, n: int = 3) -> dict[str, Any]:
                 time.sleep(0.05)
             closed = 0
             for s in socks:  # a dropped connection reads its buffered bytes, then EOF or a reset
-                s.settimeout(2.0)
+                s.settimeout(12.0)  # past uvicorn's own 10 s close timer for a graceful close
                 try:
                     while s.recv(1 << 20):
                         pass
