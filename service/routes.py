@@ -9,7 +9,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import time
-from collections.abc import AsyncIterator
+from collections.abc import AsyncGenerator
 from typing import Annotated, Any
 
 import cv2
@@ -144,7 +144,7 @@ async def _read_bounded(request: Request, limit: int) -> bytes:
 async def _multipart_frame(request: Request, body: bytes) -> tuple[bytes, str]:
     """The frame part of a multipart/form-data body (field ``frame``, or its only file)."""
 
-    async def once() -> AsyncIterator[bytes]:
+    async def once() -> AsyncGenerator[bytes, None]:
         yield body
 
     try:
@@ -234,7 +234,7 @@ async def latest_frame(request: Request, stage: str = "recon") -> Response:
     image = ctx(request).worker.latest_images.get(stage)
     if image is None:
         raise HTTPException(404, "no frame yet")
-    gray = to_gray8(image)
+    gray: Any = to_gray8(image)  # cv2.resize returns a wider dtype in its stubs
     scale = PREVIEW_SIDE / max(gray.shape)
     if scale < 1:
         gray = cv2.resize(gray, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
