@@ -193,6 +193,22 @@ def block_mean(src: Any, factor: int, out: Any) -> None:
             out[i, j] *= scale
 
 
+@_jit
+def nuclear_norm(m: Any) -> float:
+    """Sum of the singular values of a float64 matrix, from the eigenvalues of its smaller
+    Gram matrix (``sigma_i = sqrt(lambda_i(M M^T))``). Compiled so that LAPACK runs without
+    the GIL: scipy's and numpy's SVD wrappers hold it, and NoG's SVD of every focus plane
+    would serialise two scans running at once. Squaring costs precision only in singular
+    values below ``sqrt(eps)`` of the largest (each then off by ~1e-8 of it)."""
+    rows, cols = m.shape
+    gram = m @ m.T if rows <= cols else m.T @ m
+    total = 0.0
+    for v in np.linalg.eigvalsh(gram):
+        if v > 0.0:
+            total += np.sqrt(v)
+    return total
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel for float32 and float64, so the first
     frame a service scans does not pay for it."""
@@ -205,6 +221,7 @@ def warm_up() -> None:
         prior_step(x, stack, stack.copy(), stack.copy(), 0.1, 1.0)
         difference_adjoint(stack, x)
         gradient_statistics(x, 1, np.zeros((1, 1)))
+    nuclear_norm(np.eye(2))
     for dtype in (np.uint8, np.uint16, np.float32, np.float64):
         for writeable in (True, False):  # drivers hand frames over read-only
             src = np.zeros((2, 2), dtype=dtype)

@@ -42,7 +42,6 @@ from typing import Any
 import cv2
 import numpy as np
 import numpy.typing as npt
-import scipy.linalg
 
 from . import kernels
 
@@ -150,12 +149,15 @@ def _sum_pool(img: FloatArray, factor: int) -> FloatArray:
 
 
 def nuclear_norm(matrix: FloatArray) -> float:
-    """Sum of singular values (LAPACK gesdd, values only, in float64: as fast as float32 at
-    these sizes and without its rounding)."""
+    """Sum of singular values, in float64, by the compiled kernel
+    :func:`pipeline.kernels.nuclear_norm` (LAPACK's symmetric eigensolver on the smaller
+    Gram matrix, outside the GIL)."""
     if matrix.size == 0 or not np.any(matrix):
         return 0.0
-    m = np.asarray(matrix, dtype=np.float64)
-    return float(np.sum(scipy.linalg.svdvals(m, check_finite=False), dtype=np.float64))
+    m = np.ascontiguousarray(matrix, dtype=np.float64)
+    if not np.isfinite(m).all():
+        return float("nan")
+    return float(kernels.nuclear_norm(m))
 
 
 def nuclear_norm_of_gradient(img: FloatArray, pool: int | None = None) -> float:
