@@ -386,10 +386,11 @@ def test_credentials_are_used_and_kept_out_of_logs_and_health(tmp_path, caplog):
         caplog.set_level(logging.DEBUG)
         wrong = publisher(journal, f"nats://kiosk:wrong-{secret}@127.0.0.1:{b.port}")
         wrong.start()
-        wait_for(lambda: wrong.state.last_error is not None, timeout=15)
+        # the server says "Authorization Violation" and hangs up; a retry may see only the reset
+        wait_for(lambda: "uthoriz" in (wrong.state.last_error or ""), timeout=20)
         wrong_health = json.dumps(wrong.health())
         wrong.stop()
-        assert wrong.state.published == 0 and "uthoriz" in (wrong.state.last_error or "")
+        assert wrong.state.published == 0
 
         right = publisher(journal, b.url, user="kiosk", password=secret)
         right.start()
@@ -566,9 +567,9 @@ def test_tls_broker_is_trusted_through_the_ca_file_only(tmp_path):
         fill(journal, 2)
         untrusted = publisher(journal, url)  # the system's CAs do not know this broker
         untrusted.start()
-        wait_for(lambda: untrusted.state.last_error is not None, timeout=15)
+        wait_for(lambda: "CERTIFICATE_VERIFY_FAILED" in (untrusted.state.last_error or ""), timeout=20)
         untrusted.stop()
-        assert untrusted.state.published == 0 and "CERTIFICATE_VERIFY_FAILED" in untrusted.state.last_error
+        assert untrusted.state.published == 0
         trusted = publisher(journal, url, tls_ca_file=str(tmp_path / "ca.pem"))
         trusted.start()
         wait_for(lambda: trusted.lag()[0] == 0, timeout=15)
