@@ -272,20 +272,24 @@ def fast_search(
     fallback_step_mm: float = 5.0,
     hint_mm: float | None = None,
     reference: NoisePlanes | None = None,
+    hint_span: float = 0.05,
+    hint_planes: int = 3,
 ) -> FocusResult:
     """Coarse grid in ``s = (1 + d/z)^2``, then bounded Brent; falls back to the sweep.
 
     ``tolerance`` is the relative distance precision Brent aims for. With ``hint_mm`` (the
-    distance found in the previous frame of a live stream) the coarse grid first spans only
-    +-10 % around the hint; a peak at that grid's edge widens it to the whole range.
+    distance found in an earlier frame of a live stream) the coarse grid first spans only
+    ``hint_span`` either side of the hint with ``hint_planes`` planes (a code moving in depth
+    at walking pace moves about 1 % a frame at 30 fps); a peak that Brent leaves at that
+    window's bound widens the search to the whole range.
     """
     z_min, z_max = z_range_mm
     _check_range(z_min, z_max)
     d = propagator.camera.mask_distance_mm
     scorer = PlaneScorer(propagator, metric, reference)
     if hint_mm is not None and z_min < hint_mm < z_max:
-        near = (max(z_min, hint_mm / 1.1), min(z_max, hint_mm * 1.1))
-        result = _fast_in(scorer, metric, near, 5, max_refine_planes, tolerance, ambiguity, d)
+        near = (max(z_min, hint_mm / (1.0 + hint_span)), min(z_max, hint_mm * (1.0 + hint_span)))
+        result = _fast_in(scorer, metric, near, hint_planes, max_refine_planes, tolerance, ambiguity, d)
         if result is not None and result.fallback is None:
             return dataclasses.replace(result, strategy="fast-hint")
     result = _fast_in(scorer, metric, z_range_mm, coarse_planes, max_refine_planes, tolerance, ambiguity, d)

@@ -285,7 +285,9 @@ def scan_live(
                 new_track,
             )
 
-    hint = None if track is None else track.distance_mm
+    # the search's own peak from the track's measurement (the refined distance sits a few
+    # per cent from it, and the hinted window is narrow)
+    hint = None if track is None else track.focus_distance_mm
     focus = focus_prepared(prep, options, hint)
     z = focus.distance_mm
     bp: FloatArray | None = None

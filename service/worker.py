@@ -574,7 +574,7 @@ class Worker:
         track = job.track
         body["live"] = {
             "path": result.path,
-            "focus_hint_mm": None if track is None else track.distance_mm,
+            "focus_hint_mm": None if track is None else track.focus_distance_mm,
             "warm_start": result.quality.get("warm_start", False),
         }
         if job.stack is not None:

@@ -48,9 +48,21 @@ def test_flat_frame_falls_back_and_returns_a_defined_distance():
 
 def test_hint_narrows_the_search():
     bp = BackPropagator(qr_frame(250.0, 3), CAM)
-    result = fast_search(bp, "wtn", hint_mm=245.0)
+    cold = fast_search(bp, "wtn")
+    result = fast_search(BackPropagator(qr_frame(250.0, 3), CAM), "wtn", hint_mm=245.0)
     assert result.strategy == "fast-hint"
     assert abs(result.distance_mm - 250.0) / 250.0 <= 0.03
+    # W-T-N normalises its two curves over the planes evaluated, so a narrower window can
+    # move its peak a little; the hint saves planes
+    assert abs(result.distance_mm - cold.distance_mm) / cold.distance_mm <= 0.01
+    assert result.planes_evaluated < cold.planes_evaluated
+
+
+def test_a_hint_the_code_has_left_widens_to_the_whole_range():
+    bp = BackPropagator(qr_frame(320.0, 3), CAM)
+    result = fast_search(bp, "wtn", hint_mm=200.0)
+    assert result.strategy != "fast-hint"
+    assert abs(result.distance_mm - 320.0) / 320.0 <= 0.03
 
 
 def test_unknown_strategy_and_bad_range():
