@@ -27,7 +27,10 @@ def test_sweep_option_and_backprop_decoding():
     opts = ScanOptions(focus="sweep", decode_backprop=True, admm=ADMMParams(iterations=20))
     result = scan(qr_frame(250.0, 2, "M", "bp too"), CAM, opts)
     assert result.focus.planes_evaluated == 61
-    assert result.backprop_codes is not None and result.to_dict()["backprop_codes"] is not None
+    # this code at 250 mm reads on its back propagation too (BP reads about 80 % of these
+    # frames, bench.core): the option decodes the BP image and reports it
+    assert result.backprop_codes is not None and [c.text for c in result.backprop_codes] == ["bp too"]
+    assert [c["text"] for c in result.to_dict()["backprop_codes"]] == ["bp too"]
 
 
 DEGENERATE = {

@@ -25,7 +25,6 @@ FLAGS = [
 ]
 
 
-@pytest.mark.skipif(CHROMIUM is None, reason="chromium not installed")
 def latest_texts(server) -> list[str]:
     response = httpx.get(server.url + "/results/latest", timeout=5)
     if response.status_code != 200:
@@ -33,6 +32,7 @@ def latest_texts(server) -> list[str]:
     return [c["text"] for c in response.json()["codes"]]
 
 
+@pytest.mark.skipif(CHROMIUM is None, reason="chromium not installed")
 def test_kiosk_page_shows_the_last_code_live(recording, tmp_path):
     with live(settings_for(recording, tmp_path, replay_fps=3.0)) as server:
         # the latest result must be the last frame's (earlier frames may be dropped when a
