@@ -425,12 +425,12 @@ class Worker:
                 if captured is None:
                     continue
                 job = self._take(captured)
+            with self._done_cond:  # not the take lock: an idle thread waits on the mailbox in it
                 self.state.in_flight += 1
                 self.state.max_in_flight = max(self.state.max_in_flight, self.state.in_flight)
             outcome = self._scan_job(job)
-            with self._take_lock:
-                self.state.in_flight -= 1
             with self._done_cond:
+                self.state.in_flight -= 1
                 self._done[job.ticket] = outcome
                 self._done_cond.notify_all()
 
