@@ -255,6 +255,7 @@ class UploadPool:
         self.capacity = workers + queue
         self.timeout_s = timeout_s
         self.in_flight = 0
+        self.scheduled = 0  # scans handed to the pool's processes
         self.refused_busy = 0
         self.timed_out = 0
         self.abandoned = 0
@@ -298,6 +299,7 @@ class UploadPool:
             future = pool.schedule(
                 scan_upload, (body, suffix, shape, camera, options), timeout=self.timeout_s
             )
+            self.scheduled += 1
             waiter = asyncio.wrap_future(future)
             while True:
                 done, _ = await asyncio.wait({waiter}, timeout=poll_s)
@@ -328,6 +330,7 @@ class UploadPool:
             "workers": self.workers,
             "capacity": self.capacity,
             "in_flight": self.in_flight,
+            "scheduled": self.scheduled,
             "refused_busy": self.refused_busy,
             "timed_out": self.timed_out,
             "abandoned": self.abandoned,

@@ -105,9 +105,10 @@ def frame_png(recording: Path, tmp_path: Path) -> bytes:
     return path.read_bytes()
 
 
-@pytest.fixture()
-def upload_server(recording, tmp_path):
-    with live(settings_for(recording, tmp_path, replay_fps=0)) as server:
+@pytest.fixture(scope="module")
+def upload_server(recording, tmp_path_factory):
+    """One server for the attacks that change nothing (refused bodies, reads)."""
+    with live(settings_for(recording, tmp_path_factory.mktemp("upload"), replay_fps=0)) as server:
         yield server
 
 
@@ -132,20 +133,19 @@ def test_png_with_a_second_ihdr_before_the_data_is_refused(upload_server):
 def test_8192_square_png_of_zeros_is_refused_from_its_header(upload_server):
     body = SIG + ihdr(8192, 8192) + zero_rows_idat(8192, 8192) + png_chunk(b"IEND", b"")
     assert len(body) < 200_000
+    scheduled = ctx_of(upload_server).uploads.scheduled
     t0 = time.monotonic()
     r = post(upload_server, body)
     assert r.status_code == 413 and "pixels" in r.json()["error"]
     assert time.monotonic() - t0 < 5
-    assert (
-        ctx_of(upload_server).uploads.stats()["in_flight"] == 0
-        and ctx_of(upload_server).uploads._pool is None
-    )
+    assert ctx_of(upload_server).uploads.scheduled == scheduled  # no decoder ever saw it
 
 
 def test_tiff_declaring_20000_square_is_refused_from_its_tags(upload_server):
+    scheduled = ctx_of(upload_server).uploads.scheduled
     r = post(upload_server, tiff([(20000, 20000)]), "image/tiff")
     assert r.status_code == 413 and "pixels" in r.json()["error"]
-    assert ctx_of(upload_server).uploads._pool is None  # refused before any decoder ran
+    assert ctx_of(upload_server).uploads.scheduled == scheduled  # refused before any decoder ran
 
 
 def test_tiff_hiding_a_huge_second_page_is_refused(upload_server):
@@ -570,9 +570,10 @@ def test_cross_site_page_cannot_read_the_stream_or_start_scans(upload_server, fr
 
 
 # == live configuration ======================================================================
-@pytest.fixture()
-def config_server(recording, tmp_path):
-    with live(settings_for(recording, tmp_path, replay_fps=0)) as server:
+@pytest.fixture(scope="module")
+def config_server(recording, tmp_path_factory):
+    """One server for the refused changes (each checks that nothing changed)."""
+    with live(settings_for(recording, tmp_path_factory.mktemp("config"), replay_fps=0)) as server:
         yield server
 
 
@@ -615,11 +616,12 @@ def test_live_config_model_covers_exactly_the_live_settings():
     assert set(LiveConfig.model_fields) == set(LIVE_SETTINGS)
 
 
-def test_a_valid_change_still_applies_after_refused_ones(config_server):
-    assert httpx.put(config_server.url + "/config", json={"z_max_mm": 1e5}).status_code == 400
-    ok = httpx.put(config_server.url + "/config", json={"z_min_mm": 150, "z_max_mm": 350, "admm_tau": 0.2})
-    assert ok.status_code == 200 and ok.json()["z_max_mm"] == 350
-    assert ctx_of(config_server).worker.options.z_range_mm == (150, 350)
+def test_a_valid_change_still_applies_after_refused_ones(recording, tmp_path):
+    with live(settings_for(recording, tmp_path, replay_fps=0)) as server:
+        assert httpx.put(server.url + "/config", json={"z_max_mm": 1e5}).status_code == 400
+        ok = httpx.put(server.url + "/config", json={"z_min_mm": 150, "z_max_mm": 350, "admm_tau": 0.2})
+        assert ok.status_code == 200 and ok.json()["z_max_mm"] == 350
+        assert ctx_of(server).worker.options.z_range_mm == (150, 350)
 
 
 # == health ==================================================================================
