@@ -70,6 +70,16 @@ def _add_scan_options(sp: argparse.ArgumentParser) -> None:
         default=",".join(DEFAULT_ORDER),
         help=f"comma-separated order from {', '.join(DECODERS)}",
     )
+    sp.add_argument(
+        "--no-distance-fit",
+        action="store_true",
+        help="keep the focus search's distance (skip fitting the decoded code's shadow)",
+    )
+    sp.add_argument(
+        "--no-cross-check",
+        action="store_true",
+        help="do not run the other decoders on a decoded image (confirmed_by stays empty)",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -180,6 +190,8 @@ def _scan_options(args: argparse.Namespace) -> ScanOptions:
             admm=ADMMParams(tau=args.tau, iterations=args.iterations),
             decoders=tuple(d.strip() for d in args.decoders.split(",") if d.strip()),
             binning=binning,
+            refine_distance=not args.no_distance_fit,
+            confirm=not args.no_cross_check,
         )
     except ValueError as exc:
         raise CliError(str(exc)) from None

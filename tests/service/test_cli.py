@@ -72,6 +72,20 @@ def test_save_dir_and_options(tmp_path, capsys):
         assert (tmp_path / f"paper-sim-qr.{name}.png").stat().st_size > 1000
 
 
+def test_the_distance_fit_and_the_cross_check_can_be_left_out(capsys):
+    """What accuracy costs in time: without the shadow fit the distance is the focus
+    search's, without the cross-check no other decoder is asked."""
+    assert main(["scan", str(SAMPLE), "--json"]) == 0
+    full = json.loads(capsys.readouterr().out)
+    assert main(["scan", str(SAMPLE), "--json", "--no-distance-fit", "--no-cross-check"]) == 0
+    fast = json.loads(capsys.readouterr().out)
+    assert [c["text"] for c in fast["codes"]] == [c["text"] for c in full["codes"]]
+    assert full["distance_source"] == "refined" and "refine" in full["timings_ms"]
+    assert fast["distance_source"] == "focus" and "refine" not in fast["timings_ms"]
+    assert fast["distance_mm"] == pytest.approx(full["focus"]["distance_mm"])
+    assert full["codes"][0]["confirmed_by"] and fast["codes"][0]["confirmed_by"] == []
+
+
 def test_camera_json_file(tmp_path, capsys):
     cam = tmp_path / "cam.json"
     cam.write_text(json.dumps({"pitch_mm": 0.01, "zone_radius_mm": 0.3, "mask_distance_mm": 2.5}))
