@@ -214,7 +214,10 @@ class Worker:
 
     def _startup(self) -> None:
         t0 = time.monotonic()
-        kernels.warm_up()  # compiled once per machine (numba's disk cache), loaded per start
+        try:
+            kernels.warm_up()  # compiled once per machine (numba's disk cache), loaded per start
+        except Exception:  # the first frames pay for it instead; capture must still start
+            log.exception("kernel warm-up failed")
         warm = [threading.Event() for _ in range(self.scan_workers)]
         frame = self._warm_up_frame() if self.warm_up else None
         for i in range(self.scan_workers):
