@@ -128,23 +128,29 @@ class Journal:
         return 0 if latest is None else int(latest["id"])
 
     def payloads_since(self, created_s: float) -> list[tuple[float, str]]:
-        """(time, text) of every decoded code journaled at or after ``created_s``."""
-        out = []
-        for row in self._rows(
-            "SELECT id, created_s, record FROM results WHERE created_s >= ? ORDER BY id", (created_s,)
-        ):
-            for code in row.get("codes") or []:
-                if isinstance(code, dict) and isinstance(code.get("text"), str):
-                    out.append((float(row["created_s"]), code["text"]))
-        return out
+        """(time, text) of every decoded code journaled at or after ``created_s``. SQLite's
+        JSON functions pick the texts out, so a long window does not parse every record."""
+        sql = (
+            "SELECT r.created_s, json_extract(c.value, '$.text') FROM results AS r, "
+            "json_each(r.record, '$.codes') AS c WHERE r.created_s >= ? ORDER BY r.id"
+        )
+        with self._lock:
+            try:
+                rows = self._db.execute(sql, (created_s,)).fetchall()
+            except sqlite3.Error as exc:
+                raise JournalError(f"{self.path}: cannot read recent payloads: {exc}") from None
+        return [(float(t), text) for t, text in rows if isinstance(text, str)]
 
     # -- retention ------------------------------------------------------------------------------
     def data_bytes(self) -> int:
         """Bytes of the database's pages in use (freed pages are reused, not counted)."""
         with self._lock:
-            pages = self._db.execute("PRAGMA page_count").fetchone()[0]
-            free = self._db.execute("PRAGMA freelist_count").fetchone()[0]
-            size = self._db.execute("PRAGMA page_size").fetchone()[0]
+            try:
+                pages = self._db.execute("PRAGMA page_count").fetchone()[0]
+                free = self._db.execute("PRAGMA freelist_count").fetchone()[0]
+                size = self._db.execute("PRAGMA page_size").fetchone()[0]
+            except sqlite3.Error as exc:
+                raise JournalError(f"{self.path}: cannot read the journal's size: {exc}") from None
         return int((pages - free) * size)
 
     def _delete_batch(self, where: str, args: tuple[Any, ...], batch: int) -> int:
@@ -165,22 +171,38 @@ class Journal:
         """The lowest id a journal consumer (the outbox cursors) has handed on; rows above it
         are kept by the age limit (the size limit still applies: a full disk is worse)."""
         with self._lock:
-            has = self._db.execute(
-                "SELECT 1 FROM sqlite_master WHERE type='table' AND name='cursors'"
-            ).fetchone()
-            row = self._db.execute("SELECT MIN(last_id) FROM cursors").fetchone() if has else None
+            try:
+                has = self._db.execute(
+                    "SELECT 1 FROM sqlite_master WHERE type='table' AND name='cursors'"
+                ).fetchone()
+                row = self._db.execute("SELECT MIN(last_id) FROM cursors").fetchone() if has else None
+            except sqlite3.Error as exc:
+                raise JournalError(f"{self.path}: cannot read the journal's cursors: {exc}") from None
         return 2**63 - 1 if row is None or row[0] is None else int(row[0])
 
-    def trim(self, max_age_s: float | None, max_bytes: int | None, batch: int = 200) -> dict[str, int]:
+    def trim(
+        self,
+        max_age_s: float | None,
+        max_bytes: int | None,
+        batch: int = 200,
+        stop: threading.Event | None = None,
+    ) -> dict[str, int]:
         """Delete results older than ``max_age_s`` and then the oldest until the data fits in
-        ``max_bytes``, ``batch`` rows per transaction; how many went for each reason."""
+        ``max_bytes``, ``batch`` rows per transaction (``stop`` ends it between batches); how
+        many went for each reason."""
         by_age = by_size = 0
+
+        def go_on() -> bool:
+            return stop is None or not stop.is_set()
+
         if max_age_s is not None:
             cutoff, floor = time.time() - max_age_s, self._unpublished_floor()
-            while (n := self._delete_batch("created_s < ? AND id <= ?", (cutoff, floor), batch)) > 0:
+            while (
+                go_on() and (n := self._delete_batch("created_s < ? AND id <= ?", (cutoff, floor), batch)) > 0
+            ):
                 by_age += n
         if max_bytes is not None:
-            while self.data_bytes() > max_bytes and (n := self._delete_batch("1", (), batch)) > 0:
+            while go_on() and self.data_bytes() > max_bytes and (n := self._delete_batch("1", (), batch)) > 0:
                 by_size += n
         return {"by_age": by_age, "by_size": by_size}
 
@@ -188,7 +210,10 @@ class Journal:
         """Rows, the oldest row's time and the data size (a full count: for the retention pass,
         not for every request)."""
         with self._lock:
-            rows, oldest = self._db.execute("SELECT COUNT(*), MIN(created_s) FROM results").fetchone()
+            try:
+                rows, oldest = self._db.execute("SELECT COUNT(*), MIN(created_s) FROM results").fetchone()
+            except sqlite3.Error as exc:
+                raise JournalError(f"{self.path}: cannot summarise the journal: {exc}") from None
         return {"rows": int(rows), "oldest_created_s": oldest, "data_bytes": self.data_bytes()}
 
     # -- outbox cursors: consumers that resume from the journal (the NATS publisher) ----------

@@ -46,11 +46,15 @@ class Retention:
         max_age_s = None if self.max_age_days is None else self.max_age_days * 86_400.0
         max_bytes = None if self.max_mb is None else int(self.max_mb * 1024 * 1024)
         try:
-            done = self.journal.trim(max_age_s, max_bytes)
+            done = self.journal.trim(max_age_s, max_bytes, stop=self._stop)
             self.summary = self.journal.summary()
         except JournalError as exc:
             self.last_error = str(exc)
             log.error("journal retention failed: %s", exc)
+            return
+        except Exception as exc:  # the thread must survive to try again next interval
+            self.last_error = f"{type(exc).__name__}: {exc}"
+            log.exception("journal retention failed")
             return
         self.deleted_by_age += done["by_age"]
         self.deleted_by_size += done["by_size"]

@@ -33,7 +33,7 @@ import websockets
 from drivers.frame_files import write_frame
 from drivers.recording import read_recording
 from drivers.replay import ReplayDriver
-from service.results import Journal, load_payload_key
+from service.results import Journal, RepeatTracker, load_payload_key
 from tests.service.conftest import PAYLOADS, health, live, live_server, settings_for, wait_for
 from tests.service.test_kiosk import CHROMIUM, FLAGS
 
@@ -771,3 +771,27 @@ def test_journal_grows_no_further_than_its_age_and_size_limits(recording, tmp_pa
     ids = [r["id"] for r in kept]
     assert ids == sorted(ids) and ids[-1] == 600 + len(PAYLOADS)  # the newest are kept, in order
     assert [c["text"] for r in kept[-len(PAYLOADS) :] for c in r["codes"]] == PAYLOADS
+
+
+def test_sse_clients_that_hang_up_at_once_do_not_use_up_the_subscriber_slots(recording, tmp_path):
+    with live(settings_for(recording, tmp_path, replay_fps=0, max_stream_clients=2)) as server:
+        for _ in range(10):  # the request, then gone before reading a byte of the response
+            sock = socket.create_connection(("127.0.0.1", server.port))
+            sock.sendall(f"GET /events?after=0 HTTP/1.1\r\nHost: 127.0.0.1:{server.port}\r\n\r\n".encode())
+            sock.close()
+        wait_for(lambda: not ctx_of(server).broadcaster.subscribers, timeout=10)
+        with httpx.stream("GET", server.url + "/events?after=0", timeout=20) as resp:
+            assert resp.status_code == 200
+            assert next(line for line in resp.iter_lines() if line.startswith("data: "))
+
+
+def test_repeat_state_restored_from_the_journal_forgets_what_is_outside_the_window(tmp_path):
+    journal = Journal(tmp_path / "j.sqlite3")
+    journal.append({"codes": [{"text": "OLD"}, {"text": "RECENT"}]})
+    with journal._lock:  # OLD was journaled 100 s ago
+        journal._db.execute("UPDATE results SET created_s = created_s - 100")
+    journal.append({"codes": [{"text": "RECENT"}]})
+    tracker = RepeatTracker.from_journal(journal, window_s=30)
+    journal.close()
+    now = time.monotonic()
+    assert tracker.check("OLD", now) is True and tracker.check("RECENT", now) is False
