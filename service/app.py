@@ -25,7 +25,7 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 from drivers.base import Driver
 from pipeline.optics import CameraModel, get_camera
 
-from .health import HealthWatch
+from .health import HealthWatch, LimitsCollector
 from .results import Broadcaster, Journal, RepeatTracker, load_payload_key, set_payload_key
 from .retention import Retention
 from .security import (
@@ -230,6 +230,7 @@ def create_app(settings: Settings, driver: Driver | None = None) -> FastAPI:
             HealthWatch(settings.health_stale_s, settings.health_window_s, settings.health_error_burst),
             retention,
         )
+        metrics.registry.register(LimitsCollector(app.state.ctx))
         if fleet is not None:
             fleet.start()
         worker.start()

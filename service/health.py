@@ -71,3 +71,42 @@ class HealthWatch:
     def problems(self, worker: Any, now: float | None = None) -> list[str]:
         now = time.monotonic() if now is None else now
         return [reason for check in self.checks if (reason := check(worker, now)) is not None]
+
+
+class LimitsCollector:
+    """Prometheus view of the service's limits at work: uploads refused, timed out or
+    abandoned, streaming subscribers refused, journal retention, health problems."""
+
+    def __init__(self, ctx: Any) -> None:
+        self.ctx = ctx
+
+    def collect(self) -> Any:
+        from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
+
+        c = self.ctx
+        up = c.uploads.stats()
+        uploads = CounterMetricFamily("fzascan_uploads", "Uploads by outcome at the pool", labels=["outcome"])
+        for outcome in ("scheduled", "refused_busy", "timed_out", "abandoned"):
+            uploads.add_metric([outcome], up[outcome])
+        yield uploads
+        yield GaugeMetricFamily(
+            "fzascan_uploads_in_flight", "Uploads being scanned or waiting", value=up["in_flight"]
+        )
+        yield CounterMetricFamily(
+            "fzascan_stream_refused",
+            "Streaming subscriptions refused at the cap",
+            value=c.broadcaster.refused,
+        )
+        ret = c.retention.stats()
+        deleted = CounterMetricFamily(
+            "fzascan_journal_deleted", "Results deleted by retention", labels=["reason"]
+        )
+        deleted.add_metric(["age"], ret["deleted_by_age"])
+        deleted.add_metric(["size"], ret["deleted_by_size"])
+        yield deleted
+        if ret["data_mb"] is not None:
+            yield GaugeMetricFamily(
+                "fzascan_journal_bytes", "Journal data in use", value=ret["data_mb"] * 2**20
+            )
+        problems = c.health.problems(c.worker)
+        yield GaugeMetricFamily("fzascan_health_problems", "Reasons /health is degraded", value=len(problems))

@@ -191,6 +191,9 @@ def test_flood_of_uploads_beyond_the_pool_gets_503_and_cannot_outrank_the_live_s
         t.join(60)
         # the pool's processes yield the cores to the live stream's scans
         niceness = {os.getpriority(os.PRIO_PROCESS, pid) for pid in child_pids()}
+        metrics = httpx.get(server.url + "/metrics", timeout=10).text
+    assert 'fzascan_uploads_total{outcome="refused_busy"} 1.0' in metrics
+    assert 'fzascan_uploads_total{outcome="scheduled"} 1.0' in metrics
     assert second.status_code == 503 and int(second.headers["retry-after"]) >= 1
     assert first[0].status_code == 200 and first[0].json()["codes"][0]["text"] == PAYLOADS[2]
     assert niceness == {os.getpriority(os.PRIO_PROCESS, 0) + 10}
