@@ -10,7 +10,9 @@ at once. The bounds, and why:
   (``span / 5 mm`` <= 398), so no change can make a frame cost thousands of planes.
 - ADMM 0-200 iterations, tau 0-10: the scan's tau is relative to the normalised signal (a
   fraction of it), and 200 iterations is ten times the default.
-- binning 1-16: past 16 the DFM frame is under 200 pixels a side, and 8x already loses codes.
+- binning 1-16, and at least 64 binned pixels a side of this camera's frame: past 16 the DFM
+  frame is under 200 pixels a side, 8x already loses codes, and 16x turns paper-sim's 512
+  pixels into 32.
 - repeat window up to a day, accumulation 1-64 frames, motion threshold 1-100 (still ~1).
 
 Every number must be finite (no NaN, no Infinity, which JSON cannot even read back), and an
@@ -102,6 +104,19 @@ def parse_change(body: bytes) -> dict[str, Any]:
     return change
 
 
-def validate_change(current: dict[str, Any], change: dict[str, Any]) -> LiveConfig:
-    """The whole live configuration after ``change``; raises pydantic's ValidationError."""
-    return LiveConfig.model_validate({**current, **change})
+MIN_BINNED_SIDE = 64  # pixels: below this a QR module is under a pixel for any code the kiosk reads
+
+
+def validate_change(
+    current: dict[str, Any], change: dict[str, Any], sensor_shape: tuple[int, int]
+) -> LiveConfig:
+    """The whole live configuration after ``change``; raises pydantic's ValidationError, or
+    ConfigError when the binning leaves fewer than :data:`MIN_BINNED_SIDE` pixels a side of
+    this camera's frame."""
+    live = LiveConfig.model_validate({**current, **change})
+    if isinstance(live.binning, int) and min(sensor_shape) // live.binning < MIN_BINNED_SIDE:
+        most = max(1, min(sensor_shape) // MIN_BINNED_SIDE)
+        raise ConfigError(
+            f"binning: at most {most} for this camera's {sensor_shape[1]} x {sensor_shape[0]} frame"
+        )
+    return live

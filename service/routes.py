@@ -217,7 +217,7 @@ async def put_config(request: Request) -> dict[str, Any]:
         raise HTTPException(400, f"not changeable while running: {', '.join(fixed)}")
     current = {k: getattr(c.settings, k) for k in LIVE_SETTINGS}
     try:
-        live = validate_change(current, change)
+        live = validate_change(current, change, c.camera.shape)
         new = c.settings.model_copy(update=live.model_dump())
         options = new.scan_options()
     except (ValidationError, ValueError) as exc:

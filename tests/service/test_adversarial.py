@@ -588,6 +588,7 @@ BAD_CONFIG_BODIES = {
     "tau of NaN": b'{"admm_tau": NaN}',
     "5000 iterations": b'{"admm_iterations": 5000}',
     "binning 10000": b'{"binning": 10000}',
+    "binning 16 on a 512 x 512 camera": b'{"binning": 16}',
     "an unknown key": b'{"z_min_mm": 120, "turbo": true}',
     "a non-UTF-8 body": b'{"focus": "\xff\xfe"}',
     "100000-deep JSON": b"[" * 100_000 + b"]" * 100_000,
@@ -622,7 +623,9 @@ def test_live_config_model_covers_exactly_the_live_settings():
 def test_a_valid_change_still_applies_after_refused_ones(recording, tmp_path):
     with live(settings_for(recording, tmp_path, replay_fps=0)) as server:
         assert httpx.put(server.url + "/config", json={"z_max_mm": 1e5}).status_code == 400
-        ok = httpx.put(server.url + "/config", json={"z_min_mm": 150, "z_max_mm": 350, "admm_tau": 0.2})
+        ok = httpx.put(
+            server.url + "/config", json={"z_min_mm": 150, "z_max_mm": 350, "admm_tau": 0.2, "binning": 8}
+        )
         assert ok.status_code == 200 and ok.json()["z_max_mm"] == 350
         assert ctx_of(server).worker.options.z_range_mm == (150, 350)
 
