@@ -129,17 +129,30 @@ class Journal:
 
     def payloads_since(self, created_s: float) -> list[tuple[float, str]]:
         """(time, text) of every decoded code journaled at or after ``created_s``. SQLite's
-        JSON functions pick the texts out, so a long window does not parse every record."""
-        sql = (
+        JSON functions pick the texts out, so a long window does not parse every record; a
+        record SQLite calls invalid JSON (Python's ``NaN`` in an old record) is parsed here."""
+        fast = (
             "SELECT r.created_s, json_extract(c.value, '$.text') FROM results AS r, "
-            "json_each(r.record, '$.codes') AS c WHERE r.created_s >= ? ORDER BY r.id"
+            "json_each(CASE WHEN json_valid(r.record) THEN r.record ELSE '{}' END, '$.codes') AS c "
+            "WHERE r.created_s >= ? ORDER BY r.id"
         )
+        slow = "SELECT created_s, record FROM results WHERE created_s >= ? AND NOT json_valid(record)"
         with self._lock:
             try:
-                rows = self._db.execute(sql, (created_s,)).fetchall()
+                rows = self._db.execute(fast, (created_s,)).fetchall()
+                odd = self._db.execute(slow, (created_s,)).fetchall()
             except sqlite3.Error as exc:
                 raise JournalError(f"{self.path}: cannot read recent payloads: {exc}") from None
-        return [(float(t), text) for t, text in rows if isinstance(text, str)]
+        out = [(float(t), text) for t, text in rows if isinstance(text, str)]
+        for t, record in odd:
+            try:
+                codes = json.loads(record).get("codes") or []
+            except (ValueError, AttributeError):
+                continue  # not a result record at all: nothing to remember
+            out += [
+                (float(t), c["text"]) for c in codes if isinstance(c, dict) and isinstance(c.get("text"), str)
+            ]
+        return out
 
     # -- retention ------------------------------------------------------------------------------
     def data_bytes(self) -> int:

@@ -80,7 +80,9 @@ class Settings(BaseSettings):
     live_blank_snr_db: float = Field(
         -12.0, ge=-60.0, le=10.0, description="fringe SNR below which a frame is blank (not focused)"
     )
-    live_backprop_first: bool = Field(True, description="try the first decoder on the back propagation before ADMM")
+    live_backprop_first: bool = Field(
+        True, description="try the first decoder on the back propagation before ADMM"
+    )
 
     # -- limits (README "Service limits") --------------------------------------------------
     max_upload_pixels: int | None = Field(
@@ -119,7 +121,9 @@ class Settings(BaseSettings):
     retention_max_mb: float | None = Field(
         1024.0, ge=1, description="the journal's data is trimmed, oldest first, to this many MiB"
     )
-    retention_interval_s: float = Field(600.0, ge=0.05, le=86_400, description="time between retention passes")
+    retention_interval_s: float = Field(
+        600.0, ge=0.05, le=86_400, description="time between retention passes"
+    )
     # comma-separated in the environment; empty: the bind address and the loopback names
     # ("*" when bound to every interface, where the token is required)
     allowed_hosts: Annotated[list[str], NoDecode] = Field(default_factory=list)

@@ -797,7 +797,9 @@ def test_repeat_state_restored_from_the_journal_forgets_what_is_outside_the_wind
     with journal._lock:  # OLD was journaled 100 s ago
         journal._db.execute("UPDATE results SET created_s = created_s - 100")
     journal.append({"codes": [{"text": "RECENT"}]})
+    journal.append({"codes": [{"text": "NAN"}], "sharpness": float("nan")})  # not JSON to SQLite
     tracker = RepeatTracker.from_journal(journal, window_s=30)
     journal.close()
     now = time.monotonic()
     assert tracker.check("OLD", now) is True and tracker.check("RECENT", now) is False
+    assert tracker.check("NAN", now) is False
