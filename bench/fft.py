@@ -120,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
     first = operators.FFT_BACKEND
     backends = ["pocketfft"] + (["mkl"] if first == "mkl" or _has_mkl() else [])
     try:
-        result = {
+        result: dict[str, Any] = {
             "machine": machine(),
             "default_backend": first,
             "transforms": transforms(backends, args.repeats),

@@ -335,7 +335,8 @@ def check_uvc_extension(host: Host) -> Result:
     cams = host.cameras()
     if not cams:
         return Result(name, "skip", "no camera to check")
-    missing, found = [], []
+    missing: list[str] = []
+    found: list[str] = []
     for c in cams:
         nodes = host.video_nodes(c)
         if not nodes:
