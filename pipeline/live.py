@@ -17,7 +17,7 @@ same frame to the next one when it does not:
     motion test, :mod:`pipeline.accumulate`, and a three-plane focus check for motion in
     depth, :func:`still_in_focus`): ADMM at the track's distance, warm-started from
     its reconstruction, with :attr:`LiveOptions.tracked_iterations` iterations, and the
-    first decoder only. Accepted only if it reads the tracked text; else the frame goes on
+    fastest decoder (:func:`tracked_decoders`). Accepted only if it reads the tracked text; else the frame goes on
     as ``cold``.
 ``bp``
     Focus search (near the track's distance when there is one), then the primary decoder on
@@ -48,7 +48,7 @@ import numpy.typing as npt
 from . import metrics as M
 from .admm import normalise_spectrum, reconstruct
 from .autofocus import FocusResult, PlaneScorer
-from .decode import Code, confirm, decode, to_gray8
+from .decode import Code, confirm, decode, to_gray8, zxing_available
 from .optics import CameraModel
 from .refine import Refinement, refine_distance
 from .scan import (
@@ -175,6 +175,15 @@ def _result(
     )
 
 
+def tracked_decoders(options: ScanOptions) -> tuple[str, ...]:
+    """The decoders a tracked frame tries, in order: zxing-cpp first where it is installed
+    (it reads a reconstruction in a tenth of zbar's time), then the configured first one."""
+    primary = options.decoders[:1]
+    if zxing_available() and "zxing" not in primary:
+        return ("zxing", *primary)
+    return primary
+
+
 def still_in_focus(prep: PreparedFrame, metric: str, focus_mm: float, step: float) -> bool:
     """Whether the plane the track was focused at is still the sharpest of it and its two
     neighbours a relative ``step`` nearer and farther.
@@ -262,7 +271,7 @@ def scan_live(
         solved = reconstruct(prep.data, prep.camera, z, admm, x0=warm, spectrum=spectrum)
         prep.timer.lap("admm")
         recon = np.rot90(solved.x, 2)
-        codes = decode(to_gray8(recon), primary, fallbacks=())
+        codes = decode(to_gray8(recon), tracked_decoders(options), fallbacks=())
         prep.timer.lap("decode")
         if any(c.text in track.texts for c in codes):
             codes = [dataclasses.replace(c, confirmed_by=track.confirmed_by.get(c.text, ())) for c in codes]
