@@ -508,7 +508,7 @@ class Worker:
         state.last_result_s = now
         state.last_latency_ms = record["latency_ms"]
         for code in result.codes:
-            shown = code.text if self.log_payloads else f"sha256:{payload_hash(code.text)}"
+            shown = code.text if self.log_payloads else f"hmac:{payload_hash(code.text)}"
             log.info(
                 "decoded %s (result %s, frame %s, %.0f mm, %s)",
                 shown,
