@@ -26,6 +26,7 @@ from pipeline.decode import to_gray8
 
 from .live_config import MAX_BODY_BYTES as MAX_CONFIG_BYTES
 from .live_config import ConfigError, parse_change, validate_change
+from .schema import Result, ResultPage, ScanRecord
 from .settings import LIVE_SETTINGS, Settings, format_errors
 from .uploads import UploadRefused, check_declared, sniff
 
@@ -67,6 +68,7 @@ async def health(request: Request) -> dict[str, Any]:
             "frames_dropped": w.frames_dropped,
             "frames_scanned": w.frames_scanned,
             "scan_errors": w.scan_errors,
+            "schema_errors": w.schema_errors,
             "journal_errors": w.journal_errors,
             "last_error": w.last_error,
             "lag_s": w.last_lag_s,
@@ -102,7 +104,7 @@ async def in_journal_pool(c: Any, fn: Any, *args: Any) -> Any:
     return await asyncio.get_running_loop().run_in_executor(c.journal_pool, fn, *args)
 
 
-@api.get("/results")
+@api.get("/results", response_model=ResultPage)
 async def results(
     request: Request,
     after: Annotated[int, Query(ge=0, le=MAX_ID)] = 0,
@@ -113,7 +115,7 @@ async def results(
     return {"results": rows, "last_id": rows[-1]["id"] if rows else after}
 
 
-@api.get("/results/latest")
+@api.get("/results/latest", response_model=Result)
 async def latest(request: Request) -> dict[str, Any]:
     c = ctx(request)
     row = await in_journal_pool(c, c.journal.latest)
@@ -122,7 +124,7 @@ async def latest(request: Request) -> dict[str, Any]:
     return row
 
 
-@api.get("/results/{result_id}")
+@api.get("/results/{result_id}", response_model=Result)
 async def result(request: Request, result_id: Annotated[int, FastPath(ge=0, le=MAX_ID)]) -> dict[str, Any]:
     c = ctx(request)
     row = await in_journal_pool(c, c.journal.get, result_id)
@@ -161,7 +163,7 @@ async def _multipart_frame(request: Request, body: bytes) -> tuple[bytes, str]:
     return data, ctype if ctype in UPLOAD_TYPES else "application/octet-stream"
 
 
-@api.post("/scan")
+@api.post("/scan", response_model=ScanRecord)
 async def scan_upload(request: Request) -> dict[str, Any]:
     c = ctx(request)
     limit = c.settings.max_upload_bytes

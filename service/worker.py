@@ -39,6 +39,7 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+from pydantic import ValidationError
 
 from drivers.base import CorruptFrame, DeviceGone, Driver, DriverError, Frame, FrameTimeout
 from pipeline import kernels
@@ -49,6 +50,7 @@ from pipeline.optics import CameraModel
 from pipeline.scan import InvalidFrameError, ScanOptions, ScanResult, auto_binning, bin_frame, check_frame
 
 from .results import Journal, JournalError, RepeatTracker, payload_hash
+from .schema import Result
 
 log = logging.getLogger("fzascan.worker")
 
@@ -117,6 +119,7 @@ class WorkerState:
     warm_up_s: float | None = None
     refinements: int = 0
     paths: dict[str, int] = dataclasses.field(default_factory=dict)
+    schema_errors: int = 0  # records that did not validate against service.schema.Result
     in_flight: int = 0  # frames being scanned now
     max_in_flight: int = 0
 
@@ -498,6 +501,11 @@ class Worker:
         self._keep_previews(frame, result)
         record = self._record(job, result, now)
         record["latency_ms"] = round((time.monotonic() - job.captured.mono_s) * 1e3, 2)
+        try:
+            Result.model_validate(record)
+        except ValidationError as exc:  # a field nobody declared: journaled all the same
+            state.schema_errors += 1
+            log.error("result of frame %s does not match the declared record: %s", frame.sequence, exc)
         try:
             stored = self.journal.append(record)
         except JournalError as exc:

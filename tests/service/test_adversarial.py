@@ -268,9 +268,13 @@ def test_corrupt_upload_errors_show_no_server_path(upload_server, body, ctype):
 def fill_journal(path: Path, n: int, pad: int = 4000, **extra) -> None:
     """A journal that already holds ``n`` results of about ``pad`` bytes each (a backlog a
     client catches up on: enough to fill any socket buffer at once)."""
+    from tests.service.test_schema import minimal_record
+
     journal = Journal(path)
     for i in range(n):
-        journal.append({"codes": [], "distance_mm": 200.0 + i, "pad": "x" * pad, **extra})
+        # a declared record (REST answers only those), padded in its free-form truth
+        record = {**minimal_record(), "distance_mm": 200.0 + i, "truth": {"pad": "x" * pad}, **extra}
+        journal.append(record)
     journal.close()
 
 
@@ -351,7 +355,14 @@ def test_idle_sse_stream_gets_heartbeats(recording, tmp_path):
 
 
 def test_non_finite_numbers_reach_websocket_and_sse_as_strict_json(recording, tmp_path):
-    fill_journal(tmp_path / "journal.sqlite3", 1, pad=1, sharpness=float("nan"), gain=float("inf"))
+    # a declared record (REST answers only those) whose solver figures are not finite
+    from tests.service.test_schema import minimal_record
+
+    record = minimal_record()
+    record["quality"].update(objective=float("nan"), primal_residual=float("inf"))
+    journal = Journal(tmp_path / "journal.sqlite3")
+    journal.append(record)
+    journal.close()
     with live(settings_for(recording, tmp_path, replay_fps=0)) as server:
 
         async def first_ws() -> str:
@@ -363,7 +374,7 @@ def test_non_finite_numbers_reach_websocket_and_sse_as_strict_json(recording, tm
             data = next(line[6:] for line in resp.iter_lines() if line.startswith("data: "))
         rest = strict_loads(httpx.get(server.url + "/results/1").text)
     for row in (ws_row, strict_loads(data), rest):
-        assert row["sharpness"] is None and row["gain"] is None
+        assert row["quality"]["objective"] is None and row["quality"]["primal_residual"] is None
 
 
 @pytest.mark.parametrize(
@@ -750,16 +761,16 @@ def test_log_payload_hashes_cannot_be_reversed_by_guessing(recording, tmp_path):
 
 
 def fill_aged_journal(path: Path, old: int, new: int, age_s: float, pad: int) -> None:
+    from tests.service.test_schema import minimal_record
+
+    record = json.dumps({**minimal_record(), "truth": {"pad": "x" * pad}})  # declared: REST reads it
     Journal(path).close()
     db = sqlite3.connect(path)
     now = time.time()
     with db:
         db.executemany(
             "INSERT INTO results (created_s, record) VALUES (?, ?)",
-            [
-                (now - age_s if i < old else now, json.dumps({"codes": [], "pad": "x" * pad}))
-                for i in range(old + new)
-            ],
+            [(now - age_s if i < old else now, record) for i in range(old + new)],
         )
     db.close()
 

@@ -1,0 +1,200 @@
+"""The published result record, declared once.
+
+What a scan of one frame reports (:class:`ScanRecord`, the pipeline's
+:meth:`pipeline.scan.ScanResult.to_dict`) and what the service publishes for a frame of its
+camera (:class:`Result`: the scan plus the journal id, the frame, its latency and the live
+state). The worker validates every record against :class:`Result` before it journals it;
+REST answers are :class:`Result`s (``response_model``), so ``/openapi.json`` documents them;
+the websocket, server-sent events and NATS send the journaled record unchanged.
+``fzascan scan --json`` prints a :class:`ScanLine` per file, ``fzascan batch`` a
+:class:`BatchLine`.
+
+Every model refuses fields it does not declare, so a field added to the record without being
+declared here fails the tests. ``docs/result.schema.json`` is generated from these models
+(``python -m service.schema --write``) and a test fails when the two disagree.
+
+Fields added after the first release of the journal (the live scanning fields) have
+defaults, so records journaled before them still read back.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+SCHEMA_PATH = Path(__file__).resolve().parents[1] / "docs" / "result.schema.json"
+
+
+class _Record(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class Code(_Record):
+    """One decoded QR code; corners in the reconstruction's pixels (display orientation)."""
+
+    text: str
+    decoder: str = Field(description="the decoder that read it: zbar, wechat, opencv or zxing")
+    corners: list[tuple[float, float]]
+    confirmed_by: list[str] = Field(description="the other decoders that read the same text")
+    new: bool | None = Field(
+        None, description="not seen within the repeat window (service results only; never for a scan line)"
+    )
+
+
+class FocusCurve(_Record):
+    distance_mm: list[float]
+    score: list[float | None]
+
+
+class Focus(_Record):
+    """The focus search: where it found the sharpest plane and how."""
+
+    distance_mm: float
+    strategy: str = Field(description="fast, fast-hint, fast->sweep, sweep, tracked or blank")
+    metric: str
+    planes_evaluated: int
+    fallback: str | None
+    noise_corrected: bool
+    signal_excess: dict[str, float | None] | None = Field(
+        description="per base metric, how far the focused plane's sharpness exceeds noise alone"
+    )
+    noise_explained: bool | None
+    curve: FocusCurve | None = None
+
+
+class Noise(_Record):
+    sigma: float | None = Field(description="noise standard deviation, ADU")
+    snr_db: float | None = Field(description="fringe signal over noise")
+    method: str
+
+
+class DistanceRefinement(_Record):
+    """The fit of the decoded code's shadow to the frame (pipeline.refine)."""
+
+    distance_mm: float
+    start_mm: float
+    evaluations: int
+    correlation: float
+    accepted: bool
+    object: str
+    object_scale: float
+
+
+class Quality(_Record):
+    noise: Noise
+    admm_status: str | None = Field(description="the solver's stopping reason; null when ADMM did not run")
+    admm_iterations: int
+    tau: float
+    warm_start: bool
+    objective: float | None
+    primal_residual: float | None
+    dual_residual: float | None
+    fringe_rms: float
+    distance_refinement: DistanceRefinement | None
+
+
+DistanceSource = Literal["refined", "focus", "tracked", "none"]
+LivePath = Literal["full", "blank", "tracked", "bp"]
+
+
+class ScanRecord(_Record):
+    """What one frame's scan found (pipeline.scan.ScanResult.to_dict)."""
+
+    distance_mm: float = Field(description="the object distance; see distance_source")
+    distance_source: DistanceSource = Field(
+        "focus",
+        description="refined: this frame's shadow fit; focus: this frame's focus search; "
+        "tracked: an earlier frame's measurement of the same code; none: no measurement "
+        "(a blank frame)",
+    )
+    path: LivePath = Field("full", description="how the frame was scanned (pipeline.live)")
+    codes: list[Code]
+    focus: Focus
+    quality: Quality
+    binning: int = Field(description="frame pixels per scanned pixel along a side")
+    window: tuple[int, int, int, int] = Field(description="(row, col, rows, cols) scanned, binned pixels")
+    timings_ms: dict[str, float] = Field(description="per stage, and total")
+    backprop_codes: list[Code] | None = Field(
+        None, description="codes read on the back propagation, if asked"
+    )
+
+
+class ScanLine(ScanRecord):
+    """A line of ``fzascan scan --json``."""
+
+    file: str
+
+
+class BatchLine(ScanLine):
+    """A line of ``fzascan batch``: the scan line, and where the frame came from."""
+
+    recording: str | None = None
+    frame_index: int | None = None
+
+
+class FrameInfo(_Record):
+    sequence: int
+    camera_id: str
+    pixel_format: str
+    exposure_us: float | None
+    gain_db: float | None
+    captured_s: float | None = Field(
+        None, description="wall clock (Unix seconds) when the driver delivered it"
+    )
+
+
+class LiveInfo(_Record):
+    path: LivePath = "full"
+    focus_hint_mm: float | None = Field(description="the distance the focus search started near")
+    warm_start: bool
+    accumulated_frames: int | None = None
+    motion: float | None = None
+    accumulation_reset: str | None = None
+
+
+class Result(ScanRecord):
+    """A result the service published for one frame of its camera."""
+
+    id: int | None = Field(None, description="journal id, monotonic; null only if journaling failed")
+    created_s: float | None = Field(None, description="wall clock when it was journaled")
+    frame: FrameInfo
+    live: LiveInfo
+    latency_ms: float | None = Field(None, description="from the frame's capture to its journal write")
+    truth: dict[str, Any] | None = Field(None, description="a recording's ground truth, when it has one")
+
+
+class ResultPage(_Record):
+    results: list[Result]
+    last_id: int
+
+
+def result_schema() -> dict[str, Any]:
+    """The JSON Schema of :class:`Result` (the record every stream and endpoint sends)."""
+    return Result.model_json_schema()
+
+
+def _dump(schema: dict[str, Any]) -> str:
+    return json.dumps(schema, indent=2, sort_keys=True) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m service.schema", description="the result record's JSON Schema"
+    )
+    parser.add_argument("--write", action="store_true", help=f"write it to {SCHEMA_PATH}")
+    args = parser.parse_args(argv)
+    text = _dump(result_schema())
+    if args.write:
+        SCHEMA_PATH.write_text(text)
+    else:
+        sys.stdout.write(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
