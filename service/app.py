@@ -142,10 +142,25 @@ def make_driver(settings: Settings) -> Driver:
     if settings.driver == "aravis":
         from drivers.aravis import AravisDriver
 
-        return AravisDriver(settings.device)
+        binning = settings.sensor_binning
+        return AravisDriver(
+            settings.device,
+            buffers=settings.stream_buffers,
+            serial=settings.camera_serial,
+            pixel_format=settings.pixel_format,
+            roi=settings.roi,
+            binning=None if binning is None else (binning, binning),
+            frame_rate=settings.frame_rate,
+            exposure_us=settings.exposure_us,
+            gain_db=settings.gain_db,
+            throughput_limit_bps=settings.throughput_limit_bps,
+            link_policy=settings.link_policy,
+        )
     from drivers.v4l2 import V4L2Driver
 
-    return V4L2Driver(settings.device or "/dev/video0")
+    if settings.pixel_format is None:
+        return V4L2Driver(settings.device or "/dev/video0")
+    return V4L2Driver(settings.device or "/dev/video0", pixel_format=settings.pixel_format)
 
 
 def resolve_camera(settings: Settings, driver: Driver) -> CameraModel:

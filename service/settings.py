@@ -38,6 +38,27 @@ class Settings(BaseSettings):
     driver: Literal["replay", "sim", "aravis", "v4l2"] = "replay"
     source: Path | None = Field(None, description="recording directory (replay) or scene JSON (sim)")
     device: str | None = Field(None, description="camera id (aravis) or device node (v4l2)")
+    # -- the real camera (drivers/aravis.py, drivers/v4l2.py; deploy/README.md) -------------
+    camera_serial: str | None = Field(None, description="aravis: open the camera with this serial number")
+    pixel_format: str | None = Field(
+        None, description="aravis: Mono8, Mono12p, Mono16, ...; v4l2: Y16, Y12, ... (default: the driver's)"
+    )
+    # comma-separated in the environment: FZASCAN_ROI=x,y,width,height (sensor pixels)
+    roi: Annotated[tuple[int, int, int, int] | None, NoDecode] = Field(
+        None, description="aravis: region of interest x,y,width,height"
+    )
+    sensor_binning: int | None = Field(None, ge=1, le=8, description="aravis: the camera's own binning")
+    frame_rate: float | None = Field(None, gt=0, le=1000, description="aravis: AcquisitionFrameRate")
+    exposure_us: float | None = Field(None, gt=0, description="aravis: ExposureTime at start")
+    gain_db: float | None = Field(None, ge=0, description="aravis: Gain at start")
+    throughput_limit_bps: int | None = Field(
+        None, gt=0, description="aravis: DeviceLinkThroughputLimit, bytes per second"
+    )
+    link_policy: Literal["refuse", "warn", "off"] = Field(
+        "refuse",
+        description="aravis: a USB link slower than SuperSpeed is refused, warned about, or not checked",
+    )
+    stream_buffers: int = Field(8, ge=8, le=256, description="aravis: stream buffers (at least 8)")
     camera: str | None = Field(None, description="preset or camera JSON; replay defaults to the manifest's")
     replay_fps: float | None = Field(None, ge=0, description="replay rate; unset: the recording's timestamps")
     replay_loop: bool = True
@@ -178,6 +199,23 @@ class Settings(BaseSettings):
             raise ValueError(f"unknown focus metric {v!r}; known: {', '.join(metric_names())}")
         return v
 
+    @field_validator("roi", mode="before")
+    @classmethod
+    def _roi_from_text(cls, v: object) -> object:
+        if isinstance(v, str):
+            parts = [p.strip() for p in v.split(",") if p.strip()]
+            if len(parts) != 4:
+                raise ValueError("roi is x,y,width,height")
+            return tuple(int(p) for p in parts)
+        return v
+
+    @field_validator("roi")
+    @classmethod
+    def _roi(cls, v: tuple[int, int, int, int] | None) -> tuple[int, int, int, int] | None:
+        if v is not None and (min(v[:2]) < 0 or min(v[2:]) < 1):
+            raise ValueError("roi needs x, y >= 0 and width, height >= 1")
+        return v
+
     @field_validator("decoders", mode="before")
     @classmethod
     def _decoders_from_text(cls, v: object) -> object:
@@ -210,6 +248,8 @@ class Settings(BaseSettings):
             raise ValueError(f"host {self.host!r} is not loopback: set FZASCAN_TOKEN (16 characters or more)")
         if self.driver in ("replay", "sim") and self.source is None:
             raise ValueError(f"driver {self.driver!r} needs FZASCAN_SOURCE")
+        if self.device and self.camera_serial:
+            raise ValueError("give FZASCAN_DEVICE or FZASCAN_CAMERA_SERIAL, not both")
         return self
 
     def live_options(self) -> LiveOptions:
