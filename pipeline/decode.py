@@ -35,6 +35,8 @@ class Code:
     decoder: str
     corners: tuple[tuple[float, float], ...] = ()
     confirmed_by: tuple[str, ...] = ()
+    #: the symbol's QR version, where the decoder reports it (zxing-cpp does); not published
+    version: int | None = dataclasses.field(default=None, compare=False)
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -127,7 +129,8 @@ def decode_zxing(gray: GrayImage) -> list[Code]:
         corners = tuple(
             (float(p.x), float(p.y)) for p in (pos.top_left, pos.top_right, pos.bottom_right, pos.bottom_left)
         )
-        out.append(Code(res.text, "zxing", corners))
+        version = str(getattr(res, "extra", {}).get("Version", ""))
+        out.append(Code(res.text, "zxing", corners, version=int(version) if version.isdigit() else None))
     return out
 
 

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Iterable
 from typing import Any
 
 import cv2
@@ -203,19 +204,12 @@ def _modules(image: FloatArray, homography: FloatArray, n: int, turn: int) -> tu
     return modules, corr
 
 
-def locate(image: npt.ArrayLike, corners: npt.ArrayLike, max_version: int = 40) -> ModuleGrid | None:
-    """The module grid of the symbol whose four ``corners`` (x, y, as the decoders give them)
-    lie in ``image``; ``None`` when there are not four finite corners, the symbol is too small
-    for version 1 at :data:`MIN_MODULE_PX`, or no version's function patterns correlate by
-    :data:`MIN_TEMPLATE_CORRELATION`."""
-    c = np.asarray(corners, np.float64)
-    if c.shape != (4, 2) or not np.all(np.isfinite(c)):
-        return None
-    img = np.asarray(image, np.float32)
-    quad = order_corners(c)
-    edge = float(np.mean([np.hypot(*(quad[i] - quad[(i + 1) % 4])) for i in range(4)]))
+def _best_version(
+    img: FloatArray, quad: FloatArray, edge: float, versions: Iterable[int]
+) -> tuple[float, int, int] | None:
+    """(correlation, version, turn) of the best-correlating version and orientation."""
     best: tuple[float, int, int] | None = None
-    for version in range(1, max_version + 1):
+    for version in versions:
         n = symbol_size(version)
         if edge / n < MIN_MODULE_PX:
             break
@@ -227,6 +221,29 @@ def locate(image: npt.ArrayLike, corners: npt.ArrayLike, max_version: int = 40) 
             corr = _pattern_correlation(core, np.rot90(values, turn), np.rot90(known, turn))
             if best is None or corr > best[0]:
                 best = (corr, version, turn)
+    return best
+
+
+def locate(
+    image: npt.ArrayLike, corners: npt.ArrayLike, max_version: int = 40, version: int | None = None
+) -> ModuleGrid | None:
+    """The module grid of the symbol whose four ``corners`` (x, y, as the decoders give them)
+    lie in ``image``; ``None`` when there are not four finite corners, the symbol is too small
+    for version 1 at :data:`MIN_MODULE_PX`, or no version's function patterns correlate by
+    :data:`MIN_TEMPLATE_CORRELATION`. ``version``, when a decoder reported it, is tried alone
+    first (every version up to the symbol's pixel limit costs a resampling of the image);
+    if its patterns do not correlate, every version is tried."""
+    c = np.asarray(corners, np.float64)
+    if c.shape != (4, 2) or not np.all(np.isfinite(c)):
+        return None
+    img = np.asarray(image, np.float32)
+    quad = order_corners(c)
+    edge = float(np.mean([np.hypot(*(quad[i] - quad[(i + 1) % 4])) for i in range(4)]))
+    best = None
+    if version is not None and 1 <= version <= max_version:
+        best = _best_version(img, quad, edge, (version,))
+    if best is None or best[0] < MIN_TEMPLATE_CORRELATION:
+        best = _best_version(img, quad, edge, range(1, max_version + 1))
     if best is None or best[0] < MIN_TEMPLATE_CORRELATION:
         return None
     _, version, turn = best

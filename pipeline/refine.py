@@ -51,7 +51,7 @@ import numpy.typing as npt
 import scipy.fft
 import scipy.optimize
 
-from .decode import Code, to_gray8
+from .decode import Code, decode_zxing, to_gray8, zxing_available
 from .operators import ifft, irfft, rfft2
 from .optics import CameraModel, transfer_function
 from .qrgrid import locate
@@ -95,6 +95,17 @@ class Refinement:
         }
 
 
+def _version(reconstruction: FloatArray, code: Code) -> int | None:
+    """The code's QR version: the decoder's, or zxing-cpp's reading of the same image (a
+    fraction of a millisecond, against resampling the image for every candidate version)."""
+    if code.version is not None or not zxing_available():
+        return code.version
+    for other in decode_zxing(to_gray8(reconstruction)):
+        if other.text == code.text:
+            return other.version
+    return None
+
+
 def code_object(reconstruction: FloatArray, code: Code) -> tuple[list[FloatArray], str] | None:
     """The decoded code as objects to fit, in the reconstruction's orientation, and how they
     were made: ``"modules"``, its module grid located in the reconstruction
@@ -102,7 +113,7 @@ def code_object(reconstruction: FloatArray, code: Code) -> tuple[list[FloatArray
     respect to the grid's scale about its centre; ``"pixels"``, where no grid is found, the
     reconstruction's pixels thresholded (:func:`pixel_object`) and no derivative. ``None``
     without corners or area."""
-    grid = locate(reconstruction, code.corners)
+    grid = locate(reconstruction, code.corners, version=_version(reconstruction, code))
     if grid is not None:
         h = SCALE_STEP
         shape = reconstruction.shape

@@ -67,6 +67,25 @@ def test_locate_finds_version_modules_and_corners_to_a_fraction_of_a_pixel(versi
     assert not grid.modules[: q - 4].any() and not grid.modules[q + n + 4 :].any()
 
 
+@pytest.mark.parametrize("hint", [3, 5, 40, 0])
+def test_a_version_hint_gives_the_same_grid_and_a_wrong_one_falls_back(hint):
+    image, corners, _ = drawn(3, 4.37, (21.3, 17.8), seed=3)
+    reference = locate(image, corners + 0.5)
+    hinted = locate(image, corners + 0.5, version=hint)
+    assert reference is not None and hinted is not None and hinted.version == reference.version == 3
+    np.testing.assert_allclose(hinted.homography, reference.homography)
+
+
+def test_zxing_reports_the_version_the_fit_can_start_from():
+    from pipeline.decode import decode_zxing, zxing_available
+
+    if not zxing_available():
+        pytest.skip("zxing-cpp not installed")
+    image, _, _ = drawn(4, 5.0, (20.0, 20.0), seed=4)
+    codes = decode_zxing(np.clip(image * 255, 0, 255).astype(np.uint8))
+    assert [c.version for c in codes] == [4]
+
+
 def test_render_integrates_module_areas():
     version = 1
     image, corners, _ = drawn(version, 3.0, (40.0, 40.0), shape=(160, 160))
