@@ -227,6 +227,7 @@ def create_app(settings: Settings, driver: Driver | None = None) -> FastAPI:
             motion_threshold=settings.motion_threshold,
             lossless=settings.driver == "replay" and settings.replay_lossless,
             scan_workers=settings.scan_workers,
+            zone_mm=settings.zone_mm,
             live=settings.live_options(),
             repeats=repeats,
         )

@@ -128,13 +128,14 @@ class Journal:
         return 0 if latest is None else int(latest["id"])
 
     def payloads_since(self, created_s: float) -> list[tuple[float, str]]:
-        """(time, text) of every decoded code journaled at or after ``created_s``. SQLite's
+        """(time, text) of every decoded code journaled at or after ``created_s`` (codes
+        reported outside the kiosk's zone were not sightings and are left out). SQLite's
         JSON functions pick the texts out, so a long window does not parse every record; a
         record SQLite calls invalid JSON (Python's ``NaN`` in an old record) is parsed here."""
         fast = (
             "SELECT r.created_s, json_extract(c.value, '$.text') FROM results AS r, "
             "json_each(CASE WHEN json_valid(r.record) THEN r.record ELSE '{}' END, '$.codes') AS c "
-            "WHERE r.created_s >= ? ORDER BY r.id"
+            "WHERE r.created_s >= ? AND coalesce(json_extract(c.value, '$.in_zone'), 1) != 0 ORDER BY r.id"
         )
         slow = "SELECT created_s, record FROM results WHERE created_s >= ? AND NOT json_valid(record)"
         with self._lock:
@@ -150,7 +151,11 @@ class Journal:
             except (ValueError, AttributeError):
                 continue  # not a result record at all: nothing to remember
             out += [
-                (float(t), c["text"]) for c in codes if isinstance(c, dict) and isinstance(c.get("text"), str)
+                (float(t), c["text"])
+                for c in codes
+                if isinstance(c, dict)
+                and isinstance(c.get("text"), str)
+                and c.get("in_zone", True) is not False
             ]
         return out
 

@@ -44,6 +44,9 @@ class Code(_Record):
     new: bool | None = Field(
         None, description="not seen within the repeat window (service results only; never for a scan line)"
     )
+    in_zone: bool | None = Field(
+        None, description="within FZASCAN_ZONE_MM (always true without a zone); a code outside is never new"
+    )
 
 
 class FocusCurve(_Record):

@@ -83,6 +83,12 @@ class Settings(BaseSettings):
 
     journal_path: Path = Path("fzascan-journal.sqlite3")
     repeat_window_s: float = Field(10.0, ge=0, description="a payload seen again within this is a repeat")
+    # comma-separated in the environment: FZASCAN_ZONE_MM=150,260 (off when unset)
+    zone_mm: Annotated[tuple[float, float] | None, NoDecode] = Field(
+        None,
+        description="min,max object distance (mm) of codes the kiosk acts on: others are reported "
+        "with in_zone false and never marked new (a poster behind the customer)",
+    )
     log_payloads: bool = Field(False, description="log QR payloads in clear (default: a hash)")
     client_queue: int = Field(256, ge=1, le=100_000, description="results buffered per streaming client")
     max_upload_bytes: int = Field(64 * 1024 * 1024, ge=1024)
@@ -197,6 +203,23 @@ class Settings(BaseSettings):
     def _metric(cls, v: str) -> str:
         if v not in metric_names():
             raise ValueError(f"unknown focus metric {v!r}; known: {', '.join(metric_names())}")
+        return v
+
+    @field_validator("zone_mm", mode="before")
+    @classmethod
+    def _zone_from_text(cls, v: object) -> object:
+        if isinstance(v, str):
+            parts = [p.strip() for p in v.split(",") if p.strip()]
+            if len(parts) != 2:
+                raise ValueError("zone_mm is min,max in mm")
+            return (float(parts[0]), float(parts[1]))
+        return v
+
+    @field_validator("zone_mm")
+    @classmethod
+    def _zone(cls, v: tuple[float, float] | None) -> tuple[float, float] | None:
+        if v is not None and not (math.isfinite(v[0]) and math.isfinite(v[1]) and 0 <= v[0] < v[1]):
+            raise ValueError("zone_mm needs 0 <= min < max")
         return v
 
     @field_validator("roi", mode="before")

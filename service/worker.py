@@ -165,6 +165,7 @@ class Worker:
         scan_workers: int = 2,
         live: LiveOptions | None = None,
         warm_up: bool = True,
+        zone_mm: tuple[float, float] | None = None,
     ) -> None:
         """``lossless``: capture waits until the previous frame has been taken for scanning, so
         no frame is ever replaced (a replay of a recording for offline analysis or tests; a
@@ -172,7 +173,9 @@ class Worker:
         ``repeats``: the repeat tracker (for example one restored from the journal, so a
         restart does not mark a payload seen moments ago as new); a fresh one by default.
         ``scan_workers``: frames scanned at once (one per core). ``warm_up``: scan a simulated
-        frame in every scan thread before the driver starts."""
+        frame in every scan thread before the driver starts. ``zone_mm``: the (min, max)
+        distance of codes the kiosk acts on; a code outside it is published with
+        ``in_zone: false`` and never counted as seen, so it is never ``new``."""
         if scan_workers < 1:
             raise ValueError(f"scan_workers must be >= 1, got {scan_workers}")
         self.driver = driver
@@ -186,6 +189,7 @@ class Worker:
         self.log_payloads = log_payloads
         self.read_timeout_s = read_timeout_s
         self.scan_workers = int(scan_workers)
+        self.zone_mm = zone_mm
         self.warm_up = warm_up
         self.state = WorkerState()
         self.mailbox = Mailbox()
@@ -570,8 +574,14 @@ class Worker:
         frame = job.captured.frame
         body = result.to_dict(include_curve=True)
         codes = []
+        zone = self.zone_mm
+        # one distance a frame for now: every code of the frame is at the frame's distance
+        in_zone = zone is None or zone[0] <= result.distance_mm <= zone[1]
         for code in body["codes"]:
-            code["new"] = self.repeats.check(code["text"], now)
+            code["in_zone"] = in_zone
+            # a code outside the zone is not a sighting: it must not make the same code,
+            # brought into the zone a moment later, a repeat
+            code["new"] = self.repeats.check(code["text"], now) if in_zone else False
             codes.append(code)
         body["codes"] = codes
         body["frame"] = {

@@ -54,8 +54,10 @@
     $("result-id").textContent = result.id ?? "—";
     $("distance").textContent = result.distance_mm.toFixed(0) + " mm";
     $("scan-ms").textContent = result.timings_ms.total.toFixed(0) + " ms";
-    if (result.codes.length) {
-      const code = result.codes[0];
+    // the code presented at the kiosk, not a poster behind it (FZASCAN_ZONE_MM)
+    const shown = result.codes.filter((c) => c.in_zone !== false);
+    if (shown.length) {
+      const code = shown[0];
       $("payload").textContent = code.text;
       $("decoder").textContent = code.decoder;
       const st = $("state");

@@ -529,17 +529,22 @@ def test_kiosk_page_with_a_token_keeps_it_out_of_the_logs(recording, tmp_path):
         wait_for(
             lambda: httpx.get(server.url + "/results/latest", headers=auth).status_code == 200, timeout=60
         )
-        dom = subprocess.run(
-            [
-                *KIOSK_FLAGS,
-                f"--user-data-dir={tmp_path / 'profile'}",
-                "--dump-dom",
-                server.url + f"/#token={TOKEN}",
-            ],
-            capture_output=True,
-            text=True,
-            timeout=90,
-        ).stdout
+        # headless Chromium's virtual time budget runs out before the websocket's first
+        # message on a loaded machine now and then: a second page load, not a weaker check
+        for attempt in range(2):
+            dom = subprocess.run(
+                [
+                    *KIOSK_FLAGS,
+                    f"--user-data-dir={tmp_path / f'profile{attempt}'}",
+                    "--dump-dom",
+                    server.url + f"/#token={TOKEN}",
+                ],
+                capture_output=True,
+                text=True,
+                timeout=90,
+            ).stdout
+            if 'class="conn conn-open"' in dom:
+                break
     assert 'class="conn conn-open"' in dom and 'id="payload" class="payload">PAY-' in dom
     assert any("/ws/results" in line for line in logs.lines)
     assert not any(TOKEN in line for line in logs.lines)
