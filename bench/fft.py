@@ -8,7 +8,8 @@ mkl_fft is installed and pocketfft otherwise (``FZASCAN_FFT_BACKEND``). This mea
 run, the float32 real transforms at the scan's sizes (the paper-sim frame, the DFM frame
 binned 5x and windowed, the shadow fit's padded grid) with one worker (a service's scan
 thread) and all cores (``fzascan scan``), then a whole cold scan of fresh frames with each
-backend. Prints a table and writes ``fft.json``; best-of-N times, since the machine may be
+backend, in full and without the shadow fit and the decoders' cross-check (the two stages a
+cold scan may leave out for time). Prints a table and writes ``fft.json``; best-of-N times, since the machine may be
 shared.
 """
 
@@ -85,27 +86,39 @@ def scans(backends: list[str], frames: int) -> list[dict[str, Any]]:
             [{"name": "gaussian_noise", "snr_db": 25}, {"name": "quantize", "bits": 12}],
             7_300_000 + i,
         )
-        images.append((render(scene)[0], f"FFT-{i}"))
+        images.append((render(scene)[0], f"FFT-{i}", 160.0 + 180.0 * i / max(frames - 1, 1)))
     rows = []
-    options = ScanOptions(keep_images=False)
+    variants = {
+        "full": ScanOptions(keep_images=False),
+        # what `fzascan scan --no-distance-fit --no-cross-check` runs
+        "no fit, no cross-check": ScanOptions(keep_images=False, refine_distance=False, confirm=False),
+    }
     for backend in backends:
         operators.set_fft_backend(backend)
-        scan(images[0][0], cam, options)  # plans, caches
-        timings: list[dict[str, float]] = []
-        decoded = 0
-        for frame, payload in images:
-            result = scan(frame, cam, options)
-            decoded += [c.text for c in result.codes] == [payload]
-            timings.append(result.timings_ms)
-        stages = sorted({k for t in timings for k in t})
-        rows.append(
-            {
-                "backend": backend,
-                "frames": frames,
-                "decoded": decoded,
-                "median_ms": {k: round(statistics.median(t.get(k, 0.0) for t in timings), 2) for k in stages},
-            }
-        )
+        for name, options in variants.items():
+            scan(images[0][0], cam, options)  # plans, caches
+            timings: list[dict[str, float]] = []
+            decoded = 0
+            errors = []
+            for frame, payload, z in images:
+                result = scan(frame, cam, options)
+                decoded += [c.text for c in result.codes] == [payload]
+                errors.append(abs(result.distance_mm - z) / z)
+                timings.append(result.timings_ms)
+            stages = sorted({k for t in timings for k in t})
+            rows.append(
+                {
+                    "backend": backend,
+                    "scan": name,
+                    "frames": frames,
+                    "decoded": decoded,
+                    "mean_distance_error_pct": round(100 * statistics.mean(errors), 3),
+                    "median_ms": {
+                        k: round(statistics.median(t.get(k, 0.0) for t in timings), 2)
+                        for k in [*[s for s in stages if s != "total"], "total"]
+                    },
+                }
+            )
     return rows
 
 
@@ -133,12 +146,13 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"| {r['size']} | {r['backend']} | {r['workers']} | {r['rfft2_ms']:.3f} | {r['irfft2_ms']:.3f} |"
         )
-    print("\n| backend | decoded | " + " | ".join(result["scans"][0]["median_ms"]) + " |")
+    print("\n| backend | scan | decoded | mean distance error | stage medians, ms | total ms |")
+    print("|---|---|---|---|---|---|")
     for r in result["scans"]:
+        stages = ", ".join(f"{k} {v:.1f}" for k, v in r["median_ms"].items() if k != "total")
         print(
-            f"| {r['backend']} | {r['decoded']}/{r['frames']} | "
-            + " | ".join(f"{v:.1f}" for v in r["median_ms"].values())
-            + " |"
+            f"| {r['backend']} | {r['scan']} | {r['decoded']}/{r['frames']} | "
+            f"{r['mean_distance_error_pct']:.2f} % | {stages} | {r['median_ms']['total']:.1f} |"
         )
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "fft.json").write_text(json.dumps(result, indent=2))
