@@ -105,14 +105,14 @@ def main(argv: list[str] | None = None) -> int:
         client, cluster = make_client(args.workers, None)  # fzascan batch's own cluster
         startup_s = time.perf_counter() - t_start
         try:
-            for r in range(args.repeats):
+            for repeat in range(args.repeats):
                 load = os.getloadavg()[0]
                 s_time, s_cpu, s_found = serial(recording, options)
                 b_time, b_cpu, b_found = batch(recording, options, client, tmp)
                 same = same and s_found == b_found
                 runs.append(
                     {
-                        "repeat": r,
+                        "repeat": repeat,
                         "load_1min": load,
                         "serial_fps": args.frames / s_time,
                         "batch_fps": args.frames / b_time,

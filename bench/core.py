@@ -68,7 +68,7 @@ def percent(values: list[bool] | list[float]) -> float:
 def run_paper_sim(quick: bool, seed: int) -> dict[str, Any]:
     cam = PRESETS["paper-sim"]
     distances = list(range(150, 351, 50 if quick else 10))
-    rows = []
+    rows: list[dict[str, Any]] = []
     options = ScanOptions(decode_backprop=True, keep_images=False)
     for version in range(1, 7):
         for ecc in "LMQH":
@@ -160,7 +160,9 @@ def run_speed(repeats: int, seed: int) -> dict[str, Any]:
     def admm_setup() -> None:
         reconstruct(frame, cam, 250.0, ADMMParams(iterations=0))
 
-    admm_full(), admm_setup(), four_ffts()  # warm caches and FFT plans
+    admm_full()  # warm caches and FFT plans
+    admm_setup()
+    four_ffts()
     ratios, per_iter, floor = [], [], []
     for _ in range(repeats):
         f4 = min(_best_of(four_ffts, 3)) / 10
@@ -186,7 +188,7 @@ def run_dfm(quick: bool, seed: int) -> dict[str, Any]:
     cam = PRESETS["dfm37ux178"]
     distances = [150, 250, 350] if quick else [150, 200, 250, 300, 350]
     versions = [2, 4, 6] if quick else [1, 2, 3, 4, 5, 6]
-    rows = []
+    rows: list[dict[str, Any]] = []
     for z in distances:
         for version in versions:
             scene, payload = make_scene(
@@ -231,7 +233,7 @@ def run_decoders_and_nog(quick: bool, seed: int) -> dict[str, Any]:
     cam = PRESETS["paper-sim"]
     names = [n for n in DECODERS if n != "zxing" or zxing_available()]
     distances = [150, 200, 250, 300, 350] if quick else list(range(150, 351, 25))
-    hits = {f"{stage}:{n}": [] for stage in ("admm", "bp") for n in names}
+    hits: dict[str, list[bool]] = {f"{stage}:{n}": [] for stage in ("admm", "bp") for n in names}
     nog_err: dict[str, list[float]] = {"wtn": [], "wtn-exact": []}
     plane_ms: dict[str, list[float]] = {"nog": [], "nog-exact": [], "tog": []}
     for version in range(1, 7):
@@ -243,6 +245,7 @@ def run_decoders_and_nog(quick: bool, seed: int) -> dict[str, Any]:
                 frame, _ = render(scene)
                 result = scan(frame, cam, ScanOptions())
                 for stage, image in (("admm", result.reconstruction), ("bp", result.backprop)):
+                    assert image is not None  # keep_images is on
                     for n in names:
                         hits[f"{stage}:{n}"].append(payload in [c.text for c in decode(image, (n,))])
                 bp = BackPropagator(frame, cam)

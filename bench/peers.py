@@ -68,7 +68,7 @@ def run(name: str, job: dict[str, Any], workdir: Path, timeout_s: float = 1800) 
     job_file.write_text(json.dumps(job))
     try:
         subprocess.run(
-            [str(python), str(SCRIPTS / PEERS[name]["script"]), str(job_file), str(out_file)],
+            [str(python), str(SCRIPTS / str(PEERS[name]["script"])), str(job_file), str(out_file)],
             check=True,
             capture_output=True,
             text=True,

@@ -35,6 +35,7 @@ def main() -> None:
         (result.reconstruction, "TV-ADMM, 20 iterations"),
     ]
     for ax, (img, title) in zip(axes, panels, strict=False):
+        assert img is not None  # the scan keeps its images
         ax.imshow(to_gray8(img), cmap="gray")
         ax.set_title(title)
         ax.axis("off")

@@ -44,7 +44,7 @@ from pipeline.sim import qr_scene, render
 from .core import machine, percent
 
 BAND_NM = (440.0, 700.0)
-OPTICS = [
+OPTICS: list[dict[str, Any]] = [
     {"name": "binary_mask"},
     {"name": "broadband", "band_nm": list(BAND_NM)},
     {"name": "mask_misalignment", "shift_mm": [0.05, 0.0], "distance_error": 0.02},
@@ -57,7 +57,7 @@ NOISE = {
     # four times less light than the acceptance condition: where noise-aware focus matters
     "shot-5e4": [{"name": "shot_noise", "photons": 5e4}],
 }
-ADC = [{"name": "quantize", "bits": 12}]
+ADC: list[dict[str, Any]] = [{"name": "quantize", "bits": 12}]
 #: The calibration set: every version at three known distances, payloads and noise of their
 #: own (per-frame focus errors of a few % depend on the code; calibrating on codes like the
 #: ones scanned averages that out).

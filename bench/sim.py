@@ -61,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args(argv)
     base = timed(scene([]), args.repeats)
-    rows = [{"effects": "none", "ms": base}]
+    rows: list[dict[str, Any]] = [{"effects": "none", "ms": base}]
     for effect in EACH:
         effects = [{"name": "quantize", "bits": 12}, effect] if effect["name"] == "black_level" else [effect]
         rows.append({"effects": effect["name"], "ms": timed(scene(effects), args.repeats)})

@@ -426,7 +426,7 @@ def run_flood(tmp: Path, flooders: int, seconds: float) -> dict[str, Any]:
     body = (RECORDING / "000002.png").read_bytes()
     with serve(tmp) as (port, server):
         rate_before = _live_rate(port, min(10.0, seconds))
-        stop, outcomes = threading.Event(), {}
+        stop, outcomes = threading.Event(), dict[int, int]()
         threads = [
             threading.Thread(target=_flooder, args=(port, body, stop, outcomes)) for _ in range(flooders)
         ]

@@ -164,7 +164,7 @@ def run_resolution(quick: bool, seed: int) -> dict[str, Any]:
     cases = [
         (z, v) for z in ((150, 350) if quick else (150, 250, 350)) for v in ((2, 6) if quick else (1, 3, 6))
     ]
-    frames = []
+    frames: list[tuple[Any, str, int]] = []
     for z, v in cases:
         scene, payload = make_scene("dfm37ux178", float(z), v, "M", 180.0, seed + z + v)
         frame, _ = render(scene)
@@ -297,13 +297,13 @@ def run_peers(quick: bool, seed: int) -> dict[str, Any]:
     out: dict[str, Any] = {"frames": len(cases)}
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
-        frames = []
-        for i, (z, v) in enumerate(cases):
-            scene, payload = make_scene("paper-sim", float(z), v, "M", 200.0, seed + 13 * i)
+        frames: list[tuple[Path, str, float, Any]] = []
+        for i, (z_case, v) in enumerate(cases):
+            scene, payload = make_scene("paper-sim", float(z_case), v, "M", 200.0, seed + 13 * i)
             frame, _ = render(scene)
             path = work / f"frame{i}.npy"
             np.save(path, frame.astype(np.float32))
-            frames.append((path, payload, float(z), frame))
+            frames.append((path, payload, float(z_case), frame))
         # ours, the reference
         ours: dict[str, list[Any]] = {"err": [], "ms": [], "ok": [], "admm_ms": [], "z": []}
         for _, payload, z, frame in frames:
