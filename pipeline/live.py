@@ -306,24 +306,7 @@ def scan_live(
         prep.timer.lap("decode_backprop")
         if codes:
             quality = solver_quality(prep, None, options.admm, False, spectrum[1])
-            new_track = Track(frozenset(c.text for c in codes), z, "focus", sequence, z, None)
-            return LiveScan(
-                _result(
-                    prep,
-                    options,
-                    sequence,
-                    distance_mm=z,
-                    distance_source="focus",
-                    codes=codes,
-                    focus=focus,
-                    path="bp",
-                    quality=quality,
-                    recon=None,
-                    bp=bp,
-                ),
-                new_track,
-                refine_job(prep, options, z, codes, None),
-            )
+            return _measured(prep, options, sequence, focus, "bp", codes, quality, None, bp)
 
     warm = None
     if track is not None and track.recon is not None and track.recon.shape == prep.data.shape:
@@ -336,6 +319,23 @@ def scan_live(
     codes = decode(to_gray8(recon), options.decoders)
     prep.timer.lap("decode")
     quality = solver_quality(prep, solved, admm, warm is not None, spectrum[1])
+    return _measured(prep, options, sequence, focus, "full", codes, quality, recon, bp)
+
+
+def _measured(
+    prep: PreparedFrame,
+    options: ScanOptions,
+    sequence: int | None,
+    focus: FocusResult,
+    path: str,
+    codes: list[Code],
+    quality: dict[str, Any],
+    recon: FloatArray | None,
+    bp: FloatArray | None,
+) -> LiveScan:
+    """A frame measured afresh (``bp`` or ``full``): its result at the focus search's
+    distance, and, when it read a code, the track it starts and the work left for later."""
+    z = focus.distance_mm
     result = _result(
         prep,
         options,
@@ -344,16 +344,16 @@ def scan_live(
         distance_source="focus",
         codes=codes,
         focus=focus,
-        path="full",
+        path=path,
         quality=quality,
         recon=recon,
         bp=bp,
     )
     if not codes:
         return LiveScan(result, None)
-    new_track = Track(frozenset(c.text for c in codes), z, "focus", sequence, z, np.rot90(recon, 2))
-    job = refine_job(prep, options, z, codes, recon)
-    return LiveScan(result, new_track, job)
+    sensor = None if recon is None else np.rot90(recon, 2)
+    track = Track(frozenset(c.text for c in codes), z, "focus", sequence, z, sensor)
+    return LiveScan(result, track, refine_job(prep, options, z, codes, recon))
 
 
 def next_track(current: Track | None, live: LiveScan) -> Track | None:
