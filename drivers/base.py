@@ -52,6 +52,11 @@ class DeviceGone(DriverError):
     """The camera disappeared; reads keep trying to reopen it with backoff."""
 
 
+class EndOfStream(DriverError):
+    """The source has no more frames and never will (a recording played to its end); the
+    consumer stops reading."""
+
+
 class UnsupportedControl(DriverError):
     """A control this driver (or camera) does not have, or a value it refuses."""
 
@@ -162,6 +167,10 @@ class Driver(Protocol):
 
     camera_id: str
     stats: DriverStats
+    #: True while the camera is unplugged or unreachable (reads retry with backoff)
+    gone: bool
+    #: the camera model a source knows it was made with (a recording's manifest), else None
+    camera: Any
 
     def open(self) -> None: ...
     def close(self) -> None: ...
@@ -213,6 +222,7 @@ class BaseDriver:
         self.is_open = False
         self.running = False
         self.gone = False
+        self.camera: Any = None  # a CameraModel where the source knows it (recordings)
         self._sequence = 0
         self._consecutive_timeouts = 0
         self._lock = threading.Lock()

@@ -25,14 +25,23 @@ import time
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from .base import BaseDriver, CorruptFrame, DeviceGone, DriverError, Frame, FrameTimeout, UnsupportedControl
+from .base import (
+    BaseDriver,
+    CorruptFrame,
+    DeviceGone,
+    DriverError,
+    EndOfStream,
+    Frame,
+    FrameTimeout,
+    UnsupportedControl,
+)
 from .frame_files import FrameFileError
 from .recording import Recording, read_recording
 
 FAULT_KINDS = ("drop", "corrupt", "stall", "disconnect")
 
 
-class EndOfRecording(DriverError):
+class EndOfRecording(EndOfStream):
     """The recording has no more frames (and ``loop`` is off)."""
 
 

@@ -170,7 +170,7 @@ def resolve_camera(settings: Settings, driver: Driver) -> CameraModel:
         if path.suffix == ".json" and path.exists():
             return get_camera(json.loads(path.read_text()))
         return get_camera(settings.camera)
-    camera = getattr(driver, "camera", None)
+    camera = driver.camera
     return camera if isinstance(camera, CameraModel) else get_camera("dfm37ux178")
 
 

@@ -61,7 +61,7 @@ async def health(request: Request) -> dict[str, Any]:
     return {
         "status": status,
         "problems": problems,
-        "driver": {"id": c.driver.camera_id, "gone": bool(getattr(c.driver, "gone", False)), **stats},
+        "driver": {"id": c.driver.camera_id, "gone": bool(c.driver.gone), **stats},
         "worker": {
             "state": w.state,
             "frames_captured": w.frames_captured,

@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 from pydantic import ValidationError
 
-from drivers.base import CorruptFrame, DeviceGone, Driver, DriverError, Frame, FrameTimeout
+from drivers.base import CorruptFrame, DeviceGone, Driver, DriverError, EndOfStream, Frame, FrameTimeout
 from pipeline import kernels
 from pipeline.accumulate import Accumulated, FrameAccumulator
 from pipeline.live import LiveOptions, LiveScan, Refined, Track, next_track, refined_track, scan_live
@@ -326,14 +326,12 @@ class Worker:
 
     # -- capture ---------------------------------------------------------------------------
     def _capture(self) -> None:
-        from drivers.replay import EndOfRecording
-
         while not self._stop.is_set():
             if self.lossless and not self.mailbox.wait_empty(0.2):
                 continue
             try:
                 frame = self.driver.read(self.read_timeout_s)
-            except EndOfRecording as exc:
+            except EndOfStream as exc:
                 self.state.state = "ended"
                 self.state.last_error = str(exc)
                 log.info("capture ended: %s", exc)

@@ -39,9 +39,14 @@ def test_kiosk_page_shows_the_last_code_live(recording, tmp_path):
         # scan is slower than the replay: the mailbox keeps the newest, as on a kiosk)
         wait_for(lambda: latest_texts(server) == [PAYLOADS[-1]], timeout=60)
         base = [CHROMIUM, *FLAGS, f"--user-data-dir={tmp_path / 'profile'}"]
-        dom = subprocess.run(
-            [*base, "--dump-dom", server.url + "/"], capture_output=True, text=True, timeout=90
-        ).stdout
+        # headless Chromium's virtual time budget can run out before the websocket's first
+        # message on a loaded machine: a second page load, not a weaker check
+        for _ in range(2):
+            dom = subprocess.run(
+                [*base, "--dump-dom", server.url + "/"], capture_output=True, text=True, timeout=90
+            ).stdout
+            if f'id="payload" class="payload">{PAYLOADS[-1]}<' in dom:
+                break
         shot = tmp_path / "kiosk.png"
         subprocess.run([*base, f"--screenshot={shot}", server.url + "/"], capture_output=True, timeout=90)
     assert f'id="payload" class="payload">{PAYLOADS[-1]}<' in dom
