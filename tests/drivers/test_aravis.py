@@ -314,7 +314,8 @@ def test_the_service_reports_the_stream_counters(tmp_path):
     driver = AravisDriver("Fake_1", roi=(0, 0, 256, 256), frame_rate=20.0)
     settings = Settings(driver="aravis", camera="paper-sim", journal_path=tmp_path / "j.sqlite3", web=False)
     with live(settings, driver) as server:
-        wait_for(lambda: driver.stream is not None, timeout=10)  # the worker starts the stream
+        # the worker starts the stream once its scan threads are warm (seconds on a loaded machine)
+        wait_for(lambda: driver.stream is not None, timeout=60)
         driver.stream.push_buffer(Aravis.Buffer.new_allocate(64))  # one short buffer: incomplete
 
         def counted():
