@@ -40,7 +40,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -101,7 +101,7 @@ class ADMMResult:
 
     x: FloatArray
     history: list[IterationStats]
-    status: str  # "converged" | "max_iterations" | "non_finite"
+    status: Literal["converged", "max_iterations", "non_finite"]
     iterations: int
     state: dict[str, Any] = dataclasses.field(default_factory=dict, repr=False)
 
@@ -241,7 +241,7 @@ def _solve(
     kernels.prior_step(x, uw, w, zsum, thresh, rdtype.type(0))
 
     history: list[IterationStats] = []
-    status = "max_iterations"
+    status: Literal["converged", "max_iterations", "non_finite"] = "max_iterations"
     iterations = 0
     b_norm = math.sqrt(float(np.vdot(b, b).real)) or 1.0
     for _ in range(params.iterations):

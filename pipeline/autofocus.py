@@ -290,12 +290,12 @@ def fast_search(
     if hint_mm is not None and z_min < hint_mm < z_max:
         near = (max(z_min, hint_mm / (1.0 + hint_span)), min(z_max, hint_mm * (1.0 + hint_span)))
         result = _fast_in(scorer, metric, near, hint_planes, max_refine_planes, tolerance, ambiguity, d)
-        if result is not None and result.fallback is None:
+        if result.fallback is None:
             return dataclasses.replace(result, strategy="fast-hint")
     result = _fast_in(scorer, metric, z_range_mm, coarse_planes, max_refine_planes, tolerance, ambiguity, d)
-    if result is not None and result.fallback is None:
+    if result.fallback is None:
         return result
-    reason = "edge" if result is None else result.fallback
+    reason = result.fallback
     full = sweep(propagator, metric, z_range_mm, fallback_step_mm, scorer=scorer)
     return dataclasses.replace(full, strategy="fast->sweep", fallback=reason)
 
@@ -309,7 +309,7 @@ def _fast_in(
     tolerance: float,
     ambiguity: float,
     d: float,
-) -> FocusResult | None:
+) -> FocusResult:
     z_min, z_max = z_range_mm
     s_grid = np.linspace(_s_of_z(d, z_max), _s_of_z(d, z_min), max(coarse_planes, 3))
     z_grid = np.array([_z_of_s(d, s) for s in s_grid])

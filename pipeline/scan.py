@@ -15,7 +15,7 @@ import dataclasses
 import functools
 import math
 import time
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -66,7 +66,7 @@ class InvalidFrameError(ValueError):
 @dataclasses.dataclass(frozen=True)
 class ScanOptions:
     z_range_mm: tuple[float, float] = (100.0, 400.0)
-    focus: str = "fast"  # "fast" | "sweep"
+    focus: Literal["fast", "sweep"] = "fast"
     metric: str = "wtn"
     sweep_step_mm: float = 5.0
     admm: ADMMParams = dataclasses.field(default_factory=ADMMParams)
