@@ -46,7 +46,7 @@ import numpy as np
 import numpy.typing as npt
 
 from . import metrics as M
-from .admm import normalise_spectrum, reconstruct
+from .admm import reconstruct
 from .autofocus import FocusResult, PlaneScorer
 from .decode import Code, confirm, decode, to_gray8, zxing_available
 from .optics import CameraModel
@@ -134,7 +134,8 @@ class Refined:
     confirmed: tuple[Code, ...] = ()
 
 
-def _empty_focus(prep: PreparedFrame, options: ScanOptions, z: float, strategy: str) -> FocusResult:
+def _no_search(options: ScanOptions, z: float, strategy: str) -> FocusResult:
+    """The focus record of a frame no search ran on (blank, or scanned at the track's plane)."""
     return FocusResult(
         distance_mm=z,
         distances_mm=np.array([z]),
@@ -149,19 +150,18 @@ def _result(
     prep: PreparedFrame,
     options: ScanOptions,
     sequence: int | None,
-    *,
-    distance_mm: float,
-    distance_source: str,
-    codes: list[Code],
     focus: FocusResult,
     path: str,
+    distance_source: str,
+    codes: list[Code],
     quality: dict[str, Any],
-    recon: FloatArray | None,
-    bp: FloatArray | None,
+    recon: FloatArray | None = None,
+    bp: FloatArray | None = None,
 ) -> ScanResult:
+    """The frame's result at ``focus.distance_mm``, the distance its path scanned at."""
     return ScanResult(
         sequence=sequence,
-        distance_mm=distance_mm,
+        distance_mm=focus.distance_mm,
         codes=codes,
         focus=focus,
         quality=quality,
@@ -216,8 +216,9 @@ def refine_job(
     def run() -> Refined:
         image = recon
         if image is None:
-            spectrum = normalise_spectrum(prep.propagator.spectrum, prep.propagator.shape)
-            image = np.rot90(reconstruct(data, cam, z, prep.admm_params(options), spectrum=spectrum).x, 2)
+            image = np.rot90(
+                reconstruct(data, cam, z, prep.admm_params(options), spectrum=prep.normalised).x, 2
+            )
         fit = refine_distance(data, cam, image, codes[0], z) if options.refine_distance else None
         checked = tuple(confirm(to_gray8(image), codes, options.decoders)) if options.confirm else ()
         return Refined(fit, np.rot90(image, 2), checked)
@@ -243,22 +244,10 @@ def scan_live(
         z = track.distance_mm if track is not None else float(np.sqrt(np.prod(options.z_range_mm)))
         quality = solver_quality(prep, None, options.admm, False, noise.fringe_rms)
         return LiveScan(
-            _result(
-                prep,
-                options,
-                sequence,
-                distance_mm=z,
-                distance_source="none",
-                codes=[],
-                focus=_empty_focus(prep, options, z, "blank"),
-                path="blank",
-                quality=quality,
-                recon=None,
-                bp=None,
-            ),
+            _result(prep, options, sequence, _no_search(options, z, "blank"), "blank", "none", [], quality),
             None,
         )
-    spectrum = normalise_spectrum(prep.propagator.spectrum, prep.propagator.shape)
+    spectrum = prep.normalised
     primary = options.decoders[:1]
 
     if track is not None and not moved and live.depth_check > 0:
@@ -276,23 +265,9 @@ def scan_live(
         if any(c.text in track.texts for c in codes):
             codes = [dataclasses.replace(c, confirmed_by=track.confirmed_by.get(c.text, ())) for c in codes]
             quality = solver_quality(prep, solved, admm, warm is not None, spectrum[1])
-            new_track = dataclasses.replace(track, recon=np.rot90(recon, 2))
-            return LiveScan(
-                _result(
-                    prep,
-                    options,
-                    sequence,
-                    distance_mm=z,
-                    distance_source="tracked",
-                    codes=codes,
-                    focus=_empty_focus(prep, options, z, "tracked"),
-                    path="tracked",
-                    quality=quality,
-                    recon=recon,
-                    bp=None,
-                ),
-                new_track,
-            )
+            focus = _no_search(options, z, "tracked")
+            result = _result(prep, options, sequence, focus, "tracked", "tracked", codes, quality, recon)
+            return LiveScan(result, dataclasses.replace(track, recon=solved.x))
 
     # the search's own peak from the track's measurement (the refined distance sits a few
     # per cent from it, and the hinted window is narrow)
@@ -336,19 +311,7 @@ def _measured(
     """A frame measured afresh (``bp`` or ``full``): its result at the focus search's
     distance, and, when it read a code, the track it starts and the work left for later."""
     z = focus.distance_mm
-    result = _result(
-        prep,
-        options,
-        sequence,
-        distance_mm=z,
-        distance_source="focus",
-        codes=codes,
-        focus=focus,
-        path=path,
-        quality=quality,
-        recon=recon,
-        bp=bp,
-    )
+    result = _result(prep, options, sequence, focus, path, "focus", codes, quality, recon, bp)
     if not codes:
         return LiveScan(result, None)
     sensor = None if recon is None else np.rot90(recon, 2)

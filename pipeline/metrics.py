@@ -101,11 +101,17 @@ def _nog_pool(shape: tuple[int, int]) -> int:
     return max(NOG_POOL, -(-side // NOG_MAX_SIDE))
 
 
+def _clamped_pool(shape: tuple[int, ...], pool: int) -> int:
+    """``pool`` within the sides of the gradient image of a ``shape`` image."""
+    return max(1, min(pool, shape[0] - 1, shape[1] - 1))
+
+
 def gradient_statistics(img: FloatArray, pool: int) -> tuple[float, float, FloatArray]:
     """``(mean sqrt(E), mean E, E sum-pooled by pool)`` of the gradient energy image ``E``, in
-    one compiled pass (:func:`pipeline.kernels.gradient_statistics`), float64 throughout."""
+    one compiled pass (:func:`pipeline.kernels.gradient_statistics`), float64 throughout;
+    ``pool`` is clamped to the gradient image's sides (:func:`_clamped_pool`)."""
     rows, cols = img.shape
-    pool = max(1, min(pool, rows - 1, cols - 1))
+    pool = _clamped_pool(img.shape, pool)
     pooled = np.zeros(((rows - 1) // pool, (cols - 1) // pool), dtype=np.float64)
     s_mag, s_e = kernels.gradient_statistics(np.ascontiguousarray(img), pool, pooled)
     n = (rows - 1) * (cols - 1)
@@ -124,7 +130,7 @@ def _tamura(mean_mag: float, mean_e: float) -> float:
 def tamura_of_gradient(img: FloatArray) -> float:
     if min(img.shape) < 2:
         return 0.0
-    mean_mag, mean_e, _ = gradient_statistics(img, max(img.shape))
+    mean_mag, mean_e, _ = gradient_statistics(img, max(img.shape))  # coarsest pooling: TOG needs none
     return _tamura(mean_mag, mean_e)
 
 
@@ -132,9 +138,8 @@ def tamura_and_nuclear_norm_of_gradient(img: FloatArray) -> tuple[float, float]:
     """TOG and NoG of one image from one pass over its gradient (the W-T-N pair)."""
     if min(img.shape) < 2:
         return 0.0, 0.0
-    pool = _nog_pool(img.shape)
+    pool = _clamped_pool(img.shape, _nog_pool(img.shape))
     mean_mag, mean_e, pooled = gradient_statistics(img, pool)
-    pool = max(1, min(pool, img.shape[0] - 1, img.shape[1] - 1))
     return _tamura(mean_mag, mean_e), nuclear_norm(pooled) / pool
 
 
@@ -165,8 +170,7 @@ def nuclear_norm_of_gradient(img: FloatArray, pool: int | None = None) -> float:
     :func:`_nog_pool`) and divided by ``pool`` so that the value keeps its scale."""
     if min(img.shape) < 2:
         return 0.0
-    pool = _nog_pool(img.shape) if pool is None else pool
-    pool = max(1, min(pool, img.shape[0] - 1, img.shape[1] - 1))
+    pool = _clamped_pool(img.shape, _nog_pool(img.shape) if pool is None else pool)
     if pool == 1:
         return nuclear_norm(_gradient_energy(img))
     _, _, pooled = gradient_statistics(img, pool)

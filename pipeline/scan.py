@@ -141,17 +141,6 @@ class ScanResult:
         return out
 
 
-def noise_references(
-    propagator: BackPropagator, frame: FloatArray, metric: str, z_range_mm: tuple[float, float]
-) -> tuple[NoiseEstimate, BackPropagator | None, NoiseTrend | None]:
-    """The frame's noise estimate, the back propagation of a noise-only frame of that level
-    (``None`` for a noise-free frame), and the fitted noise trend the focus search scores
-    against when the SNR is below :data:`NOISE_CORRECTED_FOCUS_DB` (else ``None``)."""
-    noise = estimate_noise(propagator.spectrum, propagator.shape, propagator.camera, frame)
-    reference = noise_reference(propagator, noise)
-    return noise, reference, noise_trend(reference, noise, metric, z_range_mm)
-
-
 def noise_reference(propagator: BackPropagator, noise: NoiseEstimate) -> BackPropagator | None:
     """The back propagation of a noise-only frame at the estimated level (``None`` when the
     frame is noise-free or the level unknown)."""
@@ -190,11 +179,6 @@ def check_frame(frame: npt.ArrayLike) -> npt.NDArray[Any]:
             bad = int(np.count_nonzero(~finite))
             raise InvalidFrameError(f"frame has {bad} non-finite pixel values (NaN, inf or overflow)")
     return arr
-
-
-def validate_frame(frame: npt.ArrayLike) -> FloatArray:
-    """The frame as float32, or :class:`InvalidFrameError` saying why it cannot be."""
-    return np.asarray(check_frame(frame), dtype=np.float32)
 
 
 def auto_binning(camera: CameraModel, shape: tuple[int, int], z_max_mm: float) -> int:
@@ -315,6 +299,12 @@ class PreparedFrame:
     def corrected(self) -> NoiseTrend | None:
         return noise_trend(self.reference, self.noise, self.metric, self.z_range_mm)
 
+    @functools.cached_property
+    def normalised(self) -> tuple[npt.NDArray[np.complexfloating[Any, Any]], float]:
+        """The frame's half spectrum divided by its fringe RMS, and that RMS (what ADMM
+        takes), from the transform the back propagation already made."""
+        return normalise_spectrum(self.propagator.spectrum, self.propagator.shape)
+
     def admm_params(self, options: ScanOptions, iterations: int | None = None) -> ADMMParams:
         """The scan's ADMM parameters: ``tau`` relative to the signal when the options say so."""
         admm = options.admm
@@ -382,9 +372,7 @@ def _scan(
     z = focus.distance_mm
     data, cam = prep.data, prep.camera
 
-    spectrum = normalise_spectrum(
-        prep.propagator.spectrum, prep.propagator.shape
-    )  # the frame's FFT, taken once
+    spectrum = prep.normalised
     warm = x0 if x0 is not None and x0.shape == data.shape else None
     if warm is not None and x0_distance_mm is not None and abs(z - x0_distance_mm) > WARM_START_TOLERANCE * z:
         warm = None  # the object moved: a cold start is better than a wrong image
