@@ -55,19 +55,28 @@ def read_frame(path: str | os.PathLike[str]) -> npt.NDArray[Any]:
     return arr
 
 
+def png_pixels(im: Any) -> npt.NDArray[Any] | None:
+    """The ADU values of a loaded greyscale PIL image (16-bit, 8-bit, 1-bit, or a palette of
+    one grey); ``None`` for any other mode."""
+    if im.mode in ("I;16", "I;16B", "I;16L", "I"):
+        return np.asarray(im).astype(np.uint16 if im.mode.startswith("I;16") else np.int32)
+    if im.mode in ("L", "1"):
+        return np.asarray(im.convert("L"))
+    if im.mode == "P" and len(set(im.getpalette() or [])) <= 1:
+        return np.asarray(im)
+    return None
+
+
 def _read_png(p: Path) -> npt.NDArray[Any]:
     from PIL import Image
 
     Image.MAX_IMAGE_PIXELS = MAX_PIXELS
     with Image.open(p) as im:
         im.load()
-        if im.mode in ("I;16", "I;16B", "I;16L", "I"):
-            return np.asarray(im).astype(np.uint16 if im.mode.startswith("I;16") else np.int32)
-        if im.mode in ("L", "1"):
-            return np.asarray(im.convert("L"))
-        if im.mode == "P" and len(set(im.getpalette() or [])) <= 1:
-            return np.asarray(im)
+        pixels = png_pixels(im)
+    if pixels is None:
         raise FrameFileError(f"frame PNG must be 8- or 16-bit greyscale, got mode {im.mode}")
+    return pixels
 
 
 def write_frame(path: str | os.PathLike[str], frame: npt.ArrayLike) -> None:

@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from drivers.frame_files import png_pixels
 from pipeline.optics import CameraModel
 from pipeline.scan import InvalidFrameError, ScanOptions, scan
 
@@ -208,13 +209,10 @@ def _decode_png(body: bytes, shape: tuple[int, int]) -> npt.NDArray[Any]:
         if (im.height, im.width) != shape:  # before load(): nothing allocated yet
             raise UploadRefused(400, "the PNG's image is not the size its IHDR declares")
         im.load()
-        if im.mode in ("I;16", "I;16B", "I;16L", "I"):
-            return np.asarray(im).astype(np.uint16 if im.mode.startswith("I;16") else np.int32)
-        if im.mode in ("L", "1"):
-            return np.asarray(im.convert("L"))
-        if im.mode == "P" and len(set(im.getpalette() or [])) <= 1:
-            return np.asarray(im)
+        pixels = png_pixels(im)
+    if pixels is None:
         raise UploadRefused(400, f"frame PNG must be 8- or 16-bit greyscale, got mode {im.mode}")
+    return pixels
 
 
 def scan_upload(

@@ -135,7 +135,7 @@ class _Job:
     track: Track | None
     options: ScanOptions  # binning=1: the frame is binned at take time
     binning: int = 1  # frame pixels per scanned pixel (a side), binned at take time
-    sensor_binning: int = 1  # sensor pixels per frame pixel (the camera's binning, Bayer)
+    camera: CameraModel | None = None  # the camera at the scanned pixels' pitch
     error: str | None = None  # the frame cannot be scanned (said in the health state)
 
 
@@ -278,9 +278,7 @@ class Worker:
             options = self.options
         try:
             # the same arrays as live frames: binned as at take time, then every path
-            factor = self._binning(frame.shape, options)
-            pixels, camera = bin_frame(frame, factor), self.camera.binned(factor)
-            options = dataclasses.replace(options, binning=1)
+            pixels, camera, _, options = self._bin(frame, options)
             cold = dataclasses.replace(self.live, backprop_first=False)
             first = scan_live(pixels, camera, options, cold, None, True)
             if first.refine is not None:
@@ -374,10 +372,8 @@ class Worker:
         try:
             raw = check_frame(captured.frame.pixels)
             # a frame the camera binned (or a Bayer plane) has coarser pixels than the sensor
-            job.sensor_binning = max(1, int(captured.frame.sensor_binning))
-            job.binning = self._binning(raw.shape, options, job.sensor_binning)
-            pixels = bin_frame(raw, job.binning)
-            job.options = dataclasses.replace(options, binning=1)
+            sensor_binning = max(1, int(captured.frame.sensor_binning))
+            pixels, job.camera, job.binning, job.options = self._bin(raw, options, sensor_binning)
         except InvalidFrameError as exc:
             job.error = f"frame {captured.frame.sequence}: {exc}"
             return job
@@ -392,27 +388,31 @@ class Worker:
         job.stack = stack
         return job
 
-    def _binning(self, shape: tuple[int, ...], options: ScanOptions, sensor_binning: int = 1) -> int:
-        """The bin factor the scan would choose for a frame of this shape whose pixels span
-        ``sensor_binning`` sensor pixels a side."""
-        rows, cols = int(shape[0]), int(shape[1])
+    def _bin(
+        self, raw: np.ndarray, options: ScanOptions, sensor_binning: int = 1
+    ) -> tuple[np.ndarray, CameraModel, int, ScanOptions]:
+        """A frame whose pixels span ``sensor_binning`` sensor pixels a side, binned by the
+        factor the scan would choose; the camera at the binned pixels' pitch, the factor,
+        and the options the scan then takes (its binning done)."""
+        rows, cols = int(raw.shape[0]), int(raw.shape[1])
+        sensor = self.camera.binned(sensor_binning)
         factor = (
-            auto_binning(self.camera.binned(sensor_binning), (rows, cols), options.z_range_mm[1])
+            auto_binning(sensor, (rows, cols), options.z_range_mm[1])
             if options.binning == "auto"
             else int(options.binning)
         )
-        return max(1, min(factor, rows, cols))
+        factor = max(1, min(factor, rows, cols))
+        return bin_frame(raw, factor), sensor.binned(factor), factor, dataclasses.replace(options, binning=1)
 
     def _scan_job(self, job: _Job) -> _Outcome:
-        if job.error is not None or job.pixels is None:
+        if job.error is not None or job.pixels is None or job.camera is None:
             return _Outcome(job, error=job.error or "frame not taken", invalid=True)
         stack = job.stack
         # a first frame, a restarted accumulation or no motion test: the scene may have moved
         moved = stack is None or stack.motion is None or stack.reset is not None
-        camera = self.camera.binned(job.sensor_binning * job.binning)
         try:
             live = scan_live(
-                job.pixels, camera, job.options, self.live, job.track, moved, job.captured.frame.sequence
+                job.pixels, job.camera, job.options, self.live, job.track, moved, job.captured.frame.sequence
             )
         except InvalidFrameError as exc:
             return _Outcome(job, error=f"frame {job.captured.frame.sequence}: {exc}", invalid=True)

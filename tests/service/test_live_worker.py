@@ -57,10 +57,10 @@ def wait_for(cond, timeout: float = 60.0) -> None:
         time.sleep(0.02)
 
 
-def make_worker(driver: ListDriver, tmp_path, published: list, **kw) -> Worker:
+def make_worker(driver: ListDriver, tmp_path, published: list, camera=CAM, **kw) -> Worker:
     worker = Worker(
         driver,  # type: ignore[arg-type]
-        CAM,
+        camera,
         ScanOptions(keep_images=False, confirm=False),
         Journal(tmp_path / "j.sqlite3"),
         published.append,
@@ -167,16 +167,8 @@ def test_a_frame_the_camera_binned_is_scanned_at_its_coarser_pitch(tmp_path):
 
     published: list = []
     driver = BinnedDriver([binned])
-    worker = Worker(
-        driver,  # type: ignore[arg-type]
-        fine,  # the sensor's own camera model
-        ScanOptions(keep_images=False, confirm=False),
-        Journal(tmp_path / "j.sqlite3"),
-        published.append,
-        read_timeout_s=60.0,
-        warm_up=False,
-    )
-    driver.worker = worker
+    # the sensor's own camera model: the frame says how it was binned
+    worker = make_worker(driver, tmp_path, published, camera=fine, read_timeout_s=60.0, warm_up=False)
     worker.start()
     try:
         wait_for(lambda: len(published) == 1)
