@@ -30,6 +30,7 @@ from .decode import DEFAULT_ORDER, Code, check_decoders, confirm, decode, to_gra
 from .noise import NoiseEstimate, estimate_noise, noise_frame
 from .optics import CameraModel
 from .refine import refine_distance
+from .retry import RetryOptions, RetryOutcome, climb
 
 FloatArray = npt.NDArray[np.floating[Any]]
 
@@ -80,6 +81,8 @@ class ScanOptions:
     # 0.18 % on the paper's ideal frames (bench.core's 504), about 2 -> 0.45 % on
     # bench.realistic's, for ~80 ms per decoded frame at 512 x 512
     refine_distance: bool = True
+    # what a frame whose focus decodes nothing tries next, within a time budget (pipeline.retry)
+    retry: RetryOptions = dataclasses.field(default_factory=RetryOptions)
 
     def __post_init__(self) -> None:
         z0, z1 = self.z_range_mm
@@ -119,6 +122,8 @@ class ScanResult:
     distance_source: str = "focus"
     #: how a live scan found its result ("full" for :func:`scan`; see pipeline.live)
     path: str = "full"
+    #: the retry ladder's record when the focused reconstruction decoded nothing (pipeline.retry)
+    retry: RetryOutcome | None = None
 
     def to_dict(self, include_curve: bool = True) -> dict[str, Any]:
         focus = self.focus.to_dict()
@@ -138,6 +143,8 @@ class ScanResult:
         }
         if self.backprop_codes is not None:
             out["backprop_codes"] = [c.to_dict() for c in self.backprop_codes]
+        if self.retry is not None:
+            out["retry"] = self.retry.to_dict()
         return out
 
 
@@ -387,6 +394,13 @@ def _scan(
         codes = confirm(gray, codes, options.decoders)
     prep.timer.lap("decode")
 
+    retry = None
+    if not codes and options.retry.enabled:
+        retry = climb(prep, options, focus, admm, recon, prep.timer.timings_ms["admm"])
+        if retry.codes and retry.image is not None and retry.distance_mm is not None:
+            codes, recon, z = retry.codes, retry.image, retry.distance_mm
+        prep.timer.lap("retry")
+
     refinement = None
     if options.refine_distance and codes:
         refinement = refine_distance(data, cam, recon, codes[0], z)
@@ -418,6 +432,7 @@ def _scan(
         backprop=bp_image if options.keep_images else None,
         reconstruction=np.ascontiguousarray(recon) if options.keep_images else None,
         distance_source="refined" if refinement is not None and refinement.accepted else "focus",
+        retry=retry,
     )
 
 

@@ -101,6 +101,24 @@ class Quality(_Record):
     distance_refinement: DistanceRefinement | None
 
 
+class RetryAttempt(_Record):
+    rung: str
+    ms: float
+    images: int = Field(description="images the rung offered the decoders")
+    read: bool = Field(description="whether two decoders agreed on a code in one of them")
+    unconfirmed: int = Field(description="texts a single decoder read, not returned")
+
+
+class Retry(_Record):
+    """The retry ladder (pipeline.retry), present when the focused reconstruction read nothing."""
+
+    rung: str | None = Field(description="the rung whose image gave the codes; null: none did")
+    budget_ms: float | None = Field(description="the ladder's wall-time budget; null: unlimited")
+    skipped: str | None = Field(description="why the ladder did not run (noise-explained)")
+    stopped: str | None = Field(description="why it stopped before its last rung (budget)")
+    attempts: list[RetryAttempt]
+
+
 DistanceSource = Literal["refined", "focus", "tracked", "none"]
 LivePath = Literal["full", "blank", "tracked", "bp"]
 
@@ -125,6 +143,7 @@ class ScanRecord(_Record):
     backprop_codes: list[Code] | None = Field(
         None, description="codes read on the back propagation, if asked"
     )
+    retry: Retry | None = Field(None, description="the retry ladder, when the focus decoded nothing")
 
 
 class ScanLine(ScanRecord):

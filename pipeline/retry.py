@@ -1,0 +1,313 @@
+"""The retry ladder: what a full scan tries, within a budget, when its focus decodes nothing.
+
+A frame whose reconstruction at the found distance gives no code is not given up at once:
+:func:`climb` tries a few cheap variations of the last stages, in order, and stops at the
+first that reads a code the decoders agree on, or when the budget is spent. Rungs:
+
+``tau``         ADMM at the same distance with the regularisation weight divided by
+                :data:`TAU_FACTOR`: near, large codes seen through a mask the camera model
+                does not know (a binary plate scanned with the Gabor model, a finite
+                aperture) lose their finest modules to the TV prior at the default weight;
+``backprop``    the decoders on the back propagation at the focused distance (one plane:
+                no solver), which keeps some modules the solver smooths away;
+``contrast``    the reconstruction with its local mean removed and its local contrast
+                equalised (a Gaussian window, :data:`CONTRAST_SIGMA_PX`), for images whose
+                brightness varies across the symbol;
+``peaks``       ADMM (at the lowered weight) at the focus curve's other local maxima, for
+                frames whose focus search settled on the wrong peak;
+``neighbours``  ADMM (at the lowered weight) a few per cent either side of the found
+                distance.
+
+The order is the one that recovers most per millisecond on the hard scenes
+(``python -m bench.ladder`` measures each rung alone and the ladder as a whole).
+
+**Confirmation.** A code found on a rung's image is returned only when a second decoder
+reads the same text on the same image (the cross-check of :func:`pipeline.decode.confirm`,
+made a condition here): one decoder's misreading of a texture is then not enough. Frames
+whose focused plane noise alone explains (:attr:`pipeline.autofocus.FocusResult.noise_explained`)
+skip the ladder: there is no shadow to read.
+
+**Budget.** A rung that needs a solver run starts only when the time spent so far plus the
+frame's own ADMM time fits :attr:`RetryOptions.budget_ms`; a rung without one only while
+time is left. The budget is wall time, so on a loaded machine fewer rungs run. The live path
+(:mod:`pipeline.live`) does not climb: it keeps its frame budget.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable, Iterator
+from typing import TYPE_CHECKING, Any
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from .admm import ADMMParams, reconstruct
+from .autofocus import FocusResult
+from .decode import DECODERS, Code, to_gray8, zxing_available
+
+if TYPE_CHECKING:
+    from .scan import PreparedFrame, ScanOptions
+
+FloatArray = npt.NDArray[np.floating[Any]]
+
+#: The ``tau`` rung divides the scan's regularisation weight by this.
+TAU_FACTOR = 3.0
+#: The ``contrast`` rung's window: Gaussian sigma, in pixels of the scanned grid.
+CONTRAST_SIGMA_PX = 24.0
+#: The ``neighbours`` rung's relative distance offsets.
+NEIGHBOUR_OFFSETS = (-0.02, 0.02)
+#: The ``peaks`` rung: at most this many other local maxima, at least this far (relative)
+#: from the found distance.
+MAX_PEAKS = 2
+PEAK_SEPARATION = 0.03
+#: Decoders in the order the ladder reads with: cheapest on an image without a code first.
+READ_ORDER = ("zxing", "zbar", "opencv", "wechat")
+
+
+@dataclasses.dataclass(frozen=True)
+class Candidate:
+    """An image a rung offers the decoders, in display orientation, and where it was made."""
+
+    image: FloatArray
+    distance_mm: float
+    tau: float | None = None  # the solver's weight, None for an image without a solver run
+
+
+@dataclasses.dataclass(frozen=True)
+class Rung:
+    name: str
+    solver: bool  # whether each candidate costs an ADMM run
+    make: Callable[[_Context], Iterator[Candidate]]
+
+
+@dataclasses.dataclass(frozen=True)
+class _Context:
+    prep: PreparedFrame
+    focus: FocusResult
+    admm: ADMMParams
+    recon: FloatArray
+
+
+def _solve(ctx: _Context, z: float, tau: float) -> Candidate:
+    params = dataclasses.replace(ctx.admm, tau=tau)
+    prep = ctx.prep
+    result = reconstruct(prep.data, prep.camera, z, params, spectrum=prep.normalised)
+    return Candidate(np.rot90(result.x, 2), z, tau)
+
+
+def _tau(ctx: _Context) -> Iterator[Candidate]:
+    yield _solve(ctx, ctx.focus.distance_mm, ctx.admm.tau / TAU_FACTOR)
+
+
+def _backprop(ctx: _Context) -> Iterator[Candidate]:
+    z = ctx.focus.distance_mm
+    yield Candidate(np.rot90(ctx.prep.propagator.refocus(z), 2), z)
+
+
+def local_contrast(image: FloatArray, sigma_px: float = CONTRAST_SIGMA_PX) -> FloatArray:
+    """``(x - local mean) / local standard deviation`` over a Gaussian window; a flat image
+    gives zeros (never NaN)."""
+    x = np.asarray(image, dtype=np.float32)
+    mean = cv2.GaussianBlur(x, (0, 0), sigma_px, borderType=cv2.BORDER_REFLECT)
+    dev = x - mean
+    var = cv2.GaussianBlur(dev * dev, (0, 0), sigma_px, borderType=cv2.BORDER_REFLECT)
+    floor = np.float32(1e-6 * float(np.mean(var)) + np.finfo(np.float32).tiny)
+    return np.asarray(dev / np.sqrt(np.maximum(var, 0.0) + floor), dtype=np.float32)
+
+
+def _contrast(ctx: _Context) -> Iterator[Candidate]:
+    yield Candidate(local_contrast(ctx.recon), ctx.focus.distance_mm)
+
+
+def other_peaks(
+    focus: FocusResult, limit: int = MAX_PEAKS, separation: float = PEAK_SEPARATION
+) -> list[float]:
+    """The evaluated focus curve's local maxima other than the found distance, best first."""
+    zs, scores = np.asarray(focus.distances_mm, float), np.asarray(focus.scores, float)
+    z0 = focus.distance_mm
+    n = len(scores)
+    found = []
+    for i in range(n):
+        if not math.isfinite(scores[i]):
+            continue
+        left = i == 0 or not scores[i - 1] > scores[i]
+        right = i == n - 1 or not scores[i + 1] > scores[i]
+        if left and right and abs(zs[i] - z0) > separation * z0:
+            found.append((float(scores[i]), float(zs[i])))
+    return [z for _, z in sorted(found, reverse=True)[:limit]]
+
+
+def _peaks(ctx: _Context) -> Iterator[Candidate]:
+    for z in other_peaks(ctx.focus):
+        yield _solve(ctx, z, ctx.admm.tau / TAU_FACTOR)
+
+
+def _neighbours(ctx: _Context) -> Iterator[Candidate]:
+    z0 = ctx.focus.distance_mm
+    lo, hi = ctx.prep.z_range_mm
+    for offset in NEIGHBOUR_OFFSETS:
+        z = z0 * (1.0 + offset)
+        if lo <= z <= hi:
+            yield _solve(ctx, z, ctx.admm.tau / TAU_FACTOR)
+
+
+RUNGS: dict[str, Rung] = {
+    r.name: r
+    for r in (
+        Rung("tau", True, _tau),
+        Rung("backprop", False, _backprop),
+        Rung("contrast", False, _contrast),
+        Rung("peaks", True, _peaks),
+        Rung("neighbours", True, _neighbours),
+    )
+}
+DEFAULT_RUNGS: tuple[str, ...] = ("tau", "backprop", "contrast", "peaks", "neighbours")
+
+
+@dataclasses.dataclass(frozen=True)
+class RetryOptions:
+    """The ladder's rungs, in order, and its wall-time budget per frame (ms); ``budget_ms``
+    0 or no rungs turns it off."""
+
+    budget_ms: float = 300.0
+    rungs: tuple[str, ...] = DEFAULT_RUNGS
+
+    def __post_init__(self) -> None:
+        if not self.budget_ms >= 0:  # NaN fails too; math.inf is no limit
+            raise ValueError(f"retry budget must be >= 0 ms, got {self.budget_ms}")
+        unknown = [r for r in self.rungs if r not in RUNGS]
+        if unknown:
+            raise ValueError(
+                f"unknown retry rung(s) {', '.join(map(repr, unknown))}; known: {', '.join(RUNGS)}"
+            )
+        if len(set(self.rungs)) != len(self.rungs):
+            raise ValueError(f"retry rungs repeat: {self.rungs}")
+
+    @property
+    def enabled(self) -> bool:
+        return self.budget_ms > 0 and bool(self.rungs)
+
+
+@dataclasses.dataclass(frozen=True)
+class Attempt:
+    """One rung's try: how long it took, how many images it offered and whether a
+    confirmed code came of it; ``unconfirmed`` counts texts one decoder alone read."""
+
+    rung: str
+    ms: float
+    images: int
+    read: bool
+    unconfirmed: int
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+@dataclasses.dataclass
+class RetryOutcome:
+    """What the ladder did for a frame: the rung that read the codes (``None``: none did),
+    the codes and the image and distance they were read at, each rung's attempt, and why
+    it did not run (``skipped``) or stopped early (``stopped``)."""
+
+    budget_ms: float
+    rung: str | None = None
+    codes: list[Code] = dataclasses.field(default_factory=list)
+    image: FloatArray | None = dataclasses.field(default=None, repr=False)
+    distance_mm: float | None = None
+    attempts: list[Attempt] = dataclasses.field(default_factory=list)
+    skipped: str | None = None
+    stopped: str | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "rung": self.rung,
+            "budget_ms": self.budget_ms if math.isfinite(self.budget_ms) else None,
+            "skipped": self.skipped,
+            "stopped": self.stopped,
+            "attempts": [a.to_dict() for a in self.attempts],
+        }
+
+
+def readers(decoders: tuple[str, ...]) -> tuple[str, ...]:
+    """The ladder's decoders: the scan's, and zxing-cpp where installed, cheapest first."""
+    names = set(decoders) | ({"zxing"} if zxing_available() else set())
+    return tuple(n for n in READ_ORDER if n in names)
+
+
+def read_confirmed(image: FloatArray, names: tuple[str, ...]) -> tuple[list[Code], int]:
+    """Codes two decoders read on ``image`` (the others named in ``confirmed_by``), and how
+    many texts only one decoder read. Decoders run in ``names``' order; once one reads a
+    text the rest only confirm, and they stop at the first agreement."""
+    gray = np.ascontiguousarray(to_gray8(image))
+    if gray.ndim != 2 or min(gray.shape) < 21:
+        return [], 0
+    readers_of: dict[str, set[str]] = {}
+    first: dict[str, Code] = {}
+    for name in names:
+        for code in DECODERS[name](gray):
+            first.setdefault(code.text, code)
+            readers_of.setdefault(code.text, set()).add(name)
+        if first and all(len(r) >= 2 for r in readers_of.values()):
+            break
+    confirmed = [
+        dataclasses.replace(first[t], confirmed_by=tuple(sorted(r - {first[t].decoder})))
+        for t, r in readers_of.items()
+        if len(r) >= 2
+    ]
+    return confirmed, len(readers_of) - len(confirmed)
+
+
+def climb(
+    prep: PreparedFrame,
+    options: ScanOptions,
+    focus: FocusResult,
+    admm: ADMMParams,
+    recon: FloatArray,
+    solver_ms: float,
+) -> RetryOutcome:
+    """Try the options' rungs in order on a frame whose reconstruction ``recon`` (display
+    orientation, made with ``admm`` at ``focus.distance_mm``) gave no code; ``solver_ms``
+    is what that solver run took (the estimate of each further one)."""
+    retry = options.retry
+    out = RetryOutcome(budget_ms=retry.budget_ms)
+    if focus.noise_explained:
+        out.skipped = "noise-explained"
+        return out
+    ctx = _Context(prep, focus, admm, recon)
+    names = readers(options.decoders)
+    start = time.perf_counter()
+
+    def spent() -> float:
+        return (time.perf_counter() - start) * 1e3
+
+    for rung_name in retry.rungs:
+        rung = RUNGS[rung_name]
+        t0 = time.perf_counter()
+        images = unconfirmed = 0
+        found: list[Code] = []
+        candidates = rung.make(ctx)
+        while True:
+            need = solver_ms if rung.solver else 0.0
+            if spent() + need > retry.budget_ms or spent() >= retry.budget_ms:
+                out.stopped = "budget"
+                break
+            candidate = next(candidates, None)
+            if candidate is None:
+                break
+            images += 1
+            found, lone = read_confirmed(candidate.image, names)
+            unconfirmed += lone
+            if found:
+                out.rung, out.codes = rung_name, found
+                out.image, out.distance_mm = candidate.image, candidate.distance_mm
+                break
+        if images:
+            ms = round((time.perf_counter() - t0) * 1e3, 3)
+            out.attempts.append(Attempt(rung_name, ms, images, bool(found), unconfirmed))
+        if found or out.stopped:
+            break
+    return out
