@@ -111,7 +111,9 @@ def _backprop(ctx: _Context) -> Iterator[Candidate]:
 def local_contrast(image: FloatArray, sigma_px: float = CONTRAST_SIGMA_PX) -> FloatArray:
     """``(x - local mean) / local standard deviation`` over a Gaussian window; a flat image
     gives zeros (never NaN)."""
-    x = np.asarray(image, dtype=np.float32)
+    x = np.asarray(image, dtype=np.float64)
+    scale = float(np.max(np.abs(x))) if x.size else 0.0
+    x = (x / scale if scale > 0 and math.isfinite(scale) else np.zeros_like(x)).astype(np.float32)
     mean = cv2.GaussianBlur(x, (0, 0), sigma_px, borderType=cv2.BORDER_REFLECT)
     dev = x - mean
     var = cv2.GaussianBlur(dev * dev, (0, 0), sigma_px, borderType=cv2.BORDER_REFLECT)
