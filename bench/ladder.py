@@ -13,10 +13,10 @@ low-light        bench.realistic's optics (binary mask, 440-700 nm, monitor pixe
 
 Every frame is scanned as the product scans it (``scan()``, the default ladder and budget).
 A frame the focused reconstruction did not read (the ladder ran) is then given to each rung
-alone, without a time limit, from the same prepared frame, focus and reconstruction: frames
+alone, without a time or solver-run limit, from the same prepared frame, focus and reconstruction: frames
 recovered and milliseconds per attempted frame, per rung. The false-positive rows scan
 frames without a code (noise alone; random module textures and smooth textures through the
-simulator) with every rung and no time limit: the ladder must return no code.
+simulator) with every rung and no limit: the ladder must return no code.
 
 Times are wall time on the machine the benchmark runs on (printed with the load); read them
 relative to each other within one run.
@@ -51,6 +51,10 @@ MISMATCHED: list[dict[str, Any]] = [
     {"name": "gaussian_noise", "snr_db": 20},
     {"name": "quantize", "bits": 8},
 ]
+
+
+#: "no limit": more solver runs than every rung together makes
+UNLIMITED_RUNS = 99
 
 
 @dataclasses.dataclass(frozen=True)
@@ -93,7 +97,7 @@ def rungs_alone(frame: np.ndarray, camera: CameraModel, payload: str) -> dict[st
     out = {}
     for rung in (*DEFAULT_RUNGS, "all"):
         names = DEFAULT_RUNGS if rung == "all" else (rung,)
-        opts = dataclasses.replace(options, retry=RetryOptions(budget_ms=math.inf, rungs=names))
+        opts = dataclasses.replace(options, retry=RetryOptions(UNLIMITED_RUNS, math.inf, names))
         t = time.perf_counter()
         res = climb(prep, opts, focus, admm, recon, solver_ms)
         texts = [c.text for c in res.codes]
@@ -197,7 +201,7 @@ def codeless_frames(n: int, seed: int) -> dict[str, list[np.ndarray]]:
 
 
 def run_codeless(n: int, seed: int) -> dict[str, Any]:
-    options = ScanOptions(keep_images=False, retry=RetryOptions(budget_ms=math.inf))
+    options = ScanOptions(keep_images=False, retry=RetryOptions(UNLIMITED_RUNS, math.inf))
     out = {}
     for name, group in codeless_frames(n, seed).items():
         results = [scan(f, PRESETS["paper-sim"], options) for f in group]
@@ -218,12 +222,12 @@ def report_lines(results: dict[str, Any]) -> list[str]:
         lines += [
             "",
             f"### {name}: {s['frames']} frames; decoded {s['baseline_decoded']} without the ladder, "
-            f"{s['ladder_decoded']} with it (default budget {RetryOptions().budget_ms:.0f} ms; "
+            f"{s['ladder_decoded']} with it (default budget: {RetryOptions().solver_runs} solver runs; "
             f"median {s['ladder_ms_median'] or 0:.0f} ms where it ran, {s['ladder_ran']} frames, "
             f"{s['ladder_skipped']} skipped as noise); wrong codes {s['wrong_codes']}; distance error "
             f"{e['baseline']:.2f} % -> {e['ladder']:.2f} %",
             "",
-            "| rung alone (no time limit) | recovered / attempted | ms per attempted frame, median "
+            "| rung alone (no limit) | recovered / attempted | ms per attempted frame, median "
             "| recovered per s | unconfirmed reads | wrong codes |",
             "|---|---|---|---|---|---|",
         ]
@@ -232,7 +236,7 @@ def report_lines(results: dict[str, Any]) -> list[str]:
                 f"| {rung} | {r['recovered']} / {r['attempted']} | {r['ms_median']:.0f} "
                 f"| {r['recovered_per_s']:.2f} | {r['unconfirmed']} | {r['wrong']} |"
             )
-    lines += ["", "### frames without a code, every rung, no time limit", ""]
+    lines += ["", "### frames without a code, every rung, no limit", ""]
     lines += ["| frames | n | codes returned | ladder ran | unconfirmed reads |", "|---|---|---|---|---|"]
     for name, r in results["codeless"].items():
         lines.append(f"| {name} | {r['frames']} | {r['codes']} | {r['ladder_ran']} | {r['unconfirmed']} |")

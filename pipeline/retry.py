@@ -23,14 +23,18 @@ The order is the one that recovers most per millisecond on the hard scenes
 
 **Confirmation.** A code found on a rung's image is returned only when a second decoder
 reads the same text on the same image (the cross-check of :func:`pipeline.decode.confirm`,
-made a condition here): one decoder's misreading of a texture is then not enough. Frames
+made a condition here), or when one decoder reads it on one of the ladder's images and one
+on another (two reconstructions of the frame agreeing on a Reed-Solomon-checked text): one
+misreading of a texture is then not enough. Frames
 whose focused plane noise alone explains (:attr:`pipeline.autofocus.FocusResult.noise_explained`)
 skip the ladder: there is no shadow to read.
 
-**Budget.** A rung that needs a solver run starts only when the time spent so far plus the
-frame's own ADMM time fits :attr:`RetryOptions.budget_ms`; a rung without one only while
-time is left. The budget is wall time, so on a loaded machine fewer rungs run. The live path
-(:mod:`pipeline.live`) does not climb: it keeps its frame budget.
+**Budget.** At most :attr:`RetryOptions.solver_runs` ADMM runs (default 3: about what the
+frame's own scan cost once more; rungs without a solver still run after them), so what the
+ladder does does not depend on the machine's load. A caller with a deadline adds a
+wall-time cap, :attr:`RetryOptions.budget_ms`: a solver run then starts only when the time
+spent plus the frame's own ADMM time fits it. The live path (:mod:`pipeline.live`) does not
+climb: it keeps its frame budget.
 """
 
 from __future__ import annotations
@@ -172,15 +176,20 @@ DEFAULT_RUNGS: tuple[str, ...] = ("tau", "backprop", "contrast", "peaks", "neigh
 
 @dataclasses.dataclass(frozen=True)
 class RetryOptions:
-    """The ladder's rungs, in order, and its wall-time budget per frame (ms); ``budget_ms``
-    0 or no rungs turns it off."""
+    """The ladder's rungs, in order, and its budget per frame: at most ``solver_runs`` ADMM
+    runs (the rung budget: what a frame may cost does not depend on the machine's load), and
+    optionally a wall-time cap ``budget_ms`` for callers with a deadline. ``budget_ms`` 0 or
+    no rungs turns the ladder off."""
 
-    budget_ms: float = 300.0
+    solver_runs: int = 3
+    budget_ms: float = math.inf
     rungs: tuple[str, ...] = DEFAULT_RUNGS
 
     def __post_init__(self) -> None:
         if not self.budget_ms >= 0:  # NaN fails too; math.inf is no limit
             raise ValueError(f"retry budget must be >= 0 ms, got {self.budget_ms}")
+        if not (isinstance(self.solver_runs, int) and self.solver_runs >= 0):
+            raise ValueError(f"retry solver_runs must be an integer >= 0, got {self.solver_runs!r}")
         unknown = [r for r in self.rungs if r not in RUNGS]
         if unknown:
             raise ValueError(
@@ -196,14 +205,17 @@ class RetryOptions:
 
 @dataclasses.dataclass(frozen=True)
 class Attempt:
-    """One rung's try: how long it took, how many images it offered and whether a
-    confirmed code came of it; ``unconfirmed`` counts texts one decoder alone read."""
+    """One rung's try: how long it took, how many images it offered, whether a confirmed
+    code came of it and how (``confirmation``: ``"decoders"``, two decoders on one image, or
+    ``"images"``, the same text on two of the ladder's images); ``unconfirmed`` counts texts
+    one decoder alone read on one image."""
 
     rung: str
     ms: float
     images: int
     read: bool
     unconfirmed: int
+    confirmation: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -216,6 +228,7 @@ class RetryOutcome:
     it did not run (``skipped``) or stopped early (``stopped``)."""
 
     budget_ms: float
+    solver_runs: int = 0
     rung: str | None = None
     codes: list[Code] = dataclasses.field(default_factory=list)
     image: FloatArray | None = dataclasses.field(default=None, repr=False)
@@ -228,6 +241,7 @@ class RetryOutcome:
         return {
             "rung": self.rung,
             "budget_ms": self.budget_ms if math.isfinite(self.budget_ms) else None,
+            "solver_runs": self.solver_runs,
             "skipped": self.skipped,
             "stopped": self.stopped,
             "attempts": [a.to_dict() for a in self.attempts],
@@ -240,13 +254,13 @@ def readers(decoders: tuple[str, ...]) -> tuple[str, ...]:
     return tuple(n for n in READ_ORDER if n in names)
 
 
-def read_confirmed(image: FloatArray, names: tuple[str, ...]) -> tuple[list[Code], int]:
-    """Codes two decoders read on ``image`` (the others named in ``confirmed_by``), and how
-    many texts only one decoder read. Decoders run in ``names``' order; once one reads a
-    text the rest only confirm, and they stop at the first agreement."""
+def read_confirmed(image: FloatArray, names: tuple[str, ...]) -> tuple[list[Code], list[Code]]:
+    """Codes two decoders read on ``image`` (the others named in ``confirmed_by``), and the
+    codes only one decoder read. Decoders run in ``names``' order; once one reads a text the
+    rest only confirm, and they stop at the first agreement."""
     gray = np.ascontiguousarray(to_gray8(image))
     if gray.ndim != 2 or min(gray.shape) < 21:
-        return [], 0
+        return [], []
     readers_of: dict[str, set[str]] = {}
     first: dict[str, Code] = {}
     for name in names:
@@ -260,7 +274,8 @@ def read_confirmed(image: FloatArray, names: tuple[str, ...]) -> tuple[list[Code
         for t, r in readers_of.items()
         if len(r) >= 2
     ]
-    return confirmed, len(readers_of) - len(confirmed)
+    lone = [first[t] for t, r in readers_of.items() if len(r) < 2]
+    return confirmed, lone
 
 
 def climb(
@@ -286,30 +301,51 @@ def climb(
     def spent() -> float:
         return (time.perf_counter() - start) * 1e3
 
+    seen: dict[str, Code] = {}  # texts one decoder alone read, on an earlier image
     for rung_name in retry.rungs:
         rung = RUNGS[rung_name]
         t0 = time.perf_counter()
         images = unconfirmed = 0
         found: list[Code] = []
+        how = None
         candidates = rung.make(ctx)
         while True:
-            need = solver_ms if rung.solver else 0.0
-            if spent() + need > retry.budget_ms or spent() >= retry.budget_ms:
+            if rung.solver and out.solver_runs >= retry.solver_runs:
+                out.stopped = "solver-runs"  # the next rungs without a solver still run
+                break
+            if spent() + (solver_ms if rung.solver else 0.0) > retry.budget_ms or spent() >= retry.budget_ms:
                 out.stopped = "budget"
                 break
             candidate = next(candidates, None)
             if candidate is None:
                 break
             images += 1
+            out.solver_runs += rung.solver
             found, lone = read_confirmed(candidate.image, names)
-            unconfirmed += lone
+            how = "decoders" if found else None
+            again = [c for c in lone if c.text in seen]
+            if not found and again:
+                found, how = _confirmed_again(again, seen), "images"
+            seen.update((c.text, c) for c in lone if c.text not in seen)
+            unconfirmed += len(lone) - len(again)
             if found:
                 out.rung, out.codes = rung_name, found
                 out.image, out.distance_mm = candidate.image, candidate.distance_mm
                 break
         if images:
             ms = round((time.perf_counter() - t0) * 1e3, 3)
-            out.attempts.append(Attempt(rung_name, ms, images, bool(found), unconfirmed))
-        if found or out.stopped:
+            out.attempts.append(Attempt(rung_name, ms, images, bool(found), unconfirmed, how))
+        if found or out.stopped == "budget":
             break
+    if out.codes and out.stopped == "solver-runs":
+        out.stopped = None
     return out
+
+
+def _confirmed_again(codes: list[Code], seen: dict[str, Code]) -> list[Code]:
+    """Codes read by one decoder on this image and by one on an earlier image of the
+    ladder, with the earlier image's decoder among ``confirmed_by`` when it differs."""
+    return [
+        dataclasses.replace(c, confirmed_by=tuple(sorted({seen[c.text].decoder} - {c.decoder})))
+        for c in codes
+    ]

@@ -107,15 +107,21 @@ class RetryAttempt(_Record):
     images: int = Field(description="images the rung offered the decoders")
     read: bool = Field(description="whether two decoders agreed on a code in one of them")
     unconfirmed: int = Field(description="texts a single decoder read, not returned")
+    confirmation: str | None = Field(
+        None, description="decoders: two decoders on one image; images: the same text on two images"
+    )
 
 
 class Retry(_Record):
     """The retry ladder (pipeline.retry), present when the focused reconstruction read nothing."""
 
     rung: str | None = Field(description="the rung whose image gave the codes; null: none did")
-    budget_ms: float | None = Field(description="the ladder's wall-time budget; null: unlimited")
+    budget_ms: float | None = Field(description="the ladder's wall-time cap; null: none")
+    solver_runs: int = Field(description="ADMM runs the ladder made")
     skipped: str | None = Field(description="why the ladder did not run (noise-explained)")
-    stopped: str | None = Field(description="why it stopped before its last rung (budget)")
+    stopped: str | None = Field(
+        description="why it stopped before its last rung: budget (wall time) or solver-runs"
+    )
     attempts: list[RetryAttempt]
 
 

@@ -27,7 +27,7 @@ MISMATCHED = (
     {"name": "gaussian_noise", "snr_db": 20},
     {"name": "quantize", "bits": 8},
 )
-UNLIMITED = ScanOptions(retry=RetryOptions(budget_ms=math.inf))
+UNLIMITED = ScanOptions(retry=RetryOptions(solver_runs=99, budget_ms=math.inf))
 OFF = ScanOptions(retry=RetryOptions(budget_ms=0.0))
 
 
@@ -81,7 +81,19 @@ def test_the_budget_stops_the_ladder():
     )
     assert result.codes == [] and result.retry is not None
     assert result.retry.stopped == "budget" and result.retry.attempts == [] and result.retry.rung is None
-    assert record(result)["retry"]["budget_ms"] == 1e-6
+    assert record(result)["retry"]["budget_ms"] == 1e-6 and record(result)["retry"]["solver_runs"] == 0
+
+
+def test_the_solver_run_budget_leaves_the_rungs_without_a_solver():
+    payload, z, version, ecc, seed = LOST[0]
+    frame = mismatched(payload, z, version, ecc, seed)
+    result = scan(frame, CAM, ScanOptions(retry=RetryOptions(solver_runs=0)))
+    assert result.retry is not None and result.retry.solver_runs == 0
+    assert [a.rung for a in result.retry.attempts] == ["backprop", "contrast"]
+    assert result.retry.stopped == "solver-runs" and result.codes == []
+    # the default: three solver runs at most, the first of which reads this frame
+    default = scan(frame, CAM).retry
+    assert default is not None and default.rung == "tau" and default.solver_runs == 1
 
 
 def test_the_live_path_does_not_climb():
@@ -133,11 +145,12 @@ def symbol_image(payload: str, px: int = 6) -> np.ndarray:
 
 def test_a_code_one_decoder_alone_reads_is_not_returned():
     image = symbol_image("two readers")
-    codes, unconfirmed = read_confirmed(image, ("zbar", "opencv"))
-    assert [c.text for c in codes] == ["two readers"] and unconfirmed == 0
+    codes, lone = read_confirmed(image, ("zbar", "opencv"))
+    assert [c.text for c in codes] == ["two readers"] and lone == []
     assert codes[0].decoder == "zbar" and codes[0].confirmed_by == ("opencv",)
-    assert read_confirmed(image, ("zbar",)) == ([], 1)
-    assert read_confirmed(np.zeros((10, 10)), ("zbar", "opencv")) == ([], 0)
+    codes, lone = read_confirmed(image, ("zbar",))
+    assert codes == [] and [c.text for c in lone] == ["two readers"]
+    assert read_confirmed(np.zeros((10, 10)), ("zbar", "opencv")) == ([], [])
 
 
 @pytest.mark.parametrize(
