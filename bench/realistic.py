@@ -160,7 +160,7 @@ def run_condition(setup: Setup, noise: str, distances: list[int], seed: int) -> 
                         "admm_ok": payload in [c.text for c in result.codes],
                         "bp_ok": payload in [c.text for c in result.backprop_codes or []],
                         "scan_ms": result.timings_ms["total"] - result.timings_ms.get("decode_backprop", 0.0),
-                        "snr_db": result.quality["noise"]["snr_db"],
+                        "snr_db": result.quality.noise.to_dict()["snr_db"],
                         "noise_explained": result.focus.noise_explained,
                     }
                 )

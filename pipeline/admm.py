@@ -61,6 +61,10 @@ ComplexArray = npt.NDArray[np.complexfloating[Any, Any]]
 
 GOLDEN_STEP = (1.0 + math.sqrt(5.0)) / 2.0
 
+#: Why the solver stopped: both residuals below ``tol``, the iteration cap, or a value that
+#: stopped being finite (the last finite iterate is returned).
+ADMMStatus = Literal["converged", "max_iterations", "non_finite"]
+
 
 @dataclasses.dataclass(frozen=True)
 class ADMMParams:
@@ -101,7 +105,7 @@ class ADMMResult:
 
     x: FloatArray
     history: list[IterationStats]
-    status: Literal["converged", "max_iterations", "non_finite"]
+    status: ADMMStatus
     iterations: int
     state: dict[str, Any] = dataclasses.field(default_factory=dict, repr=False)
 
@@ -241,7 +245,7 @@ def _solve(
     kernels.prior_step(x, uw, w, zsum, thresh, rdtype.type(0))
 
     history: list[IterationStats] = []
-    status: Literal["converged", "max_iterations", "non_finite"] = "max_iterations"
+    status: ADMMStatus = "max_iterations"
     iterations = 0
     b_norm = math.sqrt(float(np.vdot(b, b).real)) or 1.0
     for _ in range(params.iterations):

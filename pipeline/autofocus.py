@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -49,8 +49,17 @@ import scipy.optimize
 
 from . import metrics as M
 from .backprop import BackPropagator
+from .depth import s_of_z, s_tolerance, z_of_s
 
 FloatArray = npt.NDArray[np.floating[Any]]
+
+#: How a focus was found: ``fast`` (coarse grid and Brent), ``fast-hint`` (the same near a
+#: live stream's previous distance), ``fast->sweep`` (the fast search fell back), ``sweep``;
+#: and, for frames no search ran on (pipeline.live), ``tracked`` and ``blank``.
+FocusStrategy = Literal["fast", "fast-hint", "fast->sweep", "sweep", "tracked", "blank"]
+#: Why a fast search fell back to the sweep: a flat coarse curve, a rival peak, or a peak on
+#: the range's bound.
+FocusFallback = Literal["flat", "ambiguous", "edge"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,9 +75,9 @@ class FocusResult:
     distances_mm: FloatArray
     scores: FloatArray
     planes_evaluated: int
-    strategy: str
+    strategy: FocusStrategy
     metric: str
-    fallback: str | None = None
+    fallback: FocusFallback | None = None
     noise_corrected: bool = False
     #: per base metric, the excess of the focused plane over noise alone (see noise_excess)
     signal_excess: dict[str, float] | None = None
@@ -144,13 +153,13 @@ class NoiseTrend(NoisePlanes):
         z_min, z_max = z_range_mm
         _check_range(z_min, z_max)
         self.d = reference.camera.mask_distance_mm
-        s = np.linspace(_s_of_z(self.d, z_max), _s_of_z(self.d, z_min), planes)
-        samples = [NoisePlanes.values(self, _z_of_s(self.d, float(si))) for si in s]
+        s = np.linspace(s_of_z(self.d, z_max), s_of_z(self.d, z_min), planes)
+        samples = [NoisePlanes.values(self, z_of_s(self.d, float(si))) for si in s]
         self.planes = planes
         self.fits = {b: np.polyfit(s, [v[b] for v in samples], min(degree, planes - 1)) for b in self.bases}
 
     def values(self, distance_mm: float) -> dict[str, float]:
-        s = float(_s_of_z(self.d, distance_mm))
+        s = s_of_z(self.d, distance_mm)
         return {b: float(np.polyval(fit, s)) for b, fit in self.fits.items()}
 
 
@@ -244,14 +253,6 @@ def sweep(
     )
 
 
-def _s_of_z(d: float, z: FloatArray | float) -> Any:
-    return (1.0 + d / np.asarray(z)) ** 2
-
-
-def _z_of_s(d: float, s: float) -> float:
-    return d / (math.sqrt(s) - 1.0)
-
-
 def _local_maxima(values: FloatArray) -> list[int]:
     n = len(values)
     return [
@@ -311,14 +312,14 @@ def _fast_in(
     d: float,
 ) -> FocusResult:
     z_min, z_max = z_range_mm
-    s_grid = np.linspace(_s_of_z(d, z_max), _s_of_z(d, z_min), max(coarse_planes, 3))
-    z_grid = np.array([_z_of_s(d, s) for s in s_grid])
+    s_grid = np.linspace(s_of_z(d, z_max), s_of_z(d, z_min), max(coarse_planes, 3))
+    z_grid = np.array([z_of_s(d, s) for s in s_grid])
     base = scorer.curve(z_grid)
     bounds = {b: (float(np.min(v)), float(np.max(v))) for b, v in base.items()}
     coarse = M.combine(metric, base, bounds)
     best = int(np.argmax(coarse))
 
-    def finish(z: float, fallback: str | None) -> FocusResult:
+    def finish(z: float, fallback: FocusFallback | None) -> FocusResult:
         scorer(z)  # an evaluated plane: cached
         zs, curves = scorer.evaluated()
         return FocusResult(
@@ -343,7 +344,7 @@ def _fast_in(
         return finish(float(z_grid[best]), "ambiguous")
 
     def objective(s: float) -> float:
-        z = _z_of_s(d, s)
+        z = z_of_s(d, s)
         values = scorer(z)
         return -float(M.combine(metric, {b: [values[b]] for b in values}, bounds)[0])
 
@@ -352,8 +353,7 @@ def _fast_in(
     s_lo = float(s_grid[max(best - 1, 0)])
     s_hi = float(s_grid[min(best + 1, len(s_grid) - 1)])
     s_best = float(s_grid[best])
-    # Relative precision in z maps to precision in s: ds/s = 2 (d/z) / (1 + d/z) dz/z.
-    xatol = tolerance * 2.0 * (math.sqrt(s_best) - 1.0) / math.sqrt(s_best) * s_best
+    xatol = s_tolerance(s_best, tolerance)
     opt = scipy.optimize.minimize_scalar(
         objective,
         bounds=(s_lo, s_hi),
@@ -362,7 +362,7 @@ def _fast_in(
     )
     s_found = float(opt.x)
     # Brent's returned point was evaluated; keep the best of it and the coarse peak.
-    z_found = _z_of_s(d, s_found)
+    z_found = z_of_s(d, s_found)
     if objective(s_found) > -coarse[best]:
         s_found, z_found = s_best, float(z_grid[best])
     at_bound = min(s_found - s_grid[0], s_grid[-1] - s_found) <= 2.0 * xatol

@@ -79,8 +79,8 @@ def measure_frame(
 
     result = scan(frame, camera, ScanOptions(z_range_mm=z_range_mm, keep_images=False, confirm=False))
     radius = camera.shadow_zone_radius_mm(result.distance_mm)
-    fit = result.quality.get("distance_refinement")
-    refined = bool(fit and fit["accepted"])
+    fit = result.quality.distance_refinement
+    refined = fit is not None and fit.accepted
     if not result.codes or not result.codes[0].corners:
         return FrameMeasurement(radius, None, result.binning, refined)
     shape = np.asarray(frame).shape

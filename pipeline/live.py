@@ -40,22 +40,25 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable, Mapping
-from typing import Any
+from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
 
 from . import metrics as M
 from .admm import reconstruct
-from .autofocus import FocusResult, PlaneScorer
+from .autofocus import FocusResult, FocusStrategy, PlaneScorer
 from .decode import Code, confirm, decode, to_gray8, zxing_available
 from .optics import CameraModel
 from .refine import Refinement, refine_distance
 from .scan import (
     WARM_START_TOLERANCE,
+    DistanceSource,
     FloatArray,
     PreparedFrame,
+    Quality,
     ScanOptions,
+    ScanPath,
     ScanResult,
     focus_prepared,
     prepare,
@@ -91,7 +94,7 @@ class Track:
 
     texts: frozenset[str]
     distance_mm: float
-    distance_source: str
+    distance_source: Literal["refined", "focus"]
     distance_sequence: int | None
     focus_distance_mm: float
     recon: FloatArray | None = dataclasses.field(default=None, repr=False, compare=False)
@@ -134,7 +137,7 @@ class Refined:
     confirmed: tuple[Code, ...] = ()
 
 
-def _no_search(options: ScanOptions, z: float, strategy: str) -> FocusResult:
+def _no_search(options: ScanOptions, z: float, strategy: FocusStrategy) -> FocusResult:
     """The focus record of a frame no search ran on (blank, or scanned at the track's plane)."""
     return FocusResult(
         distance_mm=z,
@@ -151,10 +154,10 @@ def _result(
     options: ScanOptions,
     sequence: int | None,
     focus: FocusResult,
-    path: str,
-    distance_source: str,
+    path: ScanPath,
+    distance_source: DistanceSource,
     codes: list[Code],
-    quality: dict[str, Any],
+    quality: Quality,
     recon: FloatArray | None = None,
     bp: FloatArray | None = None,
 ) -> ScanResult:
@@ -302,9 +305,9 @@ def _measured(
     options: ScanOptions,
     sequence: int | None,
     focus: FocusResult,
-    path: str,
+    path: Literal["bp", "full"],
     codes: list[Code],
-    quality: dict[str, Any],
+    quality: Quality,
     recon: FloatArray | None,
     bp: FloatArray | None,
 ) -> LiveScan:

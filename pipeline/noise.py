@@ -23,7 +23,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -40,16 +40,21 @@ FRINGE_MARGIN = 1.08
 MIN_NOISE_BINS = 256
 
 
+#: How the noise was estimated: from the spectrum beyond any fringe, from the finest Haar
+#: detail where no such band exists, or not at all (a frame too small for either).
+NoiseMethod = Literal["spectrum", "haar-mad", "none"]
+
+
 @dataclasses.dataclass(frozen=True)
 class NoiseEstimate:
     """``sigma``: noise standard deviation in the frame's units (ADU); ``fringe_rms``: RMS
     of the band-passed frame, noise included; ``snr_db``: fringe signal over noise;
-    ``method``: ``"spectrum"`` or ``"haar-mad"``; ``bins``: samples the estimate used."""
+    ``method``: :data:`NoiseMethod`; ``bins``: samples the estimate used."""
 
     sigma: float
     fringe_rms: float
     snr_db: float
-    method: str
+    method: NoiseMethod
     bins: int
 
     def to_dict(self) -> dict[str, Any]:
@@ -87,6 +92,7 @@ def estimate_noise(
     rms = fringe_rms(spectrum, shape)
     band = _noise_band(rows, cols, camera.pitch_mm, fringe_limit(camera, shape))
     count = int(np.count_nonzero(band))
+    method: NoiseMethod
     if count >= MIN_NOISE_BINS:
         power = np.abs(spectrum[band].astype(np.complex128)) ** 2
         sigma = math.sqrt(float(np.median(power)) / (n * math.log(2.0)))

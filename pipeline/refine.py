@@ -43,7 +43,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any
+from typing import Any, Literal
 
 import cv2
 import numpy as np
@@ -52,6 +52,7 @@ import scipy.fft
 import scipy.optimize
 
 from .decode import Code, decode_zxing, to_gray8, zxing_available
+from .depth import s_of_z, s_tolerance, z_of_s
 from .operators import ifft, irfft, rfft2
 from .optics import CameraModel, transfer_function
 from .qrgrid import locate
@@ -67,6 +68,10 @@ SCALE_STEP = 0.004
 #: Smallest code region (pixels) worth fitting.
 MIN_CODE_PIXELS = 64
 
+#: What the fit took as the code's object: its module grid located in the reconstruction
+#: ("modules"), or the reconstruction's pixels thresholded where no grid was found ("pixels").
+FitObject = Literal["modules", "pixels"]
+
 
 @dataclasses.dataclass(frozen=True)
 class Refinement:
@@ -80,7 +85,7 @@ class Refinement:
     evaluations: int
     correlation: float
     accepted: bool = True
-    object: str = "modules"
+    object: FitObject = "modules"
     object_scale: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
@@ -106,7 +111,7 @@ def _version(reconstruction: FloatArray, code: Code) -> int | None:
     return None
 
 
-def code_object(reconstruction: FloatArray, code: Code) -> tuple[list[FloatArray], str] | None:
+def code_object(reconstruction: FloatArray, code: Code) -> tuple[list[FloatArray], FitObject] | None:
     """The decoded code as objects to fit, in the reconstruction's orientation, and how they
     were made: ``"modules"``, its module grid located in the reconstruction
     (pipeline.qrgrid), drawn with area integration, with the derivative of that drawing with
@@ -223,7 +228,7 @@ def refine_distance(
     def negative_fit(s: float) -> float:
         nonlocal evaluations
         evaluations += 1
-        z = d / (math.sqrt(s) - 1.0)
+        z = z_of_s(d, s)
         g = transfer_function(wide, z, padded, dtype=np.float32, include_dc=False)
         for k, spectrum in enumerate(spectra):
             m = models[k]
@@ -232,12 +237,8 @@ def refine_distance(
         fit, scales[s] = _best_fit(models, b, b_norm2)
         return -fit
 
-    def s_of(z: float) -> float:
-        return (1.0 + d / z) ** 2
-
-    s0 = s_of(start_mm)
-    xatol = tolerance * 2.0 * (math.sqrt(s0) - 1.0) / math.sqrt(s0) * s0
-    s_lo, s_hi = s_of(start_mm * (1.0 + span)), s_of(start_mm * (1.0 - span))
+    xatol = s_tolerance(s_of_z(d, start_mm), tolerance)
+    s_lo, s_hi = s_of_z(d, start_mm * (1.0 + span)), s_of_z(d, start_mm * (1.0 - span))
     opt = scipy.optimize.minimize_scalar(
         negative_fit,
         bounds=(s_lo, s_hi),
@@ -249,7 +250,7 @@ def refine_distance(
         return None
     interior = min(float(opt.x) - s_lo, s_hi - float(opt.x)) > 2.0 * xatol
     return Refinement(
-        d / (math.sqrt(float(opt.x)) - 1.0),
+        z_of_s(d, float(opt.x)),
         start_mm,
         evaluations,
         math.sqrt(fit),

@@ -23,15 +23,23 @@ import scipy.fft
 from threadpoolctl import ThreadpoolController
 
 from . import kernels
-from .admm import ADMMParams, ADMMResult, normalise_spectrum, reconstruct
+from .admm import ADMMParams, ADMMResult, ADMMStatus, normalise_spectrum, reconstruct
 from .autofocus import FocusResult, NoisePlanes, NoiseTrend, autofocus, excess_over_noise
 from .backprop import BackPropagator
 from .decode import DEFAULT_ORDER, Code, check_decoders, confirm, decode, to_gray8
 from .noise import NoiseEstimate, estimate_noise, noise_frame
 from .optics import CameraModel
-from .refine import refine_distance
+from .refine import Refinement, refine_distance
 
 FloatArray = npt.NDArray[np.floating[Any]]
+
+#: Where a result's ``distance_mm`` comes from: "refined" (this frame's shadow fit), "focus"
+#: (this frame's focus search), "tracked" (an earlier frame's measurement of the same code, in
+#: a live stream) or "none" (a blank frame: no measurement).
+DistanceSource = Literal["refined", "focus", "tracked", "none"]
+#: How a frame was scanned: "full" (:func:`scan`, and the live stream's full path) or one of
+#: the live stream's cheaper paths (pipeline.live).
+ScanPath = Literal["full", "blank", "tracked", "bp"]
 
 
 #: Relative change of distance within which a previous reconstruction warm-starts ADMM.
@@ -92,33 +100,66 @@ class ScanOptions:
         check_decoders(self.decoders)
 
 
+@dataclasses.dataclass(frozen=True)
+class Quality:
+    """How far a scan's result can be trusted: the frame's noise estimate, the solver's
+    stopping reason and its last iteration's statistics (``None`` where ADMM did not run),
+    the ``tau`` it ran with and whether it was warm-started, the frame's fringe RMS, and the
+    shadow fit of the decoded code (``None`` when none ran or it found no object)."""
+
+    noise: NoiseEstimate
+    admm_status: ADMMStatus | None
+    admm_iterations: int
+    tau: float
+    warm_start: bool
+    objective: float | None
+    primal_residual: float | None
+    dual_residual: float | None
+    fringe_rms: float
+    distance_refinement: Refinement | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """The record's ``quality`` (service.schema.Quality)."""
+        return {
+            "noise": self.noise.to_dict(),
+            "admm_status": self.admm_status,
+            "admm_iterations": self.admm_iterations,
+            "tau": self.tau,
+            "warm_start": self.warm_start,
+            "objective": self.objective,
+            "primal_residual": self.primal_residual,
+            "dual_residual": self.dual_residual,
+            "fringe_rms": self.fringe_rms,
+            "distance_refinement": None
+            if self.distance_refinement is None
+            else self.distance_refinement.to_dict(),
+        }
+
+
 @dataclasses.dataclass
 class ScanResult:
     """What a scan found in one frame.
 
     ``distance_mm`` is the distance refined by fitting the decoded code's shadow
-    (``quality["distance_refinement"]``) or, without a code, the focus search's
+    (``quality.distance_refinement``, when accepted) or the focus search's
     (``focus.distance_mm``); ``codes`` the decoded QR codes (corners in the
-    coordinates of ``reconstruction``); ``quality`` numbers describing the focus and the
-    solver; ``timings_ms`` per stage. Images are kept for previews unless disabled.
+    coordinates of ``reconstruction``); ``quality`` the noise, the solver and the shadow fit;
+    ``timings_ms`` per stage. Images are kept for previews unless disabled.
     """
 
     sequence: int | None
     distance_mm: float
     codes: list[Code]
     focus: FocusResult
-    quality: dict[str, Any]
+    quality: Quality
     timings_ms: dict[str, float]
     binning: int
     window: tuple[int, int, int, int] = (0, 0, 0, 0)  # (row, col, rows, cols) scanned, binned pixels
     backprop_codes: list[Code] | None = None
     backprop: FloatArray | None = dataclasses.field(default=None, repr=False)
     reconstruction: FloatArray | None = dataclasses.field(default=None, repr=False)
-    #: where ``distance_mm`` comes from: "refined" (this frame's shadow fit), "focus" (this
-    #: frame's focus search) or "tracked" (carried from an earlier frame of a live stream)
-    distance_source: str = "focus"
-    #: how a live scan found its result ("full" for :func:`scan`; see pipeline.live)
-    path: str = "full"
+    distance_source: DistanceSource = "focus"
+    path: ScanPath = "full"
 
     def to_dict(self, include_curve: bool = True) -> dict[str, Any]:
         focus = self.focus.to_dict()
@@ -131,7 +172,7 @@ class ScanResult:
             "path": self.path,
             "codes": [c.to_dict() for c in self.codes],
             "focus": focus,
-            "quality": self.quality,
+            "quality": self.quality.to_dict(),
             "binning": self.binning,
             "window": list(self.window),
             "timings_ms": self.timings_ms,
@@ -403,8 +444,7 @@ def _scan(
         bp_codes = decode(bp_image, options.decoders)
         prep.timer.lap("decode_backprop")
 
-    quality = solver_quality(prep, result, admm, warm is not None, spectrum[1])
-    quality["distance_refinement"] = None if refinement is None else refinement.to_dict()
+    quality = solver_quality(prep, result, admm, warm is not None, spectrum[1], refinement)
     return ScanResult(
         sequence=sequence,
         distance_mm=z,
@@ -422,19 +462,25 @@ def _scan(
 
 
 def solver_quality(
-    prep: PreparedFrame, result: ADMMResult | None, admm: ADMMParams, warm: bool, fringe_rms: float
-) -> dict[str, Any]:
-    """The ``quality`` record of a scan: noise estimate and the solver's last iteration."""
+    prep: PreparedFrame,
+    result: ADMMResult | None,
+    admm: ADMMParams,
+    warm: bool,
+    fringe_rms: float,
+    refinement: Refinement | None = None,
+) -> Quality:
+    """The :class:`Quality` of a scan: noise estimate, the solver's last iteration (``result``
+    ``None``: ADMM did not run) and the shadow fit."""
     last = None if result is None or not result.history else result.history[-1]
-    return {
-        "noise": prep.noise.to_dict(),
-        "admm_status": None if result is None else result.status,
-        "admm_iterations": 0 if result is None else result.iterations,
-        "tau": admm.tau,
-        "warm_start": warm,
-        "objective": None if last is None else last.objective,
-        "primal_residual": None if last is None else last.primal_residual,
-        "dual_residual": None if last is None else last.dual_residual,
-        "fringe_rms": fringe_rms,
-        "distance_refinement": None,
-    }
+    return Quality(
+        noise=prep.noise,
+        admm_status=None if result is None else result.status,
+        admm_iterations=0 if result is None else result.iterations,
+        tau=admm.tau,
+        warm_start=warm,
+        objective=None if last is None else last.objective,
+        primal_residual=None if last is None else last.primal_residual,
+        dual_residual=None if last is None else last.dual_residual,
+        fringe_rms=fringe_rms,
+        distance_refinement=refinement,
+    )

@@ -594,7 +594,7 @@ class Worker:
         body["live"] = {
             "path": result.path,
             "focus_hint_mm": None if track is None else track.focus_distance_mm,
-            "warm_start": result.quality.get("warm_start", False),
+            "warm_start": result.quality.warm_start,
         }
         if job.stack is not None:
             body["live"].update(job.stack.to_dict())

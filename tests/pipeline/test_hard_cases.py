@@ -61,7 +61,7 @@ def _finite_result(result) -> None:
     assert math.isfinite(result.distance_mm)
     assert np.all(np.isfinite(result.focus.scores))
     assert result.reconstruction is not None and np.all(np.isfinite(result.reconstruction))
-    for value in result.quality.values():
+    for value in result.quality.to_dict().values():
         if isinstance(value, float):
             assert math.isfinite(value)
 
@@ -208,7 +208,7 @@ def test_warm_start_from_a_wrong_distance():
     frame = qr_frame(250.0, 3, "M", "warm")
     wrong = reconstruct(frame, CAM, 330.0).x
     result = scan(frame, CAM, x0=wrong)
-    assert result.quality["warm_start"] is True
+    assert result.quality.warm_start is True
     assert [c.text for c in result.codes] == ["warm"]
 
 

@@ -97,7 +97,7 @@ def test_tracked_results_carry_the_refined_distance(live_run):
         # first frame, to the full scan's precision
         assert abs(r.distance_mm - z_true) / z_true < (0.05 if r.distance_source == "focus" else 0.01)
     tracked = [live.result for live, _ in results if live.result.path == "tracked"]
-    assert tracked and all(r.quality["admm_iterations"] <= LiveOptions().tracked_iterations for r in tracked)
+    assert tracked and all(r.quality.admm_iterations <= LiveOptions().tracked_iterations for r in tracked)
 
 
 def test_the_moved_code_is_refocused_not_carried(live_run):

@@ -57,5 +57,6 @@ def test_scan_reports_the_noise_level():
         qr_scene("NOISE", 250.0, 3, "M", 200.0, "paper-sim", [{"name": "gaussian_noise", "snr_db": 15}], 4)
     )
     quality = scan(frame, CAM, ScanOptions(keep_images=False, confirm=False)).quality
-    assert quality["noise"]["method"] == "spectrum"
-    assert quality["noise"]["snr_db"] == pytest.approx(15.0, abs=1.5)
+    assert quality.noise.method == "spectrum"
+    assert quality.noise.snr_db == pytest.approx(15.0, abs=1.5)
+    assert quality.to_dict()["noise"] == quality.noise.to_dict()

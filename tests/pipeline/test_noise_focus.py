@@ -86,13 +86,13 @@ def test_scan_reports_focus_excess_and_scales_tau_with_the_signal_share():
     dim = scan(low_light_frame(3, 250.0, photons=5e4), CAM, ScanOptions(keep_images=False, confirm=False))
     assert not bright.focus.noise_corrected and dim.focus.noise_corrected
     assert bright.focus.noise_explained is False and dim.focus.noise_explained is False
-    assert dim.quality["tau"] < bright.quality["tau"] <= 0.3
+    assert dim.quality.tau < bright.quality.tau <= 0.3
     fixed = scan(
         low_light_frame(3, 250.0, photons=5e4),
         CAM,
         ScanOptions(keep_images=False, confirm=False, noise_scaled_tau=False),
     )
-    assert fixed.quality["tau"] == 0.3
+    assert fixed.quality.tau == 0.3
 
 
 def test_signal_share():

@@ -35,10 +35,10 @@ def test_the_shadow_fit_removes_most_of_the_focus_search_bias():
             version * 1000 + z + 7,
         )
         result = scan(render(scene)[0], TRUE_D, ScanOptions(confirm=False))
-        assert result.codes and result.quality["distance_refinement"] is not None
-        refinement = result.quality["distance_refinement"]
-        assert refinement["start_mm"] == result.focus.distance_mm
-        assert refinement["object"] == "modules" and abs(refinement["object_scale"]) <= MAX_SCALE_CHANGE
+        refinement = result.quality.distance_refinement
+        assert result.codes and refinement is not None
+        assert refinement.start_mm == result.focus.distance_mm
+        assert refinement.object == "modules" and abs(refinement.object_scale) <= MAX_SCALE_CHANGE
         focus.append(abs(result.focus.distance_mm - z) / z)
         refined.append(abs(result.distance_mm - z) / z)
     # measured: focus 7.2, 4.4, 3.9, 5.3 %; refined 1.5, 1.7, 0.5, 0.1 %
@@ -67,7 +67,7 @@ def test_without_refinement_the_distance_is_the_focus_searchs():
     scene = qr_scene("PLAIN", 250.0, 2, "M", 200.0, "paper-sim", EFFECTS[-2:], 3)
     result = scan(render(scene)[0], PRESETS["paper-sim"], ScanOptions(confirm=False, refine_distance=False))
     assert result.codes and result.distance_mm == result.focus.distance_mm
-    assert result.quality["distance_refinement"] is None
+    assert result.quality.distance_refinement is None
 
 
 def test_code_object_needs_corners_and_area():

@@ -33,6 +33,35 @@ def test_sweep_option_and_backprop_decoding():
     assert [c["text"] for c in result.to_dict()["backprop_codes"]] == ["bp too"]
 
 
+def test_the_typed_result_is_the_declared_record():
+    """ScanResult carries typed parts (Quality, Refinement, NoiseEstimate, FocusResult);
+    to_dict flattens them into the record service.schema declares, field for field, and the
+    pipeline's fixed sets of strings are the schema's."""
+    import typing
+
+    from pipeline.live import LiveOptions, scan_live
+    from pipeline.refine import Refinement
+    from pipeline.scan import DistanceSource, Quality, ScanPath
+    from service import schema
+
+    result = scan(qr_frame(250.0, 2, "M", "typed"), CAM, ScanOptions(confirm=False))
+    assert isinstance(result.quality, Quality)
+    fit = result.quality.distance_refinement
+    assert isinstance(fit, Refinement) and fit.accepted and result.distance_source == "refined"
+    assert result.distance_mm == fit.distance_mm
+    record = result.to_dict()
+    assert record["quality"]["distance_refinement"] == fit.to_dict()
+    assert record["quality"]["noise"] == result.quality.noise.to_dict()
+    assert list(record["quality"]) == list(schema.Quality.model_fields)
+    record.pop("sequence")  # the frame's, which the service and the CLI publish elsewhere
+    schema.ScanRecord.model_validate(record)
+    live = scan_live(qr_frame(250.0, 2, "M", "typed"), CAM, ScanOptions(), LiveOptions(), None, True)
+    assert live.result.quality.distance_refinement is None and live.result.distance_source == "focus"
+    schema.ScanRecord.model_validate({k: v for k, v in live.result.to_dict().items() if k != "sequence"})
+    assert set(typing.get_args(DistanceSource)) == set(typing.get_args(schema.DistanceSource))
+    assert set(typing.get_args(ScanPath)) == set(typing.get_args(schema.LivePath))
+
+
 DEGENERATE = {
     "zeros": np.zeros((512, 512)),
     "constant": np.full((512, 512), 1000.0),
