@@ -194,6 +194,18 @@ def block_mean(src: Any, factor: int, out: Any) -> None:
 
 
 @_jit
+def cross_spectrum(frame: Any, obj: Any, weights: Any, out: Any) -> None:
+    """``out = Re(conj(frame) obj) * weights[column]`` over a half spectrum, in one pass (the
+    shadow fit's products with the frame, :class:`pipeline.refine.ShadowFit`)."""
+    rows, cols = out.shape
+    for i in range(rows):
+        for j in range(cols):
+            f = frame[i, j]
+            o = obj[i, j]
+            out[i, j] = (f.real * o.real + f.imag * o.imag) * weights[j]
+
+
+@_jit
 def nuclear_norm(m: Any) -> float:
     """Sum of the singular values of a float64 matrix, from the eigenvalues of its smaller
     Gram matrix (``sigma_i = sqrt(lambda_i(M M^T))``). Compiled so that LAPACK runs without
@@ -222,6 +234,8 @@ def warm_up() -> None:
         difference_adjoint(stack, x)
         gradient_statistics(x, 1, np.zeros((1, 1)))
     nuclear_norm(np.eye(2))
+    half = np.zeros((2, 2), dtype=np.complex64)
+    cross_spectrum(half, half, np.zeros(2, np.float32), np.zeros((2, 2), np.float32))
     for dtype in (np.uint8, np.uint16, np.float32, np.float64):
         for writeable in (True, False):  # drivers hand frames over read-only
             src = np.zeros((2, 2), dtype=dtype)

@@ -219,8 +219,9 @@ def refine_job(
             image = np.rot90(
                 reconstruct(data, cam, z, prep.admm_params(options), spectrum=prep.normalised).x, 2
             )
-        fit = refine_distance(data, cam, image, codes[0], z) if options.refine_distance else None
-        checked = tuple(confirm(to_gray8(image), codes, options.decoders)) if options.confirm else ()
+        gray = to_gray8(image)
+        fit = refine_distance(data, cam, image, codes[0], z, gray=gray) if options.refine_distance else None
+        checked = tuple(confirm(gray, codes, options.decoders)) if options.confirm else ()
         return Refined(fit, np.rot90(image, 2), checked)
 
     return run

@@ -286,6 +286,37 @@ def diffraction_contrast(
     return np.interp(flat, table_x, table).reshape(np.shape(rho2))
 
 
+@dataclasses.dataclass(frozen=True)
+class TransferFactors:
+    """The transfer function's fringe part as its factors: ``G = 1/2 Re(cy cx) * contrast``,
+    an outer product of two 1-D chirp spectra (``cy`` over the rows, ``cx`` over the half
+    spectrum's columns) times the band's fringe contrast (``None`` without a band). A sum
+    ``sum(A * G)`` over the half spectrum is then two matrix-vector products, without ``G``."""
+
+    cy: npt.NDArray[np.complex128]
+    cx: npt.NDArray[np.complex128]
+    contrast: npt.NDArray[np.float32] | None
+
+
+def transfer_factors(
+    camera: CameraModel, distance_mm: float, shape: tuple[int, int] | None = None, *, diffraction: bool = True
+) -> TransferFactors:
+    """The factors of :func:`transfer_function`'s fringe part (``include_dc=False``)."""
+    rows, cols = camera.shape if shape is None else shape
+    a = camera.shadow_zone_radius_mm(distance_mm)
+    cy = chirp_spectrum_1d(rows, camera.pitch_mm, a)
+    cx = chirp_spectrum_1d(cols, camera.pitch_mm, a)[: cols // 2 + 1]
+    contrast = None
+    if diffraction and camera.wavelength_band_nm is not None:
+        # a camera with an illumination band: the shadow's fringes lose contrast with
+        # frequency as the mask diffracts (see diffraction_contrast)
+        length = camera.mask_distance_mm * camera.magnification(distance_mm)
+        contrast = _contrast_on_grid(
+            rows, cols, camera.pitch_mm, camera.wavelength_band_nm, camera.wavelength_step_nm, length
+        )
+    return TransferFactors(cy, cx, contrast)
+
+
 def transfer_function(
     camera: CameraModel,
     distance_mm: float,
@@ -305,20 +336,13 @@ def transfer_function(
     ``1/2 Re(C_y C_x)``, of peak magnitude about ``r1'^2 / (2 p^2)``.
     """
     rows, cols = camera.shape if shape is None else shape
-    a = camera.shadow_zone_radius_mm(distance_mm)
-    cy = chirp_spectrum_1d(rows, camera.pitch_mm, a)
-    cx = chirp_spectrum_1d(cols, camera.pitch_mm, a)[: cols // 2 + 1]
+    f = transfer_factors(camera, distance_mm, (rows, cols), diffraction=diffraction)
     # Re(cy cx) = Re cy Re cx - Im cy Im cx, as two real outer products in the target dtype.
-    g = np.multiply.outer(cy.real.astype(dtype), cx.real.astype(dtype))
-    g -= np.multiply.outer(cy.imag.astype(dtype), cx.imag.astype(dtype))
+    g = np.multiply.outer(f.cy.real.astype(dtype), f.cx.real.astype(dtype))
+    g -= np.multiply.outer(f.cy.imag.astype(dtype), f.cx.imag.astype(dtype))
     g *= 0.5
-    if diffraction and camera.wavelength_band_nm is not None:
-        # a camera with an illumination band: the shadow's fringes lose contrast with
-        # frequency as the mask diffracts (see diffraction_contrast)
-        length = camera.mask_distance_mm * camera.magnification(distance_mm)
-        g *= _contrast_on_grid(
-            rows, cols, camera.pitch_mm, camera.wavelength_band_nm, camera.wavelength_step_nm, length
-        ).astype(g.dtype, copy=False)
+    if f.contrast is not None:
+        g *= f.contrast.astype(g.dtype, copy=False)
     if include_dc:
         g[0, 0] += 0.5 * rows * cols
     return g

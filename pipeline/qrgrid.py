@@ -185,7 +185,8 @@ class ModuleGrid:
             borderMode=cv2.BORDER_CONSTANT,
             borderValue=0.0,
         )
-        out[y0:y1, x0:x1] = fine.reshape(y1 - y0, s, x1 - x0, s).mean(axis=(1, 3))
+        # the mean of each s x s block (OpenCV's area resampling at an integer factor)
+        out[y0:y1, x0:x1] = cv2.resize(fine, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
         return out
 
 

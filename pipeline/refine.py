@@ -51,9 +51,10 @@ import numpy.typing as npt
 import scipy.fft
 import scipy.optimize
 
+from . import kernels
 from .decode import Code, decode_zxing, to_gray8, zxing_available
 from .operators import ifft, irfft, rfft2
-from .optics import CameraModel, transfer_function
+from .optics import CameraModel, transfer_factors, transfer_function
 from .qrgrid import locate
 
 FloatArray = npt.NDArray[np.floating[Any]]
@@ -95,37 +96,43 @@ class Refinement:
         }
 
 
-def _version(reconstruction: FloatArray, code: Code) -> int | None:
-    """The code's QR version: the decoder's, or zxing-cpp's reading of the same image (a
-    fraction of a millisecond, against resampling the image for every candidate version)."""
+def _version(reconstruction: FloatArray, code: Code, gray: npt.NDArray[np.uint8] | None = None) -> int | None:
+    """The code's QR version: the decoder's, or zxing-cpp's reading of the same image
+    (``gray``, its 8-bit form, where the caller has it), which is cheaper than resampling the
+    image for every candidate version."""
     if code.version is not None or not zxing_available():
         return code.version
-    for other in decode_zxing(to_gray8(reconstruction)):
+    for other in decode_zxing(to_gray8(reconstruction) if gray is None else gray):
         if other.text == code.text:
             return other.version
     return None
 
 
-def code_object(reconstruction: FloatArray, code: Code) -> tuple[list[FloatArray], str] | None:
+def code_object(
+    reconstruction: FloatArray, code: Code, gray: npt.NDArray[np.uint8] | None = None
+) -> tuple[list[FloatArray], str] | None:
     """The decoded code as objects to fit, in the reconstruction's orientation, and how they
     were made: ``"modules"``, its module grid located in the reconstruction
     (pipeline.qrgrid), drawn with area integration, with the derivative of that drawing with
     respect to the grid's scale about its centre; ``"pixels"``, where no grid is found, the
     reconstruction's pixels thresholded (:func:`pixel_object`) and no derivative. ``None``
     without corners or area."""
-    grid = locate(reconstruction, code.corners, version=_version(reconstruction, code))
+    grid = locate(reconstruction, code.corners, version=_version(reconstruction, code, gray))
     if grid is not None:
         h = SCALE_STEP
         shape = reconstruction.shape
         drawn = grid.render(shape)
         slope = (grid.scaled(1.0 + h).render(shape) - grid.scaled(1.0 - h).render(shape)) / np.float32(2 * h)
         return [drawn, slope], "modules"
-    obj = pixel_object(reconstruction, code)
+    obj = pixel_object(reconstruction, code, gray=gray)
     return None if obj is None else ([obj], "pixels")
 
 
 def pixel_object(
-    reconstruction: FloatArray, code: Code, expand: float = QUIET_ZONE_EXPAND
+    reconstruction: FloatArray,
+    code: Code,
+    expand: float = QUIET_ZONE_EXPAND,
+    gray: npt.NDArray[np.uint8] | None = None,
 ) -> FloatArray | None:
     """The reconstruction inside the decoder's corners widened by ``expand`` (to take in the
     quiet zone) binarised by Otsu's threshold (1 bright, 0 dark), dark outside; ``None``
@@ -142,21 +149,20 @@ def pixel_object(
     inside = mask > 0
     if np.count_nonzero(inside) < MIN_CODE_PIXELS:
         return None
-    gray = to_gray8(np.asarray(reconstruction))
+    if gray is None:
+        gray = to_gray8(np.asarray(reconstruction))
     threshold, _ = cv2.threshold(gray[inside].reshape(-1, 1), 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
     return ((gray > threshold) & inside).astype(np.float32)
 
 
-def _best_fit(models: FloatArray, b: FloatArray, b_norm2: float) -> tuple[float, float]:
+def _best_fit(gram: FloatArray, y: FloatArray, b_norm2: float) -> tuple[float, float]:
     """Largest normalised correlation of ``b`` with ``m0 + a m1`` (``|a| <= MAX_SCALE_CHANGE``;
-    just ``m0`` when ``models`` has one row), and that ``a``: the least-squares projection of
-    ``b`` on the models' span, or the bound where the free optimum lies beyond it."""
-    m0 = models[0]
-    if models.shape[0] == 1:
-        den = float(m0 @ m0)
-        return ((float(b @ m0) ** 2 / (den * b_norm2)) if den > 0 else 0.0), 0.0
-    gram = models @ models.T
-    y = models @ b
+    just ``m0`` when there is one model), and that ``a``, from the models' Gram matrix and
+    their products with ``b`` (``y``): the least-squares projection of ``b`` on the models'
+    span, or the bound where the free optimum lies beyond it."""
+    if gram.shape[0] == 1:
+        den = float(gram[0, 0])
+        return ((float(y[0]) ** 2 / (den * b_norm2)) if den > 0 else 0.0), 0.0
     try:
         coef = np.linalg.solve(gram, y)
     except np.linalg.LinAlgError:
@@ -165,9 +171,9 @@ def _best_fit(models: FloatArray, b: FloatArray, b_norm2: float) -> tuple[float,
     if abs(a) <= MAX_SCALE_CHANGE and math.isfinite(float(coef @ y)):
         return float(coef @ y) / b_norm2, a
     a = math.copysign(MAX_SCALE_CHANGE, a) if math.isfinite(a) else 0.0
-    m = m0 + a * models[1]
-    den = float(m @ m)
-    return ((float(b @ m) ** 2 / (den * b_norm2)) if den > 0 else 0.0), a
+    num = float(y[0] + a * y[1])
+    den = float(gram[0, 0] + 2.0 * a * gram[0, 1] + a * a * gram[1, 1])
+    return ((num**2 / (den * b_norm2)) if den > 0 else 0.0), a
 
 
 def refine_distance(
@@ -179,58 +185,26 @@ def refine_distance(
     span: float = 0.12,
     tolerance: float = 2e-4,
     max_evaluations: int = 20,
+    gray: npt.NDArray[np.uint8] | None = None,
 ) -> Refinement | None:
     """Refine ``start_mm`` by fitting the shadow of ``code``'s pattern to ``frame``.
 
     ``reconstruction`` is the image the code was decoded from, in display orientation (the
     scan's, rotated by 180 degrees from the sensor); ``camera`` has the frame's pitch and
-    shape. ``None`` when the code gives no object to fit.
+    shape; ``gray``, where the caller has it, the 8-bit image the decoders read. ``None`` when
+    the code gives no object to fit.
     """
-    made = code_object(reconstruction, code)
+    made = code_object(reconstruction, code, gray)
     if made is None:
         return None
     objects, kind = made
-    rows, cols = frame.shape
-    # at least twice the frame, of a size the FFT factors well: the DFM's binned 409 x 614
-    # would pad to 818 x 1228 (primes 409 and 307), an inverse FFT 4.5x slower than 864 x 1250
-    padded = (scipy.fft.next_fast_len(2 * rows, real=True), scipy.fft.next_fast_len(2 * cols, real=True))
-    r0, c0 = rows // 2, cols // 2
-    spectra = []
-    for obj in objects:
-        canvas = np.zeros(padded, dtype=np.float32)
-        canvas[r0 : r0 + rows, c0 : c0 + cols] = np.rot90(obj, 2)  # back to the sensor's orientation
-        spectra.append(rfft2(canvas))
-    wide = camera.with_shape(padded)
-    b = np.asarray(frame, dtype=np.float64).ravel()
+    b = np.asarray(frame, dtype=np.float64)
     b = b - b.mean()
-    b_norm2 = float(b @ b)
+    b_norm2 = float(np.vdot(b, b))
     if not b_norm2 > 0:
         return None  # a flat frame: no shadow to fit
+    fit = ShadowFit(b, camera, objects)
     d = camera.mask_distance_mm
-    evaluations = 0
-    scales: dict[float, float] = {}
-
-    product = np.empty_like(spectra[0])
-    models = np.empty((len(spectra), rows * cols))
-
-    def model(spectrum: Any, g: Any) -> FloatArray:
-        """crop(irfft2(spectrum g)): the inverse along the columns in full, then along the
-        rows only for the frame's rows (three quarters of a full inverse transform)."""
-        np.multiply(spectrum, g, out=product)
-        half = ifft(product, axis=0, overwrite=True)[r0 : r0 + rows]
-        return irfft(half, n=padded[1], axis=1)[:, c0 : c0 + cols]
-
-    def negative_fit(s: float) -> float:
-        nonlocal evaluations
-        evaluations += 1
-        z = d / (math.sqrt(s) - 1.0)
-        g = transfer_function(wide, z, padded, dtype=np.float32, include_dc=False)
-        for k, spectrum in enumerate(spectra):
-            m = models[k]
-            m[:] = model(spectrum, g).ravel()
-            m -= m.mean()
-        fit, scales[s] = _best_fit(models, b, b_norm2)
-        return -fit
 
     def s_of(z: float) -> float:
         return (1.0 + d / z) ** 2
@@ -238,22 +212,126 @@ def refine_distance(
     s0 = s_of(start_mm)
     xatol = tolerance * 2.0 * (math.sqrt(s0) - 1.0) / math.sqrt(s0) * s0
     s_lo, s_hi = s_of(start_mm * (1.0 + span)), s_of(start_mm * (1.0 - span))
+    # The models' energies change slowly and smoothly across the span (about 0.1 % for 1 %
+    # in z), their products with the frame sharply; but the fit's peak is broad enough that
+    # the energies' slope moves it, so the Gram matrix is interpolated (quadratic in s, from
+    # the span's ends and its start), not frozen.
+    nodes = (s_lo, s0, s_hi)
+    grams = [fit.gram(node).copy() for node in nodes]
+    evaluations = len(nodes)
+
+    def gram_at(s: float) -> FloatArray:
+        out = np.zeros_like(grams[0])
+        for i, (node, g) in enumerate(zip(nodes, grams, strict=True)):
+            weight = 1.0
+            for j, other in enumerate(nodes):
+                if j != i:
+                    weight *= (s - other) / (node - other)
+            out += weight * g
+        return out
+
+    scales: dict[float, float] = {}
+
+    def negative_fit(s: float) -> float:
+        nonlocal evaluations
+        evaluations += 1
+        value, scales[s] = _best_fit(gram_at(s), fit.products(s), b_norm2)
+        return -value
+
     opt = scipy.optimize.minimize_scalar(
         negative_fit,
         bounds=(s_lo, s_hi),
         method="bounded",
         options={"xatol": xatol, "maxiter": max_evaluations},
     )
-    fit = -float(opt.fun)
-    if not (math.isfinite(fit) and fit > 0):
+    s_best = float(opt.x)
+    value = -float(opt.fun)
+    scale = scales.get(s_best, 0.0)
+    if not (math.isfinite(value) and value > 0):
         return None
-    interior = min(float(opt.x) - s_lo, s_hi - float(opt.x)) > 2.0 * xatol
+    interior = min(s_best - s_lo, s_hi - s_best) > 2.0 * xatol
     return Refinement(
-        d / (math.sqrt(float(opt.x)) - 1.0),
-        start_mm,
-        evaluations,
-        math.sqrt(fit),
-        interior,
-        kind,
-        scales.get(float(opt.x), 0.0),
+        d / (math.sqrt(s_best) - 1.0), start_mm, evaluations, math.sqrt(value), interior, kind, scale
     )
+
+
+class ShadowFit:
+    """The shadow models of a code's objects for a frame, as functions of ``s = (1 + d/z)^2``:
+    the model of object ``k`` is ``m_k(s) = crop(T_s * pad(o_k)) - mean`` on a grid padded to
+    (at least) twice the frame, so the shadow is cut at the sensor's edge as the real one is.
+
+    :meth:`products` gives ``<b, m_k(s)>`` without an inverse transform: with the frame on the
+    padded grid, ``<b, crop(y)> = <pad(b), y>``, which Parseval turns into a sum over the half
+    spectrum of ``Re(conj(B) O_k) G_s``, and ``G_s`` factors into two 1-D chirp spectra
+    (:func:`pipeline.optics.transfer_factors`), so the sum is two matrix-vector products
+    (``b`` is zero-mean, so the models' means drop out). :meth:`gram` gives ``<m_j, m_k>``,
+    which needs the models themselves (two inverse transforms each)."""
+
+    def __init__(self, b: FloatArray, camera: CameraModel, objects: list[FloatArray]) -> None:
+        rows, cols = b.shape
+        # at least twice the frame, of a size the FFT factors well: the DFM's binned 409 x 614
+        # would pad to 818 x 1228 (primes 409 and 307), an inverse FFT 4.5x slower than 864 x 1250
+        self.padded = (
+            scipy.fft.next_fast_len(2 * rows, real=True),
+            scipy.fft.next_fast_len(2 * cols, real=True),
+        )
+        self.rows, self.cols = rows, cols
+        self.r0, self.c0 = rows // 2, cols // 2
+        self.camera = camera.with_shape(self.padded)
+        self.d = camera.mask_distance_mm
+        self.b = b.ravel()
+        canvas = np.zeros(self.padded, dtype=np.float32)
+        self.spectra = []
+        for obj in objects:
+            canvas[self.r0 : self.r0 + rows, self.c0 : self.c0 + cols] = np.rot90(
+                obj, 2
+            )  # sensor orientation
+            self.spectra.append(rfft2(canvas))
+        canvas[self.r0 : self.r0 + rows, self.c0 : self.c0 + cols] = b
+        frame_spectrum = rfft2(canvas)
+        # the half spectrum's columns stand for themselves and their mirror images, but for
+        # the zero frequency and (even widths) the Nyquist column
+        weights = np.full(self.padded[1] // 2 + 1, 2.0)
+        weights[0] = 1.0
+        if self.padded[1] % 2 == 0:
+            weights[-1] = 1.0
+        weights /= self.padded[0] * self.padded[1]
+        self.cross = np.empty((len(self.spectra), *self.spectra[0].shape), dtype=np.float32)
+        for k, spectrum in enumerate(self.spectra):
+            kernels.cross_spectrum(frame_spectrum, spectrum, weights.astype(np.float32), self.cross[k])
+        self._product = np.empty_like(self.spectra[0])
+        self._models = np.empty((len(self.spectra), rows * cols))
+
+    def _distance(self, s: float) -> float:
+        return self.d / (math.sqrt(s) - 1.0)
+
+    def products(self, s: float) -> FloatArray:
+        """``<b, m_k(s)>`` for every object ``k``."""
+        f = transfer_factors(self.camera, self._distance(s), self.padded)
+        cross = self.cross if f.contrast is None else self.cross * f.contrast
+        # sum(A * 1/2 Re(cy cx)) = 1/2 (Re cy . A Re cx - Im cy . A Im cx), summed in float64
+        along = cross @ np.stack([f.cx.real, f.cx.imag], axis=1).astype(np.float32)  # (k, rows, 2)
+        out: FloatArray = 0.5 * (
+            along[..., 0].astype(np.float64) @ f.cy.real - along[..., 1].astype(np.float64) @ f.cy.imag
+        )
+        return out
+
+    def models(self, s: float) -> FloatArray:
+        """The models ``m_k(s)``, one a row (a view of a buffer the next call overwrites)."""
+        g = transfer_function(self.camera, self._distance(s), self.padded, dtype=np.float32, include_dc=False)
+        rows, cols, r0, c0 = self.rows, self.cols, self.r0, self.c0
+        for k, spectrum in enumerate(self.spectra):
+            # crop(irfft2(spectrum g)): the inverse along the columns in full, then along the
+            # rows only for the frame's rows (three quarters of a full inverse transform)
+            np.multiply(spectrum, g, out=self._product)
+            half = ifft(self._product, axis=0, overwrite=True)[r0 : r0 + rows]
+            m = self._models[k]
+            m[:] = irfft(half, n=self.padded[1], axis=1)[:, c0 : c0 + cols].ravel()
+            m -= m.mean()
+        return self._models
+
+    def gram(self, s: float) -> FloatArray:
+        """``<m_j(s), m_k(s)>``."""
+        models = self.models(s)
+        out: FloatArray = models @ models.T
+        return out

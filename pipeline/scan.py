@@ -11,6 +11,7 @@ pinhole geometry inverts the scene on the sensor.
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import functools
 import math
@@ -235,6 +236,13 @@ def single_threaded_blas() -> None:
     ThreadpoolController().limit(limits=1, user_api="blas")
 
 
+@functools.cache
+def _side_thread() -> concurrent.futures.ThreadPoolExecutor:
+    """The thread a scan's decoders' cross-check runs on beside its shadow fit (one per
+    process: the decoders release the GIL, and a cold scan has the second core for them)."""
+    return concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="fzascan-confirm")
+
+
 def scan(
     frame: npt.ArrayLike,
     camera: CameraModel,
@@ -383,16 +391,21 @@ def _scan(
     recon = np.rot90(result.x, 2)
     gray = to_gray8(recon)
     codes = decode(gray, options.decoders)
-    if options.confirm:
-        codes = confirm(gray, codes, options.decoders)
-    prep.timer.lap("decode")
-
     refinement = None
     if options.refine_distance and codes:
-        refinement = refine_distance(data, cam, recon, codes[0], z)
+        # the cross-check only annotates the codes the fit starts from: it runs beside the fit
+        checked = _side_thread().submit(confirm, gray, codes, options.decoders) if options.confirm else None
+        prep.timer.lap("decode")
+        refinement = refine_distance(data, cam, recon, codes[0], z, gray=gray)
         if refinement is not None and refinement.accepted:
             z = refinement.distance_mm
+        if checked is not None:
+            codes = checked.result()
         prep.timer.lap("refine")
+    else:
+        if options.confirm:
+            codes = confirm(gray, codes, options.decoders)
+        prep.timer.lap("decode")
 
     bp_image: FloatArray | None = None
     bp_codes: list[Code] | None = None

@@ -1,15 +1,16 @@
 """Distance refinement by fitting the decoded code's shadow (pipeline.refine)."""
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
 
 from bench.realistic import BAND_NM, effects
 from pipeline.decode import Code
-from pipeline.optics import PRESETS
-from pipeline.refine import MAX_SCALE_CHANGE, _best_fit, code_object, refine_distance
-from pipeline.scan import ScanOptions, scan
+from pipeline.optics import PRESETS, CameraModel
+from pipeline.refine import MAX_SCALE_CHANGE, ShadowFit, _best_fit, code_object, refine_distance
+from pipeline.scan import ScanOptions, prepare, scan
 from pipeline.sim import qr_scene, render
 
 TRUE_D = dataclasses.replace(
@@ -52,15 +53,75 @@ def test_best_fit_projects_on_the_scale_derivative_within_its_bound():
     m0 -= m0.mean()
     m1 -= m1.mean()
     models = np.stack([m0, m1])
+    gram = models @ models.T
     for a in (0.0, 0.004, -0.007):
         b = 3.0 * (m0 + a * m1)
-        fit, found = _best_fit(models, b, float(b @ b))
+        fit, found = _best_fit(gram, models @ b, float(b @ b))
         assert fit == pytest.approx(1.0) and found == pytest.approx(a, abs=1e-9)
     b = m0 + 0.05 * m1  # beyond the bound: the bound, and a worse fit than the free one
-    fit, found = _best_fit(models, b, float(b @ b))
-    assert found == MAX_SCALE_CHANGE and 0.9 < fit < 1.0
-    fit, found = _best_fit(models[:1], b, float(b @ b))  # no derivative: plain correlation
+    fit, found = _best_fit(gram, models @ b, float(b @ b))
+    m = m0 + MAX_SCALE_CHANGE * m1
+    assert found == MAX_SCALE_CHANGE and fit == pytest.approx(float(b @ m) ** 2 / float(m @ m) / float(b @ b))
+    assert 0.9 < fit < 1.0
+    fit, found = _best_fit(gram[:1, :1], models[:1] @ b, float(b @ b))  # no derivative: plain correlation
     assert found == 0.0 and fit == pytest.approx(float(b @ m0) ** 2 / float(m0 @ m0) / float(b @ b))
+
+
+@dataclasses.dataclass
+class _Fitted:
+    fit: ShadowFit
+    args: tuple  # refine_distance's positional arguments for the same frame and code
+    focus_mm: float
+
+
+def _shadow_fit(camera: CameraModel, effects_: list, z: float = 230.0) -> _Fitted:
+    scene = qr_scene("PARSEVAL", z, 2, "M", 200.0, camera, effects_, 11)
+    frame = render(scene)[0]
+    result = scan(frame, camera, ScanOptions(confirm=False, refine_distance=False, keep_images=True))
+    assert result.codes and result.reconstruction is not None
+    made = code_object(result.reconstruction, result.codes[0])
+    assert made is not None and made[1] == "modules"
+    prep = prepare(frame, camera, ScanOptions())
+    b = prep.data.astype(np.float64)
+    z0 = result.focus.distance_mm
+    args = (prep.data, prep.camera, result.reconstruction, result.codes[0], z0)
+    return _Fitted(ShadowFit(b - b.mean(), prep.camera, made[0]), args, z0)
+
+
+@pytest.mark.parametrize(
+    "camera, effects_",
+    [(PRESETS["paper-sim"], EFFECTS[-2:]), (TRUE_D, EFFECTS)],
+    ids=["gabor", "binary-broadband"],
+)
+def test_shadow_fit_products_in_the_spectrum_equal_the_models_products(camera, effects_):
+    """<b, m_k(s)> from the half spectrum (Parseval, factored transfer function, the band's
+    contrast where the camera has one) is the product with the cropped, mean-free models the
+    Gram matrix is made of."""
+    fitted = _shadow_fit(camera, effects_)
+    fit, z = fitted.fit, fitted.focus_mm
+    for zz in (0.9 * z, z, 1.1 * z):
+        s = (1.0 + fit.d / zz) ** 2
+        exact = fit.models(s) @ fit.b
+        assert np.allclose(fit.products(s), exact, rtol=2e-5, atol=0)
+
+
+def test_shadow_fit_ends_where_the_exact_objective_peaks():
+    """The search with the interpolated Gram matrix ends where a dense scan of the exact
+    objective (the models computed at every distance) peaks."""
+    fitted = _shadow_fit(PRESETS["paper-sim"], EFFECTS[-2:])
+    fit, z = fitted.fit, fitted.focus_mm
+    b_norm2 = float(fit.b @ fit.b)
+    zs = np.linspace(0.96 * z, 1.04 * z, 81)
+    exact = []
+    for zz in zs:
+        m = fit.models((1.0 + fit.d / zz) ** 2)
+        exact.append(_best_fit(m @ m.T, m @ fit.b, b_norm2)[0])
+    k = int(np.argmax(exact))
+    assert 0 < k < len(zs) - 1  # an interior peak
+    refined = refine_distance(*fitted.args)
+    assert refined is not None and refined.accepted
+    assert abs(refined.distance_mm - float(zs[k])) <= float(zs[1] - zs[0])
+    assert refined.correlation == pytest.approx(math.sqrt(max(exact)), abs=2e-4)
 
 
 def test_without_refinement_the_distance_is_the_focus_searchs():
