@@ -28,7 +28,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from bench.core import machine, make_scene
+from bench.common import machine, make_scene
 from drivers.frame_files import read_frame
 from drivers.recording import RecordingWriter, read_recording
 from pipeline.optics import PRESETS

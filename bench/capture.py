@@ -38,7 +38,7 @@ import httpx
 import numpy as np
 import uvicorn
 
-from bench.core import machine
+from bench.common import machine
 from drivers.aravis import AravisDriver, load_aravis
 from drivers.formats import packed_row_bytes, unpack
 from pipeline.optics import PRESETS

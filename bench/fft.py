@@ -18,13 +18,12 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from bench.core import machine
+from bench.common import machine, timed
 from pipeline import kernels, operators
 from pipeline.optics import PRESETS
 from pipeline.scan import ScanOptions, scan, single_threaded_blas
@@ -38,13 +37,7 @@ SIZES = {
 
 
 def _best_ms(fn: Any, repeats: int) -> float:
-    fn()
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return 1e3 * best
+    return timed(fn, repeats).min
 
 
 def transforms(backends: list[str], repeats: int) -> list[dict[str, Any]]:

@@ -73,7 +73,8 @@ import numpy as np
 import numpy.typing as npt
 import websockets
 
-from bench.core import NOISE, machine
+from bench.common import NOISE, machine
+from bench.registry import Context, Protocol
 from drivers.frame_files import read_frame, write_frame
 from drivers.recording import FORMAT, MANIFEST, read_recording
 from pipeline.optics import PRESETS
@@ -756,31 +757,67 @@ def run_recording(spec: RecordingSpec, seed: int, cache_dir: Path) -> dict[str, 
     return {"recording": {**info, "path": str(path)}, "service": settings, **out}
 
 
+@dataclasses.dataclass(frozen=True)
+class LiveSize:
+    """How often the paper-sim recording is replayed (each with a seed of its own; the DFM
+    recording, 2.8 GB, once) and the fresh frames of the cold-scan figure."""
+
+    paper_sim_repeats: int
+    cold_frames: int = 20
+
+    def repeats(self, name: str) -> int:
+        return self.paper_sim_repeats if name == "paper-sim" else 1
+
+    @property
+    def frames(self) -> int:
+        per_recording = {name: len(plan(spec)) for name, spec in SPECS.items()}
+        return sum(n * self.repeats(name) for name, n in per_recording.items()) + self.cold_frames
+
+
 def run(
     quick: bool,
     seed: int,
     cache_dir: Path | None = None,
     recordings: Sequence[str] | None = None,
     cold_frames: int | None = None,
+    progress: Any = None,
 ) -> dict[str, Any]:
     """Every recording replayed (quick: paper-sim and dfm once; full: paper-sim with three
-    seeds) and the cold scans."""
+    seeds) and the cold scans; ``progress.update()`` after each step, if given."""
+    size = PROTOCOLS[0].size(quick)
     cache_dir = cache_dir or Path("bench-out/live/recordings")
     names = list(recordings or SPECS)
-    repeats = 1 if quick else 3
     out: dict[str, Any] = {"seed": SEED_BASE + seed, "quick": quick, "recordings": {}}
     t = time.perf_counter()
-    out["cold_scan"] = cold_scans(cold_frames or 20, SEED_BASE + seed + 500)
+    out["cold_scan"] = cold_scans(cold_frames or size.cold_frames, SEED_BASE + seed + 500)
+    if progress is not None:
+        progress.update()
     for name in names:
-        for k in range(repeats if name == "paper-sim" else 1):  # one DFM recording is 2.8 GB
+        for k in range(size.repeats(name)):
             label = name if k == 0 else f"{name}#{k + 1}"
             out["recordings"][label] = run_recording(SPECS[name], SEED_BASE + seed + 1000 * k, cache_dir)
+            if progress is not None:
+                progress.update()
         if name == "dfm":
             rec = out["recordings"]["dfm"]["recording"]
             truths = [dict(f.truth or {}) for f in read_recording(rec["path"]).frames]
             out["cold_scan_dfm"] = cold_scans_recording(Path(rec["path"]), truths)
     out["wall_s"] = time.perf_counter() - t
     return out
+
+
+def run_protocol(ctx: Context, size: LiveSize) -> dict[str, Any]:
+    """The registry's entry: in this process, in real time (never on the batch engine)."""
+    steps = 1 + sum(size.repeats(name) for name in SPECS)
+    progress = ctx.progress(steps, "step")
+    try:
+        return run(ctx.quick, ctx.seed, ctx.out / "recordings", None, size.cold_frames, progress)
+    finally:
+        progress.close()
+
+
+def report(results: dict[str, Any]) -> list[str]:
+    return ["## Live scanning, end to end (bench.live)", "", *report_lines(results)]
 
 
 def _f(v: Any, fmt: str = ".0f", unit: str = "") -> str:
@@ -898,6 +935,19 @@ def main(argv: list[str] | None = None) -> int:
     print(text)
     print(f"wrote {args.out}/results.json, report.md")
     return 0
+
+
+PROTOCOLS = (
+    Protocol(
+        "live",
+        "scripted recordings replayed in real time through fzascan serve to a websocket client",
+        run_protocol,
+        report,
+        quick=LiveSize(paper_sim_repeats=1),
+        full=LiveSize(paper_sim_repeats=3),
+        engine=False,
+    ),
+)
 
 
 if __name__ == "__main__":

@@ -1,17 +1,17 @@
 """Held-out realistic scenes: what the idealised model loses on real optics, and what
 modelling diffraction, noise and calibration buys back.
 
-    .venv/bin/python -m bench.realistic [--quick] [--out DIR] [--seed N] [--setup NAME]
+    fzascan bench [--quick] --protocol realistic      (or python -m bench.realistic)
 
 Scenes (issue 8's acceptance set): the ``paper-sim`` geometry with a binary mask, broadband
 light 440-700 nm, the code shown on a monitor (0.25 mm pixels, 80 % fill), ambient light at
 half the signal, the true mask distance 2 % longer than the model's, the mask shifted by
 50 um, 12-bit quantisation; QR versions 1-6 (ECC cycling L/M/Q/H), 200 mm symbols,
-150-350 mm (10 mm steps; ``--quick``: 25 mm). Noise: Gaussian at 25 dB against the fringe
+150-350 mm (10 mm steps; ``--quick``: 50 mm). Noise: Gaussian at 25 dB against the fringe
 signal, shot noise at 2e5 photons full scale (the acceptance conditions), and shot noise at
 5e4 photons. The same optics on the product camera (``dfm37ux178``, full 3072 x 2048
 sensor, 18 cm codes, shot noise of 2e5 photons per 4 x 4 binned pixel, 25 mm steps;
-``--quick``: 50 mm) say what the figures are on the real sensor's larger aperture.
+``--quick``: 100 mm) say what the figures are on the real sensor's larger aperture.
 
 Each frame is scanned by cameras that know more and more of the optics:
 
@@ -26,22 +26,20 @@ median, p90, max), time per frame. Prints tables and writes ``results.json``.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import json
 import statistics
+import sys
 import time
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from bench.common import percent
+from bench.registry import Context, Protocol
 from pipeline.calibrate import calibrate
 from pipeline.optics import PRESETS, CameraModel
 from pipeline.scan import ScanOptions, scan
 from pipeline.sim import qr_scene, render
-
-from .core import machine, percent
 
 BAND_NM = (440.0, 700.0)
 OPTICS: list[dict[str, Any]] = [
@@ -67,22 +65,20 @@ CALIBRATION_VERSIONS = (1, 2, 3, 4, 5, 6)
 
 @dataclasses.dataclass(frozen=True)
 class Setup:
-    """A camera geometry with its code size, distance step and noise conditions."""
+    """A camera geometry with its code size and noise conditions (the distance step is the size's)."""
 
     preset: str
     side_mm: float
-    step_mm: int
-    quick_step_mm: int
     noise: dict[str, list[dict[str, Any]]]
 
 
 SETUPS = {
     # the acceptance set: the paper's geometry
-    "paper-sim": Setup("paper-sim", 200.0, 10, 25, NOISE),
+    "paper-sim": Setup("paper-sim", 200.0, NOISE),
     # the product: the full DFM 37UX178 sensor, 18 cm codes as in the paper's experiment; 2e5
     # photons per 4 x 4 binned pixel is 1.25e4 per 2.4 um pixel
     "dfm37ux178": Setup(
-        "dfm37ux178", 180.0, 25, 50, {"shot-2e5-per-4x4": [{"name": "shot_noise", "photons": 1.25e4}]}
+        "dfm37ux178", 180.0, {"shot-2e5-per-4x4": [{"name": "shot_noise", "photons": 1.25e4}]}
     ),
 }
 
@@ -114,58 +110,95 @@ def calibration_frames(
     return frames, distances
 
 
-def run(quick: bool, seed: int, setups: tuple[str, ...] = tuple(SETUPS)) -> dict[str, Any]:
+@dataclasses.dataclass(frozen=True)
+class RealisticSize:
+    """The distance step per setup (mm); every noise condition of each setup is run."""
+
+    steps_mm: tuple[tuple[str, int], ...]
+
+    def distances(self, setup: str) -> list[int]:
+        return list(range(150, 351, dict(self.steps_mm)[setup]))
+
+    @property
+    def frames(self) -> int:
+        per_condition = {
+            name: len(VERSIONS) * len(self.distances(name))
+            + len(CALIBRATION_DISTANCES_MM) * len(CALIBRATION_VERSIONS)
+            for name, _ in self.steps_mm
+        }
+        return sum(n * len(SETUPS[name].noise) for name, n in per_condition.items())
+
+
+VERSIONS = (1, 2, 3, 4, 5, 6)
+
+
+def calibration_task(item: tuple[str, str, int]) -> dict[str, Any]:
+    """One condition's calibration: its frames rendered and ``calibrate`` fitted, on a worker."""
+    setup_name, noise, seed = item
+    setup = SETUPS[setup_name]
+    t = time.perf_counter()
+    cal = calibrate(*calibration_frames(noise, seed, setup), cameras(setup.preset)["aware"])
+    return {"camera": cal.camera, "calibration": {**cal.to_dict(), "seconds": time.perf_counter() - t}}
+
+
+def frame_task(item: tuple[str, str, int, int, int, int, dict[str, CameraModel]]) -> list[dict[str, Any]]:
+    """One held-out frame scanned by every camera model."""
+    setup_name, noise, version, k, z, seed, cams = item
+    setup = SETUPS[setup_name]
+    ecc = "LMQH"[(version + k) % 4]
+    frame_seed = seed * 100_000 + version * 1000 + z
+    payload = f"R{version}{ecc}{z}-{frame_seed % 97:02d}"
+    scene = qr_scene(
+        payload, float(z), version, ecc, setup.side_mm, setup.preset, effects(noise, setup), frame_seed
+    )
+    frame, _ = render(scene)
+    rows = []
+    for name, cam in cams.items():
+        result = scan(frame, cam, ScanOptions(decode_backprop=True, keep_images=False))
+        rows.append(
+            {
+                "camera": name,
+                "version": version,
+                "ecc": ecc,
+                "distance_mm": z,
+                "found_mm": result.distance_mm,
+                "focus_mm": result.focus.distance_mm,
+                "admm_ok": payload in [c.text for c in result.codes],
+                "bp_ok": payload in [c.text for c in result.backprop_codes or []],
+                "scan_ms": result.timings_ms["total"] - result.timings_ms.get("decode_backprop", 0.0),
+                "snr_db": result.quality["noise"]["snr_db"],
+                "noise_explained": result.focus.noise_explained,
+            }
+        )
+    return rows
+
+
+def run(ctx: Context, size: RealisticSize) -> dict[str, Any]:
+    """Every condition's calibration, then every condition's frames, on the engine."""
+    conditions = [(name, noise) for name, _ in size.steps_mm for noise in SETUPS[name].noise]
+    cals = ctx.map(calibration_task, [(name, noise, ctx.seed) for name, noise in conditions], "calibration")
+    items, owner = [], []
+    for (name, noise), cal in zip(conditions, cals, strict=True):
+        cams: dict[str, CameraModel] = {**cameras(SETUPS[name].preset), "calibrated": cal["camera"]}
+        for version in VERSIONS:
+            for k, z in enumerate(size.distances(name)):
+                items.append((name, noise, version, k, z, ctx.seed, cams))
+                owner.append((name, noise))
+    frames = ctx.map(frame_task, items)
     results: dict[str, Any] = {"conditions": {}}
-    for setup_name in setups:
-        setup = SETUPS[setup_name]
-        distances = list(range(150, 351, setup.quick_step_mm if quick else setup.step_mm))
-        for noise in setup.noise:
-            results["conditions"][f"{setup_name}/{noise}"] = run_condition(setup, noise, distances, seed)
+    for (name, noise), cal in zip(conditions, cals, strict=True):
+        rows = [r for o, rs in zip(owner, frames, strict=True) if o == (name, noise) for r in rs]
+        results["conditions"][f"{name}/{noise}"] = summarise(
+            rows, size.distances(name), SETUPS[name].side_mm, cal["calibration"]
+        )
     return results
 
 
-def run_condition(setup: Setup, noise: str, distances: list[int], seed: int) -> dict[str, Any]:
-    cams = cameras(setup.preset)
-    t = time.perf_counter()
-    cal = calibrate(*calibration_frames(noise, seed, setup), cams["aware"])
-    cal_s = time.perf_counter() - t
-    cams["calibrated"] = cal.camera
-    rows = []
-    for version in range(1, 7):
-        for k, z in enumerate(distances):
-            ecc = "LMQH"[(version + k) % 4]
-            frame_seed = seed * 100_000 + version * 1000 + z
-            payload = f"R{version}{ecc}{z}-{frame_seed % 97:02d}"
-            scene = qr_scene(
-                payload,
-                float(z),
-                version,
-                ecc,
-                setup.side_mm,
-                setup.preset,
-                effects(noise, setup),
-                frame_seed,
-            )
-            frame, _ = render(scene)
-            for name, cam in cams.items():
-                result = scan(frame, cam, ScanOptions(decode_backprop=True, keep_images=False))
-                rows.append(
-                    {
-                        "camera": name,
-                        "version": version,
-                        "ecc": ecc,
-                        "distance_mm": z,
-                        "found_mm": result.distance_mm,
-                        "focus_mm": result.focus.distance_mm,
-                        "admm_ok": payload in [c.text for c in result.codes],
-                        "bp_ok": payload in [c.text for c in result.backprop_codes or []],
-                        "scan_ms": result.timings_ms["total"] - result.timings_ms.get("decode_backprop", 0.0),
-                        "snr_db": result.quality["noise"]["snr_db"],
-                        "noise_explained": result.focus.noise_explained,
-                    }
-                )
+def summarise(
+    rows: list[dict[str, Any]], distances: list[int], side_mm: float, calibration: dict[str, Any]
+) -> dict[str, Any]:
     summary = {}
-    for name in cams:
+    for name in ("geometric", "aware", "calibrated"):
         mine = [r for r in rows if r["camera"] == name]
         signed = [(r["found_mm"] - r["distance_mm"]) / r["distance_mm"] for r in mine]
         err = [abs(e) for e in signed]
@@ -185,8 +218,8 @@ def run_condition(setup: Setup, noise: str, distances: list[int], seed: int) -> 
         }
     return {
         "distances_mm": distances,
-        "side_mm": setup.side_mm,
-        "calibration": {**cal.to_dict(), "seconds": cal_s},
+        "side_mm": side_mm,
+        "calibration": calibration,
         "summary": summary,
         "rows": rows,
     }
@@ -218,22 +251,30 @@ def report_lines(results: dict[str, Any]) -> list[str]:
     return lines
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--out", type=Path, default=Path("bench-out/realistic"))
-    parser.add_argument("--seed", type=int, default=3)
-    parser.add_argument("--setup", choices=tuple(SETUPS), action="append", help="only these geometries")
-    args = parser.parse_args(argv)
-    t = time.perf_counter()
-    results = run(args.quick, args.seed, tuple(args.setup or SETUPS))
-    results.update(machine=machine(), seed=args.seed, quick=args.quick, seconds=time.perf_counter() - t)
-    print("\n".join(report_lines(results)))
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "results.json").write_text(json.dumps(results, indent=1))
-    print(f"\nwrote {args.out / 'results.json'} ({results['seconds']:.0f} s)")
-    return 0
+def report(results: dict[str, Any]) -> list[str]:
+    return [
+        "## Realistic held-out scenes (bench.realistic)",
+        "",
+        "Binary mask, 440-700 nm, monitor pixels, ambient light 0.5, d 2 % long, mask 50 um off "
+        "centre, 12-bit; QR v1-6.",
+        *report_lines(results),
+    ]
 
+
+PROTOCOLS = (
+    Protocol(
+        "realistic",
+        "held-out realistic scenes: geometric, optics-aware and calibrated camera models",
+        run,
+        report,
+        quick=RealisticSize((("paper-sim", 50), ("dfm37ux178", 100))),
+        full=RealisticSize((("paper-sim", 10), ("dfm37ux178", 25))),
+    ),
+)
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from bench.run import main
+
+    raise SystemExit(
+        main(["--protocol", "realistic", "--seed", "3", "--out", "bench-out/realistic", *sys.argv[1:]])
+    )

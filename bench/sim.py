@@ -12,12 +12,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
-import time
 from pathlib import Path
 from typing import Any
 
-from bench.core import machine
+from bench.common import machine, timed
 from pipeline.sim import Scene, render
 
 EACH: list[dict[str, Any]] = [
@@ -45,14 +43,8 @@ def scene(effects: list[dict[str, Any]]) -> Scene:
     return Scene.from_dict({"camera": "paper-sim", "objects": [obj], "effects": effects, "seed": 1})
 
 
-def timed(s: Scene, repeats: int) -> float:
-    render(s)
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        render(s)
-        times.append(time.perf_counter() - t)
-    return 1e3 * statistics.median(times)
+def render_ms(s: Scene, repeats: int) -> float:
+    return timed(lambda: render(s), repeats).median
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -60,12 +52,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("bench-out/sim"))
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args(argv)
-    base = timed(scene([]), args.repeats)
+    base = render_ms(scene([]), args.repeats)
     rows: list[dict[str, Any]] = [{"effects": "none", "ms": base}]
     for effect in EACH:
         effects = [{"name": "quantize", "bits": 12}, effect] if effect["name"] == "black_level" else [effect]
-        rows.append({"effects": effect["name"], "ms": timed(scene(effects), args.repeats)})
-    rows.append({"effects": "all", "ms": timed(scene(EACH), args.repeats)})
+        rows.append({"effects": effect["name"], "ms": render_ms(scene(effects), args.repeats)})
+    rows.append({"effects": "all", "ms": render_ms(scene(EACH), args.repeats)})
     print("## Simulator, one 512 x 512 paper-sim frame\n| effects | ms | x no effects |\n|---|---|---|")
     for r in rows:
         print(f"| {r['effects']} | {r['ms']:.1f} | {r['ms'] / base:.2f} |")

@@ -54,7 +54,7 @@ from typing import Any
 import httpx
 import websockets
 
-from bench.core import machine
+from bench.common import machine
 
 ROOT = Path(__file__).resolve().parents[1]
 RECORDING = ROOT / "service" / "samples" / "recording"

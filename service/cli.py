@@ -602,8 +602,8 @@ def cmd_batch(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv[:1] == ["bench"]:  # its own options, parsed by bench.suite
-        from bench.suite import main as bench_main
+    if argv[:1] == ["bench"]:  # its own options, parsed by bench.run from the protocol registry
+        from bench.run import main as bench_main
 
         return bench_main(argv[1:])
     args = build_parser().parse_args(argv)

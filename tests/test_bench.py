@@ -1,9 +1,20 @@
-"""The benchmark suite runs and reports (its figures are not asserted: it is no timed test)."""
+"""The benchmark runs and reports (its figures are not asserted: it is no timed test); the
+registry holds every protocol; progress is plain lines when not on a terminal."""
 
+import io
 import json
 
-from bench.suite import _pareto, report
+import pytest
+
+from bench.engine import Progress
+from bench.registry import MODULES, Protocol, protocols
+from bench.run import build_parser, report
+from bench.suite import _pareto
 from service.cli import main
+
+#: every protocol ``fzascan bench`` had before the registry, and bench.core's (its speed is
+#: the stages protocol's, its decoders the paper protocol's)
+KNOWN = {"core", "dfm", "paper", "autofocus", "resolution", "effects", "stages", "peers", "realistic", "live"}
 
 
 def test_pareto_front():
@@ -15,13 +26,70 @@ def test_pareto_front():
     ]
 
 
+def test_registry_holds_every_protocol_with_smaller_quick_sizes():
+    registry = protocols()
+    assert set(registry) >= KNOWN
+    for name, p in registry.items():
+        assert isinstance(p, Protocol) and p.name == name
+        assert callable(p.run) and callable(p.report) and (p.plot is None or callable(p.plot))
+        assert isinstance(p.quick.frames, int) and p.quick.frames > 0, name
+        assert p.quick.frames < p.full.frames, name
+    assert registry["paper"].plot is not None and registry["autofocus"].plot is not None
+    assert not registry["live"].engine and not registry["stages"].engine
+    # the command line offers exactly the registry's protocols
+    action = next(a for a in build_parser(list(registry))._actions if a.dest == "protocol")
+    assert list(action.choices) == list(registry)
+
+
+def test_registry_refuses_a_name_declared_twice():
+    with pytest.raises(ValueError, match="declared twice"):
+        protocols([MODULES[1], MODULES[1]])
+
+
+def test_progress_is_plain_lines_when_not_a_tty():
+    stream = io.StringIO()
+    p = Progress("effects", 20, "frame", stream)
+    for _ in range(20):
+        p.update()
+    p.close()
+    lines = stream.getvalue().splitlines()
+    assert "\r" not in stream.getvalue() and "\x1b" not in stream.getvalue()
+    assert (
+        len(lines) == 10
+        and lines[0].startswith("effects: 2/20 frames")
+        and lines[-1].startswith("effects: 20/20")
+    )
+
+
+def test_progress_is_a_bar_on_a_terminal():
+    class Terminal(io.StringIO):
+        def isatty(self) -> bool:
+            return True
+
+    stream = Terminal()
+    p = Progress("effects", 5, "frame", stream)
+    for _ in range(5):
+        p.update()
+    p.close()
+    out = stream.getvalue()
+    assert out.startswith("\reffects:") and "/5 [" in out and "frame/s" in out  # tqdm's bar, redrawn in place
+    assert "effects: 5/5 frames" not in out
+
+
 def test_fzascan_bench_stages_writes_results_and_report(tmp_path, capsys):
     assert main(["bench", "--quick", "--protocol", "stages", "--out", str(tmp_path)]) == 0
     results = json.loads((tmp_path / "results.json").read_text())
     stages = results["stages"]
     assert stages["one_real_fft_ms"] > 0 and stages["admm_iteration_ms"] > stages["one_real_fft_ms"]
     assert set(stages["scan_stages_ms"]) >= {"focus", "admm", "decode", "total"}
+    run = results["protocols"]["stages"]
+    assert run["frames"] == 5 and run["where"] == "this process" and run["wall_s"] > 0
+    assert results["engine"] is None  # no protocol of this run used it: no cluster started
     text = (tmp_path / "report.md").read_text()
     assert "## Stages against their FFT floor" in text and "one ADMM iteration" in text
+    assert "## Wall time per protocol" in text and "| stages | 5 | this process |" in text
     assert report(results) == text
-    assert "Stages against" in capsys.readouterr().out
+    captured = capsys.readouterr()
+    assert "Stages against" in captured.out
+    # piped (pytest's capture is no terminal): plain progress lines, no bar
+    assert "stages: 7/7 steps" in captured.err and "\r" not in captured.err

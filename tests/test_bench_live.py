@@ -10,8 +10,8 @@ import math
 import numpy as np
 
 from bench import live
-from bench.core import NOISE, machine
-from bench.suite import report
+from bench.common import NOISE, machine
+from bench.run import report
 from pipeline.sim import qr_scene, render
 
 TINY = live.RecordingSpec(

@@ -1,0 +1,94 @@
+"""What every benchmark protocol shares: the machine's description, the standard noisy scene,
+percentages, the decoders present, and the one timing helper.
+
+Times are wall-clock (``time.perf_counter``). :func:`timed` calls its function once untimed
+(caches, FFT plans, numba's compiled loops) and then ``repeats`` times; a protocol reports
+the median and, where a spread says something, the min and max of the same samples.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import platform
+import statistics
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+import scipy
+
+from pipeline.decode import DECODERS, zxing_available
+from pipeline.sim import Scene, qr_scene
+
+#: Gaussian noise at 25 dB against the fringe signal, then a 12-bit ADC: the standard frame.
+NOISE: list[dict[str, Any]] = [{"name": "gaussian_noise", "snr_db": 25}, {"name": "quantize", "bits": 12}]
+
+
+def machine() -> dict[str, Any]:
+    return {
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "cpus": os.cpu_count(),
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "scipy": scipy.__version__,
+        "loadavg": list(os.getloadavg()),
+    }
+
+
+def make_scene(camera: str, z: float, version: int, ecc: str, side_mm: float, seed: int) -> tuple[Scene, str]:
+    payload = f"F{version}{ecc}{int(z)}-{seed % 100:02d}"  # fits a version 1-H symbol
+    return qr_scene(payload, z, version, ecc, side_mm, camera, NOISE, seed), payload
+
+
+def percent(values: Sequence[bool] | Sequence[float]) -> float:
+    return 100.0 * float(np.mean(values)) if len(values) else float("nan")
+
+
+def decoders() -> list[str]:
+    """The decoders installed here (zxing-cpp is an extra)."""
+    return [n for n in DECODERS if n != "zxing" or zxing_available()]
+
+
+def elapsed_ms(t0: float) -> float:
+    """Milliseconds since ``t0`` (a ``time.perf_counter()`` reading)."""
+    return 1e3 * (time.perf_counter() - t0)
+
+
+@dataclasses.dataclass(frozen=True)
+class Timing:
+    """The samples of :func:`timed`, in milliseconds."""
+
+    samples_ms: tuple[float, ...]
+
+    @property
+    def median(self) -> float:
+        return statistics.median(self.samples_ms)
+
+    @property
+    def min(self) -> float:
+        return min(self.samples_ms)
+
+    @property
+    def max(self) -> float:
+        return max(self.samples_ms)
+
+    @property
+    def spread(self) -> list[float]:
+        return [self.min, self.max]
+
+
+def timed(fn: Callable[[], Any], repeats: int, warm_up: bool = True) -> Timing:
+    """``fn`` timed ``repeats`` times (after one untimed call unless ``warm_up`` is off)."""
+    if repeats < 1:
+        raise ValueError(f"repeats must be at least 1, not {repeats}")
+    if warm_up:
+        fn()
+    samples = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        samples.append(elapsed_ms(t0))
+    return Timing(tuple(samples))

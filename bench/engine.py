@@ -1,0 +1,181 @@
+"""Where a protocol's frames run: ``fzascan batch``'s engine, or this process.
+
+The batch engine (``service.batch.make_client``) is a Dask ``LocalCluster`` of single-threaded
+worker processes, one per core, with the worker settings that keep a scan as fast there as in
+a plain process (``service.batch.LOCAL_WORKER_CONFIG``). A protocol hands :meth:`Engine.map` a
+module-level function and its items (a frame's parameters: the frame is rendered on the
+worker, so only parameters and small results cross between processes); as in ``fzascan
+batch`` each task runs with one FFT thread and single-threaded BLAS, at most
+``IN_FLIGHT_PER_WORKER`` tasks per worker are in flight, and results come back in input
+order. Each worker scans one frame before the first task, so numba's compiled loops are loaded
+and a protocol's first frames are not timed cold.
+
+``serial`` runs the same functions one after the other in this process (FFTs on every core,
+as ``fzascan scan``); the results are the same (``tests/test_bench_engine.py``).
+
+A time measured inside a task is one core's time with the other core busy with another
+frame, which is how a kiosk's two scan threads run; protocols that time against a floor or
+in real time measure in this process instead (``Protocol.engine`` False).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterator, Sequence
+from typing import Any, TextIO, TypeVar
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+
+class Progress:
+    """A tqdm bar on a terminal; piped (not a TTY), a plain line at every tenth of the work."""
+
+    def __init__(self, name: str, total: int, unit: str, stream: TextIO) -> None:
+        self.name, self.total, self.unit, self.stream = name, total, unit, stream
+        self.done = 0
+        self._next_tenth = 1
+        self._t0 = time.perf_counter()
+        self._bar: Any = None
+        if total and stream.isatty():
+            from tqdm import tqdm
+
+            self._bar = tqdm(total=total, desc=name, unit=unit, file=stream, dynamic_ncols=True, leave=False)
+
+    def update(self, n: int = 1) -> None:
+        self.done += n
+        if self._bar is not None:
+            self._bar.update(n)
+        elif self.total and self.done * 10 >= self._next_tenth * self.total:
+            self._next_tenth = self.done * 10 // self.total + 1
+            print(
+                f"{self.name}: {self.done}/{self.total} {self.unit}s, {time.perf_counter() - self._t0:.0f} s",
+                file=self.stream,
+                flush=True,
+            )
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
+
+
+def _warm_up() -> None:
+    """One scan on a worker before its first task (numba's loops, FFT plans, decoders)."""
+    from bench.common import make_scene
+    from pipeline.optics import PRESETS
+    from pipeline.scan import ScanOptions, scan
+    from pipeline.sim import render
+
+    _run_one(
+        lambda: scan(
+            render(make_scene("paper-sim", 250.0, 3, "M", 200.0, 7)[0])[0],
+            PRESETS["paper-sim"],
+            ScanOptions(keep_images=False),
+        )
+    )
+
+
+def _run_one(fn: Callable[[], R]) -> R:
+    """As ``service.batch.scan_task``: one FFT thread, single-threaded BLAS, in this worker."""
+    from pipeline.operators import set_thread_fft_workers
+    from pipeline.scan import single_threaded_blas
+
+    single_threaded_blas()
+    set_thread_fft_workers(1)  # one core per worker process: frames in parallel, not FFTs
+    return fn()
+
+
+def _task(fn: Callable[[T], R], item: T) -> R:
+    return _run_one(lambda: fn(item))
+
+
+class Engine:
+    """``map`` over the batch engine's workers (``workers`` processes; None: one per core), or
+    in this process with ``serial``. The cluster starts on the first ``map`` and stops on
+    :meth:`close` (or at the end of a ``with`` block)."""
+
+    def __init__(self, workers: int | None = None, serial: bool = False) -> None:
+        if workers is not None and workers < 1:
+            raise ValueError(f"workers must be at least 1, not {workers}")
+        self.workers, self.serial = workers, serial
+        self._client: Any = None
+        self._cluster: Any = None
+        self.start_s = 0.0  # cluster start and warm-up, not counted in any protocol's time
+
+    def __enter__(self) -> Engine:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def description(self) -> str:
+        if self.serial:
+            return "this process (serial)"
+        n = len(self._client.nthreads()) if self._client is not None else self.workers
+        return f"Dask LocalCluster, {n or 'one per core'} single-threaded worker processes"
+
+    def _ensure_client(self) -> Any:
+        if self._client is None:
+            from service.batch import make_client
+
+            t0 = time.perf_counter()
+            self._client, self._cluster = make_client(self.workers, None)
+            self._client.run(_warm_up)
+            self.start_s = time.perf_counter() - t0
+        return self._client
+
+    def map(self, fn: Callable[[T], R], items: Sequence[T], progress: Progress | None = None) -> list[R]:
+        try:
+            if self.serial:
+                out = []
+                for item in items:
+                    out.append(fn(item))
+                    if progress is not None:
+                        progress.update()
+                return out
+            return self._map_dask(fn, items, progress)
+        finally:
+            if progress is not None:
+                progress.close()
+
+    def _map_dask(self, fn: Callable[[T], R], items: Sequence[T], progress: Progress | None) -> list[R]:
+        from distributed import as_completed
+
+        from service.batch import IN_FLIGHT_PER_WORKER
+
+        client = self._ensure_client()
+        window = IN_FLIGHT_PER_WORKER * max(1, sum(client.nthreads().values()))
+        queue: Iterator[tuple[int, T]] = iter(enumerate(items))
+        position: dict[Any, int] = {}
+        results: dict[int, R] = {}
+        ac = as_completed()
+
+        def submit_next() -> None:
+            nxt = next(queue, None)
+            if nxt is not None:
+                fut = client.submit(_task, fn, nxt[1], pure=False)
+                position[fut] = nxt[0]
+                ac.add(fut)
+
+        for _ in range(window):
+            submit_next()
+        for fut in ac:
+            pos = position.pop(fut)
+            try:
+                results[pos] = fut.result()  # a protocol's bug fails the run, as in serial
+            finally:
+                fut.release()
+            submit_next()
+            if progress is not None:
+                progress.update()
+        return [results[i] for i in range(len(items))]
+
+    def close(self) -> None:
+        if self._client is not None:
+            self._client.close()
+            self._client = None
+        if self._cluster is not None:
+            self._cluster.close()
+            self._cluster = None

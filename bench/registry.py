@@ -1,0 +1,100 @@
+"""The benchmark's protocols, found by name (``fzascan bench --protocol NAME``).
+
+A protocol is one :class:`Protocol` object: what it runs, how its section of the report reads,
+what it plots, and its quick and full sizes. A module declares its protocols in a module-level
+tuple ``PROTOCOLS`` and is named in :data:`MODULES`; nothing registers itself at import time,
+so the registry has no mutable state and its order (the order of a run) is the order written
+here. ``docs/architecture.md`` ("Adding a benchmark protocol") says how to add one.
+
+A size is a frozen dataclass of the protocol's own (distances, versions, repeats, ...) with a
+``frames`` property: the frames, or timed repetitions, that a run of that size measures. The
+quick size is the smallest that still gives every figure of the protocol's report; the full
+size is the protocol's published one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, TextIO, TypeVar
+from typing import Protocol as _Typing
+
+if TYPE_CHECKING:
+    from bench.engine import Engine, Progress
+
+#: Modules whose ``PROTOCOLS`` tuples make the registry, in the order a run takes them.
+MODULES: tuple[str, ...] = ("bench.core", "bench.suite", "bench.realistic", "bench.live")
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+
+class Size(_Typing):
+    """What a protocol's quick and full sizes have in common."""
+
+    @property
+    def frames(self) -> int: ...
+
+
+@dataclasses.dataclass(frozen=True)
+class Context:
+    """What a protocol's ``run`` gets besides its size: the seed, where to write, and the
+    engine its frames go through (``map``) with a progress display."""
+
+    name: str
+    seed: int
+    quick: bool
+    out: Path
+    engine: Engine
+    progress_stream: TextIO
+
+    def map(self, fn: Callable[[T], R], items: Sequence[T], unit: str = "frame") -> list[R]:
+        """``[fn(item) for item in items]`` on the engine (the batch engine's Dask workers, or
+        this process with ``--serial``), in input order, with progress. ``fn`` must be a
+        module-level function and the items picklable: they travel to worker processes."""
+        return self.engine.map(fn, items, self.progress(len(items), unit))
+
+    def progress(self, total: int, unit: str = "step") -> Progress:
+        """A progress display for work this process does itself (``update()`` once a unit)."""
+        from bench.engine import Progress
+
+        return Progress(self.name, total, unit, self.progress_stream)
+
+
+@dataclasses.dataclass(frozen=True)
+class Protocol:
+    """One benchmark protocol.
+
+    ``run(ctx, size)`` measures and returns a JSON-able dict (its section of ``results.json``);
+    ``report(section)`` gives its markdown lines (a ``## `` heading first); ``plot(section,
+    out)`` writes figures into ``out`` and returns their file names. ``engine`` False says the
+    protocol measures in this process (real-time replays, timing floors) and never calls
+    ``ctx.map``.
+    """
+
+    name: str
+    summary: str
+    run: Callable[[Context, Any], dict[str, Any]]
+    report: Callable[[dict[str, Any]], list[str]]
+    quick: Any  # a Size
+    full: Any  # a Size
+    plot: Callable[[dict[str, Any], Path], list[str]] | None = None
+    engine: bool = True
+
+    def size(self, quick: bool) -> Any:
+        return self.quick if quick else self.full
+
+
+def protocols(modules: Iterable[str] = MODULES) -> dict[str, Protocol]:
+    """Every protocol of ``modules`` by name, in their order."""
+    found: dict[str, Protocol] = {}
+    for module in modules:
+        for p in importlib.import_module(module).PROTOCOLS:
+            if not isinstance(p, Protocol):
+                raise TypeError(f"{module}.PROTOCOLS holds {p!r}, not a bench.registry.Protocol")
+            if p.name in found:
+                raise ValueError(f"protocol {p.name!r} declared twice ({module})")
+            found[p.name] = p
+    return found

@@ -1,0 +1,57 @@
+"""The benchmark's frames on ``fzascan batch``'s engine (a real Dask LocalCluster of two
+single-threaded worker processes, on loopback) give what the serial path gives: the same
+codes, the same distances."""
+
+from __future__ import annotations
+
+import io
+from typing import Any
+
+import pytest
+
+from bench.common import make_scene
+from bench.core import core_frame
+from bench.engine import Engine, Progress
+from pipeline.optics import PRESETS
+from pipeline.scan import ScanOptions, scan
+from pipeline.sim import render
+
+pytest.importorskip("distributed")
+
+FRAMES = [(1, "L", 170, 5), (3, "Q", 260, 5), (6, "H", 340, 5)]
+
+
+def scan_codes(item: tuple[int, str, int, int]) -> dict[str, Any]:
+    """The product scan of one frame: its codes, distances and binning (no times)."""
+    version, ecc, z, seed = item
+    frame, _ = render(make_scene("paper-sim", float(z), version, ecc, 200.0, seed)[0])
+    r = scan(frame, PRESETS["paper-sim"], ScanOptions(keep_images=False))
+    return {
+        "codes": [c.text for c in r.codes],
+        "distance_mm": r.distance_mm,
+        "focus_mm": r.focus.distance_mm,
+        "planes": r.focus.planes_evaluated,
+    }
+
+
+def _without_times(row: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in row.items() if k not in ("scan_ms", "timings_ms")}
+
+
+def test_engine_results_equal_the_serial_scan():
+    serial = Engine(serial=True).map(scan_codes, FRAMES)
+    core_serial = Engine(serial=True).map(core_frame, FRAMES)
+    stream = io.StringIO()
+    with Engine(workers=2) as engine:
+        parallel = engine.map(scan_codes, FRAMES, Progress("t", len(FRAMES), "frame", stream))
+        core_parallel = engine.map(core_frame, FRAMES)
+        assert engine.start_s > 0 and "2 single-threaded" in engine.description
+    assert all(row["codes"] for row in serial), serial  # the frames decode: the comparison means something
+    assert parallel == serial  # same codes, same distances, in input order
+    assert [_without_times(r) for r in core_parallel] == [_without_times(r) for r in core_serial]
+    assert stream.getvalue().splitlines()[-1].startswith("t: 3/3 frames")
+
+
+def test_engine_refuses_no_workers():
+    with pytest.raises(ValueError, match="at least 1"):
+        Engine(workers=0)
