@@ -86,8 +86,12 @@ def _run_one(fn: Callable[[], R]) -> R:
     return fn()
 
 
-def _task(fn: Callable[[T], R], item: T) -> R:
-    return _run_one(lambda: fn(item))
+def _task(fn: Callable[[T], R], item: T) -> tuple[R, float]:
+    """``fn(item)`` and the CPU seconds of the thread that ran it (the task's own cost, which
+    other processes on a shared machine disturb far less than its wall time)."""
+    c0 = time.thread_time()
+    result = _run_one(lambda: fn(item))
+    return result, time.thread_time() - c0
 
 
 class Engine:
@@ -102,6 +106,8 @@ class Engine:
         self._client: Any = None
         self._cluster: Any = None
         self.start_s = 0.0  # cluster start and warm-up, not counted in any protocol's time
+        self.tasks = 0  # tasks run so far, and their CPU seconds (each its own thread's)
+        self.task_cpu_s = 0.0
 
     def __enter__(self) -> Engine:
         return self
@@ -131,7 +137,9 @@ class Engine:
             if self.serial:
                 out = []
                 for item in items:
+                    c0 = time.thread_time()
                     out.append(fn(item))
+                    self._count(time.thread_time() - c0)
                     if progress is not None:
                         progress.update()
                 return out
@@ -164,13 +172,18 @@ class Engine:
         for fut in ac:
             pos = position.pop(fut)
             try:
-                results[pos] = fut.result()  # a protocol's bug fails the run, as in serial
+                results[pos], cpu_s = fut.result()  # a protocol's bug fails the run, as in serial
             finally:
                 fut.release()
+            self._count(cpu_s)
             submit_next()
             if progress is not None:
                 progress.update()
         return [results[i] for i in range(len(items))]
+
+    def _count(self, cpu_s: float) -> None:
+        self.tasks += 1
+        self.task_cpu_s += cpu_s
 
     def close(self) -> None:
         if self._client is not None:

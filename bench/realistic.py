@@ -93,12 +93,22 @@ def cameras(preset: str = "paper-sim") -> dict[str, CameraModel]:
     return {"geometric": base, "aware": aware}
 
 
+def versions_at(k: int, distances: int, per_distance: int) -> list[int]:
+    """The QR versions shown at the ``k``-th of ``distances`` distances: all six, or
+    ``per_distance`` consecutive ones starting further along at each distance, so that every
+    version appears, at different distances, about equally often."""
+    if per_distance >= len(VERSIONS):
+        return list(VERSIONS)
+    start = k * len(VERSIONS) // distances
+    return sorted(VERSIONS[(start + j) % len(VERSIONS)] for j in range(per_distance))
+
+
 def calibration_frames(
-    noise: str, seed: int, setup: Setup = SETUPS["paper-sim"]
+    noise: str, seed: int, setup: Setup = SETUPS["paper-sim"], versions_per_distance: int = 6
 ) -> tuple[list[np.ndarray], list[float]]:
     frames, distances = [], []
     for i, z in enumerate(CALIBRATION_DISTANCES_MM):
-        for version in CALIBRATION_VERSIONS:
+        for version in versions_at(i, len(CALIBRATION_DISTANCES_MM), versions_per_distance):
             ecc = "LMQH"[(version + i) % 4]
             payload = f"CAL-{i}-{version}{ecc}"
             cal_seed = seed + 7919 * (i + 1) + version
@@ -112,32 +122,40 @@ def calibration_frames(
 
 @dataclasses.dataclass(frozen=True)
 class RealisticSize:
-    """The distance step per setup (mm); every noise condition of each setup is run."""
+    """The distance step per setup (mm) and the QR versions per distance (6: all of them at
+    every distance, in the held-out set and the calibration set); every noise condition of
+    each setup is run."""
 
     steps_mm: tuple[tuple[str, int], ...]
+    versions_per_distance: int = 6
 
     def distances(self, setup: str) -> list[int]:
         return list(range(150, 351, dict(self.steps_mm)[setup]))
 
+    def held_out(self, setup: str) -> list[tuple[int, int, int]]:
+        """(version, k, z) of each held-out frame, in the order of the full protocol's loop."""
+        zs = self.distances(setup)
+        shown = [versions_at(k, len(zs), self.versions_per_distance) for k in range(len(zs))]
+        return [(v, k, z) for v in VERSIONS for k, z in enumerate(zs) if v in shown[k]]
+
     @property
     def frames(self) -> int:
-        per_condition = {
-            name: len(VERSIONS) * len(self.distances(name))
-            + len(CALIBRATION_DISTANCES_MM) * len(CALIBRATION_VERSIONS)
-            for name, _ in self.steps_mm
-        }
+        calibration = len(CALIBRATION_DISTANCES_MM) * min(
+            self.versions_per_distance, len(CALIBRATION_VERSIONS)
+        )
+        per_condition = {name: len(self.held_out(name)) + calibration for name, _ in self.steps_mm}
         return sum(n * len(SETUPS[name].noise) for name, n in per_condition.items())
 
 
 VERSIONS = (1, 2, 3, 4, 5, 6)
 
 
-def calibration_task(item: tuple[str, str, int]) -> dict[str, Any]:
+def calibration_task(item: tuple[str, str, int, int]) -> dict[str, Any]:
     """One condition's calibration: its frames rendered and ``calibrate`` fitted, on a worker."""
-    setup_name, noise, seed = item
+    setup_name, noise, seed, per_distance = item
     setup = SETUPS[setup_name]
     t = time.perf_counter()
-    cal = calibrate(*calibration_frames(noise, seed, setup), cameras(setup.preset)["aware"])
+    cal = calibrate(*calibration_frames(noise, seed, setup, per_distance), cameras(setup.preset)["aware"])
     return {"camera": cal.camera, "calibration": {**cal.to_dict(), "seconds": time.perf_counter() - t}}
 
 
@@ -176,14 +194,16 @@ def frame_task(item: tuple[str, str, int, int, int, int, dict[str, CameraModel]]
 def run(ctx: Context, size: RealisticSize) -> dict[str, Any]:
     """Every condition's calibration, then every condition's frames, on the engine."""
     conditions = [(name, noise) for name, _ in size.steps_mm for noise in SETUPS[name].noise]
-    cals = ctx.map(calibration_task, [(name, noise, ctx.seed) for name, noise in conditions], "calibration")
+    per_distance = size.versions_per_distance
+    cals = ctx.map(
+        calibration_task, [(name, noise, ctx.seed, per_distance) for name, noise in conditions], "calibration"
+    )
     items, owner = [], []
     for (name, noise), cal in zip(conditions, cals, strict=True):
         cams: dict[str, CameraModel] = {**cameras(SETUPS[name].preset), "calibrated": cal["camera"]}
-        for version in VERSIONS:
-            for k, z in enumerate(size.distances(name)):
-                items.append((name, noise, version, k, z, ctx.seed, cams))
-                owner.append((name, noise))
+        for version, k, z in size.held_out(name):
+            items.append((name, noise, version, k, z, ctx.seed, cams))
+            owner.append((name, noise))
     frames = ctx.map(frame_task, items)
     results: dict[str, Any] = {"conditions": {}}
     for (name, noise), cal in zip(conditions, cals, strict=True):
@@ -267,7 +287,9 @@ PROTOCOLS = (
         "held-out realistic scenes: geometric, optics-aware and calibrated camera models",
         run,
         report,
-        quick=RealisticSize((("paper-sim", 50), ("dfm37ux178", 100))),
+        # quick: 5 and 3 distances, three versions at each in turn (every version at more
+        # than one distance on paper-sim, each once on the DFM), nine calibration frames
+        quick=RealisticSize((("paper-sim", 50), ("dfm37ux178", 100)), versions_per_distance=3),
         full=RealisticSize((("paper-sim", 10), ("dfm37ux178", 25))),
     ),
 )

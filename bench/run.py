@@ -46,9 +46,15 @@ def report(results: dict[str, Any], registry: dict[str, Protocol] | None = None)
     runs = results.get("protocols", {})
     if runs:
         lines += ["", "## Wall time per protocol", ""]
-        lines += ["| protocol | frames | where | wall (s) |", "|---|---|---|---|"]
+        lines += [
+            "| protocol | frames | where | wall (s) | CPU of its frames' tasks (s) | CPU of this process (s) |",
+            "|---|---|---|---|---|---|",
+        ]
         for name, r in runs.items():
-            lines.append(f"| {name} | {r['frames']} | {r['where']} | {r['wall_s']:.0f} |")
+            lines.append(
+                f"| {name} | {r['frames']} | {r['where']} | {r['wall_s']:.0f} "
+                f"| {r.get('task_cpu_s', 0.0):.0f} | {r.get('process_cpu_s', 0.0):.0f} |"
+            )
         if results.get("engine_start_s"):
             lines.append(f"| (engine start and warm-up) | | | {results['engine_start_s']:.0f} |")
         la = m.get("loadavg")
@@ -120,8 +126,8 @@ def main(argv: list[str] | None = None, progress_stream: TextIO | None = None) -
             size = sized(p, args.quick, args.images_per_kind)
             ctx = Context(p.name, args.seed, args.quick, args.out, engine, stream)
             print(f"{p.name}: {size.frames} frames ...", file=stream, flush=True)
-            t = time.perf_counter()
-            start_before = engine.start_s
+            t, cpu = time.perf_counter(), time.process_time()
+            start_before, tasks, task_cpu = engine.start_s, engine.tasks, engine.task_cpu_s
             results[p.name] = p.run(ctx, size)
             wall = time.perf_counter() - t - (engine.start_s - start_before)
             results["protocols"][p.name] = {
@@ -129,8 +135,21 @@ def main(argv: list[str] | None = None, progress_stream: TextIO | None = None) -
                 "size": dataclasses.asdict(size),
                 "where": "engine" if p.engine and not serial else "this process",
                 "wall_s": wall,
+                # what the frames cost in CPU, which a loaded machine inflates far less than
+                # the wall time: the estimate of an idle run's time is built from it
+                "tasks": engine.tasks - tasks,
+                "task_cpu_s": engine.task_cpu_s - task_cpu,
+                "process_cpu_s": time.process_time() - cpu,
             }
-            print(f"{p.name}: {wall:.0f} s", file=stream, flush=True)
+            r = results["protocols"][p.name]
+            print(
+                f"{p.name}: {wall:.0f} s (CPU: tasks {r['task_cpu_s']:.0f} s over {r['tasks']}, "
+                f"this process {r['process_cpu_s']:.0f} s)",
+                file=stream,
+                flush=True,
+            )
+            # after every protocol, so that an interrupted run keeps what it measured
+            (args.out / "results.json").write_text(json.dumps(results, indent=1, default=float))
         results["engine"] = engine.description if any(p.engine for p in chosen) else None
         results["engine_start_s"] = engine.start_s
     results["wall_s"] = time.perf_counter() - t0
