@@ -29,7 +29,6 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-import scipy.ndimage
 
 FloatArray = npt.NDArray[np.floating[Any]]
 
@@ -48,6 +47,8 @@ class Effect:
     fn: Callable[..., Any]
     params: Mapping[str, Param]
     doc: str
+    #: parameters of which a scene must name exactly one (each then has a default of its own)
+    one_of: tuple[str, ...] = ()
 
 
 @dataclasses.dataclass
@@ -81,17 +82,23 @@ class ObjectConfig:
     display_pitch_mm: float | None = None
     display_fill: float = 1.0
     blur_length_mm: float = 0.0
+    blur_length_modules: float = 0.0
     blur_angle_deg: float = 0.0
+
+    def blur_mm(self, side_mm: float, cells: int) -> float:
+        """The motion's length in the object plane for an object ``side_mm`` wide of
+        ``cells`` modules (quiet zone included) or image pixels."""
+        return self.blur_length_mm or self.blur_length_modules * side_mm / cells
 
 
 EFFECTS: dict[str, Effect] = {}
 
 
 def _effect(
-    name: str, stage: str, doc: str, **params: Param
+    name: str, stage: str, doc: str, one_of: tuple[str, ...] = (), **params: Param
 ) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
     def register(fn: Callable[..., Any]) -> Callable[..., Any]:
-        EFFECTS[name] = Effect(stage, fn, params, doc)
+        EFFECTS[name] = Effect(stage, fn, params, doc, one_of)
         return fn
 
     return register
@@ -206,25 +213,40 @@ def display_pixels(cfg: ObjectConfig, pitch_mm: float, fill: float = 0.8) -> Non
 @_effect(
     "motion_blur",
     "object",
-    "linear motion of the object during the exposure: `length_mm` in the object plane at `angle_deg`",
-    length_mm=Param(float, check=_nonneg, rule="a number >= 0"),
+    "uniform linear motion of every object during the exposure, parallel to the sensor: "
+    "`length_mm` in the object plane, or `length_modules` of each code's modules (one of "
+    "the two), at `angle_deg` counterclockwise from the x axis as the scene is seen; the "
+    "object is rendered exactly at time samples 1/4 pixel apart along the path and averaged",
+    one_of=("length_mm", "length_modules"),
+    length_mm=Param(float, default=0.0, check=_nonneg, rule="a number >= 0"),
+    length_modules=Param(float, default=0.0, check=_nonneg, rule="a number >= 0"),
     angle_deg=Param(float, default=0.0, check=math.isfinite, rule="a finite number"),
 )
-def motion_blur(cfg: ObjectConfig, length_mm: float, angle_deg: float = 0.0) -> None:
+def motion_blur(
+    cfg: ObjectConfig, length_mm: float = 0.0, length_modules: float = 0.0, angle_deg: float = 0.0
+) -> None:
     cfg.blur_length_mm = length_mm
+    cfg.blur_length_modules = length_modules
     cfg.blur_angle_deg = angle_deg
 
 
-def blur_image(image: FloatArray, length_px: float, angle_deg: float) -> FloatArray:
-    """Average of the image shifted along a line of ``length_px`` (linear interpolation)."""
-    if length_px <= 0:
-        return image
-    n = max(2, math.ceil(length_px) + 1)
+#: Spacing of the time samples of a motion, in sensor pixels.
+MOTION_STEP_PX = 0.25
+
+
+def motion_offsets(length_mm: float, angle_deg: float, scale: float, pitch_mm: float) -> FloatArray:
+    """Displacements ``[x, y]`` (mm, object plane, y down as the scene is seen) of the object
+    at the midpoints of equal parts of the exposure, for a uniform motion of ``length_mm``
+    centred on the object's position: at most :data:`MOTION_STEP_PX` apart on the sensor,
+    where ``scale`` maps object millimetres to sensor millimetres. One zero offset without
+    motion."""
+    length_px = length_mm * scale / pitch_mm
+    if not length_px > 0:
+        return np.zeros((1, 2))
+    n = min(4096, math.ceil(length_px / MOTION_STEP_PX))
+    s = (np.arange(n) + 0.5) / n - 0.5  # midpoint rule: the exposure's mean, not its ends twice
     t = math.radians(angle_deg)
-    out = np.zeros_like(image)
-    for s in np.linspace(-length_px / 2, length_px / 2, n):
-        out += scipy.ndimage.shift(image, (s * math.sin(t), s * math.cos(t)), order=1, mode="constant")
-    return out / n
+    return np.stack([s * length_mm * math.cos(t), -s * length_mm * math.sin(t)], axis=1)
 
 
 # -- frame ---------------------------------------------------------------------------------
@@ -387,6 +409,12 @@ def validate_effect(effect: Any) -> None:
     unknown = sorted(set(effect) - {"name"} - set(spec.params))
     if unknown:
         raise ValueError(f"effect {name!r} has unknown parameters: {', '.join(unknown)}")
+    if spec.one_of:
+        named = [p for p in spec.one_of if p in effect]
+        if len(named) != 1:
+            which = " or ".join(repr(p) for p in spec.one_of)
+            verb = "needs parameter" if not named else "takes one parameter of"
+            raise ValueError(f"effect {name!r} {verb} {which}, got {len(named)}")
     for pname, param in spec.params.items():
         if pname not in effect:
             if param.default is None:

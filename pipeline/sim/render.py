@@ -31,7 +31,7 @@ from .effects import (
     ObjectConfig,
     OpticsConfig,
     apply_frame_effects,
-    blur_image,
+    motion_offsets,
     object_config,
     optics_config,
 )
@@ -65,27 +65,268 @@ def pinhole_image(
     offset_mm: tuple[float, float] = (0.0, 0.0),
     ocfg: ObjectConfig | None = None,
 ) -> FloatArray:
-    """The object's pinhole image on the sensor grid extended by ``margin`` pixels.
+    """The object's pinhole image on the sensor grid extended by ``margin`` pixels (every
+    strip of a tilted object together).
 
-    ``offset_mm`` ([x, y] on the sensor) moves the image, as an offset mask centre does.
+    ``offset_mm`` ([x, y] on the sensor) moves the image, as an offset mask centre does; it
+    is the mask's offset times the magnification at the object's distance.
+    """
+    strips = object_strips(obj, camera, margin, _mask_centre(obj, camera, offset_mm), ocfg)
+    image = strips[0][1]
+    for _, more in strips[1:]:
+        image = image + more
+    return image
+
+
+def _mask_centre(
+    obj: SceneObject, camera: CameraModel, offset_mm: tuple[float, float]
+) -> tuple[float, float]:
+    """The mask centre on the sensor from the image offset ``offset_mm`` at the object's distance."""
+    m = camera.magnification(obj.distance_mm)
+    return (offset_mm[0] / m, offset_mm[1] / m)
+
+
+def object_strips(
+    obj: SceneObject,
+    camera: CameraModel,
+    margin: int,
+    mask_centre_mm: tuple[float, float] = (0.0, 0.0),
+    ocfg: ObjectConfig | None = None,
+) -> list[tuple[float, FloatArray]]:
+    """The object's pinhole image as ``(distance_mm, image)`` strips, each to be convolved
+    with the shadow at its own distance; their sum is the whole pinhole image.
+
+    An object facing the camera (rotated by a multiple of 90 degrees or not at all) is one
+    strip at its distance, rasterised exactly (:func:`~pipeline.sim.qr.rasterize_cells`). A
+    rotated or tilted one is ray-traced: each pixel's :data:`SUPERSAMPLE` x :data:`SUPERSAMPLE`
+    sample points are traced through the mask centre to the object's plane, so the
+    perspective foreshortening of a tilted object is exact, and each sample goes to the
+    strip of its depth (:func:`strip_count` strips of equal depth span). ``mask_centre_mm``
+    is the mask centre's offset on the sensor, [x, y].
     """
     ocfg = ObjectConfig() if ocfg is None else ocfg
+    cells = object_cells(obj)
+    blur_mm = ocfg.blur_mm(obj.side_mm, cells.shape[1])
+    if not obj.posed:
+        return [(obj.distance_mm, _facing_image(obj, cells, camera, margin, mask_centre_mm, ocfg, blur_mm))]
+    pose = ObjectPose.of(obj, cells.shape)
+    z_near, z_far = pose.depth_range_mm()
+    n = strip_count(z_near, z_far, camera, margin)
+    offsets = motion_offsets(blur_mm, ocfg.blur_angle_deg, camera.image_scale(z_near), camera.pitch_mm)
+    images = _ray_traced(pose, cells, camera, margin, mask_centre_mm, ocfg, offsets, (z_near, z_far, n))
+    step = (z_far - z_near) / n
+    return [(z_near + (k + 0.5) * step, images[k]) for k in range(n)]
+
+
+def _facing_image(
+    obj: SceneObject,
+    cells: FloatArray,
+    camera: CameraModel,
+    margin: int,
+    mask_centre_mm: tuple[float, float],
+    ocfg: ObjectConfig,
+    blur_mm: float,
+) -> FloatArray:
+    """Exact box integration of an object facing the camera, averaged over its motion."""
     rows, cols = camera.shape
     p = camera.pitch_mm
     scale = camera.image_scale(obj.distance_mm)
-    cells = object_cells(obj)[::-1, ::-1]  # the pinhole inverts the scene
+    m = camera.magnification(obj.distance_mm)
     cell_mm = obj.side_mm * scale / cells.shape[1]
-    center = (-obj.center_mm[1] * scale + offset_mm[1], -obj.center_mm[0] * scale + offset_mm[0])
+    turned = np.rot90(cells, round(obj.rotation_deg / 90.0) % 4)
+    turned = turned[::-1, ::-1]  # the pinhole inverts the scene
     ey, ex = _edges(rows, p, margin), _edges(cols, p, margin)
+    offsets = motion_offsets(blur_mm, ocfg.blur_angle_deg, scale, p)
+    image: FloatArray | None = None
+    for dx, dy in offsets:
+        cx, cy = obj.center_mm[0] + dx, obj.center_mm[1] + dy
+        center = (-cy * scale + mask_centre_mm[1] * m, -cx * scale + mask_centre_mm[0] * m)
+        if ocfg.display_pitch_mm is None:
+            one = rasterize_cells(turned, cell_mm, center, ey, ex)
+        else:
+            one = _display_image(
+                turned, cell_mm, center, ocfg.display_pitch_mm * scale, ocfg.display_fill, ey, ex
+            )
+        image = one if image is None else image + one
+    assert image is not None
+    return image if len(offsets) == 1 else image / len(offsets)
+
+
+#: Sample points per pixel and axis of a ray-traced (rotated or tilted) object.
+SUPERSAMPLE = 8
+#: Largest error, in sensor pixels, of a strip's shadow against the shadow at the true
+#: distance of each of its points (the zone-plate scale error times the farthest offset).
+STRIP_SCALE_TOLERANCE_PX = 0.1
+#: Most strips of one tilted object.
+MAX_STRIPS = 512
+#: Sample points traced at once (memory bound of the ray tracer).
+_CHUNK_SAMPLES = 1 << 21
+
+
+def strip_count(z_near_mm: float, z_far_mm: float, camera: CameraModel, margin: int) -> int:
+    """Strips of equal depth span for an object between ``z_near_mm`` and ``z_far_mm``.
+
+    A strip's shadow is drawn at its centre's distance; a point ``dz`` away from it casts a
+    shadow of zone radius ``r1' = r1 (1 + d/z)`` larger by ``d dz / (z (z + d))`` relative,
+    which moves the shadow's fringe at offset ``r`` by ``r`` times that. With ``r`` at most
+    the diagonal of the sensor with its margin, the strips are made thin enough for that error
+    to stay below :data:`STRIP_SCALE_TOLERANCE_PX` at the nearest distance (the worst).
+    """
+    span = z_far_mm - z_near_mm
+    if not span > 0:
+        return 1
+    d, p = camera.mask_distance_mm, camera.pitch_mm
+    rows, cols = camera.shape
+    r_max = p * math.hypot(rows + margin, cols + margin)
+    half = STRIP_SCALE_TOLERANCE_PX * p * z_near_mm * (z_near_mm + d) / (d * r_max)
+    return int(min(MAX_STRIPS, max(1, math.ceil(span / (2.0 * half)))))
+
+
+@dataclasses.dataclass(frozen=True)
+class ObjectPose:
+    """An object's plane in 3-D: its centre ``[x, y, z]`` (x, y as the scene is seen, y down;
+    z the distance from the mask) and the directions of its cells' columns (``e_u``) and rows
+    (``e_v``); ``width_mm`` and ``height_mm`` its extent along them."""
+
+    center: FloatArray
+    e_u: FloatArray
+    e_v: FloatArray
+    width_mm: float
+    height_mm: float
+
+    @classmethod
+    def of(cls, obj: SceneObject, cells_shape: tuple[int, ...]) -> ObjectPose:
+        th, ph, ta = (math.radians(v) for v in (obj.rotation_deg, obj.tilt_axis_deg, obj.tilt_deg))
+        axis = np.array([math.cos(ph), -math.sin(ph)])  # counterclockwise as seen (y down)
+        across = np.array([math.sin(ph), math.cos(ph)])  # the axis's right: recedes for tilt > 0
+
+        def lift(w: FloatArray) -> FloatArray:
+            s, t = float(w @ axis), float(w @ across)
+            return np.array([*(s * axis + t * math.cos(ta) * across), t * math.sin(ta)])
+
+        e_u = lift(np.array([math.cos(th), -math.sin(th)]))
+        e_v = lift(np.array([math.sin(th), math.cos(th)]))
+        center = np.array([obj.center_mm[0], obj.center_mm[1], obj.distance_mm])
+        width = obj.side_mm
+        return cls(center, e_u, e_v, width, width * cells_shape[0] / cells_shape[1])
+
+    def corners(self, displacement: tuple[float, float] = (0.0, 0.0)) -> FloatArray:
+        """The outline's four corners in 3-D (in order around it), moved by ``displacement``."""
+        c = self.center + np.array([displacement[0], displacement[1], 0.0])
+        hw, hh = 0.5 * self.width_mm, 0.5 * self.height_mm
+        return np.array([c + su * hw * self.e_u + sv * hh * self.e_v for su, sv in SQUARE])
+
+    def depth_range_mm(self) -> tuple[float, float]:
+        z = self.corners()[:, 2]
+        return float(z.min()), float(z.max())
+
+
+SQUARE = ((-1, -1), (1, -1), (1, 1), (-1, 1))
+
+
+def project(points: FloatArray, camera: CameraModel, mask_centre_mm: tuple[float, float]) -> FloatArray:
+    """Sensor positions ``[x, y]`` (mm from the sensor centre) of 3-D points seen through the
+    mask centre: ``q = c - (P - c) d / z``."""
+    c = np.asarray(mask_centre_mm, dtype=np.float64)
+    d = camera.mask_distance_mm
+    return c - (points[:, :2] - c) * (d / points[:, 2:3])
+
+
+def _ray_traced(
+    pose: ObjectPose,
+    cells: FloatArray,
+    camera: CameraModel,
+    margin: int,
+    mask_centre_mm: tuple[float, float],
+    ocfg: ObjectConfig,
+    offsets: FloatArray,
+    strips: tuple[float, float, int],
+) -> FloatArray:
+    """Per-strip pinhole images ``(n, rows + 2 margin, cols + 2 margin)`` of a posed object:
+    the mean over the pixel's sample points and the motion's time samples of the cell under
+    each sample's ray."""
+    rows, cols = camera.shape
+    p, d = camera.pitch_mm, camera.mask_distance_mm
+    z_near, z_far, n_strips = strips
+    ext_r, ext_c = rows + 2 * margin, cols + 2 * margin
+    full = np.zeros((n_strips, ext_r, ext_c))
+    # the pixels the outline reaches at any time of the motion
+    corners = np.concatenate(
+        [project(pose.corners((dx, dy)), camera, mask_centre_mm) for dx, dy in offsets[[0, -1]]]
+    )
+    c_lo = max(0, math.floor(corners[:, 0].min() / p + cols / 2 + margin))
+    c_hi = min(ext_c, math.ceil(corners[:, 0].max() / p + cols / 2 + margin) + 1)
+    r_lo = max(0, math.floor(corners[:, 1].min() / p + rows / 2 + margin))
+    r_hi = min(ext_r, math.ceil(corners[:, 1].max() / p + rows / 2 + margin) + 1)
+    if r_hi <= r_lo or c_hi <= c_lo:
+        return full
+    box_r, box_c = r_hi - r_lo, c_hi - c_lo
+    out = np.zeros(n_strips * box_r * box_c)
+    S = SUPERSAMPLE
+    sub = (np.arange(S) + 0.5) / S
+    xs = ((np.arange(c_lo, c_hi)[:, None] - margin - cols / 2 + sub[None, :]) * p).ravel()
+    col_px = np.repeat(np.arange(box_c), S)
+    cell_mm = pose.width_mm / cells.shape[1]
+    cm = np.asarray(mask_centre_mm, dtype=np.float64)
+    e_u, e_v = pose.e_u, pose.e_v
+    rows_per_chunk = max(S, (_CHUNK_SAMPLES // max(xs.size, 1)) // S * S)
+    ys_all = ((np.arange(r_lo, r_hi)[:, None] - margin - rows / 2 + sub[None, :]) * p).ravel()
+    row_px_all = np.repeat(np.arange(box_r), S)
+    step = (z_far - z_near) / n_strips
+    for start in range(0, ys_all.size, rows_per_chunk):
+        ys = ys_all[start : start + rows_per_chunk]
+        pix = (row_px_all[start : start + rows_per_chunk][:, None] * box_c + col_px[None, :]).ravel()
+        gx = np.broadcast_to((cm[0] - xs[None, :]) / d, (ys.size, xs.size))
+        gy = np.broadcast_to((cm[1] - ys[:, None]) / d, (ys.size, xs.size))
+        a11, a21 = e_u[0] - e_u[2] * gx, e_u[1] - e_u[2] * gy
+        a12, a22 = e_v[0] - e_v[2] * gx, e_v[1] - e_v[2] * gy
+        det = a11 * a22 - a12 * a21
+        safe = np.where(det == 0.0, 1.0, det)
+        for dx, dy in offsets:
+            c = pose.center + np.array([dx, dy, 0.0])
+            b1 = cm[0] - c[0] + c[2] * gx
+            b2 = cm[1] - c[1] + c[2] * gy
+            u = (b1 * a22 - a12 * b2) / safe
+            v = (a11 * b2 - a21 * b1) / safe
+            z = c[2] + u * e_u[2] + v * e_v[2]
+            value = _cell_values(cells, u, v, cell_mm, ocfg)
+            value[(det == 0.0) | ~(z > 0)] = 0.0
+            strip = np.clip(((z - z_near) / step).astype(np.intp) if step > 0 else 0, 0, n_strips - 1)
+            keep = value.ravel() != 0
+            idx = (np.broadcast_to(strip, value.shape).ravel() * (box_r * box_c) + pix)[keep]
+            out += np.bincount(idx, weights=value.ravel()[keep], minlength=out.size)
+    full[:, r_lo:r_hi, c_lo:c_hi] = out.reshape(n_strips, box_r, box_c) / (S * S * len(offsets))
+    return full
+
+
+def _cell_values(
+    cells: FloatArray, u: FloatArray, v: FloatArray, cell_mm: float, ocfg: ObjectConfig
+) -> FloatArray:
+    """The brightness at object-plane points ``(u, v)`` (mm from the centre, scene
+    orientation): the cell under each point, or on a monitor the cell under the monitor pixel's
+    centre where the point falls on its lit part; 0 outside the object."""
+    nr, nc = cells.shape
     if ocfg.display_pitch_mm is None:
-        image = rasterize_cells(cells, cell_mm, center, ey, ex)
-    else:
-        image = _display_image(
-            cells, cell_mm, center, ocfg.display_pitch_mm * scale, ocfg.display_fill, ey, ex
-        )
-    if ocfg.blur_length_mm > 0:
-        image = blur_image(image, ocfg.blur_length_mm * scale / p, ocfg.blur_angle_deg)
-    return image
+        j = np.floor(u / cell_mm + nc / 2)
+        i = np.floor(v / cell_mm + nr / 2)
+        inside = (i >= 0) & (i < nr) & (j >= 0) & (j < nc)
+        ii = np.where(inside, i, 0).astype(np.intp)
+        jj = np.where(inside, j, 0).astype(np.intp)
+        return np.where(inside, cells[ii, jj], 0.0)
+    pitch = ocfg.display_pitch_mm
+    half_lit = 0.5 * math.sqrt(ocfg.display_fill)
+
+    def axis(w: FloatArray, n_cells: int) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.intp]]:
+        n_px = max(1, round(n_cells * cell_mm / pitch))
+        t = w / pitch + n_px / 2
+        k = np.floor(t)
+        lit = (k >= 0) & (k < n_px) & (np.abs(t - k - 0.5) <= half_lit)
+        idx = np.clip(((k + 0.5 - n_px / 2) * pitch / cell_mm + n_cells / 2).astype(np.intp), 0, n_cells - 1)
+        return lit, idx
+
+    lit_x, jx = axis(u, nc)
+    lit_y, iy = axis(v, nr)
+    return np.where(lit_x & lit_y, cells[iy, jx], 0.0)
 
 
 def _display_image(
@@ -200,19 +441,84 @@ def shadow_convolution(
     return scipy.signal.fftconvolve(sub, kernel, mode="valid")
 
 
-def _margin(scene: Scene, camera: CameraModel) -> int:
-    """Pixels beyond the sensor edge that any object reaches (at most one sensor size)."""
+#: Farthest an object may reach beyond the sensor's edge, in sensor sizes: beyond it the
+#: renderer would need an extended grid out of proportion (and the unbounded zone plate's
+#: fringes there alias on the pixels); such a scene is refused rather than cropped.
+MAX_MARGIN_SENSORS = 1
+
+
+def _outline(
+    obj: SceneObject, camera: CameraModel, ocfg_obj: ObjectConfig, mask_centre_mm: tuple[float, float]
+) -> FloatArray:
+    """The sensor positions ``[x, y]`` of the object's outline corners at both ends of its motion."""
+    cells_shape = obj.cells_shape()
+    pose = ObjectPose.of(obj, cells_shape)
+    offsets = motion_offsets(
+        ocfg_obj.blur_mm(obj.side_mm, cells_shape[1]),
+        ocfg_obj.blur_angle_deg,
+        camera.image_scale(pose.depth_range_mm()[0]),
+        camera.pitch_mm,
+    )
+    return np.concatenate(
+        [project(pose.corners((dx, dy)), camera, mask_centre_mm) for dx, dy in offsets[[0, -1]]]
+    )
+
+
+def _margin(
+    scene: Scene, camera: CameraModel, ocfg_obj: ObjectConfig, mask_centre_mm: tuple[float, float]
+) -> int:
+    """Pixels beyond the sensor edge that any object's image reaches (its pose, its motion
+    and the mask's offset included); :class:`ValueError` beyond :data:`MAX_MARGIN_SENSORS`."""
+    rows, cols = camera.shape
+    p = camera.pitch_mm
     need = 0.0
-    for obj in scene.objects:
-        scale = camera.image_scale(obj.distance_mm)
-        half = 0.5 * obj.side_mm * scale
-        cy, cx = abs(obj.center_mm[1]) * scale, abs(obj.center_mm[0]) * scale
-        need = max(
-            need,
-            cy + half - 0.5 * camera.shape[0] * camera.pitch_mm,
-            cx + half - 0.5 * camera.shape[1] * camera.pitch_mm,
-        )
-    return int(min(max(math.ceil(need / camera.pitch_mm) + 2, 0), max(camera.shape)))
+    for i, obj in enumerate(scene.objects):
+        q = np.abs(_outline(obj, camera, ocfg_obj, mask_centre_mm))
+        reach = max(float(q[:, 1].max()) - 0.5 * rows * p, float(q[:, 0].max()) - 0.5 * cols * p)
+        if reach > MAX_MARGIN_SENSORS * max(rows, cols) * p:
+            raise ValueError(
+                f"scene object {i} reaches {reach:.2f} mm beyond the sensor's edge on the sensor "
+                f"(at most {MAX_MARGIN_SENSORS * max(rows, cols) * p:.2f} mm): move it towards the axis"
+            )
+        need = max(need, reach)
+    return int(max(math.ceil(need / p) + 2, 0))
+
+
+def in_view_fraction(
+    obj: SceneObject, camera: CameraModel, mask_centre_mm: tuple[float, float] = (0.0, 0.0)
+) -> float:
+    """The fraction of the object's area whose pinhole image falls on the sensor: its outline
+    (a quadrilateral, under perspective too) clipped to the sensor, by area."""
+    pose = ObjectPose.of(obj, obj.cells_shape())
+    poly = project(pose.corners(), camera, mask_centre_mm)
+    hw, hh = 0.5 * camera.shape[1] * camera.pitch_mm, 0.5 * camera.shape[0] * camera.pitch_mm
+    whole = _area(poly)
+    if not whole > 0:
+        return 0.0
+    for axis, bound, sign in ((0, hw, 1.0), (0, -hw, -1.0), (1, hh, 1.0), (1, -hh, -1.0)):
+        poly = _clip(poly, axis, bound, sign)
+        if len(poly) < 3:
+            return 0.0
+    return min(1.0, _area(poly) / whole)
+
+
+def _area(poly: FloatArray) -> float:
+    x, y = poly[:, 0], poly[:, 1]
+    return 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
+
+
+def _clip(poly: FloatArray, axis: int, bound: float, sign: float) -> FloatArray:
+    """Sutherland-Hodgman: the part of a polygon with ``sign * (p[axis] - bound) <= 0``."""
+    out = []
+    n = len(poly)
+    for k in range(n):
+        a, b = poly[k], poly[(k + 1) % n]
+        fa, fb = sign * (a[axis] - bound), sign * (b[axis] - bound)
+        if fa <= 0:
+            out.append(a)
+        if (fa < 0 < fb) or (fb < 0 < fa):
+            out.append(a + (b - a) * (fa / (fa - fb)))
+    return np.array(out).reshape(-1, 2)
 
 
 def true_camera(scene: Scene) -> tuple[CameraModel, OpticsConfig]:
@@ -226,19 +532,37 @@ def true_camera(scene: Scene) -> tuple[CameraModel, OpticsConfig]:
 
 def render_clean(scene: Scene) -> tuple[FloatArray, FloatArray]:
     """The frame before any frame-stage effect, and the objects' pinhole image on the sensor."""
+    frame, truth, _ = _render_objects(scene)
+    return frame, truth
+
+
+def _render_objects(scene: Scene) -> tuple[FloatArray, FloatArray, list[dict[str, Any]]]:
     cam, ocfg = true_camera(scene)
     ocfg_obj = object_config(scene.effects)
-    margin = _margin(scene, cam)
+    centre = ocfg.mask_offset_mm
+    margin = _margin(scene, cam, ocfg_obj, centre)
     rows, cols = cam.shape
     frame = np.zeros((rows, cols))
     truth = np.zeros((rows, cols))
-    ox, oy = ocfg.mask_offset_mm
+    records = []
     for obj in scene.objects:
-        m = cam.magnification(obj.distance_mm)
-        img = pinhole_image(obj, cam, margin, (ox * m, oy * m), ocfg_obj)
-        frame += shadow_convolution(img, cam, obj.distance_mm, margin, ocfg)
-        truth += img[margin : margin + rows, margin : margin + cols]
-    return frame, truth
+        strips = object_strips(obj, cam, margin, centre, ocfg_obj)
+        for distance, img in strips:
+            frame += shadow_convolution(img, cam, distance, margin, ocfg)
+            truth += img[margin : margin + rows, margin : margin + cols]
+        fraction = in_view_fraction(obj, cam, centre)
+        records.append(
+            {
+                "kind": obj.kind,
+                "payload": obj.payload,
+                "distance_mm": obj.distance_mm,
+                "depth_range_mm": [strips[0][0], strips[-1][0]] if len(strips) > 1 else [obj.distance_mm] * 2,
+                "strips": len(strips),
+                "in_view_fraction": fraction,
+                "partial_view": fraction < 1.0,
+            }
+        )
+    return frame, truth, records
 
 
 def render(scene: Scene, frame_index: int = 0) -> tuple[FloatArray, dict[str, Any]]:
@@ -247,7 +571,7 @@ def render(scene: Scene, frame_index: int = 0) -> tuple[FloatArray, dict[str, An
     ``frame_index`` numbers frames of a recording: it reseeds the noise and drives
     ``exposure_drift``.
     """
-    frame, object_image = render_clean(scene)
+    frame, object_image, objects = _render_objects(scene)
     cam, ocfg = true_camera(scene)
     rng = np.random.default_rng([scene.seed, frame_index])
     ctx: dict[str, Any] = {
@@ -262,16 +586,22 @@ def render(scene: Scene, frame_index: int = 0) -> tuple[FloatArray, dict[str, An
         "distances_mm": [o.distance_mm for o in scene.objects],
         "codes": [o.payload for o in scene.objects if o.kind == "qr"],
         "object_image": object_image,
+        "objects": objects,
     }
     return frame, truth
 
 
 __all__ = [
+    "ObjectPose",
     "chirp_vector",
+    "in_view_fraction",
+    "object_strips",
     "overlap_matrix",
     "pinhole_image",
+    "project",
     "render",
     "render_clean",
     "shadow_convolution",
     "shadow_terms",
+    "strip_count",
 ]

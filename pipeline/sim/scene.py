@@ -14,14 +14,31 @@ from ..optics import CameraModel, get_camera
 
 ImageLoader = Callable[[str], npt.NDArray[Any]]
 
+#: The pose keys of a scene object (all 0 by default).
+POSE = ("rotation_deg", "tilt_deg", "tilt_axis_deg")
+#: Steepest tilt accepted: beyond it the object is nearly edge-on and its strips many.
+MAX_TILT_DEG = 80.0
+
 
 @dataclasses.dataclass(frozen=True)
 class SceneObject:
-    """One planar object facing the camera.
+    """One planar object, facing the camera unless it is tilted.
 
     ``kind`` is ``"qr"`` (``payload``, ``version``, ``ecc``) or ``"image"`` (``image``: a 2-D
     array of brightness in [0, 1]). ``side_mm`` is the object's width (for a QR symbol, with
-    its 4-module quiet zone); ``center_mm`` its ``[x, y]`` offset from the optical axis.
+    its 4-module quiet zone); ``center_mm`` its ``[x, y]`` offset from the optical axis (any
+    offset: a part whose pinhole image misses the sensor is out of view, and the render's
+    truth says how much, see :func:`pipeline.sim.render.render`); ``distance_mm`` the
+    distance of its centre.
+
+    Pose, both about the object's centre, both 0 by default (and then the renderer's path is
+    the one of an object facing the camera, unchanged): ``rotation_deg`` turns the object in
+    its plane, counterclockwise as it is seen in scene orientation (rows down, as its module
+    matrix is printed; 90 is ``np.rot90`` of the matrix); ``tilt_deg`` then turns its plane
+    about an axis through the centre, in the plane, at ``tilt_axis_deg`` counterclockwise from
+    the x axis: the side of the object to the axis's right (for axis 0, its lower half) moves
+    away from the camera by ``sin(tilt)`` times its offset from the axis, and the object's
+    distance varies across it.
     """
 
     kind: str
@@ -32,6 +49,9 @@ class SceneObject:
     version: int | None = None
     ecc: str = "M"
     image: npt.NDArray[Any] | None = dataclasses.field(default=None, compare=False, repr=False)
+    rotation_deg: float = 0.0
+    tilt_deg: float = 0.0
+    tilt_axis_deg: float = 0.0
 
     def __post_init__(self) -> None:
         if self.kind not in ("qr", "image"):
@@ -45,12 +65,49 @@ class SceneObject:
         if self.kind == "image":
             if self.image is None or np.ndim(self.image) != 2:
                 raise ValueError("an image scene object needs a 2-D image")
+        for name in ("rotation_deg", "tilt_axis_deg"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v)):
+                raise ValueError(f"scene object {name} must be a finite number, got {v!r}")
+        t = self.tilt_deg
+        if isinstance(t, bool) or not (
+            isinstance(t, (int, float)) and math.isfinite(t) and abs(t) <= MAX_TILT_DEG
+        ):
+            raise ValueError(
+                f"scene object tilt_deg must be a number in [-{MAX_TILT_DEG}, {MAX_TILT_DEG}], got {t!r}"
+            )
+        if t:
+            # the nearest point of the tilted object must stay in front of the mask
+            rows, cols = self.cells_shape()
+            reach = 0.5 * self.side_mm * math.hypot(1.0, rows / cols) * math.sin(math.radians(abs(t)))
+            if self.distance_mm - reach <= 0:
+                raise ValueError(
+                    f"scene object tilted by {t} deg reaches {reach:.1f} mm towards the camera, "
+                    f"beyond its distance {self.distance_mm} mm"
+                )
+
+    @property
+    def posed(self) -> bool:
+        """Whether the object is turned in a way the axis-aligned raster cannot render exactly
+        (a rotation by other than a multiple of 90 degrees, or any tilt)."""
+        return bool(self.tilt_deg) or math.remainder(self.rotation_deg, 90.0) != 0.0
+
+    def cells_shape(self) -> tuple[int, int]:
+        """Rows and columns of the object's cells (modules with the quiet zone, or pixels)."""
+        if self.kind == "image":
+            assert self.image is not None
+            shape = np.shape(self.image)
+            return int(shape[0]), int(shape[1])
+        from .qr import qr_modules  # local: only a tilted code asks before it is rendered
+
+        n = qr_modules(str(self.payload), self.version, self.ecc).shape[0]
+        return n, n
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], image_loader: ImageLoader | None = None) -> SceneObject:
         if not isinstance(data, Mapping):
             raise ValueError("each scene object must be a JSON object")
-        known = {"kind", "distance_mm", "side_mm", "center_mm", "payload", "version", "ecc", "path"}
+        known = {"kind", "distance_mm", "side_mm", "center_mm", "payload", "version", "ecc", "path", *POSE}
         unknown = sorted(set(data) - known)
         if unknown:
             raise ValueError(f"scene object has unknown keys: {', '.join(unknown)}")
@@ -67,7 +124,15 @@ class SceneObject:
         center = data.get("center_mm", (0.0, 0.0))
         if not (isinstance(center, Sequence) and len(center) == 2):
             raise ValueError(f"center_mm must be [x, y], got {center!r}")
+        pose = {}
+        for key in POSE:
+            if key in data:
+                v = data[key]
+                if isinstance(v, bool) or not isinstance(v, (int, float)):
+                    raise ValueError(f"scene object {key} must be a number, got {v!r}")
+                pose[key] = float(v)
         return cls(
+            **pose,
             kind=str(data["kind"]),
             distance_mm=float(data["distance_mm"]),
             side_mm=float(data["side_mm"]),
@@ -87,6 +152,7 @@ class SceneObject:
         }
         if self.kind == "qr":
             out.update(payload=self.payload, version=self.version, ecc=self.ecc)
+        out.update({key: getattr(self, key) for key in POSE if getattr(self, key)})
         return out
 
 
