@@ -1,0 +1,388 @@
+"""Hard scenes (issue 16): recognition and per-code distance error where the paper's frames
+are easy.
+
+    .venv/bin/python -m bench.hard [--quick] [--out DIR] [--seed N] [--kind NAME ...]
+
+One row per scene kind, on frames of this benchmark's own seeds (``--seed``, default 1601,
+used nowhere else), every frame through :func:`pipeline.scan.scan` with default options:
+
+mismatched-mask   the binary zone plate with a finite 4.5 mm aperture, 8-bit, 20 dB against
+                  the fringe signal, scanned with the ``paper-sim`` (Gabor) camera model;
+                  200 mm codes, QR v1-6, 150-350 mm (32 frames; quick 8)
+low-light         ``bench.realistic``'s optics (binary mask, 440-700 nm, monitor pixels,
+                  ambient light, true d 2 % longer than the model's, mask 50 um off centre,
+                  12-bit) at 5e4 photons full scale, scanned with the "aware" camera model
+                  (mask and band known, nominal d); one frame (32; quick 8)
+low-light-acc4    the same scenes, the mean of four frames as the service's accumulator
+                  (``pipeline.accumulate.FrameAccumulator``, 4 frames) gives it
+two-codes         two 120 mm codes (QR v1-3) side by side at 160-340 mm, one at least 25 %
+                  farther (32 frames; quick 8): recognition and distance per code
+rotation          codes turned in their plane by 0, 30, 45, 90, 135, 200, 270, 315 degrees
+tilt-10/20/30     codes tilted about an in-plane axis at a random angle (centres at 200-350 mm)
+partial-view      codes shifted so that 5 / 15 / 25 % of their width (quiet zone included)
+                  is outside the field of view (the truth's ``in_view_fraction``)
+motion-1/2        codes moving 1 or 2 modules during the exposure, in a random direction
+
+Rows from ``rotation`` on are the paper's conditions (Gabor plate, 25 dB, 12-bit, 200 mm
+codes, QR v1-6, 150-350 mm) plus that one effect, so the row shows what the effect costs.
+
+A code's distance is its own ``distance_mm`` where the scan gives codes one, otherwise the
+frame's; a code that is not decoded is scored with the frame's distance too (what a client
+is told), so the distance error is per code over every code of the row. Wrong codes (a text
+that is not in the frame) are counted. Time per frame is the scan's ``timings_ms.total``.
+Prints a table (with the issue's targets) and writes ``results.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import json
+import math
+import statistics
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from pipeline.accumulate import FrameAccumulator
+from pipeline.optics import PRESETS, CameraModel
+from pipeline.scan import ScanOptions, ScanResult, scan
+from pipeline.sim import Scene, SceneObject, render
+
+from . import realistic
+from .core import NOISE, machine, percent
+
+MISMATCHED: list[dict[str, Any]] = [
+    {"name": "binary_mask"},
+    {"name": "finite_aperture", "radius_mm": 4.5},
+    {"name": "gaussian_noise", "snr_db": 20},
+    {"name": "quantize", "bits": 8},
+]
+ROTATIONS_DEG = (0.0, 30.0, 45.0, 90.0, 135.0, 200.0, 270.0, 315.0)
+TILTS_DEG = (10.0, 20.0, 30.0)
+OUTSIDE_FRACTIONS = (0.05, 0.15, 0.25)
+MOTION_MODULES = (1.0, 2.0)
+ACCUMULATED_FRAMES = 4
+#: Tilted 200 mm codes from 200 mm on: nearer, a 30 degree tilt brings the near edge so close
+#: that it leaves the field of view (which is the partial-view row's effect, not this one's)
+TILT_Z_RANGE_MM = (200, 350)
+
+TARGETS = {
+    "mismatched-mask": ">= 99 %, <= 1 %",
+    "low-light": ">= 90 %, <= 3 %",
+    "low-light-acc4": ">= 99 %",
+    "two-codes": ">= 98 % per code, <= 1 % mean",
+    "rotation": ">= 99 %",
+    "tilt": ">= 95 % (up to 30 deg)",
+    "partial-view": "(none set)",
+    "motion": ">= 90 % (2 modules)",
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class Frame:
+    """A frame to scan, the camera model to scan it with, the codes in it and their distances."""
+
+    pixels: np.ndarray
+    camera: CameraModel
+    codes: tuple[tuple[str, float], ...]
+    detail: dict[str, Any]
+
+
+def _payload(tag: str, i: int, rng: np.random.Generator) -> str:
+    return f"H{tag}{i:02d}-{int(rng.integers(10_000)):04d}"  # alphanumeric: fits a version 1-H
+
+
+def _one_code(
+    tag: str,
+    i: int,
+    rng: np.random.Generator,
+    effects: list[dict[str, Any]],
+    seed: int,
+    z_range_mm: tuple[int, int] = (150, 350),
+    **pose: Any,
+) -> tuple[Scene, str, float]:
+    version = 1 + i % 6
+    ecc = "LMQH"[(i // 6) % 4]
+    z = float(rng.integers(z_range_mm[0], z_range_mm[1] + 1))
+    payload = _payload(tag, i, rng)
+    obj = SceneObject(
+        kind="qr", distance_mm=z, side_mm=200.0, payload=payload, version=version, ecc=ecc, **pose
+    )
+    return Scene(camera=PRESETS["paper-sim"], objects=(obj,), effects=tuple(effects), seed=seed), payload, z
+
+
+def _frame(scene: Scene, camera: CameraModel, codes: list[tuple[str, float]], **detail: Any) -> Frame:
+    pixels, truth = render(scene)
+    detail["in_view_fraction"] = [round(o["in_view_fraction"], 4) for o in truth["objects"]]
+    return Frame(pixels, camera, tuple(codes), detail)
+
+
+def frames_mismatched(n: int, seed: int) -> Iterator[Frame]:
+    rng = np.random.default_rng([seed, 1])
+    for i in range(n):
+        scene, payload, z = _one_code("A", i, rng, MISMATCHED, seed * 1000 + 100 + i)
+        yield _frame(scene, PRESETS["paper-sim"], [(payload, z)])
+
+
+def _low_light_scenes(n: int, seed: int) -> Iterator[tuple[Scene, str, float]]:
+    rng = np.random.default_rng([seed, 2])
+    for i in range(n):
+        yield _one_code("B", i, rng, realistic.effects("shot-5e4"), seed * 1000 + 200 + i)
+
+
+def frames_low_light(n: int, seed: int) -> Iterator[Frame]:
+    aware = realistic.cameras()["aware"]
+    for scene, payload, z in _low_light_scenes(n, seed):
+        yield _frame(scene, aware, [(payload, z)])
+
+
+def frames_low_light_accumulated(n: int, seed: int) -> Iterator[Frame]:
+    aware = realistic.cameras()["aware"]
+    for scene, payload, z in _low_light_scenes(n, seed):
+        acc = FrameAccumulator(ACCUMULATED_FRAMES)
+        for k in range(ACCUMULATED_FRAMES):
+            stack = acc.add(render(scene, frame_index=k)[0])
+        yield Frame(
+            np.array(stack.frame), aware, ((payload, z),), {"accumulated": stack.frames, "reset": stack.reset}
+        )
+
+
+def frames_two_codes(n: int, seed: int) -> Iterator[Frame]:
+    rng = np.random.default_rng([seed, 3])
+    cam = PRESETS["paper-sim"]
+    half_sensor = 0.5 * cam.shape[1] * cam.pitch_mm
+    for i in range(n):
+        near = float(rng.integers(160, 273))
+        far = float(rng.integers(math.ceil(1.25 * near), 341))
+        sides = (-1.0, 1.0) if rng.random() < 0.5 else (1.0, -1.0)
+        objs, codes = [], []
+        for k, (z, side) in enumerate(zip((near, far), sides, strict=True)):
+            payload = _payload("C", 2 * i + k, rng)
+            # each code's image centred half way to the sensor's edge (x is mirrored on the sensor)
+            x = -side * 0.5 * half_sensor * z / cam.mask_distance_mm
+            version = 1 + (2 * i + k) % 3
+            objs.append(
+                SceneObject(
+                    kind="qr",
+                    distance_mm=z,
+                    side_mm=120.0,
+                    center_mm=(x, 0.0),
+                    payload=payload,
+                    version=version,
+                )
+            )
+            codes.append((payload, z))
+        scene = Scene(camera=cam, objects=tuple(objs), effects=tuple(NOISE), seed=seed * 1000 + 300 + i)
+        yield _frame(scene, cam, codes, near_mm=near, far_mm=far)
+
+
+def frames_rotation(per_angle: int, seed: int) -> Iterator[Frame]:
+    rng = np.random.default_rng([seed, 4])
+    for a, angle in enumerate(ROTATIONS_DEG):
+        for j in range(per_angle):
+            i = a * per_angle + j
+            scene, payload, z = _one_code("D", i, rng, NOISE, seed * 1000 + 400 + i, rotation_deg=angle)
+            yield _frame(scene, PRESETS["paper-sim"], [(payload, z)], rotation_deg=angle)
+
+
+def frames_tilt(tilt: float, n: int, seed: int) -> Iterator[Frame]:
+    rng = np.random.default_rng([seed, 5, int(tilt)])
+    for i in range(n):
+        axis = float(rng.uniform(0.0, 180.0))
+        scene, payload, z = _one_code(
+            "E",
+            i,
+            rng,
+            NOISE,
+            seed * 1000 + 500 + 50 * int(tilt) + i,
+            TILT_Z_RANGE_MM,
+            tilt_deg=tilt,
+            tilt_axis_deg=axis,
+        )
+        yield _frame(scene, PRESETS["paper-sim"], [(payload, z)], tilt_deg=tilt, tilt_axis_deg=round(axis, 1))
+
+
+def frames_partial(outside: float, n: int, seed: int) -> Iterator[Frame]:
+    rng = np.random.default_rng([seed, 6, int(100 * outside)])
+    cam = PRESETS["paper-sim"]
+    for i in range(n):
+        scene, payload, z = _one_code("F", i, rng, NOISE, seed * 1000 + 600 + int(1000 * outside) + i)
+        obj = scene.objects[0]
+        # the code's image reaches `outside` of its width beyond a random edge of the sensor
+        width = obj.side_mm * cam.image_scale(z)
+        offset = 0.5 * cam.shape[1] * cam.pitch_mm - width * (0.5 - outside)
+        direction = [(1, 0), (0, 1), (-1, 0), (0, -1)][int(rng.integers(4))]
+        along = float(rng.uniform(-0.2, 0.2)) * width  # a little along the edge, staying in view
+        sensor = (direction[0] * offset + direction[1] * along, direction[1] * offset + direction[0] * along)
+        center = (-sensor[0] / cam.image_scale(z), -sensor[1] / cam.image_scale(z))
+        scene = dataclasses.replace(scene, objects=(dataclasses.replace(obj, center_mm=center),))
+        yield _frame(scene, cam, [(payload, z)], outside_width_fraction=outside)
+
+
+def frames_motion(modules: float, n: int, seed: int) -> Iterator[Frame]:
+    rng = np.random.default_rng([seed, 7, int(modules * 10)])
+    for i in range(n):
+        angle = float(rng.uniform(0.0, 360.0))
+        blur = {"name": "motion_blur", "length_modules": modules, "angle_deg": angle}
+        scene, payload, z = _one_code("G", i, rng, [blur, *NOISE], seed * 1000 + 700 + int(10 * modules) + i)
+        yield _frame(
+            scene, PRESETS["paper-sim"], [(payload, z)], motion_modules=modules, angle_deg=round(angle, 1)
+        )
+
+
+@dataclasses.dataclass(frozen=True)
+class Kind:
+    name: str
+    group: str
+    frames: Callable[[bool, int], Iterator[Frame]]
+
+
+def kinds() -> list[Kind]:
+    def sized(
+        full: int, quick: int, fn: Callable[[int, int], Iterator[Frame]]
+    ) -> Callable[[bool, int], Iterator[Frame]]:
+        return lambda q, seed: fn(quick if q else full, seed)
+
+    out = [
+        Kind("mismatched-mask", "mismatched-mask", sized(32, 8, frames_mismatched)),
+        Kind("low-light", "low-light", sized(32, 8, frames_low_light)),
+        Kind("low-light-acc4", "low-light-acc4", sized(32, 8, frames_low_light_accumulated)),
+        Kind("two-codes", "two-codes", sized(32, 8, frames_two_codes)),
+        Kind("rotation", "rotation", sized(4, 1, frames_rotation)),
+    ]
+    for tilt in TILTS_DEG:
+        out.append(Kind(f"tilt-{tilt:.0f}", "tilt", sized(12, 3, functools.partial(frames_tilt, tilt))))
+    for frac in OUTSIDE_FRACTIONS:
+        out.append(
+            Kind(
+                f"partial-view-{100 * frac:.0f}",
+                "partial-view",
+                sized(8, 3, functools.partial(frames_partial, frac)),
+            )
+        )
+    for modules in MOTION_MODULES:
+        out.append(
+            Kind(
+                f"motion-{modules:.0f}",
+                "motion",
+                sized(16, 4, functools.partial(frames_motion, modules)),
+            )
+        )
+    return out
+
+
+def code_distance(result: ScanResult, text: str) -> tuple[float, str]:
+    """The distance the scan gives the code ``text``: its own where codes carry one, else the
+    frame's; and which it was."""
+    for code in result.codes:
+        own = getattr(code, "distance_mm", None)
+        if code.text == text and own is not None and math.isfinite(own):
+            return float(own), "code"
+    return float(result.distance_mm), "frame"
+
+
+def run_kind(kind: Kind, quick: bool, seed: int) -> dict[str, Any]:
+    rows: list[dict[str, Any]] = []
+    for frame in kind.frames(quick, seed):
+        result = scan(frame.pixels, frame.camera, ScanOptions(keep_images=False))
+        texts = [c.text for c in result.codes]
+        truth = {p for p, _ in frame.codes}
+        codes = []
+        for payload, z in frame.codes:
+            found, source = code_distance(result, payload)
+            codes.append(
+                {
+                    "truth_mm": z,
+                    "decoded": payload in texts,
+                    "found_mm": found,
+                    "distance_from": source,
+                    "error_pct": 100.0 * abs(found - z) / z,
+                }
+            )
+        rows.append(
+            {
+                **frame.detail,
+                "codes": codes,
+                "wrong_codes": sum(t not in truth for t in texts),
+                "frame_distance_mm": result.distance_mm,
+                "distance_source": result.distance_source,
+                "scan_ms": result.timings_ms["total"],
+            }
+        )
+    per_code = [c for r in rows for c in r["codes"]]
+    errors = [c["error_pct"] for c in per_code]
+    return {
+        "kind": kind.name,
+        "group": kind.group,
+        "frames": len(rows),
+        "codes": len(per_code),
+        "recognition_pct": percent([c["decoded"] for c in per_code]),
+        "frames_all_decoded_pct": percent([all(c["decoded"] for c in r["codes"]) for r in rows]),
+        "distance_error_pct": {"mean": float(np.mean(errors)), "max": float(np.max(errors))},
+        "distance_from_code_pct": percent([c["distance_from"] == "code" for c in per_code]),
+        "wrong_codes": sum(r["wrong_codes"] for r in rows),
+        "scan_ms_median": statistics.median(r["scan_ms"] for r in rows),
+        "target": TARGETS[kind.group],
+        "rows": rows,
+    }
+
+
+def run(quick: bool, seed: int, only: tuple[str, ...] = ()) -> dict[str, Any]:
+    results: dict[str, Any] = {"kinds": {}}
+    with threadpool_limits(limits=1, user_api="blas"):
+        for kind in kinds():
+            if only and kind.name not in only and kind.group not in only:
+                continue
+            t = time.perf_counter()
+            results["kinds"][kind.name] = run_kind(kind, quick, seed)
+            results["kinds"][kind.name]["seconds"] = time.perf_counter() - t
+            print(f"{kind.name}: {time.perf_counter() - t:.0f} s", flush=True)
+    return results
+
+
+def report_lines(results: dict[str, Any]) -> list[str]:
+    """The markdown table of a run."""
+    lines = [
+        "| scene | frames | codes | recognition % | distance error mean / max % (per code) "
+        "| own distance % | wrong codes | scan ms median | target |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, k in results["kinds"].items():
+        e = k["distance_error_pct"]
+        lines.append(
+            f"| {name} | {k['frames']} | {k['codes']} | {k['recognition_pct']:.1f} "
+            f"| {e['mean']:.2f} / {e['max']:.1f} | {k['distance_from_code_pct']:.0f} | {k['wrong_codes']} "
+            f"| {k['scan_ms_median']:.0f} | {k['target']} |"
+        )
+    return lines
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="a few frames per kind (minutes)")
+    parser.add_argument("--out", type=Path, default=Path("bench-out/hard"))
+    parser.add_argument("--seed", type=int, default=1601)
+    parser.add_argument("--kind", action="append", help="only these kinds or groups (repeatable)")
+    args = parser.parse_args(argv)
+    known = {k.name for k in kinds()} | {k.group for k in kinds()}
+    for name in args.kind or ():
+        if name not in known:
+            parser.error(f"unknown kind {name!r}; known: {', '.join(sorted(known))}")
+    t = time.perf_counter()
+    results = run(args.quick, args.seed, tuple(args.kind or ()))
+    results.update(machine=machine(), seed=args.seed, quick=args.quick, seconds=time.perf_counter() - t)
+    print("\n".join(["", "## Hard scenes (bench.hard)", "", *report_lines(results)]))
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "results.json").write_text(json.dumps(results, indent=1, default=float))
+    print(f"\nwrote {args.out / 'results.json'} ({results['seconds']:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
