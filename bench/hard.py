@@ -21,7 +21,7 @@ rotation          codes turned in their plane by 0, 30, 45, 90, 135, 200, 270, 3
 tilt-10/20/30     codes tilted about an in-plane axis at a random angle (centres at 200-350 mm)
 partial-view      codes shifted so that 5 / 15 / 25 % of their width (quiet zone included)
                   is outside the field of view (the truth's ``in_view_fraction``)
-motion-1/2        codes moving 1 or 2 modules during the exposure, in a random direction
+motion-1/1.5/2    codes moving 1, 1.5 or 2 modules during the exposure, in a random direction
 
 Rows from ``rotation`` on are the paper's conditions (Gabor plate, 25 dB, 12-bit, 200 mm
 codes, QR v1-6, 150-350 mm) plus that one effect, so the row shows what the effect costs.
@@ -29,7 +29,10 @@ codes, QR v1-6, 150-350 mm) plus that one effect, so the row shows what the effe
 A code's distance is its own ``distance_mm`` where the scan gives codes one, otherwise the
 frame's; a code that is not decoded is scored with the frame's distance too (what a client
 is told), so the distance error is per code over every code of the row. Wrong codes (a text
-that is not in the frame) are counted. Time per frame is the scan's ``timings_ms.total``.
+that is not in the frame) are counted. Time per frame is the scan's ``timings_ms.total``. The last
+column decodes each frame's ideal pinhole image (the render's noise-free truth, with the
+scene's pose, motion and view): the most a reconstruction could give, so a row below it
+names the pipeline and a row at it the scene itself.
 Prints a table (with the issue's targets) and writes ``results.json``.
 """
 
@@ -50,6 +53,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from pipeline.accumulate import FrameAccumulator
+from pipeline.decode import decode
 from pipeline.optics import PRESETS, CameraModel
 from pipeline.scan import ScanOptions, ScanResult, scan
 from pipeline.sim import Scene, SceneObject, render
@@ -66,7 +70,7 @@ MISMATCHED: list[dict[str, Any]] = [
 ROTATIONS_DEG = (0.0, 30.0, 45.0, 90.0, 135.0, 200.0, 270.0, 315.0)
 TILTS_DEG = (10.0, 20.0, 30.0)
 OUTSIDE_FRACTIONS = (0.05, 0.15, 0.25)
-MOTION_MODULES = (1.0, 2.0)
+MOTION_MODULES = (1.0, 1.5, 2.0)
 ACCUMULATED_FRAMES = 4
 #: Tilted 200 mm codes from 200 mm on: nearer, a 30 degree tilt brings the near edge so close
 #: that it leaves the field of view (which is the partial-view row's effect, not this one's)
@@ -119,8 +123,19 @@ def _one_code(
 
 def _frame(scene: Scene, camera: CameraModel, codes: list[tuple[str, float]], **detail: Any) -> Frame:
     pixels, truth = render(scene)
-    detail["in_view_fraction"] = [round(o["in_view_fraction"], 4) for o in truth["objects"]]
+    detail.update(_truth_detail(truth, codes))
     return Frame(pixels, camera, tuple(codes), detail)
+
+
+def _truth_detail(truth: dict[str, Any], codes: list[tuple[str, float]]) -> dict[str, Any]:
+    """What the render's truth says: each object's share in view, and whether each code reads
+    from the ideal pinhole image (noise-free, every effect on the object included, turned
+    upright as the scan turns its reconstruction): the most any reconstruction could give."""
+    ideal = {c.text for c in decode(np.rot90(truth["object_image"], 2))}
+    return {
+        "in_view_fraction": [round(o["in_view_fraction"], 4) for o in truth["objects"]],
+        "ideal_decoded": [payload in ideal for payload, _ in codes],
+    }
 
 
 def frames_mismatched(n: int, seed: int) -> Iterator[Frame]:
@@ -147,10 +162,10 @@ def frames_low_light_accumulated(n: int, seed: int) -> Iterator[Frame]:
     for scene, payload, z in _low_light_scenes(n, seed):
         acc = FrameAccumulator(ACCUMULATED_FRAMES)
         for k in range(ACCUMULATED_FRAMES):
-            stack = acc.add(render(scene, frame_index=k)[0])
-        yield Frame(
-            np.array(stack.frame), aware, ((payload, z),), {"accumulated": stack.frames, "reset": stack.reset}
-        )
+            pixels, truth = render(scene, frame_index=k)
+            stack = acc.add(pixels)
+        detail = {"accumulated": stack.frames, "reset": stack.reset, **_truth_detail(truth, [(payload, z)])}
+        yield Frame(np.array(stack.frame), aware, ((payload, z),), detail)
 
 
 def frames_two_codes(n: int, seed: int) -> Iterator[Frame]:
@@ -269,7 +284,7 @@ def kinds() -> list[Kind]:
     for modules in MOTION_MODULES:
         out.append(
             Kind(
-                f"motion-{modules:.0f}",
+                f"motion-{modules:g}",
                 "motion",
                 sized(16, 4, functools.partial(frames_motion, modules)),
             )
@@ -316,6 +331,7 @@ def run_kind(kind: Kind, quick: bool, seed: int) -> dict[str, Any]:
             }
         )
     per_code = [c for r in rows for c in r["codes"]]
+    ideal = [ok for r in rows for ok in r["ideal_decoded"]]
     errors = [c["error_pct"] for c in per_code]
     return {
         "kind": kind.name,
@@ -323,6 +339,7 @@ def run_kind(kind: Kind, quick: bool, seed: int) -> dict[str, Any]:
         "frames": len(rows),
         "codes": len(per_code),
         "recognition_pct": percent([c["decoded"] for c in per_code]),
+        "ideal_image_pct": percent(ideal),
         "frames_all_decoded_pct": percent([all(c["decoded"] for c in r["codes"]) for r in rows]),
         "distance_error_pct": {"mean": float(np.mean(errors)), "max": float(np.max(errors))},
         "distance_from_code_pct": percent([c["distance_from"] == "code" for c in per_code]),
@@ -350,15 +367,15 @@ def report_lines(results: dict[str, Any]) -> list[str]:
     """The markdown table of a run."""
     lines = [
         "| scene | frames | codes | recognition % | distance error mean / max % (per code) "
-        "| own distance % | wrong codes | scan ms median | target |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| own distance % | wrong codes | scan ms median | target | ideal image % |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, k in results["kinds"].items():
         e = k["distance_error_pct"]
         lines.append(
             f"| {name} | {k['frames']} | {k['codes']} | {k['recognition_pct']:.1f} "
             f"| {e['mean']:.2f} / {e['max']:.1f} | {k['distance_from_code_pct']:.0f} | {k['wrong_codes']} "
-            f"| {k['scan_ms_median']:.0f} | {k['target']} |"
+            f"| {k['scan_ms_median']:.0f} | {k['target']} | {k['ideal_image_pct']:.0f} |"
         )
     return lines
 

@@ -67,6 +67,10 @@ def test_main_prints_the_table_and_writes_json(tmp_path, monkeypatch, capsys):
     results = json.loads((tmp_path / "results.json").read_text())
     assert set(results["kinds"]) == {"motion-2"} and results["seed"] == 1601
     out = capsys.readouterr().out
-    assert "| motion-2 | 1 | 1 |" in out and hard.TARGETS["motion"] in out
+    assert (
+        "| motion-2 | 1 | 1 |" in out
+        and results["kinds"]["motion-2"]["ideal_image_pct"] in (0.0, 100.0)
+        and hard.TARGETS["motion"] in out
+    )
     with pytest.raises(SystemExit):
         hard.main(["--kind", "fog"])
