@@ -59,7 +59,7 @@ from pipeline.scan import ScanOptions, ScanResult, scan
 from pipeline.sim import Scene, SceneObject, render
 
 from . import realistic
-from .core import NOISE, machine, percent
+from .common import NOISE, machine, percent
 
 MISMATCHED: list[dict[str, Any]] = [
     {"name": "binary_mask"},

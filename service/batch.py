@@ -228,6 +228,10 @@ def make_client(workers: int | None, scheduler: str | None) -> tuple[Any, Any]:
             processes=True,
             host="127.0.0.1",
             dashboard_address=None,
+            # the scheduler serves /metrics and /health even without a dashboard, by default on
+            # port 8787 (another cluster on the machine moves it, with a warning): any free
+            # loopback port instead
+            scheduler_kwargs={"dashboard": False, "dashboard_address": "127.0.0.1:0"},
             silence_logs=logging.WARNING,
         )
     return Client(cluster), cluster
