@@ -43,7 +43,7 @@ from pipeline.scan import ScanOptions, focus_prepared, prepare, scan
 from pipeline.sim import Scene, SceneObject, qr_scene, render
 
 from . import realistic
-from .core import machine, percent
+from .common import machine, percent
 
 MISMATCHED: list[dict[str, Any]] = [
     {"name": "binary_mask"},
