@@ -18,8 +18,9 @@ first that reads a code the decoders agree on, or when the budget is spent. Rung
 ``neighbours``  ADMM (at the lowered weight) a few per cent either side of the found
                 distance.
 
-The order is the one that recovers most per millisecond on the hard scenes
-(``python -m bench.ladder`` measures each rung alone and the ladder as a whole).
+The default order (:data:`DEFAULT_RUNGS`: tau, neighbours, backprop, peaks, contrast) is by
+frames recovered per millisecond on the hard scenes (``python -m bench.ladder`` measures
+each rung alone and the ladder as a whole).
 
 **Confirmation.** A code found on a rung's image is returned only when a second decoder
 reads the same text on the same image (the cross-check of :func:`pipeline.decode.confirm`,
@@ -171,7 +172,8 @@ RUNGS: dict[str, Rung] = {
         Rung("neighbours", True, _neighbours),
     )
 }
-DEFAULT_RUNGS: tuple[str, ...] = ("tau", "backprop", "contrast", "peaks", "neighbours")
+#: By frames recovered per millisecond (bench.ladder, mismatched-mask and low-light scenes)
+DEFAULT_RUNGS: tuple[str, ...] = ("tau", "neighbours", "backprop", "peaks", "contrast")
 
 
 @dataclasses.dataclass(frozen=True)
