@@ -28,7 +28,7 @@ made a condition here), or when one decoder reads it on one of the ladder's imag
 on another (two reconstructions of the frame agreeing on a Reed-Solomon-checked text): one
 misreading of a texture is then not enough. Frames
 whose focused plane noise alone explains (:attr:`pipeline.autofocus.FocusResult.noise_explained`)
-skip the ladder: there is no shadow to read.
+or whose fringe SNR is below :data:`MIN_SNR_DB` skip the ladder: there is no shadow to read.
 
 **Budget.** At most :attr:`RetryOptions.solver_runs` ADMM runs (default 3: about what the
 frame's own scan cost once more; rungs without a solver still run after them), so what the
@@ -69,6 +69,10 @@ NEIGHBOUR_OFFSETS = (-0.02, 0.02)
 #: from the found distance.
 MAX_PEAKS = 2
 PEAK_SEPARATION = 0.03
+#: Below this fringe SNR (dB) a frame counts as blank and skips the ladder: the live path's
+#: blank threshold (pipeline.live.LiveOptions.blank_snr_db); bench.ladder's 5e4-photon frames
+#: sit at -8 to -2 dB, a uniform-noise frame at -17.
+MIN_SNR_DB = -12.0
 #: Decoders in the order the ladder reads with: cheapest on an image without a code first.
 READ_ORDER = ("zxing", "zbar", "opencv", "wechat")
 
@@ -295,6 +299,9 @@ def climb(
     out = RetryOutcome(budget_ms=retry.budget_ms)
     if focus.noise_explained:
         out.skipped = "noise-explained"
+        return out
+    if prep.noise.snr_db < MIN_SNR_DB:
+        out.skipped = "blank"
         return out
     ctx = _Context(prep, focus, admm, recon)
     names = readers(options.decoders)

@@ -118,7 +118,7 @@ class Retry(_Record):
     rung: str | None = Field(description="the rung whose image gave the codes; null: none did")
     budget_ms: float | None = Field(description="the ladder's wall-time cap; null: none")
     solver_runs: int = Field(description="ADMM runs the ladder made")
-    skipped: str | None = Field(description="why the ladder did not run (noise-explained)")
+    skipped: str | None = Field(description="why the ladder did not run (noise-explained, blank)")
     stopped: str | None = Field(
         description="why it stopped before its last rung: budget (wall time) or solver-runs"
     )

@@ -132,6 +132,8 @@ def test_no_code_from_a_frame_without_one(kind, seed):
     result = scan(codeless(kind, seed), SMALL, UNLIMITED)
     assert result.codes == []
     assert result.retry is not None  # the frame decoded nothing, so the ladder had its turn
+    if kind == "noise":
+        assert result.retry.skipped in ("blank", "noise-explained") and result.retry.attempts == []
     if kind in ("modules", "smooth"):
         # a textured frame is no noise: every rung ran on it, and none was believed
         assert result.retry.skipped is None and result.retry.stopped is None
