@@ -11,6 +11,10 @@
 driver plays and the benchmarks read. The writer keeps the manifest valid after every frame
 (written to a temporary file and renamed), so an interrupted recording, or a full disk,
 leaves every frame written so far readable.
+
+:func:`write_recording` writes any sequence of frames (a simulator's, say) as a recording;
+:func:`record_driver` writes what a driver delivers, skipping frames that time out or arrive
+damaged for a while before giving up. ``fzascan record`` is a shell over the two.
 """
 
 from __future__ import annotations
@@ -19,7 +23,8 @@ import dataclasses
 import json
 import math
 import os
-from collections.abc import Mapping
+import time
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from types import TracebackType
 from typing import Any
@@ -29,6 +34,7 @@ import numpy.typing as npt
 
 from pipeline.optics import CameraModel
 
+from .base import CorruptFrame, Driver, DriverError, FrameTimeout
 from .frame_files import FrameFileError, read_frame, write_frame
 
 FORMAT = "fzascan-recording/1"
@@ -145,3 +151,84 @@ class RecordingWriter:
     def close(self) -> None:
         if not (self.root / MANIFEST).exists():
             self._write_manifest()
+
+
+#: a read that keeps failing (timeouts, damaged frames) is given up after this many read timeouts
+GIVE_UP_TIMEOUTS = 10
+
+
+def write_recording(
+    root: str | os.PathLike[str],
+    camera: CameraModel,
+    frames: Iterable[tuple[npt.ArrayLike, float, Mapping[str, Any] | None]],
+    on_frame: Callable[[int], None] | None = None,
+) -> int:
+    """Write ``frames`` (pixels, timestamp_s, truth) into a new recording at ``root``; the
+    number written. ``on_frame(written)`` is called after each."""
+    written = 0
+    with RecordingWriter(root, camera) as writer:
+        for pixels, timestamp_s, truth in frames:
+            writer.add(pixels, timestamp_s, truth)
+            written += 1
+            if on_frame is not None:
+                on_frame(written)
+    return written
+
+
+@dataclasses.dataclass(frozen=True)
+class DriverRecording:
+    written: int
+    skipped: int
+    camera_id: str
+
+
+def record_driver(
+    driver: Driver,
+    root: str | os.PathLike[str],
+    frames: int,
+    timeout_s: float,
+    default_camera: Callable[[], CameraModel],
+    controls: Mapping[str, Any] | None = None,
+    on_frame: Callable[[int, int], None] | None = None,
+    on_skip: Callable[[DriverError], None] | None = None,
+) -> DriverRecording:
+    """Open ``driver``, set ``controls``, and write ``frames`` frames into a new recording.
+
+    The recording's camera is the one the source knows (a replayed recording's), else
+    ``default_camera()``, at the shape of the first frame. Timestamps start at 0. A read that
+    times out or delivers a damaged frame is skipped (``on_skip`` is told) until no frame came
+    for :data:`GIVE_UP_TIMEOUTS` read timeouts; ``on_frame(written, skipped)`` follows each
+    frame. Any driver or recording failure is raised as a :class:`RecordingError` that says how
+    many frames were written (every one of them stays readable).
+    """
+    written = skipped = 0
+    try:
+        with driver:
+            for name, value in (controls or {}).items():
+                driver.set_control(name, value)
+            driver.start()
+            frame = driver.read(timeout_s)
+            camera = driver.camera if isinstance(driver.camera, CameraModel) else default_camera()
+            with RecordingWriter(root, camera.with_shape(frame.pixels.shape)) as writer:
+                t0 = frame.timestamp_s
+                while True:
+                    writer.add(frame.pixels, frame.timestamp_s - t0, frame.truth)
+                    written += 1
+                    if on_frame is not None:
+                        on_frame(written, skipped)
+                    if written >= frames:
+                        break
+                    give_up = time.monotonic() + GIVE_UP_TIMEOUTS * timeout_s
+                    while True:
+                        try:
+                            frame = driver.read(timeout_s)
+                            break
+                        except (FrameTimeout, CorruptFrame) as exc:
+                            skipped += 1
+                            if on_skip is not None:
+                                on_skip(exc)
+                            if time.monotonic() > give_up:
+                                raise
+    except (DriverError, RecordingError) as exc:
+        raise RecordingError(f"after {written} frames: {exc}") from exc
+    return DriverRecording(written, skipped, driver.camera_id)

@@ -2,103 +2,37 @@
 
 The lifespan owns the driver and the worker: it opens the driver, starts acquisition and the
 worker, and on shutdown stops both and closes the journal. Everything lives on
-``app.state.ctx`` (:class:`ServiceContext`), which the routes reach through dependencies.
+``app.state.ctx`` (:class:`~service.context.ServiceContext`), which the routes reach through
+typed dependencies (``CtxDep``, ``SettingsDep``: :mod:`service.api.deps`); the routes are the
+routers of :mod:`service.api`, included here once.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
-import dataclasses
-import json
 import logging
 from collections.abc import AsyncIterator
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
 from typing import Any
 
-from fastapi import Depends, FastAPI, HTTPException, Request, WebSocket
+from fastapi import FastAPI, HTTPException, Request
 from fastapi.responses import JSONResponse
-from fastapi.staticfiles import StaticFiles
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
 from drivers.base import Driver
-from pipeline.optics import CameraModel, get_camera
+from drivers.factory import make_driver, resolve_camera
 
+from . import api
+from .context import Metrics, ServiceContext
 from .health import HealthWatch, LimitsCollector
 from .results import Broadcaster, Journal, RepeatTracker, load_payload_key, set_payload_key
 from .retention import Retention
-from .security import (
-    SUBPROTOCOL,
-    HostOriginGuard,
-    default_hosts,
-    install_log_scrubber,
-    same_secret,
-    subprotocol_token,
-)
+from .security import HostOriginGuard, default_hosts, install_log_scrubber
 from .settings import Settings
 from .uploads import UploadPool
 from .worker import Worker
 
 log = logging.getLogger("fzascan.service")
-WEB_DIR = Path(__file__).with_name("web")
-
-
-@dataclasses.dataclass
-class Metrics:
-    registry: CollectorRegistry
-    results: Counter
-    codes: Counter
-    scan_seconds: Histogram
-    clients: Gauge
-    dropped: Gauge
-    driver_fps: Gauge
-    driver_buffers: Gauge
-
-    def observe_driver(self, stats: dict[str, Any]) -> None:
-        """The driver's rate and its stream counters (``DriverStats.to_dict()``) at scrape time."""
-        self.driver_fps.set(stats["fps"])
-        for outcome in ("completed", "incomplete", "failed", "underruns", "starved"):
-            self.driver_buffers.labels(outcome=outcome).set(stats.get(outcome, 0))
-
-    @classmethod
-    def create(cls) -> Metrics:
-        r = CollectorRegistry()
-        return cls(
-            registry=r,
-            results=Counter("fzascan_results", "Scan results journaled", registry=r),
-            codes=Counter("fzascan_codes", "QR codes decoded", ["new"], registry=r),
-            scan_seconds=Histogram(
-                "fzascan_scan_seconds",
-                "Time per scan",
-                buckets=(0.05, 0.1, 0.2, 0.3, 0.5, 1, 2, 5),
-                registry=r,
-            ),
-            clients=Gauge("fzascan_stream_clients", "Connected streaming clients", registry=r),
-            dropped=Gauge("fzascan_frames_dropped", "Frames replaced before they were scanned", registry=r),
-            driver_fps=Gauge("fzascan_driver_fps", "Frames per second delivered by the driver", registry=r),
-            driver_buffers=Gauge(
-                "fzascan_driver_buffers",
-                "Camera stream buffers since start, by outcome (non-completed ones are dropped)",
-                ["outcome"],
-                registry=r,
-            ),
-        )
-
-
-@dataclasses.dataclass
-class ServiceContext:
-    settings: Settings
-    driver: Driver
-    camera: CameraModel
-    journal: Journal
-    worker: Worker
-    broadcaster: Broadcaster
-    metrics: Metrics
-    uploads: UploadPool
-    journal_pool: ThreadPoolExecutor  # journal reads for clients: not asyncio's default pool
-    health: HealthWatch
-    retention: Retention
 
 
 class ServiceApp(FastAPI):
@@ -125,63 +59,14 @@ def server_options(settings: Settings) -> dict[str, Any]:
     }
 
 
-def make_driver(settings: Settings) -> Driver:
-    """The driver the settings name."""
-    if settings.driver == "replay":
-        from drivers.replay import ReplayDriver
-
-        assert settings.source is not None
-        return ReplayDriver(settings.source, fps=settings.replay_fps, loop=settings.replay_loop)
-    if settings.driver == "sim":
-        from drivers.sim import SimDriver
-        from pipeline.sim import Scene
-
-        assert settings.source is not None
-        scene = Scene.from_dict(json.loads(Path(settings.source).read_text()))
-        return SimDriver(scene, fps=settings.replay_fps or 2.0)
-    if settings.driver == "aravis":
-        from drivers.aravis import AravisDriver
-
-        binning = settings.sensor_binning
-        return AravisDriver(
-            settings.device,
-            buffers=settings.stream_buffers,
-            serial=settings.camera_serial,
-            pixel_format=settings.pixel_format,
-            roi=settings.roi,
-            binning=None if binning is None else (binning, binning),
-            frame_rate=settings.frame_rate,
-            exposure_us=settings.exposure_us,
-            gain_db=settings.gain_db,
-            throughput_limit_bps=settings.throughput_limit_bps,
-            link_policy=settings.link_policy,
-        )
-    from drivers.v4l2 import V4L2Driver
-
-    if settings.pixel_format is None:
-        return V4L2Driver(settings.device or "/dev/video0")
-    return V4L2Driver(settings.device or "/dev/video0", pixel_format=settings.pixel_format)
-
-
-def resolve_camera(settings: Settings, driver: Driver) -> CameraModel:
-    """The camera model: the setting if given, else the recording's, else the DFM preset."""
-    if settings.camera:
-        path = Path(settings.camera)
-        if path.suffix == ".json" and path.exists():
-            return get_camera(json.loads(path.read_text()))
-        return get_camera(settings.camera)
-    camera = driver.camera
-    return camera if isinstance(camera, CameraModel) else get_camera("dfm37ux178")
-
-
 def create_app(settings: Settings, driver: Driver | None = None) -> FastAPI:
     """Build the app; ``driver`` overrides the one the settings name (tests, embedding)."""
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         install_log_scrubber()  # after uvicorn has configured its loggers
-        drv = driver if driver is not None else make_driver(settings)
-        camera = resolve_camera(settings, drv)
+        drv = driver if driver is not None else make_driver(settings.driver_spec())
+        camera = resolve_camera(drv, settings.camera)
         journal = Journal(settings.journal_path)
         # logs name payloads by an HMAC under this installation's key (beside the journal), and
         # the repeat state comes back from the journal: a restart never calls a code seen
@@ -200,7 +85,6 @@ def create_app(settings: Settings, driver: Driver | None = None) -> FastAPI:
 
             fleet = FleetPublisher(journal, FleetConfig.from_settings(settings, drv.camera_id))
             fleet.register_metrics(metrics.registry)
-        app.state.fleet = fleet
 
         def publish(record: dict[str, Any]) -> None:
             metrics.results.inc()
@@ -245,6 +129,7 @@ def create_app(settings: Settings, driver: Driver | None = None) -> FastAPI:
             journal_pool,
             HealthWatch(settings.health_stale_s, settings.health_window_s, settings.health_error_burst),
             retention,
+            fleet,
         )
         metrics.registry.register(LimitsCollector(app.state.ctx))
         if fleet is not None:
@@ -267,38 +152,7 @@ def create_app(settings: Settings, driver: Driver | None = None) -> FastAPI:
 
     app = ServiceApp(title="fzascan", version="0.1.0", lifespan=lifespan)
 
-    async def authorise(request: Request) -> None:
-        token = settings.token
-        if token is None:
-            return
-        header = request.headers.get("authorization", "")
-        if not same_secret(header, f"Bearer {token.get_secret_value()}"):
-            raise HTTPException(status_code=401, detail="missing or wrong bearer token")
-
-    async def authorise_ws(websocket: WebSocket) -> bool:
-        """Token from ``Authorization``, the ``fzascan.bearer.`` subprotocol (browsers) or, for
-        old clients, ``?token=`` (scrubbed from the logs); the subprotocol to answer with."""
-        offered = [p.strip() for p in websocket.headers.get("sec-websocket-protocol", "").split(",")]
-        websocket.state.subprotocol = SUBPROTOCOL if SUBPROTOCOL in offered else None
-        token = settings.token
-        if token is None:
-            return True
-        expected = token.get_secret_value()
-        header = websocket.headers.get("authorization", "")
-        offered_token = subprotocol_token(offered)
-        query = websocket.query_params.get("token")
-        return (
-            same_secret(header, f"Bearer {expected}")
-            or (offered_token is not None and same_secret(offered_token, expected))
-            or (query is not None and same_secret(query, expected))
-        )
-
-    from . import routes
-
-    app.include_router(routes.public)
-    app.include_router(routes.api, dependencies=[Depends(authorise)])
-    app.state.authorise_ws = authorise_ws
-    app.add_api_websocket_route("/ws/results", routes.ws_results)
+    app.include_router(api.router)
 
     @app.exception_handler(HTTPException)
     async def http_error(request: Request, exc: HTTPException) -> JSONResponse:
@@ -310,5 +164,5 @@ def create_app(settings: Settings, driver: Driver | None = None) -> FastAPI:
         origins=settings.allowed_origins,
     )
     if settings.web:
-        app.mount("/", StaticFiles(directory=WEB_DIR, html=True), name="web")
+        api.mount_kiosk(app)  # after the routes, which take precedence
     return app

@@ -39,6 +39,8 @@ from drivers.recording import MANIFEST, RecordingError, read_recording
 from pipeline.optics import CameraModel
 from pipeline.scan import ScanOptions
 
+from . import progress as _progress
+
 FRAME_SUFFIXES = (".png", ".tif", ".tiff", ".npy")
 #: tasks in flight per worker thread: enough to keep each busy while results travel back
 IN_FLIGHT_PER_WORKER = 4
@@ -167,34 +169,11 @@ def pending(tasks: Sequence[FrameTask], out: Path) -> list[FrameTask]:
     return [t for t in tasks if t.key not in done]
 
 
-class Progress:
-    """A tqdm bar on a terminal; piped, a plain line at every tenth of the work."""
+class Progress(_progress.Progress):
+    """The batch's progress (``service.progress``): frames, with the errors so far."""
 
     def __init__(self, total: int, stream: TextIO) -> None:
-        self.total, self.done, self.stream = total, 0, stream
-        self._next_tenth = 1
-        self._bar: Any = None
-        if total and stream.isatty():
-            from tqdm import tqdm
-
-            self._bar = tqdm(total=total, unit="frame", file=stream, dynamic_ncols=True)
-
-    def update(self, errors: int) -> None:
-        self.done += 1
-        if self._bar is not None:
-            self._bar.update(1)
-            self._bar.set_postfix(errors=errors, refresh=False)
-        elif self.done * 10 >= self._next_tenth * self.total:
-            self._next_tenth = self.done * 10 // self.total + 1
-            print(
-                f"fzascan batch: {self.done}/{self.total} frames, {errors} errors",
-                file=self.stream,
-                flush=True,
-            )
-
-    def close(self) -> None:
-        if self._bar is not None:
-            self._bar.close()
+        super().__init__(total, stream, "fzascan batch")
 
 
 @dataclasses.dataclass
@@ -297,7 +276,7 @@ def run_batch(
                     errors += 1
                     if on_error is not None:
                         on_error(line)
-                progress.update(errors)
+                progress.update(errors=errors)
                 next_out += 1
     progress.close()
     return BatchRun(len(tasks), len(tasks) - len(todo), len(todo), errors, time.perf_counter() - t0, workers)

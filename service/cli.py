@@ -1,5 +1,10 @@
 """The ``fzascan`` console script: thin subcommands over the pipeline and the drivers.
 
+Each subcommand parses its flags, calls the layer that does the work (``pipeline.scan``,
+``pipeline.sim``, ``pipeline.calibrate``, ``drivers.factory`` and ``drivers.recording``,
+``service.app``, ``service.batch``, ``service.doctor``) and prints the outcome; long ones
+(``record``, ``calibrate``, ``batch``) show a bar on a terminal and plain lines when piped.
+
 ``fzascan scan FRAME...``      scan frame files and print what was decoded
 ``fzascan simulate SCENE.json`` render a frame of a scene with exactly its effects
 ``fzascan record --driver ...``  write a recording (sim, aravis, v4l2 or replay)
@@ -7,6 +12,9 @@
 ``fzascan serve``               the live service (REST, websocket, SSE, kiosk page)
 ``fzascan bench``               what accuracy costs in time (``fzascan bench --help``)
 ``fzascan calibrate``           the mask distance from frames at known distances
+``fzascan doctor``              check the camera install (udev, usbfs, link, formats, ...)
+``fzascan tail``                follow results from NATS JetStream
+``fzascan batch``               re-scan recordings on Dask
 
 Exit status: 0 when every input was processed (a frame without a code is a normal result),
 2 when any input could not be read or was invalid (each gets a one-line error on stderr and
@@ -16,19 +24,34 @@ the others are still processed).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
+import cv2
+from pydantic import ValidationError
 
+from drivers import aravis, v4l2
+from drivers.base import DriverError
+from drivers.factory import CameraError, DriverSpec, load_camera, make_driver
 from drivers.frame_files import FrameFileError, read_frame, write_frame
+from drivers.recording import RecordingError, record_driver, write_recording
+from drivers.sim import SceneError, load_scene, scene_frames
 from pipeline.admm import ADMMParams
-from pipeline.decode import DECODERS, DEFAULT_ORDER
-from pipeline.optics import PRESETS, CameraModel, get_camera
+from pipeline.calibrate import calibrate
+from pipeline.decode import DECODERS, DEFAULT_ORDER, to_gray8
+from pipeline.optics import PRESETS, CameraModel
 from pipeline.scan import InvalidFrameError, ScanOptions, ScanResult, scan
+from pipeline.sim import render
+
+from . import doctor, logs
+from .progress import Progress
+from .results import JournalError
+from .settings import Settings, format_errors
 
 EXIT_BAD_INPUT = 2
 
@@ -37,17 +60,18 @@ class CliError(Exception):
     """A usage or input problem reported as one line, exit status 2."""
 
 
-def load_camera(spec: str) -> CameraModel:
-    """A preset name or the path of a camera JSON file."""
-    if spec in PRESETS:
-        return PRESETS[spec]
-    path = Path(spec)
-    if not path.exists():
-        raise CliError(f"camera {spec!r} is neither a preset ({', '.join(PRESETS)}) nor a file")
+def _camera(spec: str) -> CameraModel:
     try:
-        return get_camera(json.loads(path.read_text()))
-    except (OSError, ValueError) as exc:
-        raise CliError(f"{spec}: invalid camera description: {exc}") from None
+        return load_camera(spec)
+    except CameraError as exc:
+        raise CliError(str(exc)) from None
+
+
+def _scene(path: Path) -> Any:
+    try:
+        return load_scene(path)
+    except SceneError as exc:
+        raise CliError(str(exc)) from None
 
 
 def _positive_int(text: str) -> int:
@@ -204,10 +228,7 @@ def _result_json(path: str, result: ScanResult) -> dict[str, Any]:
 
 
 def _save_images(save_dir: Path, stem: str, result: ScanResult) -> None:
-    import cv2
-    import matplotlib
-
-    from pipeline.decode import to_gray8
+    import matplotlib  # only for --save-dir: slow to import
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -230,7 +251,7 @@ def _save_images(save_dir: Path, stem: str, result: ScanResult) -> None:
 
 
 def cmd_scan(args: argparse.Namespace) -> int:
-    camera = load_camera(args.camera)
+    camera = _camera(args.camera)
     options = _scan_options(args)
     status = 0
     for path in args.frames:
@@ -258,24 +279,8 @@ def cmd_scan(args: argparse.Namespace) -> int:
     return status
 
 
-def load_scene(path: Path) -> Any:
-    """A scene JSON file; image objects' paths are relative to the file."""
-    from pipeline.sim import Scene
-
-    def load_image(p: str) -> np.ndarray:
-        img = read_frame(path.parent / p)
-        return img.astype(np.float64) / float(np.iinfo(img.dtype).max if img.dtype.kind in "ui" else 1.0)
-
-    try:
-        return Scene.from_dict(json.loads(path.read_text()), image_loader=load_image)
-    except (OSError, ValueError, FrameFileError) as exc:
-        raise CliError(f"{path}: {exc}") from None
-
-
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from pipeline.sim import render
-
-    scene = load_scene(args.scene)
+    scene = _scene(args.scene)
     try:
         frame, truth = render(scene)
     except ValueError as exc:
@@ -294,149 +299,73 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def cmd_record(args: argparse.Namespace) -> int:
-    if args.driver != "sim":
-        return record_from_driver(args)
-    if not args.scene:
-        raise CliError("--driver sim needs at least one --scene")
-    return record_sim(args)
-
-
-def open_driver(args: argparse.Namespace) -> Any:
-    from drivers.base import DriverError
-    from drivers.recording import RecordingError
-
+    if args.driver == "sim":
+        return _record_scenes(args)
+    if args.driver == "replay" and not args.device:
+        raise CliError("--driver replay needs --device RECORDING_DIR")
+    source = Path(args.device) if args.driver == "replay" else None
+    spec = DriverSpec(args.driver, source=source, device=None if source else args.device, fps=0)
+    controls = {
+        k: v for k, v in (("exposure_us", args.exposure_us), ("gain_db", args.gain_db)) if v is not None
+    }
+    progress = Progress(args.frames, sys.stderr, "fzascan record")
     try:
-        if args.driver == "aravis":
-            from drivers.aravis import AravisDriver
-
-            return AravisDriver(args.device)
-        if args.driver == "v4l2":
-            from drivers.v4l2 import V4L2Driver
-
-            return V4L2Driver(args.device or "/dev/video0")
-        from drivers.replay import ReplayDriver
-
-        if not args.device:
-            raise CliError("--driver replay needs --device RECORDING_DIR")
-        return ReplayDriver(args.device, fps=0)
+        driver = make_driver(spec)
+        done = record_driver(
+            driver,
+            args.out,
+            args.frames,
+            args.timeout_s,
+            default_camera=lambda: _camera(args.camera),
+            controls=controls,
+            on_frame=lambda written, skipped: progress.update(skipped=skipped),
+            on_skip=lambda exc: print(f"fzascan: {exc}", file=sys.stderr),
+        )
     except (DriverError, RecordingError) as exc:
         raise CliError(str(exc)) from None
+    finally:
+        progress.close()
+    print(f"{args.out}: {done.written} frames ({done.skipped} skipped) from {done.camera_id}", flush=True)
+    return 0
 
 
-def record_from_driver(args: argparse.Namespace) -> int:
-    import time
-
-    from drivers.base import CorruptFrame, DriverError, FrameTimeout
-    from drivers.recording import RecordingError, RecordingWriter
-
-    driver = open_driver(args)
-    written = skipped = 0
+def _record_scenes(args: argparse.Namespace) -> int:
+    if not args.scene:
+        raise CliError("--driver sim needs at least one --scene")
+    scenes = [_scene(p) for p in args.scene]
+    progress = Progress(args.frames, sys.stderr, "fzascan record")
     try:
-        with driver:
-            if args.exposure_us is not None:
-                driver.set_control("exposure_us", args.exposure_us)
-            if args.gain_db is not None:
-                driver.set_control("gain_db", args.gain_db)
-            driver.start()
-            frame = driver.read(args.timeout_s)
-            camera = getattr(driver, "camera", None) or load_camera(args.camera)
-            with RecordingWriter(args.out, camera.with_shape(frame.pixels.shape)) as writer:
-                t0 = frame.timestamp_s
-                while True:
-                    writer.add(frame.pixels, frame.timestamp_s - t0, frame.truth)
-                    written += 1
-                    if written >= args.frames:
-                        break
-                    give_up = time.monotonic() + 10 * args.timeout_s
-                    while True:
-                        try:
-                            frame = driver.read(args.timeout_s)
-                            break
-                        except (FrameTimeout, CorruptFrame) as exc:
-                            skipped += 1
-                            print(f"fzascan: {exc}", file=sys.stderr)
-                            if time.monotonic() > give_up:
-                                raise
-    except (DriverError, RecordingError) as exc:
-        raise CliError(f"after {written} frames: {exc}") from None
-    print(f"{args.out}: {written} frames ({skipped} skipped) from {driver.camera_id}", flush=True)
+        frames = scene_frames(scenes, args.frames, args.fps, args.sweep_distance, args.vary_payload)
+        write_recording(args.out, scenes[0].camera, frames, on_frame=lambda written: progress.update())
+    except (SceneError, RecordingError) as exc:
+        raise CliError(str(exc)) from None
+    finally:
+        progress.close()
+    print(f"{args.out}: {args.frames} frames", flush=True)
     return 0
 
 
 def cmd_devices(args: argparse.Namespace) -> int:
-    from drivers.base import DriverError
-    from drivers.v4l2 import list_devices as v4l2_devices
-
     try:
-        from drivers.aravis import list_devices as aravis_devices
-
-        for dev in aravis_devices(allow_gige=args.gige, fake=args.fake):
+        for dev in aravis.list_devices(allow_gige=args.gige, fake=args.fake):
             print(json.dumps({"driver": "aravis", **dev}))
     except DriverError as exc:
         print(f"fzascan: aravis: {exc}", file=sys.stderr)
-    from drivers.v4l2 import describe_device
-
-    for node in v4l2_devices():
-        print(json.dumps({"driver": "v4l2", **describe_device(node)}))
+    for node in v4l2.list_devices():
+        print(json.dumps({"driver": "v4l2", **v4l2.describe_device(node)}))
     return 0
 
 
 def cmd_doctor(args: argparse.Namespace) -> int:
-    from service import doctor
-
     results = doctor.run(doctor.Host())
     print(json.dumps(doctor.to_json(results)) if args.json else doctor.render(results))
     return doctor.exit_status(results)
 
 
-def record_sim(args: argparse.Namespace) -> int:
-    import dataclasses
-
-    from drivers.recording import RecordingError, RecordingWriter
-    from pipeline.sim import render
-
-    scenes = [load_scene(p) for p in args.scene]
-    cameras = {s.camera for s in scenes}
-    if len(cameras) != 1:
-        raise CliError("all scenes of one recording must use the same camera")
-    if not args.fps > 0:
-        raise CliError("--fps must be positive")
-    try:
-        with RecordingWriter(args.out, scenes[0].camera) as writer:
-            for i in range(args.frames):
-                scene = scenes[i % len(scenes)]
-                objects = []
-                for obj in scene.objects:
-                    if args.sweep_distance is not None:
-                        lo, hi = args.sweep_distance
-                        z = lo + (hi - lo) * (i / (args.frames - 1) if args.frames > 1 else 0.0)
-                        obj = dataclasses.replace(obj, distance_mm=z)
-                    if args.vary_payload and obj.kind == "qr":
-                        obj = dataclasses.replace(obj, payload=f"{obj.payload} #{i}")
-                    objects.append(obj)
-                scene_i = dataclasses.replace(scene, objects=tuple(objects))
-                try:
-                    frame, truth = render(scene_i, frame_index=i)
-                except ValueError as exc:
-                    raise CliError(f"frame {i}: {exc}") from None
-                meta = {
-                    "distance_mm": truth["distances_mm"][0],
-                    "distances_mm": truth["distances_mm"],
-                    "codes": truth["codes"],
-                }
-                writer.add(frame, i / args.fps, meta)
-    except RecordingError as exc:
-        raise CliError(str(exc)) from None
-    print(f"{args.out}: {args.frames} frames", flush=True)
-    return 0
-
-
-def cmd_calibrate(args: argparse.Namespace) -> int:
-    from pipeline.calibrate import calibrate
-
-    camera = load_camera(args.camera)
+def _calibration_frames(specs: Sequence[str]) -> tuple[list[Any], list[float]]:
+    """The frames and known distances of ``FILE:DISTANCE_MM`` arguments."""
     frames, distances = [], []
-    for spec in args.frames:
+    for spec in specs:
         path, sep, z = spec.rpartition(":")
         try:
             distance = float(z)
@@ -449,10 +378,42 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         except FrameFileError as exc:
             raise CliError(f"{path}: {exc}") from None
         distances.append(distance)
+    return frames, distances
+
+
+class _Reported(Sequence[Any]):
+    """The calibration frames, telling ``progress`` as each is taken: ``calibrate`` measures
+    them one by one in order, so taking frame i means frame i - 1 is measured."""
+
+    def __init__(self, frames: Sequence[Any], progress: Progress) -> None:
+        self.frames, self.progress = frames, progress
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __getitem__(self, index: Any) -> Any:
+        return self.frames[index]
+
+    def __iter__(self) -> Iterator[Any]:
+        for i, frame in enumerate(self.frames):
+            if i:
+                self.progress.update()
+            yield frame
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    camera = _camera(args.camera)
+    frames, distances = _calibration_frames(args.frames)
+    progress = Progress(len(frames), sys.stderr, "fzascan calibrate")
     try:
-        result = calibrate(frames, distances, camera, fit_zone_radius=args.fit_zone_radius)
+        result = calibrate(
+            _Reported(frames, progress), distances, camera, fit_zone_radius=args.fit_zone_radius
+        )
+        progress.update()  # the last frame
     except ValueError as exc:
         raise CliError(str(exc)) from None
+    finally:
+        progress.close()
     try:
         args.output.write_text(json.dumps(result.camera.to_dict(), indent=2) + "\n")
     except OSError as exc:
@@ -461,14 +422,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_serve(args: argparse.Namespace) -> int:
-    import uvicorn
-    from pydantic import ValidationError
-
-    from service import logs
-    from service.app import create_app, server_options
-    from service.settings import Settings, format_errors
-
+def _serve_settings(args: argparse.Namespace) -> Settings:
     overrides: dict[str, Any] = {
         k: v
         for k, v in {
@@ -486,14 +440,18 @@ def cmd_serve(args: argparse.Namespace) -> int:
     if args.env_file is not None and not args.env_file.is_file():
         raise CliError(f"{args.env_file}: no such settings file")
     try:
-        settings = Settings(_env_file=args.env_file, **overrides)  # type: ignore[call-arg]
+        return Settings(_env_file=args.env_file, **overrides)  # type: ignore[call-arg]
     except (ValidationError, ValueError) as exc:
         raise CliError(f"invalid settings: {format_errors(exc)}") from None
-    logs.configure(args.log_format or ("json" if not settings.web else "text"))
-    from drivers.base import DriverError
-    from drivers.recording import RecordingError
-    from service.results import JournalError
 
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    import uvicorn  # the web stack, only for serve
+
+    from .app import create_app, server_options
+
+    settings = _serve_settings(args)
+    logs.configure(args.log_format or ("json" if not settings.web else "text"))
     try:
         app = create_app(settings)
         if settings.web:
@@ -505,18 +463,17 @@ def cmd_serve(args: argparse.Namespace) -> int:
             log_config=None,
             **server_options(settings),  # connection limit, websocket implementation, shutdown bound
         )
-    except (DriverError, RecordingError, JournalError) as exc:
+    except (DriverError, RecordingError, JournalError, CameraError, SceneError) as exc:
         raise CliError(str(exc)) from None
     return 0
 
 
 def cmd_tail(args: argparse.Namespace) -> int:
     import asyncio
-    import os
 
-    import nats.errors
+    import nats.errors  # the fleet extra
 
-    from service.fleet import FleetConfig, follow
+    from .fleet import FleetConfig, follow
 
     config = FleetConfig(
         servers=tuple(s.strip() for s in args.nats.split(",") if s.strip()),
@@ -547,16 +504,14 @@ def cmd_tail(args: argparse.Namespace) -> int:
 
 
 def cmd_batch(args: argparse.Namespace) -> int:
-    import dataclasses
-
-    from service.batch import BatchError, expand_sources, make_client, pending, run_batch, summarise
+    from .batch import BatchError, expand_sources, make_client, pending, run_batch, summarise
 
     if args.workers is not None and args.scheduler is not None:
         raise CliError("--workers is for the local cluster; an existing scheduler has its own")
     if args.workers == 0:
         raise CliError("--workers must be at least 1")
     options = dataclasses.replace(_scan_options(args), keep_images=False)  # none travel back
-    camera = load_camera(args.camera) if args.camera else None
+    camera = _camera(args.camera) if args.camera else None
     tasks, source_errors = expand_sources(args.sources, camera, PRESETS["paper-sim"])
     for message in source_errors:
         print(f"fzascan: {message}", file=sys.stderr)
@@ -600,6 +555,19 @@ def cmd_batch(args: argparse.Namespace) -> int:
     return EXIT_BAD_INPUT if run.errors or source_errors else 0
 
 
+COMMANDS = {
+    "scan": cmd_scan,
+    "simulate": cmd_simulate,
+    "record": cmd_record,
+    "devices": cmd_devices,
+    "doctor": cmd_doctor,
+    "serve": cmd_serve,
+    "calibrate": cmd_calibrate,
+    "tail": cmd_tail,
+    "batch": cmd_batch,
+}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["bench"]:  # its own options, parsed by bench.suite
@@ -608,31 +576,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         return bench_main(argv[1:])
     args = build_parser().parse_args(argv)
     try:
-        if args.command == "scan":
-            return cmd_scan(args)
-        if args.command == "simulate":
-            return cmd_simulate(args)
-        if args.command == "record":
-            return cmd_record(args)
-        if args.command == "devices":
-            return cmd_devices(args)
-        if args.command == "doctor":
-            return cmd_doctor(args)
-        if args.command == "serve":
-            return cmd_serve(args)
-        if args.command == "calibrate":
-            return cmd_calibrate(args)
-        if args.command == "tail":
-            return cmd_tail(args)
-        if args.command == "batch":
-            return cmd_batch(args)
-
+        return COMMANDS[args.command](args)
     except CliError as exc:
         print(f"fzascan: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         return 130
-    raise AssertionError(f"unhandled command {args.command}")
 
 
 if __name__ == "__main__":

@@ -11,6 +11,7 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import dataclasses
+import getpass
 import grp
 import math
 import os
@@ -147,6 +148,7 @@ class Host:
     wall_time: Callable[[], float] = time.time
     numba_cache: Callable[[], Path] = _default_numba_cache
     journal_path: Callable[[], Path] = _default_journal
+    user: Callable[[], str] = getpass.getuser
 
     def path(self, absolute: str) -> Path:
         return self.root / absolute.lstrip("/")
@@ -160,6 +162,23 @@ class Host:
         for v in sorted(cam.sysfs.glob("*:*/video4linux/video*")):
             nodes.append(f"/dev/{v.name}")
         return nodes
+
+    def all_video_nodes(self) -> list[Path]:
+        """Every ``/dev/video*`` node (character devices; plain files where a test lays out /dev)."""
+        dev = self.path("/dev")
+        return sorted(dev.glob("video*")) if dev.is_dir() else []
+
+    def group_members(self, group: str) -> list[str]:
+        """The users ``/etc/group`` lists in ``group`` (membership as the next login sees it)."""
+        try:
+            lines = self.path("/etc/group").read_text().splitlines()
+        except OSError:
+            return []
+        for line in lines:
+            fields = line.split(":")
+            if len(fields) == 4 and fields[0] == group:
+                return [m for m in fields[3].split(",") if m]
+        return []
 
 
 def _writeable_dir(directory: Path) -> str | None:
@@ -238,15 +257,16 @@ def check_udev_applied(host: Host) -> Result:
 
 
 def check_permissions(host: Host) -> Result:
+    """The camera's USB device node, which Aravis (USB3 Vision) opens; the V4L2 nodes are
+    :func:`check_video_access`'s."""
     name = "device permissions"
     cams = host.cameras()
     if not cams:
         return Result(name, "skip", "no camera to check")
     denied = []
     for c in cams:
-        for node in [str(c.node), *host.video_nodes(c)]:
-            if not host.access(host.path(node), os.R_OK | os.W_OK):
-                denied.append(node)
+        if not host.access(host.path(str(c.node)), os.R_OK | os.W_OK):
+            denied.append(str(c.node))
     if denied:
         member = "video" in host.groups()
         fix = (
@@ -255,7 +275,54 @@ def check_permissions(host: Host) -> Result:
             else "sudo usermod -aG video $USER, then log out and in again (the service runs as Group=video)"
         )
         return Result(name, "fail", f"cannot read and write {', '.join(denied)}", fix)
-    return Result(name, "ok", "the camera's nodes are readable and writeable")
+    return Result(name, "ok", "the camera's USB node is readable and writeable")
+
+
+def check_video_access(host: Host) -> Result:
+    """Whether this user can open every ``/dev/video*`` node (V4L2, the 37U's default UVC
+    mode): the node's group must have read and write, and the user must be in that group now,
+    not only in ``/etc/group`` (a group added after login takes effect at the next login)."""
+    name = "video device access"
+    nodes = host.all_video_nodes()
+    if not nodes:
+        return Result(name, "skip", "no /dev/video* node (no UVC camera attached)")
+    user = host.user()
+    current = set(host.groups())
+    problems: list[str] = []
+    fixes: list[str] = []
+    granted: list[str] = []
+    for node in nodes:
+        shown = f"/dev/{node.name}"
+        try:
+            st = node.stat()
+        except OSError as exc:
+            problems.append(f"{shown}: {exc.strerror}")
+            continue
+        group = host.group_name(st.st_gid)
+        if host.access(node, os.R_OK | os.W_OK):
+            how = f"group {group}" if group in current else "not through its group (root or an ACL)"
+            granted.append(f"{shown} ({how})")
+            continue
+        if (st.st_mode & 0o060) != 0o060:
+            problems.append(
+                f"{shown}: group {group}, mode {stat.filemode(st.st_mode)}: the group cannot read and write"
+            )
+            fixes.append(
+                f'install and apply the udev rule (deploy/{RULE_NAME}: GROUP="video", MODE="0660"), '
+                "then sudo udevadm trigger"
+            )
+        elif group not in current and user in host.group_members(group):
+            problems.append(f"{shown}: group {group}; {user} was added to {group} after logging in")
+            fixes.append(f"log out and in again (or run `newgrp {group}`) so the group takes effect")
+        elif group not in current:
+            problems.append(f"{shown}: group {group}; {user} is not in {group}")
+            fixes.append(f"sudo usermod -aG {group} {user}, then log out and in again")
+        else:
+            problems.append(f"{shown}: group {group}, {user} is in it, yet it cannot be opened (an ACL?)")
+            fixes.append(f"check `getfacl {shown}` and the udev rule (deploy/{RULE_NAME})")
+    if problems:
+        return Result(name, "fail", "; ".join(problems), "; ".join(dict.fromkeys(fixes)))
+    return Result(name, "ok", f"{user} can open " + ", ".join(granted))
 
 
 def check_usbfs_memory(host: Host) -> Result:
@@ -435,6 +502,7 @@ CHECKS: Sequence[Callable[[Host], Result]] = (
     check_camera_present,
     check_udev_applied,
     check_permissions,
+    check_video_access,
     check_usbfs_memory,
     check_link_speed,
     check_formats,

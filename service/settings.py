@@ -14,6 +14,7 @@ from typing import Annotated, Literal
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from drivers.factory import DriverSpec
 from pipeline.admm import ADMMParams
 from pipeline.decode import DEFAULT_ORDER, check_decoders
 from pipeline.live import LiveOptions
@@ -274,6 +275,26 @@ class Settings(BaseSettings):
         if self.device and self.camera_serial:
             raise ValueError("give FZASCAN_DEVICE or FZASCAN_CAMERA_SERIAL, not both")
         return self
+
+    def driver_spec(self) -> DriverSpec:
+        """What :func:`drivers.factory.make_driver` builds for these settings."""
+        return DriverSpec(
+            kind=self.driver,
+            source=self.source,
+            device=self.device,
+            fps=self.replay_fps,
+            loop=self.replay_loop,
+            serial=self.camera_serial,
+            pixel_format=self.pixel_format,
+            roi=self.roi,
+            sensor_binning=self.sensor_binning,
+            frame_rate=self.frame_rate,
+            exposure_us=self.exposure_us,
+            gain_db=self.gain_db,
+            throughput_limit_bps=self.throughput_limit_bps,
+            link_policy=self.link_policy,
+            buffers=self.stream_buffers,
+        )
 
     def live_options(self) -> LiveOptions:
         return LiveOptions(

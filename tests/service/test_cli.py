@@ -167,6 +167,29 @@ def test_record_sim_sweep_writes_a_recording_that_scans(tmp_path):
     assert main(argv) == 2  # the directory is not empty any more
 
 
+def test_record_shows_progress_as_plain_lines_when_piped(tmp_path):
+    scene = tmp_path / "scene.json"
+    scene.write_text(
+        json.dumps(
+            {
+                "camera": "paper-sim",
+                "objects": [{"kind": "qr", "payload": "P", "side_mm": 200, "distance_mm": 250}],
+                "effects": [{"name": "quantize", "bits": 12}],
+            }
+        )
+    )
+    rec = str(tmp_path / "rec")
+    out = subprocess.run(
+        [sys.executable, "-m", "service.cli", "record", "--scene", str(scene), "--frames", "3", "--out", rec],
+        capture_output=True,  # stdout and stderr are pipes, not a terminal: no bar
+        text=True,
+        check=True,
+    )
+    assert out.stderr.splitlines() == [f"fzascan record: {i}/3 frames" for i in (1, 2, 3)]
+    assert "\r" not in out.stderr
+    assert out.stdout == f"{rec}: 3 frames\n"
+
+
 def test_record_needs_quantized_frames(tmp_path, capsys):
     scene = tmp_path / "scene.json"
     scene.write_text(
@@ -224,6 +247,9 @@ def test_record_from_the_fake_aravis_camera_replays(tmp_path, capsys):
     assert rc == 0, capsys.readouterr().err
     rec = read_recording(out)
     assert len(rec) == 10 and rec.camera.pitch_mm == 0.0024
+    printed = capsys.readouterr()
+    assert printed.out.startswith(f"{out}: 10 frames (0 skipped) from ")
+    assert printed.err.splitlines()[-1] == "fzascan record: 10/10 frames, 0 skipped"
     with ReplayDriver(out, fps=0) as d:
         d.start()
         assert [d.read(1.0).pixels.shape for _ in range(10)] == [rec.read(0).shape] * 10
@@ -275,7 +301,9 @@ def test_calibrate_writes_a_camera_that_scan_accepts(tmp_path, capsys):
         specs.append(f"{tmp_path / f'f{z}.png'}:{z}")
     out = tmp_path / "cam.json"
     assert main(["calibrate", *specs, "-o", str(out)]) == 0
-    report = json.loads(capsys.readouterr().out)
+    captured = capsys.readouterr()
+    report = json.loads(captured.out)
+    assert captured.err.splitlines() == [f"fzascan calibrate: {i}/3 frames" for i in (1, 2, 3)]
     assert report["mask_distance_mm"] == pytest.approx(2.55, rel=0.01)
     assert json.loads(out.read_text())["mask_distance_mm"] == pytest.approx(report["mask_distance_mm"])
     after, before = report["relative_distance_errors_after"], report["relative_distance_errors_before"]

@@ -35,7 +35,10 @@ def machine(tmp_path: Path, **overrides) -> Host:
     node.parent.mkdir(parents=True)
     node.touch(mode=0o660)
     node.chmod(0o660)
-    (root / "dev/video0").touch()
+    video = root / "dev/video0"
+    video.touch()
+    video.chmod(0o660)
+    (root / "etc/group").write_text("root:x:0:\nvideo:x:44:kiosk\nusers:x:100:\n")
     host = Host(
         root=root,
         access=lambda path, mode: True,
@@ -50,6 +53,7 @@ def machine(tmp_path: Path, **overrides) -> Host:
         wall_time=lambda: 1.8e9,
         numba_cache=lambda: tmp_path / "numba-cache",
         journal_path=lambda: tmp_path / "state/journal.sqlite3",
+        user=lambda: "kiosk",
     )
     return dataclasses.replace(host, **overrides)
 
@@ -63,7 +67,7 @@ def test_a_machine_set_up_right_passes_every_check(tmp_path):
     assert [r.status for r in results] == ["ok"] * len(doctor.CHECKS), doctor.render(results)
     assert doctor.exit_status(results) == 0
     text = doctor.render(results)
-    assert "13 of 13 checks pass" in text and "fix:" not in text
+    assert "14 of 14 checks pass" in text and "fix:" not in text
     assert "/dev/video0: GREY, Y16" in by_name(results)["camera formats"].detail
 
 
@@ -78,7 +82,13 @@ def _break(tmp_path, what):
     elif what == "node mode":
         (root / "dev/bus/usb/002/005").chmod(0o600)
     elif what == "not in video":
+        (root / "etc/group").write_text("video:x:44:\nusers:x:100:kiosk\n")
         host = dataclasses.replace(host, access=lambda p, m: False, groups=lambda: ["users"])
+    elif what == "video group not yet in force":  # added to video in /etc/group, not logged in again
+        host = dataclasses.replace(host, access=_all_but_video, groups=lambda: ["users"])
+    elif what == "video node mode":
+        (root / "dev/video0").chmod(0o600)
+        host = dataclasses.replace(host, access=_all_but_video)
     elif what == "usbfs default":
         (root / "sys/module/usbcore/parameters/usbfs_memory_mb").write_text("16\n")
     elif what == "usb2 link":
@@ -104,6 +114,10 @@ def _break(tmp_path, what):
     return host
 
 
+def _all_but_video(path, mode):
+    return not path.name.startswith("video")
+
+
 def _raise(exc):
     def f():
         raise exc
@@ -111,11 +125,14 @@ def _raise(exc):
     return f
 
 
+#: what is broken -> the check that fails (or the checks: one fault can break two), and its fix
 BREAKAGES = {
     "rule missing": ("udev rule installed", "sudo install -m 644 deploy/99-fzascan-camera.rules"),
     "autosuspend": ("udev rule applied", "udevadm trigger"),
     "node mode": ("udev rule applied", "udevadm trigger"),
-    "not in video": ("device permissions", "usermod -aG video"),
+    "not in video": (("device permissions", "video device access"), "usermod -aG video"),
+    "video group not yet in force": ("video device access", "newgrp video"),
+    "video node mode": ("video device access", "udevadm trigger"),
     "usbfs default": ("usbfs memory", "usbcore.usbfs_memory_mb=1000"),
     "usb2 link": ("link speed", "USB 3 port"),
     "8-bit only": ("camera formats", "16-bit"),
@@ -131,13 +148,15 @@ BREAKAGES = {
 
 @pytest.mark.parametrize("what", list(BREAKAGES))
 def test_each_fault_fails_its_own_check_with_a_fix(tmp_path, what):
-    check, fix = BREAKAGES[what]
+    checks, fix = BREAKAGES[what]
+    checks = (checks,) if isinstance(checks, str) else checks
     results = doctor.run(_break(tmp_path, what))
     failed = {r.name for r in results if not r.passed}
-    assert failed == {check}, doctor.render(results)
-    assert fix in by_name(results)[check].fix
+    assert failed == set(checks), doctor.render(results)
+    for check in checks:
+        assert fix in by_name(results)[check].fix
+        assert f"fix: {by_name(results)[check].fix}" in doctor.render(results)
     assert doctor.exit_status(results) == 1
-    assert f"fix: {by_name(results)[check].fix}" in doctor.render(results)
 
 
 def test_details_name_what_was_measured(tmp_path):
@@ -148,6 +167,36 @@ def test_details_name_what_was_measured(tmp_path):
     assert r.detail.startswith("16 MB") and str(doctor.USBFS_NEED_MB) in r.detail
     r = by_name(doctor.run(_break(tmp_path, "node mode")))["udev rule applied"]
     assert "-rw-------" in r.detail
+
+
+def test_video_access_names_the_node_its_group_and_the_user(tmp_path):
+    ok = by_name(doctor.run(machine(tmp_path)))["video device access"]
+    assert ok.detail == "kiosk can open /dev/video0 (group video)"
+    r = by_name(doctor.run(_break(tmp_path, "not in video")))["video device access"]
+    assert r.detail == "/dev/video0: group video; kiosk is not in video"
+    assert r.fix == "sudo usermod -aG video kiosk, then log out and in again"
+    r = by_name(doctor.run(_break(tmp_path, "video group not yet in force")))["video device access"]
+    assert "kiosk was added to video after logging in" in r.detail
+    r = by_name(doctor.run(_break(tmp_path, "video node mode")))["video device access"]
+    assert "-rw-------" in r.detail and 'MODE="0660"' in r.fix
+
+
+def test_video_access_through_an_acl_passes_and_says_so(tmp_path):
+    host = machine(tmp_path, groups=lambda: ["users"])  # logind's uaccess ACL, not the group
+    assert "not through its group" in by_name(doctor.run(host))["video device access"].detail
+
+
+def test_every_video_node_is_checked_and_none_is_a_skip(tmp_path):
+    host = machine(tmp_path)
+    (host.root / "dev/video1").touch(mode=0o600)
+    (host.root / "dev/video1").chmod(0o600)
+    host = dataclasses.replace(host, access=lambda p, m: p.name != "video1")
+    r = by_name(doctor.run(host))["video device access"]
+    assert r.status == "fail" and "/dev/video1" in r.detail and "/dev/video0" not in r.detail
+    for node in (host.root / "dev").glob("video*"):
+        node.unlink()
+    r = by_name(doctor.run(host))["video device access"]
+    assert r.status == "skip" and "/dev/video*" in r.detail
 
 
 def test_usbfs_zero_means_unlimited(tmp_path):
@@ -185,7 +234,7 @@ def test_the_cli_prints_every_check_and_exits_by_them(tmp_path, capsys, monkeypa
 
     monkeypatch.setattr(doctor, "Host", lambda: machine(tmp_path))
     assert cli.main(["doctor"]) == 0
-    assert "13 of 13 checks pass" in capsys.readouterr().out
+    assert "14 of 14 checks pass" in capsys.readouterr().out
     monkeypatch.setattr(doctor, "Host", lambda: _break(tmp_path, "usb2 link"))
     assert cli.main(["doctor", "--json"]) == 1
     rows = json.loads(capsys.readouterr().out)

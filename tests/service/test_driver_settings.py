@@ -1,11 +1,12 @@
-"""The real camera's options reach the drivers from FZASCAN_* settings (service.app.make_driver)."""
+"""The real camera's options reach the drivers from FZASCAN_* settings (Settings.driver_spec ->
+drivers.factory.make_driver, as the service builds its driver)."""
 
 from __future__ import annotations
 
 import pytest
 from pydantic import ValidationError
 
-from service.app import make_driver
+from drivers.factory import make_driver
 from service.settings import Settings, format_errors
 
 gi = pytest.importorskip("gi")
@@ -32,7 +33,7 @@ def test_aravis_options_from_the_environment_are_applied_to_the_fake_camera(monk
         monkeypatch.setenv(f"FZASCAN_{name}", value)
     settings = Settings()
     assert settings.roi == (0, 0, 320, 240) and settings.stream_buffers == 10
-    with make_driver(settings) as driver:
+    with make_driver(settings.driver_spec()) as driver:
         driver.start()
         frame = driver.read(3.0)
         assert driver.get_control("roi") == (0, 0, 320, 240)
@@ -46,7 +47,7 @@ def test_a_serial_number_reaches_the_driver(monkeypatch):
     monkeypatch.setenv("FZASCAN_DRIVER", "aravis")
     monkeypatch.setenv("FZASCAN_CAMERA_SERIAL", "49810524")
     monkeypatch.setenv("FZASCAN_SENSOR_BINNING", "2")
-    driver = make_driver(Settings())  # not opened: no camera has this serial here
+    driver = make_driver(Settings().driver_spec())  # not opened: no camera has this serial here
     assert driver.camera_id == "aravis:serial:49810524"
     assert driver.serial == "49810524" and driver.link_policy == "refuse"
 

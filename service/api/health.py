@@ -1,0 +1,65 @@
+"""``/health`` (public: a load balancer or systemd asks it without a token) and ``/metrics``
+(Prometheus text, behind the token)."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+from fastapi import APIRouter
+from fastapi.responses import Response
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+
+from .deps import CtxDep
+
+public = APIRouter(tags=["health"])
+router = APIRouter(tags=["health"])
+
+
+@public.get("/health")
+async def health(ctx: CtxDep) -> dict[str, Any]:
+    """The worker's and the driver's state; ``status`` is ``starting``, ``ok``, ``degraded``
+    (with ``problems``) or the worker's state when it is not running."""
+    w = ctx.worker.state
+    now = time.monotonic()
+    stats = ctx.driver.stats.to_dict()
+    ctx.metrics.dropped.set(w.frames_dropped)
+    ctx.metrics.observe_driver(stats)
+    problems = ctx.health.problems(ctx.worker, now)
+    status = w.state
+    if w.state == "running":
+        status = "degraded" if problems else "ok"
+    return {
+        "status": status,
+        "problems": problems,
+        "driver": {"id": ctx.driver.camera_id, "gone": bool(ctx.driver.gone), **stats},
+        "worker": {
+            "state": w.state,
+            "frames_captured": w.frames_captured,
+            "frames_dropped": w.frames_dropped,
+            "frames_scanned": w.frames_scanned,
+            "scan_errors": w.scan_errors,
+            "schema_errors": w.schema_errors,
+            "journal_errors": w.journal_errors,
+            "last_error": w.last_error,
+            "lag_s": w.last_lag_s,
+            "last_scan_ms": w.last_scan_ms,
+            "since_last_result_s": None if w.last_result_s is None else now - w.last_result_s,
+        },
+        "uploads": ctx.uploads.stats(),
+        "retention": ctx.retention.stats(),
+        "clients": len(ctx.broadcaster.subscribers),
+        "client_overflows": ctx.broadcaster.overflows,
+        "last_result_id": ctx.journal.last_id(),
+        # the NATS JetStream publisher (service/fleet.py): broker state and publish lag
+        "fleet": ctx.fleet.health() if ctx.fleet is not None else None,
+    }
+
+
+@router.get("/metrics", response_class=Response, responses={200: {"content": {CONTENT_TYPE_LATEST: {}}}})
+async def metrics(ctx: CtxDep) -> Response:
+    """Prometheus metrics: results, codes, scan time, clients, the driver's buffers, limits."""
+    ctx.metrics.clients.set(len(ctx.broadcaster.subscribers))
+    ctx.metrics.dropped.set(ctx.worker.state.frames_dropped)
+    ctx.metrics.observe_driver(ctx.driver.stats.to_dict())
+    return Response(generate_latest(ctx.metrics.registry), media_type=CONTENT_TYPE_LATEST)

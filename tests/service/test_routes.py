@@ -1,0 +1,269 @@
+"""Route logic through FastAPI's TestClient: the real app, lifespan, replay driver, worker and
+journal, without a socket (the real-server tests are beside it: test_service.py,
+test_adversarial.py). Uploads are left to those: each spawns a scan process."""
+
+from __future__ import annotations
+
+import base64
+import json
+import warnings
+
+import pytest
+from fastapi.routing import APIRoute, APIWebSocketRoute
+from pydantic import SecretStr
+from starlette.websockets import WebSocketDisconnect
+
+from service import api
+from service.app import create_app
+from service.live_config import ConfigUpdate
+from service.settings import LIVE_SETTINGS
+from tests.service.conftest import make_recording, settings_for, wait_for
+
+with warnings.catch_warnings():
+    # Starlette's TestClient asks for httpx2 (not in the environment); with httpx it works as before
+    warnings.filterwarnings("ignore", "Using `httpx` with `starlette.testclient`")
+    from fastapi.testclient import TestClient
+
+TOKEN = "route-test-token-0123456789"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+PAYLOADS = ["ROUTE-0", "ROUTE-1"]
+COPIES = 5  # journaled copies of the last real result, for paging
+
+
+@pytest.fixture(scope="module")
+def client(tmp_path_factory):
+    """One service with a token over a two-frame recording, scanned once; then ``COPIES``
+    copies of the last result in the journal (ids 3..7)."""
+    tmp = tmp_path_factory.mktemp("routes")
+    recording = make_recording(tmp / "rec", PAYLOADS)
+    settings = settings_for(
+        recording,
+        tmp,
+        replay_fps=0,
+        replay_lossless=True,
+        token=TOKEN,
+        web=False,
+        allowed_hosts=["testserver"],
+    )
+    with TestClient(create_app(settings)) as c:
+        wait_for(lambda: c.get("/results", headers=AUTH).json()["last_id"] >= len(PAYLOADS), timeout=120)
+        ctx = c.app.state.ctx
+        row = {k: v for k, v in ctx.journal.latest().items() if k not in ("id", "created_s")}
+        for _ in range(COPIES):
+            ctx.journal.append(row)
+        yield c
+
+
+def ctx_of(client):
+    return client.app.state.ctx
+
+
+# -- authentication -----------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "headers",
+    [{}, {"Authorization": "Bearer wrong"}, {"Authorization": TOKEN}, {"Authorization": f"Basic {TOKEN}"}],
+    ids=["none", "wrong", "no scheme", "basic"],
+)
+@pytest.mark.parametrize(
+    "path", ["/results", "/results/1", "/config", "/metrics", "/focus/latest", "/events"]
+)
+def test_http_routes_refuse_a_missing_or_wrong_token(client, path, headers):
+    r = client.get(path, headers=headers)
+    assert r.status_code == 401 and r.json() == {"error": "missing or wrong bearer token"}
+
+
+def test_http_routes_accept_the_token_and_health_needs_none(client):
+    assert client.get("/health").status_code == 200
+    assert client.get("/results", headers=AUTH).status_code == 200
+    assert "fzascan_results_total 2.0" in client.get("/metrics", headers=AUTH).text
+    assert (
+        client.put("/config", content=b"{}", headers={"content-type": "application/json"}).status_code == 401
+    )
+
+
+def _subprotocols(token: str) -> list[str]:
+    return ["fzascan", "fzascan.bearer." + base64.urlsafe_b64encode(token.encode()).decode().rstrip("=")]
+
+
+@pytest.mark.parametrize(
+    "how",
+    [
+        {"headers": AUTH},
+        {"subprotocols": _subprotocols(TOKEN)},
+        {"query": f"&token={TOKEN}"},
+    ],
+    ids=["header", "subprotocol", "query"],
+)
+def test_websocket_accepts_the_token_each_way_and_streams_results(client, how):
+    kw = {k: v for k, v in how.items() if k != "query"}
+    with client.websocket_connect("/ws/results?after=0" + how.get("query", ""), **kw) as ws:
+        first = ws.receive_json()
+        assert first["id"] == 1 and [c["text"] for c in first["codes"]] == [PAYLOADS[0]]
+        assert ws.accepted_subprotocol == ("fzascan" if "subprotocols" in how else None)
+
+
+@pytest.mark.parametrize(
+    "how",
+    [
+        {},
+        {"headers": {"Authorization": "Bearer wrong"}},
+        {"subprotocols": _subprotocols(TOKEN + "x")},
+        {"query": "&token=wrong"},
+    ],
+    ids=["none", "wrong header", "wrong subprotocol", "wrong query"],
+)
+def test_websocket_refuses_a_missing_or_wrong_token_at_the_handshake(client, how):
+    kw = {k: v for k, v in how.items() if k != "query"}
+    with pytest.raises(WebSocketDisconnect) as info:
+        with client.websocket_connect("/ws/results?after=0" + how.get("query", ""), **kw):
+            pass
+    assert (info.value.code, info.value.reason) == (1008, "missing or wrong token")
+    assert not ctx_of(client).broadcaster.subscribers  # refused before subscribing
+
+
+@pytest.mark.parametrize("after", ["-1", str(2**63), "x"])
+def test_websocket_refuses_an_after_out_of_range(client, after):
+    with pytest.raises(WebSocketDisconnect) as info:
+        with client.websocket_connect(f"/ws/results?after={after}", headers=AUTH):
+            pass
+    assert info.value.code == 1008 and "after" in str(info.value.reason), info.value.reason
+
+
+# -- results ------------------------------------------------------------------------------------
+def test_results_page_by_after_and_limit(client):
+    total = len(PAYLOADS) + COPIES
+    seen, after = [], 0
+    while True:
+        page = client.get("/results", params={"after": after, "limit": 3}, headers=AUTH).json()
+        if not page["results"]:
+            assert page["last_id"] == after
+            break
+        assert len(page["results"]) <= 3 and page["last_id"] == page["results"][-1]["id"]
+        seen += [r["id"] for r in page["results"]]
+        after = page["last_id"]
+    assert seen == list(range(1, total + 1))
+    assert client.get("/results/latest", headers=AUTH).json()["id"] == total
+    one = client.get("/results/2", headers=AUTH).json()
+    assert one["id"] == 2 and [c["text"] for c in one["codes"]] == [PAYLOADS[1]]
+
+
+@pytest.mark.parametrize(
+    "path, status",
+    [
+        ("/results/99999", 404),
+        ("/results/-1", 422),
+        (f"/results/{2**63}", 422),
+        ("/results?limit=0", 422),
+        ("/results?limit=1001", 422),
+        ("/results?after=-1", 422),
+        ("/frames/latest.png?stage=nope", 400),
+        ("/no-such-route", 404),
+    ],
+)
+def test_bad_result_requests_get_their_status(client, path, status):
+    assert client.get(path, headers=AUTH).status_code == status
+
+
+def test_a_missing_result_is_a_404_naming_it(client):
+    assert client.get("/results/99999", headers=AUTH).json() == {"error": "no result 99999"}
+
+
+def test_previews_and_focus_of_the_latest_frame(client):
+    png = client.get("/frames/latest.png", params={"stage": "bp"}, headers=AUTH)
+    assert png.status_code == 200 and png.content.startswith(b"\x89PNG")
+    focus = client.get("/focus/latest", headers=AUTH).json()
+    assert focus["planes_evaluated"] >= 1
+
+
+# -- configuration ------------------------------------------------------------------------------
+def put(client, body: bytes | str, headers=AUTH):
+    return client.put("/config", content=body, headers={**headers, "content-type": "application/json"})
+
+
+@pytest.mark.parametrize(
+    "body, named",
+    [
+        ('{"turbo": true}', "turbo"),
+        ('{"port": 1}', "port"),
+        ('{"admm_iterations": 201}', "admm_iterations"),
+        ('{"z_min_mm": 9}', "z_min_mm"),
+        ('{"z_min_mm": 300, "z_max_mm": 200}', "z_min_mm"),
+        ('{"admm_tau": null}', "admm_tau"),
+        ('{"admm_tau": NaN}', "NaN is not a JSON number"),
+        ('{"admm_tau": 1e999}', "admm_tau"),  # JSON reads it as infinity
+        ('{"metric": "sharpest"}', "metric"),
+        ('{"decoders": []}', "decoders"),
+        ('{"binning": 0}', "binning"),
+        ('{"binning": 16}', "binning"),  # 512 / 16 < 64 binned pixels
+        ('{"motion_threshold": 1.0}', "motion_threshold"),
+        ("[]", "JSON object"),
+    ],
+)
+def test_config_update_is_validated_and_the_old_one_kept(client, body, named):
+    before = client.get("/config", headers=AUTH).json()
+    settings, options = ctx_of(client).settings, ctx_of(client).worker.options
+    r = put(client, body)
+    assert r.status_code == 400 and named in r.json()["error"], r.text
+    assert client.get("/config", headers=AUTH).json() == before
+    assert ctx_of(client).settings is settings and ctx_of(client).worker.options is options
+
+
+def test_config_update_model_covers_exactly_the_live_settings():
+    assert set(ConfigUpdate.model_fields) == set(LIVE_SETTINGS)
+    assert ConfigUpdate.model_validate({"binning": "auto"}).changes() == {"binning": "auto"}
+
+
+def test_a_config_change_is_the_settings_every_route_and_auth_reads(client):
+    ctx = ctx_of(client)
+    before = client.get("/config", headers=AUTH).json()
+    try:
+        r = put(client, '{"admm_iterations": 12, "z_max_mm": 380}')
+        assert r.status_code == 200 and r.json()["admm_iterations"] == 12
+        assert client.get("/config", headers=AUTH).json() == r.json()
+        assert ctx.settings.admm_iterations == 12 and ctx.worker.options.admm.iterations == 12
+        assert ctx.settings.z_max_mm == 380 and ctx.worker.options.z_range_mm[1] == 380
+        # the token is read from the same settings object: replace it there and auth follows
+        other = "another-token-0123456789"
+        ctx.settings = ctx.settings.model_copy(update={"token": SecretStr(other)})
+        assert client.get("/results", headers=AUTH).status_code == 401
+        assert client.get("/results", headers={"Authorization": f"Bearer {other}"}).status_code == 200
+        with client.websocket_connect(f"/ws/results?after=0&token={other}") as ws:
+            assert ws.receive_json()["id"] == 1
+    finally:
+        ctx.settings = ctx.settings.model_copy(update={"token": SecretStr(TOKEN)})
+        assert put(client, json.dumps(before)).status_code == 200
+
+
+# -- the OpenAPI document -----------------------------------------------------------------------
+def test_openapi_lists_every_route_with_its_models_and_security(client):
+    doc = client.get("/openapi.json").json()
+    routers = [
+        api.health.public,
+        *(m.router for m in (api.health, api.results, api.scan, api.config, api.stream)),
+    ]
+    declared = [r for router in routers for r in router.routes]
+    assert all(isinstance(r, APIRoute) for r in declared)
+    http = {(r.path, m.lower()) for r in declared for m in r.methods}
+    listed = {(p, m) for p, ops in doc["paths"].items() for m in ops}
+    assert http == listed and len(listed) == 11
+    assert [(type(r), r.path) for r in api.stream.ws_router.routes] == [(APIWebSocketRoute, "/ws/results")]
+
+    def ref(op, status="200"):
+        return op["responses"][status]["content"]["application/json"]["schema"].get("$ref", "")
+
+    paths = doc["paths"]
+    assert ref(paths["/results"]["get"]).endswith("/ResultPage")
+    assert ref(paths["/results/latest"]["get"]).endswith("/Result")
+    assert ref(paths["/results/{result_id}"]["get"]).endswith("/Result")
+    assert ref(paths["/scan"]["post"]).endswith("/ScanRecord")
+    assert ref(paths["/config"]["get"]).endswith("/ConfigView")
+    assert ref(paths["/config"]["put"]).endswith("/ConfigView")
+    update = paths["/config"]["put"]["requestBody"]["content"]["application/json"]["schema"]
+    assert update["title"] == "ConfigUpdate" and set(update["properties"]) == set(LIVE_SETTINGS)
+    assert update["additionalProperties"] is False
+    assert {"image/png", "multipart/form-data"} <= set(paths["/scan"]["post"]["requestBody"]["content"])
+    assert "text/event-stream" in paths["/events"]["get"]["responses"]["200"]["content"]
+    assert doc["components"]["securitySchemes"]["HTTPBearer"]["scheme"] == "bearer"
+    for path, method in listed:
+        op = paths[path][method]
+        assert (op.get("security") == [{"HTTPBearer": []}]) == (path != "/health"), path
