@@ -28,6 +28,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from .noise import haar_diagonal_detail
+
 FloatArray = npt.NDArray[np.float32]
 
 #: Side of the central crop the motion test looks at.
@@ -66,7 +68,7 @@ def motion_statistic(difference: npt.ArrayLike) -> float:
     d = d[:rows, :cols]
     blocks = d.reshape(rows // BLOCK, BLOCK, cols // BLOCK, BLOCK).mean(axis=(1, 3))
     low = float(np.var(blocks)) * BLOCK * BLOCK
-    hh = 0.5 * (d[0::2, 0::2] - d[1::2, 0::2] - d[0::2, 1::2] + d[1::2, 1::2])
+    hh = haar_diagonal_detail(d)
     high = float(np.mean(hh * hh))
     if high <= 0.0:
         return 0.0 if low <= 0.0 else float("inf")

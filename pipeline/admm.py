@@ -54,7 +54,7 @@ from .operators import (
     laplacian_symbol,
     rfft2,
 )
-from .optics import CameraModel, fringe_gain, transfer_function
+from .optics import CameraModel, fringe_transfer_function
 
 FloatArray = npt.NDArray[np.floating[Any]]
 ComplexArray = npt.NDArray[np.complexfloating[Any, Any]]
@@ -294,7 +294,8 @@ def reconstruct(
     frame = np.asarray(frame)
     shape = (int(frame.shape[0]), int(frame.shape[1]))
     spec, _ = normalise_measurement(frame, dtype) if spectrum is None else spectrum
-    g = transfer_function(camera, distance_mm, shape, dtype=dtype, include_dc=False)
-    g *= np.asarray(1.0 / fringe_gain(camera, distance_mm), dtype=g.dtype)
-    problem = TVDeconvolution(spec, g, shape, params.tau)
+    # the DC bin of G is zero; it would not matter here either: D removes DC from the fidelity
+    problem = TVDeconvolution(
+        spec, fringe_transfer_function(camera, distance_mm, shape, dtype), shape, params.tau
+    )
     return solve_tv_admm(problem, params, x0=x0)

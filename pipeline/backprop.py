@@ -19,26 +19,9 @@ import numpy as np
 import numpy.typing as npt
 
 from .operators import irfft2, rfft2
-from .optics import CameraModel, fringe_gain, transfer_function
+from .optics import CameraModel, fringe_transfer_function
 
 FloatArray = npt.NDArray[np.floating[Any]]
-
-
-def backprop_filter(
-    camera: CameraModel, distance_mm: float, shape: tuple[int, int], dtype: npt.DTypeLike = np.float32
-) -> FloatArray:
-    """Unit-gain real BP filter on the half spectrum: the fringe part of the FZA transfer
-    function (DC removed) divided by its peak gain ``r1'^2 / (2 p^2)``."""
-    # For a camera with an illumination band this is the diffraction-aware transfer function:
-    # BP is then the matched filter of the true shadow, and the band's low-pass, applied a
-    # second time, keeps out the noise at frequencies the diffracted fringes no longer carry.
-    # Measured on bench.realistic's frames (binary mask, 440-700 nm, 5 mm W-T-N sweep, true
-    # d): mean distance error 7.7 % -> 2.0 % at 25 dB and 17.6 % -> 3.0 % with shot noise at
-    # 2e5 photons, against the geometric filter (whose gross misfocus came from noise).
-    g = transfer_function(camera, distance_mm, shape, dtype=dtype, include_dc=False)
-    g *= np.asarray(1.0 / fringe_gain(camera, distance_mm), dtype=g.dtype)
-    g[0, 0] = 0.0  # the sampled fringe has a small mean; the pedestal carries no focus
-    return g
 
 
 class BackPropagator:
@@ -66,7 +49,14 @@ class BackPropagator:
         self.spectrum[0, 0] = 0.0
 
     def filter(self, distance_mm: float) -> FloatArray:
-        return backprop_filter(self.camera, distance_mm, self.shape, self.dtype)
+        """The BP filter at ``distance_mm``: :func:`pipeline.optics.fringe_transfer_function`.
+
+        For a camera with an illumination band it is the diffraction-aware transfer
+        function: BP is then the matched filter of the true shadow, and the band's low-pass,
+        applied a second time, keeps out the noise at frequencies the diffracted fringes no
+        longer carry (which misfocuses the geometric filter at low light; bench.realistic
+        compares the two)."""
+        return fringe_transfer_function(self.camera, distance_mm, self.shape, self.dtype)
 
     def refocus(self, distance_mm: float) -> FloatArray:
         """The real BP image at ``distance_mm`` (same shape as the frame)."""

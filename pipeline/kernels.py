@@ -151,8 +151,8 @@ def gradient_statistics(img: Any, pool: int, pooled: Any) -> tuple[float, float]
     """One pass over an image's backward-difference gradient ``g_x, g_y`` on the interior:
     returns ``(sum sqrt(E), sum E)`` with ``E = g_x^2 + g_y^2`` (float64), and adds the
     ``pool x pool`` block sums of ``E`` into ``pooled`` (shape ``((rows - 1) // pool,
-    (cols - 1) // pool)``; blocks beyond it are left out, as :func:`pipeline.metrics._sum_pool`
-    crops). The metrics TOG and NoG of one plane then cost one read of the plane."""
+    (cols - 1) // pool)``; the partial blocks at the far edges are left out). The metrics TOG
+    and NoG of one plane then cost one read of the plane."""
     rows, cols = img.shape
     prow, pcol = pooled.shape
     s_mag = 0.0

@@ -143,16 +143,6 @@ def tamura_and_nuclear_norm_of_gradient(img: FloatArray) -> tuple[float, float]:
     return _tamura(mean_mag, mean_e), nuclear_norm(pooled) / pool
 
 
-def _sum_pool(img: FloatArray, factor: int) -> FloatArray:
-    if factor <= 1:
-        return img
-    rows, cols = (img.shape[0] // factor) * factor, (img.shape[1] // factor) * factor
-    if rows == 0 or cols == 0:
-        return img
-    block = img[:rows, :cols].reshape(rows // factor, factor, cols // factor, factor)
-    return block.sum(axis=(1, 3))
-
-
 def nuclear_norm(matrix: FloatArray) -> float:
     """Sum of singular values, in float64, by the compiled kernel
     :func:`pipeline.kernels.nuclear_norm` (LAPACK's symmetric eigensolver on the smaller

@@ -82,6 +82,18 @@ def _noise_band(rows: int, cols: int, pitch_mm: float, limit: float) -> npt.NDAr
     return band
 
 
+def haar_diagonal_detail(image: npt.ArrayLike) -> npt.NDArray[np.float64]:
+    """The finest diagonal Haar detail of an image (cropped to even sides), float64:
+    ``(a - b - c + d) / 2`` over each 2 x 2 block. Orthonormal, so for white noise of
+    variance ``sigma^2`` it is white noise of the same variance, and it removes every
+    constant, linear ramp and row or column pattern: the noise estimate's fallback
+    (:func:`estimate_noise`) and the accumulator's motion test (pipeline.accumulate) read
+    the noise from it."""
+    x = np.asarray(image, dtype=np.float64)
+    x = x[: x.shape[0] // 2 * 2, : x.shape[1] // 2 * 2]
+    return 0.5 * (x[0::2, 0::2] - x[1::2, 0::2] - x[0::2, 1::2] + x[1::2, 1::2])
+
+
 def estimate_noise(
     spectrum: ComplexArray, shape: tuple[int, int], camera: CameraModel, frame: FloatArray | None = None
 ) -> NoiseEstimate:
@@ -98,9 +110,7 @@ def estimate_noise(
         sigma = math.sqrt(float(np.median(power)) / (n * math.log(2.0)))
         method = "spectrum"
     elif frame is not None and min(rows, cols) >= 4:
-        x = np.asarray(frame, dtype=np.float64)
-        x = x[: rows // 2 * 2, : cols // 2 * 2]
-        hh = 0.5 * (x[0::2, 0::2] - x[1::2, 0::2] - x[0::2, 1::2] + x[1::2, 1::2])
+        hh = haar_diagonal_detail(frame)
         sigma = float(np.median(np.abs(hh))) / 0.6745
         method, count = "haar-mad", int(hh.size)
     else:

@@ -268,22 +268,37 @@ def chirp_spectrum_1d(n: int, pitch_mm: float, shadow_radius_mm: float) -> npt.N
     return (math.sqrt(a2) / pitch_mm) * np.exp(1j * np.pi / 4) * np.exp(-1j * np.pi * a2 * u * u)
 
 
+def band_contrast(
+    rho2: npt.NDArray[np.floating[Any]], band_nm: tuple[float, float], step_nm: float, length_mm: float = 1.0
+) -> npt.NDArray[np.float64]:
+    """The model of broadband diffraction: the band average of ``cos(pi lambda L rho^2)``,
+    the fringe contrast left at spatial frequency ``rho`` (``rho2 = rho^2``, cycles^2/mm^2)
+    after Fresnel diffraction of the mask over ``L = d (1 + d/z)``, for wavelengths
+    ``band_nm`` sampled every ``step_nm``, evaluated at every point of ``rho2`` (float64).
+
+    Everything that models the band, the simulator's frames and the cameras' transfer
+    functions, evaluates this function; they differ only in how they tabulate it
+    (:func:`diffraction_contrast`, :func:`_contrast_table`)."""
+    lams = np.arange(band_nm[0], band_nm[1] + 1e-9, step_nm) * 1e-6  # nm -> mm
+    x = np.asarray(rho2, dtype=np.float64)
+    total = np.zeros(x.shape)
+    for lam in lams:  # one wavelength at a time: no (wavelengths x points) temporary
+        total += np.cos(np.pi * length_mm * lam * x)
+    return total / len(lams)
+
+
 def diffraction_contrast(
     rho2: npt.NDArray[np.floating[Any]], band_nm: tuple[float, float], step_nm: float, length_mm: float
 ) -> npt.NDArray[np.float64]:
-    """Band average of ``cos(pi lambda L rho^2)``: the fringe contrast left at spatial
-    frequency ``rho`` (``rho2 = rho^2``, cycles^2/mm^2) after Fresnel diffraction of the mask
-    over ``L = d (1 + d/z)`` for wavelengths ``band_nm`` sampled every ``step_nm``. The one
-    model of broadband diffraction, shared by the simulator and the reconstruction.
-
-    It is a function of ``rho^2`` alone, so it is tabulated once and interpolated.
-    """
-    lams = np.arange(band_nm[0], band_nm[1] + 1e-9, step_nm) * 1e-6  # nm -> mm
+    """:func:`band_contrast` on an arbitrary grid of ``rho^2`` for one ``L``, linearly
+    interpolated in a table over the grid's own range (the simulator's evaluation: one
+    kernel per object, where accuracy matters more than the cost of a fresh table)."""
     flat = np.asarray(rho2, dtype=np.float64).ravel()
     top = float(flat.max()) if flat.size else 0.0
     table_x = np.linspace(0.0, top, 4097)
-    table = np.mean(np.cos(np.pi * length_mm * lams[:, None] * table_x[None, :]), axis=0)
-    return np.interp(flat, table_x, table).reshape(np.shape(rho2))
+    return np.interp(flat, table_x, band_contrast(table_x, band_nm, step_nm, length_mm)).reshape(
+        np.shape(rho2)
+    )
 
 
 def transfer_function(
@@ -340,13 +355,11 @@ def _rho2_grid(rows: int, cols: int, pitch_mm: float) -> npt.NDArray[np.float64]
 
 @functools.lru_cache(maxsize=8)
 def _contrast_table(band_nm: tuple[float, float], step_nm: float, top: float) -> npt.NDArray[np.float32]:
-    """:func:`diffraction_contrast` as a function of ``t = L rho^2`` on ``[0, top]``."""
-    lams = np.arange(band_nm[0], band_nm[1] + 1e-9, step_nm) * 1e-6
-    t = np.linspace(0.0, top, _TABLE_SAMPLES)
-    table = np.zeros(_TABLE_SAMPLES)
-    for lam in lams:  # one wavelength at a time: no (wavelengths x samples) temporary
-        table += np.cos(np.pi * lam * t)
-    out = (table / len(lams)).astype(np.float32)
+    """:func:`band_contrast` as a function of ``t = L rho^2`` on ``[0, top]`` (``L = 1``), the
+    reconstruction's tabulation: one table serves every distance of a camera, where the
+    transfer function is rebuilt for every focus plane and a fresh table per plane would
+    cost more than the plane itself."""
+    out = band_contrast(np.linspace(0.0, top, _TABLE_SAMPLES), band_nm, step_nm).astype(np.float32)
     out.flags.writeable = False
     return out
 
@@ -356,8 +369,8 @@ def _contrast_on_grid(
 ) -> npt.NDArray[np.float32]:
     """The band's fringe contrast on the half-spectrum grid for ``L = length_mm``: one table
     per camera (``t = L rho^2`` covers every distance beyond d, where L < 2 d), then a
-    nearest-sample lookup per plane instead of interpolating a fresh table (3 ms -> 0.5 ms a
-    plane at 512 x 512)."""
+    nearest-sample lookup per plane, which costs a fraction of interpolating a fresh table.
+    The nearest sample is within 1e-3 of :func:`band_contrast` (see ``_TABLE_SAMPLES``)."""
     rho2 = _rho2_grid(rows, cols, pitch_mm)
     top = 2.0 * length_mm * float(rho2.max()) if length_mm > 0 else 1.0
     # quantise the table's range so that nearby distances share one table
@@ -370,6 +383,23 @@ def _contrast_on_grid(
 def fringe_gain(camera: CameraModel, distance_mm: float) -> float:
     """Peak gain ``r1'^2 / (2 p^2)`` of the fringe part of the transfer function."""
     return camera.shadow_zone_radius_mm(distance_mm) ** 2 / (2.0 * camera.pitch_mm**2)
+
+
+def fringe_transfer_function(
+    camera: CameraModel,
+    distance_mm: float,
+    shape: tuple[int, int] | None = None,
+    dtype: npt.DTypeLike = np.float32,
+) -> npt.NDArray[np.floating[Any]]:
+    """The fringe part of :func:`transfer_function` (DC removed) at unit peak gain, divided
+    by :func:`fringe_gain`, with its DC bin zero (the sampled fringe has a small mean; the
+    pedestal carries neither focus nor the object). The back propagation filters with it
+    (pipeline.backprop) and ADMM's forward model is it (pipeline.admm), so one ``tau`` and
+    one focus metric scale serve every distance and frame size."""
+    g = transfer_function(camera, distance_mm, shape, dtype=dtype, include_dc=False)
+    g *= np.asarray(1.0 / fringe_gain(camera, distance_mm), dtype=g.dtype)
+    g[0, 0] = 0.0
+    return g
 
 
 def zone_pattern(

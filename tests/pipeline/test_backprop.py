@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from pipeline.backprop import BackPropagator, backprop_filter
+from pipeline.backprop import BackPropagator
 from pipeline.operators import CircularConvolution
-from pipeline.optics import PRESETS, CameraModel, fringe_gain, transfer_function
+from pipeline.optics import PRESETS, CameraModel, fringe_gain, fringe_transfer_function, transfer_function
 
 
 def test_backprop_is_the_scaled_adjoint_of_the_forward_model():
@@ -19,7 +19,8 @@ def test_backprop_is_the_scaled_adjoint_of_the_forward_model():
 
 def test_filter_has_no_dc_and_unit_scale():
     cam = PRESETS["paper-sim"]
-    f = backprop_filter(cam, 250.0, cam.shape)
+    f = fringe_transfer_function(cam, 250.0, cam.shape)
+    assert np.array_equal(BackPropagator(np.zeros(cam.shape), cam).filter(250.0), f)
     assert f[0, 0] == 0.0
     # unit fringe gain; the truncated chirp's DFT ripples (Gibbs) by up to about a third
     assert 0.5 < np.max(np.abs(f)) <= 1.5
