@@ -119,8 +119,9 @@ def _unpack12(rows: Any, out: Any, pfnc: bool) -> None:  # pragma: no cover - co
 
 @numba.njit(cache=True, nogil=True)
 def _bayer_cells(mosaic: Any, out: Any) -> None:  # pragma: no cover - compiled
-    """``out[i, j]`` = the sum of the mosaic's 2 x 2 cell ``(2i, 2j)`` (one pass; numpy's
-    ``reshape(...).sum(axis=(1, 3))`` took 41 ms on a full 8-bit frame)."""
+    """``out[i, j]`` = the sum of the mosaic's 2 x 2 cell ``(2i, 2j)``, in one pass over the
+    mosaic with no temporary (numpy's ``reshape(...).sum(axis=(1, 3))`` widens and copies the
+    whole frame first)."""
     h2, w2 = out.shape
     for i in range(h2):
         r0 = mosaic[2 * i]

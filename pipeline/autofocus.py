@@ -25,11 +25,11 @@ The BP filter's passband grows with distance (its support is the fringe square o
 range, and at low signal-to-noise that trend, not the object, makes the peak (near, large
 codes "focused" at 400 mm). Given a ``reference`` (:class:`NoiseTrend`: the expected metrics of a white-noise frame
 of the frame's estimated noise level, fitted across the range), every plane is scored as the
-frame's metric minus the reference's at the same distance, which removes the trend.
-Measured on bench.realistic's frames (fast search, W-T-N, true d, 54 frames): mean distance
-error 17.0 % -> 5.0 % with shot noise at 5e4 photons (SNR about -2 dB); 2.95 -> 2.88 % at
-2e5 photons; 2.00 -> 2.04 % at 25 dB. It costs 7 extra planes, so the scan uses it only
-below :data:`pipeline.scan.NOISE_CORRECTED_FOCUS_DB`.
+frame's metric minus the reference's at the same distance, which removes the trend. The
+trend matters only where noise is comparable with the fringe signal; above that the
+correction changes nothing measurable and costs the reference's own planes, so the scan uses
+it only below :data:`pipeline.scan.NOISE_CORRECTED_FOCUS_DB` (bench.realistic's shot-noise
+conditions show the difference; the README quotes it).
 
 :func:`noise_excess` says how far the focused plane's metrics exceed noise alone:
 ``(m(frame) - m(reference)) / m(reference)`` at the focused distance, about 0 (within 0.01)
@@ -110,8 +110,9 @@ class FocusResult:
         }
 
 
-#: Below this excess over noise alone (every base metric) a focus is noise-explained; pure
-#: noise frames give |excess| < 0.01, the hardest decodable frames of bench.realistic >= 0.03.
+#: Below this excess over noise alone (every base metric) a focus is noise-explained: pure
+#: noise gives an excess of 0 up to its jitter, and the threshold sits between that jitter
+#: and the excess of the faintest frames that still decode.
 NOISE_EXPLAINED_EXCESS = 0.02
 
 
@@ -136,9 +137,8 @@ class NoiseTrend(NoisePlanes):
 
     One noise realisation's curve fluctuates as much as the frame's own noise does, and
     subtracting it plane by plane doubles that jitter; the fit keeps the trend (the growing
-    passband) and drops the jitter. Measured (fast search, bench.realistic shot noise at 5e4
-    photons, 54 frames): mean distance error 17.0 % uncorrected, 10.1 % against the raw noise
-    planes, 5.0 % against the fitted trend; at 25 dB 2.00, 2.21 and 2.04 %.
+    passband) and drops the jitter, so the corrected search errs less than one corrected
+    against the raw noise planes.
     """
 
     def __init__(

@@ -163,9 +163,8 @@ def _frames_to_fit(
 ) -> npt.NDArray[np.intp]:
     """The frames whose distance is the decoded code's shadow fit, when they suffice for the
     fit (one frame; two distances with ``fit_zone_radius``), else all frames. A focus search
-    errs by 2-5 % a frame against the fit's ~0.5 % (bench.realistic): at 5e4 photons, where 5
-    of the 18 calibration frames did not decode, fitting every frame put d at 2.613 mm, the 13
-    fitted ones at 2.540 (true 2.550)."""
+    scatters by several times the fit's error from frame to frame, so the frames that did not
+    decode (at low light, many) would pull d away from what the decoded ones agree on."""
     refined = np.flatnonzero([m.refined for m in measured])
     enough = refined.size >= 1 and (not fit_zone_radius or np.unique(z[refined]).size >= 2)
     return refined if enough else np.arange(len(measured))

@@ -82,40 +82,36 @@ def decode_zbar(gray: GrayImage) -> list[Code]:
 _thread_decoders = threading.local()
 
 
-def _wechat() -> Any:
-    detector = getattr(_thread_decoders, "wechat", None)
+def _thread_detector(name: str, make: Callable[[], Any]) -> Any:
+    """This thread's OpenCV detector ``name``, built by ``make`` on first use."""
+    detector = getattr(_thread_decoders, name, None)
     if detector is None:
-        detector = _thread_decoders.wechat = cv2.wechat_qrcode.WeChatQRCode()
+        detector = make()
+        setattr(_thread_decoders, name, detector)
     return detector
+
+
+def _opencv_codes(texts: Sequence[str], points: Any, decoder: str) -> list[Code]:
+    """The codes an OpenCV detector read: its texts (empty where it found a symbol but could
+    not read it) with their corner points."""
+    out = []
+    for text, pts in zip(texts, points, strict=False):
+        if text:
+            corners = tuple((float(x), float(y)) for x, y in np.asarray(pts).reshape(-1, 2))
+            out.append(Code(text, decoder, corners))
+    return out
 
 
 def decode_wechat(gray: GrayImage) -> list[Code]:
-    texts, points = _wechat().detectAndDecode(gray)
-    out = []
-    for text, pts in zip(texts, points, strict=False):
-        if text:
-            corners = tuple((float(x), float(y)) for x, y in np.asarray(pts).reshape(-1, 2))
-            out.append(Code(text, "wechat", corners))
-    return out
-
-
-def _opencv() -> Any:
-    detector = getattr(_thread_decoders, "opencv", None)
-    if detector is None:
-        detector = _thread_decoders.opencv = cv2.QRCodeDetector()
-    return detector
+    texts, points = _thread_detector("wechat", cv2.wechat_qrcode.WeChatQRCode).detectAndDecode(gray)
+    return _opencv_codes(texts, points, "wechat")
 
 
 def decode_opencv(gray: GrayImage) -> list[Code]:
-    ok, texts, points, _ = _opencv().detectAndDecodeMulti(gray)
+    ok, texts, points, _ = _thread_detector("opencv", cv2.QRCodeDetector).detectAndDecodeMulti(gray)
     if not ok or points is None:
         return []
-    out = []
-    for text, pts in zip(texts, points, strict=False):
-        if text:
-            corners = tuple((float(x), float(y)) for x, y in np.asarray(pts).reshape(-1, 2))
-            out.append(Code(text, "opencv", corners))
-    return out
+    return _opencv_codes(texts, points, "opencv")
 
 
 def decode_zxing(gray: GrayImage) -> list[Code]:

@@ -2,7 +2,7 @@
 
 A camera delivers 30-60 frames a second, mostly of the same scene: no code, or the same code
 at the same distance. :func:`scan` pays the whole cold pipeline for every frame (a focus
-search of 13-16 planes, 20 ADMM iterations, every decoder, the shadow fit). Here each frame
+search of a dozen planes or more, ADMM's iterations, every decoder, the shadow fit). Here each frame
 takes the cheapest path that can give the full scan's answer, and falls back within the
 same frame to the next one when it does not:
 
@@ -11,7 +11,8 @@ same frame to the next one when it does not:
     scan makes anyway, :mod:`pipeline.noise`, on the accumulated frame): there is no
     shadow to focus, so no code can decode. ``snr_db`` below :attr:`LiveOptions.blank_snr_db`
     ends the scan after the transform. A frame with any code that decodes has a fringe
-    signal well above the noise floor (even single frames at 5e4 photons read about -2 dB).
+    signal well above the noise floor, and the default threshold lies far below the SNR of
+    the faintest frames that decode.
 ``tracked``
     A code decoded in an earlier frame and the scene has not moved since (the accumulator's
     motion test, :mod:`pipeline.accumulate`, and a three-plane focus check for motion in

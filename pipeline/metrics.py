@@ -22,8 +22,8 @@ W-T-N  ``0.3752 TOG + 0.6134 NoG`` (the paper); ``wtn-authors`` is the code's
 
 Cost of NoG
 -----------
-The exact nuclear norm needs an SVD, ``O(n^3)``, and dominates a sweep (about 14 ms at
-512 x 512 on 2 cores against 0.6 ms for the plane's FFT). ``nog`` therefore sum-pools
+The exact nuclear norm needs an SVD, ``O(n^3)``, and would dominate a sweep, whose other
+work per plane (one inverse FFT, the gradient) is ``O(n^2 log n)``. ``nog`` therefore sum-pools
 ``E`` by :data:`NOG_POOL` (more for frames larger than ``4 * NOG_MAX_SIDE``) before the
 SVD; pooling with orthonormal averaging is a contraction,
 so the pooled value is a lower bound of the exact one, and the benchmark compares the focus

@@ -48,8 +48,8 @@ def _load_backend(name: str) -> tuple[str, Any]:
 
 
 #: Which FFT runs every transform of a scan: the environment's ``FZASCAN_FFT_BACKEND``
-#: (default ``auto``). On the 2-core x86 development machine MKL's transforms took half the
-#: time of pocketfft's at these sizes (``python -m bench.fft`` measures both).
+#: (default ``auto``: MKL where it is installed, being the faster at a scan's sizes on x86;
+#: ``python -m bench.fft`` measures both, and the README quotes it).
 FFT_BACKEND, _fft = _load_backend(os.environ.get("FZASCAN_FFT_BACKEND", "auto"))
 
 

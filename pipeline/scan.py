@@ -56,10 +56,9 @@ def signal_share(noise: NoiseEstimate) -> float:
     """``sqrt(signal variance / fringe variance)``: the part of the normalised measurement
     (divided by the noisy fringe RMS) that is signal. ADMM's ``tau`` is meant relative to the
     signal, so the scan multiplies it by this share: noise inflates the normalising RMS and
-    would otherwise raise the effective regularisation as the light falls. Measured
-    (bench.realistic optics at the true distance, 30 frames per row; decoded % for tau 0.1 /
-    0.2 / 0.3): 25 dB 100/100/100, shot 2e5 photons (+4 dB) 100/100/97, 5e4 (-2 dB)
-    73/80/70, 2e4 (-6 dB) 43/33/30; the share maps 0.3 to 0.30, 0.26, 0.19 and 0.14.
+    would otherwise raise the effective regularisation as the light falls, while noisy
+    frames decode at least as well with a smaller ``tau`` as with the default (the README
+    gives the measurement). The share never falls below :data:`MIN_SIGNAL_SHARE`.
     """
     if not (math.isfinite(noise.sigma) and noise.fringe_rms > 0):
         return 1.0
@@ -84,9 +83,8 @@ class ScanOptions:
     keep_images: bool = True
     confirm: bool = True  # run the other decoders on a decoded image: their agreement is the confidence
     noise_scaled_tau: bool = True  # tau relative to the signal, not to signal + noise (signal_share)
-    # fit the decoded code's shadow to the frame (pipeline.refine): mean distance error 0.78 ->
-    # 0.18 % on the paper's ideal frames (bench.core's 504), about 2 -> 0.45 % on
-    # bench.realistic's, for ~80 ms per decoded frame at 512 x 512
+    # fit the decoded code's shadow to the frame (pipeline.refine): the known object measures
+    # the distance better than any sharpness metric (bench.core and bench.realistic report both)
     refine_distance: bool = True
 
     def __post_init__(self) -> None:
@@ -250,8 +248,9 @@ FAST_WINDOW_LOSS = 0.03
 def fast_window(shape: tuple[int, int], max_loss: float = FAST_WINDOW_LOSS) -> tuple[int, int, int, int]:
     """The centred window ``(row, col, rows, cols)`` whose sides are the largest sizes that
     the FFT factors into 2, 3 and 5 within ``max_loss`` of the frame's (else the side is kept).
-    Every FFT of a scan runs on it: the DFM's full sensor binned 5x is 409 x 614 (409 and 307
-    are primes), where a forward and inverse transform take 7.0 ms; on 405 x 600, 1.8 ms."""
+    Every FFT of a scan runs on it: a side with a large prime factor (the DFM's full sensor
+    binned 5x is 409 x 614; 409 and 307 are primes) makes every transform several times
+    slower than the nearby 405 x 600, for at most ``max_loss`` of the frame's edge."""
     out = []
     for n in shape:
         k = n
@@ -270,7 +269,7 @@ def single_threaded_blas() -> None:
 
     Its operands in a scan are small (NoG's pooled SVD) or memory-bound, and OpenBLAS's
     spinning threads make a scan many times slower when another process or thread competes
-    for the cores (measured at 30x on 2 cores). The limit is process-wide state, so it is set
+    for the cores. The limit is process-wide state, so it is set
     once and kept, never entered and restored around each scan: two overlapping scans
     would race, one restoring the other's limit while it runs."""
     ThreadpoolController().limit(limits=1, user_api="blas")
