@@ -2,7 +2,7 @@
 
 Depth enters the model only through ``r1'^2 = (1 + d/z)^2 r1^2``, so searches run in the
 variable ``s = (1 + d/z)^2`` (the squared shadow magnification), in which the focus curve is
-close to symmetric about its peak.
+close to symmetric about its peak (:mod:`pipeline.depth` converts).
 
 Strategies
 ----------
@@ -371,7 +371,7 @@ def _fast_in(
 
 def autofocus(
     propagator: BackPropagator,
-    strategy: str = "fast",
+    strategy: Literal["fast", "sweep"] = "fast",
     metric: str = "wtn",
     z_range_mm: tuple[float, float] = (100.0, 400.0),
     step_mm: float = 5.0,
