@@ -296,9 +296,8 @@ def diffraction_contrast(
     flat = np.asarray(rho2, dtype=np.float64).ravel()
     top = float(flat.max()) if flat.size else 0.0
     table_x = np.linspace(0.0, top, 4097)
-    return np.interp(flat, table_x, band_contrast(table_x, band_nm, step_nm, length_mm)).reshape(
-        np.shape(rho2)
-    )
+    table = band_contrast(table_x, band_nm, step_nm, length_mm)
+    return np.interp(flat, table_x, table).reshape(np.shape(rho2))
 
 
 def transfer_function(
