@@ -240,15 +240,31 @@ def sweep(
     zs = sweep_distances(*z_range_mm, step_mm)
     scores = M.combine(metric, scorer.curve(zs))
     best = int(np.argmax(scores))
+    return _searched(scorer, metric, float(zs[best]), zs, scores, "sweep")
+
+
+def _searched(
+    scorer: PlaneScorer,
+    metric: str,
+    distance_mm: float,
+    distances_mm: FloatArray,
+    scores: FloatArray,
+    strategy: FocusStrategy,
+    fallback: FocusFallback | None = None,
+) -> FocusResult:
+    """The record of a search that found ``distance_mm`` (an evaluated plane) on the
+    ``scores`` of ``distances_mm``: the focused plane's own metrics and, with a noise
+    reference, its excess over noise alone."""
     return FocusResult(
-        signal_excess=None if scorer.reference is None else noise_excess(scorer, float(zs[best])),
-        peak_metrics=scorer.raw[float(zs[best])],
-        distance_mm=float(zs[best]),
-        distances_mm=zs,
+        signal_excess=None if scorer.reference is None else noise_excess(scorer, distance_mm),
+        peak_metrics=scorer.raw[float(distance_mm)],
+        distance_mm=distance_mm,
+        distances_mm=distances_mm,
         scores=scores,
         planes_evaluated=len(scorer.cache),
-        strategy="sweep",
+        strategy=strategy,
         metric=metric,
+        fallback=fallback,
         noise_corrected=scorer.reference is not None,
     )
 
@@ -322,18 +338,7 @@ def _fast_in(
     def finish(z: float, fallback: FocusFallback | None) -> FocusResult:
         scorer(z)  # an evaluated plane: cached
         zs, curves = scorer.evaluated()
-        return FocusResult(
-            signal_excess=None if scorer.reference is None else noise_excess(scorer, z),
-            peak_metrics=scorer.raw[float(z)],
-            distance_mm=z,
-            distances_mm=zs,
-            scores=M.combine(metric, curves, bounds),
-            planes_evaluated=len(scorer.cache),
-            strategy="fast",
-            metric=metric,
-            fallback=fallback,
-            noise_corrected=scorer.reference is not None,
-        )
+        return _searched(scorer, metric, z, zs, M.combine(metric, curves, bounds), "fast", fallback)
 
     span = float(np.max(coarse) - np.min(coarse))
     if not span > 0:
