@@ -22,8 +22,8 @@ W-T-N  ``0.3752 TOG + 0.6134 NoG`` (the paper); ``wtn-authors`` is the code's
 
 Cost of NoG
 -----------
-The exact nuclear norm needs an SVD, ``O(n^3)``, and dominates a sweep (about 14 ms at
-512 x 512 on 2 cores against 0.6 ms for the plane's FFT). ``nog`` therefore sum-pools
+The exact nuclear norm needs an SVD, ``O(n^3)``, and would dominate a sweep, whose other
+work per plane (one inverse FFT, the gradient) is ``O(n^2 log n)``. ``nog`` therefore sum-pools
 ``E`` by :data:`NOG_POOL` (more for frames larger than ``4 * NOG_MAX_SIDE``) before the
 SVD; pooling with orthonormal averaging is a contraction,
 so the pooled value is a lower bound of the exact one, and the benchmark compares the focus
@@ -141,16 +141,6 @@ def tamura_and_nuclear_norm_of_gradient(img: FloatArray) -> tuple[float, float]:
     pool = _clamped_pool(img.shape, _nog_pool(img.shape))
     mean_mag, mean_e, pooled = gradient_statistics(img, pool)
     return _tamura(mean_mag, mean_e), nuclear_norm(pooled) / pool
-
-
-def _sum_pool(img: FloatArray, factor: int) -> FloatArray:
-    if factor <= 1:
-        return img
-    rows, cols = (img.shape[0] // factor) * factor, (img.shape[1] // factor) * factor
-    if rows == 0 or cols == 0:
-        return img
-    block = img[:rows, :cols].reshape(rows // factor, factor, cols // factor, factor)
-    return block.sum(axis=(1, 3))
 
 
 def nuclear_norm(matrix: FloatArray) -> float:
