@@ -1,9 +1,8 @@
 """A decoded QR symbol's module grid, located to a fraction of a pixel in its image.
 
 The decoders return the symbol's four corners to about a pixel; that is enough to read the
-code but not to model its shadow (pipeline.refine): on bench.realistic's frames, objects made
-from those corners (a homography from the module grid) put the fitted distance 4 % off, while
-the same modules aligned to the image put it within 1 %. So:
+code but not to model its shadow (pipeline.refine), whose fitted distance follows the drawn
+symbol's scale closely (the README's table of design measurements has the figures). So:
 
 1. **Version.** For every version whose modules would span at least
    :data:`MIN_MODULE_PX` pixels, the module centres are sampled through the corners'

@@ -14,29 +14,19 @@ best explains the frame:
 
 with ``b`` the frame about its mean, ``T_z`` the camera's zone pattern (its diffraction model
 included), ``o`` the drawn grid and ``do/da`` its derivative with respect to the grid's scale
-about its centre. The scale is fitted because the frame barely tells it from the distance: a
-grid drawn 0.37 % too large (half a pixel at each corner of a 250 px code, what the alignment
-on a reconstruction 1 % out of focus gave) moved the fitted distance by 5 %; linearised, the
-best ``a`` for each z is a 2 x 2 least-squares solve (bounded by :data:`MAX_SCALE_CHANGE`).
-The convolution is linear, on a grid padded to (at least) twice the frame and cropped back, because the
-real shadow of an off-centre point is cut by the sensor's edge and not wrapped around it as
-the circular model of ADMM assumes: that cut is one of the biases of the metrics. The search
-is a bounded Brent in ``s = (1 + d/z)^2`` within ``span`` (12 %) of the focus search's
-distance. Where no grid is found (a symbol too small, corners off), the reconstruction's
-pixels thresholded inside the widened corners stand in, without the scale term.
-
-Measured on bench.realistic's frames (binary mask, 440-700 nm, monitor pixels, ambient light,
-true d, 54 frames, QR v1-6 at 150-350 mm in 25 mm steps): mean distance error from the focus
-search's 1.98 % to 0.44 % at 25 dB and from 2.41 % to 0.46 % with shot noise at 2e5 photons
-(max 1.7 and 2.0 %). With shot noise, thresholded pixels as the object gave 1.40 % (within
-5 %), the aligned grid without its scale 0.79 %; at 25 dB the grid without its scale 0.86 %
-and the simulator's own object 0.39 %. On the paper's ideal frames (Gabor mask, no band,
-25 dB; 216 of bench.core's) the fit takes the focus search's 1.06 % mean error to 0.21 %
-(max 4.5 -> 2.5 %), so every scan refines by default; about 80 ms a decoded frame. With the
-true object the fit's own floor on binary-mask frames (up to 1.7 %, noise-free) is the mask's
-3rd and 5th harmonics, which the camera's transfer function leaves out; putting them in the fit
-lowered that floor to 0.1 % but not the scan's mean with the located grid (0.44 -> 0.43 %), so
-they are left out.
+about its centre. The scale is fitted because the frame barely tells it from the distance
+(half a pixel of scale at a code's corners moves the fitted distance by several per cent);
+linearised, the best ``a`` for each z is a 2 x 2 least-squares solve (bounded by
+:data:`MAX_SCALE_CHANGE`). The convolution is linear, on a grid padded to (at least) twice the
+frame and cropped back, because the real shadow of an off-centre point is cut by the sensor's
+edge and not wrapped around it as the circular model of ADMM assumes: that cut is one of the
+biases of the metrics. The search is a bounded Brent in ``s = (1 + d/z)^2`` (pipeline.depth)
+within ``span`` of the focus search's distance; :class:`ShadowFit` says how each step avoids
+an inverse transform. Where no grid is found (a symbol too small, corners off), the
+reconstruction's pixels thresholded inside the widened corners stand in, without the scale
+term. The mask's 3rd and 5th harmonics are left out of the fit's transfer function: with the
+located grid they did not lower the scan's error. The README's table of design measurements
+has the figures behind each choice.
 """
 
 from __future__ import annotations
@@ -79,7 +69,7 @@ class Refinement:
     """The refined distance, where the search started, the model evaluations it took, the
     normalised correlation of the frame with the fitted model (1: a perfect fit), and
     whether it is accepted: a fit that ends on the bound of its search has no interior
-    optimum (measured: a small noise-free code at 310 mm ran to +5 %) and is not used."""
+    optimum (a small noise-free code can run to the bound) and is not used."""
 
     distance_mm: float
     start_mm: float
@@ -213,8 +203,7 @@ def refine_distance(
     s0 = s_of_z(d, start_mm)
     xatol = s_tolerance(s0, tolerance)
     s_lo, s_hi = s_of_z(d, start_mm * (1.0 + span)), s_of_z(d, start_mm * (1.0 - span))
-    # The models' energies change slowly and smoothly across the span (about 0.1 % for 1 %
-    # in z), their products with the frame sharply; but the fit's peak is broad enough that
+    # The models' energies change slowly and smoothly across the span, their products with the frame sharply; but the fit's peak is broad enough that
     # the energies' slope moves it, so the Gram matrix is interpolated (quadratic in s, from
     # the span's ends and its start), not frozen.
     nodes = (s_lo, s0, s_hi)
