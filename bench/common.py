@@ -47,6 +47,20 @@ def percent(values: Sequence[bool] | Sequence[float]) -> float:
     return 100.0 * float(np.mean(values)) if len(values) else float("nan")
 
 
+VERSIONS = (1, 2, 3, 4, 5, 6)
+ECC = "LMQH"
+
+
+def kinds_at(distances: Sequence[int], grid: bool) -> list[tuple[int, str, int]]:
+    """(version, ECC level, distance) of the paper's 24 kinds of code: every kind at every
+    distance (``grid``), or each kind at one distance, the distances taken in turn (kind i at
+    ``distances[i % len]``: every version meets several distances), in the grid's order."""
+    kinds = [(v, e) for v in VERSIONS for e in ECC]
+    if grid:
+        return [(v, e, z) for v, e in kinds for z in distances]
+    return [(v, e, distances[i % len(distances)]) for i, (v, e) in enumerate(kinds)]
+
+
 def decoders() -> list[str]:
     """The decoders installed here (zxing-cpp is an extra)."""
     return [n for n in DECODERS if n != "zxing" or zxing_available()]

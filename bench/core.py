@@ -5,7 +5,8 @@
 Protocols (``bench.registry``):
 
 core    paper-sim: QR versions 1-6 x ECC L/M/Q/H, 200 mm symbols (quiet zone included) at
-        150..350 mm (full: 10 mm steps, 504 frames; quick: 100 mm steps), Gaussian noise at
+        150..350 mm (full: every kind at 10 mm steps, 504 frames; quick: each kind once, at
+        150..350 mm in 50 mm steps in turn, 24 frames), Gaussian noise at
         25 dB against the fringe signal, 12-bit. For every frame: the product scan (fast
         focus, 20 ADMM iterations) and its decode; BP decoded at the same distance; the W-T-N
         sweep (100..400 mm, 5 mm) for the reference distance error.
@@ -27,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from bench.common import make_scene, percent
+from bench.common import ECC, VERSIONS, kinds_at, make_scene, percent
 from bench.registry import Context, Protocol
 from pipeline.autofocus import sweep
 from pipeline.backprop import BackPropagator
@@ -35,18 +36,16 @@ from pipeline.optics import PRESETS
 from pipeline.scan import ScanOptions, scan
 from pipeline.sim import render
 
-VERSIONS = (1, 2, 3, 4, 5, 6)
-ECC = "LMQH"
-
 
 # -- core ------------------------------------------------------------------------------------
 @dataclasses.dataclass(frozen=True)
 class CoreSize:
     distances: tuple[int, ...]
+    grid: bool = True  # every kind at every distance; False: each kind at one (``kinds_at``)
 
     @property
     def frames(self) -> int:
-        return len(VERSIONS) * len(ECC) * len(self.distances)
+        return len(kinds_at(self.distances, self.grid))
 
 
 def core_frame(item: tuple[int, str, int, int]) -> dict[str, Any]:
@@ -75,7 +74,7 @@ def core_frame(item: tuple[int, str, int, int]) -> dict[str, Any]:
 
 
 def run_core(ctx: Context, size: CoreSize) -> dict[str, Any]:
-    items = [(version, ecc, z, ctx.seed) for version in VERSIONS for ecc in ECC for z in size.distances]
+    items = [(version, ecc, z, ctx.seed) for version, ecc, z in kinds_at(size.distances, size.grid)]
     rows = ctx.map(core_frame, items)
     fast_err = [abs(r["fast_distance_mm"] - r["distance_mm"]) / r["distance_mm"] for r in rows]
     refined_err = [abs(r["refined_distance_mm"] - r["distance_mm"]) / r["distance_mm"] for r in rows]
@@ -204,7 +203,8 @@ PROTOCOLS = (
         "the product scan on paper-sim: recognition, BP, sweep / fast / refined distance error, time",
         run_core,
         report_core,
-        quick=CoreSize((150, 250, 350)),
+        # quick: each of the 24 kinds once, at five distances in turn
+        quick=CoreSize((150, 200, 250, 300, 350), grid=False),
         full=CoreSize(tuple(range(150, 351, 10))),
     ),
     Protocol(

@@ -7,11 +7,11 @@ Scenes (issue 8's acceptance set): the ``paper-sim`` geometry with a binary mask
 light 440-700 nm, the code shown on a monitor (0.25 mm pixels, 80 % fill), ambient light at
 half the signal, the true mask distance 2 % longer than the model's, the mask shifted by
 50 um, 12-bit quantisation; QR versions 1-6 (ECC cycling L/M/Q/H), 200 mm symbols,
-150-350 mm (10 mm steps; ``--quick``: 50 mm). Noise: Gaussian at 25 dB against the fringe
+150-350 mm (10 mm steps; ``--quick``: 40 mm, one version at each distance in turn). Noise: Gaussian at 25 dB against the fringe
 signal, shot noise at 2e5 photons full scale (the acceptance conditions), and shot noise at
 5e4 photons. The same optics on the product camera (``dfm37ux178``, full 3072 x 2048
 sensor, 18 cm codes, shot noise of 2e5 photons per 4 x 4 binned pixel, 25 mm steps;
-``--quick``: 100 mm) say what the figures are on the real sensor's larger aperture.
+``--quick``: 100 mm, two versions at each) say what the figures are on the real sensor's larger aperture.
 
 Each frame is scanned by cameras that know more and more of the optics:
 
@@ -122,28 +122,33 @@ def calibration_frames(
 
 @dataclasses.dataclass(frozen=True)
 class RealisticSize:
-    """The distance step per setup (mm) and the QR versions per distance (6: all of them at
-    every distance, in the held-out set and the calibration set); every noise condition of
-    each setup is run."""
+    """Per setup, the distance step (mm) and the QR versions shown at each distance (6: all of
+    them), and the versions at each calibration distance; every noise condition of each setup
+    is run."""
 
-    steps_mm: tuple[tuple[str, int], ...]
-    versions_per_distance: int = 6
+    setups: tuple[tuple[str, int, int], ...]  # (setup, step_mm, versions per distance)
+    calibration_per_distance: int = 6
+
+    @property
+    def steps_mm(self) -> dict[str, int]:
+        return {name: step for name, step, _ in self.setups}
 
     def distances(self, setup: str) -> list[int]:
-        return list(range(150, 351, dict(self.steps_mm)[setup]))
+        return list(range(150, 351, self.steps_mm[setup]))
 
     def held_out(self, setup: str) -> list[tuple[int, int, int]]:
         """(version, k, z) of each held-out frame, in the order of the full protocol's loop."""
+        per_distance = {name: n for name, _, n in self.setups}[setup]
         zs = self.distances(setup)
-        shown = [versions_at(k, len(zs), self.versions_per_distance) for k in range(len(zs))]
+        shown = [versions_at(k, len(zs), per_distance) for k in range(len(zs))]
         return [(v, k, z) for v in VERSIONS for k, z in enumerate(zs) if v in shown[k]]
 
     @property
     def frames(self) -> int:
         calibration = len(CALIBRATION_DISTANCES_MM) * min(
-            self.versions_per_distance, len(CALIBRATION_VERSIONS)
+            self.calibration_per_distance, len(CALIBRATION_VERSIONS)
         )
-        per_condition = {name: len(self.held_out(name)) + calibration for name, _ in self.steps_mm}
+        per_condition = {name: len(self.held_out(name)) + calibration for name in self.steps_mm}
         return sum(n * len(SETUPS[name].noise) for name, n in per_condition.items())
 
 
@@ -191,12 +196,32 @@ def frame_task(item: tuple[str, str, int, int, int, int, dict[str, CameraModel]]
     return rows
 
 
+def _pixels(setup: str) -> int:
+    h, w = PRESETS[SETUPS[setup].preset].shape
+    return h * w
+
+
+def _largest_first(fn: Any, items: list[Any], setups: list[str], ctx: Context, unit: str) -> list[Any]:
+    """``ctx.map`` with the full-sensor tasks submitted first (the longest first, so that no
+    worker is left with one of them at the end), the results in ``items``' order."""
+    order = sorted(range(len(items)), key=lambda i: -_pixels(setups[i]))
+    done = ctx.map(fn, [items[i] for i in order], unit)
+    out: list[Any] = [None] * len(items)
+    for i, r in zip(order, done, strict=True):
+        out[i] = r
+    return out
+
+
 def run(ctx: Context, size: RealisticSize) -> dict[str, Any]:
     """Every condition's calibration, then every condition's frames, on the engine."""
-    conditions = [(name, noise) for name, _ in size.steps_mm for noise in SETUPS[name].noise]
-    per_distance = size.versions_per_distance
-    cals = ctx.map(
-        calibration_task, [(name, noise, ctx.seed, per_distance) for name, noise in conditions], "calibration"
+    conditions = [(name, noise) for name in size.steps_mm for noise in SETUPS[name].noise]
+    per_distance = size.calibration_per_distance
+    cals = _largest_first(
+        calibration_task,
+        [(name, noise, ctx.seed, per_distance) for name, noise in conditions],
+        [name for name, _ in conditions],
+        ctx,
+        "calibration",
     )
     items, owner = [], []
     for (name, noise), cal in zip(conditions, cals, strict=True):
@@ -204,7 +229,7 @@ def run(ctx: Context, size: RealisticSize) -> dict[str, Any]:
         for version, k, z in size.held_out(name):
             items.append((name, noise, version, k, z, ctx.seed, cams))
             owner.append((name, noise))
-    frames = ctx.map(frame_task, items)
+    frames = _largest_first(frame_task, items, [name for name, _ in owner], ctx, "frame")
     results: dict[str, Any] = {"conditions": {}}
     for (name, noise), cal in zip(conditions, cals, strict=True):
         rows = [r for o, rs in zip(owner, frames, strict=True) if o == (name, noise) for r in rs]
@@ -287,10 +312,10 @@ PROTOCOLS = (
         "held-out realistic scenes: geometric, optics-aware and calibrated camera models",
         run,
         report,
-        # quick: 5 and 3 distances, three versions at each in turn (every version at more
-        # than one distance on paper-sim, each once on the DFM), nine calibration frames
-        quick=RealisticSize((("paper-sim", 50), ("dfm37ux178", 100)), versions_per_distance=3),
-        full=RealisticSize((("paper-sim", 10), ("dfm37ux178", 25))),
+        # quick: paper-sim at 6 distances, one version at each; the DFM at 3, two at each (every
+        # version shown once); six calibration frames (two versions at each distance)
+        quick=RealisticSize((("paper-sim", 40, 1), ("dfm37ux178", 100, 2)), calibration_per_distance=2),
+        full=RealisticSize((("paper-sim", 10, 6), ("dfm37ux178", 25, 6))),
     ),
 )
 

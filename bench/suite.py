@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from bench.common import NOISE, decoders, elapsed_ms, make_scene, percent, timed
+from bench.common import NOISE, VERSIONS, decoders, elapsed_ms, kinds_at, make_scene, percent, timed
 from bench.registry import Context, Protocol
 from pipeline import metrics as M
 from pipeline.admm import ADMMParams, normalise_measurement, reconstruct
@@ -46,7 +46,6 @@ from pipeline.scan import ScanOptions, scan
 from pipeline.sim import qr_scene, render
 
 ITERATIONS = (5, 10, 20, 50)
-VERSIONS = (1, 2, 3, 4, 5, 6)
 
 
 # -- paper ---------------------------------------------------------------------------------
@@ -54,10 +53,11 @@ VERSIONS = (1, 2, 3, 4, 5, 6)
 class PaperSize:
     distances: tuple[int, ...]
     images: int = 1  # per kind and distance (``--images-per-kind``)
+    grid: bool = True  # every kind at every distance; False: each kind at one (``kinds_at``)
 
     @property
     def frames(self) -> int:
-        return len(VERSIONS) * 4 * len(self.distances) * self.images
+        return len(kinds_at(self.distances, self.grid)) * self.images
 
 
 def paper_frame(item: tuple[int, str, int, int, int]) -> dict[str, Any]:
@@ -95,9 +95,7 @@ def run_paper(ctx: Context, size: PaperSize) -> dict[str, Any]:
     configs = ["bp", *[f"admm{k}" for k in ITERATIONS]]
     items = [
         (version, ecc, z, image, ctx.seed)
-        for version in VERSIONS
-        for ecc in "LMQH"
-        for z in size.distances
+        for version, ecc, z in kinds_at(size.distances, size.grid)
         for image in range(size.images)
     ]
     rows = ctx.map(paper_frame, items)
@@ -198,20 +196,34 @@ def plot_paper(p: dict[str, Any], out: Path) -> list[str]:
 STRATEGIES = ("sweep5", "sweep10", "fast")
 
 
+#: the exact and the authors' forms of NoG and W-T-N: 10-20x a pooled metric's cost per plane
+COSTLY_METRICS = ("nog-exact", "nog-authors", "wtn-exact", "wtn-authors")
+
+
 @dataclasses.dataclass(frozen=True)
 class AutofocusSize:
     distances: tuple[int, ...]
     versions: tuple[int, ...]
     exact_nog: bool  # the exact nuclear norm alone (``nog-exact``) too; W-T-N exact always
+    grid: bool = True  # every version at every distance; False: each version at one, in turn
+    costly_strategies: tuple[str, ...] = STRATEGIES  # where the COSTLY_METRICS run
+
+    def cases(self) -> list[tuple[int, int]]:
+        if self.grid:
+            return [(v, z) for v in self.versions for z in self.distances]
+        return [(v, self.distances[i % len(self.distances)]) for i, v in enumerate(self.versions)]
 
     @property
     def frames(self) -> int:
-        return len(self.distances) * len(self.versions)
+        return len(self.cases())
 
 
-def autofocus_frame(item: tuple[int, int, int, tuple[str, ...]]) -> dict[str, list[float]]:
-    """One frame: every metric x strategy, as (relative error, planes, ms)."""
-    version, z, seed, metric_list = item
+def autofocus_frame(
+    item: tuple[int, int, int, tuple[str, ...], tuple[str, ...]],
+) -> dict[str, list[float]]:
+    """One frame: every metric x strategy (the costly metrics on ``costly_strategies`` only),
+    as (relative error, planes, ms)."""
+    version, z, seed, metric_list, costly_strategies = item
     cam = PRESETS["paper-sim"]
     scene, _ = make_scene("paper-sim", float(z), version, "M", 200.0, seed + 31 * version + z)
     frame, _ = render(scene)
@@ -219,6 +231,8 @@ def autofocus_frame(item: tuple[int, int, int, tuple[str, ...]]) -> dict[str, li
     out = {}
     for metric in metric_list:
         for strategy in STRATEGIES:
+            if metric in COSTLY_METRICS and strategy not in costly_strategies:
+                continue
             t0 = time.perf_counter()
             if strategy == "fast":
                 r = fast_search(bp, metric, (100.0, 400.0))
@@ -230,11 +244,13 @@ def autofocus_frame(item: tuple[int, int, int, tuple[str, ...]]) -> dict[str, li
 
 def run_autofocus(ctx: Context, size: AutofocusSize) -> dict[str, Any]:
     metric_list = tuple(m for m in M.metric_names() if m != "nog-exact" or size.exact_nog)
-    items = [(version, z, ctx.seed, metric_list) for version in size.versions for z in size.distances]
+    items = [(version, z, ctx.seed, metric_list, size.costly_strategies) for version, z in size.cases()]
     frames = ctx.map(autofocus_frame, items)
     out: dict[str, Any] = {}
     for metric in metric_list:
         for strategy in STRATEGIES:
+            if f"{metric}/{strategy}" not in frames[0]:
+                continue
             vals = [f[f"{metric}/{strategy}"] for f in frames]
             errs = [v[0] for v in vals]
             out[f"{metric}/{strategy}"] = {
@@ -664,7 +680,8 @@ PROTOCOLS = (
         "the paper's recognition table: BP and ADMM after 5-50 iterations, per decoder, by distance",
         run_paper,
         report_paper,
-        quick=PaperSize((150, 250, 350)),
+        # quick: each of the 24 kinds once, 8 at each of three distances
+        quick=PaperSize((150, 250, 350), grid=False),
         full=PaperSize(tuple(range(150, 351, 10))),
         plot=plot_paper,
     ),
@@ -673,7 +690,12 @@ PROTOCOLS = (
         "every focus metric x strategy: distance error, planes, time",
         run_autofocus,
         report_autofocus,
-        quick=AutofocusSize((160, 230, 300, 345), (1, 3, 6), exact_nog=False),
+        # quick: each version once, at four distances in turn; the exact and the authors' NoG
+        # and W-T-N on the 5 mm sweep only (their error against the pooled forms is the figure;
+        # their cost per plane is the stages protocol's)
+        quick=AutofocusSize(
+            (160, 230, 300, 345), VERSIONS, exact_nog=False, grid=False, costly_strategies=("sweep5",)
+        ),
         full=AutofocusSize(tuple(range(150, 351, 20)), VERSIONS, exact_nog=True),
         plot=plot_autofocus,
     ),
@@ -690,7 +712,7 @@ PROTOCOLS = (
         "recognition and distance error as each simulator effect grows alone",
         run_effects,
         report_effects,
-        quick=EffectsSize((170, 260, 340), (2, 5)),
+        quick=EffectsSize((200, 320), (2, 5)),
         full=EffectsSize((150, 200, 250, 300, 350), (1, 3, 6)),
     ),
     Protocol(

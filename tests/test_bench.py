@@ -93,3 +93,15 @@ def test_fzascan_bench_stages_writes_results_and_report(tmp_path, capsys):
     assert "Stages against" in captured.out
     # piped (pytest's capture is no terminal): plain progress lines, no bar
     assert "stages: 7/7 steps" in captured.err and "\r" not in captured.err
+
+
+def test_realistic_quick_shows_every_version_and_full_keeps_its_frames():
+    from bench.realistic import PROTOCOLS, SETUPS, VERSIONS
+
+    p = PROTOCOLS[0]
+    for setup in SETUPS:
+        quick = p.quick.held_out(setup)
+        assert {v for v, _, _ in quick} == set(VERSIONS), setup
+        assert len({z for _, _, z in quick}) == len(p.quick.distances(setup))
+        full = p.full.held_out(setup)  # every version at every distance, in the loop's order
+        assert full == [(v, k, z) for v in VERSIONS for k, z in enumerate(p.full.distances(setup))]
