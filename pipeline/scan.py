@@ -27,6 +27,7 @@ from .admm import ADMMParams, ADMMResult, normalise_spectrum, reconstruct
 from .autofocus import FocusResult, NoisePlanes, NoiseTrend, autofocus, excess_over_noise
 from .backprop import BackPropagator
 from .decode import DEFAULT_ORDER, Code, check_decoders, confirm, decode, to_gray8
+from .multicode import NOT_MEASURED, CodeDepth, measure_code_depths
 from .noise import NoiseEstimate, estimate_noise, noise_frame
 from .optics import CameraModel
 from .refine import refine_distance
@@ -80,6 +81,9 @@ class ScanOptions:
     # 0.18 % on the paper's ideal frames (bench.core's 504), about 2 -> 0.45 % on
     # bench.realistic's, for ~80 ms per decoded frame at 512 x 512
     refine_distance: bool = True
+    # several codes at several depths: each code focused, reconstructed and fitted on its own
+    # where more than one decoded or the code's region focuses elsewhere (pipeline.multicode)
+    per_code_depth: bool = True
 
     def __post_init__(self) -> None:
         z0, z1 = self.z_range_mm
@@ -119,6 +123,9 @@ class ScanResult:
     distance_source: str = "focus"
     #: how a live scan found its result ("full" for :func:`scan`; see pipeline.live)
     path: str = "full"
+    #: each code's own distance by text, where the frame was measured per code
+    #: (pipeline.multicode; ``distance_mm`` is then the nearest code's)
+    code_depths: dict[str, CodeDepth] | None = None
 
     def to_dict(self, include_curve: bool = True) -> dict[str, Any]:
         focus = self.focus.to_dict()
@@ -129,7 +136,7 @@ class ScanResult:
             "distance_mm": self.distance_mm,
             "distance_source": self.distance_source,
             "path": self.path,
-            "codes": [c.to_dict() for c in self.codes],
+            "codes": [self._code_dict(c) for c in self.codes],
             "focus": focus,
             "quality": self.quality,
             "binning": self.binning,
@@ -137,8 +144,13 @@ class ScanResult:
             "timings_ms": self.timings_ms,
         }
         if self.backprop_codes is not None:
-            out["backprop_codes"] = [c.to_dict() for c in self.backprop_codes]
+            out["backprop_codes"] = [{**c.to_dict(), **NOT_MEASURED} for c in self.backprop_codes]
         return out
+
+    def _code_dict(self, code: Code) -> dict[str, Any]:
+        """The code's record, with its own distance where the frame was measured per code."""
+        depth = None if self.code_depths is None else self.code_depths.get(code.text)
+        return {**code.to_dict(), **(NOT_MEASURED if depth is None else depth.to_dict())}
 
 
 def noise_reference(propagator: BackPropagator, noise: NoiseEstimate) -> BackPropagator | None:
@@ -394,6 +406,14 @@ def _scan(
             z = refinement.distance_mm
         prep.timer.lap("refine")
 
+    code_depths = None
+    if options.per_code_depth and codes:
+        measured = measure_code_depths(prep, options, focus, codes, recon, refinement)
+        if measured is not None:  # the frame's distance is the nearest code's
+            codes, code_depths = measured.codes, measured.depths
+            z, refinement = measured.nearest.distance_mm, measured.nearest.refinement
+        prep.timer.lap("per_code")
+
     bp_image: FloatArray | None = None
     bp_codes: list[Code] | None = None
     if options.keep_images or options.decode_backprop:
@@ -418,6 +438,7 @@ def _scan(
         backprop=bp_image if options.keep_images else None,
         reconstruction=np.ascontiguousarray(recon) if options.keep_images else None,
         distance_source="refined" if refinement is not None and refinement.accepted else "focus",
+        code_depths=code_depths,
     )
 
 

@@ -45,8 +45,37 @@ class Code(_Record):
         None, description="not seen within the repeat window (service results only; never for a scan line)"
     )
     in_zone: bool | None = Field(
-        None, description="within FZASCAN_ZONE_MM (always true without a zone); a code outside is never new"
+        None,
+        description="within FZASCAN_ZONE_MM (always true without a zone), by the code's own distance "
+        "where it has one; a code outside is never new",
     )
+    # a frame measured per code (several codes, or one focused apart from the frame:
+    # pipeline.multicode); null otherwise: the code is at the frame's distance_mm
+    distance_mm: float | None = Field(None, description="this code's own distance; null: the frame's")
+    distance_source: Literal["refined", "focus"] | None = Field(
+        None,
+        description="refined: the code's shadow fit, the other codes' shadows removed; focus: its own focus",
+    )
+    focus: CodeFocus | None = Field(None, description="the code's own focus search")
+    distance_refinement: DistanceRefinement | None = Field(
+        None, description="the code's shadow fit (null when no fit was made)"
+    )
+
+
+class CodeFocus(_Record):
+    """Where a code's own focus search put it (pipeline.multicode)."""
+
+    distance_mm: float
+    source: Literal["region", "residual", "frame"] = Field(
+        description="region: the sharpness of the code's region over the frame's back propagations; "
+        "residual: the focus of the frame with the other codes' shadows removed, where the code was "
+        "found; frame: the frame's own (a region too small to score)"
+    )
+    metric: str
+    score: float | None = Field(
+        description="the metric at that plane, normalised over the search's coarse grid (1: its sharpest)"
+    )
+    planes_evaluated: int
 
 
 class FocusCurve(_Record):

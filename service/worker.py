@@ -573,9 +573,10 @@ class Worker:
         body = result.to_dict(include_curve=True)
         codes = []
         zone = self.zone_mm
-        # one distance a frame for now: every code of the frame is at the frame's distance
-        in_zone = zone is None or zone[0] <= result.distance_mm <= zone[1]
         for code in body["codes"]:
+            # a code's own distance where the frame was measured per code, else the frame's
+            distance = result.distance_mm if code.get("distance_mm") is None else code["distance_mm"]
+            in_zone = zone is None or zone[0] <= distance <= zone[1]
             code["in_zone"] = in_zone
             # a code outside the zone is not a sighting: it must not make the same code,
             # brought into the zone a moment later, a repeat

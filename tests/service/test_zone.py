@@ -2,17 +2,21 @@
 
 from __future__ import annotations
 
+import time
+
 import pytest
 from pydantic import ValidationError
 
 from drivers.base import Frame
+from pipeline.live import LiveScan
 from pipeline.optics import PRESETS
-from pipeline.scan import ScanOptions
+from pipeline.scan import ScanOptions, scan
 from service.results import Journal, RepeatTracker
 from service.schema import Result
 from service.settings import Settings
-from service.worker import Worker
+from service.worker import Captured, Worker, _Outcome
 from tests.conftest import qr_frame
+from tests.pipeline.test_multicode import two_codes
 
 
 class NoDriver:
@@ -53,6 +57,23 @@ def test_a_code_outside_the_zone_is_reported_but_never_new(tmp_path):
     assert [(c["text"], c["in_zone"], c["new"]) for c in presented["codes"]] == [("PAY-1", True, True)]
     assert [c["new"] for c in poster_again["codes"]] == [False]
     assert [(c["in_zone"], c["new"]) for c in brought_in["codes"]] == [(True, True)]
+
+
+def test_each_code_of_a_frame_is_in_or_out_of_the_zone_by_its_own_distance(tmp_path):
+    # two codes at 180 and 300 mm, measured per code by the full scan and published through
+    # the worker: the frame's distance is the near code's, yet the far one is outside
+    pixels, _ = two_codes()
+    w = worker(Journal(tmp_path / "j.sqlite3"), (150.0, 260.0))
+    with w._take_lock:
+        job = w._take(Captured(Frame(pixels, 0, 0.0, "zone", "Mono16"), time.time(), time.monotonic()))
+    assert job.pixels is not None and job.camera is not None
+    result = scan(job.pixels, job.camera, job.options)
+    record = w._finish(_Outcome(job, scan=LiveScan(result, None)))
+    assert record is not None
+    Result.model_validate(record)
+    assert 150.0 <= record["distance_mm"] <= 260.0
+    codes = {c["text"]: (c["in_zone"], c["new"]) for c in record["codes"]}
+    assert codes == {"NEAR-CODE": (True, True), "FAR-CODE": (False, False)}
 
 
 def test_without_a_zone_every_code_is_in_it(tmp_path):
