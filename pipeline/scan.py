@@ -400,7 +400,8 @@ def _scan(
     prep.timer.lap("decode")
 
     refinement = None
-    if options.refine_distance and codes:
+    # several codes: each is fitted on its own below, none to the frame alone
+    if options.refine_distance and codes and not (options.per_code_depth and len(codes) > 1):
         refinement = refine_distance(data, cam, recon, codes[0], z)
         if refinement is not None and refinement.accepted:
             z = refinement.distance_mm
