@@ -28,11 +28,10 @@ from typing import Any
 
 import numpy as np
 
+from bench.common import machine, percent
 from pipeline.optics import PRESETS
 from pipeline.scan import ScanOptions, scan
 from pipeline.sim import Scene, SceneObject, render
-
-from .core import machine, percent
 
 NOISE: tuple[dict[str, Any], ...] = (
     {"name": "gaussian_noise", "snr_db": 25},

@@ -187,16 +187,16 @@ def test_a_codes_shadow_is_the_fits_model_of_it():
     frame = np.asarray(qr_frame(230.0, 3, "M", "SHADOW", seed=13), np.float64)
     result = scan(frame, CAM, ScanOptions(keep_images=True, per_code_depth=False))
     assert result.reconstruction is not None and result.codes
-    fit = result.quality["distance_refinement"]
+    fit = result.quality.distance_refinement
     made = code_object(result.reconstruction, result.codes[0])
     assert made is not None and fit is not None
-    model = code_shadow(made[0], fit["object_scale"], CAM, fit["distance_mm"])
+    model = code_shadow(made[0], fit.object_scale, CAM, fit.distance_mm)
     b = frame - frame.mean()
     correlation = float(b.ravel() @ model.ravel()) / np.sqrt(
         float(b.ravel() @ b.ravel()) * float(model.ravel() @ model.ravel())
     )
     assert abs(model.mean()) < 1e-9 * np.abs(model).max()
-    assert correlation == pytest.approx(fit["correlation"], abs=2e-3)
+    assert correlation == pytest.approx(fit.correlation, abs=2e-3)
 
 
 def test_a_focus_without_a_score_is_published_as_null():
