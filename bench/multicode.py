@@ -73,7 +73,9 @@ def two_code_scene(index: int, seed: int = 1, camera: str = "paper-sim") -> Scen
 
 
 def _code_distance(code: dict[str, Any], frame: dict[str, Any]) -> float:
-    return float(code.get("distance_mm", frame["distance_mm"]))
+    """The code's own distance where the scan measured it, else the frame's."""
+    own = code.get("distance_mm")
+    return float(frame["distance_mm"] if own is None else own)
 
 
 def run(frames: int, seed: int, camera: str) -> dict[str, Any]:
