@@ -40,7 +40,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Sequence
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -58,6 +58,9 @@ if TYPE_CHECKING:  # scan imports this module
     from .scan import PreparedFrame, ScanOptions
 
 FloatArray = npt.NDArray[np.floating[Any]]
+#: Where a code's focus comes from (see :class:`CodeFocus`), and its distance (:class:`CodeDepth`).
+CodeFocusSource = Literal["region", "residual", "frame"]
+CodeDistanceSource = Literal["refined", "focus"]
 
 #: A code's region: its corners widened about their centre by this factor (the quiet zone
 #: and the blur of a plane slightly out of focus stay inside; a neighbouring code does not).
@@ -87,7 +90,7 @@ class CodeFocus:
     plane normalised over the region's coarse grid (1: as sharp as its sharpest plane)."""
 
     distance_mm: float
-    source: str
+    source: CodeFocusSource
     metric: str
     score: float
     planes_evaluated: int
@@ -109,7 +112,7 @@ class CodeDepth:
 
     text: str
     distance_mm: float
-    distance_source: str
+    distance_source: CodeDistanceSource
     focus: CodeFocus
     refinement: Refinement | None
 
@@ -137,8 +140,7 @@ NOT_MEASURED: dict[str, Any] = {
 @dataclasses.dataclass(frozen=True)
 class CodeDepths:
     """What the per-code path found: the frame's codes (those the frame's scan decoded, then
-    any found in a code's own reconstruction or in the residual), each code's depth by text,
-    and the nearest code's."""
+    any found in the residual), each code's depth by text, and the nearest code's."""
 
     codes: list[Code]
     depths: dict[str, CodeDepth]
@@ -225,7 +227,7 @@ def region_focus(
     return code_focus(focus, "region")
 
 
-def code_focus(focus: FocusResult, source: str) -> CodeFocus:
+def code_focus(focus: FocusResult, source: CodeFocusSource) -> CodeFocus:
     """A focus search's outcome as a code's focus record, its score read off the curve."""
     at = np.flatnonzero(focus.distances_mm == focus.distance_mm)
     score = float(focus.scores[at[0]]) if at.size else math.nan

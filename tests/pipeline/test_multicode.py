@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+from typing import get_args
 
 import numpy as np
 import pytest
@@ -13,7 +14,9 @@ from pipeline.autofocus import FocusResult
 from pipeline.backprop import BackPropagator
 from pipeline.decode import Code
 from pipeline.multicode import (
+    CodeDistanceSource,
     CodeFocus,
+    CodeFocusSource,
     PlaneStack,
     RegionPlanes,
     code_focus,
@@ -26,6 +29,8 @@ from pipeline.optics import PRESETS
 from pipeline.refine import code_object, refine_distance
 from pipeline.scan import ScanOptions, focus_prepared, prepare, scan
 from pipeline.sim import Scene, SceneObject, render
+from service.schema import Code as CodeRecord
+from service.schema import CodeFocus as CodeFocusRecord
 from service.schema import ScanRecord
 from tests.conftest import NOISY, qr_frame
 
@@ -80,6 +85,14 @@ def test_the_frame_distance_is_the_nearest_codes():
     assert record["distance_mm"] == nearest["distance_mm"]
     assert record["distance_source"] == nearest["distance_source"]
     assert record["quality"]["distance_refinement"] == nearest["distance_refinement"]
+
+
+def test_two_codes_at_one_depth_each_get_it():
+    frame, _ = two_codes(250.0, 250.0, seed=32)
+    record = scan(frame, CAM, ScanOptions(keep_images=False)).to_dict()
+    codes = {c["text"]: c["distance_mm"] for c in record["codes"]}
+    assert set(codes) == {"NEAR-CODE", "FAR-CODE"}
+    assert all(abs(z - 250.0) / 250.0 < TOLERANCE for z in codes.values()), codes
 
 
 def test_the_per_code_fit_is_what_places_the_codes():
@@ -197,6 +210,14 @@ def test_a_codes_shadow_is_the_fits_model_of_it():
     )
     assert abs(model.mean()) < 1e-9 * np.abs(model).max()
     assert correlation == pytest.approx(fit.correlation, abs=2e-3)
+
+
+def test_the_per_code_sources_are_the_declared_ones():
+    declared_focus = get_args(CodeFocusRecord.model_fields["source"].annotation)
+    assert set(get_args(CodeFocusSource)) == set(declared_focus)
+    declared = get_args(CodeRecord.model_fields["distance_source"].annotation)
+    literal = next(a for a in declared if get_args(a))
+    assert set(get_args(CodeDistanceSource)) == set(get_args(literal))
 
 
 def test_a_focus_without_a_score_is_published_as_null():
