@@ -19,9 +19,8 @@ then gives each code the distance of none. Here, after the frame's scan:
    grid at its focus, pipeline.refine's model, :func:`code_shadow`) is fitted to the frame
    jointly by least squares in amplitude; each code's distance is then fitted
    (:func:`pipeline.refine.refine_distance`) to the frame minus the other codes' fitted
-   shadows. A second round, from the fitted distances, changed nothing measurable (8
-   bench.multicode frames: mean error 0.250 % after one round, 0.252 % after up to three),
-   so there is one.
+   shadows. The others' shadows at their region focus are close enough: a second round,
+   from the fitted distances, changed nothing measurable, so there is one.
 4. **Codes no plane decoded.** Where the fitted shadows still leave more than
    :data:`UNEXPLAINED_SHARE` of the frame's signal unexplained, the residual (frame minus
    every fitted shadow) is focused, reconstructed and decoded like a frame; a code found
@@ -70,12 +69,11 @@ MIN_REGION_PX = 24
 #: Relative distance within which one reconstruction serves two codes (or the frame's).
 SAME_PLANE = 0.01
 #: Relative difference between a code's region focus and the frame's focus beyond which the
-#: code is taken to lie elsewhere (a frame of one code: within 1.7 % on 30 bench.core-style
-#: frames).
+#: code is taken to lie elsewhere (a frame of one code agrees with itself to well within it).
 FOCUS_DISAGREEMENT = 0.04
 #: Share of the frame's signal (its variance above noise) the fitted shadows may leave
-#: unexplained before the residual is searched for another code (one code's fit leaves
-#: under 0.1 on bench.core-style frames, two codes' with one fitted 0.3 or more).
+#: unexplained before the residual is searched for another code: above what one code's fit
+#: leaves of a frame of one code, below what it leaves of a frame of two.
 UNEXPLAINED_SHARE = 0.2
 #: Most codes one frame is searched for.
 MAX_CODES = 4
