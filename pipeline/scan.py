@@ -28,6 +28,7 @@ from .admm import ADMMParams, ADMMResult, ADMMStatus, normalise_spectrum, recons
 from .autofocus import FocusResult, NoisePlanes, NoiseTrend, autofocus, excess_over_noise
 from .backprop import BackPropagator
 from .decode import DEFAULT_ORDER, Code, check_decoders, confirm, decode, to_gray8
+from .multicode import NOT_MEASURED, CodeDepth, measure_code_depths
 from .noise import NoiseEstimate, estimate_noise, noise_frame
 from .optics import CameraModel
 from .refine import Refinement, refine_distance
@@ -87,6 +88,9 @@ class ScanOptions:
     # fit the decoded code's shadow to the frame (pipeline.refine): the known object measures
     # the distance better than any sharpness metric (bench.core and bench.realistic report both)
     refine_distance: bool = True
+    # several codes at several depths: each code focused, reconstructed and fitted on its own
+    # where more than one decoded or the code's region focuses elsewhere (pipeline.multicode)
+    per_code_depth: bool = True
 
     def __post_init__(self) -> None:
         z0, z1 = self.z_range_mm
@@ -159,6 +163,9 @@ class ScanResult:
     reconstruction: FloatArray | None = dataclasses.field(default=None, repr=False)
     distance_source: DistanceSource = "focus"
     path: ScanPath = "full"
+    #: each code's own distance by text, where the frame was measured per code
+    #: (pipeline.multicode; ``distance_mm`` is then the nearest code's)
+    code_depths: dict[str, CodeDepth] | None = None
 
     def to_dict(self, include_curve: bool = True) -> dict[str, Any]:
         focus = self.focus.to_dict()
@@ -169,7 +176,7 @@ class ScanResult:
             "distance_mm": self.distance_mm,
             "distance_source": self.distance_source,
             "path": self.path,
-            "codes": [c.to_dict() for c in self.codes],
+            "codes": [self._code_dict(c) for c in self.codes],
             "focus": focus,
             "quality": self.quality.to_dict(),
             "binning": self.binning,
@@ -177,8 +184,13 @@ class ScanResult:
             "timings_ms": self.timings_ms,
         }
         if self.backprop_codes is not None:
-            out["backprop_codes"] = [c.to_dict() for c in self.backprop_codes]
+            out["backprop_codes"] = [{**c.to_dict(), **NOT_MEASURED} for c in self.backprop_codes]
         return out
+
+    def _code_dict(self, code: Code) -> dict[str, Any]:
+        """The code's record, with its own distance where the frame was measured per code."""
+        depth = None if self.code_depths is None else self.code_depths.get(code.text)
+        return {**code.to_dict(), **(NOT_MEASURED if depth is None else depth.to_dict())}
 
 
 def noise_reference(propagator: BackPropagator, noise: NoiseEstimate) -> BackPropagator | None:
@@ -432,7 +444,8 @@ def _scan(
     gray = to_gray8(recon)
     codes = decode(gray, options.decoders)
     refinement = None
-    if options.refine_distance and codes:
+    # several codes: each is fitted on its own below (pipeline.multicode), none to the frame alone
+    if options.refine_distance and codes and not (options.per_code_depth and len(codes) > 1):
         # the cross-check only annotates the codes the fit starts from: it runs beside the fit
         checked = _side_thread().submit(confirm, gray, codes, options.decoders) if options.confirm else None
         prep.timer.lap("decode")
@@ -446,6 +459,14 @@ def _scan(
         if options.confirm:
             codes = confirm(gray, codes, options.decoders)
         prep.timer.lap("decode")
+
+    code_depths = None
+    if options.per_code_depth and codes:
+        measured = measure_code_depths(prep, options, focus, codes, recon, refinement)
+        if measured is not None:  # the frame's distance is the nearest code's
+            codes, code_depths = measured.codes, measured.depths
+            z, refinement = measured.nearest.distance_mm, measured.nearest.refinement
+        prep.timer.lap("per_code")
 
     bp_image: FloatArray | None = None
     bp_codes: list[Code] | None = None
@@ -470,6 +491,7 @@ def _scan(
         backprop=bp_image if options.keep_images else None,
         reconstruction=np.ascontiguousarray(recon) if options.keep_images else None,
         distance_source="refined" if refinement is not None and refinement.accepted else "focus",
+        code_depths=code_depths,
     )
 
 
