@@ -28,6 +28,7 @@ from .admm import ADMMParams, ADMMResult, ADMMStatus, normalise_spectrum, recons
 from .autofocus import FocusResult, NoisePlanes, NoiseTrend, autofocus, excess_over_noise
 from .backprop import BackPropagator
 from .decode import DEFAULT_ORDER, Code, check_decoders, confirm, decode, to_gray8
+from .multicode import NOT_MEASURED, CodeDepth, measure_code_depths
 from .noise import NoiseEstimate, estimate_noise, noise_frame
 from .optics import CameraModel
 from .refine import Refinement, refine_distance
@@ -58,10 +59,9 @@ def signal_share(noise: NoiseEstimate) -> float:
     """``sqrt(signal variance / fringe variance)``: the part of the normalised measurement
     (divided by the noisy fringe RMS) that is signal. ADMM's ``tau`` is meant relative to the
     signal, so the scan multiplies it by this share: noise inflates the normalising RMS and
-    would otherwise raise the effective regularisation as the light falls. Measured
-    (bench.realistic optics at the true distance, 30 frames per row; decoded % for tau 0.1 /
-    0.2 / 0.3): 25 dB 100/100/100, shot 2e5 photons (+4 dB) 100/100/97, 5e4 (-2 dB)
-    73/80/70, 2e4 (-6 dB) 43/33/30; the share maps 0.3 to 0.30, 0.26, 0.19 and 0.14.
+    would otherwise raise the effective regularisation as the light falls, while noisy
+    frames decode at least as well with a smaller ``tau`` as with the default (the README
+    gives the measurement). The share never falls below :data:`MIN_SIGNAL_SHARE`.
     """
     if not (math.isfinite(noise.sigma) and noise.fringe_rms > 0):
         return 1.0
@@ -86,12 +86,14 @@ class ScanOptions:
     keep_images: bool = True
     confirm: bool = True  # run the other decoders on a decoded image: their agreement is the confidence
     noise_scaled_tau: bool = True  # tau relative to the signal, not to signal + noise (signal_share)
-    # fit the decoded code's shadow to the frame (pipeline.refine): mean distance error 0.78 ->
-    # 0.18 % on the paper's ideal frames (bench.core's 504), about 2 -> 0.45 % on
-    # bench.realistic's, for ~80 ms per decoded frame at 512 x 512
+    # fit the decoded code's shadow to the frame (pipeline.refine): the known object measures
+    # the distance better than any sharpness metric (bench.core and bench.realistic report both)
     refine_distance: bool = True
     # what a frame whose focus decodes nothing tries next, within a budget (pipeline.retry)
     retry: RetryOptions = dataclasses.field(default_factory=RetryOptions)
+    # several codes at several depths: each code focused, reconstructed and fitted on its own
+    # where more than one decoded or the code's region focuses elsewhere (pipeline.multicode)
+    per_code_depth: bool = True
 
     def __post_init__(self) -> None:
         z0, z1 = self.z_range_mm
@@ -166,6 +168,9 @@ class ScanResult:
     path: ScanPath = "full"
     #: the retry ladder's record when the focused reconstruction decoded nothing (pipeline.retry)
     retry: RetryOutcome | None = None
+    #: each code's own distance by text, where the frame was measured per code
+    #: (pipeline.multicode; ``distance_mm`` is then the nearest code's)
+    code_depths: dict[str, CodeDepth] | None = None
 
     def to_dict(self, include_curve: bool = True) -> dict[str, Any]:
         focus = self.focus.to_dict()
@@ -176,7 +181,7 @@ class ScanResult:
             "distance_mm": self.distance_mm,
             "distance_source": self.distance_source,
             "path": self.path,
-            "codes": [c.to_dict() for c in self.codes],
+            "codes": [self._code_dict(c) for c in self.codes],
             "focus": focus,
             "quality": self.quality.to_dict(),
             "binning": self.binning,
@@ -184,10 +189,15 @@ class ScanResult:
             "timings_ms": self.timings_ms,
         }
         if self.backprop_codes is not None:
-            out["backprop_codes"] = [c.to_dict() for c in self.backprop_codes]
+            out["backprop_codes"] = [{**c.to_dict(), **NOT_MEASURED} for c in self.backprop_codes]
         if self.retry is not None:
             out["retry"] = self.retry.to_dict()
         return out
+
+    def _code_dict(self, code: Code) -> dict[str, Any]:
+        """The code's record, with its own distance where the frame was measured per code."""
+        depth = None if self.code_depths is None else self.code_depths.get(code.text)
+        return {**code.to_dict(), **(NOT_MEASURED if depth is None else depth.to_dict())}
 
 
 def noise_reference(propagator: BackPropagator, noise: NoiseEstimate) -> BackPropagator | None:
@@ -258,8 +268,9 @@ FAST_WINDOW_LOSS = 0.03
 def fast_window(shape: tuple[int, int], max_loss: float = FAST_WINDOW_LOSS) -> tuple[int, int, int, int]:
     """The centred window ``(row, col, rows, cols)`` whose sides are the largest sizes that
     the FFT factors into 2, 3 and 5 within ``max_loss`` of the frame's (else the side is kept).
-    Every FFT of a scan runs on it: the DFM's full sensor binned 5x is 409 x 614 (409 and 307
-    are primes), where a forward and inverse transform take 7.0 ms; on 405 x 600, 1.8 ms."""
+    Every FFT of a scan runs on it: a side with a large prime factor (the DFM's full sensor
+    binned 5x is 409 x 614; 409 and 307 are primes) makes every transform several times
+    slower than the nearby 405 x 600, for at most ``max_loss`` of the frame's edge."""
     out = []
     for n in shape:
         k = n
@@ -278,7 +289,7 @@ def single_threaded_blas() -> None:
 
     Its operands in a scan are small (NoG's pooled SVD) or memory-bound, and OpenBLAS's
     spinning threads make a scan many times slower when another process or thread competes
-    for the cores (measured at 30x on 2 cores). The limit is process-wide state, so it is set
+    for the cores. The limit is process-wide state, so it is set
     once and kept, never entered and restored around each scan: two overlapping scans
     would race, one restoring the other's limit while it runs."""
     ThreadpoolController().limit(limits=1, user_api="blas")
@@ -450,7 +461,8 @@ def _scan(
         prep.timer.lap("retry")
     cross_check = options.confirm and retry is None
     refinement = None
-    if options.refine_distance and codes:
+    # several codes: each is fitted on its own below (pipeline.multicode), none to the frame alone
+    if options.refine_distance and codes and not (options.per_code_depth and len(codes) > 1):
         # the cross-check only annotates the codes the fit starts from: it runs beside the fit
         checked = _side_thread().submit(confirm, gray, codes, options.decoders) if cross_check else None
         prep.timer.lap("decode")
@@ -464,6 +476,14 @@ def _scan(
         if cross_check:
             codes = confirm(gray, codes, options.decoders)
         prep.timer.lap("decode")
+
+    code_depths = None
+    if options.per_code_depth and codes:
+        measured = measure_code_depths(prep, options, focus, codes, recon, refinement)
+        if measured is not None:  # the frame's distance is the nearest code's
+            codes, code_depths = measured.codes, measured.depths
+            z, refinement = measured.nearest.distance_mm, measured.nearest.refinement
+        prep.timer.lap("per_code")
 
     bp_image: FloatArray | None = None
     bp_codes: list[Code] | None = None
@@ -489,6 +509,7 @@ def _scan(
         reconstruction=np.ascontiguousarray(recon) if options.keep_images else None,
         distance_source="refined" if refinement is not None and refinement.accepted else "focus",
         retry=retry,
+        code_depths=code_depths,
     )
 
 
