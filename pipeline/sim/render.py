@@ -289,7 +289,8 @@ def _ray_traced(
             u = (b1 * a22 - a12 * b2) / safe
             v = (a11 * b2 - a21 * b1) / safe
             z = c[2] + u * e_u[2] + v * e_v[2]
-            value = _cell_values(cells, u, v, cell_mm, ocfg)
+            # a sample's footprint in the object plane: its spacing on the sensor times z / d
+            value = _cell_values(cells, u, v, cell_mm, ocfg, (p / S) * np.abs(z) / d)
             value[(det == 0.0) | ~(z > 0)] = 0.0
             strip = np.clip(((z - z_near) / step).astype(np.intp) if step > 0 else 0, 0, n_strips - 1)
             keep = value.ravel() != 0
@@ -300,11 +301,20 @@ def _ray_traced(
 
 
 def _cell_values(
-    cells: FloatArray, u: FloatArray, v: FloatArray, cell_mm: float, ocfg: ObjectConfig
+    cells: FloatArray,
+    u: FloatArray,
+    v: FloatArray,
+    cell_mm: float,
+    ocfg: ObjectConfig,
+    footprint_mm: FloatArray | float = 0.0,
 ) -> FloatArray:
     """The brightness at object-plane points ``(u, v)`` (mm from the centre, scene
-    orientation): the cell under each point, or on a monitor the cell under the monitor pixel's
-    centre where the point falls on its lit part; 0 outside the object."""
+    orientation): the cell under each point; 0 outside the object.
+
+    On a monitor, the cell under the monitor pixel's centre times the lit share of the sample's
+    footprint (``footprint_mm`` wide in the object plane, per axis): monitor pixels are
+    usually finer than a sample, so their lit squares are area-averaged over the footprint
+    exactly rather than point-sampled (which would alias)."""
     nr, nc = cells.shape
     if ocfg.display_pitch_mm is None:
         j = np.floor(u / cell_mm + nc / 2)
@@ -314,19 +324,30 @@ def _cell_values(
         jj = np.where(inside, j, 0).astype(np.intp)
         return np.where(inside, cells[ii, jj], 0.0)
     pitch = ocfg.display_pitch_mm
-    half_lit = 0.5 * math.sqrt(ocfg.display_fill)
+    lit_w = math.sqrt(ocfg.display_fill)  # lit width per monitor pixel, in pixels
+    half_w = 0.5 * np.asarray(footprint_mm) / pitch
 
-    def axis(w: FloatArray, n_cells: int) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.intp]]:
+    def axis(w: FloatArray, n_cells: int) -> tuple[FloatArray, npt.NDArray[np.intp]]:
         n_px = max(1, round(n_cells * cell_mm / pitch))
-        t = w / pitch + n_px / 2
-        k = np.floor(t)
-        lit = (k >= 0) & (k < n_px) & (np.abs(t - k - 0.5) <= half_lit)
-        idx = np.clip(((k + 0.5 - n_px / 2) * pitch / cell_mm + n_cells / 2).astype(np.intp), 0, n_cells - 1)
-        return lit, idx
+        t = w / pitch + n_px / 2  # in monitor pixels from the monitor's edge
 
-    lit_x, jx = axis(u, nc)
-    lit_y, iy = axis(v, nr)
-    return np.where(lit_x & lit_y, cells[iy, jx], 0.0)
+        def lit_up_to(x: FloatArray) -> FloatArray:  # lit length of the monitor in [0, x]
+            x = np.clip(x, 0.0, n_px)
+            k = np.floor(x)
+            return k * lit_w + np.clip(x - k - 0.5 * (1.0 - lit_w), 0.0, lit_w)
+
+        wide = np.maximum(2.0 * half_w, 1e-12)
+        share = (lit_up_to(t + half_w) - lit_up_to(t - half_w)) / wide
+        if not np.any(half_w > 0):  # a point: lit or not
+            k = np.floor(t)
+            share = ((k >= 0) & (k < n_px) & (np.abs(t - k - 0.5) <= 0.5 * lit_w)).astype(np.float64)
+        k = np.clip(np.floor(t), 0, n_px - 1)
+        idx = np.clip(((k + 0.5 - n_px / 2) * pitch / cell_mm + n_cells / 2).astype(np.intp), 0, n_cells - 1)
+        return share, idx
+
+    share_x, jx = axis(u, nc)
+    share_y, iy = axis(v, nr)
+    return share_x * share_y * cells[iy, jx]
 
 
 def _display_image(

@@ -247,3 +247,19 @@ def test_a_rotated_moving_code_conserves_the_light_of_the_rotated_one():
 def test_bad_motion_blur(effect, message):
     with pytest.raises(ValueError, match=message):
         scene([effect])
+
+
+def test_a_turned_code_on_a_monitor_keeps_its_pixels():
+    # the ray tracer's monitor pixels (lit part, cell under the pixel centre) against the exact
+    # raster's, a hair off 90 degrees
+    shown = [{"name": "display_pixels", "pitch_mm": 0.5, "fill": 0.64}]
+    _, exact = render_clean(scene(shown, rotation_deg=90.0))
+    _, traced = render_clean(scene(shown, rotation_deg=90.0 + 1e-7))
+    assert traced.sum() == pytest.approx(exact.sum(), rel=1e-3)  # the fill's dimming, not aliased
+    assert np.abs(traced - exact).mean() < 1e-3 * exact.mean()
+    # the lit squares are resolved where the monitor's pixels are coarse
+    _, coarse = render_clean(
+        scene([{"name": "display_pixels", "pitch_mm": 2.0, "fill": 0.5}], rotation_deg=30.0)
+    )
+    _, plain = render_clean(scene(rotation_deg=30.0))
+    assert coarse.sum() == pytest.approx(0.5 * plain.sum(), rel=0.02)
