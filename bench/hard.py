@@ -60,6 +60,7 @@ from pipeline.sim import Scene, SceneObject, render
 
 from . import realistic
 from .common import NOISE, machine, percent
+from .registry import Context, Protocol
 
 MISMATCHED: list[dict[str, Any]] = [
     {"name": "binary_mask"},
@@ -89,13 +90,17 @@ TARGETS = {
 
 
 @dataclasses.dataclass(frozen=True)
-class Frame:
-    """A frame to scan, the camera model to scan it with, the codes in it and their distances."""
+class FrameSpec:
+    """A frame to render and scan (on the engine's workers: parameters, not pixels): the
+    scene, the camera model to scan it with, the codes in it and their distances, and how
+    many frames the service's accumulator averages (1: one frame)."""
 
-    pixels: np.ndarray
+    kind: str
+    scene: Scene
     camera: CameraModel
     codes: tuple[tuple[str, float], ...]
     detail: dict[str, Any]
+    accumulate: int = 1
 
 
 def _payload(tag: str, i: int, rng: np.random.Generator) -> str:
@@ -121,10 +126,10 @@ def _one_code(
     return Scene(camera=PRESETS["paper-sim"], objects=(obj,), effects=tuple(effects), seed=seed), payload, z
 
 
-def _frame(scene: Scene, camera: CameraModel, codes: list[tuple[str, float]], **detail: Any) -> Frame:
-    pixels, truth = render(scene)
-    detail.update(_truth_detail(truth, codes))
-    return Frame(pixels, camera, tuple(codes), detail)
+def _frame(
+    kind: str, scene: Scene, camera: CameraModel, codes: list[tuple[str, float]], **detail: Any
+) -> FrameSpec:
+    return FrameSpec(kind, scene, camera, tuple(codes), detail)
 
 
 def _truth_detail(truth: dict[str, Any], codes: list[tuple[str, float]]) -> dict[str, Any]:
@@ -138,11 +143,11 @@ def _truth_detail(truth: dict[str, Any], codes: list[tuple[str, float]]) -> dict
     }
 
 
-def frames_mismatched(n: int, seed: int) -> Iterator[Frame]:
+def frames_mismatched(n: int, seed: int) -> Iterator[FrameSpec]:
     rng = np.random.default_rng([seed, 1])
     for i in range(n):
         scene, payload, z = _one_code("A", i, rng, MISMATCHED, seed * 1000 + 100 + i)
-        yield _frame(scene, PRESETS["paper-sim"], [(payload, z)])
+        yield _frame("mismatched-mask", scene, PRESETS["paper-sim"], [(payload, z)])
 
 
 def _low_light_scenes(n: int, seed: int) -> Iterator[tuple[Scene, str, float]]:
@@ -151,24 +156,19 @@ def _low_light_scenes(n: int, seed: int) -> Iterator[tuple[Scene, str, float]]:
         yield _one_code("B", i, rng, realistic.effects("shot-5e4"), seed * 1000 + 200 + i)
 
 
-def frames_low_light(n: int, seed: int) -> Iterator[Frame]:
+def frames_low_light(n: int, seed: int) -> Iterator[FrameSpec]:
     aware = realistic.cameras()["aware"]
     for scene, payload, z in _low_light_scenes(n, seed):
-        yield _frame(scene, aware, [(payload, z)])
+        yield _frame("low-light", scene, aware, [(payload, z)])
 
 
-def frames_low_light_accumulated(n: int, seed: int) -> Iterator[Frame]:
+def frames_low_light_accumulated(n: int, seed: int) -> Iterator[FrameSpec]:
     aware = realistic.cameras()["aware"]
     for scene, payload, z in _low_light_scenes(n, seed):
-        acc = FrameAccumulator(ACCUMULATED_FRAMES)
-        for k in range(ACCUMULATED_FRAMES):
-            pixels, truth = render(scene, frame_index=k)
-            stack = acc.add(pixels)
-        detail = {"accumulated": stack.frames, "reset": stack.reset, **_truth_detail(truth, [(payload, z)])}
-        yield Frame(np.array(stack.frame), aware, ((payload, z),), detail)
+        yield FrameSpec("low-light-acc4", scene, aware, ((payload, z),), {}, ACCUMULATED_FRAMES)
 
 
-def frames_two_codes(n: int, seed: int) -> Iterator[Frame]:
+def frames_two_codes(n: int, seed: int) -> Iterator[FrameSpec]:
     rng = np.random.default_rng([seed, 3])
     cam = PRESETS["paper-sim"]
     half_sensor = 0.5 * cam.shape[1] * cam.pitch_mm
@@ -194,19 +194,19 @@ def frames_two_codes(n: int, seed: int) -> Iterator[Frame]:
             )
             codes.append((payload, z))
         scene = Scene(camera=cam, objects=tuple(objs), effects=tuple(NOISE), seed=seed * 1000 + 300 + i)
-        yield _frame(scene, cam, codes, near_mm=near, far_mm=far)
+        yield _frame("two-codes", scene, cam, codes, near_mm=near, far_mm=far)
 
 
-def frames_rotation(per_angle: int, seed: int) -> Iterator[Frame]:
+def frames_rotation(per_angle: int, seed: int) -> Iterator[FrameSpec]:
     rng = np.random.default_rng([seed, 4])
     for a, angle in enumerate(ROTATIONS_DEG):
         for j in range(per_angle):
             i = a * per_angle + j
             scene, payload, z = _one_code("D", i, rng, NOISE, seed * 1000 + 400 + i, rotation_deg=angle)
-            yield _frame(scene, PRESETS["paper-sim"], [(payload, z)], rotation_deg=angle)
+            yield _frame("rotation", scene, PRESETS["paper-sim"], [(payload, z)], rotation_deg=angle)
 
 
-def frames_tilt(tilt: float, n: int, seed: int) -> Iterator[Frame]:
+def frames_tilt(tilt: float, n: int, seed: int) -> Iterator[FrameSpec]:
     rng = np.random.default_rng([seed, 5, int(tilt)])
     for i in range(n):
         axis = float(rng.uniform(0.0, 180.0))
@@ -220,10 +220,17 @@ def frames_tilt(tilt: float, n: int, seed: int) -> Iterator[Frame]:
             tilt_deg=tilt,
             tilt_axis_deg=axis,
         )
-        yield _frame(scene, PRESETS["paper-sim"], [(payload, z)], tilt_deg=tilt, tilt_axis_deg=round(axis, 1))
+        yield _frame(
+            f"tilt-{tilt:.0f}",
+            scene,
+            PRESETS["paper-sim"],
+            [(payload, z)],
+            tilt_deg=tilt,
+            tilt_axis_deg=round(axis, 1),
+        )
 
 
-def frames_partial(outside: float, n: int, seed: int) -> Iterator[Frame]:
+def frames_partial(outside: float, n: int, seed: int) -> Iterator[FrameSpec]:
     rng = np.random.default_rng([seed, 6, int(100 * outside)])
     cam = PRESETS["paper-sim"]
     for i in range(n):
@@ -237,17 +244,24 @@ def frames_partial(outside: float, n: int, seed: int) -> Iterator[Frame]:
         sensor = (direction[0] * offset + direction[1] * along, direction[1] * offset + direction[0] * along)
         center = (-sensor[0] / cam.image_scale(z), -sensor[1] / cam.image_scale(z))
         scene = dataclasses.replace(scene, objects=(dataclasses.replace(obj, center_mm=center),))
-        yield _frame(scene, cam, [(payload, z)], outside_width_fraction=outside)
+        yield _frame(
+            f"partial-view-{100 * outside:.0f}", scene, cam, [(payload, z)], outside_width_fraction=outside
+        )
 
 
-def frames_motion(modules: float, n: int, seed: int) -> Iterator[Frame]:
+def frames_motion(modules: float, n: int, seed: int) -> Iterator[FrameSpec]:
     rng = np.random.default_rng([seed, 7, int(modules * 10)])
     for i in range(n):
         angle = float(rng.uniform(0.0, 360.0))
         blur = {"name": "motion_blur", "length_modules": modules, "angle_deg": angle}
         scene, payload, z = _one_code("G", i, rng, [blur, *NOISE], seed * 1000 + 700 + int(10 * modules) + i)
         yield _frame(
-            scene, PRESETS["paper-sim"], [(payload, z)], motion_modules=modules, angle_deg=round(angle, 1)
+            f"motion-{modules:g}",
+            scene,
+            PRESETS["paper-sim"],
+            [(payload, z)],
+            motion_modules=modules,
+            angle_deg=round(angle, 1),
         )
 
 
@@ -255,13 +269,13 @@ def frames_motion(modules: float, n: int, seed: int) -> Iterator[Frame]:
 class Kind:
     name: str
     group: str
-    frames: Callable[[bool, int], Iterator[Frame]]
+    frames: Callable[[bool, int], Iterator[FrameSpec]]
 
 
 def kinds() -> list[Kind]:
     def sized(
-        full: int, quick: int, fn: Callable[[int, int], Iterator[Frame]]
-    ) -> Callable[[bool, int], Iterator[Frame]]:
+        full: int, quick: int, fn: Callable[[int, int], Iterator[FrameSpec]]
+    ) -> Callable[[bool, int], Iterator[FrameSpec]]:
         return lambda q, seed: fn(quick if q else full, seed)
 
     out = [
@@ -302,34 +316,42 @@ def code_distance(result: ScanResult, text: str) -> tuple[float, str]:
     return float(result.distance_mm), "frame"
 
 
-def run_kind(kind: Kind, quick: bool, seed: int) -> dict[str, Any]:
-    rows: list[dict[str, Any]] = []
-    for frame in kind.frames(quick, seed):
-        result = scan(frame.pixels, frame.camera, ScanOptions(keep_images=False))
-        texts = [c.text for c in result.codes]
-        truth = {p for p, _ in frame.codes}
-        codes = []
-        for payload, z in frame.codes:
-            found, source = code_distance(result, payload)
-            codes.append(
-                {
-                    "truth_mm": z,
-                    "decoded": payload in texts,
-                    "found_mm": found,
-                    "distance_from": source,
-                    "error_pct": 100.0 * abs(found - z) / z,
-                }
-            )
-        rows.append(
+def hard_frame(spec: FrameSpec) -> dict[str, Any]:
+    """Render one frame (the accumulator's mean where the spec asks for it), scan it and score
+    each of its codes; module level, so that it runs on the engine's workers."""
+    acc = FrameAccumulator(spec.accumulate)
+    for k in range(spec.accumulate):
+        pixels, truth = render(spec.scene, frame_index=k)
+        stack = acc.add(pixels)
+    detail = dict(spec.detail, **_truth_detail(truth, list(spec.codes)))
+    if spec.accumulate > 1:
+        detail.update(accumulated=stack.frames, reset=stack.reset)
+    result = scan(np.asarray(stack.frame), spec.camera, ScanOptions(keep_images=False))
+    texts = [c.text for c in result.codes]
+    truth_texts = {p for p, _ in spec.codes}
+    codes = []
+    for payload, z in spec.codes:
+        found, source = code_distance(result, payload)
+        codes.append(
             {
-                **frame.detail,
-                "codes": codes,
-                "wrong_codes": sum(t not in truth for t in texts),
-                "frame_distance_mm": result.distance_mm,
-                "distance_source": result.distance_source,
-                "scan_ms": result.timings_ms["total"],
+                "truth_mm": z,
+                "decoded": payload in texts,
+                "found_mm": found,
+                "distance_from": source,
+                "error_pct": 100.0 * abs(found - z) / z,
             }
         )
+    return {
+        **detail,
+        "codes": codes,
+        "wrong_codes": sum(t not in truth_texts for t in texts),
+        "frame_distance_mm": result.distance_mm,
+        "distance_source": result.distance_source,
+        "scan_ms": result.timings_ms["total"],
+    }
+
+
+def summarise(kind: Kind, rows: list[dict[str, Any]]) -> dict[str, Any]:
     per_code = [c for r in rows for c in r["codes"]]
     ideal = [ok for r in rows for ok in r["ideal_decoded"]]
     errors = [c["error_pct"] for c in per_code]
@@ -350,17 +372,52 @@ def run_kind(kind: Kind, quick: bool, seed: int) -> dict[str, Any]:
     }
 
 
-def run(quick: bool, seed: int, only: tuple[str, ...] = ()) -> dict[str, Any]:
+Mapper = Callable[[Callable[[FrameSpec], dict[str, Any]], list[FrameSpec]], list[dict[str, Any]]]
+
+
+def _serial(fn: Callable[[FrameSpec], dict[str, Any]], items: list[FrameSpec]) -> list[dict[str, Any]]:
+    return [fn(item) for item in items]
+
+
+def run_kind(kind: Kind, quick: bool, seed: int, mapper: Mapper = _serial) -> dict[str, Any]:
+    return summarise(kind, mapper(hard_frame, list(kind.frames(quick, seed))))
+
+
+def chosen(only: tuple[str, ...] = ()) -> list[Kind]:
+    return [k for k in kinds() if not only or k.name in only or k.group in only]
+
+
+def run_kinds(quick: bool, seed: int, only: tuple[str, ...] = (), mapper: Mapper = _serial) -> dict[str, Any]:
+    """Every chosen kind's frames in one map (so the engine keeps its workers busy), then a
+    summary per kind."""
+    selected = chosen(only)
+    specs = [spec for kind in selected for spec in kind.frames(quick, seed)]
+    rows = mapper(hard_frame, specs)
     results: dict[str, Any] = {"kinds": {}}
-    with threadpool_limits(limits=1, user_api="blas"):
-        for kind in kinds():
-            if only and kind.name not in only and kind.group not in only:
-                continue
-            t = time.perf_counter()
-            results["kinds"][kind.name] = run_kind(kind, quick, seed)
-            results["kinds"][kind.name]["seconds"] = time.perf_counter() - t
-            print(f"{kind.name}: {time.perf_counter() - t:.0f} s", flush=True)
+    for kind in selected:
+        mine = [r for spec, r in zip(specs, rows, strict=True) if spec.kind == kind.name]
+        results["kinds"][kind.name] = summarise(kind, mine)
     return results
+
+
+@dataclasses.dataclass(frozen=True)
+class HardSize:
+    """``quick``: a few frames per kind; the full size is 32 frames for the issue's rows."""
+
+    quick: bool
+
+    @property
+    def frames(self) -> int:
+        return sum(1 for kind in kinds() for _ in kind.frames(self.quick, 0))
+
+
+def run(ctx: Context, size: HardSize) -> dict[str, Any]:
+    """The protocol ``hard`` of ``fzascan bench``: every kind's frames on the engine."""
+    return run_kinds(size.quick, ctx.seed, mapper=lambda fn, items: ctx.map(fn, items))
+
+
+def report(section: dict[str, Any]) -> list[str]:
+    return ["## Hard scenes (bench.hard)", "", *report_lines(section)]
 
 
 def report_lines(results: dict[str, Any]) -> list[str]:
@@ -392,13 +449,26 @@ def main(argv: list[str] | None = None) -> int:
         if name not in known:
             parser.error(f"unknown kind {name!r}; known: {', '.join(sorted(known))}")
     t = time.perf_counter()
-    results = run(args.quick, args.seed, tuple(args.kind or ()))
+    with threadpool_limits(limits=1, user_api="blas"):
+        results = run_kinds(args.quick, args.seed, tuple(args.kind or ()))
     results.update(machine=machine(), seed=args.seed, quick=args.quick, seconds=time.perf_counter() - t)
-    print("\n".join(["", "## Hard scenes (bench.hard)", "", *report_lines(results)]))
+    print("\n".join(["", *report(results)]))
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "results.json").write_text(json.dumps(results, indent=1, default=float))
     print(f"\nwrote {args.out / 'results.json'} ({results['seconds']:.0f} s)")
     return 0
+
+
+PROTOCOLS = (
+    Protocol(
+        "hard",
+        "issue 16's hard scenes: mismatched mask, low light, two codes, rotation, tilt, partial view, motion",
+        run,
+        report,
+        quick=HardSize(quick=True),
+        full=HardSize(quick=False),
+    ),
+)
 
 
 if __name__ == "__main__":

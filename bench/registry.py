@@ -25,7 +25,7 @@ if TYPE_CHECKING:
     from bench.engine import Engine, Progress
 
 #: Modules whose ``PROTOCOLS`` tuples make the registry, in the order a run takes them.
-MODULES: tuple[str, ...] = ("bench.core", "bench.suite", "bench.realistic", "bench.live")
+MODULES: tuple[str, ...] = ("bench.core", "bench.suite", "bench.realistic", "bench.hard", "bench.live")
 
 T = TypeVar("T")
 R = TypeVar("R")

@@ -2,22 +2,26 @@
 own truth (its figures are not asserted: it is no timed test)."""
 
 import dataclasses
+import io
 import itertools
 import json
 
-import numpy as np
 import pytest
 
 from bench import hard
+from bench.engine import Engine
+from bench.registry import Context, protocols
 from pipeline.decode import Code
+from pipeline.scan import ScanOptions, scan
+from pipeline.sim import render
+from pipeline.sim.render import in_view_fraction
 
 
 def test_two_code_frames_hold_two_codes_at_distances_a_quarter_apart():
-    frames = list(hard.frames_two_codes(3, seed=99))
-    for frame in frames:
-        (_, near), (_, far) = frame.codes
+    for spec in hard.frames_two_codes(3, seed=99):
+        (_, near), (_, far) = spec.codes
         assert 160 <= near < far <= 340 and far >= 1.25 * near
-        assert frame.detail["in_view_fraction"] == [1.0, 1.0]  # both wholly in view
+        assert [in_view_fraction(o, spec.camera) for o in spec.scene.objects] == [1.0, 1.0]
 
 
 def test_each_code_is_scored_against_its_own_distance():
@@ -25,7 +29,9 @@ def test_each_code_is_scored_against_its_own_distance():
     out = hard.run_kind(kind, quick=True, seed=99)
     json.dumps(out)
     assert out["frames"] == 1 and out["codes"] == 2
-    (a, b) = out["rows"][0]["codes"]
+    row = out["rows"][0]
+    assert row["in_view_fraction"] == [1.0, 1.0] and len(row["ideal_decoded"]) == 2
+    (a, b) = row["codes"]
     assert a["truth_mm"] != b["truth_mm"]
     for c in (a, b):
         assert c["error_pct"] == pytest.approx(100 * abs(c["found_mm"] - c["truth_mm"]) / c["truth_mm"])
@@ -38,11 +44,9 @@ def test_a_codes_own_distance_is_used_where_the_scan_gives_one():
     class CodeWithDistance(Code):
         distance_mm: float | None = None
 
-    frame = next(hard.frames_rotation(1, seed=99))
-    from pipeline.scan import ScanOptions, scan
-
-    result = scan(frame.pixels, frame.camera, ScanOptions(keep_images=False))
-    text = frame.codes[0][0]
+    spec = next(hard.frames_rotation(1, seed=99))
+    result = scan(render(spec.scene)[0], spec.camera, ScanOptions(keep_images=False))
+    text = spec.codes[0][0]
     assert hard.code_distance(result, "NOT-IN-FRAME") == (result.distance_mm, "frame")
     result.codes = [CodeWithDistance(text, "zbar", distance_mm=123.0)]
     assert hard.code_distance(result, text) == (123.0, "code")
@@ -50,14 +54,33 @@ def test_a_codes_own_distance_is_used_where_the_scan_gives_one():
 
 def test_scene_kinds_name_their_effects():
     assert 0.0 in hard.ROTATIONS_DEG and max(hard.ROTATIONS_DEG) > 180
-    rot = [f.detail["rotation_deg"] for f in itertools.islice(hard.frames_rotation(1, seed=99), 2)]
-    assert rot == list(hard.ROTATIONS_DEG[:2])
+    rot = [s.scene.objects[0].rotation_deg for s in itertools.islice(hard.frames_rotation(1, seed=99), 3)]
+    assert rot == list(hard.ROTATIONS_DEG[:3])
+    tilt = next(hard.frames_tilt(30.0, 1, seed=99)).scene.objects[0]
+    assert tilt.tilt_deg == 30.0 and 200 <= tilt.distance_mm <= 350
     part = next(hard.frames_partial(0.25, 1, seed=99))
-    assert part.detail["in_view_fraction"][0] == pytest.approx(0.75, abs=1e-6)
+    assert in_view_fraction(part.scene.objects[0], part.camera) == pytest.approx(0.75, abs=1e-6)
+    blur = next(hard.frames_motion(2.0, 1, seed=99)).scene.effects[0]
+    assert blur["name"] == "motion_blur" and blur["length_modules"] == 2.0
     acc = next(hard.frames_low_light_accumulated(1, seed=99))
-    assert acc.detail["accumulated"] == hard.ACCUMULATED_FRAMES and acc.detail["reset"] is None
     single = next(hard.frames_low_light(1, seed=99))
-    assert acc.codes == single.codes and not np.array_equal(acc.pixels, single.pixels)
+    assert acc.scene == single.scene and acc.accumulate == hard.ACCUMULATED_FRAMES and single.accumulate == 1
+    row = hard.hard_frame(acc)
+    assert row["accumulated"] == hard.ACCUMULATED_FRAMES and row["reset"] is None  # a still scene
+
+
+def test_the_protocol_is_registered_and_runs_on_the_engine(tmp_path, monkeypatch):
+    p = protocols()["hard"]
+    assert p.engine and p.quick.frames < p.full.frames
+    tiny = [hard.Kind("motion-2", "motion", lambda quick, seed: hard.frames_motion(2.0, 2, seed))]
+    monkeypatch.setattr(hard, "kinds", lambda: tiny)
+    ctx = Context("hard", 7, True, tmp_path, Engine(serial=True), io.StringIO())
+    section = p.run(ctx, p.quick)
+    assert section["kinds"]["motion-2"]["frames"] == 2
+    lines = p.report(section)
+    assert lines[0].startswith("## Hard scenes") and any(
+        line.startswith("| motion-2 | 2 | 2 |") for line in lines
+    )
 
 
 def test_main_prints_the_table_and_writes_json(tmp_path, monkeypatch, capsys):
@@ -66,11 +89,8 @@ def test_main_prints_the_table_and_writes_json(tmp_path, monkeypatch, capsys):
     assert hard.main(["--quick", "--out", str(tmp_path)]) == 0
     results = json.loads((tmp_path / "results.json").read_text())
     assert set(results["kinds"]) == {"motion-2"} and results["seed"] == 1601
+    assert results["kinds"]["motion-2"]["ideal_image_pct"] in (0.0, 100.0)
     out = capsys.readouterr().out
-    assert (
-        "| motion-2 | 1 | 1 |" in out
-        and results["kinds"]["motion-2"]["ideal_image_pct"] in (0.0, 100.0)
-        and hard.TARGETS["motion"] in out
-    )
+    assert "| motion-2 | 1 | 1 |" in out and hard.TARGETS["motion"] in out
     with pytest.raises(SystemExit):
         hard.main(["--kind", "fog"])
