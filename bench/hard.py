@@ -26,8 +26,8 @@ motion-1/1.5/2    codes moving 1, 1.5 or 2 modules during the exposure, in a ran
 Rows from ``rotation`` on are the paper's conditions (Gabor plate, 25 dB, 12-bit, 200 mm
 codes, QR v1-6, 150-350 mm) plus that one effect, so the row shows what the effect costs.
 
-A code's distance is its own ``distance_mm`` where the scan gives codes one, otherwise the
-frame's; a code that is not decoded is scored with the frame's distance too (what a client
+A code's distance is its own where the scan measured the frame per code
+(``ScanResult.code_depths``), otherwise the frame's; a code that is not decoded is scored with the frame's distance too (what a client
 is told), so the distance error is per code over every code of the row. Wrong codes (a text
 that is not in the frame) are counted. Time per frame is the scan's ``timings_ms.total``. The last
 column decodes each frame's ideal pinhole image (the render's noise-free truth, with the
@@ -307,8 +307,12 @@ def kinds() -> list[Kind]:
 
 
 def code_distance(result: ScanResult, text: str) -> tuple[float, str]:
-    """The distance the scan gives the code ``text``: its own where codes carry one, else the
-    frame's; and which it was."""
+    """The distance the scan gives the code ``text``: its own where the frame was measured per
+    code (``result.code_depths``, or a ``distance_mm`` on the code itself), else the frame's;
+    and which it was."""
+    depths = getattr(result, "code_depths", None) or {}
+    if text in depths and math.isfinite(depths[text].distance_mm):
+        return float(depths[text].distance_mm), "code"
     for code in result.codes:
         own = getattr(code, "distance_mm", None)
         if code.text == text and own is not None and math.isfinite(own):

@@ -5,6 +5,7 @@ import dataclasses
 import io
 import itertools
 import json
+import types
 
 import pytest
 
@@ -50,6 +51,10 @@ def test_a_codes_own_distance_is_used_where_the_scan_gives_one():
     assert hard.code_distance(result, "NOT-IN-FRAME") == (result.distance_mm, "frame")
     result.codes = [CodeWithDistance(text, "zbar", distance_mm=123.0)]
     assert hard.code_distance(result, text) == (123.0, "code")
+    # the per-code path's record: code_depths by text
+    depth = types.SimpleNamespace(distance_mm=321.0)
+    result.code_depths = {text: depth}
+    assert hard.code_distance(result, text) == (321.0, "code")
 
 
 def test_scene_kinds_name_their_effects():
