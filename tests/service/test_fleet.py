@@ -9,6 +9,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import secrets
 import shutil
 import signal
 import socket
@@ -403,6 +404,49 @@ def test_credentials_are_used_and_kept_out_of_logs_and_health(tmp_path, caplog):
     logged = caplog.text
     assert secret not in logged and secret not in wrong_health and secret not in right_health
     assert "127.0.0.1" in logged  # the logs still say where it publishes
+
+
+def test_an_nkey_user_is_admitted_by_its_seed_file_and_another_key_is_refused(tmp_path, caplog):
+    """NKey authentication against a real broker: the seed file signs the server's nonce; a
+    seed the broker does not know is refused, and neither seed reaches logs or health."""
+    if NATS_SERVER is None:
+        pytest.skip("nats-server is not installed")
+    import nkeys
+
+    def user_seed(name: str) -> tuple[Path, str]:
+        seed = nkeys.encode_seed(secrets.token_bytes(32), nkeys.PREFIX_BYTE_USER)
+        path = tmp_path / f"{name}.nk"
+        path.write_bytes(seed + b"\n")
+        return path, nkeys.from_seed(bytearray(seed)).public_key.decode()
+
+    known, public = user_seed("kiosk")
+    stranger, _ = user_seed("stranger")
+    conf = tmp_path / "nkey.conf"
+    conf.write_text(f"authorization {{ users = [ {{ nkey: {public} }} ] }}\n")
+    b = Broker(tmp_path / "store", "-c", str(conf)).start()
+    try:
+        journal = Journal(tmp_path / "j.sqlite3")
+        fill(journal, 3)
+        caplog.set_level(logging.DEBUG)
+        wrong = publisher(journal, b.url, nkey_seed_file=str(stranger))
+        wrong.start()
+        wait_for(lambda: "uthoriz" in (wrong.state.last_error or ""), timeout=20)
+        wrong_health = json.dumps(wrong.health())
+        wrong.stop()
+        assert wrong.state.published == 0
+
+        right = publisher(journal, b.url, nkey_seed_file=str(known))
+        right.start()
+        wait_for(lambda: right.lag()[0] == 0, timeout=15)
+        right_health = json.dumps(right.health())
+        right.stop()
+        stored = stream_messages(b.url, nkeys_seed=str(known))
+        assert [r["id"] for _, _, r in stored] == [1, 2, 3]
+    finally:
+        b.stop()
+    for seed_file in (known, stranger):
+        seed = seed_file.read_text().strip()
+        assert seed not in caplog.text and seed not in wrong_health and seed not in right_health
 
 
 def test_no_broker_at_all_costs_the_worker_nothing(tmp_path):
