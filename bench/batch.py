@@ -1,6 +1,6 @@
 """Batch re-scanning on Dask against the serial scan: frames per second, startup not counted.
 
-    .venv/bin/python -m bench.batch [--frames 24] [--workers 2] [--repeats 3] [--out DIR]
+    .venv/bin/python -m fzascan.bench.batch [--frames 24] [--workers 2] [--repeats 3] [--out DIR]
 
 Renders a recording of ``frames`` paper-sim frames (QR versions 1-6, 150-350 mm, 25 dB,
 12-bit, truth in the manifest), then alternates, ``repeats`` times:
@@ -28,12 +28,12 @@ import time
 from pathlib import Path
 from typing import Any
 
-from bench.common import machine, make_scene
-from drivers.frame_files import read_frame
-from drivers.recording import RecordingWriter, read_recording
-from pipeline.optics import PRESETS
-from pipeline.scan import ScanOptions, scan
-from pipeline.sim import render
+from fzascan.bench.common import machine, make_scene
+from fzascan.drivers.frame_files import read_frame
+from fzascan.drivers.recording import RecordingWriter, read_recording
+from fzascan.pipeline.optics import PRESETS
+from fzascan.pipeline.scan import ScanOptions, scan
+from fzascan.pipeline.sim import render
 
 
 def make_recording(root: Path, frames: int) -> Path:
@@ -61,7 +61,7 @@ def serial(recording: Path, options: ScanOptions) -> tuple[float, float, list[An
 
 
 def _warm(path: str) -> None:
-    from service.batch import FrameTask, scan_task
+    from fzascan.service.batch import FrameTask, scan_task
 
     scan_task(FrameTask(path, path, PRESETS["paper-sim"]), ScanOptions(keep_images=False))
 
@@ -72,7 +72,7 @@ def _cpu_s() -> float:
 
 def batch(recording: Path, options: ScanOptions, client: Any, tmp: Path) -> tuple[float, float, list[Any]]:
     """Wall seconds, CPU seconds summed over the worker processes, and what was found."""
-    from service.batch import expand_sources, run_batch
+    from fzascan.service.batch import expand_sources, run_batch
 
     tasks, errors = expand_sources([str(recording)], None, PRESETS["paper-sim"])
     assert not errors
@@ -93,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--out", type=Path, default=Path("bench-out/batch"))
     args = parser.parse_args(argv)
-    from service.batch import make_client
+    from fzascan.service.batch import make_client
 
     options = ScanOptions(keep_images=False)
     runs: list[dict[str, Any]] = []

@@ -1,7 +1,7 @@
 """Full-rate capture beside a running scan: Aravis's fake camera at the DFM 37UX178's full
 3072 x 2048, in each pixel format the fake offers, at 30 and 60 fps, feeding the live service.
 
-    .venv/bin/python -m bench.capture [--seconds 6] [--rates 30 60] [--formats Mono8 ...] [--out DIR]
+    .venv/bin/python -m fzascan.bench.capture [--seconds 6] [--rates 30 60] [--formats Mono8 ...] [--out DIR]
 
 For each format and rate it first reads the stream alone for a few seconds (what the fake
 camera and the driver deliver on this machine with nothing else running here), then starts
@@ -38,11 +38,11 @@ import httpx
 import numpy as np
 import uvicorn
 
-from bench.common import machine
-from drivers.aravis import AravisDriver, load_aravis
-from drivers.formats import packed_row_bytes, unpack
-from pipeline.optics import PRESETS
-from pipeline.scan import auto_binning, bin_frame, check_frame
+from fzascan.bench.common import machine
+from fzascan.drivers.aravis import AravisDriver, load_aravis
+from fzascan.drivers.formats import packed_row_bytes, unpack
+from fzascan.pipeline.optics import PRESETS
+from fzascan.pipeline.scan import auto_binning, bin_frame, check_frame
 
 WIDTH, HEIGHT = 3072, 2048
 
@@ -72,8 +72,8 @@ class Service:
     """The app on uvicorn in a thread of this process, on loopback."""
 
     def __init__(self, driver: AravisDriver, journal: Path) -> None:
-        from service.app import create_app
-        from service.settings import Settings
+        from fzascan.service.app import create_app
+        from fzascan.service.settings import Settings
 
         settings = Settings(driver="aravis", camera="dfm37ux178", journal_path=journal, web=False)
         self.port = free_port()

@@ -19,8 +19,8 @@ from typing import Any
 import numpy as np
 import scipy
 
-from pipeline.decode import DECODERS, zxing_available
-from pipeline.sim import Scene, qr_scene
+from fzascan.pipeline.decode import DECODERS, zxing_available
+from fzascan.pipeline.sim import Scene, qr_scene
 
 #: Gaussian noise at 25 dB against the fringe signal, then a 12-bit ADC: the standard frame.
 NOISE: list[dict[str, Any]] = [{"name": "gaussian_noise", "snr_db": 25}, {"name": "quantize", "bits": 12}]

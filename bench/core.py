@@ -1,6 +1,6 @@
 """The scanning core's acceptance figures: recognition, distance error, speed of the product scan.
 
-    fzascan bench [--quick] --protocol core --protocol dfm     (or python -m bench.core)
+    fzascan bench [--quick] --protocol core --protocol dfm     (or python -m fzascan.bench.core)
 
 Protocols (``bench.registry``):
 
@@ -28,13 +28,13 @@ from typing import Any
 
 import numpy as np
 
-from bench.common import ECC, VERSIONS, kinds_at, make_scene, percent
-from bench.registry import Context, Protocol
-from pipeline.autofocus import sweep
-from pipeline.backprop import BackPropagator
-from pipeline.optics import PRESETS
-from pipeline.scan import ScanOptions, scan
-from pipeline.sim import render
+from fzascan.bench.common import ECC, VERSIONS, kinds_at, make_scene, percent
+from fzascan.bench.registry import Context, Protocol
+from fzascan.pipeline.autofocus import sweep
+from fzascan.pipeline.backprop import BackPropagator
+from fzascan.pipeline.optics import PRESETS
+from fzascan.pipeline.scan import ScanOptions, scan
+from fzascan.pipeline.sim import render
 
 
 # -- core ------------------------------------------------------------------------------------
@@ -219,7 +219,7 @@ PROTOCOLS = (
 
 
 if __name__ == "__main__":
-    from bench.run import main
+    from fzascan.bench.run import main
 
     raise SystemExit(
         main(["--protocol", "core", "--protocol", "dfm", "--out", "bench-out/core", *sys.argv[1:]])

@@ -62,10 +62,10 @@ class Progress:
 
 def _warm_up() -> None:
     """One scan on a worker before its first task (numba's loops, FFT plans, decoders)."""
-    from bench.common import make_scene
-    from pipeline.optics import PRESETS
-    from pipeline.scan import ScanOptions, scan
-    from pipeline.sim import render
+    from fzascan.bench.common import make_scene
+    from fzascan.pipeline.optics import PRESETS
+    from fzascan.pipeline.scan import ScanOptions, scan
+    from fzascan.pipeline.sim import render
 
     _run_one(
         lambda: scan(
@@ -78,8 +78,8 @@ def _warm_up() -> None:
 
 def _run_one(fn: Callable[[], R]) -> R:
     """As ``service.batch.scan_task``: one FFT thread, single-threaded BLAS, in this worker."""
-    from pipeline.operators import set_thread_fft_workers
-    from pipeline.scan import single_threaded_blas
+    from fzascan.pipeline.operators import set_thread_fft_workers
+    from fzascan.pipeline.scan import single_threaded_blas
 
     single_threaded_blas()
     set_thread_fft_workers(1)  # one core per worker process: frames in parallel, not FFTs
@@ -124,7 +124,7 @@ class Engine:
 
     def _ensure_client(self) -> Any:
         if self._client is None:
-            from service.batch import make_client
+            from fzascan.service.batch import make_client
 
             t0 = time.perf_counter()
             self._client, self._cluster = make_client(self.workers, None)
@@ -151,7 +151,7 @@ class Engine:
     def _map_dask(self, fn: Callable[[T], R], items: Sequence[T], progress: Progress | None) -> list[R]:
         from distributed import as_completed
 
-        from service.batch import IN_FLIGHT_PER_WORKER
+        from fzascan.service.batch import IN_FLIGHT_PER_WORKER
 
         client = self._ensure_client()
         window = IN_FLIGHT_PER_WORKER * max(1, sum(client.nthreads().values()))

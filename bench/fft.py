@@ -1,7 +1,7 @@
 """FFT backends on this machine: scipy's pocketfft against Intel MKL (mkl_fft), per
 transform and per whole scan.
 
-    .venv/bin/python -m bench.fft [--out DIR] [--repeats N] [--frames N]
+    .venv/bin/python -m fzascan.bench.fft [--out DIR] [--repeats N] [--frames N]
 
 Every transform a scan makes goes through :mod:`pipeline.operators`, which takes MKL where
 mkl_fft is installed and pocketfft otherwise (``FZASCAN_FFT_BACKEND``). This measures, in one
@@ -23,11 +23,11 @@ from typing import Any
 
 import numpy as np
 
-from bench.common import machine, timed
-from pipeline import kernels, operators
-from pipeline.optics import PRESETS
-from pipeline.scan import ScanOptions, scan, single_threaded_blas
-from pipeline.sim import qr_scene, render
+from fzascan.bench.common import machine, timed
+from fzascan.pipeline import kernels, operators
+from fzascan.pipeline.optics import PRESETS
+from fzascan.pipeline.scan import ScanOptions, scan, single_threaded_blas
+from fzascan.pipeline.sim import qr_scene, render
 
 SIZES = {
     "paper-sim 512 x 512": (512, 512),

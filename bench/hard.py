@@ -1,7 +1,7 @@
 """Hard scenes (issue 16): recognition and per-code distance error where the paper's frames
 are easy.
 
-    .venv/bin/python -m bench.hard [--quick] [--out DIR] [--seed N] [--kind NAME ...]
+    .venv/bin/python -m fzascan.bench.hard [--quick] [--out DIR] [--seed N] [--kind NAME ...]
 
 One row per scene kind, on frames of this benchmark's own seeds (``--seed``, default 1601,
 used nowhere else), every frame through :func:`pipeline.scan.scan` with default options:
@@ -52,11 +52,11 @@ from typing import Any
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from pipeline.accumulate import FrameAccumulator
-from pipeline.decode import decode
-from pipeline.optics import PRESETS, CameraModel
-from pipeline.scan import ScanOptions, ScanResult, scan
-from pipeline.sim import Scene, SceneObject, render
+from fzascan.pipeline.accumulate import FrameAccumulator
+from fzascan.pipeline.decode import decode
+from fzascan.pipeline.optics import PRESETS, CameraModel
+from fzascan.pipeline.scan import ScanOptions, ScanResult, scan
+from fzascan.pipeline.sim import Scene, SceneObject, render
 
 from . import realistic
 from .common import NOISE, machine, percent

@@ -1,6 +1,6 @@
 """The retry ladder's own report: what each rung recovers and what it costs.
 
-    .venv/bin/python -m bench.ladder [--quick] [--out DIR] [--seed N] [--frames N]
+    .venv/bin/python -m fzascan.bench.ladder [--quick] [--out DIR] [--seed N] [--frames N]
 
 Scenes (issue 16's hard rows, on frames of this benchmark's own seeds: QR versions 1-6, ECC
 and distance 150-350 mm drawn per frame, 200 mm symbols):
@@ -36,11 +36,11 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.admm import reconstruct
-from pipeline.optics import PRESETS, CameraModel
-from pipeline.retry import DEFAULT_RUNGS, RetryOptions, climb
-from pipeline.scan import ScanOptions, focus_prepared, prepare, scan
-from pipeline.sim import Scene, SceneObject, qr_scene, render
+from fzascan.pipeline.admm import reconstruct
+from fzascan.pipeline.optics import PRESETS, CameraModel
+from fzascan.pipeline.retry import DEFAULT_RUNGS, RetryOptions, climb
+from fzascan.pipeline.scan import ScanOptions, focus_prepared, prepare, scan
+from fzascan.pipeline.sim import Scene, SceneObject, qr_scene, render
 
 from . import realistic
 from .common import machine, percent

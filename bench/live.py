@@ -1,6 +1,6 @@
 """Camera-rate live scanning as a user sees it (issue 13's live benchmark).
 
-    .venv/bin/python -m bench.live [--quick] [--out DIR] [--seed N] [--recording NAME ...]
+    .venv/bin/python -m fzascan.bench.live [--quick] [--out DIR] [--seed N] [--recording NAME ...]
     .venv/bin/fzascan bench --quick --protocol live
 
 Scripted recordings of the scene simulator are replayed in real time through the real
@@ -73,13 +73,13 @@ import numpy as np
 import numpy.typing as npt
 import websockets
 
-from bench.common import NOISE, machine
-from bench.registry import Context, Protocol
-from drivers.frame_files import read_frame, write_frame
-from drivers.recording import FORMAT, MANIFEST, read_recording
-from pipeline.optics import PRESETS
-from pipeline.scan import ScanOptions, scan
-from pipeline.sim import qr_scene, render, render_clean
+from fzascan.bench.common import NOISE, machine
+from fzascan.bench.registry import Context, Protocol
+from fzascan.drivers.frame_files import read_frame, write_frame
+from fzascan.drivers.recording import FORMAT, MANIFEST, read_recording
+from fzascan.pipeline.optics import PRESETS
+from fzascan.pipeline.scan import ScanOptions, scan
+from fzascan.pipeline.sim import qr_scene, render, render_clean
 
 ROOT = Path(__file__).resolve().parents[1]
 #: Seeds of this benchmark's own (offset by ``--seed``), apart from the tests' and the other
@@ -416,7 +416,7 @@ def replay(recording: Path, duration_s: float, work: Path) -> tuple[Capture, dic
     cmd = [
         sys.executable,
         "-m",
-        "service.cli",
+        "fzascan.service.cli",
         "serve",
         "--driver",
         "replay",
@@ -919,7 +919,9 @@ def report_lines(results: dict[str, Any]) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="bench.live", description="camera-rate live scanning, end to end")
+    parser = argparse.ArgumentParser(
+        prog="fzascan.bench.live", description="camera-rate live scanning, end to end"
+    )
     parser.add_argument("--quick", action="store_true", help="each recording once (about a minute)")
     parser.add_argument("--out", type=Path, default=Path("bench-out/live"))
     parser.add_argument("--seed", type=int, default=1)

@@ -1,6 +1,6 @@
 """Several codes at several depths in one frame: per-code recognition and distance error.
 
-    python -m bench.multicode [--frames N] [--seed N] [--camera NAME] [--out DIR]
+    python -m fzascan.bench.multicode [--frames N] [--seed N] [--camera NAME] [--out DIR]
 
 Scenes (:func:`two_code_scene`): two 120 mm QR symbols (quiet zone included; versions 1-3,
 ECC L/M/Q) side by side, 10-30 mm apart and up to 10 mm off the horizontal axis, at
@@ -28,10 +28,10 @@ from typing import Any
 
 import numpy as np
 
-from bench.common import machine, percent
-from pipeline.optics import PRESETS
-from pipeline.scan import ScanOptions, scan
-from pipeline.sim import Scene, SceneObject, render
+from fzascan.bench.common import machine, percent
+from fzascan.pipeline.optics import PRESETS
+from fzascan.pipeline.scan import ScanOptions, scan
+from fzascan.pipeline.sim import Scene, SceneObject, render
 
 NOISE: tuple[dict[str, Any], ...] = (
     {"name": "gaussian_noise", "snr_db": 25},
@@ -188,7 +188,9 @@ def report(results: dict[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m bench.multicode", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="python -m fzascan.bench.multicode", description=__doc__.split("\n")[0]
+    )
     parser.add_argument("--frames", type=int, default=40)
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--camera", choices=sorted(PRESETS), default="paper-sim")

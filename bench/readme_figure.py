@@ -1,7 +1,7 @@
 """Regenerate the README's picture: a frame, its back propagation, its ADMM reconstruction
 and the focus curve, for the bundled sample frame.
 
-    .venv/bin/python -m bench.readme_figure [--out docs/images/sample.png]
+    .venv/bin/python -m fzascan.bench.readme_figure [--out docs/images/sample.png]
 """
 
 from __future__ import annotations
@@ -14,10 +14,10 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
-from drivers.frame_files import read_frame
-from pipeline.decode import to_gray8
-from pipeline.optics import PRESETS
-from pipeline.scan import ScanOptions, scan
+from fzascan.drivers.frame_files import read_frame
+from fzascan.pipeline.decode import to_gray8
+from fzascan.pipeline.optics import PRESETS
+from fzascan.pipeline.scan import ScanOptions, scan
 
 SAMPLE = Path(__file__).resolve().parents[1] / "service" / "samples" / "paper-sim-qr.png"
 

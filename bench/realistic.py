@@ -1,7 +1,7 @@
 """Held-out realistic scenes: what the idealised model loses on real optics, and what
 modelling diffraction, noise and calibration buys back.
 
-    fzascan bench [--quick] --protocol realistic      (or python -m bench.realistic)
+    fzascan bench [--quick] --protocol realistic      (or python -m fzascan.bench.realistic)
 
 Scenes (issue 8's acceptance set): the ``paper-sim`` geometry with a binary mask, broadband
 light 440-700 nm, the code shown on a monitor (0.25 mm pixels, 80 % fill), ambient light at
@@ -34,12 +34,12 @@ from typing import Any
 
 import numpy as np
 
-from bench.common import percent
-from bench.registry import Context, Protocol
-from pipeline.calibrate import calibrate
-from pipeline.optics import PRESETS, CameraModel
-from pipeline.scan import ScanOptions, scan
-from pipeline.sim import qr_scene, render
+from fzascan.bench.common import percent
+from fzascan.bench.registry import Context, Protocol
+from fzascan.pipeline.calibrate import calibrate
+from fzascan.pipeline.optics import PRESETS, CameraModel
+from fzascan.pipeline.scan import ScanOptions, scan
+from fzascan.pipeline.sim import qr_scene, render
 
 BAND_NM = (440.0, 700.0)
 OPTICS: list[dict[str, Any]] = [
@@ -320,7 +320,7 @@ PROTOCOLS = (
 )
 
 if __name__ == "__main__":
-    from bench.run import main
+    from fzascan.bench.run import main
 
     raise SystemExit(
         main(["--protocol", "realistic", "--seed", "3", "--out", "bench-out/realistic", *sys.argv[1:]])

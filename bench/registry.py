@@ -22,10 +22,16 @@ from typing import TYPE_CHECKING, Any, TextIO, TypeVar
 from typing import Protocol as _Typing
 
 if TYPE_CHECKING:
-    from bench.engine import Engine, Progress
+    from fzascan.bench.engine import Engine, Progress
 
 #: Modules whose ``PROTOCOLS`` tuples make the registry, in the order a run takes them.
-MODULES: tuple[str, ...] = ("bench.core", "bench.suite", "bench.realistic", "bench.hard", "bench.live")
+MODULES: tuple[str, ...] = (
+    "fzascan.bench.core",
+    "fzascan.bench.suite",
+    "fzascan.bench.realistic",
+    "fzascan.bench.hard",
+    "fzascan.bench.live",
+)
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -58,7 +64,7 @@ class Context:
 
     def progress(self, total: int, unit: str = "step") -> Progress:
         """A progress display for work this process does itself (``update()`` once a unit)."""
-        from bench.engine import Progress
+        from fzascan.bench.engine import Progress
 
         return Progress(self.name, total, unit, self.progress_stream)
 

@@ -23,9 +23,9 @@ import time
 from pathlib import Path
 from typing import Any, TextIO
 
-from bench.common import machine
-from bench.engine import Engine
-from bench.registry import Context, Protocol, protocols
+from fzascan.bench.common import machine
+from fzascan.bench.engine import Engine
+from fzascan.bench.registry import Context, Protocol, protocols
 
 
 def report(results: dict[str, Any], registry: dict[str, Protocol] | None = None) -> str:

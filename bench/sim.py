@@ -1,6 +1,6 @@
 """Cost of the scene simulator, effect by effect.
 
-    .venv/bin/python -m bench.sim [--out DIR] [--repeats N]
+    .venv/bin/python -m fzascan.bench.sim [--out DIR] [--repeats N]
 
 Times one 512 x 512 ``paper-sim`` frame (QR version 3, 200 mm at 250 mm) with no effects,
 with each effect alone, and with all effects together; prints a table and writes
@@ -15,8 +15,8 @@ import json
 from pathlib import Path
 from typing import Any
 
-from bench.common import machine, timed
-from pipeline.sim import Scene, render
+from fzascan.bench.common import machine, timed
+from fzascan.pipeline.sim import Scene, render
 
 EACH: list[dict[str, Any]] = [
     {"name": "binary_mask"},

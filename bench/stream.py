@@ -1,6 +1,6 @@
 """The live service under hostile or careless clients (issue 14), and streaming fan-out.
 
-    .venv/bin/python -m bench.stream [--protocol fanout|bombs|flood|stalled|soak|hardening]
+    .venv/bin/python -m fzascan.bench.stream [--protocol fanout|bombs|flood|stalled|soak|hardening]
                                      [--clients 50] [--stalled 5] [--seconds 20] [--out DIR]
 
 ``fanout`` (the default) is described below. ``hardening`` runs ``bombs``, ``flood`` and
@@ -54,7 +54,7 @@ from typing import Any
 import httpx
 import websockets
 
-from bench.common import machine
+from fzascan.bench.common import machine
 
 ROOT = Path(__file__).resolve().parents[1]
 RECORDING = ROOT / "service" / "samples" / "recording"
@@ -137,7 +137,7 @@ def fanout(args: argparse.Namespace) -> int:
         cmd = [
             sys.executable,
             "-m",
-            "service.cli",
+            "fzascan.service.cli",
             "serve",
             "--source",
             str(RECORDING),
@@ -201,7 +201,7 @@ def serve(tmp: Path, **env_extra: str) -> Iterator[tuple[int, subprocess.Popen[b
     cmd = [
         sys.executable,
         "-m",
-        "service.cli",
+        "fzascan.service.cli",
         "serve",
         "--source",
         str(RECORDING),
@@ -476,7 +476,7 @@ def run_flood(tmp: Path, flooders: int, seconds: float) -> dict[str, Any]:
 
 # -- stalled clients -----------------------------------------------------------------------
 def run_stalled(tmp: Path, n: int = 3) -> dict[str, Any]:
-    from service.results import Journal
+    from fzascan.service.results import Journal
 
     journal = Journal(tmp / "journal.sqlite3")  # a 24 MB backlog: fills any socket buffer
     for i in range(400):

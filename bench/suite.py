@@ -33,17 +33,17 @@ from typing import Any
 
 import numpy as np
 
-from bench.common import NOISE, VERSIONS, decoders, elapsed_ms, kinds_at, make_scene, percent, timed
-from bench.registry import Context, Protocol
-from pipeline import metrics as M
-from pipeline.admm import ADMMParams, normalise_measurement, reconstruct
-from pipeline.autofocus import fast_search, sweep
-from pipeline.backprop import BackPropagator
-from pipeline.decode import decode
-from pipeline.operators import irfft2, rfft2
-from pipeline.optics import PRESETS
-from pipeline.scan import ScanOptions, scan
-from pipeline.sim import qr_scene, render
+from fzascan.bench.common import NOISE, VERSIONS, decoders, elapsed_ms, kinds_at, make_scene, percent, timed
+from fzascan.bench.registry import Context, Protocol
+from fzascan.pipeline import metrics as M
+from fzascan.pipeline.admm import ADMMParams, normalise_measurement, reconstruct
+from fzascan.pipeline.autofocus import fast_search, sweep
+from fzascan.pipeline.backprop import BackPropagator
+from fzascan.pipeline.decode import decode
+from fzascan.pipeline.operators import irfft2, rfft2
+from fzascan.pipeline.optics import PRESETS
+from fzascan.pipeline.scan import ScanOptions, scan
+from fzascan.pipeline.sim import qr_scene, render
 
 ITERATIONS = (5, 10, 20, 50)
 
@@ -542,8 +542,8 @@ class PeersSize:
 def run_peers(ctx: Context, size: PeersSize) -> dict[str, Any]:
     """PyHoloscope's focus search and LenslessPiCam's ADMM against ours, on the same frames
     (in this process: the peers run in subprocesses of their own and are timed there)."""
-    from bench import peers
-    from pipeline.optics import zone_pattern
+    from fzascan.bench import peers
+    from fzascan.pipeline.optics import zone_pattern
 
     cam = PRESETS["paper-sim"]
     seed = ctx.seed

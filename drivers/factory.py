@@ -15,7 +15,7 @@ import json
 from pathlib import Path
 from typing import Literal
 
-from pipeline.optics import PRESETS, CameraModel, get_camera
+from fzascan.pipeline.optics import PRESETS, CameraModel, get_camera
 
 from .base import Driver
 

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from pipeline.optics import CameraModel
+from fzascan.pipeline.optics import CameraModel
 
 from .base import CorruptFrame, Driver, DriverError, FrameTimeout
 from .frame_files import FrameFileError, read_frame, write_frame

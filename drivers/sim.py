@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from pipeline.sim import Scene, render
+from fzascan.pipeline.sim import Scene, render
 
 from .base import BaseDriver, Frame, FrameTimeout
 from .frame_files import FrameFileError, read_frame

@@ -49,7 +49,7 @@ def _load_backend(name: str) -> tuple[str, Any]:
 
 #: Which FFT runs every transform of a scan: the environment's ``FZASCAN_FFT_BACKEND``
 #: (default ``auto``: MKL where it is installed, being the faster at a scan's sizes on x86;
-#: ``python -m bench.fft`` measures both, and the README quotes it).
+#: ``python -m fzascan.bench.fft`` measures both, and the README quotes it).
 FFT_BACKEND, _fft = _load_backend(os.environ.get("FZASCAN_FFT_BACKEND", "auto"))
 
 

@@ -19,7 +19,7 @@ first that reads a code the decoders agree on, or when the budget is spent. Rung
                 distance.
 
 The default order (:data:`DEFAULT_RUNGS`: tau, neighbours, backprop, peaks, contrast) is by
-frames recovered per millisecond on the hard scenes (``python -m bench.ladder`` measures
+frames recovered per millisecond on the hard scenes (``python -m fzascan.bench.ladder`` measures
 each rung alone and the ladder as a whole).
 
 **Confirmation.** A code found on a rung's image is returned only when a second decoder

@@ -19,8 +19,8 @@ from typing import Any
 from fastapi import FastAPI, HTTPException, Request
 from fastapi.responses import JSONResponse
 
-from drivers.base import Driver
-from drivers.factory import make_driver, resolve_camera
+from fzascan.drivers.base import Driver
+from fzascan.drivers.factory import make_driver, resolve_camera
 
 from . import api
 from .context import Metrics, ServiceContext

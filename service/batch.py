@@ -35,9 +35,9 @@ from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any, TextIO
 
-from drivers.recording import MANIFEST, RecordingError, read_recording
-from pipeline.optics import CameraModel
-from pipeline.scan import ScanOptions
+from fzascan.drivers.recording import MANIFEST, RecordingError, read_recording
+from fzascan.pipeline.optics import CameraModel
+from fzascan.pipeline.scan import ScanOptions
 
 from . import progress as _progress
 
@@ -120,9 +120,9 @@ def expand_sources(
 
 def scan_task(task: FrameTask, options: ScanOptions) -> dict[str, Any]:
     """Runs on a Dask worker: ``fzascan scan --json``'s line for one frame, or its error line."""
-    from drivers.frame_files import FrameFileError, read_frame
-    from pipeline.operators import set_thread_fft_workers
-    from pipeline.scan import InvalidFrameError, scan
+    from fzascan.drivers.frame_files import FrameFileError, read_frame
+    from fzascan.pipeline.operators import set_thread_fft_workers
+    from fzascan.pipeline.scan import InvalidFrameError, scan
 
     from .cli import _result_json
 

@@ -35,18 +35,18 @@ from typing import Any
 import cv2
 from pydantic import ValidationError
 
-from drivers import aravis, v4l2
-from drivers.base import DriverError
-from drivers.factory import CameraError, DriverSpec, load_camera, make_driver
-from drivers.frame_files import FrameFileError, read_frame, write_frame
-from drivers.recording import RecordingError, record_driver, write_recording
-from drivers.sim import SceneError, load_scene, scene_frames
-from pipeline.admm import ADMMParams
-from pipeline.calibrate import calibrate
-from pipeline.decode import DECODERS, DEFAULT_ORDER, to_gray8
-from pipeline.optics import PRESETS, CameraModel
-from pipeline.scan import InvalidFrameError, ScanOptions, ScanResult, scan
-from pipeline.sim import render
+from fzascan.drivers import aravis, v4l2
+from fzascan.drivers.base import DriverError
+from fzascan.drivers.factory import CameraError, DriverSpec, load_camera, make_driver
+from fzascan.drivers.frame_files import FrameFileError, read_frame, write_frame
+from fzascan.drivers.recording import RecordingError, record_driver, write_recording
+from fzascan.drivers.sim import SceneError, load_scene, scene_frames
+from fzascan.pipeline.admm import ADMMParams
+from fzascan.pipeline.calibrate import calibrate
+from fzascan.pipeline.decode import DECODERS, DEFAULT_ORDER, to_gray8
+from fzascan.pipeline.optics import PRESETS, CameraModel
+from fzascan.pipeline.scan import InvalidFrameError, ScanOptions, ScanResult, scan
+from fzascan.pipeline.sim import render
 
 from . import doctor, logs
 from .progress import Progress
@@ -571,7 +571,7 @@ COMMANDS = {
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["bench"]:  # its own options, parsed by bench.run from the protocol registry
-        from bench.run import main as bench_main
+        from fzascan.bench.run import main as bench_main
 
         return bench_main(argv[1:])
     args = build_parser().parse_args(argv)

@@ -14,8 +14,8 @@ from typing import TYPE_CHECKING, Any
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
-from drivers.base import Driver
-from pipeline.optics import CameraModel
+from fzascan.drivers.base import Driver
+from fzascan.pipeline.optics import CameraModel
 
 from .health import HealthWatch
 from .results import Broadcaster, Journal

@@ -22,7 +22,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from drivers.usb import SUPERSPEED_MBPS, TIS_VENDOR, UsbDevice, find_devices, speed_name
+from fzascan.drivers.usb import SUPERSPEED_MBPS, TIS_VENDOR, UsbDevice, find_devices, speed_name
 
 RULE_NAME = "99-fzascan-camera.rules"
 RULE_DIRS = ("etc/udev/rules.d", "lib/udev/rules.d", "usr/lib/udev/rules.d")
@@ -85,7 +85,7 @@ def _import_aravis() -> str:
 
 def _aravis_formats(serial: str) -> list[str]:
     """The pixel formats of the USB3 Vision camera with this serial number."""
-    from drivers.aravis import AravisDriver
+    from fzascan.drivers.aravis import AravisDriver
 
     driver = AravisDriver(serial=serial, link_policy="off")
     driver.open()
@@ -96,7 +96,7 @@ def _aravis_formats(serial: str) -> list[str]:
 
 
 def _v4l2_formats(node: str) -> list[str]:
-    from drivers.v4l2 import describe_device
+    from fzascan.drivers.v4l2 import describe_device
 
     info = describe_device(node)
     if "error" in info:
@@ -105,7 +105,7 @@ def _v4l2_formats(node: str) -> list[str]:
 
 
 def _v4l2_controls(node: str) -> list[str]:
-    from drivers.v4l2 import describe_device
+    from fzascan.drivers.v4l2 import describe_device
 
     info = describe_device(node)
     if "error" in info:
@@ -126,7 +126,7 @@ def _default_numba_cache() -> Path:
     env = os.environ.get("NUMBA_CACHE_DIR")
     if env:
         return Path(env)
-    import pipeline
+    from fzascan import pipeline
 
     return Path(pipeline.__file__).parent / "__pycache__"  # numba's in-tree cache
 

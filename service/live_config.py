@@ -29,8 +29,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from pipeline.decode import check_decoders
-from pipeline.metrics import metric_names
+from fzascan.pipeline.decode import check_decoders
+from fzascan.pipeline.metrics import metric_names
 
 MAX_BODY_BYTES = 16 * 1024  # a configuration change is a few hundred bytes
 

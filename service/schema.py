@@ -11,7 +11,7 @@ the websocket, server-sent events and NATS send the journaled record unchanged.
 
 Every model refuses fields it does not declare, so a field added to the record without being
 declared here fails the tests. ``docs/result.schema.json`` is generated from these models
-(``python -m service.schema --write``) and a test fails when the two disagree.
+(``python -m fzascan.service.schema --write``) and a test fails when the two disagree.
 
 Fields added after the first release of the journal (the live scanning fields) have
 defaults, so records journaled before them still read back.
@@ -241,7 +241,7 @@ def _dump(schema: dict[str, Any]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m service.schema", description="the result record's JSON Schema"
+        prog="python -m fzascan.service.schema", description="the result record's JSON Schema"
     )
     parser.add_argument("--write", action="store_true", help=f"write it to {SCHEMA_PATH}")
     args = parser.parse_args(argv)

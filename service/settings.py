@@ -14,12 +14,12 @@ from typing import Annotated, Literal
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from drivers.factory import DriverSpec
-from pipeline.admm import ADMMParams
-from pipeline.decode import DEFAULT_ORDER, check_decoders
-from pipeline.live import LiveOptions
-from pipeline.metrics import metric_names
-from pipeline.scan import ScanOptions
+from fzascan.drivers.factory import DriverSpec
+from fzascan.pipeline.admm import ADMMParams
+from fzascan.pipeline.decode import DEFAULT_ORDER, check_decoders
+from fzascan.pipeline.live import LiveOptions
+from fzascan.pipeline.metrics import metric_names
+from fzascan.pipeline.scan import ScanOptions
 
 
 def is_loopback(host: str) -> bool:

@@ -33,9 +33,9 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from drivers.frame_files import png_pixels
-from pipeline.optics import CameraModel
-from pipeline.scan import InvalidFrameError, ScanOptions, scan
+from fzascan.drivers.frame_files import png_pixels
+from fzascan.pipeline.optics import CameraModel
+from fzascan.pipeline.scan import InvalidFrameError, ScanOptions, scan
 
 MAX_SIDE = 8192  # pixels per side; more than any sensor here
 
@@ -236,7 +236,7 @@ def _init_upload_process() -> None:
     what the kiosk is for; an upload flood must not starve it) and loads the compiled kernels."""
     import os
 
-    from pipeline import kernels
+    from fzascan.pipeline import kernels
 
     os.nice(UPLOAD_NICENESS)
     kernels.warm_up()

@@ -41,13 +41,28 @@ from typing import Any
 import numpy as np
 from pydantic import ValidationError
 
-from drivers.base import CorruptFrame, DeviceGone, Driver, DriverError, EndOfStream, Frame, FrameTimeout
-from pipeline import kernels
-from pipeline.accumulate import Accumulated, FrameAccumulator
-from pipeline.live import LiveOptions, LiveScan, Refined, Track, next_track, refined_track, scan_live
-from pipeline.operators import set_thread_fft_workers
-from pipeline.optics import CameraModel
-from pipeline.scan import InvalidFrameError, ScanOptions, ScanResult, auto_binning, bin_frame, check_frame
+from fzascan.drivers.base import (
+    CorruptFrame,
+    DeviceGone,
+    Driver,
+    DriverError,
+    EndOfStream,
+    Frame,
+    FrameTimeout,
+)
+from fzascan.pipeline import kernels
+from fzascan.pipeline.accumulate import Accumulated, FrameAccumulator
+from fzascan.pipeline.live import LiveOptions, LiveScan, Refined, Track, next_track, refined_track, scan_live
+from fzascan.pipeline.operators import set_thread_fft_workers
+from fzascan.pipeline.optics import CameraModel
+from fzascan.pipeline.scan import (
+    InvalidFrameError,
+    ScanOptions,
+    ScanResult,
+    auto_binning,
+    bin_frame,
+    check_frame,
+)
 
 from .results import Journal, JournalError, RepeatTracker, payload_hash
 from .schema import Result
@@ -252,7 +267,7 @@ class Worker:
     def _warm_up_frame(self) -> np.ndarray | None:
         """A simulated frame of the camera's size with one code, so the warm-up scan walks
         every stage (focus, decode, ADMM, the shadow fit) on the real array sizes."""
-        from pipeline.sim import qr_scene, render
+        from fzascan.pipeline.sim import qr_scene, render
 
         try:
             z = float(np.sqrt(np.prod(self.options.z_range_mm)))

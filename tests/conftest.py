@@ -7,7 +7,7 @@ import functools
 import numpy as np
 import pytest
 
-from pipeline.sim import qr_scene, render
+from fzascan.pipeline.sim import qr_scene, render
 
 NOISY = ({"name": "gaussian_noise", "snr_db": 25}, {"name": "quantize", "bits": 12})
 

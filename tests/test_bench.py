@@ -6,15 +6,27 @@ import json
 
 import pytest
 
-from bench.engine import Progress
-from bench.registry import MODULES, Protocol, protocols
-from bench.run import build_parser, report
-from bench.suite import _pareto
-from service.cli import main
+from fzascan.bench.engine import Progress
+from fzascan.bench.registry import MODULES, Protocol, protocols
+from fzascan.bench.run import build_parser, report
+from fzascan.bench.suite import _pareto
+from fzascan.service.cli import main
 
 #: every protocol ``fzascan bench`` had before the registry, and bench.core's (its speed is
 #: the stages protocol's, its decoders the paper protocol's)
-KNOWN = {"core", "dfm", "paper", "autofocus", "resolution", "effects", "stages", "peers", "realistic", "live", "hard"}
+KNOWN = {
+    "core",
+    "dfm",
+    "paper",
+    "autofocus",
+    "resolution",
+    "effects",
+    "stages",
+    "peers",
+    "realistic",
+    "live",
+    "hard",
+}
 
 
 def test_pareto_front():
@@ -96,7 +108,7 @@ def test_fzascan_bench_stages_writes_results_and_report(tmp_path, capsys):
 
 
 def test_realistic_quick_shows_every_version_and_full_keeps_its_frames():
-    from bench.realistic import PROTOCOLS, SETUPS, VERSIONS
+    from fzascan.bench.realistic import PROTOCOLS, SETUPS, VERSIONS
 
     p = PROTOCOLS[0]
     for setup in SETUPS:

@@ -9,12 +9,12 @@ from typing import Any
 
 import pytest
 
-from bench.common import make_scene
-from bench.core import core_frame
-from bench.engine import Engine, Progress
-from pipeline.optics import PRESETS
-from pipeline.scan import ScanOptions, scan
-from pipeline.sim import render
+from fzascan.bench.common import make_scene
+from fzascan.bench.core import core_frame
+from fzascan.bench.engine import Engine, Progress
+from fzascan.pipeline.optics import PRESETS
+from fzascan.pipeline.scan import ScanOptions, scan
+from fzascan.pipeline.sim import render
 
 pytest.importorskip("distributed")
 

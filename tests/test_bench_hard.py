@@ -9,13 +9,13 @@ import types
 
 import pytest
 
-from bench import hard
-from bench.engine import Engine
-from bench.registry import Context, protocols
-from pipeline.decode import Code
-from pipeline.scan import ScanOptions, scan
-from pipeline.sim import render
-from pipeline.sim.render import in_view_fraction
+from fzascan.bench import hard
+from fzascan.bench.engine import Engine
+from fzascan.bench.registry import Context, protocols
+from fzascan.pipeline.decode import Code
+from fzascan.pipeline.scan import ScanOptions, scan
+from fzascan.pipeline.sim import render
+from fzascan.pipeline.sim.render import in_view_fraction
 
 
 def test_two_code_frames_hold_two_codes_at_distances_a_quarter_apart():

@@ -9,10 +9,10 @@ import math
 
 import numpy as np
 
-from bench import live
-from bench.common import NOISE, machine
-from bench.run import report
-from pipeline.sim import qr_scene, render
+from fzascan.bench import live
+from fzascan.bench.common import NOISE, machine
+from fzascan.bench.run import report
+from fzascan.pipeline.sim import qr_scene, render
 
 TINY = live.RecordingSpec(
     "tiny",

@@ -10,7 +10,7 @@ from fastapi import APIRouter, HTTPException, Query
 from fastapi import Path as FastPath
 from fastapi.responses import Response
 
-from pipeline.decode import to_gray8
+from fzascan.pipeline.decode import to_gray8
 
 from ..schema import Result, ResultPage
 from .deps import MAX_ID, CtxDep, in_journal_pool

@@ -10,8 +10,8 @@ import subprocess
 import sys
 import time
 
-from drivers.aravis import AravisDriver, list_devices
-from drivers.base import DriverError
+from fzascan.drivers.aravis import AravisDriver, list_devices
+from fzascan.drivers.base import DriverError
 
 
 def simulator() -> subprocess.Popen:

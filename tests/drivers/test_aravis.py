@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from drivers.base import UnsupportedControl
+from fzascan.drivers.base import UnsupportedControl
 
 gi = pytest.importorskip("gi")
 try:
@@ -25,7 +25,7 @@ except (ValueError, ImportError):
 
 Aravis.disable_interface("GigEVision")  # before any other Aravis call in this process
 
-from drivers.aravis import AravisDriver, list_devices  # noqa: E402
+from fzascan.drivers.aravis import AravisDriver, list_devices  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -59,7 +59,7 @@ def test_fake_camera_refuses_bad_controls():
 
 
 def test_unknown_device_is_reported_not_raised_raw():
-    from drivers.base import DeviceGone
+    from fzascan.drivers.base import DeviceGone
 
     with pytest.raises(DeviceGone, match="cannot open"):
         AravisDriver("Fake_no_such_camera").open()
@@ -97,9 +97,9 @@ def test_gige_camera_vanishes_and_returns_inside_a_namespace():
 import itertools  # noqa: E402
 import time  # noqa: E402
 
-from drivers.aravis import MIN_BUFFERS, LinkTooSlow  # noqa: E402
-from drivers.base import DeviceGone  # noqa: E402
-from drivers.usb import link_speed_mbps  # noqa: E402
+from fzascan.drivers.aravis import MIN_BUFFERS, LinkTooSlow  # noqa: E402
+from fzascan.drivers.base import DeviceGone  # noqa: E402
+from fzascan.drivers.usb import link_speed_mbps  # noqa: E402
 
 
 def test_open_by_serial_number():
@@ -308,7 +308,7 @@ def test_trigger_modes_set_the_genicam_features():
 def test_the_service_reports_the_stream_counters(tmp_path):
     import httpx
 
-    from service.settings import Settings
+    from fzascan.service.settings import Settings
     from tests.service.conftest import live, wait_for
 
     driver = AravisDriver("Fake_1", roi=(0, 0, 256, 256), frame_rate=20.0)
@@ -334,7 +334,7 @@ def test_a_region_change_while_another_thread_reads():
     rebuilt under the driver's lock, so a read never meets a half-replaced stream."""
     import threading
 
-    from drivers.base import DriverError
+    from fzascan.drivers.base import DriverError
 
     shapes, crashes = [], []
     with AravisDriver("Fake_1", roi=(0, 0, 96, 64), frame_rate=100.0) as d:

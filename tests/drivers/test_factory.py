@@ -6,12 +6,18 @@ import json
 import numpy as np
 import pytest
 
-from drivers.factory import CameraError, DriverSpec, load_camera, make_driver, resolve_camera
-from drivers.frame_files import write_frame
-from drivers.recording import RecordingError, RecordingWriter, read_recording, record_driver, write_recording
-from drivers.replay import ReplayDriver
-from drivers.sim import SceneError, SimDriver, load_scene, scene_frames
-from pipeline.optics import PRESETS
+from fzascan.drivers.factory import CameraError, DriverSpec, load_camera, make_driver, resolve_camera
+from fzascan.drivers.frame_files import write_frame
+from fzascan.drivers.recording import (
+    RecordingError,
+    RecordingWriter,
+    read_recording,
+    record_driver,
+    write_recording,
+)
+from fzascan.drivers.replay import ReplayDriver
+from fzascan.drivers.sim import SceneError, SimDriver, load_scene, scene_frames
+from fzascan.pipeline.optics import PRESETS
 
 
 @pytest.fixture

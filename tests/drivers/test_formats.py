@@ -3,7 +3,13 @@
 import numpy as np
 import pytest
 
-from drivers.formats import PixelFormatError, bits_per_pixel, low_nibble_histogram, subtract_black, unpack
+from fzascan.drivers.formats import (
+    PixelFormatError,
+    bits_per_pixel,
+    low_nibble_histogram,
+    subtract_black,
+    unpack,
+)
 
 
 def test_mono8_with_row_padding():

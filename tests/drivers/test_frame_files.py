@@ -3,7 +3,7 @@ import pytest
 import tifffile
 from PIL import Image
 
-from drivers.frame_files import FrameFileError, read_frame, write_frame
+from fzascan.drivers.frame_files import FrameFileError, read_frame, write_frame
 
 
 def test_png16_round_trip(tmp_path):

@@ -3,8 +3,8 @@ import json
 import numpy as np
 import pytest
 
-from drivers.recording import RecordingError, RecordingWriter, read_recording
-from pipeline.optics import PRESETS
+from fzascan.drivers.recording import RecordingError, RecordingWriter, read_recording
+from fzascan.pipeline.optics import PRESETS
 
 
 def test_round_trip(tmp_path):

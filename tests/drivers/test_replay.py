@@ -3,10 +3,17 @@ import time
 import numpy as np
 import pytest
 
-from drivers.base import CorruptFrame, DeviceGone, Driver, DriverError, FrameTimeout, UnsupportedControl
-from drivers.recording import RecordingWriter
-from drivers.replay import EndOfRecording, ReplayDriver
-from pipeline.optics import PRESETS
+from fzascan.drivers.base import (
+    CorruptFrame,
+    DeviceGone,
+    Driver,
+    DriverError,
+    FrameTimeout,
+    UnsupportedControl,
+)
+from fzascan.drivers.recording import RecordingWriter
+from fzascan.drivers.replay import EndOfRecording, ReplayDriver
+from fzascan.pipeline.optics import PRESETS
 
 
 @pytest.fixture

@@ -2,8 +2,8 @@ import time
 
 import numpy as np
 
-from drivers.sim import SimDriver
-from pipeline.sim import Scene
+from fzascan.drivers.sim import SimDriver
+from fzascan.pipeline.sim import Scene
 
 
 def test_sim_driver_renders_a_stream_with_truth():

@@ -9,9 +9,9 @@ import cv2
 import numpy as np
 import pytest
 
-from drivers import v4l2
-from drivers.base import CorruptFrame, DeviceGone, FrameTimeout, UnsupportedControl
-from drivers.v4l2 import ControlMap, V4L2Device, V4L2Driver, describe_device, fourcc_code
+from fzascan.drivers import v4l2
+from fzascan.drivers.base import CorruptFrame, DeviceGone, FrameTimeout, UnsupportedControl
+from fzascan.drivers.v4l2 import ControlMap, V4L2Device, V4L2Driver, describe_device, fourcc_code
 
 
 def test_ioctl_numbers_and_struct_sizes_match_the_kernel_header():

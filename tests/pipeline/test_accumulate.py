@@ -3,11 +3,11 @@ import dataclasses
 import numpy as np
 import pytest
 
-from pipeline.accumulate import FrameAccumulator, motion_statistic
-from pipeline.noise import estimate_noise
-from pipeline.operators import rfft2
-from pipeline.optics import PRESETS
-from pipeline.sim import qr_scene, render
+from fzascan.pipeline.accumulate import FrameAccumulator, motion_statistic
+from fzascan.pipeline.noise import estimate_noise
+from fzascan.pipeline.operators import rfft2
+from fzascan.pipeline.optics import PRESETS
+from fzascan.pipeline.sim import qr_scene, render
 
 CAM = PRESETS["paper-sim"]
 

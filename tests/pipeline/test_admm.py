@@ -3,15 +3,21 @@ import dataclasses
 import numpy as np
 import pytest
 
-from pipeline import kernels
-from pipeline.admm import ADMMParams, TVDeconvolution, normalise_measurement, reconstruct, solve_tv_admm
-from pipeline.operators import (
+from fzascan.pipeline import kernels
+from fzascan.pipeline.admm import (
+    ADMMParams,
+    TVDeconvolution,
+    normalise_measurement,
+    reconstruct,
+    solve_tv_admm,
+)
+from fzascan.pipeline.operators import (
     CircularConvolution,
     forward_difference,
     forward_difference_adjoint,
     laplacian_symbol,
 )
-from pipeline.optics import PRESETS, CameraModel, fringe_gain, transfer_function
+from fzascan.pipeline.optics import PRESETS, CameraModel, fringe_gain, transfer_function
 from tests.conftest import qr_frame
 
 # pitch chosen so that r1'^2 / p^2 is close to N: the transfer function then covers the whole
@@ -176,8 +182,8 @@ def test_fused_difference_adjoint_equals_the_operator(rng):
 
 
 def test_normalising_a_spectrum_equals_normalising_the_frame():
-    from pipeline.admm import normalise_spectrum
-    from pipeline.backprop import BackPropagator
+    from fzascan.pipeline.admm import normalise_spectrum
+    from fzascan.pipeline.backprop import BackPropagator
 
     frame = qr_frame(230.0, 2)
     a, sa = normalise_measurement(frame)

@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from pipeline.autofocus import autofocus, fast_search, sweep, sweep_distances
-from pipeline.backprop import BackPropagator
-from pipeline.optics import PRESETS
+from fzascan.pipeline.autofocus import autofocus, fast_search, sweep, sweep_distances
+from fzascan.pipeline.backprop import BackPropagator
+from fzascan.pipeline.optics import PRESETS
 from tests.conftest import qr_frame
 
 CAM = PRESETS["paper-sim"]

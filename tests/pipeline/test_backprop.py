@@ -1,9 +1,15 @@
 import numpy as np
 import pytest
 
-from pipeline.backprop import BackPropagator
-from pipeline.operators import CircularConvolution
-from pipeline.optics import PRESETS, CameraModel, fringe_gain, fringe_transfer_function, transfer_function
+from fzascan.pipeline.backprop import BackPropagator
+from fzascan.pipeline.operators import CircularConvolution
+from fzascan.pipeline.optics import (
+    PRESETS,
+    CameraModel,
+    fringe_gain,
+    fringe_transfer_function,
+    transfer_function,
+)
 
 
 def test_backprop_is_the_scaled_adjoint_of_the_forward_model():

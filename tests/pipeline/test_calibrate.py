@@ -3,10 +3,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from pipeline.calibrate import FrameMeasurement, _frames_to_fit, calibrate
-from pipeline.optics import PRESETS
-from pipeline.scan import scan
-from pipeline.sim import qr_scene, render
+from fzascan.pipeline.calibrate import FrameMeasurement, _frames_to_fit, calibrate
+from fzascan.pipeline.optics import PRESETS
+from fzascan.pipeline.scan import scan
+from fzascan.pipeline.sim import qr_scene, render
 
 CAM = PRESETS["paper-sim"]
 EFFECTS = [

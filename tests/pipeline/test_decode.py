@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from pipeline import decode as D
-from pipeline.sim.qr import qr_modules
+from fzascan.pipeline import decode as D
+from fzascan.pipeline.sim.qr import qr_modules
 
 
 def _rendered(payload, module_px=4, invert=False):

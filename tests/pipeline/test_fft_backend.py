@@ -8,9 +8,9 @@ import threading
 import numpy as np
 import pytest
 
-from pipeline import operators
-from pipeline.optics import PRESETS
-from pipeline.scan import ScanOptions, scan
+from fzascan.pipeline import operators
+from fzascan.pipeline.optics import PRESETS
+from fzascan.pipeline.scan import ScanOptions, scan
 from tests.conftest import qr_frame
 
 mkl = pytest.importorskip("mkl_fft", reason="mkl_fft is installed on x86_64 only")

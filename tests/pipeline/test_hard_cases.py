@@ -42,16 +42,16 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from pipeline import metrics as M
-from pipeline.admm import ADMMParams, TVDeconvolution, reconstruct, solve_tv_admm
-from pipeline.autofocus import fast_search, sweep
-from pipeline.backprop import BackPropagator
-from pipeline.decode import decode
-from pipeline.operators import CircularConvolution, laplacian_symbol
-from pipeline.optics import PRESETS, CameraModel, fringe_gain, transfer_function
-from pipeline.scan import ScanOptions, scan
-from pipeline.sim import Scene, render
-from pipeline.sim.qr import qr_modules
+from fzascan.pipeline import metrics as M
+from fzascan.pipeline.admm import ADMMParams, TVDeconvolution, reconstruct, solve_tv_admm
+from fzascan.pipeline.autofocus import fast_search, sweep
+from fzascan.pipeline.backprop import BackPropagator
+from fzascan.pipeline.decode import decode
+from fzascan.pipeline.operators import CircularConvolution, laplacian_symbol
+from fzascan.pipeline.optics import PRESETS, CameraModel, fringe_gain, transfer_function
+from fzascan.pipeline.scan import ScanOptions, scan
+from fzascan.pipeline.sim import Scene, render
+from fzascan.pipeline.sim.qr import qr_modules
 from tests.conftest import qr_frame
 
 CAM = PRESETS["paper-sim"]

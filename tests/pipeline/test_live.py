@@ -7,11 +7,11 @@ import dataclasses
 import numpy as np
 import pytest
 
-from pipeline.accumulate import FrameAccumulator
-from pipeline.live import LiveOptions, LiveScan, Refined, Track, next_track, refined_track, scan_live
-from pipeline.optics import PRESETS
-from pipeline.refine import Refinement
-from pipeline.scan import ScanOptions, scan
+from fzascan.pipeline.accumulate import FrameAccumulator
+from fzascan.pipeline.live import LiveOptions, LiveScan, Refined, Track, next_track, refined_track, scan_live
+from fzascan.pipeline.optics import PRESETS
+from fzascan.pipeline.refine import Refinement
+from fzascan.pipeline.scan import ScanOptions, scan
 from tests.conftest import qr_frame
 
 CAM = PRESETS["paper-sim"]
@@ -144,8 +144,8 @@ def test_a_lost_code_drops_the_track_and_a_wrong_track_is_not_reported():
 
 def test_the_depth_check_sees_a_code_that_moved_in_depth():
     """The frame-difference motion test hardly sees depth; the three-plane check does."""
-    from pipeline.live import still_in_focus
-    from pipeline.scan import focus_prepared, prepare
+    from fzascan.pipeline.live import still_in_focus
+    from fzascan.pipeline.scan import focus_prepared, prepare
 
     here = prepare(qr_frame(250.0, 3, "M", "DEPTH", seed=90), CAM, OPTIONS)
     found = focus_prepared(here, OPTIONS, None).distance_mm

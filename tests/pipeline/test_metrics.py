@@ -3,7 +3,7 @@ import pytest
 import scipy.linalg
 import scipy.ndimage
 
-from pipeline import metrics as M
+from fzascan.pipeline import metrics as M
 
 
 @pytest.fixture

@@ -10,10 +10,10 @@ from typing import get_args
 import numpy as np
 import pytest
 
-from pipeline.autofocus import FocusResult
-from pipeline.backprop import BackPropagator
-from pipeline.decode import Code
-from pipeline.multicode import (
+from fzascan.pipeline.autofocus import FocusResult
+from fzascan.pipeline.backprop import BackPropagator
+from fzascan.pipeline.decode import Code
+from fzascan.pipeline.multicode import (
     CodeDistanceSource,
     CodeFocus,
     CodeFocusSource,
@@ -25,13 +25,13 @@ from pipeline.multicode import (
     measure_code_depths,
     unexplained_share,
 )
-from pipeline.optics import PRESETS
-from pipeline.refine import code_object, refine_distance
-from pipeline.scan import ScanOptions, focus_prepared, prepare, scan
-from pipeline.sim import Scene, SceneObject, render
-from service.schema import Code as CodeRecord
-from service.schema import CodeFocus as CodeFocusRecord
-from service.schema import ScanRecord
+from fzascan.pipeline.optics import PRESETS
+from fzascan.pipeline.refine import code_object, refine_distance
+from fzascan.pipeline.scan import ScanOptions, focus_prepared, prepare, scan
+from fzascan.pipeline.sim import Scene, SceneObject, render
+from fzascan.service.schema import Code as CodeRecord
+from fzascan.service.schema import CodeFocus as CodeFocusRecord
+from fzascan.service.schema import ScanRecord
 from tests.conftest import NOISY, qr_frame
 
 CAM = PRESETS["paper-sim"]

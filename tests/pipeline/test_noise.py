@@ -1,10 +1,10 @@
 import numpy as np
 import pytest
 
-from pipeline.noise import estimate_noise, fringe_limit
-from pipeline.operators import rfft2
-from pipeline.optics import PRESETS
-from pipeline.sim import qr_scene, render
+from fzascan.pipeline.noise import estimate_noise, fringe_limit
+from fzascan.pipeline.operators import rfft2
+from fzascan.pipeline.optics import PRESETS
+from fzascan.pipeline.sim import qr_scene, render
 
 CAM = PRESETS["paper-sim"]
 REALISTIC = [
@@ -51,7 +51,7 @@ def test_degenerate_frames_give_defined_estimates():
 
 
 def test_scan_reports_the_noise_level():
-    from pipeline.scan import ScanOptions, scan
+    from fzascan.pipeline.scan import ScanOptions, scan
 
     frame, _ = render(
         qr_scene("NOISE", 250.0, 3, "M", 200.0, "paper-sim", [{"name": "gaussian_noise", "snr_db": 15}], 4)

@@ -6,12 +6,12 @@ import dataclasses
 import numpy as np
 import pytest
 
-from pipeline.autofocus import NoisePlanes, NoiseTrend, PlaneScorer, fast_search, noise_excess
-from pipeline.backprop import BackPropagator
-from pipeline.noise import NoiseEstimate, estimate_noise, noise_frame
-from pipeline.optics import PRESETS
-from pipeline.scan import MIN_SIGNAL_SHARE, NOISE_CORRECTED_FOCUS_DB, ScanOptions, scan, signal_share
-from pipeline.sim import qr_scene, render
+from fzascan.pipeline.autofocus import NoisePlanes, NoiseTrend, PlaneScorer, fast_search, noise_excess
+from fzascan.pipeline.backprop import BackPropagator
+from fzascan.pipeline.noise import NoiseEstimate, estimate_noise, noise_frame
+from fzascan.pipeline.optics import PRESETS
+from fzascan.pipeline.scan import MIN_SIGNAL_SHARE, NOISE_CORRECTED_FOCUS_DB, ScanOptions, scan, signal_share
+from fzascan.pipeline.sim import qr_scene, render
 
 BAND = (440.0, 700.0)
 CAM = dataclasses.replace(PRESETS["paper-sim"], mask="binary", wavelength_band_nm=BAND)

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from pipeline.operators import (
+from fzascan.pipeline.operators import (
     CircularConvolution,
     FiniteDifference,
     difference_symbols,
@@ -10,7 +10,7 @@ from pipeline.operators import (
     half_spectrum_weights,
     laplacian_symbol,
 )
-from pipeline.optics import CameraModel, transfer_function
+from fzascan.pipeline.optics import CameraModel, transfer_function
 
 SHAPES = [(1, 1), (2, 2), (5, 7), (16, 16), (31, 64), (3, 128)]
 

@@ -4,8 +4,8 @@ import math
 import numpy as np
 import pytest
 
-from pipeline.operators import CircularConvolution
-from pipeline.optics import (
+from fzascan.pipeline.operators import CircularConvolution
+from fzascan.pipeline.optics import (
     PRESETS,
     CameraModel,
     chirp_spectrum_1d,
@@ -132,7 +132,7 @@ def test_wavelength_band_makes_the_transfer_function_diffraction_aware():
     band = get_camera({**base, "wavelength_band_nm": [440, 700], "wavelength_step_nm": 20})
     assert band.to_dict()["wavelength_band_nm"] == [440.0, 700.0]
     assert get_camera(band.to_dict()) == band
-    from pipeline.optics import diffraction_contrast
+    from fzascan.pipeline.optics import diffraction_contrast
 
     z = 250.0
     g_geo = transfer_function(geo, z, dtype=np.float64, include_dc=False)

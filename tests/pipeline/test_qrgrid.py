@@ -6,8 +6,8 @@ import pytest
 import scipy.ndimage
 import segno
 
-from pipeline.qrgrid import QUIET_ZONE, ModuleGrid, function_patterns, locate, symbol_size
-from pipeline.sim.qr import rasterize_cells
+from fzascan.pipeline.qrgrid import QUIET_ZONE, ModuleGrid, function_patterns, locate, symbol_size
+from fzascan.pipeline.sim.qr import rasterize_cells
 
 
 def symbol(version: int, payload: str = "FZA-GRID") -> np.ndarray:
@@ -77,7 +77,7 @@ def test_a_version_hint_gives_the_same_grid_and_a_wrong_one_falls_back(hint):
 
 
 def test_zxing_reports_the_version_the_fit_can_start_from():
-    from pipeline.decode import decode_zxing, zxing_available
+    from fzascan.pipeline.decode import decode_zxing, zxing_available
 
     if not zxing_available():
         pytest.skip("zxing-cpp not installed")
@@ -125,7 +125,7 @@ def test_locate_declines_what_is_not_a_symbol():
 
 
 def test_an_alignment_that_runs_off_by_more_than_a_module_is_not_used(monkeypatch):
-    import pipeline.qrgrid as qrgrid
+    import fzascan.pipeline.qrgrid as qrgrid
 
     image, corners, _ = drawn(3, 4.37, (21.3, 17.8), seed=3)
     honest = locate(image, corners + 0.5)

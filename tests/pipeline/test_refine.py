@@ -6,12 +6,12 @@ import math
 import numpy as np
 import pytest
 
-from bench.realistic import BAND_NM, effects
-from pipeline.decode import Code
-from pipeline.optics import PRESETS, CameraModel
-from pipeline.refine import MAX_SCALE_CHANGE, ShadowFit, _best_fit, code_object, refine_distance
-from pipeline.scan import ScanOptions, prepare, scan
-from pipeline.sim import qr_scene, render
+from fzascan.bench.realistic import BAND_NM, effects
+from fzascan.pipeline.decode import Code
+from fzascan.pipeline.optics import PRESETS, CameraModel
+from fzascan.pipeline.refine import MAX_SCALE_CHANGE, ShadowFit, _best_fit, code_object, refine_distance
+from fzascan.pipeline.scan import ScanOptions, prepare, scan
+from fzascan.pipeline.sim import qr_scene, render
 
 TRUE_D = dataclasses.replace(
     PRESETS["paper-sim"], mask="binary", wavelength_band_nm=BAND_NM, mask_distance_mm=2.55

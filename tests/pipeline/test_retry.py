@@ -9,14 +9,21 @@ import math
 import numpy as np
 import pytest
 
-from pipeline.autofocus import FocusResult
-from pipeline.live import LiveOptions, scan_live
-from pipeline.optics import PRESETS
-from pipeline.retry import DEFAULT_RUNGS, RUNGS, RetryOptions, local_contrast, other_peaks, read_confirmed
-from pipeline.scan import ScanOptions, scan
-from pipeline.sim import Scene, SceneObject, qr_scene, render
-from pipeline.sim.qr import qr_modules
-from service.schema import ScanRecord
+from fzascan.pipeline.autofocus import FocusResult
+from fzascan.pipeline.live import LiveOptions, scan_live
+from fzascan.pipeline.optics import PRESETS
+from fzascan.pipeline.retry import (
+    DEFAULT_RUNGS,
+    RUNGS,
+    RetryOptions,
+    local_contrast,
+    other_peaks,
+    read_confirmed,
+)
+from fzascan.pipeline.scan import ScanOptions, scan
+from fzascan.pipeline.sim import Scene, SceneObject, qr_scene, render
+from fzascan.pipeline.sim.qr import qr_modules
+from fzascan.service.schema import ScanRecord
 from tests.conftest import qr_frame
 
 CAM = PRESETS["paper-sim"]

@@ -3,9 +3,9 @@ import json
 import numpy as np
 import pytest
 
-from pipeline.admm import ADMMParams
-from pipeline.optics import PRESETS
-from pipeline.scan import InvalidFrameError, ScanOptions, auto_binning, bin_frame, fast_window, scan
+from fzascan.pipeline.admm import ADMMParams
+from fzascan.pipeline.optics import PRESETS
+from fzascan.pipeline.scan import InvalidFrameError, ScanOptions, auto_binning, bin_frame, fast_window, scan
 from tests.conftest import qr_frame
 
 CAM = PRESETS["paper-sim"]
@@ -39,10 +39,10 @@ def test_the_typed_result_is_the_declared_record():
     pipeline's fixed sets of strings are the schema's."""
     import typing
 
-    from pipeline.live import LiveOptions, scan_live
-    from pipeline.refine import Refinement
-    from pipeline.scan import DistanceSource, Quality, ScanPath
-    from service import schema
+    from fzascan.pipeline.live import LiveOptions, scan_live
+    from fzascan.pipeline.refine import Refinement
+    from fzascan.pipeline.scan import DistanceSource, Quality, ScanPath
+    from fzascan.service import schema
 
     result = scan(qr_frame(250.0, 2, "M", "typed"), CAM, ScanOptions(confirm=False))
     assert isinstance(result.quality, Quality)
@@ -137,7 +137,7 @@ def test_invalid_options():
 def test_diffraction_aware_camera_decodes_broadband_binary_mask_frames():
     import dataclasses
 
-    from pipeline.sim import qr_scene, render
+    from fzascan.pipeline.sim import qr_scene, render
 
     effects = [
         {"name": "binary_mask"},

@@ -2,9 +2,9 @@ import numpy as np
 import pytest
 import scipy.signal
 
-from pipeline.optics import PRESETS
-from pipeline.sim import Scene, qr_modules, render, render_clean
-from pipeline.sim.render import pinhole_image
+from fzascan.pipeline.optics import PRESETS
+from fzascan.pipeline.sim import Scene, qr_modules, render, render_clean
+from fzascan.pipeline.sim.render import pinhole_image
 
 
 def _scene(effects=(), **obj):
@@ -122,8 +122,8 @@ def test_clean_frame_matches_the_forward_operator_on_a_padded_grid():
     # Zero-padding to twice the sensor makes the circular forward operator a linear
     # convolution over the sensor; 2N stays below r1'^2/p^2, so the transfer function is
     # built from the sampled pattern on both sides.
-    from pipeline.operators import CircularConvolution
-    from pipeline.optics import transfer_function
+    from fzascan.pipeline.operators import CircularConvolution
+    from fzascan.pipeline.optics import transfer_function
 
     camera = {"pitch_mm": 0.01, "zone_radius_mm": 0.3, "mask_distance_mm": 2.5, "shape": [200, 200]}
     scene = Scene.from_dict(

@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from pipeline.optics import CameraModel
-from pipeline.sim import EFFECTS, Scene, SceneObject, render, render_clean
-from pipeline.sim.render import chirp_vector
+from fzascan.pipeline.optics import CameraModel
+from fzascan.pipeline.sim import EFFECTS, Scene, SceneObject, render, render_clean
+from fzascan.pipeline.sim.render import chirp_vector
 
 SMALL = {"pitch_mm": 0.01, "zone_radius_mm": 0.3, "mask_distance_mm": 2.5, "shape": [128, 128]}
 

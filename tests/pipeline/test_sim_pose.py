@@ -6,9 +6,9 @@ import math
 import numpy as np
 import pytest
 
-from pipeline.optics import CameraModel
-from pipeline.sim import Scene, SceneObject, render, render_clean
-from pipeline.sim.render import (
+from fzascan.pipeline.optics import CameraModel
+from fzascan.pipeline.sim import Scene, SceneObject, render, render_clean
+from fzascan.pipeline.sim.render import (
     STRIP_SCALE_TOLERANCE_PX,
     SUPERSAMPLE,
     in_view_fraction,

@@ -14,11 +14,11 @@ import httpx
 import pytest
 import uvicorn
 
-from drivers.recording import RecordingWriter
-from pipeline.optics import PRESETS
-from pipeline.sim import Scene, render
-from service.app import create_app, server_options
-from service.settings import Settings
+from fzascan.drivers.recording import RecordingWriter
+from fzascan.pipeline.optics import PRESETS
+from fzascan.pipeline.sim import Scene, render
+from fzascan.service.app import create_app, server_options
+from fzascan.service.settings import Settings
 
 PAYLOADS = [f"PAY-{i:02d}" for i in range(6)]
 

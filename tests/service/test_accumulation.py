@@ -4,12 +4,12 @@ import dataclasses
 
 import numpy as np
 
-from drivers.base import Frame
-from pipeline.optics import PRESETS
-from pipeline.scan import ScanOptions
-from pipeline.sim import qr_scene, render
-from service.results import Journal
-from service.worker import Worker
+from fzascan.drivers.base import Frame
+from fzascan.pipeline.optics import PRESETS
+from fzascan.pipeline.scan import ScanOptions
+from fzascan.pipeline.sim import qr_scene, render
+from fzascan.service.results import Journal
+from fzascan.service.worker import Worker
 
 EFFECTS = [{"name": "gaussian_noise", "snr_db": 10}, {"name": "quantize", "bits": 12}]
 

@@ -30,10 +30,10 @@ import numpy as np
 import pytest
 import websockets
 
-from drivers.frame_files import write_frame
-from drivers.recording import read_recording
-from drivers.replay import ReplayDriver
-from service.results import Journal, RepeatTracker, load_payload_key
+from fzascan.drivers.frame_files import write_frame
+from fzascan.drivers.recording import read_recording
+from fzascan.drivers.replay import ReplayDriver
+from fzascan.service.results import Journal, RepeatTracker, load_payload_key
 from tests.service.conftest import PAYLOADS, health, live, live_server, settings_for, wait_for
 from tests.service.test_kiosk import CHROMIUM, FLAGS
 
@@ -630,8 +630,8 @@ def test_out_of_range_or_malformed_config_is_refused_and_the_old_one_kept(config
 
 
 def test_live_config_model_covers_exactly_the_live_settings():
-    from service.live_config import LiveConfig
-    from service.settings import LIVE_SETTINGS
+    from fzascan.service.live_config import LiveConfig
+    from fzascan.service.settings import LIVE_SETTINGS
 
     assert set(LiveConfig.model_fields) == set(LIVE_SETTINGS)
 

@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drivers.frame_files import write_frame
-from service.batch import FrameTask, read_done, summarise
+from fzascan.drivers.frame_files import write_frame
+from fzascan.service.batch import FrameTask, read_done, summarise
 from tests.conftest import qr_frame
 from tests.service.conftest import PAYLOADS
 
@@ -28,7 +28,7 @@ TIMEOUT_S = 240
 
 def fzascan(*args: str, check: bool = False) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "service.cli", *args],
+        [sys.executable, "-m", "fzascan.service.cli", *args],
         capture_output=True,
         text=True,
         timeout=TIMEOUT_S,
@@ -189,7 +189,7 @@ def test_existing_scheduler_with_two_workers_equals_scan(inputs, tmp_path, dask_
 
 
 def test_summary_counts_recognition_and_distance_from_the_lines(tmp_path):
-    from pipeline.optics import PRESETS
+    from fzascan.pipeline.optics import PRESETS
 
     cam = PRESETS["paper-sim"]
     tasks = [
@@ -223,7 +223,7 @@ def test_progress_is_a_bar_on_a_terminal_and_plain_lines_when_piped():
     import struct
     import termios
 
-    from service.batch import Progress
+    from fzascan.service.batch import Progress
 
     piped = io.StringIO()
     p = Progress(20, piped)

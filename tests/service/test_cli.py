@@ -6,8 +6,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drivers.frame_files import write_frame
-from service.cli import main
+from fzascan.drivers.frame_files import write_frame
+from fzascan.service.cli import main
 from tests.conftest import qr_frame
 
 SAMPLE = Path(__file__).resolve().parents[2] / "service" / "samples" / "paper-sim-qr.png"
@@ -16,7 +16,7 @@ SAMPLE = Path(__file__).resolve().parents[2] / "service" / "samples" / "paper-si
 def test_sample_frame_decodes_through_the_console_script():
     # the README's main command, as a user runs it
     out = subprocess.run(
-        [sys.executable, "-m", "service.cli", "scan", str(SAMPLE), "--json"],
+        [sys.executable, "-m", "fzascan.service.cli", "scan", str(SAMPLE), "--json"],
         capture_output=True,
         text=True,
         check=True,
@@ -134,7 +134,7 @@ def test_usage_errors_exit_2():
 
 
 def test_record_sim_sweep_writes_a_recording_that_scans(tmp_path):
-    from drivers.recording import read_recording
+    from fzascan.drivers.recording import read_recording
 
     scene = tmp_path / "scene.json"
     scene.write_text(
@@ -180,7 +180,18 @@ def test_record_shows_progress_as_plain_lines_when_piped(tmp_path):
     )
     rec = str(tmp_path / "rec")
     out = subprocess.run(
-        [sys.executable, "-m", "service.cli", "record", "--scene", str(scene), "--frames", "3", "--out", rec],
+        [
+            sys.executable,
+            "-m",
+            "fzascan.service.cli",
+            "record",
+            "--scene",
+            str(scene),
+            "--frames",
+            "3",
+            "--out",
+            rec,
+        ],
         capture_output=True,  # stdout and stderr are pipes, not a terminal: no bar
         text=True,
         check=True,
@@ -225,8 +236,8 @@ def test_cli_on_every_hard_frame(tmp_path, capsys):
 
 def test_record_from_the_fake_aravis_camera_replays(tmp_path, capsys):
     pytest.importorskip("gi")
-    from drivers.recording import read_recording
-    from drivers.replay import ReplayDriver
+    from fzascan.drivers.recording import read_recording
+    from fzascan.drivers.replay import ReplayDriver
 
     out = tmp_path / "fake"
     rc = main(
@@ -291,7 +302,7 @@ def test_serve_refuses_invalid_settings_naming_them(tmp_path, capsys, monkeypatc
 
 
 def test_calibrate_writes_a_camera_that_scan_accepts(tmp_path, capsys):
-    from pipeline.sim import qr_scene, render
+    from fzascan.pipeline.sim import qr_scene, render
 
     effects = [{"name": "mask_misalignment", "distance_error": 0.02}, {"name": "quantize", "bits": 12}]
     specs = []

@@ -6,8 +6,8 @@ from __future__ import annotations
 import pytest
 from pydantic import ValidationError
 
-from drivers.factory import make_driver
-from service.settings import Settings, format_errors
+from fzascan.drivers.factory import make_driver
+from fzascan.service.settings import Settings, format_errors
 
 gi = pytest.importorskip("gi")
 try:

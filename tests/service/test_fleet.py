@@ -22,9 +22,16 @@ from pathlib import Path
 import httpx
 import pytest
 
-from service.fleet import CURSOR, FleetConfig, FleetPublisher, redact_url, results_subject, subject_token
-from service.results import Journal
-from service.settings import Settings
+from fzascan.service.fleet import (
+    CURSOR,
+    FleetConfig,
+    FleetPublisher,
+    redact_url,
+    results_subject,
+    subject_token,
+)
+from fzascan.service.results import Journal
+from fzascan.service.settings import Settings
 from tests.service.conftest import PAYLOADS, health, live, settings_for, wait_for
 
 nats = pytest.importorskip("nats")
@@ -236,7 +243,18 @@ def test_every_result_reaches_the_stream_once_in_order_and_a_restart_resumes(rec
 
     # an operator's first check: fzascan tail prints them as JSON lines, --after like the websocket
     out = subprocess.run(
-        [sys.executable, "-m", "service.cli", "tail", "--nats", broker.url, "--after", "9", "--count", "3"],
+        [
+            sys.executable,
+            "-m",
+            "fzascan.service.cli",
+            "tail",
+            "--nats",
+            broker.url,
+            "--after",
+            "9",
+            "--count",
+            "3",
+        ],
         capture_output=True,
         text=True,
         timeout=60,
@@ -526,7 +544,7 @@ def test_tail_without_a_broker_is_one_line_without_the_password():
         [
             sys.executable,
             "-m",
-            "service.cli",
+            "fzascan.service.cli",
             "tail",
             "--nats",
             f"nats://op:pw-SECRET@127.0.0.1:{free_port()}",

@@ -7,11 +7,11 @@ import time
 
 import numpy as np
 
-from drivers.base import DriverStats, Frame, FrameTimeout
-from pipeline.optics import PRESETS
-from pipeline.scan import ScanOptions
-from service.results import Journal
-from service.worker import Worker
+from fzascan.drivers.base import DriverStats, Frame, FrameTimeout
+from fzascan.pipeline.optics import PRESETS
+from fzascan.pipeline.scan import ScanOptions
+from fzascan.service.results import Journal
+from fzascan.service.worker import Worker
 from tests.conftest import qr_frame
 
 CAM = PRESETS["paper-sim"]
@@ -153,8 +153,8 @@ def test_a_frame_the_camera_binned_is_scanned_at_its_coarser_pitch(tmp_path):
     models the optics at that pitch (``Frame.sensor_binning``), or the distance is wrong."""
     import dataclasses
 
-    from pipeline.scan import bin_frame
-    from pipeline.sim import qr_scene, render
+    from fzascan.pipeline.scan import bin_frame
+    from fzascan.pipeline.sim import qr_scene, render
 
     fine = dataclasses.replace(CAM, pitch_mm=CAM.pitch_mm / 2, shape=(1024, 1024), name="paper-sim/2")
     scene = qr_scene("BINNED", 240.0, 3, "M", 200.0, fine, [{"name": "gaussian_noise", "snr_db": 25}], 4)

@@ -5,12 +5,12 @@ import time
 
 import numpy as np
 
-from drivers.base import Frame
-from drivers.replay import ReplayDriver
-from pipeline.optics import PRESETS
-from pipeline.scan import ScanOptions
-from service.results import Journal
-from service.worker import Mailbox, Worker
+from fzascan.drivers.base import Frame
+from fzascan.drivers.replay import ReplayDriver
+from fzascan.pipeline.optics import PRESETS
+from fzascan.pipeline.scan import ScanOptions
+from fzascan.service.results import Journal
+from fzascan.service.worker import Mailbox, Worker
 from tests.service.conftest import PAYLOADS, wait_for
 
 

@@ -4,7 +4,7 @@ import sqlite3
 
 import pytest
 
-from service.results import Broadcaster, Journal, JournalError, RepeatTracker, payload_hash
+from fzascan.service.results import Broadcaster, Journal, JournalError, RepeatTracker, payload_hash
 
 
 def test_journal_ids_are_monotonic_and_survive_reopening(tmp_path):

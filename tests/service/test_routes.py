@@ -13,10 +13,10 @@ from fastapi.routing import APIRoute, APIWebSocketRoute
 from pydantic import SecretStr
 from starlette.websockets import WebSocketDisconnect
 
-from service import api
-from service.app import create_app
-from service.live_config import ConfigUpdate
-from service.settings import LIVE_SETTINGS
+from fzascan.service import api
+from fzascan.service.app import create_app
+from fzascan.service.live_config import ConfigUpdate
+from fzascan.service.settings import LIVE_SETTINGS
 from tests.service.conftest import make_recording, settings_for, wait_for
 
 with warnings.catch_warnings():

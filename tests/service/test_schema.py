@@ -9,15 +9,15 @@ import httpx
 import pydantic
 import pytest
 
-from service.cli import main
-from service.schema import SCHEMA_PATH, BatchLine, Result, ScanLine, ScanRecord, _dump, result_schema
+from fzascan.service.cli import main
+from fzascan.service.schema import SCHEMA_PATH, BatchLine, Result, ScanLine, ScanRecord, _dump, result_schema
 from tests.service.conftest import PAYLOADS, health, live, settings_for, wait_for
 from tests.service.test_cli import SAMPLE
 from tests.service.test_service import collect
 
 
 def test_the_schema_file_in_docs_is_the_code_s():
-    """Regenerate with ``python -m service.schema --write`` after changing the record."""
+    """Regenerate with ``python -m fzascan.service.schema --write`` after changing the record."""
     assert SCHEMA_PATH.read_text() == _dump(result_schema())
 
 

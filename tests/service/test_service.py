@@ -16,9 +16,9 @@ import numpy as np
 import pytest
 import websockets
 
-from drivers.frame_files import write_frame
-from drivers.replay import ReplayDriver
-from service.settings import Settings
+from fzascan.drivers.frame_files import write_frame
+from fzascan.drivers.replay import ReplayDriver
+from fzascan.service.settings import Settings
 from tests.service.conftest import PAYLOADS, health, live, settings_for, wait_for
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -121,7 +121,7 @@ def test_config_is_validated_and_applied_live(recording, tmp_path):
 
 def test_post_scan_good_and_bad_uploads(recording, tmp_path):
     frame = tmp_path / "f.png"
-    from drivers.recording import read_recording
+    from fzascan.drivers.recording import read_recording
 
     write_frame(frame, read_recording(recording).read(2))
     with live(settings_for(recording, tmp_path, replay_fps=0, max_upload_bytes=1_000_000)) as server:
@@ -213,7 +213,7 @@ def test_killed_server_loses_no_journaled_result(recording, tmp_path):
         cmd = [
             sys.executable,
             "-m",
-            "service.cli",
+            "fzascan.service.cli",
             "serve",
             "--driver",
             "replay",

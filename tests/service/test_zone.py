@@ -7,14 +7,14 @@ import time
 import pytest
 from pydantic import ValidationError
 
-from drivers.base import Frame
-from pipeline.live import LiveScan
-from pipeline.optics import PRESETS
-from pipeline.scan import ScanOptions, scan
-from service.results import Journal, RepeatTracker
-from service.schema import Result
-from service.settings import Settings
-from service.worker import Captured, Worker, _Outcome
+from fzascan.drivers.base import Frame
+from fzascan.pipeline.live import LiveScan
+from fzascan.pipeline.optics import PRESETS
+from fzascan.pipeline.scan import ScanOptions, scan
+from fzascan.service.results import Journal, RepeatTracker
+from fzascan.service.schema import Result
+from fzascan.service.settings import Settings
+from fzascan.service.worker import Captured, Worker, _Outcome
 from tests.conftest import qr_frame
 from tests.pipeline.test_multicode import two_codes
 
