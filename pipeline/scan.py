@@ -92,7 +92,8 @@ class ScanOptions:
     # what a frame whose focus decodes nothing tries next, within a budget (pipeline.retry)
     retry: RetryOptions = dataclasses.field(default_factory=RetryOptions)
     # several codes at several depths: each code focused, reconstructed and fitted on its own
-    # where more than one decoded or the code's region focuses elsewhere (pipeline.multicode)
+    # where more than one decoded or the code's region focuses elsewhere (pipeline.multicode);
+    # each by its shadow fit, so only with refine_distance
     per_code_depth: bool = True
 
     def __post_init__(self) -> None:
@@ -478,7 +479,8 @@ def _scan(
         prep.timer.lap("decode")
 
     code_depths = None
-    if options.per_code_depth and codes:
+    # each code's distance is its own shadow fit's: a scan without the fit has none to give
+    if options.per_code_depth and options.refine_distance and codes:
         measured = measure_code_depths(prep, options, focus, codes, recon, refinement)
         if measured is not None:  # the frame's distance is the nearest code's
             codes, code_depths = measured.codes, measured.depths

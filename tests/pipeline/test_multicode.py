@@ -104,6 +104,18 @@ def test_the_per_code_fit_is_what_places_the_codes():
     assert max(errors) > TOLERANCE
 
 
+def test_without_the_shadow_fit_no_code_is_measured_on_its_own():
+    """Per-code distances are shadow fits: a scan asked not to fit (``fzascan scan
+    --no-distance-fit``) measures none, on one code or two, and pays nothing for the path."""
+    frame, _ = two_codes()
+    both = scan(frame, CAM, ScanOptions(keep_images=False, refine_distance=False))
+    assert {c.text for c in both.codes} == {"NEAR-CODE", "FAR-CODE"}
+    assert both.code_depths is None and "per_code" not in both.timings_ms
+    one = scan(qr_frame(260.0, 4, "M", "ONE-CODE", seed=11), CAM, ScanOptions(refine_distance=False))
+    assert one.code_depths is None and "per_code" not in one.timings_ms
+    assert one.distance_mm == one.focus.distance_mm
+
+
 def _strip(record: dict) -> dict:
     out = dict(record)
     out.pop("timings_ms")
