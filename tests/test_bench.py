@@ -14,7 +14,19 @@ from service.cli import main
 
 #: every protocol ``fzascan bench`` had before the registry, and bench.core's (its speed is
 #: the stages protocol's, its decoders the paper protocol's)
-KNOWN = {"core", "dfm", "paper", "autofocus", "resolution", "effects", "stages", "peers", "realistic", "live", "hard"}
+KNOWN = {
+    "core",
+    "dfm",
+    "paper",
+    "autofocus",
+    "resolution",
+    "effects",
+    "stages",
+    "peers",
+    "realistic",
+    "live",
+    "hard",
+}
 
 
 def test_pareto_front():
