@@ -1,4 +1,5 @@
-"""Pixel unpacking: camera buffers (bytes) to 2-D integer arrays.
+"""Pixel unpacking: camera buffers (bytes) to 2-D integer arrays (compiled loops, cached on disk by
+numba as :mod:`fzascan.pipeline.kernels` says).
 
 Supported (GenICam PFNC names; aliases in :data:`ALIASES`):
 

@@ -8,7 +8,11 @@ array precision). The maths is in :mod:`pipeline.admm`; ``tests/pipeline/test_ad
 checks these loops against a plain numpy transcription of the paper's iteration.
 
 The compiled code is cached on disk (``NUMBA_CACHE_DIR`` or ``__pycache__``) and releases
-the GIL, so the capture thread keeps running while a frame is reconstructed. No fast-math:
+the GIL, so the capture thread keeps running while a frame is reconstructed. Numba keys that
+cache by this file's path and stamp, not by its module name (``fzascan.pipeline.kernels``),
+so a cache written under another name loads and then fails to import it: an editable
+checkout whose packages were renamed must drop its ``*.nbi``/``*.nbc`` files (a changed file
+invalidates them by itself). No fast-math:
 the solver must see a NaN or an infinity to stop on it.
 """
 
