@@ -10,6 +10,7 @@ from typing import get_args
 import numpy as np
 import pytest
 
+from fzascan.bench.hard import frames_motion
 from fzascan.pipeline.autofocus import FocusResult
 from fzascan.pipeline.backprop import BackPropagator
 from fzascan.pipeline.decode import Code
@@ -114,6 +115,19 @@ def test_without_the_shadow_fit_no_code_is_measured_on_its_own():
     one = scan(qr_frame(260.0, 4, "M", "ONE-CODE", seed=11), CAM, ScanOptions(refine_distance=False))
     assert one.code_depths is None and "per_code" not in one.timings_ms
     assert one.distance_mm == one.focus.distance_mm
+
+
+def test_a_code_blurred_by_motion_keeps_the_frames_distance():
+    """A code smeared over two modules focuses away from the frame's distance and its own fit
+    runs to the bound of its span: its own distance (68 % off, before this guard) must not
+    replace the frame's."""
+    spec = next(frames_motion(2.0, 1, 1))
+    frame, _ = render(spec.scene)
+    ((payload, truth_mm),) = spec.codes
+    result = scan(frame, spec.camera, ScanOptions(keep_images=False))
+    assert [c.text for c in result.codes] == [payload]
+    assert result.code_depths is None
+    assert abs(result.distance_mm - truth_mm) / truth_mm < 0.1
 
 
 def _strip(record: dict) -> dict:
