@@ -453,11 +453,11 @@ def measure_code_depths(
         # one code focused elsewhere: its own distance replaces the frame's only when its own
         # fit is accepted and explains the frame better (a code blurred by motion focuses
         # elsewhere, and its own fit runs to the bound of its span)
-        own = candidates[0].refinement
+        own_fit = candidates[0].refinement
         frame_fit = refinement if refinement is not None and refinement.accepted else None
-        if own is None or not own.accepted:
+        if own_fit is None or not own_fit.accepted:
             return None
-        if frame_fit is not None and own.correlation <= frame_fit.correlation:
+        if frame_fit is not None and own_fit.correlation <= frame_fit.correlation:
             return None
     known = {c.text for c in codes}
     out_codes = [*codes, *(c.code for c in candidates if c.code.text not in known)]
