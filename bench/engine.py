@@ -21,7 +21,7 @@ in real time measure in this process instead (``Protocol.engine`` False).
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, TextIO, TypeVar
 
 T = TypeVar("T")
@@ -86,7 +86,7 @@ def _run_one(fn: Callable[[], R]) -> R:
     return fn()
 
 
-def _task(fn: Callable[[T], R], item: T) -> tuple[R, float]:
+def _task(item: T, fn: Callable[[T], R]) -> tuple[R, float]:
     """``fn(item)`` and the CPU seconds of the thread that ran it (the task's own cost, which
     other processes on a shared machine disturb far less than its wall time)."""
     c0 = time.thread_time()
@@ -149,34 +149,16 @@ class Engine:
                 progress.close()
 
     def _map_dask(self, fn: Callable[[T], R], items: Sequence[T], progress: Progress | None) -> list[R]:
-        from distributed import as_completed
-
-        from fzascan.service.batch import IN_FLIGHT_PER_WORKER
+        from fzascan.service.batch import completed_in_window
 
         client = self._ensure_client()
-        window = IN_FLIGHT_PER_WORKER * max(1, sum(client.nthreads().values()))
-        queue: Iterator[tuple[int, T]] = iter(enumerate(items))
-        position: dict[Any, int] = {}
         results: dict[int, R] = {}
-        ac = as_completed()
-
-        def submit_next() -> None:
-            nxt = next(queue, None)
-            if nxt is not None:
-                fut = client.submit(_task, fn, nxt[1], pure=False)
-                position[fut] = nxt[0]
-                ac.add(fut)
-
-        for _ in range(window):
-            submit_next()
-        for fut in ac:
-            pos = position.pop(fut)
+        for pos, fut in completed_in_window(client, _task, items, fn):
             try:
                 results[pos], cpu_s = fut.result()  # a protocol's bug fails the run, as in serial
             finally:
                 fut.release()
             self._count(cpu_s)
-            submit_next()
             if progress is not None:
                 progress.update()
         return [results[i] for i in range(len(items))]

@@ -216,6 +216,35 @@ def make_client(workers: int | None, scheduler: str | None) -> tuple[Any, Any]:
     return Client(cluster), cluster
 
 
+def completed_in_window(
+    client: Any, fn: Callable[..., Any], items: Sequence[Any], *args: Any
+) -> Iterator[tuple[int, Any]]:
+    """Submit ``fn(item, *args)`` for every item on ``client``, with at most
+    :data:`IN_FLIGHT_PER_WORKER` tasks per worker thread in flight, and yield ``(index,
+    future)`` as each completes (the next item is submitted before it is yielded); the caller
+    reads and releases the future."""
+    from distributed import as_completed
+
+    nthreads = client.nthreads()  # worker -> threads; an operator's workers may have several
+    window = IN_FLIGHT_PER_WORKER * max(1, len(nthreads), sum(nthreads.values()))
+    queue = iter(enumerate(items))
+    position: dict[Any, int] = {}
+    ac = as_completed()
+
+    def submit_next() -> None:
+        item = next(queue, None)
+        if item is not None:
+            fut = client.submit(fn, item[1], *args, pure=False)
+            position[fut] = item[0]
+            ac.add(fut)
+
+    for _ in range(window):
+        submit_next()
+    for fut in ac:
+        submit_next()
+        yield position.pop(fut), fut
+
+
 def run_batch(
     tasks: Sequence[FrameTask],
     options: ScanOptions,
@@ -229,11 +258,7 @@ def run_batch(
     if not todo:
         return BatchRun(len(tasks), len(tasks), 0, 0, 0.0, 0)
     assert client is not None, "frames to scan need a Dask client"
-    from distributed import as_completed
-
-    nthreads = client.nthreads()  # worker -> threads; an operator's workers may have several
-    workers = max(1, len(nthreads))
-    window = IN_FLIGHT_PER_WORKER * max(workers, sum(nthreads.values()))
+    workers = max(1, len(client.nthreads()))
     progress = Progress(len(todo), progress_stream or sys.stderr)
     errors = 0
     t0 = time.perf_counter()
@@ -242,23 +267,9 @@ def run_batch(
     except OSError as exc:
         raise BatchError(f"{out}: cannot write: {exc.strerror or exc}") from None
     with f:
-        queue: Iterator[tuple[int, FrameTask]] = iter(enumerate(todo))
-        position: dict[Any, int] = {}
         finished: dict[int, dict[str, Any]] = {}
         next_out = 0
-        ac = as_completed()
-
-        def submit_next() -> None:
-            item = next(queue, None)
-            if item is not None:
-                fut = client.submit(scan_task, item[1], options, pure=False)
-                position[fut] = item[0]
-                ac.add(fut)
-
-        for _ in range(window):
-            submit_next()
-        for fut in ac:
-            pos = position.pop(fut)
+        for pos, fut in completed_in_window(client, scan_task, todo, options):
             try:
                 line = fut.result()
             except Exception as exc:  # the worker died on it (KilledWorker) or could not run it
@@ -271,7 +282,6 @@ def run_batch(
                 }
             fut.release()
             finished[pos] = line
-            submit_next()
             while next_out in finished:
                 line = finished.pop(next_out)
                 f.write(json.dumps(line) + "\n")
