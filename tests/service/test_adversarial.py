@@ -801,10 +801,18 @@ def test_sse_clients_that_hang_up_at_once_do_not_use_up_the_subscriber_slots(rec
             sock = socket.create_connection(("127.0.0.1", server.port))
             sock.sendall(f"GET /events?after=0 HTTP/1.1\r\nHost: 127.0.0.1:{server.port}\r\n\r\n".encode())
             sock.close()
-        wait_for(lambda: not ctx_of(server).broadcaster.subscribers, timeout=10)
-        with httpx.stream("GET", server.url + "/events?after=0", timeout=20) as resp:
-            assert resp.status_code == 200
-            assert next(line for line in resp.iter_lines() if line.startswith("data: "))
+        # The server may take up a hung-up request only after this loop ends, so an empty
+        # subscriber set proves nothing at once: the slots must come free within seconds.
+        deadline = time.monotonic() + 15
+        while True:
+            with httpx.stream("GET", server.url + "/events?after=0", timeout=20) as resp:
+                if resp.status_code == 200:
+                    assert next(line for line in resp.iter_lines() if line.startswith("data: "))
+                    break
+                assert resp.status_code == 503 and resp.headers["retry-after"]
+            assert time.monotonic() < deadline, "hung-up SSE clients still hold the subscriber slots"
+            time.sleep(0.2)
+        wait_for(lambda: not ctx_of(server).broadcaster.subscribers, timeout=10)  # the last one too
 
 
 def test_repeat_state_restored_from_the_journal_forgets_what_is_outside_the_window(tmp_path):
