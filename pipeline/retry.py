@@ -16,11 +16,19 @@ first that reads a code the decoders agree on, or when the budget is spent. Rung
 ``peaks``       ADMM (at the lowered weight) at the focus curve's other local maxima, for
                 frames whose focus search settled on the wrong peak;
 ``neighbours``  ADMM (at the lowered weight) a few per cent either side of the found
-                distance.
+                distance;
+``motion``      for a code that moved during the exposure: the motion's direction and
+                length estimated from the reconstruction, then ADMM with that blur in the
+                forward model, at a much lower weight and with more iterations
+                (:mod:`pipeline.deblur`; each candidate costs
+                :data:`pipeline.deblur.ITERATIONS_FACTOR` solver runs). A reconstruction
+                without a direction of weak gradients offers no candidate and costs only
+                its structure tensor.
 
-The default order (:data:`DEFAULT_RUNGS`: tau, neighbours, backprop, peaks, contrast) is by
-frames recovered per millisecond on the hard scenes (``python -m fzascan.bench.ladder`` measures
-each rung alone and the ladder as a whole).
+The default order (:data:`DEFAULT_RUNGS`: motion, tau, neighbours, backprop, peaks, contrast)
+is by frames recovered per millisecond on the hard scenes (``python -m fzascan.bench.ladder``
+measures each rung alone and the ladder as a whole); ``motion`` comes first because it runs
+only on blurred reconstructions, where the other rungs rarely read anything.
 
 **Confirmation.** A code found on a rung's image is returned only when a second decoder
 reads the same text on the same image (the cross-check of :func:`pipeline.decode.confirm`,
@@ -50,6 +58,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from . import deblur
 from .admm import ADMMParams, reconstruct
 from .autofocus import FocusResult
 from .decode import DECODERS, Code, to_gray8, zxing_available
@@ -79,18 +88,25 @@ READ_ORDER = ("zxing", "zbar", "opencv", "wechat")
 
 @dataclasses.dataclass(frozen=True)
 class Candidate:
-    """An image a rung offers the decoders, in display orientation, and where it was made."""
+    """An image a rung offers the decoders, in display orientation, and where it was made;
+    ``upscale`` > 1 has the decoders read it enlarged that many times too (one image: two
+    decoders must still agree, on either view)."""
 
     image: FloatArray
     distance_mm: float
     tau: float | None = None  # the solver's weight, None for an image without a solver run
+    upscale: int = 1
 
 
 @dataclasses.dataclass(frozen=True)
 class Rung:
     name: str
-    solver: bool  # whether each candidate costs an ADMM run
+    runs: int  # what each candidate costs, in solver runs of the scan's own size (0: none)
     make: Callable[[_Context], Iterator[Candidate]]
+
+    @property
+    def solver(self) -> bool:
+        return self.runs > 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -166,18 +182,38 @@ def _neighbours(ctx: _Context) -> Iterator[Candidate]:
             yield _solve(ctx, z, ctx.admm.tau / TAU_FACTOR)
 
 
+def _motion(ctx: _Context) -> Iterator[Candidate]:
+    estimate = deblur.estimate_motion(ctx.recon)
+    if estimate is None:
+        return
+    z = ctx.focus.distance_mm
+    params = dataclasses.replace(
+        ctx.admm,
+        tau=ctx.admm.tau / deblur.TAU_FACTOR,
+        iterations=ctx.admm.iterations * deblur.ITERATIONS_FACTOR,
+    )
+    start = np.ascontiguousarray(np.rot90(ctx.recon, 2))  # the solver's orientation
+    for length_px, angle_deg in estimate.motions:
+        x = deblur.reconstruct_deblurred(
+            ctx.prep.normalised[0], ctx.prep.camera, z, length_px, angle_deg, params, x0=start
+        ).x
+        yield Candidate(np.rot90(x, 2), z, params.tau, deblur.UPSCALE)
+
+
 RUNGS: dict[str, Rung] = {
     r.name: r
     for r in (
-        Rung("tau", True, _tau),
-        Rung("backprop", False, _backprop),
-        Rung("contrast", False, _contrast),
-        Rung("peaks", True, _peaks),
-        Rung("neighbours", True, _neighbours),
+        Rung("tau", 1, _tau),
+        Rung("backprop", 0, _backprop),
+        Rung("contrast", 0, _contrast),
+        Rung("peaks", 1, _peaks),
+        Rung("neighbours", 1, _neighbours),
+        Rung("motion", deblur.ITERATIONS_FACTOR, _motion),
     )
 }
-#: By frames recovered per millisecond (bench.ladder, mismatched-mask and low-light scenes)
-DEFAULT_RUNGS: tuple[str, ...] = ("tau", "neighbours", "backprop", "peaks", "contrast")
+#: By frames recovered per millisecond (bench.ladder: mismatched-mask, low-light and
+#: motion-blur scenes); ``motion`` offers nothing on a frame without a motion
+DEFAULT_RUNGS: tuple[str, ...] = ("motion", "tau", "neighbours", "backprop", "peaks", "contrast")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -284,6 +320,35 @@ def read_confirmed(image: FloatArray, names: tuple[str, ...]) -> tuple[list[Code
     return confirmed, lone
 
 
+def read_views(image: FloatArray, names: tuple[str, ...], upscale: int = 1) -> tuple[list[Code], list[Code]]:
+    """:func:`read_confirmed` on ``image`` and, for ``upscale`` > 1, on the image enlarged
+    that many times (bicubic; corners mapped back to ``image``'s pixels): small modules that
+    a deblurred reconstruction leaves a few pixels wide read better enlarged. Both views are
+    one image, so a text counts as confirmed only when two different decoders read it, on
+    the same view or one on each."""
+    confirmed, lone = read_confirmed(image, names)
+    if upscale <= 1 or confirmed:
+        return confirmed, lone
+    gray = to_gray8(image)
+    big = cv2.resize(gray, None, fx=upscale, fy=upscale, interpolation=cv2.INTER_CUBIC)
+    more, more_lone = read_confirmed(big.astype(np.float32), names)
+
+    def mapped(code: Code) -> Code:
+        return dataclasses.replace(code, corners=tuple((x / upscale, y / upscale) for x, y in code.corners))
+
+    first = {c.text: c for c in lone}
+    if more:
+        return [mapped(c) for c in more], [c for t, c in first.items() if t not in {m.text for m in more}]
+    for code in map(mapped, more_lone):
+        other = first.get(code.text)
+        if other is None:
+            first[code.text] = code
+        elif other.decoder != code.decoder:
+            confirmed.append(dataclasses.replace(other, confirmed_by=(code.decoder,)))
+    done = {c.text for c in confirmed}
+    return confirmed, [c for t, c in first.items() if t not in done]
+
+
 def climb(
     prep: PreparedFrame,
     options: ScanOptions,
@@ -319,18 +384,18 @@ def climb(
         how = None
         candidates = rung.make(ctx)
         while True:
-            if rung.solver and out.solver_runs >= retry.solver_runs:
+            if rung.solver and out.solver_runs + rung.runs > retry.solver_runs:
                 out.stopped = "solver-runs"  # the next rungs without a solver still run
                 break
-            if spent() + (solver_ms if rung.solver else 0.0) > retry.budget_ms or spent() >= retry.budget_ms:
+            if spent() + solver_ms * rung.runs > retry.budget_ms or spent() >= retry.budget_ms:
                 out.stopped = "budget"
                 break
             candidate = next(candidates, None)
             if candidate is None:
                 break
             images += 1
-            out.solver_runs += rung.solver
-            found, lone = read_confirmed(candidate.image, names)
+            out.solver_runs += rung.runs
+            found, lone = read_views(candidate.image, names, candidate.upscale)
             how = "decoders" if found else None
             again = [c for c in lone if c.text in seen]
             if not found and again:
