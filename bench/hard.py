@@ -39,6 +39,7 @@ Prints a table (with the issue's targets) and writes ``results.json``.
 from __future__ import annotations
 
 import argparse
+import collections
 import dataclasses
 import functools
 import json
@@ -352,6 +353,7 @@ def hard_frame(spec: FrameSpec) -> dict[str, Any]:
         "frame_distance_mm": result.distance_mm,
         "distance_source": result.distance_source,
         "scan_ms": result.timings_ms["total"],
+        "retry_rung": None if result.retry is None else result.retry.rung,
     }
 
 
@@ -371,6 +373,8 @@ def summarise(kind: Kind, rows: list[dict[str, Any]]) -> dict[str, Any]:
         "distance_from_code_pct": percent([c["distance_from"] == "code" for c in per_code]),
         "wrong_codes": sum(r["wrong_codes"] for r in rows),
         "scan_ms_median": statistics.median(r["scan_ms"] for r in rows),
+        # frames the retry ladder read, by the rung that read them
+        "read_by_rung": dict(collections.Counter(r["retry_rung"] for r in rows if r.get("retry_rung"))),
         "target": TARGETS[kind.group],
         "rows": rows,
     }

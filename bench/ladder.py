@@ -10,13 +10,17 @@ mismatched-mask  a binary zone plate with a finite aperture (radius 4.5 mm), 8-b
 low-light        bench.realistic's optics (binary mask, 440-700 nm, monitor pixels, ambient
                  light, d 2 % off, 12-bit) at 5e4 photons full scale, one frame, scanned with
                  the camera that knows the mask and the band
+motion-2         the paper's conditions (Gabor plate, 25 dB, 12-bit) and a code moving two
+                 modules during the exposure in a random direction (bench.hard's motion-2)
 
 Every frame is scanned as the product scans it (``scan()``, the default ladder and budget).
 A frame the focused reconstruction did not read (the ladder ran) is then given to each rung
 alone, without a time or solver-run limit, from the same prepared frame, focus and reconstruction: frames
-recovered and milliseconds per attempted frame, per rung. The false-positive rows scan
-frames without a code (noise alone; random module textures and smooth textures through the
-simulator) with every rung and no limit: the ladder must return no code.
+recovered and milliseconds per attempted frame, per rung ("offered": frames on which the
+rung made an image at all; the motion rung makes none without a motion). The false-positive
+rows scan frames without a code (noise alone; random module textures, the same moving two
+cells during the exposure, and smooth textures through the simulator) with every rung and no
+limit: the ladder must return no code.
 
 Times are wall time on the machine the benchmark runs on (printed with the load); read them
 relative to each other within one run.
@@ -43,7 +47,7 @@ from fzascan.pipeline.scan import ScanOptions, focus_prepared, prepare, scan
 from fzascan.pipeline.sim import Scene, SceneObject, qr_scene, render
 
 from . import realistic
-from .common import machine, percent
+from .common import NOISE, machine, percent
 
 MISMATCHED: list[dict[str, Any]] = [
     {"name": "binary_mask"},
@@ -61,13 +65,19 @@ UNLIMITED_RUNS = 99
 class SceneKind:
     effects: list[dict[str, Any]]
     camera: CameraModel
+    motion_modules: float = 0.0  # a motion of this many modules, in a direction drawn per frame
 
 
 def scene_kinds() -> dict[str, SceneKind]:
     return {
         "mismatched-mask": SceneKind(MISMATCHED, PRESETS["paper-sim"]),
         "low-light": SceneKind(realistic.effects("shot-5e4"), realistic.cameras()["aware"]),
+        "motion-2": SceneKind(NOISE, PRESETS["paper-sim"], motion_modules=2.0),
     }
+
+
+def _motion(modules: float, angle_deg: float) -> dict[str, Any]:
+    return {"name": "motion_blur", "length_modules": modules, "angle_deg": angle_deg}
 
 
 def frames(kind: SceneKind, n: int, seed: int) -> list[tuple[np.ndarray, str, float]]:
@@ -79,7 +89,10 @@ def frames(kind: SceneKind, n: int, seed: int) -> list[tuple[np.ndarray, str, fl
         ecc = "LMQH"[int(rng.integers(0, 4))]
         z = float(rng.integers(150, 351))
         payload = f"H{version}{ecc}{int(z)}-{i:02d}"
-        scene = qr_scene(payload, z, version, ecc, 200.0, "paper-sim", kind.effects, seed * 1000 + i)
+        effects = kind.effects
+        if kind.motion_modules:
+            effects = [_motion(kind.motion_modules, float(rng.uniform(0.0, 360.0))), *effects]
+        scene = qr_scene(payload, z, version, ecc, 200.0, "paper-sim", effects, seed * 1000 + i)
         out.append((render(scene)[0], payload, z))
     return out
 
@@ -108,6 +121,7 @@ def rungs_alone(frame: np.ndarray, camera: CameraModel, payload: str) -> dict[st
             "unconfirmed": sum(a.unconfirmed for a in res.attempts),
             "skipped": res.skipped,
             "by": res.rung,
+            "images": sum(a.images for a in res.attempts),
         }
     return out
 
@@ -152,6 +166,7 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
         per_rung[rung] = {
             "recovered": recovered,
             "attempted": len(got),
+            "offered": sum(g.get("images", 1) > 0 for g in got),
             "ms_median": ms,
             "recovered_per_s": recovered / (sum(g["ms"] for g in got) / 1e3) if got else float("nan"),
             "wrong": sum(g["wrong"] for g in got),
@@ -184,17 +199,20 @@ def codeless_frames(n: int, seed: int) -> dict[str, list[np.ndarray]]:
     simulator, random module textures (QR-like cells, no finder patterns) and smooth
     random textures."""
     rng = np.random.default_rng(seed)
-    out: dict[str, list[np.ndarray]] = {"noise": [], "modules": [], "smooth": []}
+    out: dict[str, list[np.ndarray]] = {"noise": [], "modules": [], "moving-modules": [], "smooth": []}
     cam = PRESETS["paper-sim"]
     for i in range(n):
         out["noise"].append(np.clip(2000 + 200 * rng.standard_normal(cam.shape), 0, 4095))
         cells = (rng.random((int(rng.integers(21, 42)),) * 2) > 0.5).astype(float)
         smooth = rng.random((12, 12))
-        for key, image in (("modules", cells), ("smooth", smooth)):
+        motion = _motion(2.0, float(rng.uniform(0.0, 360.0)))
+        for key, image in (("modules", cells), ("moving-modules", cells), ("smooth", smooth)):
             obj = SceneObject(
                 kind="image", distance_mm=float(rng.integers(150, 351)), side_mm=180.0, image=image
             )
             effects = [*MISMATCHED] if i % 2 else realistic.effects("shot-2e5")
+            if key == "moving-modules":  # two cells of motion (an image object's cell is its pixel)
+                effects = [motion, *NOISE]
             scene = Scene(camera=cam, objects=(obj,), effects=tuple(effects), seed=seed * 1000 + i)
             out[key].append(render(scene)[0])
     return out
@@ -228,13 +246,13 @@ def report_lines(results: dict[str, Any]) -> list[str]:
             f"{e['baseline']:.2f} % -> {e['ladder']:.2f} %",
             "",
             "| rung alone (no limit) | recovered / attempted | ms per attempted frame, median "
-            "| recovered per s | unconfirmed reads | wrong codes |",
-            "|---|---|---|---|---|---|",
+            "| recovered per s | unconfirmed reads | wrong codes | offered an image |",
+            "|---|---|---|---|---|---|---|",
         ]
         for rung, r in s["rungs_alone"].items():
             lines.append(
                 f"| {rung} | {r['recovered']} / {r['attempted']} | {r['ms_median']:.0f} "
-                f"| {r['recovered_per_s']:.2f} | {r['unconfirmed']} | {r['wrong']} |"
+                f"| {r['recovered_per_s']:.2f} | {r['unconfirmed']} | {r['wrong']} | {r['offered']} |"
             )
     lines += ["", "### frames without a code, every rung, no limit", ""]
     lines += ["| frames | n | codes returned | ladder ran | unconfirmed reads |", "|---|---|---|---|---|"]

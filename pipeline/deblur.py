@@ -19,17 +19,21 @@ more iterations (:data:`ITERATIONS_FACTOR`), from the blurred reconstruction.
 
 - *direction*: blur weakens the gradient along the motion. The image's structure tensor
   ``J = sum grad grad^T`` has its smallest eigenvector along the motion; its anisotropy
-  ``(l1 - l2) / (l1 + l2)`` is the gate: a still code's gradients are as strong along both
-  module axes (a still, rotated or slightly tilted code stays near 0, :data:`MIN_ANISOTROPY`);
+  ``(l1 - l2) / (l1 + l2)`` is the gate (:data:`MIN_ANISOTROPY`): a still code's gradients
+  are as strong along both module axes, whatever its rotation; a tilted code, two codes side
+  by side or a code partly out of view are anisotropic too, but less than a code moving two
+  modules (the README's Hard scenes section has the measured values);
 - *length*: the derivative along the motion is ``(f(x + L/2 u) - f(x - L/2 u)) / L``, whose
   autocorrelation has its deepest minimum at a lag of ``L`` along ``u`` (Yitzhaky and
   Kopeika's method). The minimum is searched over a fan of directions about the tensor's
-  (:data:`FAN_DEG`), which also refines the direction. The autocorrelation of any
-  directional derivative is a quadratic form in the three autocorrelations of the two
-  gradient components, so the fan costs three inverse transforms. A motion along a module
-  axis can put the deepest minimum at ``2 L`` (the pattern's own correlation at two
-  modules); a local minimum of comparable depth at half the lag is then offered as well
-  (:attr:`MotionEstimate.lengths_px`).
+  (:data:`FAN_DEG`), which also refines the direction. The code's own modules give minima
+  too (edges a module apart), as deep along either of its axes: the search takes the
+  profile along ``u`` minus the profile along the perpendicular at the same lags, which
+  cancels them (without it, motions near a module axis came out at twice their length or
+  pulled onto the axis). The autocorrelation of any directional derivative is a quadratic
+  form in the three autocorrelations of the two gradient components, so the fan costs three
+  inverse transforms. A local minimum of comparable depth at half the deepest lag is
+  offered as well (:attr:`MotionEstimate.motions`).
 """
 
 from __future__ import annotations
@@ -51,7 +55,7 @@ FloatArray = npt.NDArray[np.floating[Any]]
 ComplexArray = npt.NDArray[np.complexfloating[Any, Any]]
 
 #: Structure-tensor anisotropy above which a reconstruction counts as blurred along a line.
-MIN_ANISOTROPY = 0.2
+MIN_ANISOTROPY = 0.3
 #: The length search: half-width and step (degrees) of the fan of directions about the
 #: tensor's, and the lags searched (pixels of the scanned grid), in steps of LAG_STEP_PX.
 FAN_DEG = 15.0
@@ -146,9 +150,6 @@ def _gradient_autocorrelations(image: FloatArray) -> tuple[FloatArray, FloatArra
     return out[0], out[1], out[2]
 
 
-PERPENDICULAR = 0.5
-
-
 def _profiles(
     autocorrelations: tuple[FloatArray, FloatArray, FloatArray], angles_deg: FloatArray, lags: FloatArray
 ) -> FloatArray:
@@ -185,7 +186,8 @@ def estimate_motion(image: FloatArray, min_anisotropy: float = MIN_ANISOTROPY) -
     lags = np.arange(MIN_LAG_PX, MAX_LAG_FRACTION * min(x.shape) + LAG_STEP_PX, LAG_STEP_PX)
     angles = (angle0 + np.arange(-FAN_DEG, FAN_DEG + 1e-9, FAN_STEP_DEG)) % 180.0
     table = _profiles((arr, acc, arc), angles, lags)  # (direction, lag)
-    score = table - PERPENDICULAR * _profiles((arr, acc, arc), angles + 90.0, lags)
+    # the code's own structure is the same along both of its axes: the perpendicular cancels it
+    score = table - _profiles((arr, acc, arc), angles + 90.0, lags)
     if not np.all(np.isfinite(score)):
         return None
     i, k = np.unravel_index(int(np.argmin(score)), score.shape)

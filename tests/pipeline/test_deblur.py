@@ -10,6 +10,7 @@ import pytest
 
 from fzascan.pipeline.admm import ADMMParams, normalise_measurement
 from fzascan.pipeline.deblur import (
+    MIN_ANISOTROPY,
     MotionBlur,
     deblur_problem,
     estimate_motion,
@@ -86,7 +87,7 @@ def test_the_operator_blurs_as_the_simulator_moves(angle):
 def test_the_estimate_finds_the_motion_of_a_blurred_code(modules, angle):
     _, moving = _code_images(modules, angle)
     estimate = estimate_motion(moving)
-    assert estimate is not None and estimate.anisotropy > 0.2
+    assert estimate is not None and estimate.anisotropy > MIN_ANISOTROPY
     length, found = estimate.motions[0]
     assert length == pytest.approx(modules * _module_px(), rel=0.15)
     assert _angle_error(found, 180.0 - angle) < 10.0

@@ -19,6 +19,7 @@ from fzascan.pipeline.retry import (
     local_contrast,
     other_peaks,
     read_confirmed,
+    read_views,
 )
 from fzascan.pipeline.scan import ScanOptions, scan
 from fzascan.pipeline.sim import Scene, SceneObject, qr_scene, render
@@ -103,6 +104,43 @@ def test_the_solver_run_budget_leaves_the_rungs_without_a_solver():
     assert default is not None and default.rung == "tau" and default.solver_runs == 1
 
 
+NOISE = ({"name": "gaussian_noise", "snr_db": 25}, {"name": "quantize", "bits": 12})
+WITHOUT_MOTION = ScanOptions(
+    retry=RetryOptions(
+        solver_runs=99, budget_ms=math.inf, rungs=tuple(r for r in DEFAULT_RUNGS if r != "motion")
+    )
+)
+
+
+@functools.lru_cache(maxsize=2)
+def moving(payload: str, z: float, version: int, angle_deg: float) -> np.ndarray:
+    blur = {"name": "motion_blur", "length_modules": 2.0, "angle_deg": angle_deg}
+    frame, _ = render(qr_scene(payload, z, version, "M", 200.0, "paper-sim", (blur, *NOISE), 7))
+    frame.setflags(write=False)
+    return frame
+
+
+def test_a_code_moving_two_modules_is_read_by_the_motion_rung_alone():
+    # found among bench.hard's motion-2 frames of its tuning seed (7): every other rung,
+    # without a limit, reads nothing on it
+    frame = moving("MOVING-205", 205.0, 2, 67.6)
+    assert scan(frame, CAM, WITHOUT_MOTION).codes == []
+    result = scan(frame, CAM)  # the default ladder and budget
+    assert [c.text for c in result.codes] == ["MOVING-205"] and result.codes[0].confirmed_by
+    assert result.retry is not None and result.retry.rung == "motion"
+    assert result.retry.solver_runs == 2  # one deblurring solve of twice the iterations
+    assert record(result)["retry"]["attempts"][0]["rung"] == "motion"
+    assert abs(result.distance_mm - 205.0) / 205.0 < 0.03
+    assert result.reconstruction is not None and np.all(np.isfinite(result.reconstruction))
+
+
+def test_the_motion_rung_needs_two_solver_runs_of_the_budget():
+    frame = moving("MOVING-205", 205.0, 2, 67.6)
+    result = scan(frame, CAM, ScanOptions(retry=RetryOptions(solver_runs=1)))
+    assert result.retry is not None and "motion" not in [a.rung for a in result.retry.attempts]
+    assert result.retry.solver_runs <= 1
+
+
 def test_the_live_path_does_not_climb():
     payload, z, version, ecc, seed = LOST[0]
     live = scan_live(mismatched(payload, z, version, ecc, seed), CAM, UNLIMITED, LiveOptions(), None, True)
@@ -120,20 +158,23 @@ def codeless(kind: str, seed: int) -> np.ndarray:
         return np.full(SMALL.shape, 3000.0)
     if kind == "noise":
         return np.clip(2000 + 300 * rng.standard_normal(SMALL.shape), 0, 4095)
-    # through the simulator: QR-like random cells (no finder patterns) or a smooth texture
-    image = (rng.random((29, 29)) > 0.5).astype(float) if kind == "modules" else rng.random((10, 10))
+    # through the simulator: QR-like random cells (no finder patterns), the same moving two
+    # cells during the exposure, or a smooth texture
+    image = (rng.random((29, 29)) > 0.5).astype(float) if kind != "smooth" else rng.random((10, 10))
     obj = SceneObject(kind="image", distance_mm=float(rng.integers(150, 351)), side_mm=160.0, image=image)
-    effects = (
-        MISMATCHED
-        if seed % 2
-        else ({"name": "gaussian_noise", "snr_db": 25}, {"name": "quantize", "bits": 12})
-    )
+    effects = MISMATCHED if seed % 2 else NOISE
+    if kind == "moving":
+        effects = ({"name": "motion_blur", "length_modules": 2.0, "angle_deg": 40.0 * seed}, *NOISE)
     return render(Scene(camera=SMALL, objects=(obj,), effects=effects, seed=seed))[0]
 
 
 @pytest.mark.parametrize(
     "kind, seed",
-    [("blank", 0), ("flat", 0), *[(k, s) for k in ("noise", "modules", "smooth") for s in (1, 2, 3)]],
+    [
+        ("blank", 0),
+        ("flat", 0),
+        *[(k, s) for k in ("noise", "modules", "moving", "smooth") for s in (1, 2, 3)],
+    ],
 )
 def test_no_code_from_a_frame_without_one(kind, seed):
     result = scan(codeless(kind, seed), SMALL, UNLIMITED)
@@ -141,7 +182,7 @@ def test_no_code_from_a_frame_without_one(kind, seed):
     assert result.retry is not None  # the frame decoded nothing, so the ladder had its turn
     if kind == "noise":
         assert result.retry.skipped in ("blank", "noise-explained") and result.retry.attempts == []
-    if kind in ("modules", "smooth"):
+    if kind in ("modules", "moving", "smooth"):
         # a textured frame is no noise: every rung ran on it, and none was believed
         assert result.retry.skipped is None and result.retry.stopped is None
         assert {a.rung for a in result.retry.attempts} >= {"tau", "backprop", "contrast"}
@@ -160,6 +201,19 @@ def test_a_code_one_decoder_alone_reads_is_not_returned():
     codes, lone = read_confirmed(image, ("zbar",))
     assert codes == [] and [c.text for c in lone] == ["two readers"]
     assert read_confirmed(np.zeros((10, 10)), ("zbar", "opencv")) == ([], [])
+
+
+def test_the_enlarged_view_confirms_only_with_a_second_decoder():
+    image = symbol_image("small modules", px=3)
+    codes, lone = read_views(image, ("zbar", "opencv"), upscale=2)
+    assert [c.text for c in codes] == ["small modules"] and lone == []
+    h, w = image.shape
+    assert all(0 <= x <= w and 0 <= y <= h for x, y in codes[0].corners)  # the image's pixels
+    # one decoder on both views is one reading, not two
+    codes, lone = read_views(image, ("zbar",), upscale=2)
+    assert codes == [] and [c.text for c in lone] == ["small modules"]
+    assert read_views(image, ("zbar", "opencv"), upscale=1) == read_confirmed(image, ("zbar", "opencv"))
+    assert read_views(np.zeros((10, 10)), ("zbar", "opencv"), upscale=2) == ([], [])
 
 
 @pytest.mark.parametrize(
