@@ -46,6 +46,7 @@ import numpy as np
 import numpy.typing as npt
 
 from . import kernels
+from .cores import helper
 from .operators import (
     difference_symbols,
     forward_difference,
@@ -238,11 +239,44 @@ def _solve(
     w = np.zeros((2, *shape), dtype=rdtype)
     zsum = np.empty_like(w)
     dt = np.empty(shape, dtype=rdtype)
+    # Each elementwise pass is split in two halves, one on the scan's second core where it
+    # has one (pipeline.cores): the spectrum's flat arrays at their middle, the image's rows.
+    pool = helper()
+    half_k, half_r = X.size // 2, shape[0] // 2
+    fk_tv, fk_s, fg_w, fb, fQ, fU = flat(k_tv), flat(k_s), flat(g_w), flat(b), flat(Q), flat(U)
+
+    def fourier(X: Any, beta: Any, form_x: bool) -> tuple[float, float, float]:
+        fX = flat(X)
+
+        def part(k: slice) -> tuple[float, float, float]:
+            out = kernels.fourier_step(
+                fX[k], fk_tv[k], fk_s[k], fg_w[k], fb[k], fQ[k], fU[k], c_b, c_u, beta, form_x
+            )
+            return out  # type: ignore[no-any-return]
+
+        if pool is None:
+            return part(slice(None))
+        upper = pool.submit(part, slice(half_k, None))
+        return _added(part(slice(0, half_k)), upper.result())
+
+    def prior(x: Any, beta: Any) -> tuple[float, float, float]:
+        if pool is None:
+            return kernels.prior_step(x, uw, w, zsum, thresh, beta)  # type: ignore[no-any-return]
+        upper = pool.submit(kernels.prior_rows, x, uw, w, zsum, thresh, beta, half_r, shape[0])
+        lower = kernels.prior_rows(x, uw, w, zsum, thresh, beta, 0, half_r)
+        return _added(lower, upper.result())
+
+    def adjoint() -> None:
+        if pool is None:
+            kernels.difference_adjoint(zsum, dt)
+            return
+        upper = pool.submit(kernels.difference_adjoint_rows, zsum, dt, half_r, shape[0])
+        kernels.difference_adjoint_rows(zsum, dt, 0, half_r)
+        upper.result()
+
     # The start point's splits, without moving the multipliers (beta = 0).
-    kernels.fourier_step(
-        flat(X), flat(k_tv), flat(k_s), flat(g_w), flat(b), flat(Q), flat(U), c_b, c_u, rdtype.type(0), False
-    )
-    kernels.prior_step(x, uw, w, zsum, thresh, rdtype.type(0))
+    fourier(X, rdtype.type(0), False)
+    prior(x, rdtype.type(0))
 
     history: list[IterationStats] = []
     status: ADMMStatus = "max_iterations"
@@ -251,14 +285,12 @@ def _solve(
     for _ in range(params.iterations):
         x_prev = x
         # x-step: the prior's part takes one forward FFT, the solve is diagonal.
-        kernels.difference_adjoint(zsum, dt)
+        adjoint()
         X = rfft2(dt)
-        fidelity, primal_q, dual_q = kernels.fourier_step(
-            flat(X), flat(k_tv), flat(k_s), flat(g_w), flat(b), flat(Q), flat(U), c_b, c_u, beta, True
-        )
+        fidelity, primal_q, dual_q = fourier(X, beta, True)
         x = irfft2(X, shape, overwrite=True).astype(rdtype, copy=False)
         # w-step (soft threshold) and its multiplier, in space
-        tv, primal_w, dual_w = kernels.prior_step(x, uw, w, zsum, thresh, beta)
+        tv, primal_w, dual_w = prior(x, beta)
         iterations += 1
 
         primal = math.sqrt(primal_q + primal_w)
@@ -275,6 +307,10 @@ def _solve(
     return ADMMResult(
         x=x, history=history, status=status, iterations=iterations, state={"u_q_weighted": U, "u_w": uw}
     )
+
+
+def _added(a: tuple[float, float, float], b: tuple[float, float, float]) -> tuple[float, float, float]:
+    return a[0] + b[0], a[1] + b[1], a[2] + b[2]
 
 
 def reconstruct(

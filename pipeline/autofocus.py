@@ -49,6 +49,7 @@ import scipy.optimize
 
 from . import metrics as M
 from .backprop import BackPropagator
+from .cores import helper, map_split
 from .depth import s_of_z, s_tolerance, z_of_s
 
 FloatArray = npt.NDArray[np.floating[Any]]
@@ -154,7 +155,9 @@ class NoiseTrend(NoisePlanes):
         _check_range(z_min, z_max)
         self.d = reference.camera.mask_distance_mm
         s = np.linspace(s_of_z(self.d, z_max), s_of_z(self.d, z_min), planes)
-        samples = [NoisePlanes.values(self, z_of_s(self.d, float(si))) for si in s]
+        zs = [z_of_s(self.d, float(si)) for si in s]
+        samples = map_split(lambda z: M.evaluate(self.bases, reference.refocus(z)), zs, helper())
+        self.cache.update(zip(zs, samples, strict=True))
         self.planes = planes
         self.fits = {b: np.polyfit(s, [v[b] for v in samples], min(degree, planes - 1)) for b in self.bases}
 
@@ -175,21 +178,31 @@ class PlaneScorer:
         self.cache: dict[float, dict[str, float]] = {}
         self.raw: dict[float, dict[str, float]] = {}
 
+    def _plane(self, distance_mm: float) -> dict[str, float]:
+        return M.evaluate(self.bases, self.propagator.refocus(distance_mm))
+
+    def _store(self, key: float, values: dict[str, float]) -> None:
+        self.raw[key] = values
+        if self.reference is None:
+            self.cache[key] = values
+        else:
+            ref = self.reference.values(key)
+            self.cache[key] = {b: values[b] - ref[b] for b in values}
+
     def __call__(self, distance_mm: float) -> dict[str, float]:
         key = float(distance_mm)
         if key not in self.cache:
-            values = M.evaluate(self.bases, self.propagator.refocus(key))
-            self.raw[key] = values
-            if self.reference is None:
-                self.cache[key] = values
-            else:
-                ref = self.reference.values(key)
-                self.cache[key] = {b: values[b] - ref[b] for b in values}
+            self._store(key, self._plane(key))
         return self.cache[key]
 
     def curve(self, distances: npt.ArrayLike) -> dict[str, FloatArray]:
-        values = [self(float(z)) for z in np.asarray(distances, dtype=np.float64)]
-        return {b: np.array([v[b] for v in values]) for b in self.bases}
+        """The planes at ``distances``; those not yet evaluated are evaluated together, half
+        of them on the scan's second core where it has one (:func:`pipeline.cores.helper`)."""
+        zs = [float(z) for z in np.asarray(distances, dtype=np.float64)]
+        missing = [z for z in dict.fromkeys(zs) if z not in self.cache]
+        for z, values in zip(missing, map_split(self._plane, missing, helper()), strict=True):
+            self._store(z, values)
+        return {b: np.array([self.cache[z][b] for z in zs]) for b in self.bases}
 
     def evaluated(self) -> tuple[FloatArray, dict[str, FloatArray]]:
         zs = np.array(sorted(self.cache))

@@ -105,22 +105,16 @@ def fourier_step(
 
 
 @_jit
-def prior_step(x: Any, u_w: Any, w: Any, z: Any, thresh: Any, beta: Any) -> tuple[float, float, float]:
-    """w-step (soft threshold of ``D x - u_w``) and its multiplier, with ``D x`` formed on
-    the fly (periodic forward differences, ``[D_y x, D_x x]`` as in
-    :func:`pipeline.operators.forward_difference`)::
-
-        v = D x - u_w,   w <- v - clip(v, -t, t),   u_w <- u_w + beta (w - D x),
-        z <- w + u_w     (the x-step's next input)
-
-    ``x`` is ``(rows, cols)``; ``u_w``, ``w`` and ``z`` are ``(2, rows, cols)``, updated in
-    place. Returns ``(||D x||_1, ||w - D x||^2, ||w_old - w_new||^2)``.
-    """
+def prior_rows(
+    x: Any, u_w: Any, w: Any, z: Any, thresh: Any, beta: Any, r0: int, r1: int
+) -> tuple[float, float, float]:
+    """:func:`prior_step` on the rows ``r0 <= i < r1`` only (it reads ``x``'s next row, writes
+    only its own rows): two calls on complementary ranges make one step, on two threads."""
     rows, cols = x.shape
     tv = 0.0
     primal = 0.0
     dual = 0.0
-    for i in range(rows):
+    for i in range(r0, r1):
         i1 = i + 1 if i + 1 < rows else 0
         # inner columns in one branch-free loop (it vectorises), the periodic column after it
         for j in range(cols - 1):
@@ -139,15 +133,36 @@ def prior_step(x: Any, u_w: Any, w: Any, z: Any, thresh: Any, beta: Any) -> tupl
 
 
 @_jit
-def difference_adjoint(g: Any, out: Any) -> None:
-    """``out = D_y^T g_y + D_x^T g_x`` with periodic indices, as
-    :func:`pipeline.operators.forward_difference_adjoint` (tested equal)."""
+def prior_step(x: Any, u_w: Any, w: Any, z: Any, thresh: Any, beta: Any) -> tuple[float, float, float]:
+    """w-step (soft threshold of ``D x - u_w``) and its multiplier, with ``D x`` formed on
+    the fly (periodic forward differences, ``[D_y x, D_x x]`` as in
+    :func:`pipeline.operators.forward_difference`)::
+
+        v = D x - u_w,   w <- v - clip(v, -t, t),   u_w <- u_w + beta (w - D x),
+        z <- w + u_w     (the x-step's next input)
+
+    ``x`` is ``(rows, cols)``; ``u_w``, ``w`` and ``z`` are ``(2, rows, cols)``, updated in
+    place. Returns ``(||D x||_1, ||w - D x||^2, ||w_old - w_new||^2)``.
+    """
+    return prior_rows(x, u_w, w, z, thresh, beta, 0, x.shape[0])
+
+
+@_jit
+def difference_adjoint_rows(g: Any, out: Any, r0: int, r1: int) -> None:
+    """:func:`difference_adjoint` on the rows ``r0 <= i < r1`` of ``out`` only."""
     rows, cols = out.shape
-    for i in range(rows):
+    for i in range(r0, r1):
         i0 = i - 1 if i > 0 else rows - 1
         for j in range(cols):
             j0 = j - 1 if j > 0 else cols - 1
             out[i, j] = g[0, i0, j] - g[0, i, j] + g[1, i, j0] - g[1, i, j]
+
+
+@_jit
+def difference_adjoint(g: Any, out: Any) -> None:
+    """``out = D_y^T g_y + D_x^T g_x`` with periodic indices, as
+    :func:`pipeline.operators.forward_difference_adjoint` (tested equal)."""
+    difference_adjoint_rows(g, out, 0, out.shape[0])
 
 
 @_jit
@@ -156,22 +171,39 @@ def gradient_statistics(img: Any, pool: int, pooled: Any) -> tuple[float, float]
     returns ``(sum sqrt(E), sum E)`` with ``E = g_x^2 + g_y^2`` (float64), and adds the
     ``pool x pool`` block sums of ``E`` into ``pooled`` (shape ``((rows - 1) // pool,
     (cols - 1) // pool)``; the partial blocks at the far edges are left out). The metrics TOG
-    and NoG of one plane then cost one read of the plane."""
+    and NoG of one plane then cost one read of the plane.
+
+    Each row's ``E`` is summed into a band of ``pool`` rows, which is pooled by columns when
+    the band is complete: the row loop then has no scattered writes and vectorises (adding
+    into ``pooled`` pixel by pixel made it three to four times slower)."""
     rows, cols = img.shape
     prow, pcol = pooled.shape
     s_mag = 0.0
     s_e = 0.0
+    band = np.zeros(cols, dtype=np.float64)  # E of the band's rows so far, by column
     for i in range(1, rows):
-        ip = (i - 1) // pool
+        row_e = 0.0
+        row_mag = 0.0
         for j in range(1, cols):
-            gx = np.float64(img[i, j]) - np.float64(img[i, j - 1])
-            gy = np.float64(img[i, j]) - np.float64(img[i - 1, j])
+            here = np.float64(img[i, j])
+            gx = here - np.float64(img[i, j - 1])
+            gy = here - np.float64(img[i - 1, j])
             e = gx * gx + gy * gy
-            s_e += e
-            s_mag += np.sqrt(e)
-            jp = (j - 1) // pool
-            if ip < prow and jp < pcol:
-                pooled[ip, jp] += e
+            row_e += e
+            row_mag += np.sqrt(e)
+            band[j] += e
+        s_e += row_e
+        s_mag += row_mag
+        if i % pool == 0:  # gradient rows i - pool + 1 .. i: block row (i - 1) // pool
+            ip = (i - 1) // pool
+            if ip < prow:
+                for jp in range(pcol):
+                    acc = 0.0
+                    for k in range(1 + jp * pool, 1 + (jp + 1) * pool):
+                        acc += band[k]
+                    pooled[ip, jp] += acc
+            band[:] = 0.0
+
     return s_mag, s_e
 
 
@@ -235,7 +267,9 @@ def warm_up() -> None:
         x = np.zeros((2, 2), dtype=real)
         stack = np.zeros((2, 2, 2), dtype=real)
         prior_step(x, stack, stack.copy(), stack.copy(), 0.1, 1.0)
+        prior_rows(x, stack, stack.copy(), stack.copy(), 0.1, 1.0, 0, 1)
         difference_adjoint(stack, x)
+        difference_adjoint_rows(stack, x, 0, 1)
         gradient_statistics(x, 1, np.zeros((1, 1)))
     nuclear_norm(np.eye(2))
     half = np.zeros((2, 2), dtype=np.complex64)

@@ -42,6 +42,7 @@ import scipy.fft
 import scipy.optimize
 
 from . import kernels
+from .cores import helper, map_split
 from .decode import Code, decode_zxing, to_gray8, zxing_available
 from .depth import s_of_z, s_tolerance, z_of_s
 from .operators import ifft, irfft, rfft2
@@ -207,7 +208,8 @@ def refine_distance(
     # the energies' slope moves it, so the Gram matrix is interpolated (quadratic in s, from
     # the span's ends and its start), not frozen.
     nodes = (s_lo, s0, s_hi)
-    grams = [fit.gram(node).copy() for node in nodes]
+    pool = helper()  # the nodes are independent: some on the scan's second core
+    grams = map_split(lambda node: fit.gram(node, own_buffers=pool is not None), nodes, pool)
     evaluations = len(nodes)
 
     def gram_at(s: float) -> FloatArray:
@@ -304,22 +306,25 @@ class ShadowFit:
         )
         return out
 
-    def models(self, s: float) -> FloatArray:
-        """The models ``m_k(s)``, one a row (a view of a buffer the next call overwrites)."""
+    def models(self, s: float, own_buffers: bool = False) -> FloatArray:
+        """The models ``m_k(s)``, one a row (a view of a buffer the next call overwrites,
+        unless ``own_buffers``: then fresh arrays, for calls on two threads at once)."""
         g = transfer_function(self.camera, self._distance(s), self.padded, dtype=np.float32, include_dc=False)
         rows, cols, r0, c0 = self.rows, self.cols, self.r0, self.c0
+        product = np.empty_like(self._product) if own_buffers else self._product
+        models = np.empty_like(self._models) if own_buffers else self._models
         for k, spectrum in enumerate(self.spectra):
             # crop(irfft2(spectrum g)): the inverse along the columns in full, then along the
             # rows only for the frame's rows (three quarters of a full inverse transform)
-            np.multiply(spectrum, g, out=self._product)
-            half = ifft(self._product, axis=0, overwrite=True)[r0 : r0 + rows]
-            m = self._models[k]
+            np.multiply(spectrum, g, out=product)
+            half = ifft(product, axis=0, overwrite=True)[r0 : r0 + rows]
+            m = models[k]
             m[:] = irfft(half, n=self.padded[1], axis=1)[:, c0 : c0 + cols].ravel()
             m -= m.mean()
-        return self._models
+        return models
 
-    def gram(self, s: float) -> FloatArray:
-        """``<m_j(s), m_k(s)>``."""
-        models = self.models(s)
+    def gram(self, s: float, own_buffers: bool = False) -> FloatArray:
+        """``<m_j(s), m_k(s)>`` (``own_buffers`` as in :meth:`models`)."""
+        models = self.models(s, own_buffers)
         out: FloatArray = models @ models.T
         return out

@@ -75,3 +75,20 @@ def test_registry():
         assert M.base_metrics("test-abs-sum") == ("test-abs-sum",)
     finally:
         del M.METRICS["test-abs-sum"]
+
+
+@pytest.mark.parametrize(
+    ("shape", "pool"), [((64, 64), 4), ((61, 47), 4), ((37, 90), 3), ((9, 7), 2), ((33, 33), 32)]
+)
+def test_gradient_statistics_pass_matches_numpy(shape, pool):
+    """The compiled one-pass statistics against the gradient energy image built in numpy,
+    with sizes that leave partial blocks at the far edges (which pooling leaves out)."""
+    img = np.random.default_rng(shape[0] * pool).standard_normal(shape).astype(np.float32)
+    x = img.astype(np.float64)
+    e = (x[1:, 1:] - x[1:, :-1]) ** 2 + (x[1:, 1:] - x[:-1, 1:]) ** 2
+    mean_mag, mean_e, pooled = M.gradient_statistics(img, pool)
+    rows, cols = (e.shape[0] // pool) * pool, (e.shape[1] // pool) * pool
+    expected = e[:rows, :cols].reshape(rows // pool, pool, cols // pool, pool).sum(axis=(1, 3))
+    assert mean_mag == pytest.approx(np.sqrt(e).mean(), rel=1e-12)
+    assert mean_e == pytest.approx(e.mean(), rel=1e-12)
+    np.testing.assert_allclose(pooled, expected, rtol=1e-12)
