@@ -1,0 +1,15 @@
+import json
+
+from fzascan.bench import coldscan
+
+
+def test_the_cold_scan_bench_scans_each_frame_both_ways_and_compares_the_answers(tmp_path):
+    assert coldscan.main(["--frames", "1", "--rounds", "1", "--out", str(tmp_path)]) == 0
+    result = json.loads((tmp_path / "coldscan.json").read_text())
+    rows = {(r["scan"], r["cores"]): r for r in result["rows"]}
+    assert set(rows) == {(v, c) for v in coldscan.VARIANTS for c in coldscan.CORES}
+    for row in rows.values():
+        assert row["decoded"] == 1 and row["same_answer_as_one_core"]
+        assert row["median_ms"]["total"] >= row["median_ms"]["focus"] > 0
+    assert "refine" in rows[("full", "two cores")]["median_ms"]
+    assert "refine" not in rows[("no fit, no cross-check", "one core")]["median_ms"]
