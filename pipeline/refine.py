@@ -50,6 +50,7 @@ from .optics import CameraModel, transfer_factors, transfer_function
 from .qrgrid import locate
 
 FloatArray = npt.NDArray[np.floating[Any]]
+ComplexArray = npt.NDArray[np.complexfloating[Any, Any]]
 
 #: The decoder's corners are the symbol's; the quiet zone (4 modules) lies beyond them.
 QUIET_ZONE_EXPAND = 1.5
@@ -117,9 +118,9 @@ def code_object(
     if grid is not None:
         h = SCALE_STEP
         shape = reconstruction.shape
-        drawn = grid.render(shape)
-        slope = (grid.scaled(1.0 + h).render(shape) - grid.scaled(1.0 - h).render(shape)) / np.float32(2 * h)
-        return [drawn, slope], "modules"
+        grids = [grid, grid.scaled(1.0 + h), grid.scaled(1.0 - h)]
+        drawn, wider, narrower = map_split(lambda g: g.render(shape), grids, helper())
+        return [drawn, (wider - narrower) / np.float32(2 * h)], "modules"
     obj = pixel_object(reconstruction, code, gray=gray)
     return None if obj is None else ([obj], "pixels")
 
@@ -190,16 +191,20 @@ def refine_distance(
     shape; ``gray``, where the caller has it, the 8-bit image the decoders read. ``None`` when
     the code gives no object to fit.
     """
-    made = code_object(reconstruction, code, gray)
-    if made is None:
-        return None
-    objects, kind = made
     b = np.asarray(frame, dtype=np.float64)
     b = b - b.mean()
     b_norm2 = float(np.vdot(b, b))
     if not b_norm2 > 0:
         return None  # a flat frame: no shadow to fit
-    fit = ShadowFit(b, camera, objects)
+    # the frame's padded spectrum needs no object: on the second core while the grid is located
+    pool = helper()
+    padded = ShadowFit.padded_shape(b.shape)
+    frame_spectrum = pool.submit(padded_spectrum, b, padded) if pool is not None else None
+    made = code_object(reconstruction, code, gray)
+    if made is None:
+        return None
+    objects, kind = made
+    fit = ShadowFit(b, camera, objects, None if frame_spectrum is None else frame_spectrum.result())
     d = camera.mask_distance_mm
     s0 = s_of_z(d, start_mm)
     xatol = s_tolerance(s0, tolerance)
@@ -208,7 +213,7 @@ def refine_distance(
     # the energies' slope moves it, so the Gram matrix is interpolated (quadratic in s, from
     # the span's ends and its start), not frozen.
     nodes = (s_lo, s0, s_hi)
-    pool = helper()  # the nodes are independent: some on the scan's second core
+    # the nodes are independent: some on the scan's second core
     grams = map_split(lambda node: fit.gram(node, own_buffers=pool is not None), nodes, pool)
     evaluations = len(nodes)
 
@@ -245,6 +250,15 @@ def refine_distance(
     return Refinement(z_of_s(d, s_best), start_mm, evaluations, math.sqrt(value), interior, kind, scale)
 
 
+def padded_spectrum(image: FloatArray, padded: tuple[int, int]) -> ComplexArray:
+    """The half spectrum of ``image`` (float32) centred on a zero ``padded`` canvas, where
+    :class:`ShadowFit` places the frame and its objects."""
+    rows, cols = image.shape
+    canvas = np.zeros(padded, dtype=np.float32)
+    canvas[rows // 2 : rows // 2 + rows, cols // 2 : cols // 2 + cols] = image
+    return rfft2(canvas)
+
+
 class ShadowFit:
     """The shadow models of a code's objects for a frame, as functions of ``s = (1 + d/z)^2``:
     the model of object ``k`` is ``m_k(s) = crop(T_s * pad(o_k)) - mean`` on a grid padded to
@@ -257,28 +271,29 @@ class ShadowFit:
     (``b`` is zero-mean, so the models' means drop out). :meth:`gram` gives ``<m_j, m_k>``,
     which needs the models themselves (two inverse transforms each)."""
 
-    def __init__(self, b: FloatArray, camera: CameraModel, objects: list[FloatArray]) -> None:
+    def __init__(
+        self,
+        b: FloatArray,
+        camera: CameraModel,
+        objects: list[FloatArray],
+        frame_spectrum: ComplexArray | None = None,
+    ) -> None:
+        """``frame_spectrum``, where the caller has it, is ``padded_spectrum(b, padded)``."""
         rows, cols = b.shape
-        # at least twice the frame, of a size the FFT factors well: the DFM's binned 409 x 614
-        # would pad to 818 x 1228 (primes 409 and 307), an inverse FFT 4.5x slower than 864 x 1250
-        self.padded = (
-            scipy.fft.next_fast_len(2 * rows, real=True),
-            scipy.fft.next_fast_len(2 * cols, real=True),
-        )
+        self.padded = self.padded_shape(b.shape)
         self.rows, self.cols = rows, cols
         self.r0, self.c0 = rows // 2, cols // 2
         self.camera = camera.with_shape(self.padded)
         self.d = camera.mask_distance_mm
         self.b = b.ravel()
-        canvas = np.zeros(self.padded, dtype=np.float32)
-        self.spectra = []
-        for obj in objects:
-            canvas[self.r0 : self.r0 + rows, self.c0 : self.c0 + cols] = np.rot90(
-                obj, 2
-            )  # sensor orientation
-            self.spectra.append(rfft2(canvas))
-        canvas[self.r0 : self.r0 + rows, self.c0 : self.c0 + cols] = b
-        frame_spectrum = rfft2(canvas)
+        # the objects in sensor orientation
+        todo = [np.rot90(obj, 2) for obj in objects]
+        if frame_spectrum is None:
+            todo.append(b)
+        spectra = map_split(lambda image: padded_spectrum(image, self.padded), todo, helper())
+        self.spectra = spectra[: len(objects)]
+        if frame_spectrum is None:
+            frame_spectrum = spectra[-1]
         # the half spectrum's columns stand for themselves and their mirror images, but for
         # the zero frequency and (even widths) the Nyquist column
         weights = np.full(self.padded[1] // 2 + 1, 2.0)
@@ -291,6 +306,15 @@ class ShadowFit:
             kernels.cross_spectrum(frame_spectrum, spectrum, weights.astype(np.float32), self.cross[k])
         self._product = np.empty_like(self.spectra[0])
         self._models = np.empty((len(self.spectra), rows * cols))
+
+    @staticmethod
+    def padded_shape(shape: tuple[int, ...]) -> tuple[int, int]:
+        """At least twice the frame, of a size the FFT factors well: the DFM's binned 409 x 614
+        would pad to 818 x 1228 (primes 409 and 307), an inverse FFT 4.5x slower than 864 x 1250."""
+        return (
+            scipy.fft.next_fast_len(2 * int(shape[0]), real=True),
+            scipy.fft.next_fast_len(2 * int(shape[1]), real=True),
+        )
 
     def _distance(self, s: float) -> float:
         return z_of_s(self.d, s)
