@@ -18,10 +18,13 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from . import kernels
 from .operators import irfft2, rfft2
-from .optics import CameraModel, fringe_transfer_function
+from .optics import CameraModel, fringe_gain, fringe_transfer_function, transfer_factors
 
 FloatArray = npt.NDArray[np.floating[Any]]
+
+_NO_CONTRAST = np.zeros((0, 0), dtype=np.float32)  # filtered_spectrum's "no band"
 
 
 class BackPropagator:
@@ -59,5 +62,20 @@ class BackPropagator:
         return fringe_transfer_function(self.camera, distance_mm, self.shape, self.dtype)
 
     def refocus(self, distance_mm: float) -> FloatArray:
-        """The real BP image at ``distance_mm`` (same shape as the frame)."""
-        return irfft2(self.spectrum * self.filter(distance_mm), self.shape)
+        """The real BP image at ``distance_mm`` (same shape as the frame): the spectrum times
+        :meth:`filter`, formed from the filter's 1-D factors in one compiled pass."""
+        f = transfer_factors(self.camera, distance_mm, self.shape)
+        scale = np.asarray(0.5 / fringe_gain(self.camera, distance_mm), dtype=self.dtype)[()]
+        contrast = _NO_CONTRAST if f.contrast is None else f.contrast.astype(self.dtype, copy=False)
+        product = np.empty_like(self.spectrum)
+        kernels.filtered_spectrum(
+            self.spectrum,
+            f.cy.real.astype(self.dtype),
+            f.cy.imag.astype(self.dtype),
+            f.cx.real.astype(self.dtype),
+            f.cx.imag.astype(self.dtype),
+            contrast,
+            scale,
+            product,
+        )
+        return irfft2(product, self.shape, overwrite=True)

@@ -208,6 +208,28 @@ def gradient_statistics(img: Any, pool: int, pooled: Any) -> tuple[float, float]
 
 
 @_jit
+def filtered_spectrum(
+    spectrum: Any, cy_re: Any, cy_im: Any, cx_re: Any, cx_im: Any, contrast: Any, scale: Any, out: Any
+) -> None:
+    """``out = spectrum * G`` with ``G = scale (Re cy Re cx - Im cy Im cx) [* contrast]`` formed
+    on the fly (:class:`pipeline.optics.TransferFactors`), DC zero: a back-propagated plane's
+    filter in one pass instead of the filter's five and the product's one. ``contrast`` of
+    shape ``(0, 0)`` stands for none."""
+    rows, cols = out.shape
+    banded = contrast.shape[0] == rows
+    for i in range(rows):
+        a = cy_re[i] * scale
+        b = cy_im[i] * scale
+        if banded:
+            for j in range(cols):
+                out[i, j] = spectrum[i, j] * ((a * cx_re[j] - b * cx_im[j]) * contrast[i, j])
+        else:
+            for j in range(cols):
+                out[i, j] = spectrum[i, j] * (a * cx_re[j] - b * cx_im[j])
+    out[0, 0] = 0.0
+
+
+@_jit
 def block_mean(src: Any, factor: int, out: Any) -> None:
     """``out[i, j]`` = mean of ``src``'s ``factor x factor`` block ``(i, j)`` (float64 sums),
     read straight from the sensor's integer array: binning the full DFM frame is one pass
@@ -272,6 +294,11 @@ def warm_up() -> None:
         difference_adjoint_rows(stack, x, 0, 1)
         gradient_statistics(x, 1, np.zeros((1, 1)))
     nuclear_norm(np.eye(2))
+    for real, cplx in ((np.float32, np.complex64), (np.float64, np.complex128)):
+        line = np.zeros(2, dtype=real)
+        for contrast in (np.zeros((0, 0), dtype=np.float32), np.zeros((2, 2), dtype=np.float32)):
+            spec = np.zeros((2, 2), dtype=cplx)
+            filtered_spectrum(spec, line, line, line, line, contrast, real(1), np.empty_like(spec))
     half = np.zeros((2, 2), dtype=np.complex64)
     cross_spectrum(half, half, np.zeros(2, np.float32), np.zeros((2, 2), np.float32))
     for dtype in (np.uint8, np.uint16, np.float32, np.float64):

@@ -1,8 +1,10 @@
+import dataclasses
+
 import numpy as np
 import pytest
 
 from fzascan.pipeline.backprop import BackPropagator
-from fzascan.pipeline.operators import CircularConvolution
+from fzascan.pipeline.operators import CircularConvolution, irfft2
 from fzascan.pipeline.optics import (
     PRESETS,
     CameraModel,
@@ -45,3 +47,17 @@ def test_point_source_refocuses_to_a_peak_at_its_position():
 def test_rejects_non_2d():
     with pytest.raises(ValueError, match="2-D"):
         BackPropagator(np.zeros((2, 3, 4)), PRESETS["paper-sim"])
+
+
+@pytest.mark.parametrize("band", [None, (440.0, 700.0)])
+@pytest.mark.parametrize(("shape", "dtype"), [((128, 96), np.float32), ((67, 90), np.float64)])
+def test_refocus_is_the_frame_filtered_by_the_filter(band, shape, dtype):
+    """The compiled one-pass refocus against the spectrum times :meth:`filter` in numpy."""
+    cam = dataclasses.replace(PRESETS["paper-sim"], wavelength_band_nm=band).with_shape(shape)
+    frame = np.random.default_rng(3).random(shape)
+    bp = BackPropagator(frame, cam, dtype=dtype)
+    for z in (150.0, 260.0):
+        expected = irfft2(bp.spectrum * bp.filter(z), shape)
+        got = bp.refocus(z)
+        assert got.dtype == expected.dtype
+        np.testing.assert_allclose(got, expected, rtol=0, atol=1e-5 * float(np.abs(expected).max()))
