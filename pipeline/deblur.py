@@ -30,7 +30,10 @@ more iterations (:data:`ITERATIONS_FACTOR`), from the blurred reconstruction.
   too (edges a module apart), as deep along either of its axes: the search takes the
   profile along ``u`` minus the profile along the perpendicular at the same lags, which
   cancels them (without it, motions near a module axis came out at twice their length or
-  pulled onto the axis). The autocorrelation of any directional derivative is a quadratic
+  pulled onto the axis). A minimum shallower than :data:`MIN_DEPTH` is not a motion: where
+  the difference finds only such a one, the plain profile's deepest minimum is taken (the
+  difference can cancel a motion close to a module axis), and where that is shallow too
+  there is no estimate. The autocorrelation of any directional derivative is a quadratic
   form in the three autocorrelations of the two gradient components, so the fan costs three
   inverse transforms. A local minimum of comparable depth at half the deepest lag is
   offered as well (:attr:`MotionEstimate.motions`).
@@ -63,11 +66,13 @@ FAN_STEP_DEG = 3.0
 MIN_LAG_PX = 2.0
 MAX_LAG_FRACTION = 0.2  # of the image's smaller side
 LAG_STEP_PX = 0.5
+#: The autocorrelation minimum (relative to lag 0) a motion must reach to be believed.
+MIN_DEPTH = 0.05
 #: A minimum at half the deepest lag is offered too when it is at least this deep, relative.
 HALF_LAG_DEPTH = 0.5
 #: The deblurring solve: ``tau`` divided by this, iterations multiplied by this.
 TAU_FACTOR = 30.0
-ITERATIONS_FACTOR = 2
+ITERATIONS_FACTOR = 3
 #: The deblurred image is read enlarged this many times too (its modules are a few pixels).
 UPSCALE = 2
 
@@ -187,12 +192,16 @@ def estimate_motion(image: FloatArray, min_anisotropy: float = MIN_ANISOTROPY) -
     angles = (angle0 + np.arange(-FAN_DEG, FAN_DEG + 1e-9, FAN_STEP_DEG)) % 180.0
     table = _profiles((arr, acc, arc), angles, lags)  # (direction, lag)
     # the code's own structure is the same along both of its axes: the perpendicular cancels it
-    score = table - _profiles((arr, acc, arc), angles + 90.0, lags)
+    score: FloatArray = table - _profiles((arr, acc, arc), angles + 90.0, lags)
     if not np.all(np.isfinite(score)):
         return None
     i, k = np.unravel_index(int(np.argmin(score)), score.shape)
+    if not -float(table[i, k]) >= MIN_DEPTH:
+        # no real minimum there: the difference of two shallow profiles; the plain one's
+        i, k = np.unravel_index(int(np.argmin(table)), table.shape)
+        score = table
     depth = -float(table[i, k])
-    if not depth > 0:
+    if not depth >= MIN_DEPTH:
         return None
     candidates = [(float(lags[k]), float(angles[i]))]
     # half the deepest lag, in whichever direction of the fan is deepest there

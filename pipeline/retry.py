@@ -21,14 +21,16 @@ first that reads a code the decoders agree on, or when the budget is spent. Rung
                 length estimated from the reconstruction, then ADMM with that blur in the
                 forward model, at a much lower weight and with more iterations
                 (:mod:`pipeline.deblur`; each candidate costs
-                :data:`pipeline.deblur.ITERATIONS_FACTOR` solver runs). A reconstruction
-                without a direction of weak gradients offers no candidate and costs only
-                its structure tensor.
+                :data:`pipeline.deblur.ITERATIONS_FACTOR` solver runs); its image is read
+                enlarged too (:func:`read_views`). A reconstruction without a direction of
+                weak gradients offers no candidate and costs only its structure tensor.
 
 The default order (:data:`DEFAULT_RUNGS`: motion, tau, neighbours, backprop, peaks, contrast)
 is by frames recovered per millisecond on the hard scenes (``python -m fzascan.bench.ladder``
-measures each rung alone and the ladder as a whole); ``motion`` comes first because it runs
-only on blurred reconstructions, where the other rungs rarely read anything.
+measures each rung alone and the ladder as a whole). ``motion`` comes first because it offers
+an image only for a reconstruction blurred along a line, where the other rungs rarely read
+anything; there, at the default budget, its one solve takes all three solver runs, so the
+rungs after it run only if they need no solver. Elsewhere it costs a structure tensor.
 
 **Confirmation.** A code found on a rung's image is returned only when a second decoder
 reads the same text on the same image (the cross-check of :func:`pipeline.decode.confirm`,

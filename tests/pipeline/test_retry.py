@@ -128,17 +128,17 @@ def test_a_code_moving_two_modules_is_read_by_the_motion_rung_alone():
     result = scan(frame, CAM)  # the default ladder and budget
     assert [c.text for c in result.codes] == ["MOVING-205"] and result.codes[0].confirmed_by
     assert result.retry is not None and result.retry.rung == "motion"
-    assert result.retry.solver_runs == 2  # one deblurring solve of twice the iterations
+    assert result.retry.solver_runs == 3  # one deblurring solve of three times the iterations
     assert record(result)["retry"]["attempts"][0]["rung"] == "motion"
     assert abs(result.distance_mm - 205.0) / 205.0 < 0.03
     assert result.reconstruction is not None and np.all(np.isfinite(result.reconstruction))
 
 
-def test_the_motion_rung_needs_two_solver_runs_of_the_budget():
+def test_the_motion_rung_needs_three_solver_runs_of_the_budget():
     frame = moving("MOVING-205", 205.0, 2, 67.6)
-    result = scan(frame, CAM, ScanOptions(retry=RetryOptions(solver_runs=1)))
+    result = scan(frame, CAM, ScanOptions(retry=RetryOptions(solver_runs=2)))
     assert result.retry is not None and "motion" not in [a.rung for a in result.retry.attempts]
-    assert result.retry.solver_runs <= 1
+    assert result.retry.solver_runs <= 2
 
 
 def test_the_live_path_does_not_climb():
