@@ -187,6 +187,8 @@ def test_no_code_from_a_frame_without_one(kind, seed):
         assert result.retry.skipped is None and result.retry.stopped is None
         assert {a.rung for a in result.retry.attempts} >= {"tau", "backprop", "contrast"}
         assert not any(a.read for a in result.retry.attempts)
+    if kind == "moving":  # the motion rung made its deblurred image, and it was not believed
+        assert [a.images for a in result.retry.attempts if a.rung == "motion"] == [1]
 
 
 def symbol_image(payload: str, px: int = 6) -> np.ndarray:
