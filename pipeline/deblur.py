@@ -58,7 +58,7 @@ FloatArray = npt.NDArray[np.floating[Any]]
 ComplexArray = npt.NDArray[np.complexfloating[Any, Any]]
 
 #: Structure-tensor anisotropy above which a reconstruction counts as blurred along a line.
-MIN_ANISOTROPY = 0.3
+MIN_ANISOTROPY = 0.35
 #: The length search: half-width and step (degrees) of the fan of directions about the
 #: tensor's, and the lags searched (pixels of the scanned grid), in steps of LAG_STEP_PX.
 FAN_DEG = 15.0
