@@ -27,13 +27,17 @@ same frame to the next one when it does not:
 ``full``
     ADMM at the found focus with every decoder, as :func:`scan`.
 
-The shadow fit that refines the distance (:mod:`pipeline.refine`) and the decoders'
-cross-check (:func:`pipeline.decode.confirm`, which never changes a text, only says who else
-read it) are not on this path: a frame's result carries the focus search's distance or, when
-tracked, the best distance the track knows (``distance_source`` says which), and
-:func:`refine_job` gives that work, to be run off the critical path; its outcome updates the
-track (:func:`refined_track`), so the same code's later results carry the refined distance
-and ``confirmed_by``. Nothing here holds a thread or a lock: the caller (the service's worker) decides
+The shadow fit that refines the distance (:mod:`pipeline.refine`), the per-code measurement
+of a frame of several codes at several depths (:mod:`pipeline.multicode`, as the full scan
+makes it) and the decoders' cross-check (:func:`pipeline.decode.confirm`, which never changes
+a text, only says who else read it) are not on this path: a frame's result carries the focus
+search's distance or, when tracked, the best distance the track knows (``distance_source``
+says which), and :func:`refine_job` gives that work, to be run off the critical path; its
+outcome updates the track (:func:`refined_track`), so the same code's later results carry the
+refined distance, each code of several its own (``code_depths``; the frame's is the nearest
+code's), and ``confirmed_by``. A track of several codes is re-read at the frame's focus, where
+the measurement read them all, and only while the frame still shows every one of them and no
+other: a code that joins or leaves is measured afresh, never given another code's distance. Nothing here holds a thread or a lock: the caller (the service's worker) decides
 where each piece runs and serialises track updates.
 """
 
@@ -50,6 +54,7 @@ from . import metrics as M
 from .admm import reconstruct
 from .autofocus import FocusResult, FocusStrategy, PlaneScorer
 from .decode import Code, confirm, decode, to_gray8, zxing_available
+from .multicode import CodeDepth, CodeDepths, measure_code_depths
 from .optics import CameraModel
 from .refine import Refinement, refine_distance
 from .scan import (
@@ -101,6 +106,27 @@ class Track:
     recon: FloatArray | None = dataclasses.field(default=None, repr=False, compare=False)
     #: text -> the other decoders that read it (the cross-check, run off the critical path)
     confirmed_by: Mapping[str, tuple[str, ...]] = dataclasses.field(default_factory=dict, compare=False)
+    #: text -> the code's own distance, where the measurement was made per code
+    #: (pipeline.multicode, in the refinement job); ``distance_mm`` is then the nearest code's
+    code_depths: Mapping[str, CodeDepth] = dataclasses.field(default_factory=dict, compare=False)
+
+    @property
+    def scan_mm(self) -> float:
+        """The distance a tracked frame is reconstructed at: the track's distance for one code;
+        for several codes at their own distances the frame's focus, the plane at which the
+        measured frame read all of them (no code's own plane shows the others sharp)."""
+        return self.focus_distance_mm if len(self.code_depths) > 1 else self.distance_mm
+
+    @property
+    def known_texts(self) -> frozenset[str]:
+        """The texts the measurement decoded and those its per-code job found besides."""
+        return self.texts | frozenset(self.code_depths)
+
+    def reads(self, texts: set[str]) -> bool:
+        """Whether a tracked frame that read ``texts`` shows the tracked scene: every code the
+        measurement decoded, and no code the track does not know (a code that joins them is
+        measured afresh: it would otherwise take another code's distance)."""
+        return self.texts <= texts <= self.known_texts
 
     def with_refinement(self, refinement: Refinement, sequence: int | None) -> Track:
         """The track after a shadow fit of one of its frames (ignored unless accepted)."""
@@ -129,13 +155,16 @@ class LiveScan:
 class Refined:
     """What a refinement job gives: the shadow fit (``None`` when the grid could not be
     located or the fit is off), the reconstruction it fitted against, in sensor orientation
-    (a frame decoded on its back propagation has none until the job makes it), and the
+    (a frame decoded on its back propagation has none until the job makes it), the
     frame's codes with the decoders' cross-check (``confirmed_by``), when the options ask
-    for it."""
+    for it, and each code's own distance where the frame was measured per code."""
 
     refinement: Refinement | None
     recon: FloatArray
     confirmed: tuple[Code, ...] = ()
+    #: each code's own distance, where the frame was measured per code
+    #: (:func:`pipeline.multicode.measure_code_depths`; ``refinement`` is then the nearest code's)
+    depths: CodeDepths | None = None
 
 
 def _no_search(options: ScanOptions, z: float, strategy: FocusStrategy) -> FocusResult:
@@ -205,17 +234,23 @@ def still_in_focus(prep: PreparedFrame, metric: str, focus_mm: float, step: floa
 
 
 def refine_job(
-    prep: PreparedFrame, options: ScanOptions, z: float, codes: list[Code], recon: FloatArray | None
+    prep: PreparedFrame, options: ScanOptions, focus: FocusResult, codes: list[Code], recon: FloatArray | None
 ) -> Callable[[], Refined] | None:
     """The work a new measurement leaves for later, as a callable to run off the critical
-    path: the shadow fit of its first code (``options.refine_distance``) and the decoders'
+    path: the shadow fit of its first code (``options.refine_distance``), each code's own
+    distance where the frame holds several codes or its one code focuses apart from the
+    frame (``options.per_code_depth``, as :func:`pipeline.scan.scan` measures them:
+    :func:`pipeline.multicode.measure_code_depths`; several codes are fitted there, each
+    with the others' shadows removed, not to the frame alone), and the decoders'
     cross-check of its codes (``options.confirm``), which only adds confidence to a text
     already read. A frame decoded on its back propagation has no reconstruction yet: the job
     makes it (the fit locates the symbol's module grid in the ADMM image, not in the
-    twin-image BP). ``None`` when the options ask for neither."""
+    twin-image BP). ``None`` when the options ask for none of it."""
     if not codes or not (options.refine_distance or options.confirm):
         return None
     data, cam = prep.data, prep.camera
+    z = focus.distance_mm
+    per_code = options.per_code_depth and options.refine_distance
 
     def run() -> Refined:
         image = recon
@@ -224,11 +259,36 @@ def refine_job(
                 reconstruct(data, cam, z, prep.admm_params(options), spectrum=prep.normalised).x, 2
             )
         gray = to_gray8(image)
-        fit = refine_distance(data, cam, image, codes[0], z, gray=gray) if options.refine_distance else None
+        fit = None
+        if options.refine_distance and not (per_code and len(codes) > 1):
+            fit = refine_distance(data, cam, image, codes[0], z, gray=gray)
         checked = tuple(confirm(gray, codes, options.decoders)) if options.confirm else ()
-        return Refined(fit, np.rot90(image, 2), checked)
+        depths = measure_code_depths(prep, options, focus, codes, image, fit) if per_code else None
+        if depths is not None:
+            fit = depths.nearest.refinement
+            known = {c.text for c in codes}
+            # codes found in the residual come confirmed (pipeline.multicode)
+            if options.confirm:
+                checked = (*checked, *(c for c in depths.codes if c.text not in known))
+        return Refined(fit, np.rot90(image, 2), checked, depths)
 
     return run
+
+
+def _decode_tracked(gray: npt.NDArray[np.uint8], options: ScanOptions, track: Track) -> list[Code]:
+    """The tracked frame's codes: the fastest decoder first (:func:`tracked_decoders`); for a
+    track of several codes the next ones only while a tracked text is still missing (one
+    decoder may read one code of two and stop)."""
+    decoders = tracked_decoders(options)
+    if len(track.texts) < 2:
+        return decode(gray, decoders, fallbacks=())
+    found: dict[str, Code] = {}
+    for name in decoders:
+        for code in decode(gray, (name,), fallbacks=()):
+            found.setdefault(code.text, code)
+        if track.texts <= found.keys():
+            break
+    return list(found.values())
 
 
 def scan_live(
@@ -258,21 +318,33 @@ def scan_live(
     if track is not None and not moved and live.depth_check > 0:
         moved = not still_in_focus(prep, options.metric, track.focus_distance_mm, live.depth_check)
         prep.timer.lap("focus")
+    # a scene that did not move keeps its codes' own distances when it is measured afresh
+    # (the tracked path did not read every code): a code of several read alone must not take
+    # the frame's focus, which lies between them
+    still = track if track is not None and not moved and track.code_depths else None
+    # what a tracked attempt read in this frame: a cold path must not report fewer codes
+    seen: list[Code] = []
     if track is not None and not moved:
-        z = track.distance_mm
+        z = track.scan_mm
         warm = track.recon if track.recon is not None and track.recon.shape == prep.data.shape else None
         admm = prep.admm_params(options, live.tracked_iterations if warm is not None else None)
         solved = reconstruct(prep.data, prep.camera, z, admm, x0=warm, spectrum=spectrum)
         prep.timer.lap("admm")
         recon = np.rot90(solved.x, 2)
-        codes = decode(to_gray8(recon), tracked_decoders(options), fallbacks=())
+        codes = _decode_tracked(to_gray8(recon), options, track)
         prep.timer.lap("decode")
-        if any(c.text in track.texts for c in codes):
+        if track.reads({c.text for c in codes}):
             codes = [dataclasses.replace(c, confirmed_by=track.confirmed_by.get(c.text, ())) for c in codes]
             quality = solver_quality(prep, solved, admm, warm is not None, spectrum[1])
             focus = _no_search(options, z, "tracked")
             result = _result(prep, options, sequence, focus, "tracked", "tracked", codes, quality, recon)
+            # each code keeps its own distance; the frame's is the nearest code's
+            depths = {c.text: track.code_depths[c.text] for c in codes if c.text in track.code_depths}
+            if depths:
+                result.code_depths = depths
+                result.distance_mm = min(d.distance_mm for d in depths.values())
             return LiveScan(result, dataclasses.replace(track, recon=solved.x))
+        seen = codes
 
     # the search's own peak from the track's measurement (the refined distance sits a few
     # per cent from it, and the hinted window is narrow)
@@ -284,22 +356,27 @@ def scan_live(
         bp = np.rot90(prep.propagator.refocus(z), 2)
         codes = decode(to_gray8(bp), primary, fallbacks=())
         prep.timer.lap("decode_backprop")
-        if codes:
+        # read them all, or the frame goes on: a code of several the back propagation missed
+        # would be measured anew frame after frame, and its own distance never land
+        if codes and {c.text for c in seen} <= {c.text for c in codes}:
             quality = solver_quality(prep, None, options.admm, False, spectrum[1])
-            return _measured(prep, options, sequence, focus, "bp", codes, quality, None, bp)
+            return _measured(prep, options, sequence, focus, "bp", codes, quality, None, bp, still)
 
     warm = None
     if track is not None and track.recon is not None and track.recon.shape == prep.data.shape:
-        if abs(z - track.distance_mm) <= WARM_START_TOLERANCE * z:
+        if abs(z - track.scan_mm) <= WARM_START_TOLERANCE * z:
             warm = track.recon
     admm = prep.admm_params(options)
     solved = reconstruct(prep.data, prep.camera, z, admm, x0=warm, spectrum=spectrum)
     prep.timer.lap("admm")
     recon = np.rot90(solved.x, 2)
     codes = decode(to_gray8(recon), options.decoders)
+    if seen:  # read at the track's plane in this very frame
+        texts = {c.text for c in codes}
+        codes += [c for c in seen if c.text not in texts]
     prep.timer.lap("decode")
     quality = solver_quality(prep, solved, admm, warm is not None, spectrum[1])
-    return _measured(prep, options, sequence, focus, "full", codes, quality, recon, bp)
+    return _measured(prep, options, sequence, focus, "full", codes, quality, recon, bp, still)
 
 
 def _measured(
@@ -312,16 +389,34 @@ def _measured(
     quality: Quality,
     recon: FloatArray | None,
     bp: FloatArray | None,
+    still: Track | None = None,
 ) -> LiveScan:
     """A frame measured afresh (``bp`` or ``full``): its result at the focus search's
-    distance, and, when it read a code, the track it starts and the work left for later."""
+    distance, and, when it read a code, the track it starts and the work left for later.
+    ``still``: the track of several codes' own distances, when the scene has not moved since
+    it was measured; codes it knows keep their distances (``distance_source`` "tracked")
+    until this frame's own job replaces them."""
     z = focus.distance_mm
     result = _result(prep, options, sequence, focus, path, "focus", codes, quality, recon, bp)
     if not codes:
         return LiveScan(result, None)
     sensor = None if recon is None else np.rot90(recon, 2)
     track = Track(frozenset(c.text for c in codes), z, "focus", sequence, z, sensor)
-    return LiveScan(result, track, refine_job(prep, options, z, codes, recon))
+    if still is not None and track.texts <= still.known_texts:
+        depths = {c.text: still.code_depths[c.text] for c in codes if c.text in still.code_depths}
+        if depths:
+            result.code_depths = depths
+            result.distance_mm = min(d.distance_mm for d in depths.values())
+            result.distance_source = "tracked"
+            nearest = min(still.code_depths.values(), key=lambda d: d.distance_mm)
+            track = dataclasses.replace(
+                track,
+                distance_mm=nearest.distance_mm,
+                distance_source=nearest.distance_source,
+                code_depths=still.code_depths,
+                confirmed_by=still.confirmed_by,
+            )
+    return LiveScan(result, track, refine_job(prep, options, focus, codes, recon))
 
 
 def next_track(current: Track | None, live: LiveScan) -> Track | None:
@@ -342,7 +437,8 @@ def refined_track(
     """The track after the shadow fit of the frame whose measurement ``measured`` is: applied
     only while the track still stems from that measurement (a newer one, after the code
     moved, wins over an older frame's fit). A track without a reconstruction to warm-start
-    from takes the job's."""
+    from takes the job's. A job that measured the frame per code gives every code its own
+    distance (``code_depths``) and the track the nearest code's."""
     if current is None or current.texts != measured.texts:
         return current
     if current.distance_sequence != measured.distance_sequence:
@@ -352,5 +448,15 @@ def refined_track(
     if refined.confirmed:
         current = dataclasses.replace(
             current, confirmed_by={c.text: c.confirmed_by for c in refined.confirmed}
+        )
+    if refined.depths is not None:
+        # measured per code: every code keeps its own distance, the track's is the nearest's
+        nearest = refined.depths.nearest
+        return dataclasses.replace(
+            current,
+            distance_mm=nearest.distance_mm,
+            distance_source=nearest.distance_source,
+            distance_sequence=sequence,
+            code_depths=dict(refined.depths.depths),
         )
     return current if refined.refinement is None else current.with_refinement(refined.refinement, sequence)

@@ -19,9 +19,15 @@ Threads and what each owns:
     ids stay monotonic: updates the track, journals the record (before any client sees it),
     broadcasts it.
 ``fzascan-refine``
-    Fits the decoded code's shadow to refine its distance (:mod:`pipeline.refine`) off the
-    critical path; only the newest job waits. The outcome updates the track, so the same
-    code's later results carry the refined distance (``distance_source``).
+    Fits the decoded code's shadow to refine its distance (:mod:`pipeline.refine`) and, for a
+    frame of several codes, measures each code's own distance (:mod:`pipeline.multicode`)
+    off the critical path; only the newest job waits. The outcome updates the track, so the
+    same code's later results carry the refined distance (``distance_source``), each code
+    of several its own.
+
+With a zone (``zone_mm``), each code is in or out of it by its own distance where it has one,
+else by the frame's; the codes of a frame of several whose own distances have not arrived yet
+are reported ``in_zone: false`` (not ``new``) until they do.
 
 Each frame takes the cheapest live path that gives the full scan's answer (see
 :mod:`pipeline.live`). Driver faults (timeouts, corrupt frames, a vanished camera) are counted
@@ -588,10 +594,15 @@ class Worker:
         body = result.to_dict(include_curve=True)
         codes = []
         zone = self.zone_mm
+        # several codes whose own distances are still being measured (the refinement job of a
+        # live measurement, pipeline.live): the frame's distance is none of theirs, so none is
+        # placed in the zone until its own distance arrives in a later result
+        pending = len(body["codes"]) > 1 and job.options.per_code_depth and job.options.refine_distance
         for code in body["codes"]:
             # a code's own distance where the frame was measured per code, else the frame's
-            distance = result.distance_mm if code.get("distance_mm") is None else code["distance_mm"]
-            in_zone = zone is None or zone[0] <= distance <= zone[1]
+            own = code.get("distance_mm")
+            distance = result.distance_mm if own is None else own
+            in_zone = zone is None or (not (pending and own is None) and zone[0] <= distance <= zone[1])
             code["in_zone"] = in_zone
             # a code outside the zone is not a sighting: it must not make the same code,
             # brought into the zone a moment later, a repeat

@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+import asyncio
+import json
 import time
+from pathlib import Path
 
 import pytest
+import websockets
 from pydantic import ValidationError
 
 from fzascan.drivers.base import Frame
+from fzascan.drivers.recording import RecordingWriter
 from fzascan.pipeline.live import LiveScan
 from fzascan.pipeline.optics import PRESETS
 from fzascan.pipeline.scan import ScanOptions, scan
@@ -16,7 +21,9 @@ from fzascan.service.schema import Result
 from fzascan.service.settings import Settings
 from fzascan.service.worker import Captured, Worker, _Outcome
 from tests.conftest import qr_frame
+from tests.pipeline.test_live_multicode import NEAR_MM, TOLERANCE, TRUTH, scene_frame
 from tests.pipeline.test_multicode import two_codes
+from tests.service.conftest import live, settings_for
 
 
 class NoDriver:
@@ -104,3 +111,76 @@ def test_the_zone_setting_is_parsed_and_checked(monkeypatch):
         monkeypatch.setenv("FZASCAN_ZONE_MM", bad)
         with pytest.raises((ValidationError, ValueError)):
             Settings()
+
+
+def two_code_recording(root: Path, frames: int = 4) -> Path:
+    """Two codes side by side at 180 and 300 mm, a fresh noise draw each frame, 0.1 s apart."""
+    with RecordingWriter(root, PRESETS["paper-sim"]) as w:
+        for i in range(frames):
+            w.add(scene_frame(800 + i), 0.1 * i, {"distance_mm": NEAR_MM, "codes": sorted(TRUTH)})
+    return root
+
+
+def _measured(record: dict) -> bool:
+    codes = record["codes"]
+    return len(codes) == 2 and all(c["distance_mm"] is not None for c in codes)
+
+
+async def results_until_measured(url: str, more: int, timeout_s: float = 120.0) -> list[dict]:
+    """Every result from the start until one carries both codes' own distances, and ``more``
+    results after it."""
+    out: list[dict] = []
+    deadline = time.monotonic() + timeout_s
+    async with websockets.connect(url, max_size=2**24) as ws:
+        while time.monotonic() < deadline:
+            record = json.loads(await asyncio.wait_for(ws.recv(), max(deadline - time.monotonic(), 0.1)))
+            out.append(record)
+            first = next((k for k, r in enumerate(out) if _measured(r)), None)
+            if first is not None and len(out) > first + more:
+                return out
+    raise AssertionError(f"no result with both codes' own distances in {timeout_s} s: {len(out)} results")
+
+
+def test_live_streaming_puts_each_code_in_or_out_of_the_zone_by_its_own_distance(tmp_path):
+    # the zone holds the near code (180 mm), not the far one (300 mm), nor the frame's focus
+    # between them (about 265 mm): once measured, the frame's distance is the near code's, so
+    # a zone read off the frame's distance would take the far code in
+    zone = (150.0, 240.0)
+    settings = settings_for(
+        two_code_recording(tmp_path / "rec"),
+        tmp_path,
+        zone_mm=zone,
+        replay_fps=10.0,
+        replay_loop=True,
+        repeat_window_s=600.0,
+    )
+    with live(settings) as server:
+        results = asyncio.run(results_until_measured(server.ws_url + "/ws/results?after=0", more=3))
+    seen = [
+        (
+            r["live"]["path"],
+            round(r["distance_mm"]),
+            [(c["text"], c["distance_mm"], c["in_zone"]) for c in r["codes"]],
+        )
+        for r in results
+    ]
+    assert results[0]["codes"] and all(c["distance_mm"] is None for c in results[0]["codes"]), seen
+    for record in results:
+        Result.model_validate(record)
+        codes = {c["text"]: c for c in record["codes"]}
+        for c in codes.values():
+            if c["distance_mm"] is not None:  # by its own distance, which is the code's
+                z = TRUTH[c["text"]]
+                assert abs(c["distance_mm"] - z) / z < TOLERANCE, seen
+                assert c["in_zone"] is (zone[0] <= z <= zone[1]), seen
+            elif len(codes) > 1:  # its own distance pending: not acted on yet
+                assert (c["in_zone"], c["new"]) == (False, False), seen
+        far = codes.get("FAR-CODE")
+        assert far is None or (far["in_zone"], far["new"]) == (False, False), seen  # never new
+    measured = [r for r in results if _measured(r)]
+    assert len(measured) >= 2, seen
+    for record in measured:
+        assert zone[0] <= record["distance_mm"] <= zone[1]  # the nearest code's: the far one is not
+    # the near code is new exactly once: at its first result placed in the zone
+    near_new = [c["new"] for r in results for c in r["codes"] if c["text"] == "NEAR-CODE" and c["in_zone"]]
+    assert near_new and near_new[0] is True and not any(near_new[1:]), seen
