@@ -1,6 +1,7 @@
 """Camera-rate live scanning as a user sees it (issue 13's live benchmark).
 
     .venv/bin/python -m fzascan.bench.live [--quick] [--out DIR] [--seed N] [--recording NAME ...]
+    .venv/bin/python -m fzascan.bench.live --two-codes [--out DIR] [--seed N]
     .venv/bin/fzascan bench --quick --protocol live
 
 Scripted recordings of the scene simulator are replayed in real time through the real
@@ -43,7 +44,14 @@ frames, no hint, per stage, in this process after a warm-up scan (and a few of t
 recording's frames).
 
 Prints the table of issue 13 (measure | value | target) and writes ``results.json`` and
-``report.md``. The figures depend on what else the machine runs: results carry the load.
+``report.md``.
+
+``--two-codes`` replays only a recording of two codes side by side at two depths (issue 16:
+180 and 300 mm; blank 1 s, both codes 5 s, blank 0.5 s) and reports, besides the figures
+above, how soon every code's result carries its own distance (the per-code measurement runs
+off the critical path), how many results keep it, and each code's error against its own
+truth beside the error each would have had at the frame's one distance; it writes
+``two_codes.json`` and ``two_codes.md``. The figures depend on what else the machine runs: results carry the load.
 """
 
 from __future__ import annotations
@@ -79,7 +87,7 @@ from fzascan.drivers.frame_files import read_frame, write_frame
 from fzascan.drivers.recording import FORMAT, MANIFEST, read_recording
 from fzascan.pipeline.optics import PRESETS
 from fzascan.pipeline.scan import ScanOptions, scan
-from fzascan.pipeline.sim import qr_scene, render, render_clean
+from fzascan.pipeline.sim import Scene, SceneObject, qr_scene, render, render_clean
 
 ROOT = Path(__file__).resolve().parents[1]
 #: Seeds of this benchmark's own (offset by ``--seed``), apart from the tests' and the other
@@ -747,6 +755,202 @@ def cold_scans_recording(recording: Path, truths: Sequence[dict[str, Any]]) -> d
     }
 
 
+# -- several codes at several depths (issue 16) -------------------------------------------------
+#: The two-code recording: two 120 mm codes side by side (their centres 140 mm apart), the near
+#: one on the left; a blank scene, both codes, a blank scene, at 30 fps.
+TWO_CODES_MM = (180.0, 300.0)
+TWO_CODES_SIDE_MM = 120.0
+TWO_CODES_SCRIPT_S = (1.0, 5.0, 0.5)  # blank, both codes, blank
+TWO_CODES_FPS = 30.0
+
+
+def two_code_scene(seed: int) -> Scene:
+    """The two codes' scene (payloads of this seed; the noise is added per frame)."""
+    (near, far), side = TWO_CODES_MM, TWO_CODES_SIDE_MM
+    objects = (
+        SceneObject("qr", near, side, (-70.0, 0.0), payload=payload_of("NEAR", seed), version=2),
+        SceneObject("qr", far, side, (70.0, 5.0), payload=payload_of("FAR", seed), version=2, ecc="Q"),
+    )
+    return Scene(PRESETS["paper-sim"], objects, tuple(NOISE), 0)
+
+
+def make_two_code_recording(seed: int, cache_dir: Path) -> tuple[Path, dict[str, Any]]:
+    """The two-code recording of ``seed`` (made, or found in ``cache_dir``): one clean render,
+    every frame with noise of its own as :func:`make_recording` adds it (PNG frames)."""
+    spec = {
+        "codes_mm": TWO_CODES_MM,
+        "side_mm": TWO_CODES_SIDE_MM,
+        "script_s": TWO_CODES_SCRIPT_S,
+        "fps": TWO_CODES_FPS,
+        "seed": seed,
+        "snr_db": SNR_DB,
+        "bits": BITS,
+        "generator": GENERATOR_VERSION,
+    }
+    key = hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:12]
+    dest = cache_dir / f"two-codes-{seed}-{key}"
+    if (dest / MANIFEST).exists() and (dest / "script.json").exists():
+        with contextlib.suppress(ValueError, OSError):
+            read_recording(dest)
+            return dest, {**json.loads((dest / "script.json").read_text()), "cached": True}
+    t0 = time.perf_counter()
+    partial = dest.with_name(dest.name + ".partial")
+    shutil.rmtree(partial, ignore_errors=True)
+    partial.mkdir(parents=True)
+    scene = two_code_scene(seed)
+    clean, _ = render_clean(scene)
+    scale = EXPOSURE * (2**BITS - 1) / float(np.max(clean))
+    sigma = math.sqrt(float(np.var(clean)) / 10.0 ** (SNR_DB / 10.0)) * scale
+    adu = (clean * scale).astype(np.float32)
+    blank = np.full_like(adu, float(np.mean(adu)))
+    payloads = [str(o.payload) for o in scene.objects]
+    blank_s, codes_s, _ = TWO_CODES_SCRIPT_S
+    n = round(sum(TWO_CODES_SCRIPT_S) * TWO_CODES_FPS)
+    entries = []
+    for i in range(n):
+        t_s = i / TWO_CODES_FPS
+        shown = blank_s <= t_s < blank_s + codes_s
+        name = f"{i:06d}.png"
+        write_frame(
+            partial / name, noisy_frame(adu if shown else blank, sigma, np.random.default_rng([seed, i]))
+        )
+        truth = {
+            "frame_index": i,
+            "t_s": t_s,
+            "codes": payloads if shown else [],
+            "labels": ["NEAR", "FAR"] if shown else [],
+            "distance_mm": min(TWO_CODES_MM) if shown else None,  # the frame's: the nearest code's
+            "distances_mm": list(TWO_CODES_MM) if shown else [],
+        }
+        entries.append({"file": name, "timestamp_s": t_s, "truth": truth})
+    camera = PRESETS["paper-sim"]
+    manifest = {"format": FORMAT, "camera": camera.to_dict(), "frames": entries}
+    (partial / MANIFEST).write_text(json.dumps(manifest, indent=1))
+    info = {"spec": spec, "frames": n, "duration_s": n / TWO_CODES_FPS, "shape": list(camera.shape)}
+    info["generate_s"] = time.perf_counter() - t0
+    (partial / "script.json").write_text(json.dumps(info, indent=1))
+    shutil.rmtree(dest, ignore_errors=True)
+    partial.rename(dest)
+    read_recording(dest)
+    return dest, {**info, "cached": False}
+
+
+def per_code_figures(cap: Capture, truths: Sequence[dict[str, Any]], t0: float) -> dict[str, Any]:
+    """What each code's results say while several codes are in view: how soon every code
+    carries its own distance, how often, and its error against the code's own truth (and
+    what the frame's one distance would have given each code instead)."""
+    rows: list[dict[str, Any]] = []
+    for received, rec in cap.messages:
+        index = (rec.get("truth") or {}).get("frame_index")
+        if not isinstance(index, int) or not 0 <= index < len(truths) or len(truths[index]["codes"]) < 2:
+            continue
+        truth = dict(zip(truths[index]["codes"], truths[index]["distances_mm"], strict=True))
+        codes = {c.get("text"): c for c in rec.get("codes", [])}
+        own = {t: codes[t].get("distance_mm") for t in truth if t in codes}
+        rows.append(
+            {
+                "recv_after_t0_s": received - t0,
+                "decoded": sorted(t for t in truth if t in codes),
+                "own_pct": {
+                    t: 100.0 * (d - truth[t]) / truth[t]
+                    for t, d in own.items()
+                    if isinstance(d, (int, float))
+                },
+                "frame_pct": {
+                    t: 100.0 * (float(rec["distance_mm"]) - truth[t]) / truth[t]
+                    for t in codes
+                    if t in truth and isinstance(rec.get("distance_mm"), (int, float))
+                },
+                "path": str((rec.get("live") or {}).get("path", "scan")),
+            }
+        )
+    n_codes = max((len(t["codes"]) for t in truths), default=0)
+    both = [r for r in rows if len(r["decoded"]) == n_codes]
+    measured = [r for r in rows if len(r["own_pct"]) == n_codes]
+    first = min(measured, key=lambda r: r["recv_after_t0_s"], default=None)
+    entry_s = next((t["t_s"] for t in truths if len(t["codes"]) >= 2), math.nan)
+    after = [r for r in rows if first is not None and r["recv_after_t0_s"] >= first["recv_after_t0_s"]]
+    own_err = [abs(e) for r in measured for e in r["own_pct"].values()]
+    one_err = [abs(e) for r in measured for e in r["frame_pct"].values()]
+    return {
+        "results_in_view": len(rows),
+        "every_code_decoded_pct": 100.0 * len(both) / len(rows) if rows else math.nan,
+        "every_code_own_distance_pct": 100.0 * len(measured) / len(rows) if rows else math.nan,
+        # after the per-code distances first arrived: how many results keep them
+        "own_distance_kept_pct": 100.0 * sum(len(r["own_pct"]) == n_codes for r in after) / len(after)
+        if after
+        else math.nan,
+        "entry_to_first_result_ms": 1e3
+        * (min((r["recv_after_t0_s"] for r in rows), default=math.nan) - entry_s),
+        "entry_to_own_distances_ms": math.nan
+        if first is None
+        else 1e3 * (first["recv_after_t0_s"] - entry_s),
+        "own_distance_error_pct": {
+            "mean_abs": float(np.mean(own_err)) if own_err else math.nan,
+            "max_abs": float(np.max(own_err)) if own_err else math.nan,
+        },
+        "frame_distance_error_pct_per_code": {
+            "mean_abs": float(np.mean(one_err)) if one_err else math.nan,
+            "max_abs": float(np.max(one_err)) if one_err else math.nan,
+        },
+        "paths_measured": sorted({r["path"] for r in measured}),
+    }
+
+
+def run_two_codes(seed: int, cache_dir: Path) -> dict[str, Any]:
+    """The two-code recording replayed in real time through the service, as the others."""
+    path, info = make_two_code_recording(SEED_BASE + seed + 16_000, cache_dir)
+    truths = [dict(f.truth or {}) for f in read_recording(path).frames]
+    with tempfile.TemporaryDirectory(prefix="fzascan-live-") as tmp:
+        cap, settings = replay(path, info["duration_s"], Path(tmp))
+    out = analyse(cap, truths, TWO_CODES_FPS, info["duration_s"])
+    if "error" not in out:
+        with_capture = [
+            (m, (rec.get("frame") or {}).get("captured_s"), (rec.get("truth") or {}).get("frame_index"))
+            for m, rec in cap.messages
+        ]
+        t0 = min(
+            c - truths[i]["t_s"]
+            for _, c, i in with_capture
+            if isinstance(c, (int, float)) and isinstance(i, int) and 0 <= i < len(truths)
+        )
+        out["per_code"] = per_code_figures(cap, truths, t0)
+    return {"recording": {**info, "path": str(path)}, "service": settings, **out}
+
+
+def two_codes_lines(r: dict[str, Any]) -> list[str]:
+    """The two-code recording's table."""
+    if "error" in r:
+        return [f"two-codes: {r['error']}"]
+    p = r["per_code"]
+    near, far = TWO_CODES_MM
+    lat = r["latency_ms"]
+    return [
+        f"Two {TWO_CODES_SIDE_MM:.0f} mm codes side by side at {near:.0f} and {far:.0f} mm "
+        f"(paper-sim 512 x 512, 25 dB, 12-bit; blank {TWO_CODES_SCRIPT_S[0]} s, both codes "
+        f"{TWO_CODES_SCRIPT_S[1]} s, blank {TWO_CODES_SCRIPT_S[2]} s at 30 fps), replayed live:",
+        "",
+        "| measure | value |",
+        "|---|---|",
+        f"| codes entering the view to their first result at the client | {_f(p['entry_to_first_result_ms'], unit=' ms')} |",
+        f"| ... to the first result with every code's own distance | {_f(p['entry_to_own_distances_ms'], unit=' ms')} |",
+        f"| results per second while the codes are in view | {_f(r['results_per_s_in_view'], '.1f')} |",
+        f"| in-view results with every code decoded / with every code's own distance | "
+        f"{_f(p['every_code_decoded_pct'], '.0f', ' %')} / {_f(p['every_code_own_distance_pct'], '.0f', ' %')} |",
+        f"| results keeping every code's own distance once it arrived | {_f(p['own_distance_kept_pct'], '.0f', ' %')} |",
+        f"| per-code distance error, own distance, mean / max | "
+        f"{_f(p['own_distance_error_pct']['mean_abs'], '.2f')} / {_f(p['own_distance_error_pct']['max_abs'], '.2f', ' %')} |",
+        f"| per-code error had each code taken the frame's distance, mean / max | "
+        f"{_f(p['frame_distance_error_pct_per_code']['mean_abs'], '.1f')} / "
+        f"{_f(p['frame_distance_error_pct_per_code']['max_abs'], '.1f', ' %')} |",
+        f"| capture-to-client latency p50 / p95 | {_f(lat['p50'])} / {_f(lat['p95'], unit=' ms')} |",
+        f"| codes missed / decoded wrong | {r['codes_missed']} / {r['decoded_wrong']} |",
+        "| results by path | " + ", ".join(f"{k} {v['results']}" for k, v in r["paths"].items()) + " |",
+        "",
+        f"- load average {r['loadavg_start_end'][0]:.1f} -> {r['loadavg_start_end'][1]:.1f}; {r['end_reason']}",
+    ]
+
+
 # -- the protocol ----------------------------------------------------------------------------
 def run_recording(spec: RecordingSpec, seed: int, cache_dir: Path) -> dict[str, Any]:
     path, info = make_recording(spec, seed, cache_dir)
@@ -927,7 +1131,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--recording", choices=tuple(SPECS), action="append", help="only these (repeatable)")
     parser.add_argument("--cold-frames", type=int, default=20, help="fresh frames for the cold scan figure")
+    parser.add_argument(
+        "--two-codes", action="store_true", help="only the two-code recording (codes at 180 and 300 mm)"
+    )
     args = parser.parse_args(argv)
+    if args.two_codes:
+        return main_two_codes(args.seed, args.out)
     results: dict[str, Any] = {"machine": machine()}
     results["live"] = run(args.quick, args.seed, args.out / "recordings", args.recording, args.cold_frames)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -936,6 +1145,19 @@ def main(argv: list[str] | None = None) -> int:
     (args.out / "report.md").write_text(text)
     print(text)
     print(f"wrote {args.out}/results.json, report.md")
+    return 0
+
+
+def main_two_codes(seed: int, out: Path) -> int:
+    results: dict[str, Any] = {"machine": machine(), "two_codes": run_two_codes(seed, out / "recordings")}
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "two_codes.json").write_text(json.dumps(results, indent=1, default=float))
+    text = (
+        "\n".join(["# fzascan live benchmark: two codes", "", *two_codes_lines(results["two_codes"])]) + "\n"
+    )
+    (out / "two_codes.md").write_text(text)
+    print(text)
+    print(f"wrote {out}/two_codes.json, two_codes.md")
     return 0
 
 

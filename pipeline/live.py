@@ -438,10 +438,30 @@ def refined_track(
     only while the track still stems from that measurement (a newer one, after the code
     moved, wins over an older frame's fit). A track without a reconstruction to warm-start
     from takes the job's. A job that measured the frame per code gives every code its own
-    distance (``code_depths``) and the track the nearest code's."""
-    if current is None or current.texts != measured.texts:
+    distance (``code_depths``) and the track the nearest code's; a newer measurement of the
+    same still scene (its codes among the job's, its focus within
+    :data:`WARM_START_TOLERANCE` of the job's frame) without distances of its own takes them
+    too, while its own job runs: the job of several codes takes many frames, and a scene
+    measured afresh now and then would otherwise wait for them again each time."""
+    if current is None:
         return current
     if current.distance_sequence != measured.distance_sequence:
+        depths = refined.depths
+        if depths is None or len(depths.depths) < 2 or current.code_depths:
+            return current
+        if not current.texts <= depths.depths.keys():
+            return current
+        z = measured.focus_distance_mm
+        if abs(current.focus_distance_mm - z) > WARM_START_TOLERANCE * z:
+            return current  # moved in depth since: the job's distances are not the scene's
+        nearest = depths.nearest
+        return dataclasses.replace(
+            current,
+            distance_mm=nearest.distance_mm,
+            distance_source=nearest.distance_source,
+            code_depths=dict(depths.depths),
+        )
+    if current.texts != measured.texts:
         return current
     if current.recon is None:
         current = dataclasses.replace(current, recon=refined.recon)

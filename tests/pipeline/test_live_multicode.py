@@ -161,9 +161,17 @@ def test_a_per_code_job_gives_the_track_every_codes_distance_and_the_nearest_for
     assert track is not None and track.distance_mm == 181.0 and track.distance_source == "refined"
     assert {t: d.distance_mm for t, d in track.code_depths.items()} == {"A": 181.0, "B": 299.0}
     assert track.scan_mm == 240.0  # several codes: re-read where the frame read them all
-    # a newer measurement of the same codes wins over the older frame's job
+    # a newer measurement after the codes moved in depth wins over the older frame's job
     newer = Track(frozenset({"A", "B"}), 250.0, "focus", 9, 250.0)
     assert refined_track(newer, measured, Refined(None, recon, (), depths), 4) is newer
+    # one of the same still scene takes the job's distances, and its own job still lands later
+    again = Track(frozenset({"A", "B"}), 241.0, "focus", 9, 241.0)
+    taken = refined_track(again, measured, Refined(None, recon, (), depths), 4)
+    assert taken is not None and taken.distance_mm == 181.0 and len(taken.code_depths) == 2
+    assert taken.distance_sequence == 9
+    later = CodeDepths([], {"A": _depth("A", 180.0), "B": _depth("B", 300.0)})
+    landed = refined_track(taken, again, Refined(None, recon, (), later), 9)
+    assert landed is not None and landed.code_depths["B"].distance_mm == 300.0
     # one code keeps scanning at its own distance
     one = Track(frozenset({"A"}), 201.0, "refined", 2, 196.0)
     assert one.scan_mm == 201.0
