@@ -318,10 +318,6 @@ def scan_live(
     if track is not None and not moved and live.depth_check > 0:
         moved = not still_in_focus(prep, options.metric, track.focus_distance_mm, live.depth_check)
         prep.timer.lap("focus")
-    # a scene that did not move keeps its codes' own distances when it is measured afresh
-    # (the tracked path did not read every code): a code of several read alone must not take
-    # the frame's focus, which lies between them
-    still = track if track is not None and not moved and track.code_depths else None
     # what a tracked attempt read in this frame: a cold path must not report fewer codes
     seen: list[Code] = []
     if track is not None and not moved:
@@ -351,6 +347,14 @@ def scan_live(
     hint = None if track is None else track.focus_distance_mm
     focus = focus_prepared(prep, options, hint)
     z = focus.distance_mm
+    # a scene of several codes measured afresh where it was focused before (no motion in
+    # depth; sideways motion changes no distance) keeps its codes' own distances until this
+    # frame's own job lands: a code of several read alone must not take the frame's focus,
+    # which lies between them, nor the codes' results wait for a job again
+    still = None
+    if track is not None and track.code_depths:
+        if abs(z - track.focus_distance_mm) <= WARM_START_TOLERANCE * track.focus_distance_mm:
+            still = track
     bp: FloatArray | None = None
     if live.backprop_first:
         bp = np.rot90(prep.propagator.refocus(z), 2)
@@ -393,9 +397,9 @@ def _measured(
 ) -> LiveScan:
     """A frame measured afresh (``bp`` or ``full``): its result at the focus search's
     distance, and, when it read a code, the track it starts and the work left for later.
-    ``still``: the track of several codes' own distances, when the scene has not moved since
-    it was measured; codes it knows keep their distances (``distance_source`` "tracked")
-    until this frame's own job replaces them."""
+    ``still``: the track of several codes' own distances, when the frame focuses where that
+    track's measurement did; codes it knows keep their distances (``distance_source``
+    "tracked") until this frame's own job replaces them."""
     z = focus.distance_mm
     result = _result(prep, options, sequence, focus, path, "focus", codes, quality, recon, bp)
     if not codes:

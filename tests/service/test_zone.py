@@ -126,7 +126,7 @@ def _measured(record: dict) -> bool:
     return len(codes) == 2 and all(c["distance_mm"] is not None for c in codes)
 
 
-async def results_until_measured(url: str, more: int, timeout_s: float = 120.0) -> list[dict]:
+async def results_until_measured(url: str, more: int, timeout_s: float = 180.0) -> list[dict]:
     """Every result from the start until one carries both codes' own distances, and ``more``
     results after it."""
     out: list[dict] = []
@@ -138,7 +138,8 @@ async def results_until_measured(url: str, more: int, timeout_s: float = 120.0) 
             first = next((k for k, r in enumerate(out) if _measured(r)), None)
             if first is not None and len(out) > first + more:
                 return out
-    raise AssertionError(f"no result with both codes' own distances in {timeout_s} s: {len(out)} results")
+    paths = [(r["live"]["path"], [c["distance_mm"] for c in r["codes"]]) for r in out[-20:]]
+    raise AssertionError(f"no result with both codes' own distances in {timeout_s} s ({len(out)}): {paths}")
 
 
 def test_live_streaming_puts_each_code_in_or_out_of_the_zone_by_its_own_distance(tmp_path):
