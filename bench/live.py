@@ -47,7 +47,7 @@ Prints the table of issue 13 (measure | value | target) and writes ``results.jso
 ``report.md``.
 
 ``--two-codes`` replays only a recording of two codes side by side at two depths (issue 16:
-180 and 300 mm; blank 1 s, both codes 5 s, blank 0.5 s) and reports, besides the figures
+180 and 300 mm; blank 1 s, both codes 10 s, blank 0.5 s) and reports, besides the figures
 above, how soon every code's result carries its own distance (the per-code measurement runs
 off the critical path), how many results keep it, and each code's error against its own
 truth beside the error each would have had at the frame's one distance; it writes
@@ -760,7 +760,7 @@ def cold_scans_recording(recording: Path, truths: Sequence[dict[str, Any]]) -> d
 #: one on the left; a blank scene, both codes, a blank scene, at 30 fps.
 TWO_CODES_MM = (180.0, 300.0)
 TWO_CODES_SIDE_MM = 120.0
-TWO_CODES_SCRIPT_S = (1.0, 5.0, 0.5)  # blank, both codes, blank
+TWO_CODES_SCRIPT_S = (1.0, 10.0, 0.5)  # blank, both codes, blank
 TWO_CODES_FPS = 30.0
 
 
@@ -871,7 +871,8 @@ def per_code_figures(cap: Capture, truths: Sequence[dict[str, Any]], t0: float) 
     entry_s = next((t["t_s"] for t in truths if len(t["codes"]) >= 2), math.nan)
     after = [r for r in rows if first is not None and r["recv_after_t0_s"] >= first["recv_after_t0_s"]]
     own_err = [abs(e) for r in measured for e in r["own_pct"].values()]
-    one_err = [abs(e) for r in measured for e in r["frame_pct"].values()]
+    # what the frame's one distance gives each decoded code, over every in-view result
+    one_err = [abs(e) for r in rows for e in r["frame_pct"].values()]
     return {
         "results_in_view": len(rows),
         "every_code_decoded_pct": 100.0 * len(both) / len(rows) if rows else math.nan,
@@ -940,7 +941,7 @@ def two_codes_lines(r: dict[str, Any]) -> list[str]:
         f"| results keeping every code's own distance once it arrived | {_f(p['own_distance_kept_pct'], '.0f', ' %')} |",
         f"| per-code distance error, own distance, mean / max | "
         f"{_f(p['own_distance_error_pct']['mean_abs'], '.2f')} / {_f(p['own_distance_error_pct']['max_abs'], '.2f', ' %')} |",
-        f"| per-code error had each code taken the frame's distance, mean / max | "
+        f"| per-code error had each code taken the frame's distance (every result), mean / max | "
         f"{_f(p['frame_distance_error_pct_per_code']['mean_abs'], '.1f')} / "
         f"{_f(p['frame_distance_error_pct_per_code']['max_abs'], '.1f', ' %')} |",
         f"| capture-to-client latency p50 / p95 | {_f(lat['p50'])} / {_f(lat['p95'], unit=' ms')} |",

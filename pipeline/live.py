@@ -37,8 +37,9 @@ outcome updates the track (:func:`refined_track`), so the same code's later resu
 refined distance, each code of several its own (``code_depths``; the frame's is the nearest
 code's), and ``confirmed_by``. A track of several codes is re-read at the frame's focus, where
 the measurement read them all, and only while the frame still shows every one of them and no
-other: a code that joins or leaves is measured afresh, never given another code's distance. Nothing here holds a thread or a lock: the caller (the service's worker) decides
-where each piece runs and serialises track updates.
+other: a code that joins or leaves is measured afresh, never given another code's distance.
+Nothing here holds a thread or a lock: the caller (the service's worker) decides where each
+piece runs and serialises track updates.
 """
 
 from __future__ import annotations

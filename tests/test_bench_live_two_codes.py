@@ -45,11 +45,13 @@ def test_per_code_figures_of_known_messages():
     assert abs(p["entry_to_own_distances_ms"] - 400.0) < 1e-6
     assert np.isclose(p["own_distance_error_pct"]["mean_abs"], 1.0)
     assert np.isclose(p["own_distance_error_pct"]["max_abs"], 1.0)
-    # the frame's one distance (the near code's) would have put the far code 39 % off
-    assert np.isclose(p["frame_distance_error_pct_per_code"]["max_abs"], 100 * (300 - 181.8) / 300)
+    # the frame's one distance: the focus between the codes, or the near code's (far 39 % off)
+    assert np.isclose(p["frame_distance_error_pct_per_code"]["max_abs"], 100 * (264 - 180) / 180)
+    one = [264 / 180 - 1, 1 - 264 / 300] * 2 + [181.8 / 180 - 1, 1 - 181.8 / 300] * 2
+    assert np.isclose(p["frame_distance_error_pct_per_code"]["mean_abs"], 100 * np.mean(one))
 
 
-@pytest.mark.slow  # writes the 195 frames of the recording (tens of seconds on 2 loaded cores)
+@pytest.mark.slow  # writes the 345 frames of the recording (tens of seconds on 2 loaded cores)
 def test_the_two_code_recording_holds_both_codes_in_its_truth(tmp_path):
     path, info = live.make_two_code_recording(7, tmp_path)
     frames = read_recording(path).frames
