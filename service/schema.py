@@ -47,7 +47,8 @@ class Code(_Record):
     in_zone: bool | None = Field(
         None,
         description="within FZASCAN_ZONE_MM (always true without a zone), by the code's own distance "
-        "where it has one; a code outside is never new",
+        "where it has one; a code outside is never new; in a live frame of several codes whose own "
+        "distances are still being measured, false (and not new) until they arrive",
     )
     # a frame measured per code (several codes, or one focused apart from the frame:
     # pipeline.multicode); null otherwise: the code is at the frame's distance_mm
