@@ -8,15 +8,15 @@ used nowhere else), every frame through :func:`pipeline.scan.scan` with default 
 
 mismatched-mask   the binary zone plate with a finite 4.5 mm aperture, 8-bit, 20 dB against
                   the fringe signal, scanned with the ``paper-sim`` (Gabor) camera model;
-                  200 mm codes, QR v1-6, 150-350 mm (32 frames; quick 8)
+                  200 mm codes, QR v1-6, 150-350 mm (32 frames; quick 4)
 low-light         ``bench.realistic``'s optics (binary mask, 440-700 nm, monitor pixels,
                   ambient light, true d 2 % longer than the model's, mask 50 um off centre,
                   12-bit) at 5e4 photons full scale, scanned with the "aware" camera model
-                  (mask and band known, nominal d); one frame (32; quick 8)
+                  (mask and band known, nominal d); one frame (32; quick 4)
 low-light-acc4    the same scenes, the mean of four frames as the service's accumulator
                   (``pipeline.accumulate.FrameAccumulator``, 4 frames) gives it
 two-codes         two 120 mm codes (QR v1-3) side by side at 160-340 mm, one at least 25 %
-                  farther (32 frames; quick 8): recognition and distance per code
+                  farther (32 frames; quick 4): recognition and distance per code
 rotation          codes turned in their plane by 0, 30, 45, 90, 135, 200, 270, 315 degrees
 tilt-10/20/30     codes tilted about an in-plane axis at a random angle (centres at 200-350 mm)
 partial-view      codes shifted so that 5 / 15 / 25 % of their width (quiet zone included)
@@ -279,20 +279,20 @@ def kinds() -> list[Kind]:
         return lambda q, seed: fn(quick if q else full, seed)
 
     out = [
-        Kind("mismatched-mask", "mismatched-mask", sized(32, 8, frames_mismatched)),
-        Kind("low-light", "low-light", sized(32, 8, frames_low_light)),
-        Kind("low-light-acc4", "low-light-acc4", sized(32, 8, frames_low_light_accumulated)),
-        Kind("two-codes", "two-codes", sized(32, 8, frames_two_codes)),
+        Kind("mismatched-mask", "mismatched-mask", sized(32, 4, frames_mismatched)),
+        Kind("low-light", "low-light", sized(32, 4, frames_low_light)),
+        Kind("low-light-acc4", "low-light-acc4", sized(32, 4, frames_low_light_accumulated)),
+        Kind("two-codes", "two-codes", sized(32, 4, frames_two_codes)),
         Kind("rotation", "rotation", sized(4, 1, frames_rotation)),
     ]
     for tilt in TILTS_DEG:
-        out.append(Kind(f"tilt-{tilt:.0f}", "tilt", sized(12, 3, functools.partial(frames_tilt, tilt))))
+        out.append(Kind(f"tilt-{tilt:.0f}", "tilt", sized(12, 2, functools.partial(frames_tilt, tilt))))
     for frac in OUTSIDE_FRACTIONS:
         out.append(
             Kind(
                 f"partial-view-{100 * frac:.0f}",
                 "partial-view",
-                sized(8, 3, functools.partial(frames_partial, frac)),
+                sized(8, 2, functools.partial(frames_partial, frac)),
             )
         )
     for modules in MOTION_MODULES:
@@ -300,7 +300,7 @@ def kinds() -> list[Kind]:
             Kind(
                 f"motion-{modules:g}",
                 "motion",
-                sized(16, 4, functools.partial(frames_motion, modules)),
+                sized(16, 2, functools.partial(frames_motion, modules)),
             )
         )
     return out

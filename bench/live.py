@@ -147,11 +147,31 @@ class RecordingSpec:
         return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:12]
 
 
+#: The quick run's script: every event of :data:`SCRIPT` (the blank lead-in, a code entering,
+#: moving 200 -> 300 mm at the same speed, leaving, a code replaced by another), the codes
+#: staying 1 s instead of 1.5 s (6 s, 180 frames): enough for several results of each at
+#: camera rate, and a quarter less to replay, and to render on the full sensor.
+QUICK_SCRIPT: tuple[Segment, ...] = (
+    Segment(1.0),
+    Segment(1.0, "A", 200.0, version=3),
+    Segment(1.5, "A", 200.0, 300.0, version=3),
+    Segment(0.5),
+    Segment(1.0, "B", 320.0, version=2),
+    Segment(1.0, "C", 160.0, version=4),
+)
+
 SPECS = {
     "paper-sim": RecordingSpec("paper-sim", "paper-sim", 200.0, ".png"),
     # a full-sensor render costs ~1-2 s here: the moving code steps every 9 frames (0.3 s, ~17 mm)
     "dfm": RecordingSpec("dfm", "dfm37ux178", 180.0, ".npy", move_step_frames=9),
 }
+
+
+def specs(quick: bool) -> dict[str, RecordingSpec]:
+    """The recordings of a run: :data:`SPECS`, with :data:`QUICK_SCRIPT` in a quick one."""
+    if not quick:
+        return SPECS
+    return {name: dataclasses.replace(spec, segments=QUICK_SCRIPT) for name, spec in SPECS.items()}
 
 
 def payload_of(code: str, seed: int) -> str:
@@ -752,25 +772,29 @@ def run_recording(spec: RecordingSpec, seed: int, cache_dir: Path) -> dict[str, 
     path, info = make_recording(spec, seed, cache_dir)
     truths = [dict(f.truth or {}) for f in read_recording(path).frames]
     with tempfile.TemporaryDirectory(prefix="fzascan-live-") as tmp:
+        t = time.perf_counter()
         cap, settings = replay(path, info["duration_s"], Path(tmp))
+        replay_s = time.perf_counter() - t
     out = analyse(cap, truths, spec.fps, info["duration_s"])
-    return {"recording": {**info, "path": str(path)}, "service": settings, **out}
+    return {"recording": {**info, "path": str(path)}, "service": settings, "replay_s": replay_s, **out}
 
 
 @dataclasses.dataclass(frozen=True)
 class LiveSize:
     """How often the paper-sim recording is replayed (each with a seed of its own; the DFM
-    recording, 2.8 GB, once) and the fresh frames of the cold-scan figure."""
+    recording, 2.8 GB, once), whether the recordings follow the quick script, and the fresh
+    frames of the cold-scan figure."""
 
     paper_sim_repeats: int
     cold_frames: int = 20
+    quick_script: bool = False
 
     def repeats(self, name: str) -> int:
         return self.paper_sim_repeats if name == "paper-sim" else 1
 
     @property
     def frames(self) -> int:
-        per_recording = {name: len(plan(spec)) for name, spec in SPECS.items()}
+        per_recording = {name: len(plan(spec)) for name, spec in specs(self.quick_script).items()}
         return sum(n * self.repeats(name) for name, n in per_recording.items()) + self.cold_frames
 
 
@@ -786,29 +810,45 @@ def run(
     seeds) and the cold scans; ``progress.update()`` after each step, if given."""
     size = PROTOCOLS[0].size(quick)
     cache_dir = cache_dir or Path("bench-out/live/recordings")
-    names = list(recordings or SPECS)
+    chosen = specs(size.quick_script)
+    names = list(recordings or chosen)
     out: dict[str, Any] = {"seed": SEED_BASE + seed, "quick": quick, "recordings": {}}
+    # where the protocol's wall time goes (seconds): each step, in the order run
+    steps: dict[str, float] = {}
     t = time.perf_counter()
     out["cold_scan"] = cold_scans(cold_frames or size.cold_frames, SEED_BASE + seed + 500)
+    steps["cold scans"] = time.perf_counter() - t
     if progress is not None:
         progress.update()
     for name in names:
         for k in range(size.repeats(name)):
             label = name if k == 0 else f"{name}#{k + 1}"
-            out["recordings"][label] = run_recording(SPECS[name], SEED_BASE + seed + 1000 * k, cache_dir)
+            t_rec = time.perf_counter()
+            rec_out = run_recording(chosen[name], SEED_BASE + seed + 1000 * k, cache_dir)
+            out["recordings"][label] = rec_out
+            made = rec_out["recording"]
+            if not made.get("cached"):
+                steps[f"{label}: making the recording"] = made["generate_s"]
+            steps[f"{label}: replay (server start to last result)"] = rec_out.get("replay_s", math.nan)
+            steps[f"{label}: the rest (reading, analysis)"] = (
+                time.perf_counter() - t_rec - (0.0 if made.get("cached") else made["generate_s"])
+            ) - rec_out.get("replay_s", 0.0)
             if progress is not None:
                 progress.update()
         if name == "dfm":
+            t_cold = time.perf_counter()
             rec = out["recordings"]["dfm"]["recording"]
             truths = [dict(f.truth or {}) for f in read_recording(rec["path"]).frames]
             out["cold_scan_dfm"] = cold_scans_recording(Path(rec["path"]), truths)
+            steps["dfm: cold scans"] = time.perf_counter() - t_cold
     out["wall_s"] = time.perf_counter() - t
+    out["steps_s"] = steps
     return out
 
 
 def run_protocol(ctx: Context, size: LiveSize) -> dict[str, Any]:
     """The registry's entry: in this process, in real time (never on the batch engine)."""
-    steps = 1 + sum(size.repeats(name) for name in SPECS)
+    steps = 1 + sum(size.repeats(name) for name in specs(size.quick_script))
     progress = ctx.progress(steps, "step")
     try:
         return run(ctx.quick, ctx.seed, ctx.out / "recordings", None, size.cold_frames, progress)
@@ -888,11 +928,29 @@ def table_lines(results: dict[str, Any]) -> list[str]:
     return lines
 
 
+def script_text(segments: Sequence[dict[str, Any]]) -> str:
+    """``blank 1 s, A 200 mm 1.5 s, A 200 -> 300 mm 1.5 s, ...`` from a recording's segments."""
+    parts = []
+    for seg in segments:
+        if seg.get("code") is None:
+            parts.append(f"blank {seg['duration_s']:g} s")
+        elif seg.get("z_end_mm") not in (None, seg["z_start_mm"]):
+            parts.append(
+                f"{seg['code']} {seg['z_start_mm']:g} -> {seg['z_end_mm']:g} mm {seg['duration_s']:g} s"
+            )
+        else:
+            parts.append(f"{seg['code']} {seg['z_start_mm']:g} mm {seg['duration_s']:g} s")
+    return ", ".join(parts)
+
+
 def report_lines(results: dict[str, Any]) -> list[str]:
+    recorded = [
+        r["recording"]["spec"]["segments"] for r in results["recordings"].values() if "recording" in r
+    ]
+    script = script_text(recorded[0] if recorded else [dataclasses.asdict(s) for s in SCRIPT])
     lines = [
         "Scripted recordings replayed in real time through `fzascan serve --driver replay --no-web` "
-        "(live mode, no loop, default settings) to a websocket client; blank 1 s, A 200 mm 1.5 s, "
-        "A 200 -> 300 mm 1.5 s, blank 0.5 s, B 320 mm 1.5 s, C 160 mm 1.5 s; 25 dB, 12-bit.",
+        f"(live mode, no loop, default settings) to a websocket client; {script}; 25 dB, 12-bit.",
         "",
         *table_lines(results),
     ]
@@ -915,6 +973,14 @@ def report_lines(results: dict[str, Any]) -> list[str]:
         )
     if notes:
         lines += ["", *[f"- {n}" for n in notes]]
+    steps = results.get("steps_s")
+    if steps:
+        lines += [
+            "",
+            f"Wall time {results['wall_s']:.0f} s: "
+            + "; ".join(f"{k} {v:.1f} s" for k, v in steps.items())
+            + ".",
+        ]
     return lines
 
 
@@ -926,7 +992,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("bench-out/live"))
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--recording", choices=tuple(SPECS), action="append", help="only these (repeatable)")
-    parser.add_argument("--cold-frames", type=int, default=20, help="fresh frames for the cold scan figure")
+    parser.add_argument(
+        "--cold-frames", type=int, help="fresh frames for the cold scan figure (default: 8 quick, 20 full)"
+    )
     args = parser.parse_args(argv)
     results: dict[str, Any] = {"machine": machine()}
     results["live"] = run(args.quick, args.seed, args.out / "recordings", args.recording, args.cold_frames)
@@ -945,7 +1013,9 @@ PROTOCOLS = (
         "scripted recordings replayed in real time through fzascan serve to a websocket client",
         run_protocol,
         report,
-        quick=LiveSize(paper_sim_repeats=1),
+        # quick: each recording once on the quick script; the cold-scan median over 8 fresh
+        # frames (each QR version, 150-350 mm) instead of 20
+        quick=LiveSize(paper_sim_repeats=1, cold_frames=8, quick_script=True),
         full=LiveSize(paper_sim_repeats=3),
         engine=False,
     ),

@@ -128,6 +128,14 @@ class RealisticSize:
 
     setups: tuple[tuple[str, int, int], ...]  # (setup, step_mm, versions per distance)
     calibration_per_distance: int = 6
+    #: setups whose calibration takes another number of versions per distance than
+    #: ``calibration_per_distance``: (setup, versions per distance)
+    calibration_overrides: tuple[tuple[str, int], ...] = ()
+
+    def calibration_versions(self, setup: str) -> int:
+        """Versions at each calibration distance for ``setup``."""
+        per = dict(self.calibration_overrides).get(setup, self.calibration_per_distance)
+        return min(per, len(CALIBRATION_VERSIONS))
 
     @property
     def steps_mm(self) -> dict[str, int]:
@@ -145,10 +153,10 @@ class RealisticSize:
 
     @property
     def frames(self) -> int:
-        calibration = len(CALIBRATION_DISTANCES_MM) * min(
-            self.calibration_per_distance, len(CALIBRATION_VERSIONS)
-        )
-        per_condition = {name: len(self.held_out(name)) + calibration for name in self.steps_mm}
+        per_condition = {
+            name: len(self.held_out(name)) + len(CALIBRATION_DISTANCES_MM) * self.calibration_versions(name)
+            for name in self.steps_mm
+        }
         return sum(n * len(SETUPS[name].noise) for name, n in per_condition.items())
 
 
@@ -215,10 +223,9 @@ def _largest_first(fn: Any, items: list[Any], setups: list[str], ctx: Context, u
 def run(ctx: Context, size: RealisticSize) -> dict[str, Any]:
     """Every condition's calibration, then every condition's frames, on the engine."""
     conditions = [(name, noise) for name in size.steps_mm for noise in SETUPS[name].noise]
-    per_distance = size.calibration_per_distance
     cals = _largest_first(
         calibration_task,
-        [(name, noise, ctx.seed, per_distance) for name, noise in conditions],
+        [(name, noise, ctx.seed, size.calibration_versions(name)) for name, noise in conditions],
         [name for name, _ in conditions],
         ctx,
         "calibration",
@@ -313,8 +320,14 @@ PROTOCOLS = (
         run,
         report,
         # quick: paper-sim at 6 distances, one version at each; the DFM at 3, two at each (every
-        # version shown once); six calibration frames (two versions at each distance)
-        quick=RealisticSize((("paper-sim", 40, 1), ("dfm37ux178", 100, 2)), calibration_per_distance=2),
+        # version shown once); paper-sim calibrates on six frames (two versions at each
+        # distance), the DFM on three (one at each: a full-sensor frame costs ~7 core-s to
+        # render and scan here, and one distance would do for d alone)
+        quick=RealisticSize(
+            (("paper-sim", 40, 1), ("dfm37ux178", 100, 2)),
+            calibration_per_distance=2,
+            calibration_overrides=(("dfm37ux178", 1),),
+        ),
         full=RealisticSize((("paper-sim", 10, 6), ("dfm37ux178", 25, 6))),
     ),
 )

@@ -690,11 +690,13 @@ PROTOCOLS = (
         "every focus metric x strategy: distance error, planes, time",
         run_autofocus,
         report_autofocus,
-        # quick: each version once, at four distances in turn; the exact and the authors' NoG
-        # and W-T-N on the 5 mm sweep only (their error against the pooled forms is the figure;
-        # their cost per plane is the stages protocol's)
+        # quick: four frames, one at each of four distances (QR v1, v3, v5, v6: the smallest
+        # and the largest codes among them), every metric x strategy on each (a frame costs
+        # ~13 core-s here); the exact and the authors' NoG and W-T-N on the 5 mm sweep only
+        # (their error against the pooled forms is the figure; their cost per plane is the
+        # stages protocol's)
         quick=AutofocusSize(
-            (160, 230, 300, 345), VERSIONS, exact_nog=False, grid=False, costly_strategies=("sweep5",)
+            (160, 230, 300, 345), (1, 3, 5, 6), exact_nog=False, grid=False, costly_strategies=("sweep5",)
         ),
         full=AutofocusSize(tuple(range(150, 351, 20)), VERSIONS, exact_nog=True),
         plot=plot_autofocus,
