@@ -731,7 +731,9 @@ PROTOCOLS = (
         "PyHoloscope's focus search and LenslessPiCam's ADMM on the same frames",
         run_peers,
         report_peers,
-        quick=PeersSize((170, 260, 340), (2, 5)),
+        # quick: three frames, one QR v3 at each of three distances (the peers' own code costs
+        # seconds per frame and method here: LenslessPiCam's ADMM ~10x ours)
+        quick=PeersSize((170, 260, 340), (3,)),
         full=PeersSize((150, 200, 250, 300, 350), (1, 3, 6)),
         engine=False,
     ),
