@@ -12,7 +12,9 @@ process receives ``/ws/results``.
 
 The script, at 30 fps: a blank scene 1 s; code A at 200 mm 1.5 s; A moving 200 -> 300 mm over
 1.5 s; blank 0.5 s; code B at 320 mm 1.5 s; B replaced by code C at 160 mm 1.5 s (7.5 s,
-225 frames). Recordings:
+225 frames). A quick run (``--quick``) follows :data:`QUICK_SCRIPT`: the same events, each
+code in view 1 s instead of 1.5 (6 s, 180 frames), with 8 cold frames instead of 20.
+Recordings:
 
 paper-sim   512 x 512, 200 mm symbols, Gaussian noise at 25 dB against the fringe signal,
             12-bit, 16-bit PNG frames (what the replay reads today)
