@@ -35,6 +35,17 @@ conditions show the difference; the README quotes it).
 ``(m(frame) - m(reference)) / m(reference)`` at the focused distance, about 0 (within 0.01)
 for a frame of pure noise; the focus is *noise-explained* when every base metric's excess is
 below :data:`NOISE_EXPLAINED_EXCESS`.
+
+Low light
+---------
+Far below 0 dB the frame's noise fills every plane up to the fringe limit, and the metrics
+(gradients) are made mostly of the noise's finest pixels: even against the noise trend the
+curve has several peaks of noise's making, often at the range's ends, and near, large codes
+(whose modules span many pixels) lose their focus to them. Below :data:`LOW_LIGHT_FOCUS_DB`
+the search therefore scores every plane, and the noise reference's, through a Gaussian
+low-pass of :data:`LOW_LIGHT_FOCUS_SIGMA_PX` (:class:`LowPassPropagator`, a factor on the back
+propagation's filter: no extra transform): the metrics then weigh the frequencies that
+carry a code's modules, where the signal still stands above the noise.
 """
 
 from __future__ import annotations
@@ -161,6 +172,47 @@ class NoiseTrend(NoisePlanes):
     def values(self, distance_mm: float) -> dict[str, float]:
         s = s_of_z(self.d, distance_mm)
         return {b: float(np.polyval(fit, s)) for b, fit in self.fits.items()}
+
+
+#: Below this estimated SNR (dB) the focus search scores low-passed planes (see "Low light").
+LOW_LIGHT_FOCUS_DB = 0.0
+#: The low-pass's Gaussian sigma, in pixels of the scanned grid.
+LOW_LIGHT_FOCUS_SIGMA_PX = 1.0
+
+
+class LowPassPropagator(BackPropagator):
+    """The planes of ``propagator`` through a Gaussian low-pass of ``sigma_px`` pixels: the
+    same frame spectrum (shared, not copied), the back propagation's filter times the
+    Gaussian's transfer function ``exp(-2 pi^2 sigma^2 rho^2)`` (``rho`` in cycles per pixel)."""
+
+    def __init__(self, propagator: BackPropagator, sigma_px: float) -> None:
+        if not (math.isfinite(sigma_px) and sigma_px > 0):
+            raise ValueError(f"low-pass sigma must be a positive number of pixels, got {sigma_px}")
+        self.camera = propagator.camera
+        self.shape = propagator.shape
+        self.dtype = propagator.dtype
+        self.spectrum = propagator.spectrum
+        self.sigma_px = float(sigma_px)
+        rows, cols = self.shape
+        rho2 = np.fft.fftfreq(rows)[:, None] ** 2 + np.fft.rfftfreq(cols)[None, :] ** 2
+        self.gain = np.exp(-2.0 * math.pi**2 * self.sigma_px**2 * rho2).astype(self.dtype)
+
+    def filter(self, distance_mm: float) -> FloatArray:
+        return super().filter(distance_mm) * self.gain
+
+
+def low_pass_planes(
+    propagator: BackPropagator,
+    reference: BackPropagator,
+    metric: str,
+    z_range_mm: tuple[float, float],
+    sigma_px: float = LOW_LIGHT_FOCUS_SIGMA_PX,
+) -> tuple[LowPassPropagator, NoiseTrend]:
+    """The low-light focus search's planes: the frame's and the noise frame's back
+    propagations through the same low-pass, and the noise trend fitted to the latter."""
+    return LowPassPropagator(propagator, sigma_px), NoiseTrend(
+        LowPassPropagator(reference, sigma_px), metric, z_range_mm
+    )
 
 
 class PlaneScorer:

@@ -8,6 +8,11 @@ first that reads a code the decoders agree on, or when the budget is spent. Rung
                 :data:`TAU_FACTOR`: near, large codes seen through a mask the camera model
                 does not know (a binary plate scanned with the Gabor model, a finite
                 aperture) lose their finest modules to the TV prior at the default weight;
+``smooth``      at low light only (fringe SNR below :data:`SMOOTH_BELOW_SNR_DB`): the
+                reconstruction low-passed (:data:`SMOOTH_SIGMA_PX`) for the decoders, whose
+                binarisation otherwise sees the pixel-scale noise, not the modules;
+``smooth-tau``  the same, on ADMM at the lowered weight (two reconstructions, so one
+                decoder's read on each confirms a code);
 ``backprop``    the decoders on the back propagation at the focused distance (one plane:
                 no solver), which keeps some modules the solver smooths away;
 ``contrast``    the reconstruction with its local mean removed and its local contrast
@@ -18,7 +23,7 @@ first that reads a code the decoders agree on, or when the budget is spent. Rung
 ``neighbours``  ADMM (at the lowered weight) a few per cent either side of the found
                 distance.
 
-The default order (:data:`DEFAULT_RUNGS`: tau, neighbours, backprop, peaks, contrast) is by
+The default order (:data:`DEFAULT_RUNGS`: tau, smooth, smooth-tau, neighbours, backprop, peaks, contrast) is by
 frames recovered per millisecond on the hard scenes (``python -m fzascan.bench.ladder`` measures
 each rung alone and the ladder as a whole).
 
@@ -134,6 +139,36 @@ def _contrast(ctx: _Context) -> Iterator[Candidate]:
     yield Candidate(local_contrast(ctx.recon), ctx.focus.distance_mm)
 
 
+#: The ``smooth`` rung runs only on frames below this fringe SNR (dB): at low light
+#: (bench.lowlight's frames, -8 to -2 dB) the reconstruction keeps a code's modules but buries
+#: them in pixel-scale noise the decoders' binarisation cannot see past.
+SMOOTH_BELOW_SNR_DB = 0.0
+#: The ``smooth`` rung's Gaussian sigma, in pixels of the scanned grid.
+SMOOTH_SIGMA_PX = 2.0
+
+
+def smoothed(image: FloatArray, sigma_px: float = SMOOTH_SIGMA_PX) -> FloatArray:
+    """``image`` through a Gaussian low-pass of ``sigma_px`` (reflected edges); finite in,
+    finite out."""
+    x = np.ascontiguousarray(image, dtype=np.float32)
+    return np.asarray(cv2.GaussianBlur(x, (0, 0), sigma_px, borderType=cv2.BORDER_REFLECT), dtype=np.float32)
+
+
+def _smooth(ctx: _Context) -> Iterator[Candidate]:
+    """The focused reconstruction low-passed for the decoders (low light only,
+    :data:`SMOOTH_BELOW_SNR_DB`; no solver run)."""
+    if ctx.prep.noise.snr_db < SMOOTH_BELOW_SNR_DB:
+        yield Candidate(smoothed(ctx.recon), ctx.focus.distance_mm, ctx.admm.tau)
+
+
+def _smooth_tau(ctx: _Context) -> Iterator[Candidate]:
+    """ADMM at the lowered weight at the focused distance, low-passed for the decoders (low
+    light only)."""
+    if ctx.prep.noise.snr_db < SMOOTH_BELOW_SNR_DB:
+        candidate = _solve(ctx, ctx.focus.distance_mm, ctx.admm.tau / TAU_FACTOR)
+        yield dataclasses.replace(candidate, image=smoothed(candidate.image))
+
+
 def other_peaks(
     focus: FocusResult, limit: int = MAX_PEAKS, separation: float = PEAK_SEPARATION
 ) -> list[float]:
@@ -170,6 +205,8 @@ RUNGS: dict[str, Rung] = {
     r.name: r
     for r in (
         Rung("tau", True, _tau),
+        Rung("smooth", False, _smooth),
+        Rung("smooth-tau", True, _smooth_tau),
         Rung("backprop", False, _backprop),
         Rung("contrast", False, _contrast),
         Rung("peaks", True, _peaks),
@@ -177,7 +214,15 @@ RUNGS: dict[str, Rung] = {
     )
 }
 #: By frames recovered per millisecond (bench.ladder, mismatched-mask and low-light scenes)
-DEFAULT_RUNGS: tuple[str, ...] = ("tau", "neighbours", "backprop", "peaks", "contrast")
+DEFAULT_RUNGS: tuple[str, ...] = (
+    "tau",
+    "smooth",
+    "smooth-tau",
+    "neighbours",
+    "backprop",
+    "peaks",
+    "contrast",
+)
 
 
 @dataclasses.dataclass(frozen=True)

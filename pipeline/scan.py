@@ -25,7 +25,15 @@ from threadpoolctl import ThreadpoolController
 
 from . import kernels
 from .admm import ADMMParams, ADMMResult, ADMMStatus, normalise_spectrum, reconstruct
-from .autofocus import FocusResult, NoisePlanes, NoiseTrend, autofocus, excess_over_noise
+from .autofocus import (
+    LOW_LIGHT_FOCUS_DB,
+    FocusResult,
+    NoisePlanes,
+    NoiseTrend,
+    autofocus,
+    excess_over_noise,
+    low_pass_planes,
+)
 from .backprop import BackPropagator
 from .decode import DEFAULT_ORDER, Code, check_decoders, confirm, decode, to_gray8
 from .multicode import NOT_MEASURED, CodeDepth, measure_code_depths
@@ -368,6 +376,15 @@ class PreparedFrame:
         return noise_trend(self.reference, self.noise, self.metric, self.z_range_mm)
 
     @functools.cached_property
+    def focus_planes(self) -> tuple[BackPropagator, NoiseTrend | None]:
+        """The planes the focus search scores and the noise trend it scores them against:
+        the frame's own, or below :data:`pipeline.autofocus.LOW_LIGHT_FOCUS_DB` both
+        low-passed (pipeline.autofocus, "Low light")."""
+        if self.reference is not None and self.noise.snr_db < LOW_LIGHT_FOCUS_DB:
+            return low_pass_planes(self.propagator, self.reference, self.metric, self.z_range_mm)
+        return self.propagator, self.corrected
+
+    @functools.cached_property
     def normalised(self) -> tuple[npt.NDArray[np.complexfloating[Any, Any]], float]:
         """The frame's half spectrum divided by its fringe RMS, and that RMS (what ADMM
         takes), from the transform the back propagation already made."""
@@ -409,14 +426,15 @@ def prepare(frame: npt.ArrayLike, camera: CameraModel, options: ScanOptions) -> 
 
 def focus_prepared(prep: PreparedFrame, options: ScanOptions, hint_mm: float | None) -> FocusResult:
     """The focus search on a prepared frame, with the focused plane's excess over noise."""
+    planes, reference = prep.focus_planes
     focus = autofocus(
-        prep.propagator,
+        planes,
         options.focus,
         options.metric,
         options.z_range_mm,
         options.sweep_step_mm,
         hint_mm=hint_mm if options.focus == "fast" else None,
-        reference=prep.corrected,
+        reference=reference,
     )
     if focus.signal_excess is None and prep.reference is not None and focus.peak_metrics is not None:
         # one plane of noise alone at the focused distance (the frame's plane is in peak_metrics)

@@ -1,0 +1,164 @@
+"""Low light (issue 16): single frames at 5e4 photons, the low-passed focus search and the
+ladder's ``smooth`` rung; neither invents a code where there is none."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import numpy as np
+import pytest
+import scipy.ndimage
+
+from fzascan.bench import hard, realistic
+from fzascan.pipeline import scan as scan_module
+from fzascan.pipeline.autofocus import (
+    LOW_LIGHT_FOCUS_DB,
+    LowPassPropagator,
+    autofocus,
+)
+from fzascan.pipeline.backprop import BackPropagator
+from fzascan.pipeline.operators import LinearOperator, dot_test
+from fzascan.pipeline.optics import PRESETS
+from fzascan.pipeline.retry import DEFAULT_RUNGS, SMOOTH_BELOW_SNR_DB, RetryOptions, smoothed
+from fzascan.pipeline.scan import ScanOptions, focus_prepared, prepare, scan
+from fzascan.pipeline.sim import Scene, SceneObject, render
+from tests.conftest import qr_frame
+
+AWARE = realistic.cameras()["aware"]
+SMALL = dataclasses.replace(AWARE, shape=(256, 256))
+LOW_LIGHT = tuple(realistic.effects("shot-5e4"))
+#: bench.hard's low-light frames (seed 1601) that the scan lost before the low-passed focus
+#: and the smooth rung: a 152 mm code focused 33 % too near, and a 179 mm code focused 6 %
+#: off whose reconstruction no decoder read.
+LOST_BEFORE = (27, 1)
+
+
+@functools.lru_cache(maxsize=4)
+def low_light_frame(index: int) -> tuple[np.ndarray, str, float]:
+    spec = list(hard.frames_low_light(index + 1, 1601))[index]
+    ((payload, z),) = spec.codes
+    frame, _ = render(spec.scene)
+    frame.setflags(write=False)
+    return frame, payload, z
+
+
+def without_low_light_measures(monkeypatch: pytest.MonkeyPatch) -> ScanOptions:
+    """Options and patches that scan as before: no low-passed focus, no smooth rung."""
+    monkeypatch.setattr(scan_module, "LOW_LIGHT_FOCUS_DB", -math.inf)
+    return ScanOptions(retry=RetryOptions(rungs=tuple(r for r in DEFAULT_RUNGS if r != "smooth")))
+
+
+@pytest.mark.parametrize("index", LOST_BEFORE)
+def test_a_near_low_light_code_lost_before_now_decodes(index, monkeypatch):
+    frame, payload, z = low_light_frame(index)
+    result = scan(frame, AWARE)
+    assert [c.text for c in result.codes] == [payload]
+    assert abs(result.distance_mm - z) / z < 0.03  # the shadow fit's distance
+    with monkeypatch.context() as patch:
+        before = scan(frame, AWARE, without_low_light_measures(patch))
+    assert before.codes == []
+
+
+def test_the_low_passed_focus_finds_a_near_code_the_plain_one_misses():
+    frame, _, z = low_light_frame(27)
+    prep = prepare(frame, AWARE, ScanOptions())
+    assert prep.noise.snr_db < LOW_LIGHT_FOCUS_DB
+    model_z = z / 1.02  # the model's d is 2 % short: its shadow matches the truth's there
+    plain = autofocus(prep.propagator, "fast", "wtn", (100.0, 400.0), reference=prep.corrected)
+    low = focus_prepared(prep, ScanOptions(), None)
+    assert abs(plain.distance_mm - model_z) / model_z > 0.2
+    assert abs(low.distance_mm - model_z) / model_z < 0.05
+    assert low.signal_excess is not None and not low.noise_explained
+
+
+def test_the_low_pass_is_the_plane_blurred_and_shares_the_spectrum():
+    rng = np.random.default_rng(3)
+    frame = rng.standard_normal(SMALL.shape).astype(np.float32)
+    bp = BackPropagator(frame, SMALL)
+    low = LowPassPropagator(bp, 1.5)
+    assert low.spectrum is bp.spectrum
+    plane = bp.refocus(200.0)
+    # the spatial Gaussian on the periodic plane, truncated where it is below 1e-8
+    blurred = scipy.ndimage.gaussian_filter(plane.astype(np.float64), 1.5, mode="wrap", truncate=6.0)
+    assert np.allclose(low.refocus(200.0), blurred, atol=2e-3 * float(np.abs(plane).max()))
+    with pytest.raises(ValueError, match="sigma"):
+        LowPassPropagator(bp, 0.0)
+
+
+class LowPassRefocus(LinearOperator):
+    """frame -> low-passed back propagation at one distance (a real, even filter)."""
+
+    def __init__(self, z: float, sigma_px: float) -> None:
+        super().__init__(SMALL.shape, SMALL.shape)
+        self.z, self.sigma = z, sigma_px
+
+    def _apply(self, x):
+        bp = BackPropagator(x, SMALL, dtype=np.float64)
+        bp.spectrum[0, 0] = 0.0
+        return LowPassPropagator(bp, self.sigma).refocus(self.z)
+
+    def _adjoint(self, y):
+        return self._apply(y)
+
+
+@pytest.mark.parametrize("z", [150.0, 340.0])
+def test_the_low_passed_refocus_is_self_adjoint(z):
+    # BackPropagator removes the frame's mean, a projection, which is self-adjoint too
+    lhs, rhs = dot_test(LowPassRefocus(z, 1.0), np.random.default_rng(int(z)))
+    assert lhs == pytest.approx(rhs, rel=1e-9, abs=1e-9)
+
+
+def test_frames_above_the_threshold_focus_as_before():
+    cam = PRESETS["paper-sim"]
+    prep = prepare(qr_frame(220.0), cam, ScanOptions())
+    assert prep.noise.snr_db > LOW_LIGHT_FOCUS_DB
+    planes, trend = prep.focus_planes
+    assert planes is prep.propagator and trend is prep.corrected
+    plain = autofocus(prep.propagator, "fast", "wtn", (100.0, 400.0), reference=prep.corrected)
+    assert focus_prepared(prep, ScanOptions(), None).distance_mm == plain.distance_mm
+
+
+@pytest.mark.parametrize(
+    "image", [np.zeros((64, 64)), np.full((64, 64), 7.0), np.zeros((1, 1)), np.ones((33, 17)) * 1e30]
+)
+def test_smoothed_degenerate_images_are_finite(image):
+    out = smoothed(image)
+    assert out.shape == image.shape and np.isfinite(out).all()
+
+
+def codeless_low_light(kind: str, seed: int) -> np.ndarray:
+    """A frame without a code at 5e4 photons through the low-light optics: noise alone (a
+    flat object), QR-like random cells without finder patterns, or a smooth texture."""
+    rng = np.random.default_rng(seed)
+    if kind == "flat":
+        image = np.ones((4, 4))
+    elif kind == "modules":
+        image = (rng.random((29, 29)) > 0.5).astype(float)
+    else:
+        image = rng.random((10, 10))
+    z = float(rng.integers(150, 351))
+    obj = SceneObject(kind="image", distance_mm=z, side_mm=160.0, image=image)
+    return render(Scene(camera=PRESETS["paper-sim"], objects=(obj,), effects=LOW_LIGHT, seed=seed))[0]
+
+
+@pytest.mark.parametrize("kind, seed", [(k, s) for k in ("flat", "modules", "smooth") for s in (1, 2)])
+def test_no_code_from_a_low_light_frame_without_one(kind, seed):
+    frame = codeless_low_light(kind, seed)
+    options = ScanOptions(retry=RetryOptions(solver_runs=99))
+    result = scan(frame, AWARE, options)
+    assert result.codes == []
+    assert result.retry is not None
+    if result.quality.noise.snr_db < SMOOTH_BELOW_SNR_DB and result.retry.skipped is None:
+        assert "smooth" in {a.rung for a in result.retry.attempts}  # it ran and read nothing
+    assert not any(a.read for a in result.retry.attempts)
+
+
+@pytest.mark.parametrize("sigma", [2.0, 50.0, 400.0])
+def test_no_code_from_white_noise_frames(sigma):
+    rng = np.random.default_rng(int(sigma))
+    frame = np.clip(2000 + sigma * rng.standard_normal(SMALL.shape), 0, 4095)
+    result = scan(frame, SMALL, ScanOptions(retry=RetryOptions(solver_runs=99)))
+    assert result.codes == []
+    assert result.retry is not None and result.retry.skipped in ("blank", "noise-explained")
