@@ -9,7 +9,7 @@ first that reads a code the decoders agree on, or when the budget is spent. Rung
                 does not know (a binary plate scanned with the Gabor model, a finite
                 aperture) lose their finest modules to the TV prior at the default weight;
 ``smooth``      at low light only (fringe SNR below :data:`SMOOTH_BELOW_SNR_DB`): the
-                reconstruction low-passed (:data:`SMOOTH_SIGMA_PX`) for the decoders, whose
+                reconstruction low-passed (:data:`SMOOTH_SIGMAS_PX`) for the decoders, whose
                 binarisation otherwise sees the pixel-scale noise, not the modules;
 ``smooth-tau``  the same, on ADMM at the lowered weight (two reconstructions, so one
                 decoder's read on each confirms a code);
@@ -139,15 +139,17 @@ def _contrast(ctx: _Context) -> Iterator[Candidate]:
     yield Candidate(local_contrast(ctx.recon), ctx.focus.distance_mm)
 
 
-#: The ``smooth`` rung runs only on frames below this fringe SNR (dB): at low light
+#: The ``smooth`` rungs run only on frames below this fringe SNR (dB): at low light
 #: (bench.lowlight's frames, -8 to -2 dB) the reconstruction keeps a code's modules but buries
 #: them in pixel-scale noise the decoders' binarisation cannot see past.
 SMOOTH_BELOW_SNR_DB = 0.0
-#: The ``smooth`` rung's Gaussian sigma, in pixels of the scanned grid.
-SMOOTH_SIGMA_PX = 2.0
+#: The ``smooth`` rungs' Gaussian sigmas, in pixels of the scanned grid, one image each: the
+#: decoders read such images erratically from one sigma to the next, and a text one decoder
+#: reads on two of them is confirmed (see "Confirmation").
+SMOOTH_SIGMAS_PX = (1.5, 2.5)
 
 
-def smoothed(image: FloatArray, sigma_px: float = SMOOTH_SIGMA_PX) -> FloatArray:
+def smoothed(image: FloatArray, sigma_px: float = SMOOTH_SIGMAS_PX[0]) -> FloatArray:
     """``image`` through a Gaussian low-pass of ``sigma_px`` (reflected edges); finite in,
     finite out."""
     x = np.ascontiguousarray(image, dtype=np.float32)
@@ -158,15 +160,18 @@ def _smooth(ctx: _Context) -> Iterator[Candidate]:
     """The focused reconstruction low-passed for the decoders (low light only,
     :data:`SMOOTH_BELOW_SNR_DB`; no solver run)."""
     if ctx.prep.noise.snr_db < SMOOTH_BELOW_SNR_DB:
-        yield Candidate(smoothed(ctx.recon), ctx.focus.distance_mm, ctx.admm.tau)
+        for sigma in SMOOTH_SIGMAS_PX:
+            yield Candidate(smoothed(ctx.recon, sigma), ctx.focus.distance_mm, ctx.admm.tau)
 
 
 def _smooth_tau(ctx: _Context) -> Iterator[Candidate]:
     """ADMM at the lowered weight at the focused distance, low-passed for the decoders (low
-    light only)."""
+    light only). One solver run; the ladder counts each of its images as one, so the
+    budget stays an upper bound."""
     if ctx.prep.noise.snr_db < SMOOTH_BELOW_SNR_DB:
-        candidate = _solve(ctx, ctx.focus.distance_mm, ctx.admm.tau / TAU_FACTOR)
-        yield dataclasses.replace(candidate, image=smoothed(candidate.image))
+        solved = _solve(ctx, ctx.focus.distance_mm, ctx.admm.tau / TAU_FACTOR)
+        for sigma in SMOOTH_SIGMAS_PX:
+            yield dataclasses.replace(solved, image=smoothed(solved.image, sigma))
 
 
 def other_peaks(
