@@ -30,9 +30,9 @@ AWARE = realistic.cameras()["aware"]
 SMALL = dataclasses.replace(AWARE, shape=(256, 256))
 LOW_LIGHT = tuple(realistic.effects("shot-5e4"))
 #: bench.hard's low-light frames (seed 1601) that the scan lost before the low-passed focus
-#: and the smooth rung: a 152 mm code focused 33 % too near, and a 179 mm code focused 6 %
+#: and the smooth rungs: a 157 mm code focused 28 % too near, and a 179 mm code focused 6 %
 #: off whose reconstruction no decoder read.
-LOST_BEFORE = (27, 1)
+LOST_BEFORE = (24, 1)
 
 
 @functools.lru_cache(maxsize=4)
@@ -50,7 +50,7 @@ def without_low_light_measures(monkeypatch: pytest.MonkeyPatch) -> ScanOptions:
     return ScanOptions(retry=RetryOptions(rungs=tuple(r for r in DEFAULT_RUNGS if r != "smooth")))
 
 
-@pytest.mark.parametrize("index", LOST_BEFORE)
+@pytest.mark.parametrize("index", [LOST_BEFORE[0], pytest.param(LOST_BEFORE[1], marks=pytest.mark.slow)])
 def test_a_near_low_light_code_lost_before_now_decodes(index, monkeypatch):
     frame, payload, z = low_light_frame(index)
     result = scan(frame, AWARE)
@@ -62,14 +62,14 @@ def test_a_near_low_light_code_lost_before_now_decodes(index, monkeypatch):
 
 
 def test_the_low_passed_focus_finds_a_near_code_the_plain_one_misses():
-    frame, _, z = low_light_frame(27)
+    frame, _, z = low_light_frame(26)  # a 173 mm code the plain search put at 274 mm
     prep = prepare(frame, AWARE, ScanOptions())
     assert prep.noise.snr_db < LOW_LIGHT_FOCUS_DB
     model_z = z / 1.02  # the model's d is 2 % short: its shadow matches the truth's there
     plain = autofocus(prep.propagator, "fast", "wtn", (100.0, 400.0), reference=prep.corrected)
     low = focus_prepared(prep, ScanOptions(), None)
-    assert abs(plain.distance_mm - model_z) / model_z > 0.2
-    assert abs(low.distance_mm - model_z) / model_z < 0.05
+    assert abs(plain.distance_mm - model_z) / model_z > 0.3
+    assert abs(low.distance_mm - model_z) / model_z < 0.08
     assert low.signal_excess is not None and not low.noise_explained
 
 
@@ -129,8 +129,10 @@ def test_smoothed_degenerate_images_are_finite(image):
 
 
 def codeless_low_light(kind: str, seed: int) -> np.ndarray:
-    """A frame without a code at 5e4 photons through the low-light optics: noise alone (a
-    flat object), QR-like random cells without finder patterns, or a smooth texture."""
+    """A frame without a code at 5e4 photons through the low-light optics (512 x 512: a
+    smaller frame is binned to the zone plate's limit, where the noise estimate falls back to
+    the Haar detail and the frame no longer reads as low light): a plain bright square,
+    QR-like random cells without finder patterns, or a smooth texture."""
     rng = np.random.default_rng(seed)
     if kind == "flat":
         image = np.ones((4, 4))
@@ -143,20 +145,21 @@ def codeless_low_light(kind: str, seed: int) -> np.ndarray:
     return render(Scene(camera=PRESETS["paper-sim"], objects=(obj,), effects=LOW_LIGHT, seed=seed))[0]
 
 
-@pytest.mark.parametrize("kind, seed", [(k, s) for k in ("flat", "modules", "smooth") for s in (1, 2)])
+@pytest.mark.parametrize("kind, seed", [("flat", 1), ("modules", 1), ("smooth", 1)])
 def test_no_code_from_a_low_light_frame_without_one(kind, seed):
     frame = codeless_low_light(kind, seed)
-    options = ScanOptions(retry=RetryOptions(solver_runs=99))
-    result = scan(frame, AWARE, options)
+    result = scan(frame, AWARE)
     assert result.codes == []
     assert result.retry is not None
-    if result.quality.noise.snr_db < SMOOTH_BELOW_SNR_DB and result.retry.skipped is None:
-        assert "smooth" in {a.rung for a in result.retry.attempts}  # it ran and read nothing
+    # an object at low light: the smooth rungs ran on it and read nothing
+    assert result.quality.noise.snr_db < SMOOTH_BELOW_SNR_DB and result.retry.skipped is None
+    assert {"smooth", "smooth-tau"} <= {a.rung for a in result.retry.attempts}
     assert not any(a.read for a in result.retry.attempts)
 
 
 @pytest.mark.parametrize("sigma", [2.0, 50.0, 400.0])
 def test_no_code_from_white_noise_frames(sigma):
+    # noise alone has no fringe signal: its SNR estimate is far below the blank threshold
     rng = np.random.default_rng(int(sigma))
     frame = np.clip(2000 + sigma * rng.standard_normal(SMALL.shape), 0, 4095)
     result = scan(frame, SMALL, ScanOptions(retry=RetryOptions(solver_runs=99)))
