@@ -12,7 +12,8 @@ mismatched-mask   the binary zone plate with a finite 4.5 mm aperture, 8-bit, 20
 low-light         ``bench.realistic``'s optics (binary mask, 440-700 nm, monitor pixels,
                   ambient light, true d 2 % longer than the model's, mask 50 um off centre,
                   12-bit) at 5e4 photons full scale, scanned with the "aware" camera model
-                  (mask and band known, nominal d); one frame (32; quick 8)
+                  (mask and band known, nominal d); one frame (32; quick 8); ``bench.lowlight``
+                  says, for the same frames, where each lost one is lost
 low-light-acc4    the same scenes, the mean of four frames as the service's accumulator
                   (``pipeline.accumulate.FrameAccumulator``, 4 frames) gives it
 two-codes         two 120 mm codes (QR v1-3) side by side at 160-340 mm, one at least 25 %
