@@ -43,8 +43,8 @@ Far below 0 dB the frame's noise fills every plane up to the fringe limit, and t
 curve has several peaks of noise's making, often at the range's ends, and near, large codes
 (whose modules span many pixels) lose their focus to them. Below :data:`LOW_LIGHT_FOCUS_DB`
 the search therefore scores every plane, and the noise reference's, through a Gaussian
-low-pass of :data:`LOW_LIGHT_FOCUS_SIGMA_PX` (:class:`LowPassPropagator`, a factor on the back
-propagation's filter: no extra transform): the metrics then weigh the frequencies that
+low-pass of :data:`LOW_LIGHT_FOCUS_SIGMA_PX` (:class:`LowPassPropagator`: the frame's
+spectrum multiplied once, no extra transform): the metrics then weigh the frequencies that
 carry a code's modules, where the signal still stands above the noise.
 """
 
@@ -185,8 +185,9 @@ LOW_LIGHT_FOCUS_SIGMA_PX = 1.0
 
 class LowPassPropagator(BackPropagator):
     """The planes of ``propagator`` through a Gaussian low-pass of ``sigma_px`` pixels: the
-    same frame spectrum (shared, not copied), the back propagation's filter times the
-    Gaussian's transfer function ``exp(-2 pi^2 sigma^2 rho^2)`` (``rho`` in cycles per pixel)."""
+    frame's half spectrum times the Gaussian's transfer function ``exp(-2 pi^2 sigma^2
+    rho^2)`` (``rho`` in cycles per pixel), once; every plane is then the back propagation of
+    that spectrum, at the cost of a plain one."""
 
     def __init__(self, propagator: BackPropagator, sigma_px: float) -> None:
         if not (math.isfinite(sigma_px) and sigma_px > 0):
@@ -194,14 +195,11 @@ class LowPassPropagator(BackPropagator):
         self.camera = propagator.camera
         self.shape = propagator.shape
         self.dtype = propagator.dtype
-        self.spectrum = propagator.spectrum
         self.sigma_px = float(sigma_px)
         rows, cols = self.shape
         rho2 = np.fft.fftfreq(rows)[:, None] ** 2 + np.fft.rfftfreq(cols)[None, :] ** 2
-        self.gain = np.exp(-2.0 * math.pi**2 * self.sigma_px**2 * rho2).astype(self.dtype)
-
-    def filter(self, distance_mm: float) -> FloatArray:
-        return super().filter(distance_mm) * self.gain
+        gain = np.exp(-2.0 * math.pi**2 * self.sigma_px**2 * rho2).astype(self.dtype)
+        self.spectrum = propagator.spectrum * gain
 
 
 def low_pass_planes(

@@ -73,12 +73,12 @@ def test_the_low_passed_focus_finds_a_near_code_the_plain_one_misses():
     assert low.signal_excess is not None and not low.noise_explained
 
 
-def test_the_low_pass_is_the_plane_blurred_and_shares_the_spectrum():
+def test_the_low_pass_is_the_plane_blurred():
     rng = np.random.default_rng(3)
     frame = rng.standard_normal(SMALL.shape).astype(np.float32)
     bp = BackPropagator(frame, SMALL)
     low = LowPassPropagator(bp, 1.5)
-    assert low.spectrum is bp.spectrum
+    assert low.spectrum is not bp.spectrum and low.spectrum.shape == bp.spectrum.shape
     plane = bp.refocus(200.0)
     # the spatial Gaussian on the periodic plane, truncated where it is below 1e-8
     blurred = scipy.ndimage.gaussian_filter(plane.astype(np.float64), 1.5, mode="wrap", truncate=6.0)
