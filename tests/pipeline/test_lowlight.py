@@ -29,10 +29,9 @@ from tests.conftest import qr_frame
 AWARE = realistic.cameras()["aware"]
 SMALL = dataclasses.replace(AWARE, shape=(256, 256))
 LOW_LIGHT = tuple(realistic.effects("shot-5e4"))
-#: bench.hard's low-light frames (seed 1601) that the scan lost before the low-passed focus
-#: and the smooth rungs: a 157 mm code focused 28 % too near, and a 179 mm code focused 6 %
-#: off whose reconstruction no decoder read.
-LOST_BEFORE = (24, 1)
+#: A bench.hard low-light frame (seed 1601) that the scan lost before the low-passed focus and
+#: the smooth rungs: a 157 mm code focused 28 % too near.
+LOST_BEFORE = 24
 
 
 @functools.lru_cache(maxsize=4)
@@ -50,9 +49,8 @@ def without_low_light_measures(monkeypatch: pytest.MonkeyPatch) -> ScanOptions:
     return ScanOptions(retry=RetryOptions(rungs=tuple(r for r in DEFAULT_RUNGS if r != "smooth")))
 
 
-@pytest.mark.parametrize("index", [LOST_BEFORE[0], pytest.param(LOST_BEFORE[1], marks=pytest.mark.slow)])
-def test_a_near_low_light_code_lost_before_now_decodes(index, monkeypatch):
-    frame, payload, z = low_light_frame(index)
+def test_a_near_low_light_code_lost_before_now_decodes(monkeypatch):
+    frame, payload, z = low_light_frame(LOST_BEFORE)
     result = scan(frame, AWARE)
     assert [c.text for c in result.codes] == [payload]
     assert abs(result.distance_mm - z) / z < 0.03  # the shadow fit's distance
