@@ -8,6 +8,11 @@ first that reads a code the decoders agree on, or when the budget is spent. Rung
                 :data:`TAU_FACTOR`: near, large codes seen through a mask the camera model
                 does not know (a binary plate scanned with the Gabor model, a finite
                 aperture) lose their finest modules to the TV prior at the default weight;
+``smooth``      at low light only (fringe SNR below :data:`SMOOTH_BELOW_SNR_DB`): the
+                reconstruction low-passed (:data:`SMOOTH_SIGMAS_PX`) for the decoders, whose
+                binarisation otherwise sees the pixel-scale noise, not the modules;
+``smooth-tau``  the same, on ADMM at the lowered weight (two reconstructions, so one
+                decoder's read on each confirms a code);
 ``backprop``    the decoders on the back propagation at the focused distance (one plane:
                 no solver), which keeps some modules the solver smooths away;
 ``contrast``    the reconstruction with its local mean removed and its local contrast
@@ -25,12 +30,14 @@ first that reads a code the decoders agree on, or when the budget is spent. Rung
                 enlarged too (:func:`read_views`). A reconstruction without a direction of
                 weak gradients offers no candidate and costs only its structure tensor.
 
-The default order (:data:`DEFAULT_RUNGS`: motion, tau, neighbours, backprop, peaks, contrast)
-is by frames recovered per millisecond on the hard scenes (``python -m fzascan.bench.ladder``
-measures each rung alone and the ladder as a whole). ``motion`` comes first because it offers
-an image only for a reconstruction blurred along a line, where the other rungs rarely read
-anything; there, at the default budget, its one solve takes all three solver runs, so the
-rungs after it run only if they need no solver. Elsewhere it costs a structure tensor.
+The default order (:data:`DEFAULT_RUNGS`: motion, tau, smooth, smooth-tau, neighbours,
+backprop, peaks, contrast) is by frames recovered per millisecond on the hard scenes
+(``python -m fzascan.bench.ladder`` measures each rung alone and the ladder as a whole).
+``motion`` comes first because it offers an image only for a reconstruction blurred along a
+line, where the other rungs rarely read anything; there, at the default budget, its one solve
+takes all three solver runs, so the rungs after it run only if they need no solver. Elsewhere
+it costs a structure tensor. ``smooth`` and ``smooth-tau`` offer images only below
+:data:`SMOOTH_BELOW_SNR_DB` (low light).
 
 **Confirmation.** A code found on a rung's image is returned only when a second decoder
 reads the same text on the same image (the cross-check of :func:`pipeline.decode.confirm`,
@@ -152,6 +159,41 @@ def _contrast(ctx: _Context) -> Iterator[Candidate]:
     yield Candidate(local_contrast(ctx.recon), ctx.focus.distance_mm)
 
 
+#: The ``smooth`` rungs run only on frames below this fringe SNR (dB): at low light
+#: (bench.lowlight's frames, -8 to -2 dB) the reconstruction keeps a code's modules but buries
+#: them in pixel-scale noise the decoders' binarisation cannot see past.
+SMOOTH_BELOW_SNR_DB = 0.0
+#: The ``smooth`` rungs' Gaussian sigmas, in pixels of the scanned grid, one image each: the
+#: decoders read such images erratically from one sigma to the next, and a text one decoder
+#: reads on two of them is confirmed (see "Confirmation").
+SMOOTH_SIGMAS_PX = (1.5, 2.5)
+
+
+def smoothed(image: FloatArray, sigma_px: float = SMOOTH_SIGMAS_PX[0]) -> FloatArray:
+    """``image`` through a Gaussian low-pass of ``sigma_px`` (reflected edges); finite in,
+    finite out."""
+    x = np.ascontiguousarray(image, dtype=np.float32)
+    return np.asarray(cv2.GaussianBlur(x, (0, 0), sigma_px, borderType=cv2.BORDER_REFLECT), dtype=np.float32)
+
+
+def _smooth(ctx: _Context) -> Iterator[Candidate]:
+    """The focused reconstruction low-passed for the decoders (low light only,
+    :data:`SMOOTH_BELOW_SNR_DB`; no solver run)."""
+    if ctx.prep.noise.snr_db < SMOOTH_BELOW_SNR_DB:
+        for sigma in SMOOTH_SIGMAS_PX:
+            yield Candidate(smoothed(ctx.recon, sigma), ctx.focus.distance_mm, ctx.admm.tau)
+
+
+def _smooth_tau(ctx: _Context) -> Iterator[Candidate]:
+    """ADMM at the lowered weight at the focused distance, low-passed for the decoders (low
+    light only). One solver run; the ladder counts each of its images as one, so the
+    budget stays an upper bound."""
+    if ctx.prep.noise.snr_db < SMOOTH_BELOW_SNR_DB:
+        solved = _solve(ctx, ctx.focus.distance_mm, ctx.admm.tau / TAU_FACTOR)
+        for sigma in SMOOTH_SIGMAS_PX:
+            yield dataclasses.replace(solved, image=smoothed(solved.image, sigma))
+
+
 def other_peaks(
     focus: FocusResult, limit: int = MAX_PEAKS, separation: float = PEAK_SEPARATION
 ) -> list[float]:
@@ -206,6 +248,8 @@ RUNGS: dict[str, Rung] = {
     r.name: r
     for r in (
         Rung("tau", 1, _tau),
+        Rung("smooth", 0, _smooth),
+        Rung("smooth-tau", 1, _smooth_tau),
         Rung("backprop", 0, _backprop),
         Rung("contrast", 0, _contrast),
         Rung("peaks", 1, _peaks),
@@ -214,8 +258,18 @@ RUNGS: dict[str, Rung] = {
     )
 }
 #: By frames recovered per millisecond (bench.ladder: mismatched-mask, low-light and
-#: motion-blur scenes); ``motion`` offers nothing on a frame without a motion
-DEFAULT_RUNGS: tuple[str, ...] = ("motion", "tau", "neighbours", "backprop", "peaks", "contrast")
+#: motion-blur scenes); ``motion`` offers nothing on a frame without a motion, ``smooth`` and
+#: ``smooth-tau`` nothing above low light
+DEFAULT_RUNGS: tuple[str, ...] = (
+    "motion",
+    "tau",
+    "smooth",
+    "smooth-tau",
+    "neighbours",
+    "backprop",
+    "peaks",
+    "contrast",
+)
 
 
 @dataclasses.dataclass(frozen=True)
