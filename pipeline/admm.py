@@ -254,14 +254,17 @@ def _solve(
             )
             return out  # type: ignore[no-any-return]
 
+        # The halves also run one after the other without a helper, so the residuals' partial
+        # sums are added in the same order on one core and two: same bits either way.
         if pool is None:
-            return part(slice(None))
+            return _added(part(slice(0, half_k)), part(slice(half_k, None)))
         upper = pool.submit(part, slice(half_k, None))
         return _added(part(slice(0, half_k)), upper.result())
 
     def prior(x: Any, beta: Any) -> tuple[float, float, float]:
         if pool is None:
-            return kernels.prior_step(x, uw, w, zsum, thresh, beta)  # type: ignore[no-any-return]
+            lower = kernels.prior_rows(x, uw, w, zsum, thresh, beta, 0, half_r)
+            return _added(lower, kernels.prior_rows(x, uw, w, zsum, thresh, beta, half_r, shape[0]))
         upper = pool.submit(kernels.prior_rows, x, uw, w, zsum, thresh, beta, half_r, shape[0])
         lower = kernels.prior_rows(x, uw, w, zsum, thresh, beta, 0, half_r)
         return _added(lower, upper.result())

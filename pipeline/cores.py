@@ -11,8 +11,9 @@ A scan that shares the machine must not: the live service's scan threads and the
 engine's worker processes already put one frame on each core, and say so by giving their
 thread one FFT worker (:func:`pipeline.operators.set_thread_fft_workers`). :func:`helper`
 reads that same setting, so no caller passes a second flag; on a one-core machine there is
-no helper either. The pieces' results are the same computations either way (the residual
-norms' partial sums are only added in another order).
+no helper either. The pieces are the same computations either way, and a stage that sums
+over its pieces sums them in one order with and without the helper, so one core and two give
+the same bits (``fzascan batch`` on single-threaded workers equals ``fzascan scan``).
 """
 
 from __future__ import annotations

@@ -57,7 +57,7 @@ def test_a_scan_on_two_cores_gives_the_one_core_answer():
     assert [c.text for c in one.codes] == [c.text for c in two.codes] == ["two cores"]
     assert one.focus.distances_mm.tolist() == two.focus.distances_mm.tolist()  # the same planes
     np.testing.assert_allclose(two.focus.scores, one.focus.scores, rtol=0, atol=0)
-    # ADMM's arrays are the same computations; only its residual norms' sums are reordered
-    assert one.quality.admm_iterations == two.quality.admm_iterations
-    np.testing.assert_allclose(two.reconstruction, one.reconstruction, rtol=1e-5, atol=1e-6)
-    assert two.distance_mm == pytest.approx(one.distance_mm, rel=1e-9)
+    # ADMM's halves add their partial sums in one order on one core and two: the same bits
+    assert one.quality.to_dict() == two.quality.to_dict()
+    np.testing.assert_array_equal(two.reconstruction, one.reconstruction)
+    assert two.distance_mm == one.distance_mm
