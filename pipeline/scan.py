@@ -40,7 +40,7 @@ from .multicode import NOT_MEASURED, CodeDepth, measure_code_depths
 from .noise import NoiseEstimate, estimate_noise, noise_frame
 from .optics import CameraModel
 from .refine import Refinement, refine_distance
-from .retry import RetryOptions, RetryOutcome, climb
+from .retry import RetryOptions, RetryOutcome, climb, other_peaks
 
 FloatArray = npt.NDArray[np.floating[Any]]
 
@@ -486,6 +486,8 @@ def _scan(
         checked = _side_thread().submit(confirm, gray, codes, options.decoders) if cross_check else None
         prep.timer.lap("decode")
         refinement = refine_distance(data, cam, recon, codes[0], z, gray=gray)
+        if refinement is not None and not refinement.accepted:
+            refinement = _refine_from_other_peaks(data, cam, recon, codes[0], gray, focus, refinement)
         if refinement is not None and refinement.accepted:
             z = refinement.distance_mm
         if checked is not None:
@@ -531,6 +533,28 @@ def _scan(
         retry=retry,
         code_depths=code_depths,
     )
+
+
+def _refine_from_other_peaks(
+    data: FloatArray,
+    camera: CameraModel,
+    recon: FloatArray,
+    code: Code,
+    gray: npt.NDArray[np.uint8],
+    focus: FocusResult,
+    rejected: Refinement,
+) -> Refinement:
+    """A shadow fit that ran into its search's bound from the focus found started in the wrong
+    basin: a focus curve with two peaks of about one height (a motion-blurred code's, say) can
+    put the focus on the far one, where the code still reads. The fit starts again from the
+    curve's other peaks; the first that ends inside its span, at a correlation no lower than
+    the rejected fit's, is taken (the rejected fit's correlation at its bound is a floor of what
+    lies beyond it). A frame whose fit is accepted at once never comes here."""
+    for start_mm in other_peaks(focus):
+        again = refine_distance(data, camera, recon, code, start_mm, gray=gray)
+        if again is not None and again.accepted and again.correlation >= rejected.correlation:
+            return again
+    return rejected
 
 
 def solver_quality(

@@ -7,11 +7,20 @@ import numpy as np
 import pytest
 
 from fzascan.bench.realistic import BAND_NM, effects
+from fzascan.pipeline import scan as scan_module
+from fzascan.pipeline.autofocus import FocusResult
 from fzascan.pipeline.decode import Code
 from fzascan.pipeline.optics import PRESETS, CameraModel
-from fzascan.pipeline.refine import MAX_SCALE_CHANGE, ShadowFit, _best_fit, code_object, refine_distance
+from fzascan.pipeline.refine import (
+    MAX_SCALE_CHANGE,
+    Refinement,
+    ShadowFit,
+    _best_fit,
+    code_object,
+    refine_distance,
+)
 from fzascan.pipeline.scan import ScanOptions, prepare, scan
-from fzascan.pipeline.sim import qr_scene, render
+from fzascan.pipeline.sim import Scene, SceneObject, qr_scene, render
 
 TRUE_D = dataclasses.replace(
     PRESETS["paper-sim"], mask="binary", wavelength_band_nm=BAND_NM, mask_distance_mm=2.55
@@ -146,3 +155,60 @@ def test_code_object_needs_corners_and_area():
         np.zeros((64, 64)), PRESETS["paper-sim"].with_shape((64, 64)), image, Code("x", "zbar", ()), 200.0
     )
     assert no_fit is None
+
+
+def test_a_fit_that_runs_into_its_bound_starts_again_from_the_focus_curves_other_peak():
+    # bench.hard's motion-1.5 frame 8 of seed 4242: the blurred code's focus curve peaks at
+    # 170 mm (0.917) and, a hair higher, at 310 mm (0.928), where the code still reads; the fit
+    # from 310 ran to the bound of its span (273 mm) and was rejected, leaving 84 % of error
+    obj = SceneObject(kind="qr", distance_mm=168.0, side_mm=200.0, payload="HG08-3892", version=3, ecc="M")
+    blur = {"name": "motion_blur", "length_modules": 1.5, "angle_deg": 314.4236690841054}
+    noise = [{"name": "gaussian_noise", "snr_db": 25}, {"name": "quantize", "bits": 12}]
+    scene = Scene(camera=PRESETS["paper-sim"], objects=(obj,), effects=(blur, *noise), seed=4242723)
+    result = scan(render(scene)[0], PRESETS["paper-sim"], ScanOptions(per_code_depth=False))
+    assert [c.text for c in result.codes] == ["HG08-3892"]
+    assert result.focus.distance_mm > 250  # the far peak: the case this covers
+    refinement = result.quality.distance_refinement
+    assert refinement is not None and refinement.accepted
+    assert refinement.start_mm < 200  # from the other peak
+    assert result.distance_source == "refined"
+    assert abs(result.distance_mm - 168.0) / 168.0 < 0.02
+
+
+def _refinement(z, correlation, accepted):
+    return Refinement(z, z, 10, correlation, accepted, "modules", 0.0)
+
+
+def test_the_restart_takes_an_interior_fit_no_worse_than_the_rejected_one(monkeypatch):
+    focus = FocusResult(
+        distance_mm=300.0,
+        distances_mm=np.array([150.0, 170.0, 200.0, 250.0, 275.0, 300.0, 330.0]),
+        scores=np.array([0.5, 0.9, 0.6, 0.7, 0.65, 0.95, 0.8]),
+        planes_evaluated=7,
+        strategy="sweep",
+        metric="wtn",
+    )
+    rejected = _refinement(270.0, 0.70, False)
+    tried = []
+
+    def fit(data, camera, recon, code, start_mm, gray=None):
+        tried.append(start_mm)
+        return outcomes[start_mm]
+
+    monkeypatch.setattr(scan_module, "refine_distance", fit)
+    code = Code("x", "zbar", ())
+    # 170 first (the higher of the other peaks), then 250
+    outcomes = {170.0: _refinement(168.0, 0.69, True), 250.0: _refinement(251.0, 0.72, True)}
+    assert (
+        scan_module._refine_from_other_peaks(None, None, None, code, None, focus, rejected).distance_mm
+        == 251.0
+    )
+    assert tried == [170.0, 250.0]
+    outcomes = {170.0: _refinement(168.0, 0.71, True), 250.0: _refinement(251.0, 0.72, True)}
+    assert (
+        scan_module._refine_from_other_peaks(None, None, None, code, None, focus, rejected).distance_mm
+        == 168.0
+    )
+    # nothing interior and at least as good: the rejected fit stands
+    outcomes = {170.0: _refinement(150.0, 0.80, False), 250.0: None}
+    assert scan_module._refine_from_other_peaks(None, None, None, code, None, focus, rejected) is rejected
