@@ -20,8 +20,6 @@ in real time measure in this process instead (``Protocol.engine`` False).
 
 from __future__ import annotations
 
-import dataclasses
-import threading
 import time
 from collections.abc import Callable, Sequence
 from typing import Any, TextIO, TypeVar
@@ -33,7 +31,7 @@ R = TypeVar("R")
 class Progress:
     """A tqdm bar on a terminal; piped (not a TTY), a plain line at every tenth of the work."""
 
-    def __init__(self, name: str, total: int, unit: str, stream: TextIO, position: int = 0) -> None:
+    def __init__(self, name: str, total: int, unit: str, stream: TextIO) -> None:
         self.name, self.total, self.unit, self.stream = name, total, unit, stream
         self.done = 0
         self._next_tenth = 1
@@ -42,16 +40,7 @@ class Progress:
         if total and stream.isatty():
             from tqdm import tqdm
 
-            # protocols that run at once each keep a line of their own
-            self._bar = tqdm(
-                total=total,
-                desc=name,
-                unit=unit,
-                file=stream,
-                dynamic_ncols=True,
-                leave=False,
-                position=position,
-            )
+            self._bar = tqdm(total=total, desc=name, unit=unit, file=stream, dynamic_ncols=True, leave=False)
 
     def update(self, n: int = 1) -> None:
         self.done += n
@@ -105,21 +94,10 @@ def _task(item: T, fn: Callable[[T], R]) -> tuple[R, float]:
     return result, time.thread_time() - c0
 
 
-@dataclasses.dataclass
-class Tally:
-    """Tasks run and their CPU seconds (each task's own thread's), for one caller of
-    :meth:`Engine.map`: protocols that run at once keep their counts apart."""
-
-    tasks: int = 0
-    task_cpu_s: float = 0.0
-
-
 class Engine:
     """``map`` over the batch engine's workers (``workers`` processes; None: one per core), or
-    in this process with ``serial``. The cluster starts on the first ``map`` (or
-    :meth:`start`) and stops on :meth:`close` (or at the end of a ``with`` block). ``map`` may
-    be called from several threads at once once the cluster is started: their tasks share the
-    workers, each caller's counted in its own :class:`Tally`."""
+    in this process with ``serial``. The cluster starts on the first ``map`` and stops on
+    :meth:`close` (or at the end of a ``with`` block)."""
 
     def __init__(self, workers: int | None = None, serial: bool = False) -> None:
         if workers is not None and workers < 1:
@@ -130,7 +108,6 @@ class Engine:
         self.start_s = 0.0  # cluster start and warm-up, not counted in any protocol's time
         self.tasks = 0  # tasks run so far, and their CPU seconds (each its own thread's)
         self.task_cpu_s = 0.0
-        self._lock = threading.Lock()
 
     def __enter__(self) -> Engine:
         return self
@@ -145,11 +122,6 @@ class Engine:
         n = len(self._client.nthreads()) if self._client is not None else self.workers
         return f"Dask LocalCluster, {n or 'one per core'} single-threaded worker processes"
 
-    def start(self) -> None:
-        """Start the cluster now (before threads share it); nothing with ``serial``."""
-        if not self.serial:
-            self._ensure_client()
-
     def _ensure_client(self) -> Any:
         if self._client is None:
             from fzascan.service.batch import make_client
@@ -160,31 +132,23 @@ class Engine:
             self.start_s = time.perf_counter() - t0
         return self._client
 
-    def map(
-        self,
-        fn: Callable[[T], R],
-        items: Sequence[T],
-        progress: Progress | None = None,
-        tally: Tally | None = None,
-    ) -> list[R]:
+    def map(self, fn: Callable[[T], R], items: Sequence[T], progress: Progress | None = None) -> list[R]:
         try:
             if self.serial:
                 out = []
                 for item in items:
                     c0 = time.thread_time()
                     out.append(fn(item))
-                    self._count(time.thread_time() - c0, tally)
+                    self._count(time.thread_time() - c0)
                     if progress is not None:
                         progress.update()
                 return out
-            return self._map_dask(fn, items, progress, tally)
+            return self._map_dask(fn, items, progress)
         finally:
             if progress is not None:
                 progress.close()
 
-    def _map_dask(
-        self, fn: Callable[[T], R], items: Sequence[T], progress: Progress | None, tally: Tally | None
-    ) -> list[R]:
+    def _map_dask(self, fn: Callable[[T], R], items: Sequence[T], progress: Progress | None) -> list[R]:
         from fzascan.service.batch import completed_in_window
 
         client = self._ensure_client()
@@ -194,18 +158,14 @@ class Engine:
                 results[pos], cpu_s = fut.result()  # a protocol's bug fails the run, as in serial
             finally:
                 fut.release()
-            self._count(cpu_s, tally)
+            self._count(cpu_s)
             if progress is not None:
                 progress.update()
         return [results[i] for i in range(len(items))]
 
-    def _count(self, cpu_s: float, tally: Tally | None) -> None:
-        with self._lock:
-            self.tasks += 1
-            self.task_cpu_s += cpu_s
-            if tally is not None:
-                tally.tasks += 1
-                tally.task_cpu_s += cpu_s
+    def _count(self, cpu_s: float) -> None:
+        self.tasks += 1
+        self.task_cpu_s += cpu_s
 
     def close(self) -> None:
         if self._client is not None:

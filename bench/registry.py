@@ -21,8 +21,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO, TypeVar
 from typing import Protocol as _Typing
 
-from fzascan.bench.engine import Tally
-
 if TYPE_CHECKING:
     from fzascan.bench.engine import Engine, Progress
 
@@ -57,22 +55,18 @@ class Context:
     out: Path
     engine: Engine
     progress_stream: TextIO
-    #: this protocol's tasks and their CPU (its own, while other protocols share the engine)
-    tally: Tally = dataclasses.field(default_factory=Tally)
-    #: its progress bar's line on a terminal, when protocols run at once
-    position: int = 0
 
     def map(self, fn: Callable[[T], R], items: Sequence[T], unit: str = "frame") -> list[R]:
         """``[fn(item) for item in items]`` on the engine (the batch engine's Dask workers, or
         this process with ``--serial``), in input order, with progress. ``fn`` must be a
         module-level function and the items picklable: they travel to worker processes."""
-        return self.engine.map(fn, items, self.progress(len(items), unit), self.tally)
+        return self.engine.map(fn, items, self.progress(len(items), unit))
 
     def progress(self, total: int, unit: str = "step") -> Progress:
         """A progress display for work this process does itself (``update()`` once a unit)."""
         from fzascan.bench.engine import Progress
 
-        return Progress(self.name, total, unit, self.progress_stream, self.position)
+        return Progress(self.name, total, unit, self.progress_stream)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -4,19 +4,14 @@ codes, the same distances."""
 
 from __future__ import annotations
 
-import dataclasses
 import io
-import json
-import threading
 from typing import Any
 
 import pytest
 
-from fzascan.bench import run as bench_run
 from fzascan.bench.common import make_scene
 from fzascan.bench.core import core_frame
 from fzascan.bench.engine import Engine, Progress
-from fzascan.bench.registry import Context, Protocol
 from fzascan.pipeline.optics import PRESETS
 from fzascan.pipeline.scan import ScanOptions, scan
 from fzascan.pipeline.sim import render
@@ -60,50 +55,3 @@ def test_engine_results_equal_the_serial_scan():
 def test_engine_refuses_no_workers():
     with pytest.raises(ValueError, match="at least 1"):
         Engine(workers=0)
-
-
-def _square(x: int) -> int:
-    return x * x
-
-
-def _toy(name: str, values: list[int], engine: bool = True) -> Protocol:
-    """A protocol whose run squares ``values`` on the engine (or, ``engine`` False, here)."""
-
-    def run(ctx: Context, size: Any) -> dict[str, Any]:
-        if not engine:
-            return {"squares": [_square(v) for v in values], "threads": threading.active_count()}
-        return {"squares": ctx.map(_square, values), "thread": threading.current_thread().name}
-
-    @dataclasses.dataclass(frozen=True)
-    class Size:
-        frames: int = len(values)
-
-    return Protocol(name, "toy", run, lambda section: [f"## {name}", ""], Size(), Size(), engine=engine)
-
-
-def test_the_engines_protocols_run_at_once_each_counted_alone(tmp_path, monkeypatch):
-    registry = {
-        "a": _toy("a", list(range(6))),
-        "here": _toy("here", [5], engine=False),
-        "b": _toy("b", list(range(10, 13))),
-    }
-    monkeypatch.setattr(bench_run, "protocols", lambda: registry)
-    stream = io.StringIO()
-    assert bench_run.main(["--out", str(tmp_path), "--workers", "2"], progress_stream=stream) == 0
-    results = json.loads((tmp_path / "results.json").read_text())
-    assert results["a"]["squares"] == [x * x for x in range(6)]
-    assert results["b"]["squares"] == [x * x for x in range(10, 13)]
-    assert results["a"]["thread"] != results["b"]["thread"]  # each on a thread of its own
-    runs = results["protocols"]
-    assert list(runs) == ["a", "here", "b"]  # the registry's order
-    assert (runs["a"]["tasks"], runs["b"]["tasks"], runs["here"]["tasks"]) == (6, 3, 0)
-    assert runs["a"]["where"] == runs["b"]["where"] == "engine, at once"
-    assert runs["here"]["where"] == "this process"
-    assert results["at_once_wall_s"] > 0
-    assert "together they took" in (tmp_path / "report.md").read_text()
-
-    out = tmp_path / "in-turn"
-    assert bench_run.main(["--out", str(out), "--workers", "2", "--in-turn"], progress_stream=stream) == 0
-    again = json.loads((out / "results.json").read_text())
-    assert again["a"]["squares"] == results["a"]["squares"] and "at_once_wall_s" not in again
-    assert again["protocols"]["a"]["where"] == "engine" and again["protocols"]["b"]["tasks"] == 3
