@@ -183,7 +183,7 @@ def test_the_restart_takes_an_interior_fit_no_worse_than_the_rejected_one(monkey
     focus = FocusResult(
         distance_mm=300.0,
         distances_mm=np.array([150.0, 170.0, 200.0, 250.0, 275.0, 300.0, 330.0]),
-        scores=np.array([0.5, 0.9, 0.6, 0.7, 0.65, 0.95, 0.8]),
+        scores=np.array([0.5, 0.93, 0.6, 0.91, 0.65, 0.95, 0.8]),
         planes_evaluated=7,
         strategy="sweep",
         metric="wtn",
@@ -197,7 +197,7 @@ def test_the_restart_takes_an_interior_fit_no_worse_than_the_rejected_one(monkey
 
     monkeypatch.setattr(scan_module, "refine_distance", fit)
     code = Code("x", "zbar", ())
-    # 170 first (the higher of the other peaks), then 250
+    # peaks of about the found one's height (within COMPARABLE_PEAK): 170 first (the higher), then 250
     outcomes = {170.0: _refinement(168.0, 0.69, True), 250.0: _refinement(251.0, 0.72, True)}
     assert (
         scan_module._refine_from_other_peaks(None, None, None, code, None, focus, rejected).distance_mm
@@ -212,3 +212,14 @@ def test_the_restart_takes_an_interior_fit_no_worse_than_the_rejected_one(monkey
     # nothing interior and at least as good: the rejected fit stands
     outcomes = {170.0: _refinement(150.0, 0.80, False), 250.0: None}
     assert scan_module._refine_from_other_peaks(None, None, None, code, None, focus, rejected) is rejected
+    # a side peak well below the found one is not tried (a wrong camera model's curve: a fit
+    # from a weak peak ended inside its span, 28 % off)
+    tried.clear()
+    weak = dataclasses.replace(focus, scores=np.array([0.5, 0.93, 0.6, 0.8, 0.65, 0.95, 0.8]))
+    outcomes = {170.0: _refinement(168.0, 0.71, True), 250.0: _refinement(251.0, 0.72, True)}
+    assert (
+        scan_module._refine_from_other_peaks(None, None, None, code, None, weak, rejected).distance_mm
+        == 168.0
+    )
+    assert tried == [170.0]
+    assert 0.8 < scan_module.COMPARABLE_PEAK * 0.95 < 0.93  # 250 mm's 0.8 is below the bar, 170's 0.93 above
