@@ -36,6 +36,7 @@ from .autofocus import (
 )
 from .backprop import BackPropagator
 from .decode import DEFAULT_ORDER, Code, check_decoders, confirm, decode, to_gray8
+from .memory import retain_freed_memory
 from .multicode import NOT_MEASURED, CodeDepth, measure_code_depths
 from .noise import NoiseEstimate, estimate_noise, noise_frame
 from .optics import CameraModel
@@ -294,14 +295,16 @@ def fast_window(shape: tuple[int, int], max_loss: float = FAST_WINDOW_LOSS) -> t
 
 @functools.lru_cache(maxsize=1)
 def single_threaded_blas() -> None:
-    """Limit BLAS to one thread in this process, once (later calls do nothing).
+    """Limit BLAS to one thread in this process, once (later calls change nothing).
 
     Its operands in a scan are small (NoG's pooled SVD) or memory-bound, and OpenBLAS's
     spinning threads make a scan many times slower when another process or thread competes
     for the cores. The limit is process-wide state, so it is set
     once and kept, never entered and restored around each scan: two overlapping scans
-    would race, one restoring the other's limit while it runs."""
+    would race, one restoring the other's limit while it runs. The process also keeps the
+    memory a scan frees for the next (:func:`pipeline.memory.retain_freed_memory`)."""
     ThreadpoolController().limit(limits=1, user_api="blas")
+    retain_freed_memory()
 
 
 @functools.cache
