@@ -243,14 +243,17 @@ def _solve(
     # has one (pipeline.cores): the spectrum's flat arrays at their middle, the image's rows.
     pool = helper()
     half_k, half_r = X.size // 2, shape[0] // 2
-    fk_tv, fk_s, fg_w, fb, fQ, fU = flat(k_tv), flat(k_s), flat(g_w), flat(b), flat(Q), flat(U)
+    # the complex arrays seen as real ones, parts interleaved (the kernel's layout)
+    fk_tv, fk_s, fg_w = flat(k_tv), flat(k_s), flat(g_w)
+    fb, fQ, fU = (flat(a).view(rdtype) for a in (b, Q, U))
 
     def fourier(X: Any, beta: Any, form_x: bool) -> tuple[float, float, float]:
-        fX = flat(X)
+        fX = flat(X).view(rdtype)
 
         def part(k: slice) -> tuple[float, float, float]:
+            c = slice(2 * (k.start or 0), None if k.stop is None else 2 * k.stop)  # its parts
             out = kernels.fourier_step(
-                fX[k], fk_tv[k], fk_s[k], fg_w[k], fb[k], fQ[k], fU[k], c_b, c_u, beta, form_x
+                fX[c], fk_tv[k], fk_s[k], fg_w[k], fb[c], fQ[c], fU[c], c_b, c_u, beta, form_x
             )
             return out  # type: ignore[no-any-return]
 
@@ -289,7 +292,7 @@ def _solve(
         x_prev = x
         # x-step: the prior's part takes one forward FFT, the solve is diagonal.
         adjoint()
-        X = rfft2(dt)
+        X = rfft2(dt).astype(cdtype, copy=False)  # the kernel views it as cdtype's parts
         fidelity, primal_q, dual_q = fourier(X, beta, True)
         x = irfft2(X, shape, overwrite=True).astype(rdtype, copy=False)
         # w-step (soft threshold) and its multiplier, in space

@@ -72,9 +72,13 @@ def fourier_step(
 ) -> tuple[float, float, float]:
     """x-step's diagonal solve and the fidelity split's q- and multiplier updates.
 
-    All arrays are flat views of the (weighted) half spectrum. With ``form_x`` the input
-    ``X`` holds ``F = rfft2(D^T (w + u_w))`` and becomes ``k_tv F + k_s (Q + U)``; without,
-    ``X`` is used as it is (the start point). Then, with ``G X`` weighted as ``g_w X``::
+    ``X``, ``b``, ``Q`` and ``U`` are flat complex arrays of the (weighted) half spectrum seen
+    as their real arrays (``z.view(real dtype)``: real and imaginary parts interleaved, twice
+    the length), ``k_tv``, ``k_s`` and ``g_w`` its real diagonals; as real arithmetic on
+    interleaved pairs the loop vectorises, which numba's complex type did not (a third faster
+    here). With ``form_x`` the input ``X`` holds ``F = rfft2(D^T (w + u_w))`` and becomes
+    ``k_tv F + k_s (Q + U)``; without, ``X`` is used as it is (the start point). Then, with
+    ``G X`` weighted as ``g_w X``::
 
         R = c_b (b - G X) - c_u U,   Q <- G X + R,   U <- U + beta R
 
@@ -83,24 +87,26 @@ def fourier_step(
     fidelity = 0.0
     primal = 0.0
     dual = 0.0
-    for k in range(X.size):
-        q = Q[k]
-        u = U[k]
+    for k in range(k_tv.size):
+        re, im = 2 * k, 2 * k + 1
+        q_re, q_im, u_re, u_im = Q[re], Q[im], U[re], U[im]
+        x_re, x_im = X[re], X[im]
         if form_x:
-            xk = X[k] * k_tv[k] + k_s[k] * (q + u)
-            X[k] = xk
-        else:
-            xk = X[k]
-        gx = g_w[k] * xk
-        err = b[k] - gx
-        r = c_b * err - c_u * u
-        q_new = gx + r
-        dq = q - q_new
-        fidelity += err.real * err.real + err.imag * err.imag
-        primal += r.real * r.real + r.imag * r.imag
-        dual += dq.real * dq.real + dq.imag * dq.imag
-        Q[k] = q_new
-        U[k] = u + beta * r
+            x_re = x_re * k_tv[k] + k_s[k] * (q_re + u_re)
+            x_im = x_im * k_tv[k] + k_s[k] * (q_im + u_im)
+            X[re], X[im] = x_re, x_im
+        g = g_w[k]
+        gx_re, gx_im = g * x_re, g * x_im
+        e_re, e_im = b[re] - gx_re, b[im] - gx_im
+        r_re, r_im = c_b * e_re - c_u * u_re, c_b * e_im - c_u * u_im
+        nq_re, nq_im = gx_re + r_re, gx_im + r_im
+        d_re, d_im = q_re - nq_re, q_im - nq_im
+        # the norms in float64 whatever the arrays' precision
+        fidelity += np.float64(e_re) * e_re + np.float64(e_im) * e_im
+        primal += np.float64(r_re) * r_re + np.float64(r_im) * r_im
+        dual += np.float64(d_re) * d_re + np.float64(d_im) * d_im
+        Q[re], Q[im] = nq_re, nq_im
+        U[re], U[im] = u_re + beta * r_re, u_im + beta * r_im
     return fidelity, primal, dual
 
 
@@ -285,7 +291,12 @@ def warm_up() -> None:
     for real, cplx in ((np.float32, np.complex64), (np.float64, np.complex128)):
         spec = np.zeros(4, dtype=cplx)
         weights = np.zeros(4, dtype=real)
-        fourier_step(spec, weights, weights, weights, spec, spec.copy(), spec.copy(), 0.5, 0.5, 1.0, True)
+        flat = spec.view(real)
+        fourier_step(flat, weights, weights, weights, flat, flat.copy(), flat.copy(), 0.5, 0.5, 1.0, True)
+        scalar = real(0.5)  # ADMM passes its scalars in the arrays' precision
+        fourier_step(
+            flat, weights, weights, weights, flat, flat.copy(), flat.copy(), scalar, scalar, scalar, True
+        )
         x = np.zeros((2, 2), dtype=real)
         stack = np.zeros((2, 2, 2), dtype=real)
         prior_step(x, stack, stack.copy(), stack.copy(), 0.1, 1.0)
