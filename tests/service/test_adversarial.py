@@ -203,7 +203,11 @@ def child_pids() -> list[int]:
     """This process's spawned multiprocessing children (the upload pool's workers)."""
     pids = []
     for task in Path("/proc/self/task").iterdir():
-        for pid in (task / "children").read_text().split():
+        try:
+            children = (task / "children").read_text().split()
+        except OSError:  # the thread ended between the listing and the read
+            continue
+        for pid in children:
             with contextlib.suppress(OSError):
                 if "spawn_main" in Path(f"/proc/{pid}/cmdline").read_text():
                     pids.append(int(pid))
