@@ -46,7 +46,7 @@ import numpy as np
 import numpy.typing as npt
 
 from . import kernels
-from .cores import helper
+from .cores import helper, map_split
 from .operators import (
     difference_symbols,
     forward_difference,
@@ -241,8 +241,11 @@ def _solve(
     dt = np.empty(shape, dtype=rdtype)
     # Each elementwise pass is split in two halves, one on the scan's second core where it
     # has one (pipeline.cores): the spectrum's flat arrays at their middle, the image's rows.
+    # Without a helper the halves run one after the other, so the residuals' partial sums
+    # are added in the same order on one core and two: the same bits either way.
     pool = helper()
-    half_k, half_r = X.size // 2, shape[0] // 2
+    spectrum_halves = ((0, X.size // 2), (X.size // 2, X.size))
+    row_halves = ((0, shape[0] // 2), (shape[0] // 2, shape[0]))
     # the complex arrays seen as real ones, parts interleaved (the kernel's layout)
     fk_tv, fk_s, fg_w = flat(k_tv), flat(k_s), flat(g_w)
     fb, fQ, fU = (flat(a).view(rdtype) for a in (b, Q, U))
@@ -250,35 +253,24 @@ def _solve(
     def fourier(X: Any, beta: Any, form_x: bool) -> tuple[float, float, float]:
         fX = flat(X).view(rdtype)
 
-        def part(k: slice) -> tuple[float, float, float]:
-            c = slice(2 * (k.start or 0), None if k.stop is None else 2 * k.stop)  # its parts
+        def part(k: tuple[int, int]) -> tuple[float, float, float]:
+            lo, hi = k
+            c = slice(2 * lo, 2 * hi)  # its real and imaginary parts
             out = kernels.fourier_step(
-                fX[c], fk_tv[k], fk_s[k], fg_w[k], fb[c], fQ[c], fU[c], c_b, c_u, beta, form_x
+                fX[c], fk_tv[lo:hi], fk_s[lo:hi], fg_w[lo:hi], fb[c], fQ[c], fU[c], c_b, c_u, beta, form_x
             )
             return out  # type: ignore[no-any-return]
 
-        # The halves also run one after the other without a helper, so the residuals' partial
-        # sums are added in the same order on one core and two: same bits either way.
-        if pool is None:
-            return _added(part(slice(0, half_k)), part(slice(half_k, None)))
-        upper = pool.submit(part, slice(half_k, None))
-        return _added(part(slice(0, half_k)), upper.result())
+        return _added(*map_split(part, spectrum_halves, pool))
 
     def prior(x: Any, beta: Any) -> tuple[float, float, float]:
-        if pool is None:
-            lower = kernels.prior_rows(x, uw, w, zsum, thresh, beta, 0, half_r)
-            return _added(lower, kernels.prior_rows(x, uw, w, zsum, thresh, beta, half_r, shape[0]))
-        upper = pool.submit(kernels.prior_rows, x, uw, w, zsum, thresh, beta, half_r, shape[0])
-        lower = kernels.prior_rows(x, uw, w, zsum, thresh, beta, 0, half_r)
-        return _added(lower, upper.result())
+        def part(r: tuple[int, int]) -> tuple[float, float, float]:
+            return kernels.prior_rows(x, uw, w, zsum, thresh, beta, *r)  # type: ignore[no-any-return]
+
+        return _added(*map_split(part, row_halves, pool))
 
     def adjoint() -> None:
-        if pool is None:
-            kernels.difference_adjoint(zsum, dt)
-            return
-        upper = pool.submit(kernels.difference_adjoint_rows, zsum, dt, half_r, shape[0])
-        kernels.difference_adjoint_rows(zsum, dt, 0, half_r)
-        upper.result()
+        map_split(lambda r: kernels.difference_adjoint_rows(zsum, dt, *r), row_halves, pool)
 
     # The start point's splits, without moving the multipliers (beta = 0).
     fourier(X, rdtype.type(0), False)
