@@ -195,15 +195,20 @@ def _smooth_tau(ctx: _Context) -> Iterator[Candidate]:
 
 
 def other_peaks(
-    focus: FocusResult, limit: int = MAX_PEAKS, separation: float = PEAK_SEPARATION
+    focus: FocusResult,
+    limit: int = MAX_PEAKS,
+    separation: float = PEAK_SEPARATION,
+    min_share: float | None = None,
 ) -> list[float]:
-    """The evaluated focus curve's local maxima other than the found distance, best first."""
+    """The evaluated focus curve's local maxima other than the found distance, best first;
+    with ``min_share``, only those scoring at least that share of the found plane's score."""
     zs, scores = np.asarray(focus.distances_mm, float), np.asarray(focus.scores, float)
     z0 = focus.distance_mm
     n = len(scores)
+    floor = -math.inf if min_share is None else min_share * float(scores[int(np.argmin(np.abs(zs - z0)))])
     found = []
     for i in range(n):
-        if not math.isfinite(scores[i]):
+        if not (math.isfinite(scores[i]) and scores[i] >= floor):
             continue
         left = i == 0 or not scores[i - 1] > scores[i]
         right = i == n - 1 or not scores[i + 1] > scores[i]

@@ -555,20 +555,12 @@ def _refine_from_other_peaks(
     """A shadow fit that ran into its search's bound from the focus found started in the wrong
     basin: a focus curve with two peaks of about one height (a motion-blurred code's, say) can
     put the focus on the far one, where the code still reads. The fit starts again from the
-    curve's other peaks; the first that ends inside its span, at a correlation no lower than
-    the rejected fit's, is taken (the rejected fit's correlation at its bound is a floor of what
-    lies beyond it). Only peaks within :data:`COMPARABLE_PEAK` of the found one's score are
-    tried: a weak side peak of a wrong camera model's curve gave a fit that ended inside its
-    span, 28 % off. A frame whose fit is accepted at once never comes here."""
-    zs, scores = np.asarray(focus.distances_mm, float), np.asarray(focus.scores, float)
-
-    def score(z: float) -> float:
-        return float(scores[int(np.argmin(np.abs(zs - z)))])
-
-    floor = COMPARABLE_PEAK * score(focus.distance_mm)
-    for start_mm in other_peaks(focus):
-        if not score(start_mm) >= floor:
-            continue
+    curve's other peaks within :data:`COMPARABLE_PEAK` of the found one's score (a wrong camera
+    model's curve has weak side peaks, from which a fit can end inside its span far off); the
+    first that ends inside its span, at a correlation no lower than the rejected fit's, is
+    taken (the rejected fit's correlation at its bound is a floor of what lies beyond it). A
+    frame whose fit is accepted at once never comes here."""
+    for start_mm in other_peaks(focus, min_share=COMPARABLE_PEAK):
         again = refine_distance(data, camera, recon, code, start_mm, gray=gray)
         if again is not None and again.accepted and again.correlation >= rejected.correlation:
             return again
