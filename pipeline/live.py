@@ -46,7 +46,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable, Mapping
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -128,6 +128,17 @@ class Track:
         measurement decoded, and no code the track does not know (a code that joins them is
         measured afresh: it would otherwise take another code's distance)."""
         return self.texts <= texts <= self.known_texts
+
+    def with_code_depths(self, depths: Mapping[str, CodeDepth], **changes: Any) -> Track:
+        """The track with every code's own distance; its own distance is the nearest code's."""
+        nearest = min(depths.values(), key=lambda d: d.distance_mm)
+        return dataclasses.replace(
+            self,
+            distance_mm=nearest.distance_mm,
+            distance_source=nearest.distance_source,
+            code_depths=dict(depths),
+            **changes,
+        )
 
     def with_refinement(self, refinement: Refinement, sequence: int | None) -> Track:
         """The track after a shadow fit of one of its frames (ignored unless accepted)."""
@@ -276,6 +287,16 @@ def refine_job(
     return run
 
 
+def _own_distances(result: ScanResult, codes: list[Code], depths: Mapping[str, CodeDepth]) -> bool:
+    """Give the result's codes that have one their own distance from ``depths``, the frame the
+    nearest's; whether any had one."""
+    own = {c.text: depths[c.text] for c in codes if c.text in depths}
+    if own:
+        result.code_depths = own
+        result.distance_mm = min(d.distance_mm for d in own.values())
+    return bool(own)
+
+
 def _decode_tracked(gray: npt.NDArray[np.uint8], options: ScanOptions, track: Track) -> list[Code]:
     """The tracked frame's codes: the fastest decoder first (:func:`tracked_decoders`); for a
     track of several codes the next ones only while a tracked text is still missing (one
@@ -335,11 +356,7 @@ def scan_live(
             quality = solver_quality(prep, solved, admm, warm is not None, spectrum[1])
             focus = _no_search(options, z, "tracked")
             result = _result(prep, options, sequence, focus, "tracked", "tracked", codes, quality, recon)
-            # each code keeps its own distance; the frame's is the nearest code's
-            depths = {c.text: track.code_depths[c.text] for c in codes if c.text in track.code_depths}
-            if depths:
-                result.code_depths = depths
-                result.distance_mm = min(d.distance_mm for d in depths.values())
+            _own_distances(result, codes, track.code_depths)  # each code keeps its own
             return LiveScan(result, dataclasses.replace(track, recon=solved.x))
         seen = codes
 
@@ -408,19 +425,9 @@ def _measured(
     sensor = None if recon is None else np.rot90(recon, 2)
     track = Track(frozenset(c.text for c in codes), z, "focus", sequence, z, sensor)
     if still is not None and track.texts <= still.known_texts:
-        depths = {c.text: still.code_depths[c.text] for c in codes if c.text in still.code_depths}
-        if depths:
-            result.code_depths = depths
-            result.distance_mm = min(d.distance_mm for d in depths.values())
+        if _own_distances(result, codes, still.code_depths):
             result.distance_source = "tracked"
-            nearest = min(still.code_depths.values(), key=lambda d: d.distance_mm)
-            track = dataclasses.replace(
-                track,
-                distance_mm=nearest.distance_mm,
-                distance_source=nearest.distance_source,
-                code_depths=still.code_depths,
-                confirmed_by=still.confirmed_by,
-            )
+            track = track.with_code_depths(still.code_depths, confirmed_by=still.confirmed_by)
     return LiveScan(result, track, refine_job(prep, options, focus, codes, recon))
 
 
@@ -459,13 +466,7 @@ def refined_track(
         z = measured.focus_distance_mm
         if abs(current.focus_distance_mm - z) > WARM_START_TOLERANCE * z:
             return current  # moved in depth since: the job's distances are not the scene's
-        nearest = depths.nearest
-        return dataclasses.replace(
-            current,
-            distance_mm=nearest.distance_mm,
-            distance_source=nearest.distance_source,
-            code_depths=dict(depths.depths),
-        )
+        return current.with_code_depths(depths.depths)
     if current.texts != measured.texts:
         return current
     if current.recon is None:
@@ -474,14 +475,6 @@ def refined_track(
         current = dataclasses.replace(
             current, confirmed_by={c.text: c.confirmed_by for c in refined.confirmed}
         )
-    if refined.depths is not None:
-        # measured per code: every code keeps its own distance, the track's is the nearest's
-        nearest = refined.depths.nearest
-        return dataclasses.replace(
-            current,
-            distance_mm=nearest.distance_mm,
-            distance_source=nearest.distance_source,
-            distance_sequence=sequence,
-            code_depths=dict(refined.depths.depths),
-        )
+    if refined.depths is not None:  # measured per code: every code keeps its own distance
+        return current.with_code_depths(refined.depths.depths, distance_sequence=sequence)
     return current if refined.refinement is None else current.with_refinement(refined.refinement, sequence)
