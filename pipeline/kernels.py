@@ -75,8 +75,7 @@ def fourier_step(
     ``X``, ``b``, ``Q`` and ``U`` are flat complex arrays of the (weighted) half spectrum seen
     as their real arrays (``z.view(real dtype)``: real and imaginary parts interleaved, twice
     the length), ``k_tv``, ``k_s`` and ``g_w`` its real diagonals; as real arithmetic on
-    interleaved pairs the loop vectorises, which numba's complex type did not (a third faster
-    here). With ``form_x`` the input ``X`` holds ``F = rfft2(D^T (w + u_w))`` and becomes
+    interleaved pairs the loop vectorises, which numba's complex type did not. With ``form_x`` the input ``X`` holds ``F = rfft2(D^T (w + u_w))`` and becomes
     ``k_tv F + k_s (Q + U)``; without, ``X`` is used as it is (the start point). Then, with
     ``G X`` weighted as ``g_w X``::
 
@@ -180,8 +179,8 @@ def gradient_statistics(img: Any, pool: int, pooled: Any) -> tuple[float, float]
     and NoG of one plane then cost one read of the plane.
 
     Each row's ``E`` is summed into a band of ``pool`` rows, which is pooled by columns when
-    the band is complete: the row loop then has no scattered writes and vectorises (adding
-    into ``pooled`` pixel by pixel made it three to four times slower)."""
+    the band is complete: the row loop then has no scattered writes and vectorises, which
+    adding into ``pooled`` pixel by pixel prevented."""
     rows, cols = img.shape
     prow, pcol = pooled.shape
     s_mag = 0.0

@@ -5,8 +5,7 @@ plane, each solver's work arrays: 0.5-50 MB). glibc serves an allocation above i
 threshold (128 KiB at first, raised as such blocks are freed) with a fresh mapping, and
 hands the top of its heap back to the kernel once more than its trim threshold is free. Either
 way the next array's pages are new, and the first touch of each costs a page fault, which on
-a virtual machine costs several times a native one: an ADMM call's work arrays and
-transforms took twice their warm time. Fixed thresholds keep what a scan frees for the next
+a virtual machine costs several times a native one. Fixed thresholds keep what a scan frees for the next
 one; the process's memory then stays at its peak instead of returning to the kernel between
 frames (that peak is bounded: one frame's arrays per scan thread).
 

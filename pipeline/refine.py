@@ -310,7 +310,8 @@ class ShadowFit:
     @staticmethod
     def padded_shape(shape: tuple[int, ...]) -> tuple[int, int]:
         """At least twice the frame, of a size the FFT factors well: the DFM's binned 409 x 614
-        would pad to 818 x 1228 (primes 409 and 307), an inverse FFT 4.5x slower than 864 x 1250."""
+        would pad to 818 x 1228 (primes 409 and 307), whose inverse FFT is several times slower
+        than that of 864 x 1250."""
         return (
             scipy.fft.next_fast_len(2 * int(shape[0]), real=True),
             scipy.fft.next_fast_len(2 * int(shape[1]), real=True),
