@@ -55,6 +55,7 @@ from . import metrics as M
 from .admm import reconstruct
 from .autofocus import FocusResult, FocusStrategy, PlaneScorer
 from .decode import Code, confirm, decode, to_gray8, zxing_available
+from .memory import retain_freed_memory
 from .multicode import CodeDepth, CodeDepths, measure_code_depths
 from .optics import CameraModel
 from .refine import Refinement, refine_distance
@@ -325,6 +326,7 @@ def scan_live(
     """Scan one frame of a stream given the stream's ``track`` (``None``: nothing tracked) and
     whether the scene ``moved`` since the previous frame (see the module docstring)."""
     single_threaded_blas()
+    retain_freed_memory()
     prep = prepare(frame, camera, options)
     noise = prep.noise
     if noise.snr_db < live.blank_snr_db:

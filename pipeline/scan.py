@@ -301,10 +301,8 @@ def single_threaded_blas() -> None:
     spinning threads make a scan many times slower when another process or thread competes
     for the cores. The limit is process-wide state, so it is set
     once and kept, never entered and restored around each scan: two overlapping scans
-    would race, one restoring the other's limit while it runs. The process also keeps the
-    memory a scan frees for the next (:func:`pipeline.memory.retain_freed_memory`)."""
+    would race, one restoring the other's limit while it runs."""
     ThreadpoolController().limit(limits=1, user_api="blas")
-    retain_freed_memory()
 
 
 @functools.cache
@@ -328,10 +326,12 @@ def scan(
     ``x0_distance_mm`` (the distance ``x0`` was reconstructed at) it is used only when the
     focused distance is within :data:`WARM_START_TOLERANCE` of it.
 
-    The first scan limits the process's BLAS to one thread (:func:`single_threaded_blas`);
-    the FFTs use the calling thread's worker count (:func:`pipeline.operators.fft_workers`).
+    The first scan limits the process's BLAS to one thread (:func:`single_threaded_blas`) and
+    has it keep the memory scans free (:func:`pipeline.memory.retain_freed_memory`); the FFTs
+    use the calling thread's worker count (:func:`pipeline.operators.fft_workers`).
     """
     single_threaded_blas()
+    retain_freed_memory()
     return _scan(frame, camera, options or ScanOptions(), sequence, hint_mm, x0, x0_distance_mm)
 
 
