@@ -40,6 +40,9 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import threading
+from collections import OrderedDict
+from collections.abc import Hashable
 from typing import Any, Literal
 
 import numpy as np
@@ -116,12 +119,17 @@ class TVDeconvolution:
     """The problem ``1/2 ||D (A x - b)||^2 + tau ||D x||_1`` on the half spectrum.
 
     ``spectrum`` is ``rfft2(b)``; ``transfer`` the real half-spectrum ``G`` of ``A``.
+    ``transfer_key``: what identifies ``transfer`` (camera, distance, shape, dtype), so that
+    the solver's Fourier-side kernels, which depend on it and the penalties alone, are
+    built once for the frames of one distance (:func:`fourier_kernels`); ``None``: built
+    for this problem only.
     """
 
     spectrum: ComplexArray
     transfer: FloatArray
     shape: tuple[int, int]
     tau: float
+    transfer_key: Hashable | None = None
 
     def objective(self, x: FloatArray) -> float:
         dy, dx = difference_symbols(self.shape, self.spectrum.dtype)
@@ -173,20 +181,103 @@ def normalise_spectrum(spectrum: ComplexArray, shape: tuple[int, int]) -> tuple[
     return spec, scale
 
 
+@dataclasses.dataclass(frozen=True)
+class FourierKernels:
+    """The x-step's diagonal operators on the half spectrum for one transfer function and
+    one pair of penalties (never written): ``k_tv = mu / denom`` (the prior's part, 0 at DC),
+    ``k_s`` the fidelity's part over ``root_w``, ``g_w = G root_w``, and ``root_w =
+    sqrt(w |D|^2)``, the weighting the Fourier-side quantities are kept in (see ``_solve``)."""
+
+    k_tv: FloatArray
+    k_s: FloatArray
+    g_w: FloatArray
+    root_w: FloatArray
+
+    @property
+    def nbytes(self) -> int:
+        return sum(a.nbytes for a in (self.k_tv, self.k_s, self.g_w, self.root_w))
+
+
+def _build_kernels(g: FloatArray, shape: tuple[int, int], eta: float, mu: float) -> FourierKernels:
+    rdtype = g.dtype
+    eta_, mu_ = rdtype.type(eta), rdtype.type(mu)
+    lap = laplacian_symbol(shape, rdtype)
+    denom = lap * (eta_ * g * g + mu_)
+    denom[0, 0] = 1.0
+    k_tv = (mu_ / denom).astype(rdtype)
+    k_tv[0, 0] = 0.0  # DC: x's mean is unobservable (differences remove it), X[0, 0] = 0
+    k_q = (eta_ * g * lap / denom).astype(rdtype)
+    # The Fourier-side quantities are kept multiplied by sqrt(w |D|^2) (w: the half-spectrum
+    # Parseval weights), where sum_k ||d_k Z||^2 over the full spectrum is a plain sum of
+    # squares; the x-step divides the weight out again through k_s (G, D real diagonal).
+    root_w = np.sqrt(half_spectrum_weights(shape, rdtype) * lap).astype(rdtype)
+    safe = np.where(root_w > 0, root_w, 1)
+    k_s = np.where(root_w > 0, k_q / safe, 0).astype(rdtype)
+    g_w = (g * root_w).astype(rdtype)
+    # shared between scans once cached, and only ever read; not flagged read-only, which
+    # would make numba compile the kernels a second time for read-only arrays
+    return FourierKernels(k_tv, k_s, g_w, root_w)
+
+
+#: Bytes of Fourier kernels kept for reuse: a few distances of a 512 x 512 frame (2 MiB
+#: each), or the one distance of a tracked full-resolution frame; the least recently used
+#: go first, and a set larger than the whole budget is not kept.
+KERNEL_CACHE_BYTES = 48 << 20
+
+_kernel_cache: OrderedDict[Hashable, FourierKernels] = OrderedDict()
+_kernel_lock = threading.Lock()
+
+
+def fourier_kernels(problem: TVDeconvolution, eta: float, mu: float) -> FourierKernels:
+    """The x-step's kernels of ``problem`` for penalties ``eta`` and ``mu``: from the cache
+    when the problem names its transfer function (``transfer_key``), which every frame a
+    live stream re-reads at one distance does; their setup costs about as much as an
+    iteration."""
+    if problem.transfer_key is None:
+        return _build_kernels(problem.transfer, problem.shape, eta, mu)
+    key = (problem.transfer_key, float(eta), float(mu))
+    with _kernel_lock:
+        found = _kernel_cache.get(key)
+        if found is not None:
+            _kernel_cache.move_to_end(key)
+            return found
+    built = _build_kernels(problem.transfer, problem.shape, eta, mu)
+    if built.nbytes <= KERNEL_CACHE_BYTES:
+        with _kernel_lock:
+            _kernel_cache[key] = built
+            while sum(k.nbytes for k in _kernel_cache.values()) > KERNEL_CACHE_BYTES:
+                _kernel_cache.popitem(last=False)
+    return built
+
+
+def clear_kernel_cache() -> None:
+    """Forget every cached kernel (tests; a service whose camera changed)."""
+    with _kernel_lock:
+        _kernel_cache.clear()
+
+
 def solve_tv_admm(
     problem: TVDeconvolution,
     params: ADMMParams,
     x0: FloatArray | None = None,
     state: dict[str, Any] | None = None,
+    resume: bool = False,
 ) -> ADMMResult:
     """Run ADMM on ``problem`` from ``x0`` (default zero) and optional dual ``state``.
+
+    ``resume``: ``x0`` and ``state`` are an earlier run's on this very problem, which goes
+    on exactly where it stopped (its splits too): a run of ``k`` iterations resumed for
+    ``n - k`` more gives the bits of one run of ``n``. Without it the splits are formed
+    afresh from ``x0`` for this problem, the warm start for a frame of the same scene.
 
     Implemented in scaled form (``u_q = y_q / eta``, ``u_w = y_w / mu``), with the
     fidelity split ``q`` and its multiplier on the half spectrum. Floating-point warnings
     are silenced inside: a non-finite value is detected after each iteration and stops it.
     """
+    if resume and (x0 is None or not state or not {"q_weighted", "w"} <= state.keys()):
+        raise ValueError("resuming a solve needs its x and its whole state (an ADMMResult's)")
     with np.errstate(all="ignore"):
-        return _solve(problem, params, x0, state)
+        return _solve(problem, params, x0, state, resume)
 
 
 def _solve(
@@ -194,6 +285,7 @@ def _solve(
     params: ADMMParams,
     x0: FloatArray | None,
     state: dict[str, Any] | None,
+    resume: bool = False,
 ) -> ADMMResult:
     # The fidelity split lives on the half spectrum, where it collapses exactly: D is
     # diagonal there, D_k = d_k, so if u_q,k = d_k U then r_q,k = d_k R, q_k = d_k Q and
@@ -209,35 +301,31 @@ def _solve(
     one = rdtype.type(1)
     eta, mu, beta = rdtype.type(params.eta), rdtype.type(params.mu), rdtype.type(params.beta)
     thresh = rdtype.type(params.tau / params.mu)
-    g = problem.transfer
-    lap = laplacian_symbol(shape, rdtype)
-    denom = lap * (eta * g * g + mu)
-    denom[0, 0] = 1.0
-    k_tv = (mu / denom).astype(rdtype)
-    k_tv[0, 0] = 0.0  # DC: x's mean is unobservable (differences remove it), X[0, 0] = 0
-    k_q = (eta * g * lap / denom).astype(rdtype)
+    kern = fourier_kernels(problem, params.eta, params.mu)
     c_b, c_u = one / (one + eta), eta / (one + eta)
-    # The Fourier-side quantities are kept multiplied by sqrt(w |D|^2) (w: the half-spectrum
-    # Parseval weights), where sum_k ||d_k Z||^2 over the full spectrum is a plain sum of
-    # squares; the x-step divides the weight out again through k_s (G, D real diagonal).
-    root_w = np.sqrt(half_spectrum_weights(shape, rdtype) * lap).astype(rdtype)
-    safe = np.where(root_w > 0, root_w, 1)
-    k_s = np.where(root_w > 0, k_q / safe, 0).astype(rdtype)
-    g_w = (g * root_w).astype(rdtype)
 
     def flat(a: Any) -> Any:
         return a.reshape(-1)
 
-    b = (problem.spectrum * root_w).astype(cdtype)
-    x = np.zeros(shape, dtype=rdtype) if x0 is None else np.array(x0, dtype=rdtype, order="C")
-    X = rfft2(x).astype(cdtype, copy=False)
-    X[0, 0] = 0.0
+    b = (problem.spectrum * kern.root_w).astype(cdtype)
+    if x0 is None:  # the zero start: its transform is zero, no FFT needed
+        x = np.zeros(shape, dtype=rdtype)
+        X = np.zeros((shape[0], shape[1] // 2 + 1), dtype=cdtype)
+    else:
+        x = np.array(x0, dtype=rdtype, order="C")
+        X = rfft2(x).astype(cdtype, copy=False)
+        X[0, 0] = 0.0
     state = state or {}
     U = np.array(state.get("u_q_weighted", np.zeros_like(X)), dtype=cdtype)
     uw = np.array(state.get("u_w", np.zeros((2, *shape), dtype=rdtype)), dtype=rdtype)
-    Q = np.empty_like(X)
-    w = np.zeros((2, *shape), dtype=rdtype)
-    zsum = np.empty_like(w)
+    if resume:  # the splits where the run stopped (checked by solve_tv_admm)
+        Q = np.array(state["q_weighted"], dtype=cdtype)
+        w = np.array(state["w"], dtype=rdtype)
+        zsum = w + uw  # what the prior step leaves: the shrunk differences plus multipliers
+    else:
+        Q = np.empty_like(X)
+        w = np.zeros((2, *shape), dtype=rdtype)
+        zsum = np.empty_like(w)
     dt = np.empty(shape, dtype=rdtype)
     # Each elementwise pass is split in two halves, one on the scan's second core where it
     # has one (pipeline.cores): the spectrum's flat arrays at their middle, the image's rows.
@@ -247,7 +335,7 @@ def _solve(
     spectrum_halves = ((0, X.size // 2), (X.size // 2, X.size))
     row_halves = ((0, shape[0] // 2), (shape[0] // 2, shape[0]))
     # the complex arrays seen as real ones, parts interleaved (the kernel's layout)
-    fk_tv, fk_s, fg_w = flat(k_tv), flat(k_s), flat(g_w)
+    fk_tv, fk_s, fg_w = flat(kern.k_tv), flat(kern.k_s), flat(kern.g_w)
     fb, fQ, fU = (flat(a).view(rdtype) for a in (b, Q, U))
 
     def fourier(X: Any, beta: Any, form_x: bool) -> tuple[float, float, float]:
@@ -272,9 +360,9 @@ def _solve(
     def adjoint() -> None:
         map_split(lambda r: kernels.difference_adjoint_rows(zsum, dt, *r), row_halves, pool)
 
-    # The start point's splits, without moving the multipliers (beta = 0).
-    fourier(X, rdtype.type(0), False)
-    prior(x, rdtype.type(0))
+    if not resume:  # the start point's splits, without moving the multipliers (beta = 0)
+        fourier(X, rdtype.type(0), False)
+        prior(x, rdtype.type(0))
 
     history: list[IterationStats] = []
     status: ADMMStatus = "max_iterations"
@@ -303,7 +391,23 @@ def _solve(
             status = "converged"
             break
     return ADMMResult(
-        x=x, history=history, status=status, iterations=iterations, state={"u_q_weighted": U, "u_w": uw}
+        x=x,
+        history=history,
+        status=status,
+        iterations=iterations,
+        state={"u_q_weighted": U, "u_w": uw, "q_weighted": Q, "w": w},
+    )
+
+
+def continued(first: ADMMResult, then: ADMMResult) -> ADMMResult:
+    """One solve run in two parts (``then`` resumed from ``first``, ``resume=True``): both
+    parts' history and iterations, the second's iterate, status and state."""
+    return ADMMResult(
+        x=then.x,
+        history=[*first.history, *then.history],
+        status=then.status,
+        iterations=first.iterations + then.iterations,
+        state=then.state,
     )
 
 
@@ -319,17 +423,27 @@ def reconstruct(
     x0: FloatArray | None = None,
     dtype: npt.DTypeLike = np.float32,
     spectrum: tuple[ComplexArray, float] | None = None,
+    state: dict[str, Any] | None = None,
+    resume: bool = False,
 ) -> ADMMResult:
     """Normalise ``frame`` and remove the twin image by TV-ADMM at ``distance_mm``.
 
-    ``spectrum`` may pass a precomputed :func:`normalise_measurement` of the frame.
+    ``spectrum`` may pass a precomputed :func:`normalise_measurement` of the frame. ``x0``
+    and ``state`` (an earlier result's ``x`` and ``state``) warm-start the solver: with
+    ``resume``, the same frame's solve goes on exactly where it stopped; without, a frame of
+    the same scene continues from the previous frame's solve (see :func:`solve_tv_admm`).
     """
     params = ADMMParams() if params is None else params
     frame = np.asarray(frame)
     shape = (int(frame.shape[0]), int(frame.shape[1]))
     spec, _ = normalise_measurement(frame, dtype) if spectrum is None else spectrum
     # the DC bin of G is zero; it would not matter here either: D removes DC from the fidelity
+    rdtype = np.dtype(dtype)
     problem = TVDeconvolution(
-        spec, fringe_transfer_function(camera, distance_mm, shape, dtype), shape, params.tau
+        spec,
+        fringe_transfer_function(camera, distance_mm, shape, rdtype),
+        shape,
+        params.tau,
+        transfer_key=(camera, float(distance_mm), shape, rdtype.str),
     )
-    return solve_tv_admm(problem, params, x0=x0)
+    return solve_tv_admm(problem, params, x0=x0, state=state, resume=resume)

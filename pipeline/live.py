@@ -16,14 +16,20 @@ same frame to the next one when it does not:
 ``tracked``
     A code decoded in an earlier frame and the scene has not moved since (the accumulator's
     motion test, :mod:`pipeline.accumulate`, and a three-plane focus check for motion in
-    depth, :func:`still_in_focus`): ADMM at the track's distance, warm-started from
-    its reconstruction, with :attr:`LiveOptions.tracked_iterations` iterations, and the
-    fastest decoder (:func:`tracked_decoders`). Accepted only if it reads the tracked text; else the frame goes on
-    as ``cold``.
+    depth, :func:`still_in_focus`): ADMM at the track's distance, continued from the
+    previous frame's solve (its iterate and its multipliers: the same problem up to the
+    frame's noise), with :attr:`LiveOptions.tracked_iterations` iterations, and the
+    fastest decoder (:func:`tracked_decoders`). Accepted only if it reads the tracked text;
+    else the frame is measured afresh.
 ``bp``
-    Focus search (near the track's distance when there is one), then the primary decoder on
-    the back propagation alone, before any ADMM: often enough at moderate noise, and then
-    the frame is done at the cost of the search.
+    Focus search (near the track's distance when there is one), then the fastest decoder on
+    the back propagation alone, before any ADMM: enough at moderate noise, and then the
+    frame is done at the cost of the search.
+``early``
+    ADMM at the found focus stopped after :attr:`LiveOptions.early_iterations` iterations,
+    whose image the fastest decoder already reads in most frames a code is sharp in. A
+    frame it does not read resumes the same solve where it stopped (nothing is computed
+    twice: the attempt costs one decode), and goes on as ``full``.
 ``full``
     ADMM at the found focus with every decoder, as :func:`scan`.
 
@@ -52,7 +58,7 @@ import numpy as np
 import numpy.typing as npt
 
 from . import metrics as M
-from .admm import reconstruct
+from .admm import ADMMResult, continued, reconstruct
 from .autofocus import FocusResult, FocusStrategy, PlaneScorer
 from .decode import Code, confirm, decode, to_gray8, zxing_available
 from .memory import retain_freed_memory
@@ -79,17 +85,22 @@ from .scan import (
 class LiveOptions:
     """``blank_snr_db``: fringe SNR below which a frame counts as blank (no shadow to
     focus); ``tracked_iterations``: ADMM iterations of a tracked frame (warm-started);
-    ``backprop_first``: try the primary decoder on the back propagation before ADMM;
+    ``backprop_first``: try the fastest decoder on the back propagation before ADMM;
+    ``early_iterations``: ADMM iterations after which a cold frame's image is first tried
+    with the fastest decoder (0: off);
     ``depth_check``: relative step of the tracked path's three-plane focus check (0: off)."""
 
     blank_snr_db: float = -12.0
-    tracked_iterations: int = 5
+    tracked_iterations: int = 2
     backprop_first: bool = True
+    early_iterations: int = 4
     depth_check: float = 0.02
 
     def __post_init__(self) -> None:
         if self.tracked_iterations < 1:
             raise ValueError(f"tracked_iterations must be >= 1, got {self.tracked_iterations}")
+        if self.early_iterations < 0:
+            raise ValueError(f"early_iterations must be >= 0, got {self.early_iterations}")
         if not 0.0 <= self.depth_check < 0.5:
             raise ValueError(f"depth_check must lie in [0, 0.5), got {self.depth_check}")
 
@@ -98,7 +109,8 @@ class LiveOptions:
 class Track:
     """What the stream's earlier frames found: the decoded texts, the distance to scan at
     (``distance_source`` "refined" once a shadow fit landed, else "focus"), the frame that
-    distance was measured on, and the reconstruction to warm-start from (sensor orientation)."""
+    distance was measured on, and the solve to continue from: the reconstruction (sensor
+    orientation) and the solver's multipliers (``admm_state``)."""
 
     texts: frozenset[str]
     distance_mm: float
@@ -106,6 +118,8 @@ class Track:
     distance_sequence: int | None
     focus_distance_mm: float
     recon: FloatArray | None = dataclasses.field(default=None, repr=False, compare=False)
+    #: the ADMM multipliers of the solve that gave ``recon`` (pipeline.admm.ADMMResult.state)
+    admm_state: Mapping[str, Any] | None = dataclasses.field(default=None, repr=False, compare=False)
     #: text -> the other decoders that read it (the cross-check, run off the critical path)
     confirmed_by: Mapping[str, tuple[str, ...]] = dataclasses.field(default_factory=dict, compare=False)
     #: text -> the code's own distance, where the measurement was made per code
@@ -129,6 +143,18 @@ class Track:
         measurement decoded, and no code the track does not know (a code that joins them is
         measured afresh: it would otherwise take another code's distance)."""
         return self.texts <= texts <= self.known_texts
+
+    def warm_start(self, shape: tuple[int, ...]) -> tuple[FloatArray, dict[str, Any]] | None:
+        """The solve to continue (iterate and multipliers) on a frame of ``shape``; ``None``
+        without both or for another shape (a restarted solve from the iterate alone needs
+        the full iteration count)."""
+        if self.recon is None or self.admm_state is None or self.recon.shape != tuple(shape):
+            return None
+        return self.recon, dict(self.admm_state)
+
+    def with_solve(self, solved: ADMMResult) -> Track:
+        """The track continuing from ``solved`` (a frame re-read at its distance)."""
+        return dataclasses.replace(self, recon=solved.x, admm_state=solved.state)
 
     def with_code_depths(self, depths: Mapping[str, CodeDepth], **changes: Any) -> Track:
         """The track with every code's own distance; its own distance is the nearest code's."""
@@ -178,6 +204,8 @@ class Refined:
     #: each code's own distance, where the frame was measured per code
     #: (:func:`pipeline.multicode.measure_code_depths`; ``refinement`` is then the nearest code's)
     depths: CodeDepths | None = None
+    #: the multipliers of the solve that gave ``recon``, where the job ran it
+    admm_state: Mapping[str, Any] | None = None
 
 
 def _no_search(options: ScanOptions, z: float, strategy: FocusStrategy) -> FocusResult:
@@ -247,7 +275,12 @@ def still_in_focus(prep: PreparedFrame, metric: str, focus_mm: float, step: floa
 
 
 def refine_job(
-    prep: PreparedFrame, options: ScanOptions, focus: FocusResult, codes: list[Code], recon: FloatArray | None
+    prep: PreparedFrame,
+    options: ScanOptions,
+    focus: FocusResult,
+    codes: list[Code],
+    recon: FloatArray | None,
+    partial: ADMMResult | None = None,
 ) -> Callable[[], Refined] | None:
     """The work a new measurement leaves for later, as a callable to run off the critical
     path: the shadow fit of its first code (``options.refine_distance``), each code's own
@@ -258,7 +291,9 @@ def refine_job(
     cross-check of its codes (``options.confirm``), which only adds confidence to a text
     already read. A frame decoded on its back propagation has no reconstruction yet: the job
     makes it (the fit locates the symbol's module grid in the ADMM image, not in the
-    twin-image BP). ``None`` when the options ask for none of it."""
+    twin-image BP), and a frame decoded on an early stop of ADMM (``partial``) has the job
+    resume that solve to the full iteration count. ``None`` when the options ask for none
+    of it."""
     if not codes or not (options.refine_distance or options.confirm):
         return None
     data, cam = prep.data, prep.camera
@@ -266,11 +301,16 @@ def refine_job(
     per_code = options.per_code_depth and options.refine_distance
 
     def run() -> Refined:
-        image = recon
-        if image is None:
-            image = np.rot90(
-                reconstruct(data, cam, z, prep.admm_params(options), spectrum=prep.normalised).x, 2
+        image, state = recon, None
+        if image is None or partial is not None:
+            admm = prep.admm_params(options)
+            x0, s0 = (None, None) if partial is None else (partial.x, partial.state)
+            if partial is not None:
+                admm = dataclasses.replace(admm, iterations=max(0, admm.iterations - partial.iterations))
+            solved = reconstruct(
+                data, cam, z, admm, x0=x0, state=s0, spectrum=prep.normalised, resume=partial is not None
             )
+            image, state = np.rot90(solved.x, 2), solved.state
         gray = to_gray8(image)
         fit = None
         if options.refine_distance and not (per_code and len(codes) > 1):
@@ -283,7 +323,7 @@ def refine_job(
             # codes found in the residual come confirmed (pipeline.multicode)
             if options.confirm:
                 checked = (*checked, *(c for c in depths.codes if c.text not in known))
-        return Refined(fit, np.rot90(image, 2), checked, depths)
+        return Refined(fit, np.rot90(image, 2), checked, depths, state)
 
     return run
 
@@ -337,7 +377,6 @@ def scan_live(
             None,
         )
     spectrum = prep.normalised
-    primary = options.decoders[:1]
 
     if track is not None and not moved and live.depth_check > 0:
         moved = not still_in_focus(prep, options.metric, track.focus_distance_mm, live.depth_check)
@@ -346,9 +385,10 @@ def scan_live(
     seen: list[Code] = []
     if track is not None and not moved:
         z = track.scan_mm
-        warm = track.recon if track.recon is not None and track.recon.shape == prep.data.shape else None
+        warm = track.warm_start(prep.data.shape)
         admm = prep.admm_params(options, live.tracked_iterations if warm is not None else None)
-        solved = reconstruct(prep.data, prep.camera, z, admm, x0=warm, spectrum=spectrum)
+        x0, state = (None, None) if warm is None else warm
+        solved = reconstruct(prep.data, prep.camera, z, admm, x0=x0, state=state, spectrum=spectrum)
         prep.timer.lap("admm")
         recon = np.rot90(solved.x, 2)
         codes = _decode_tracked(to_gray8(recon), options, track)
@@ -359,7 +399,7 @@ def scan_live(
             focus = _no_search(options, z, "tracked")
             result = _result(prep, options, sequence, focus, "tracked", "tracked", codes, quality, recon)
             _own_distances(result, codes, track.code_depths)  # each code keeps its own
-            return LiveScan(result, dataclasses.replace(track, recon=solved.x))
+            return LiveScan(result, track.with_solve(solved))
         seen = codes
 
     # the search's own peak from the track's measurement (the refined distance sits a few
@@ -375,23 +415,63 @@ def scan_live(
     if track is not None and track.code_depths:
         if abs(z - track.focus_distance_mm) <= WARM_START_TOLERANCE * track.focus_distance_mm:
             still = track
+    fast = tracked_decoders(options)[:1]
+    seen_texts = {c.text for c in seen}
     bp: FloatArray | None = None
     if live.backprop_first:
         bp = np.rot90(prep.propagator.refocus(z), 2)
-        codes = decode(to_gray8(bp), primary, fallbacks=())
+        codes = decode(to_gray8(bp), fast, fallbacks=())
         prep.timer.lap("decode_backprop")
         # read them all, or the frame goes on: a code of several the back propagation missed
         # would be measured anew frame after frame, and its own distance never land
-        if codes and {c.text for c in seen} <= {c.text for c in codes}:
+        if codes and seen_texts <= {c.text for c in codes}:
             quality = solver_quality(prep, None, options.admm, False, spectrum[1])
             return _measured(prep, options, sequence, focus, "bp", codes, quality, None, bp, still)
 
     warm = None
-    if track is not None and track.recon is not None and track.recon.shape == prep.data.shape:
-        if abs(z - track.scan_mm) <= WARM_START_TOLERANCE * z:
-            warm = track.recon
+    if track is not None and abs(z - track.scan_mm) <= WARM_START_TOLERANCE * z:
+        warm = track.warm_start(prep.data.shape)
+    x0, state = (None, None) if warm is None else warm
     admm = prep.admm_params(options)
-    solved = reconstruct(prep.data, prep.camera, z, admm, x0=warm, spectrum=spectrum)
+    early = live.early_iterations
+    if 0 < early < admm.iterations:
+        part = reconstruct(
+            prep.data,
+            prep.camera,
+            z,
+            dataclasses.replace(admm, iterations=early),
+            x0=x0,
+            state=state,
+            spectrum=spectrum,
+        )
+        prep.timer.lap("admm")
+        if part.status != "max_iterations":  # converged already, or stopped on a non-finite value
+            solved = part
+        else:
+            recon = np.rot90(part.x, 2)
+            codes = decode(to_gray8(recon), fast, fallbacks=())
+            prep.timer.lap("decode_early")
+            if codes and seen_texts <= {c.text for c in codes}:
+                quality = solver_quality(prep, part, admm, warm is not None, spectrum[1])
+                return _measured(
+                    prep, options, sequence, focus, "early", codes, quality, recon, bp, still, part
+                )
+            rest = dataclasses.replace(admm, iterations=admm.iterations - early)
+            solved = continued(
+                part,
+                reconstruct(
+                    prep.data,
+                    prep.camera,
+                    z,
+                    rest,
+                    x0=part.x,
+                    state=part.state,
+                    spectrum=spectrum,
+                    resume=True,
+                ),
+            )
+    else:
+        solved = reconstruct(prep.data, prep.camera, z, admm, x0=x0, state=state, spectrum=spectrum)
     prep.timer.lap("admm")
     recon = np.rot90(solved.x, 2)
     codes = decode(to_gray8(recon), options.decoders)
@@ -400,7 +480,7 @@ def scan_live(
         codes += [c for c in seen if c.text not in texts]
     prep.timer.lap("decode")
     quality = solver_quality(prep, solved, admm, warm is not None, spectrum[1])
-    return _measured(prep, options, sequence, focus, "full", codes, quality, recon, bp, still)
+    return _measured(prep, options, sequence, focus, "full", codes, quality, recon, bp, still, solved)
 
 
 def _measured(
@@ -408,15 +488,17 @@ def _measured(
     options: ScanOptions,
     sequence: int | None,
     focus: FocusResult,
-    path: Literal["bp", "full"],
+    path: Literal["bp", "early", "full"],
     codes: list[Code],
     quality: Quality,
     recon: FloatArray | None,
     bp: FloatArray | None,
     still: Track | None = None,
+    solved: ADMMResult | None = None,
 ) -> LiveScan:
-    """A frame measured afresh (``bp`` or ``full``): its result at the focus search's
-    distance, and, when it read a code, the track it starts and the work left for later.
+    """A frame measured afresh (``bp``, ``early`` or ``full``): its result at the focus
+    search's distance, and, when it read a code, the track it starts (continuing from
+    ``solved``, the solve that gave ``recon``) and the work left for later.
     ``still``: the track of several codes' own distances, when the frame focuses where that
     track's measurement did; codes it knows keep their distances (``distance_source``
     "tracked") until this frame's own job replaces them."""
@@ -425,12 +507,15 @@ def _measured(
     if not codes:
         return LiveScan(result, None)
     sensor = None if recon is None else np.rot90(recon, 2)
-    track = Track(frozenset(c.text for c in codes), z, "focus", sequence, z, sensor)
+    state = None if solved is None else solved.state
+    track = Track(frozenset(c.text for c in codes), z, "focus", sequence, z, sensor, state)
     if still is not None and track.texts <= still.known_texts:
         if _own_distances(result, codes, still.code_depths):
             result.distance_source = "tracked"
             track = track.with_code_depths(still.code_depths, confirmed_by=still.confirmed_by)
-    return LiveScan(result, track, refine_job(prep, options, focus, codes, recon))
+    partial = solved if path == "early" else None
+    job = refine_job(prep, options, focus, codes, None if partial is not None else recon, partial)
+    return LiveScan(result, track, job)
 
 
 def next_track(current: Track | None, live: LiveScan) -> Track | None:
@@ -441,7 +526,7 @@ def next_track(current: Track | None, live: LiveScan) -> Track | None:
     if live.track is None:
         return None
     if live.result.path == "tracked" and current is not None and current.texts == live.track.texts:
-        return dataclasses.replace(current, recon=live.track.recon)
+        return dataclasses.replace(current, recon=live.track.recon, admm_state=live.track.admm_state)
     return live.track
 
 
@@ -472,7 +557,7 @@ def refined_track(
     if current.texts != measured.texts:
         return current
     if current.recon is None:
-        current = dataclasses.replace(current, recon=refined.recon)
+        current = dataclasses.replace(current, recon=refined.recon, admm_state=refined.admm_state)
     if refined.confirmed:
         current = dataclasses.replace(
             current, confirmed_by={c.text: c.confirmed_by for c in refined.confirmed}

@@ -51,7 +51,7 @@ FloatArray = npt.NDArray[np.floating[Any]]
 DistanceSource = Literal["refined", "focus", "tracked", "none"]
 #: How a frame was scanned: "full" (:func:`scan`, and the live stream's full path) or one of
 #: the live stream's cheaper paths (pipeline.live).
-ScanPath = Literal["full", "blank", "tracked", "bp"]
+ScanPath = Literal["full", "blank", "tracked", "bp", "early"]
 
 
 #: Relative change of distance within which a previous reconstruction warm-starts ADMM.

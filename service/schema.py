@@ -156,7 +156,7 @@ class Retry(_Record):
 
 
 DistanceSource = Literal["refined", "focus", "tracked", "none"]
-LivePath = Literal["full", "blank", "tracked", "bp"]
+LivePath = Literal["full", "blank", "tracked", "bp", "early"]
 
 
 class ScanRecord(_Record):

@@ -103,13 +103,22 @@ class Settings(BaseSettings):
     # -- live scanning (service/worker.py, pipeline/live.py) --------------------------------
     scan_workers: int = Field(2, ge=1, le=16, description="frames scanned at once (one per core)")
     live_tracked_iterations: int = Field(
-        5, ge=1, le=100, description="ADMM iterations of a frame that re-reads a tracked code (warm-started)"
+        2,
+        ge=1,
+        le=100,
+        description="ADMM iterations of a frame that re-reads a tracked code (continuing the previous frame's solve)",
+    )
+    live_early_iterations: int = Field(
+        4,
+        ge=0,
+        le=100,
+        description="ADMM iterations after which a new code's frame is first decoded (0: only after all of them)",
     )
     live_blank_snr_db: float = Field(
         -12.0, ge=-60.0, le=10.0, description="fringe SNR below which a frame is blank (not focused)"
     )
     live_backprop_first: bool = Field(
-        True, description="try the first decoder on the back propagation before ADMM"
+        True, description="try the fastest decoder on the back propagation before ADMM"
     )
 
     # -- limits (README "Service limits") --------------------------------------------------
@@ -301,6 +310,7 @@ class Settings(BaseSettings):
             blank_snr_db=self.live_blank_snr_db,
             tracked_iterations=self.live_tracked_iterations,
             backprop_first=self.live_backprop_first,
+            early_iterations=self.live_early_iterations,
         )
 
     def scan_options(self) -> ScanOptions:

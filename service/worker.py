@@ -21,9 +21,12 @@ Threads and what each owns:
 ``fzascan-refine``
     Fits the decoded code's shadow to refine its distance (:mod:`pipeline.refine`) and, for a
     frame of several codes, measures each code's own distance (:mod:`pipeline.multicode`)
-    off the critical path; only the newest job waits. The outcome updates the track, so the
-    same code's later results carry the refined distance (``distance_source``), each code
-    of several its own.
+    off the critical path; only the newest job waits, and a job whose measurement a newer
+    one replaced before it started is dropped (its outcome would be discarded). The thread
+    runs at a lower scheduling priority (:data:`REFINE_NICE`), so that on a busy machine
+    it takes what the scan threads leave and never delays a frame. The outcome updates the
+    track, so the same code's later results carry the refined distance
+    (``distance_source``), each code of several its own.
 
 With a zone (``zone_mm``), each code is in or out of it by its own distance where it has one,
 else by the frame's; the codes of a frame of several whose own distances have not arrived yet
@@ -39,6 +42,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -74,6 +78,24 @@ from .results import Journal, JournalError, RepeatTracker, payload_hash
 from .schema import Result
 
 log = logging.getLogger("fzascan.worker")
+
+#: Niceness the refinement thread adds to its own (Linux schedules threads one by one): the
+#: scan threads keep the cores while frames arrive; the refinement runs in what they leave.
+REFINE_NICE = 10
+
+
+def lower_thread_priority(by: int) -> bool:
+    """Make the calling thread ``by`` steps nicer (Linux: a thread is its own scheduling
+    entity; elsewhere this would change the whole process, so it is not done there); whether
+    it was done."""
+    if not hasattr(os, "setpriority") or not os.path.isdir(f"/proc/self/task/{threading.get_native_id()}"):
+        return False
+    tid = threading.get_native_id()
+    try:
+        os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + by)
+    except OSError:
+        return False
+    return True
 
 
 @dataclasses.dataclass(frozen=True)
@@ -139,6 +161,7 @@ class WorkerState:
     last_latency_ms: float | None = None
     warm_up_s: float | None = None
     refinements: int = 0
+    refinements_dropped: int = 0  # jobs whose measurement was replaced before they started
     paths: dict[str, int] = dataclasses.field(default_factory=dict)
     schema_errors: int = 0  # records that did not validate against service.schema.Result
     in_flight: int = 0  # frames being scanned now
@@ -569,6 +592,7 @@ class Worker:
 
     def _refine_loop(self) -> None:
         set_thread_fft_workers(1 if self.scan_workers > 1 else None)
+        lower_thread_priority(REFINE_NICE)
         while not self._stop.is_set():
             with self._refine_cond:
                 if self._refine_job is None:
@@ -578,6 +602,14 @@ class Worker:
                 self._run_refine(*pending)
 
     def _run_refine(self, job: Callable[[], Refined], track: Track, sequence: int | None) -> None:
+        with self._lock:
+            current = self._track
+        # a newer measurement (the code moved, or left) has its own job: this one's outcome
+        # would be discarded (pipeline.live.refined_track), except the per-code distances of
+        # several codes, which a newer measurement of the same still scene takes over
+        if len(track.texts) < 2 and (current is None or current.distance_sequence != track.distance_sequence):
+            self.state.refinements_dropped += 1
+            return
         try:
             refined = job()
         except Exception:

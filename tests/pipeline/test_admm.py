@@ -3,10 +3,14 @@ import dataclasses
 import numpy as np
 import pytest
 
+from fzascan.pipeline import admm as admm_module
 from fzascan.pipeline import kernels
 from fzascan.pipeline.admm import (
+    KERNEL_CACHE_BYTES,
     ADMMParams,
     TVDeconvolution,
+    clear_kernel_cache,
+    continued,
     normalise_measurement,
     reconstruct,
     solve_tv_admm,
@@ -97,6 +101,71 @@ def test_warm_start_continues_where_it_stopped():
     cold = reconstruct(frame, cam, 250.0, ADMMParams(iterations=10))
     warm = reconstruct(frame, cam, 250.0, ADMMParams(iterations=10), x0=cold.x)
     assert warm.history[0].objective < cold.history[0].objective
+
+
+def test_a_resumed_solve_gives_the_bits_of_one_run():
+    """The live path's early stop (pipeline.live): four iterations, then the rest resumed from
+    the first part's iterate and whole state, is the plain run of twenty, bit for bit."""
+    frame = qr_frame(250.0, 3)
+    cam = PRESETS["paper-sim"]
+    whole = reconstruct(frame, cam, 250.0, ADMMParams(iterations=20, tol=0))
+    first = reconstruct(frame, cam, 250.0, ADMMParams(iterations=4, tol=0))
+    rest = reconstruct(
+        frame, cam, 250.0, ADMMParams(iterations=16, tol=0), x0=first.x, state=first.state, resume=True
+    )
+    both = continued(first, rest)
+    assert np.array_equal(both.x, whole.x)
+    assert both.history == whole.history and both.iterations == 20 and both.status == whole.status
+    # without resume the splits are formed afresh (a warm start for another frame): close, not equal
+    warm = reconstruct(frame, cam, 250.0, ADMMParams(iterations=16, tol=0), x0=first.x, state=first.state)
+    assert not np.array_equal(warm.x, whole.x)
+    assert np.linalg.norm(warm.x - whole.x) < 0.05 * np.linalg.norm(whole.x)
+
+
+def test_resuming_needs_the_whole_state():
+    frame = qr_frame(250.0, 3)
+    cam = PRESETS["paper-sim"]
+    first = reconstruct(frame, cam, 250.0, ADMMParams(iterations=2))
+    partial = {k: first.state[k] for k in ("u_q_weighted", "u_w")}
+    for x0, state in ((None, first.state), (first.x, partial), (first.x, None)):
+        with pytest.raises(ValueError, match="resuming"):
+            reconstruct(frame, cam, 250.0, ADMMParams(iterations=2), x0=x0, state=state, resume=True)
+
+
+def test_a_multiplier_warm_start_rereads_the_next_frame_in_few_iterations():
+    """The tracked path continues the previous frame's solve, multipliers included: from the
+    iterate and multipliers two iterations land nearer the next frame's converged image
+    than two from the iterate alone."""
+    cam = PRESETS["paper-sim"]
+    before, after = qr_frame(250.0, 3, seed=1), qr_frame(250.0, 3, seed=2)
+    prev = reconstruct(before, cam, 250.0, ADMMParams(iterations=20))
+    target = reconstruct(after, cam, 250.0, ADMMParams(iterations=200, tol=0)).x
+    with_state = reconstruct(after, cam, 250.0, ADMMParams(iterations=2), x0=prev.x, state=prev.state).x
+    x_only = reconstruct(after, cam, 250.0, ADMMParams(iterations=2), x0=prev.x).x
+    assert np.linalg.norm(with_state - target) < np.linalg.norm(x_only - target)
+
+
+def test_cached_kernels_give_the_same_bits_and_stay_in_budget():
+    frame = qr_frame(250.0, 3)
+    cam = PRESETS["paper-sim"]
+    clear_kernel_cache()
+    first = reconstruct(frame, cam, 250.0, ADMMParams(iterations=5))
+    again = reconstruct(frame, cam, 250.0, ADMMParams(iterations=5))  # from the cache
+    assert len(admm_module._kernel_cache) == 1
+    spec, _ = normalise_measurement(frame)
+    from fzascan.pipeline.optics import fringe_transfer_function
+
+    unkeyed = TVDeconvolution(spec, fringe_transfer_function(cam, 250.0, frame.shape), frame.shape, 0.3)
+    fresh = solve_tv_admm(unkeyed, ADMMParams(iterations=5))  # built for this problem alone
+    assert np.array_equal(first.x, again.x) and np.array_equal(first.x, fresh.x)
+    # another penalty is another kernel; many distances never outgrow the budget
+    reconstruct(frame, cam, 250.0, ADMMParams(iterations=1, mu=2.0))
+    assert len(admm_module._kernel_cache) == 2
+    for z in np.linspace(150.0, 350.0, 40):
+        reconstruct(frame, cam, float(z), ADMMParams(iterations=0))
+    held = sum(k.nbytes for k in admm_module._kernel_cache.values())
+    assert 0 < held <= KERNEL_CACHE_BYTES
+    clear_kernel_cache()
 
 
 def test_zero_frame_reconstructs_to_zero():

@@ -75,9 +75,9 @@ def test_each_kind_of_frame_takes_its_path(live_run):
     # blank frames end after the transform; the first frame of a code is found by the focus
     # search (decoded on the back propagation or after ADMM); still frames re-read the track
     assert paths[:2] == ["blank", "blank"] and paths[-2:] == ["blank", "blank"]
-    assert paths[2] in ("bp", "full") and paths[3:6] == ["tracked"] * 3
-    assert paths[6] in ("bp", "full")  # moved in depth: focused afresh near the old distance
-    assert paths[8] in ("bp", "full") and "tracked" in paths[9:11]
+    assert paths[2] in ("bp", "early", "full") and paths[3:6] == ["tracked"] * 3
+    assert paths[6] in ("bp", "early", "full")  # moved in depth: focused afresh near the old distance
+    assert paths[8] in ("bp", "early", "full") and "tracked" in paths[9:11]
     for live, _ in results:
         if live.result.path == "blank":
             assert live.track is None and live.result.focus.planes_evaluated == 0
@@ -104,7 +104,7 @@ def test_the_moved_code_is_refocused_not_carried(live_run):
     """A code that moved in depth is measured again: its result is not the old distance."""
     _frames, results = live_run
     moved = results[6][0].result
-    assert moved.path in ("bp", "full") and abs(moved.distance_mm - 240.0) / 240.0 < 0.05
+    assert moved.path in ("bp", "early", "full") and abs(moved.distance_mm - 240.0) / 240.0 < 0.05
     assert abs(results[5][0].result.distance_mm - 200.0) / 200.0 < 0.01  # the track before it
 
 
@@ -138,7 +138,7 @@ def test_a_lost_code_drops_the_track_and_a_wrong_track_is_not_reported():
     ghost = Track(frozenset({"GHOST"}), 220.0, "refined", 0, 220.0)
     result = scan_live(frame, CAM, OPTIONS, LiveOptions(), ghost, False, 1)
     assert [c.text for c in result.result.codes] == ["REAL"]
-    assert result.result.path in ("bp", "full") and result.track is not None
+    assert result.result.path in ("bp", "early", "full") and result.track is not None
     assert result.track.texts == {"REAL"}
 
 
@@ -169,3 +169,61 @@ def test_the_cross_check_runs_in_the_job_and_reaches_the_tracked_results():
     second = scan_live(frames[1], CAM, options, LiveOptions(), track, False, 1)
     assert second.result.path == "tracked"
     assert second.result.codes[0].confirmed_by == refined.confirmed[0].confirmed_by
+
+
+def test_an_early_read_is_the_full_solve_stopped_and_its_job_finishes_it():
+    """A new code decoded after ``early_iterations``: the same code as the full scan, and the
+    job the shadow fit runs in resumes that very solve, so the fit sees the full scan's image."""
+    frame = qr_frame(230.0, 3, "M", "EARLY", seed=61)
+    early = scan_live(frame, CAM, OPTIONS, LiveOptions(backprop_first=False), None, True, 0)
+    full = scan_live(
+        frame, CAM, OPTIONS, LiveOptions(backprop_first=False, early_iterations=0), None, True, 0
+    )
+    assert early.result.path == "early" and full.result.path == "full"
+    assert [c.text for c in early.result.codes] == [c.text for c in full.result.codes] == ["EARLY"]
+    assert early.result.quality.admm_iterations == LiveOptions().early_iterations
+    assert full.result.quality.admm_iterations == OPTIONS.admm.iterations
+    assert early.refine is not None and full.track is not None and full.track.recon is not None
+    refined = early.refine()
+    assert np.array_equal(refined.recon, full.track.recon)
+    assert refined.admm_state is not None
+
+
+def test_a_frame_the_early_read_misses_resumes_to_the_full_solve():
+    """Nothing to read (a code drowned in noise five times its signal, the blank test off so
+    the frame is focused and solved): the early attempt costs one decode, and the solve goes
+    on to the full count, the same bits as a frame solved without the early stop."""
+    like = qr_frame(250.0, 2, "M", "ref", seed=3)
+    frame = like + np.random.default_rng(1).normal(0.0, 5.0 * float(like.std()), like.shape)
+    options = dataclasses.replace(OPTIONS, keep_images=True)
+    live = LiveOptions(blank_snr_db=-200.0, backprop_first=False)
+    missed = scan_live(frame, CAM, options, live, None, True, 0).result
+    straight = scan_live(
+        frame, CAM, options, dataclasses.replace(live, early_iterations=0), None, True, 0
+    ).result
+    assert missed.path == straight.path == "full" and missed.codes == straight.codes == []
+    assert "decode_early" in missed.timings_ms and "decode_early" not in straight.timings_ms
+    assert missed.quality.admm_iterations == straight.quality.admm_iterations == OPTIONS.admm.iterations
+    assert missed.reconstruction is not None and straight.reconstruction is not None
+    assert np.array_equal(missed.reconstruction, straight.reconstruction)
+
+
+def test_tracked_frames_continue_the_previous_frames_solve():
+    """The track carries the solve (iterate and multipliers) and each tracked frame hands its
+    own on; a track without multipliers (an image from elsewhere) is solved in full."""
+    frames = [qr_frame(240.0, 3, "M", "CONTINUE", seed=70 + s) for s in range(3)]
+    first = scan_live(frames[0], CAM, OPTIONS, LiveOptions(backprop_first=False), None, True, 0)
+    assert first.track is not None and first.track.admm_state is not None
+    track = first.track
+    for seq, frame in enumerate(frames[1:], start=1):
+        live = scan_live(frame, CAM, OPTIONS, LiveOptions(), track, False, seq)
+        assert live.result.path == "tracked" and live.result.quality.warm_start
+        assert live.result.quality.admm_iterations == LiveOptions().tracked_iterations
+        nxt = next_track(track, live)
+        assert nxt is not None and nxt.recon is not live.result.reconstruction
+        assert nxt.admm_state is not None and nxt.admm_state is not track.admm_state
+        track = nxt
+    bare = dataclasses.replace(track, admm_state=None)
+    assert bare.warm_start(frames[0].shape) is None
+    again = scan_live(frames[2], CAM, OPTIONS, LiveOptions(), bare, False, 3).result
+    assert again.path == "tracked" and again.quality.admm_iterations == OPTIONS.admm.iterations

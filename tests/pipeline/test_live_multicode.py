@@ -75,7 +75,7 @@ def test_both_codes_are_published_at_once_then_each_with_its_own_distance(two_co
     first, *later = two_code_stream
     # the first frame: both texts at once, at the frame's focus, no per-code work on its path
     assert {c.text for c in first.result.codes} == set(TRUTH)
-    assert first.result.path in ("bp", "full") and first.result.distance_source == "focus"
+    assert first.result.path in ("bp", "early", "full") and first.result.distance_source == "focus"
     assert first.result.code_depths is None
     assert all(c["distance_mm"] is None for c in first.result.to_dict()["codes"])
     for live in later:
@@ -111,7 +111,7 @@ def test_a_code_that_leaves_is_measured_afresh_not_given_its_old_distance(two_co
     near_only = scene_frame(700, ("NEAR-CODE",))
     live = scan_live(near_only, CAM, OPTIONS, LiveOptions(), track, False, 10)
     assert [c.text for c in live.result.codes] == ["NEAR-CODE"]
-    assert live.result.path in ("bp", "full")  # the tracked pair is not what the frame shows
+    assert live.result.path in ("bp", "early", "full")  # the tracked pair is not what the frame shows
     assert abs(live.result.distance_mm - NEAR_MM) / NEAR_MM < 0.05
 
 
@@ -125,7 +125,7 @@ def test_a_still_scene_measured_afresh_keeps_every_codes_own_distance(two_code_s
     ghost = dataclasses.replace(track, texts=track.texts | {"GHOST"})
     live = scan_live(scene_frame(730), CAM, OPTIONS, LiveOptions(), ghost, False, 11)
     r = live.result
-    assert r.path in ("bp", "full") and {c.text for c in r.codes} == set(TRUTH)
+    assert r.path in ("bp", "early", "full") and {c.text for c in r.codes} == set(TRUTH)
     assert r.code_depths is not None and r.distance_source == "tracked"
     for text, z in TRUTH.items():
         assert abs(r.code_depths[text].distance_mm - z) / z < TOLERANCE

@@ -139,7 +139,7 @@ def test_a_still_code_is_tracked_and_its_distance_refined_off_the_critical_path(
         worker.stop()
     assert all([c["text"] for c in r["codes"]] == ["TRACK"] for r in published)
     paths = [r["live"]["path"] for r in published]
-    assert paths[0] in ("bp", "full") and "tracked" in paths[1:]
+    assert paths[0] in ("bp", "early", "full") and "tracked" in paths[1:]
     assert worker.state.refinements >= 1
     refined = [r for r in published if r["live"]["path"] == "tracked" and r["distance_source"] == "tracked"]
     assert refined, paths
@@ -178,3 +178,66 @@ def test_a_frame_the_camera_binned_is_scanned_at_its_coarser_pitch(tmp_path):
     record = published[0]
     assert [c["text"] for c in record["codes"]] == ["BINNED"]
     assert abs(record["distance_mm"] - 240.0) / 240.0 < 0.05
+
+
+def _nice(tid: int) -> int:
+    """A thread's niceness from /proc (field 19 of its stat, after the parenthesised name)."""
+    with open(f"/proc/self/task/{tid}/stat") as f:
+        return int(f.read().rsplit(")", 1)[1].split()[16])
+
+
+def test_the_refinement_thread_yields_the_cores_to_the_scan_threads(tmp_path):
+    import os
+
+    from fzascan.service.worker import REFINE_NICE
+
+    if not os.path.isdir("/proc/self/task"):
+        import pytest
+
+        pytest.skip("per-thread priorities are Linux's")
+    published: list = []
+    driver = ListDriver([qr_frame(250.0, 2, "M", "NICE", seed=71)])
+    worker = make_worker(driver, tmp_path, published)
+    worker.start()
+    try:
+        wait_for(lambda: len(published) == 1)
+        threads = {t.name: t.native_id for t in worker._threads if t.is_alive()}
+        base = _nice(threads["fzascan-scan-0"])
+        assert _nice(threads["fzascan-scan-1"]) == base
+        assert _nice(threads["fzascan-refine"]) == min(19, base + REFINE_NICE)
+    finally:
+        driver.finished.set()
+        worker.stop()
+
+
+def test_a_refinement_whose_measurement_was_replaced_is_dropped_unrun(tmp_path):
+    import dataclasses
+
+    from fzascan.pipeline.live import Refined, Track
+    from fzascan.pipeline.refine import Refinement
+
+    published: list = []
+    worker = make_worker(ListDriver([]), tmp_path, published)
+    measured = Track(frozenset({"X"}), 200.0, "focus", 3, 200.0)
+    fit = Refinement(distance_mm=203.0, start_mm=200.0, evaluations=9, correlation=0.9)
+    ran: list[int] = []
+
+    def job() -> Refined:
+        ran.append(1)
+        return Refined(fit, np.zeros((4, 4), np.float32))
+
+    worker._track = dataclasses.replace(measured, distance_mm=240.0, distance_sequence=7)  # moved since
+    worker._run_refine(job, measured, 3)
+    assert ran == [] and worker.state.refinements_dropped == 1 and worker._track.distance_mm == 240.0
+    worker._track = None  # the code left
+    worker._run_refine(job, measured, 3)
+    assert ran == [] and worker.state.refinements_dropped == 2
+    worker._track = measured  # still the measurement: the job runs and lands
+    worker._run_refine(job, measured, 3)
+    assert ran == [1] and worker.state.refinements == 1 and worker._track.distance_mm == 203.0
+    # several codes: the job runs even when replaced (a newer measurement of the same still
+    # scene takes its per-code distances, pipeline.live.refined_track)
+    pair = Track(frozenset({"A", "B"}), 200.0, "focus", 3, 200.0)
+    worker._track = dataclasses.replace(pair, distance_sequence=9)
+    worker._run_refine(job, pair, 3)
+    assert ran == [1, 1]
