@@ -21,8 +21,9 @@ Threads and what each owns:
 ``fzascan-refine``
     Fits the decoded code's shadow to refine its distance (:mod:`pipeline.refine`) and, for a
     frame of several codes, measures each code's own distance (:mod:`pipeline.multicode`)
-    off the critical path; only the newest job waits, and a job whose measurement a newer
-    one replaced before it started is dropped (its outcome would be discarded). The thread
+    off the critical path; only the newest job waits. A code's fit runs once a later frame
+    re-read it where it was measured (while it moves, every frame is measured afresh), and a
+    job whose measurement a newer one replaced is dropped unrun. The thread
     runs at a lower scheduling priority (:data:`REFINE_NICE`), so that on a busy machine
     it takes what the scan threads leave and never delays a frame. The outcome updates the
     track, so the same code's later results carry the refined distance
@@ -43,6 +44,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import os
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -82,6 +84,8 @@ log = logging.getLogger("fzascan.worker")
 #: Niceness the refinement thread adds to its own (Linux schedules threads one by one): the
 #: scan threads keep the cores while frames arrive; the refinement runs in what they leave.
 REFINE_NICE = 10
+#: The interpreter's switch interval while a worker runs (seconds; Python's default is 5 ms).
+GIL_SWITCH_S = 0.001
 
 
 def lower_thread_priority(by: int) -> bool:
@@ -252,10 +256,17 @@ class Worker:
         self._next_out = 0
         self._refine_cond = threading.Condition()
         self._refine_job: tuple[Callable[[], Refined], Track, int | None] | None = None
+        self._tracked_on: int | None = None  # the measurement the last tracked frame re-read
 
     # -- lifecycle -------------------------------------------------------------------------
     def start(self) -> None:
-        """Start warming up in the background; capture starts once every scan thread is warm."""
+        """Start warming up in the background; capture starts once every scan thread is warm.
+
+        The interpreter's switch interval is lowered to :data:`GIL_SWITCH_S` (never raised):
+        the scan threads hold the GIL only between their compiled stages, and a thread back
+        from an FFT waits up to one interval for the GIL while another runs Python code."""
+        if sys.getswitchinterval() > GIL_SWITCH_S:
+            sys.setswitchinterval(GIL_SWITCH_S)
         self._spawn(self._startup, "fzascan-capture")
 
     def _spawn(self, target: Callable[..., None], name: str, *args: Any) -> None:
@@ -578,6 +589,12 @@ class Worker:
     def _adopt_track(self, live: LiveScan) -> None:
         with self._lock:
             self._track = next_track(self._track, live)
+            tracked = live.result.path == "tracked" and self._track is not None
+            if tracked and self._track is not None:
+                self._tracked_on = self._track.distance_sequence
+        if tracked:
+            with self._refine_cond:  # the still scene's refinement is due now
+                self._refine_cond.notify_all()
 
     # -- refinement ------------------------------------------------------------------------
     def _submit_refine(self, job: Callable[[], Refined], track: Track, sequence: int) -> None:
@@ -595,19 +612,38 @@ class Worker:
         lower_thread_priority(REFINE_NICE)
         while not self._stop.is_set():
             with self._refine_cond:
-                if self._refine_job is None:
-                    self._refine_cond.wait(0.2)
-            pending = self._pop_refine()
-            if pending is not None:
-                self._run_refine(*pending)
+                pending = self._refine_job
+                if pending is not None and self._superseded(pending[1]):
+                    self._refine_job = None  # dropped below, unrun
+                elif pending is None or not self._refine_due(pending[1]):
+                    self._refine_cond.wait(0.2)  # woken by a new job or a tracked frame
+                    continue
+                else:
+                    self._refine_job = None
+            self._run_refine(*pending)
 
-    def _run_refine(self, job: Callable[[], Refined], track: Track, sequence: int | None) -> None:
+    def _superseded(self, track: Track) -> bool:
+        """Whether a newer measurement (the code moved, or left) replaced ``track``'s: its job's
+        outcome would be discarded (pipeline.live.refined_track), except the per-code
+        distances of several codes, which a newer measurement of the same still scene takes."""
         with self._lock:
             current = self._track
-        # a newer measurement (the code moved, or left) has its own job: this one's outcome
-        # would be discarded (pipeline.live.refined_track), except the per-code distances of
-        # several codes, which a newer measurement of the same still scene takes over
-        if len(track.texts) < 2 and (current is None or current.distance_sequence != track.distance_sequence):
+        if len(track.texts) > 1:
+            return False
+        return current is None or current.distance_sequence != track.distance_sequence
+
+    def _refine_due(self, track: Track) -> bool:
+        """Whether ``track``'s job should run now: once a later frame re-read the code where it
+        was measured (the scene is still; while it moves, each frame is measured afresh and
+        the fit of any one of them would be stale before it lands). Several codes' own
+        distances are due at once: their results wait for them to be placed in the zone."""
+        if len(track.texts) > 1:
+            return True
+        with self._lock:
+            return self._tracked_on == track.distance_sequence
+
+    def _run_refine(self, job: Callable[[], Refined], track: Track, sequence: int | None) -> None:
+        if self._superseded(track):
             self.state.refinements_dropped += 1
             return
         try:

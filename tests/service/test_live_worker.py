@@ -241,3 +241,25 @@ def test_a_refinement_whose_measurement_was_replaced_is_dropped_unrun(tmp_path):
     worker._track = dataclasses.replace(pair, distance_sequence=9)
     worker._run_refine(job, pair, 3)
     assert ran == [1, 1]
+
+
+def test_a_moving_codes_fit_waits_until_the_scene_is_still(tmp_path):
+    """While a code moves in depth every frame is measured afresh, and a fit of any of them
+    would be stale before it lands: the fit runs once a frame re-read the code where it was
+    measured, so exactly one runs here (the still tail's), and it lands."""
+    moving = [qr_frame(z, 3, "M", "MOVING", seed=120 + i) for i, z in enumerate((190.0, 210.0, 232.0, 256.0))]
+    still = [qr_frame(256.0, 3, "M", "MOVING", seed=130 + s) for s in range(4)]
+    published: list = []
+    driver = ListDriver(moving + still)
+    worker = make_worker(driver, tmp_path, published, scan_workers=1, lossless=True, accumulate_frames=1)
+    worker.start()
+    try:
+        wait_for(lambda: len(published) == len(moving) + len(still))
+        wait_for(lambda: worker.state.refinements > 0)
+    finally:
+        driver.finished.set()
+        worker.stop()
+    paths = [r["live"]["path"] for r in published]
+    assert all(p != "tracked" for p in paths[: len(moving)]), paths
+    assert "tracked" in paths[len(moving) :], paths
+    assert worker.state.refinements == 1
