@@ -304,37 +304,43 @@ class Worker:
         log.info("warm in %.2f s; capturing", self.state.warm_up_s)
         self._capture()
 
-    def _warm_up_frame(self) -> np.ndarray | None:
-        """A simulated frame of the camera's size with one code, so the warm-up scan walks
-        every stage (focus, decode, ADMM, the shadow fit) on the real array sizes."""
+    def _warm_up_frame(self) -> tuple[np.ndarray, CameraModel] | None:
+        """A simulated frame with one code at the size the scans see (the camera's frame
+        binned as at take time), and the camera at that pitch, so the warm-up scan walks every
+        stage (focus, decode, ADMM, the shadow fit) on the real array sizes. It is rendered
+        at the binned pitch directly: a full DFM frame would cost seconds to simulate, only
+        to be binned."""
         from fzascan.pipeline.sim import qr_scene, render
 
         try:
-            z = float(np.sqrt(np.prod(self.options.z_range_mm)))
+            with self._lock:
+                options = self.options
+            camera = self.camera.binned(self._binning_factor(self.camera.shape, options))
+            z = float(np.sqrt(np.prod(options.z_range_mm)))
             scene = qr_scene(
                 "FZASCAN WARM-UP",
                 z,
                 2,
                 "M",
                 200.0,
-                self.camera,
+                camera,
                 [{"name": "gaussian_noise", "snr_db": 25}],
                 1,
             )
-            return np.asarray(render(scene)[0], dtype=np.float32)
+            return np.asarray(render(scene)[0], dtype=np.float32), camera
         except Exception:  # a camera the simulator cannot model: warm up on the first frames
             log.exception("no warm-up frame for camera %s", self.camera.name)
             return None
 
-    def _warm_thread(self, frame: np.ndarray | None) -> None:
-        if frame is None:
+    def _warm_thread(self, warm: tuple[np.ndarray, CameraModel] | None) -> None:
+        if warm is None:
             return
+        pixels, camera = warm
         with self._lock:
-            options = self.options
+            options = dataclasses.replace(self.options, binning=1)  # rendered at the binned pitch
         try:
-            # the same arrays as live frames: binned as at take time, then every path
-            pixels, camera, _, options = self._bin(frame, options)
-            cold = dataclasses.replace(self.live, backprop_first=False)
+            # every path: the full one (all decoders), its job, tracked, then the early or bp one
+            cold = dataclasses.replace(self.live, backprop_first=False, early_iterations=0)
             first = scan_live(pixels, camera, options, cold, None, True)
             if first.refine is not None:
                 first.refine()
@@ -449,15 +455,21 @@ class Worker:
         """A frame whose pixels span ``sensor_binning`` sensor pixels a side, binned by the
         factor the scan would choose; the camera at the binned pixels' pitch, the factor,
         and the options the scan then takes (its binning done)."""
-        rows, cols = int(raw.shape[0]), int(raw.shape[1])
+        sensor = self.camera.binned(sensor_binning)
+        factor = self._binning_factor((int(raw.shape[0]), int(raw.shape[1])), options, sensor_binning)
+        return bin_frame(raw, factor), sensor.binned(factor), factor, dataclasses.replace(options, binning=1)
+
+    def _binning_factor(self, shape: tuple[int, int], options: ScanOptions, sensor_binning: int = 1) -> int:
+        """The factor a frame of ``shape`` (pixels of ``sensor_binning`` sensor pixels a side)
+        is binned by before it is scanned: the scan's choice (``auto``) or the configured one."""
+        rows, cols = shape
         sensor = self.camera.binned(sensor_binning)
         factor = (
             auto_binning(sensor, (rows, cols), options.z_range_mm[1])
             if options.binning == "auto"
             else int(options.binning)
         )
-        factor = max(1, min(factor, rows, cols))
-        return bin_frame(raw, factor), sensor.binned(factor), factor, dataclasses.replace(options, binning=1)
+        return max(1, min(factor, rows, cols))
 
     def _scan_job(self, job: _Job) -> _Outcome:
         if job.error is not None or job.pixels is None or job.camera is None:
@@ -477,7 +489,7 @@ class Worker:
         live.result.binning = job.binning  # the binning done here, before the scan (frame pixels)
         return _Outcome(job, scan=live)
 
-    def _scan_loop(self, warm_frame: np.ndarray | None, warm: threading.Event) -> None:
+    def _scan_loop(self, warm_frame: tuple[np.ndarray, CameraModel] | None, warm: threading.Event) -> None:
         # one FFT worker per scanning thread when several scan at once: set once, here
         set_thread_fft_workers(1 if self.scan_workers > 1 else None)
         self._warm_thread(warm_frame)

@@ -263,3 +263,21 @@ def test_a_moving_codes_fit_waits_until_the_scene_is_still(tmp_path):
     assert all(p != "tracked" for p in paths[: len(moving)]), paths
     assert "tracked" in paths[len(moving) :], paths
     assert worker.state.refinements == 1
+
+
+def test_the_warm_up_frame_has_the_size_and_pitch_a_binned_camera_frame_is_scanned_at(tmp_path):
+    """Rendered at the binned pitch (a full DFM frame would take seconds to simulate), the
+    warm-up frame has exactly the shape and camera of a real frame after take-time binning,
+    and it decodes, so warm-up walks every stage."""
+    from fzascan.pipeline.live import LiveOptions, scan_live
+
+    dfm = PRESETS["dfm37ux178"]
+    worker = make_worker(ListDriver([]), tmp_path, [], camera=dfm)
+    warm = worker._warm_up_frame()
+    assert warm is not None
+    pixels, camera = warm
+    full = np.zeros(dfm.shape, np.float32)
+    binned, live_camera, factor, options = worker._bin(full, worker.options)
+    assert factor > 1 and pixels.shape == binned.shape and camera == live_camera
+    scanned = scan_live(pixels, camera, options, LiveOptions(), None, True).result
+    assert [c.text for c in scanned.codes] == ["FZASCAN WARM-UP"]
