@@ -47,6 +47,62 @@ class Code:
         }
 
 
+#: Below this many values :func:`tail_percentiles` is numpy's percentile itself.
+_TAIL_MIN_VALUES = 1 << 14
+
+
+def tail_percentiles(
+    values: npt.NDArray[np.floating[Any]], low_pct: float, high_pct: float
+) -> tuple[float, float]:
+    """``np.percentile(values, [low_pct, high_pct])`` (linear method) of finite values, bit for
+    bit, for percentiles in the tails: the order statistics are selected among the values
+    beyond thresholds read off a strided sample, not by partitioning every value (which, with
+    numpy's extra pass for NaNs, costs several milliseconds on a 512 x 512 image, for every
+    decode). Where a threshold does not bracket its statistic, the whole array is partitioned:
+    exact either way. The values are numpy float64 scalars, as numpy's are (arithmetic with
+    them promotes a float32 image to float64, where a Python float would not)."""
+    flat = np.ravel(values)
+    n = flat.size
+    if n < _TAIL_MIN_VALUES or not (0.0 <= low_pct <= high_pct <= 100.0):
+        lo, hi = np.percentile(flat, [low_pct, high_pct])
+        return np.float64(lo), np.float64(hi)
+    # numpy's linear method: virtual index (n - 1) q, its neighbours, gamma between them
+    q = np.true_divide(np.asarray([low_pct, high_pct], dtype=np.float64), 100)
+    virtual = (n - 1) * q
+    prev = np.floor(virtual)
+    nxt = prev + 1
+    top = virtual >= n - 1
+    prev[top] = n - 1
+    nxt[top] = n - 1
+    nxt = np.minimum(nxt, n - 1)
+    gamma = virtual - np.where(top, -1.0, prev)  # as numpy: its index there is -1 (the max)
+    prev_i, next_i = prev.astype(np.intp), nxt.astype(np.intp)
+    stride = max(1, n // 4096)
+    sample = np.sort(flat[::stride])
+    m = sample.size
+    # sample thresholds with a margin of twice the expected count, plus a few samples
+    k_lo = min(m - 1, int(2 * (next_i[0] + 1) / n * m) + 4)
+    k_hi = max(0, m - 1 - int(2 * (n - prev_i[1]) / n * m) - 4)
+    t_lo, t_hi = sample[k_lo], sample[k_hi]
+    below = flat[flat <= t_lo]
+    above = flat[flat >= t_hi]
+    stats = np.empty(4, dtype=flat.dtype)  # prev_lo, next_lo, prev_hi, next_hi
+    start = n - above.size  # the index of above's smallest value in the sorted whole
+    if next_i[0] < below.size and prev_i[1] >= start:
+        below.partition([prev_i[0], next_i[0]])
+        above.partition([prev_i[1] - start, next_i[1] - start])
+        stats[:] = (below[prev_i[0]], below[next_i[0]], above[prev_i[1] - start], above[next_i[1] - start])
+    else:  # a threshold that does not bracket: the whole array
+        part = np.partition(flat, np.unique(np.concatenate([prev_i, next_i])))
+        stats[:] = (part[prev_i[0]], part[next_i[0]], part[prev_i[1]], part[next_i[1]])
+    # numpy's interpolation, in the array's dtype for the difference, as np.percentile does it
+    a, b = stats[[0, 2]], stats[[1, 3]]
+    diff = b - a
+    out = np.add(a, diff * gamma)
+    np.subtract(b, diff * (1 - gamma), out=out, where=gamma >= 0.5, casting="unsafe")
+    return out[0], out[1]
+
+
 def to_gray8(image: npt.ArrayLike, low_pct: float = 0.5, high_pct: float = 99.5) -> GrayImage:
     """Stretch a real image to 8 bits between two percentiles; non-finite values and a flat
     image give mid-grey rather than an error."""
@@ -56,7 +112,7 @@ def to_gray8(image: npt.ArrayLike, low_pct: float = 0.5, high_pct: float = 99.5)
         img = np.where(finite, img, np.float32(np.median(img[finite])) if finite.any() else 0.0)
     if img.size == 0:
         return np.zeros(img.shape, dtype=np.uint8)
-    lo, hi = np.percentile(img, [low_pct, high_pct])
+    lo, hi = tail_percentiles(img, low_pct, high_pct)
     if not hi > lo:
         return np.full(img.shape, 128, dtype=np.uint8)
     out = (img - lo) * np.float32(255.0 / (hi - lo))

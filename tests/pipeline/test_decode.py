@@ -73,3 +73,34 @@ def test_confirm_records_independent_agreement():
     assert confirmed[0].confirmed_by == ("opencv", "wechat")
     assert confirmed[0].to_dict()["confirmed_by"] == ["opencv", "wechat"]
     assert D.confirm(img, [], ("zbar",)) == []
+
+
+def _tail_cases():
+    rng = np.random.default_rng(20261217)
+    n = 512 * 512
+    yield rng.normal(size=(512, 512))  # a reconstruction's spread
+    yield rng.integers(0, 4, n).astype(float)  # heavy ties across the thresholds
+    yield np.sort(rng.exponential(size=n))[::-1]  # sorted, one long tail
+    spikes = np.full(n, 2.0)
+    spikes[rng.integers(0, n, 5)] = 9.0
+    yield spikes  # nearly flat: thresholds that do not bracket (the whole-array path)
+    yield rng.normal(size=20_000)  # just above the size where numpy's own is used
+    yield rng.normal(size=999)  # below it
+
+
+@pytest.mark.parametrize("case", list(range(6)))
+@pytest.mark.parametrize("pcts", [(0.5, 99.5), (0.0, 100.0), (1.0, 99.0), (0.01, 99.99), (30.0, 70.0)])
+def test_tail_percentiles_are_numpys_bit_for_bit(case, pcts):
+    """to_gray8's percentiles come from the tails alone, and equal np.percentile's exactly: the
+    decoders see the same image as before, so every scan gives the same bits."""
+    values = np.asarray(list(_tail_cases())[case], dtype=np.float32)
+    got = D.tail_percentiles(values, *pcts)
+    want = np.percentile(values, list(pcts))
+    assert got == (want[0], want[1]) and all(type(v) is np.float64 for v in got)
+
+
+def test_to_gray8_stretches_between_the_percentiles_as_before():
+    img = np.random.default_rng(3).normal(size=(300, 400)).astype(np.float32)
+    lo, hi = np.percentile(img, [0.5, 99.5])
+    expected = np.clip((img - lo) * np.float32(255.0 / (hi - lo)), 0, 255).astype(np.uint8)
+    assert np.array_equal(D.to_gray8(img), expected)
