@@ -19,8 +19,9 @@ same frame to the next one when it does not:
     depth, :func:`still_in_focus`): ADMM at the track's distance, continued from the
     previous frame's solve (its iterate and its multipliers: the same problem up to the
     frame's noise), with :attr:`LiveOptions.tracked_iterations` iterations, and the
-    fastest decoder (:func:`tracked_decoders`). Accepted only if it reads the tracked text;
-    else the frame is measured afresh.
+    fastest decoder (:func:`tracked_decoders`); a track with no solve to continue (its code
+    was read on the back propagation) is solved cold for :attr:`LiveOptions.early_iterations`.
+    Accepted only if it reads the tracked text; else the frame is measured afresh.
 ``bp``
     Focus search (near the track's distance when there is one), then the fastest decoder on
     the back propagation alone, before any ADMM: enough at moderate noise, and then the
@@ -386,7 +387,10 @@ def scan_live(
     if track is not None and not moved:
         z = track.scan_mm
         warm = track.warm_start(prep.data.shape)
-        admm = prep.admm_params(options, live.tracked_iterations if warm is not None else None)
+        # without a solve to continue (a code read on its back propagation), a cold solve of
+        # the early read's length: the tracked text is known, and no more is needed to read it
+        cold_iterations = live.early_iterations if live.early_iterations > 0 else None
+        admm = prep.admm_params(options, live.tracked_iterations if warm is not None else cold_iterations)
         x0, state = (None, None) if warm is None else warm
         solved = reconstruct(prep.data, prep.camera, z, admm, x0=x0, state=state, spectrum=spectrum)
         prep.timer.lap("admm")

@@ -210,7 +210,8 @@ def test_a_frame_the_early_read_misses_resumes_to_the_full_solve():
 
 def test_tracked_frames_continue_the_previous_frames_solve():
     """The track carries the solve (iterate and multipliers) and each tracked frame hands its
-    own on; a track without multipliers (an image from elsewhere) is solved in full."""
+    own on; a track without multipliers (an image from elsewhere) is solved cold for the
+    early read's iterations."""
     frames = [qr_frame(240.0, 3, "M", "CONTINUE", seed=70 + s) for s in range(3)]
     first = scan_live(frames[0], CAM, OPTIONS, LiveOptions(backprop_first=False), None, True, 0)
     assert first.track is not None and first.track.admm_state is not None
@@ -226,4 +227,5 @@ def test_tracked_frames_continue_the_previous_frames_solve():
     bare = dataclasses.replace(track, admm_state=None)
     assert bare.warm_start(frames[0].shape) is None
     again = scan_live(frames[2], CAM, OPTIONS, LiveOptions(), bare, False, 3).result
-    assert again.path == "tracked" and again.quality.admm_iterations == OPTIONS.admm.iterations
+    assert again.path == "tracked" and not again.quality.warm_start
+    assert again.quality.admm_iterations == LiveOptions().early_iterations
