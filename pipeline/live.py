@@ -85,7 +85,8 @@ from .scan import (
 @dataclasses.dataclass(frozen=True)
 class LiveOptions:
     """``blank_snr_db``: fringe SNR below which a frame counts as blank (no shadow to
-    focus); ``tracked_iterations``: ADMM iterations of a tracked frame (warm-started);
+    focus); ``tracked_iterations``: ADMM iterations of a tracked frame (continuing the
+    previous frame's solve);
     ``backprop_first``: try the fastest decoder on the back propagation before ADMM;
     ``early_iterations``: ADMM iterations after which a cold frame's image is first tried
     with the fastest decoder (0: off);
@@ -147,8 +148,8 @@ class Track:
 
     def warm_start(self, shape: tuple[int, ...]) -> tuple[FloatArray, dict[str, Any]] | None:
         """The solve to continue (iterate and multipliers) on a frame of ``shape``; ``None``
-        without both or for another shape (a restarted solve from the iterate alone needs
-        the full iteration count)."""
+        without both (two iterations from the iterate alone read fewer frames than two that
+        also continue the multipliers) or for another shape."""
         if self.recon is None or self.admm_state is None or self.recon.shape != tuple(shape):
             return None
         return self.recon, dict(self.admm_state)
