@@ -40,6 +40,7 @@ from fzascan.pipeline.admm import ADMMParams, normalise_measurement, reconstruct
 from fzascan.pipeline.autofocus import fast_search, sweep
 from fzascan.pipeline.backprop import BackPropagator
 from fzascan.pipeline.decode import decode
+from fzascan.pipeline.memory import retain_freed_memory
 from fzascan.pipeline.operators import irfft2, rfft2
 from fzascan.pipeline.optics import PRESETS
 from fzascan.pipeline.scan import ScanOptions, scan
@@ -559,7 +560,9 @@ def run_peers(ctx: Context, size: PeersSize) -> dict[str, Any]:
             path = work / f"frame{i}.npy"
             np.save(path, frame.astype(np.float32))
             frames.append((path, payload, float(z_case), frame))
-        # ours, the reference
+        # ours, the reference, with the process's memory set up as a scan sets it (the focus
+        # search and ADMM are called here directly, not through pipeline.scan)
+        retain_freed_memory()
         ours: dict[str, list[Any]] = {"err": [], "ms": [], "ok": [], "admm_ms": [], "z": []}
         for _, payload, z, frame in frames:
             t0 = time.perf_counter()
@@ -602,14 +605,15 @@ def run_peers(ctx: Context, size: PeersSize) -> dict[str, Any]:
                 b = work / f"frame{i}-bin2.npy"
                 np.save(b, frame.reshape(256, 2, 256, 2).mean(axis=(1, 3)).astype(np.float32))
                 binned.append({"file": str(b)})
-            for label, job_frames, pitch in (
-                ("", job["frames"], cam.pitch_mm),
-                (", 2x binned", binned, 2 * cam.pitch_mm),
-            ):
-                res = peers.run("pyholoscope", {**job, "frames": job_frames, "pitch_mm": pitch}, work)
+            # both sets in one run: PyHoloscope's import compiles for seconds
+            both = [{**f, "pitch_mm": cam.pitch_mm} for f in job["frames"]]
+            both += [{**f, "pitch_mm": 2 * cam.pitch_mm} for f in binned]
+            res = peers.run("pyholoscope", {**job, "frames": both}, work)
+            n = len(frames)
+            for label, rows in (("", res["rows"][:n]), (", 2x binned", res["rows"][n:])):
                 for m in methods:
                     errs, ms = [], []
-                    for row, (_, _, z, _) in zip(res["rows"], frames, strict=True):
+                    for row, (_, _, z, _) in zip(rows, frames, strict=True):
                         z_found = cam.distance_from_shadow_radius(math.sqrt(row[m]["depth"] * lam))
                         errs.append(abs(z_found - z) / z)
                         ms.append(row[m]["ms"])

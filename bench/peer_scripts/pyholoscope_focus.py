@@ -5,8 +5,9 @@
 For each frame of the job, PyHoloscope's own focus search (``find_focus``: bounded Brent on
 its Fresnel propagator, ``max_iter`` evaluations) with the FZA's depth variable: Fresnel
 propagation by ``lambda z`` equals FZA back propagation at ``r1'^2``, so the job gives a
-nominal wavelength and the depth range ``r1'^2 / lambda``. Only numpy and pyholoscope are
-imported here.
+nominal wavelength and the depth range ``r1'^2 / lambda``. A frame may give its own pixel
+pitch (``pitch_mm``, else the job's), so one run (one import of PyHoloscope, which compiles
+for seconds) serves frames of several pitches. Only numpy and pyholoscope are imported here.
 """
 
 import json
@@ -29,7 +30,7 @@ def main() -> int:
             depth = pyholoscope.find_focus(
                 frame,
                 job["wavelength_mm"],
-                job["pitch_mm"],
+                item.get("pitch_mm", job["pitch_mm"]),
                 tuple(job["depth_range"]),
                 method,
                 propagation_method="fresnel",
