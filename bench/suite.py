@@ -588,9 +588,10 @@ def run_peers(ctx: Context, size: PeersSize) -> dict[str, Any]:
             cam.shadow_zone_radius_mm(100.0) ** 2 / lam,
         ]
         methods = ["brenner", "sobel", "sobel_variance", "norm_var"]
+        given: list[dict[str, Any]] = [{"file": str(p)} for p, *_ in frames]
         try:
             job = {
-                "frames": [{"file": str(p)} for p, *_ in frames],
+                "frames": given,
                 "methods": methods,
                 "wavelength_mm": lam,
                 "pitch_mm": cam.pitch_mm,
@@ -606,7 +607,7 @@ def run_peers(ctx: Context, size: PeersSize) -> dict[str, Any]:
                 np.save(b, frame.reshape(256, 2, 256, 2).mean(axis=(1, 3)).astype(np.float32))
                 binned.append({"file": str(b)})
             # both sets in one run: PyHoloscope's import compiles for seconds
-            both = [{**f, "pitch_mm": cam.pitch_mm} for f in job["frames"]]
+            both = [{**f, "pitch_mm": cam.pitch_mm} for f in given]
             both += [{**f, "pitch_mm": 2 * cam.pitch_mm} for f in binned]
             res = peers.run("pyholoscope", {**job, "frames": both}, work)
             n = len(frames)
