@@ -108,6 +108,7 @@ class Engine:
         self.start_s = 0.0  # cluster start and warm-up, not counted in any protocol's time
         self.tasks = 0  # tasks run so far, and their CPU seconds (each its own thread's)
         self.task_cpu_s = 0.0
+        self._ran_workers: int | None = None  # the cluster's size, kept after it is closed
 
     def __enter__(self) -> Engine:
         return self
@@ -119,7 +120,7 @@ class Engine:
     def description(self) -> str:
         if self.serial:
             return "this process (serial)"
-        n = len(self._client.nthreads()) if self._client is not None else self.workers
+        n = len(self._client.nthreads()) if self._client is not None else self._ran_workers or self.workers
         return f"Dask LocalCluster, {n or 'one per core'} single-threaded worker processes"
 
     def _ensure_client(self) -> Any:
@@ -168,7 +169,9 @@ class Engine:
         self.task_cpu_s += cpu_s
 
     def close(self) -> None:
+        """Stop the cluster (a later ``map`` starts a new one)."""
         if self._client is not None:
+            self._ran_workers = len(self._client.nthreads())
             self._client.close()
             self._client = None
         if self._cluster is not None:

@@ -122,7 +122,11 @@ def main(argv: list[str] | None = None, progress_stream: TextIO | None = None) -
     args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     with Engine(args.workers, serial=serial) as engine:
-        for p in chosen:
+        for i, p in enumerate(chosen):
+            if not any(q.engine for q in chosen[i:]):
+                # nothing left runs on the workers: the in-process protocols (live's real-time
+                # replays) get the machine without them
+                engine.close()
             size = sized(p, args.quick, args.images_per_kind)
             ctx = Context(p.name, args.seed, args.quick, args.out, engine, stream)
             print(f"{p.name}: {size.frames} frames ...", file=stream, flush=True)

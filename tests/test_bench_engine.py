@@ -4,7 +4,9 @@ codes, the same distances."""
 
 from __future__ import annotations
 
+import dataclasses
 import io
+import json
 from typing import Any
 
 import pytest
@@ -55,3 +57,38 @@ def test_engine_results_equal_the_serial_scan():
 def test_engine_refuses_no_workers():
     with pytest.raises(ValueError, match="at least 1"):
         Engine(workers=0)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Size:
+    frames: int = 2
+
+
+def test_the_engine_is_closed_before_protocols_that_need_it_no_more(tmp_path, monkeypatch):
+    """Once no later protocol runs on the workers, the cluster is stopped, so the in-process
+    protocols after it (live's real-time replays) have the machine to themselves; the run's
+    record still names the engine it used."""
+    import math
+
+    from fzascan.bench import run as bench_run
+    from fzascan.bench.registry import Protocol
+
+    seen: dict[str, Any] = {}
+
+    def on_engine(ctx, size):
+        seen["roots"] = ctx.map(math.sqrt, [1.0, 4.0, 9.0])
+        return {"ok": True}
+
+    def in_process(ctx, size):
+        seen["cluster_up"] = ctx.engine._client is not None
+        return {"ok": True}
+
+    registry = {
+        "a": Protocol("a", "on the engine", on_engine, lambda r: ["## a"], _Size(), _Size()),
+        "b": Protocol("b", "in this process", in_process, lambda r: ["## b"], _Size(), _Size(), engine=False),
+    }
+    monkeypatch.setattr(bench_run, "protocols", lambda: registry)
+    assert bench_run.main(["--quick", "--workers", "1", "--out", str(tmp_path)], io.StringIO()) == 0
+    assert seen == {"roots": [1.0, 2.0, 3.0], "cluster_up": False}
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert "1 single-threaded" in results["engine"]
