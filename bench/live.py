@@ -60,6 +60,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import concurrent.futures
 import contextlib
 import dataclasses
 import hashlib
@@ -254,11 +255,19 @@ def make_recording(spec: RecordingSpec, seed: int, cache_dir: Path) -> tuple[Pat
     render_s = time.perf_counter() - t0
     first = next(iter(renders.values()))
     blank = (np.full_like(first[0], float(np.mean(first[0]))), first[1])
-    entries = []
-    for f in frames:
+
+    def write(f: dict[str, Any]) -> str:
+        # each frame's noise from its own generator (seed, index): the same bits in any order,
+        # and numpy fills the arrays without the GIL, so frames are made on every core
         adu, sigma = blank if f["code"] is None else renders[(f["code"], f["z_mm"])]
         name = f"{f['index']:06d}{spec.file_suffix}"
         write_frame(partial / name, noisy_frame(adu, sigma, np.random.default_rng([seed, f["index"]])))
+        return name
+
+    with concurrent.futures.ThreadPoolExecutor(max(1, len(os.sched_getaffinity(0)))) as pool:
+        names = list(pool.map(write, frames))
+    entries = []
+    for f, name in zip(frames, names, strict=True):
         code = f["code"]
         truth = {
             "frame_index": f["index"],
