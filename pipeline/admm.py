@@ -119,17 +119,16 @@ class TVDeconvolution:
     """The problem ``1/2 ||D (A x - b)||^2 + tau ||D x||_1`` on the half spectrum.
 
     ``spectrum`` is ``rfft2(b)``; ``transfer`` the real half-spectrum ``G`` of ``A``.
-    ``transfer_key``: what identifies ``transfer`` (camera, distance, shape, dtype), so that
-    the solver's Fourier-side kernels, which depend on it and the penalties alone, are
-    built once for the frames of one distance (:func:`fourier_kernels`); ``None``: built
-    for this problem only.
+    ``kernels``: the solver's Fourier-side kernels of ``transfer``, where the caller has them
+    (:func:`cached_operators`); the solver builds them when they are missing or were built
+    for other penalties.
     """
 
     spectrum: ComplexArray
     transfer: FloatArray
     shape: tuple[int, int]
     tau: float
-    transfer_key: Hashable | None = None
+    kernels: FourierKernels | None = None
 
     def objective(self, x: FloatArray) -> float:
         dy, dx = difference_symbols(self.shape, self.spectrum.dtype)
@@ -184,21 +183,24 @@ def normalise_spectrum(spectrum: ComplexArray, shape: tuple[int, int]) -> tuple[
 @dataclasses.dataclass(frozen=True)
 class FourierKernels:
     """The x-step's diagonal operators on the half spectrum for one transfer function and
-    one pair of penalties (never written): ``k_tv = mu / denom`` (the prior's part, 0 at DC),
-    ``k_s`` the fidelity's part over ``root_w``, ``g_w = G root_w``, and ``root_w =
+    the penalties ``eta``, ``mu`` (never written): ``k_tv = mu / denom`` (the prior's part, 0
+    at DC), ``k_s`` the fidelity's part over ``root_w``, ``g_w = G root_w``, and ``root_w =
     sqrt(w |D|^2)``, the weighting the Fourier-side quantities are kept in (see ``_solve``)."""
 
     k_tv: FloatArray
     k_s: FloatArray
     g_w: FloatArray
     root_w: FloatArray
+    eta: float
+    mu: float
 
     @property
     def nbytes(self) -> int:
         return sum(a.nbytes for a in (self.k_tv, self.k_s, self.g_w, self.root_w))
 
 
-def _build_kernels(g: FloatArray, shape: tuple[int, int], eta: float, mu: float) -> FourierKernels:
+def fourier_kernels(g: FloatArray, shape: tuple[int, int], eta: float, mu: float) -> FourierKernels:
+    """The :class:`FourierKernels` of transfer function ``g`` for penalties ``eta``, ``mu``."""
     rdtype = g.dtype
     eta_, mu_ = rdtype.type(eta), rdtype.type(mu)
     lap = laplacian_symbol(shape, rdtype)
@@ -216,36 +218,42 @@ def _build_kernels(g: FloatArray, shape: tuple[int, int], eta: float, mu: float)
     g_w = (g * root_w).astype(rdtype)
     # shared between scans once cached, and only ever read; not flagged read-only, which
     # would make numba compile the kernels a second time for read-only arrays
-    return FourierKernels(k_tv, k_s, g_w, root_w)
+    return FourierKernels(k_tv, k_s, g_w, root_w, float(eta), float(mu))
 
 
-#: Bytes of Fourier kernels kept for reuse: a few distances of a 512 x 512 frame (2 MiB
-#: each), or the one distance of a tracked full-resolution frame; the least recently used
-#: go first, and a set larger than the whole budget is not kept.
+#: Bytes of transfer functions and their Fourier kernels kept for reuse: a few distances of a
+#: 512 x 512 frame (2.5 MiB each), or the one distance of a tracked full-resolution frame;
+#: the least recently used go first, and a set larger than the whole budget is not kept.
 KERNEL_CACHE_BYTES = 48 << 20
 
-_kernel_cache: OrderedDict[Hashable, FourierKernels] = OrderedDict()
+_kernel_cache: OrderedDict[Hashable, tuple[FloatArray, FourierKernels]] = OrderedDict()
 _kernel_lock = threading.Lock()
 
 
-def fourier_kernels(problem: TVDeconvolution, eta: float, mu: float) -> FourierKernels:
-    """The x-step's kernels of ``problem`` for penalties ``eta`` and ``mu``: from the cache
-    when the problem names its transfer function (``transfer_key``), which every frame a
-    live stream re-reads at one distance does; their setup costs about as much as an
-    iteration."""
-    if problem.transfer_key is None:
-        return _build_kernels(problem.transfer, problem.shape, eta, mu)
-    key = (problem.transfer_key, float(eta), float(mu))
+def cached_operators(
+    camera: CameraModel,
+    distance_mm: float,
+    shape: tuple[int, int],
+    dtype: npt.DTypeLike,
+    eta: float,
+    mu: float,
+) -> tuple[FloatArray, FourierKernels]:
+    """The transfer function at ``distance_mm`` and its :class:`FourierKernels`, from the
+    cache when they were built before, which every frame a live stream re-reads at one
+    distance was; building them costs about as much as an iteration. Never written."""
+    rdtype = np.dtype(dtype)
+    key = (camera, float(distance_mm), shape, rdtype.str, float(eta), float(mu))
     with _kernel_lock:
         found = _kernel_cache.get(key)
         if found is not None:
             _kernel_cache.move_to_end(key)
             return found
-    built = _build_kernels(problem.transfer, problem.shape, eta, mu)
-    if built.nbytes <= KERNEL_CACHE_BYTES:
+    g = fringe_transfer_function(camera, distance_mm, shape, rdtype)
+    built = (g, fourier_kernels(g, shape, eta, mu))
+    if g.nbytes + built[1].nbytes <= KERNEL_CACHE_BYTES:
         with _kernel_lock:
             _kernel_cache[key] = built
-            while sum(k.nbytes for k in _kernel_cache.values()) > KERNEL_CACHE_BYTES:
+            while sum(t.nbytes + k.nbytes for t, k in _kernel_cache.values()) > KERNEL_CACHE_BYTES:
                 _kernel_cache.popitem(last=False)
     return built
 
@@ -301,7 +309,9 @@ def _solve(
     one = rdtype.type(1)
     eta, mu, beta = rdtype.type(params.eta), rdtype.type(params.mu), rdtype.type(params.beta)
     thresh = rdtype.type(params.tau / params.mu)
-    kern = fourier_kernels(problem, params.eta, params.mu)
+    kern = problem.kernels
+    if kern is None or (kern.eta, kern.mu) != (float(params.eta), float(params.mu)):
+        kern = fourier_kernels(problem.transfer, shape, params.eta, params.mu)
     c_b, c_u = one / (one + eta), eta / (one + eta)
 
     def flat(a: Any) -> Any:
@@ -438,12 +448,6 @@ def reconstruct(
     shape = (int(frame.shape[0]), int(frame.shape[1]))
     spec, _ = normalise_measurement(frame, dtype) if spectrum is None else spectrum
     # the DC bin of G is zero; it would not matter here either: D removes DC from the fidelity
-    rdtype = np.dtype(dtype)
-    problem = TVDeconvolution(
-        spec,
-        fringe_transfer_function(camera, distance_mm, shape, rdtype),
-        shape,
-        params.tau,
-        transfer_key=(camera, float(distance_mm), shape, rdtype.str),
-    )
+    g, kern = cached_operators(camera, distance_mm, shape, dtype, params.eta, params.mu)
+    problem = TVDeconvolution(spec, g, shape, params.tau, kernels=kern)
     return solve_tv_admm(problem, params, x0=x0, state=state, resume=resume)

@@ -163,7 +163,7 @@ def test_cached_kernels_give_the_same_bits_and_stay_in_budget():
     assert len(admm_module._kernel_cache) == 2
     for z in np.linspace(150.0, 350.0, 40):
         reconstruct(frame, cam, float(z), ADMMParams(iterations=0))
-    held = sum(k.nbytes for k in admm_module._kernel_cache.values())
+    held = sum(g.nbytes + k.nbytes for g, k in admm_module._kernel_cache.values())
     assert 0 < held <= KERNEL_CACHE_BYTES
     clear_kernel_cache()
 
