@@ -92,7 +92,7 @@ def lower_thread_priority(by: int) -> bool:
     """Make the calling thread ``by`` steps nicer (Linux: a thread is its own scheduling
     entity; elsewhere this would change the whole process, so it is not done there); whether
     it was done."""
-    if not hasattr(os, "setpriority") or not os.path.isdir(f"/proc/self/task/{threading.get_native_id()}"):
+    if not sys.platform.startswith("linux"):
         return False
     tid = threading.get_native_id()
     try:
@@ -315,7 +315,7 @@ class Worker:
         try:
             with self._lock:
                 options = self.options
-            camera = self.camera.binned(self._binning_factor(self.camera.shape, options))
+            camera = self.camera.binned(self._binning_factor(self.camera, self.camera.shape, options))
             z = float(np.sqrt(np.prod(options.z_range_mm)))
             scene = qr_scene(
                 "FZASCAN WARM-UP",
@@ -456,14 +456,15 @@ class Worker:
         factor the scan would choose; the camera at the binned pixels' pitch, the factor,
         and the options the scan then takes (its binning done)."""
         sensor = self.camera.binned(sensor_binning)
-        factor = self._binning_factor((int(raw.shape[0]), int(raw.shape[1])), options, sensor_binning)
+        factor = self._binning_factor(sensor, (int(raw.shape[0]), int(raw.shape[1])), options)
         return bin_frame(raw, factor), sensor.binned(factor), factor, dataclasses.replace(options, binning=1)
 
-    def _binning_factor(self, shape: tuple[int, int], options: ScanOptions, sensor_binning: int = 1) -> int:
-        """The factor a frame of ``shape`` (pixels of ``sensor_binning`` sensor pixels a side)
-        is binned by before it is scanned: the scan's choice (``auto``) or the configured one."""
+    @staticmethod
+    def _binning_factor(sensor: CameraModel, shape: tuple[int, int], options: ScanOptions) -> int:
+        """The factor a frame of ``shape`` from ``sensor`` (the camera at the frame's pixel
+        pitch) is binned by before it is scanned: the scan's choice (``auto``) or the
+        configured one."""
         rows, cols = shape
-        sensor = self.camera.binned(sensor_binning)
         factor = (
             auto_binning(sensor, (rows, cols), options.z_range_mm[1])
             if options.binning == "auto"
@@ -600,10 +601,10 @@ class Worker:
 
     def _adopt_track(self, live: LiveScan) -> None:
         with self._lock:
-            self._track = next_track(self._track, live)
-            tracked = live.result.path == "tracked" and self._track is not None
-            if tracked and self._track is not None:
-                self._tracked_on = self._track.distance_sequence
+            track = self._track = next_track(self._track, live)
+            tracked = live.result.path == "tracked" and track is not None
+            if track is not None and tracked:
+                self._tracked_on = track.distance_sequence
         if tracked:
             with self._refine_cond:  # the still scene's refinement is due now
                 self._refine_cond.notify_all()
