@@ -439,16 +439,15 @@ def scan_live(
     x0, state = (None, None) if warm is None else warm
     admm = prep.admm_params(options)
     early = live.early_iterations
-    if 0 < early < admm.iterations:
-        part = reconstruct(
-            prep.data,
-            prep.camera,
-            z,
-            dataclasses.replace(admm, iterations=early),
-            x0=x0,
-            state=state,
-            spectrum=spectrum,
+
+    def solve(iterations: int, x0: Any, state: Any, resume: bool = False) -> ADMMResult:
+        params = dataclasses.replace(admm, iterations=iterations)
+        return reconstruct(
+            prep.data, prep.camera, z, params, x0=x0, state=state, spectrum=spectrum, resume=resume
         )
+
+    if 0 < early < admm.iterations:
+        part = solve(early, x0, state)
         prep.timer.lap("admm")
         if part.status != "max_iterations":  # converged already, or stopped on a non-finite value
             solved = part
@@ -461,22 +460,9 @@ def scan_live(
                 return _measured(
                     prep, options, sequence, focus, "early", codes, quality, recon, bp, still, part
                 )
-            rest = dataclasses.replace(admm, iterations=admm.iterations - early)
-            solved = continued(
-                part,
-                reconstruct(
-                    prep.data,
-                    prep.camera,
-                    z,
-                    rest,
-                    x0=part.x,
-                    state=part.state,
-                    spectrum=spectrum,
-                    resume=True,
-                ),
-            )
+            solved = continued(part, solve(admm.iterations - early, part.x, part.state, resume=True))
     else:
-        solved = reconstruct(prep.data, prep.camera, z, admm, x0=x0, state=state, spectrum=spectrum)
+        solved = solve(admm.iterations, x0, state)
     prep.timer.lap("admm")
     recon = np.rot90(solved.x, 2)
     codes = decode(to_gray8(recon), options.decoders)
