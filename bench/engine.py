@@ -20,6 +20,8 @@ in real time measure in this process instead (``Protocol.engine`` False).
 
 from __future__ import annotations
 
+import dataclasses
+import threading
 import time
 from collections.abc import Callable, Sequence
 from typing import Any, TextIO, TypeVar
@@ -31,7 +33,7 @@ R = TypeVar("R")
 class Progress:
     """A tqdm bar on a terminal; piped (not a TTY), a plain line at every tenth of the work."""
 
-    def __init__(self, name: str, total: int, unit: str, stream: TextIO) -> None:
+    def __init__(self, name: str, total: int, unit: str, stream: TextIO, position: int | None = None) -> None:
         self.name, self.total, self.unit, self.stream = name, total, unit, stream
         self.done = 0
         self._next_tenth = 1
@@ -40,7 +42,16 @@ class Progress:
         if total and stream.isatty():
             from tqdm import tqdm
 
-            self._bar = tqdm(total=total, desc=name, unit=unit, file=stream, dynamic_ncols=True, leave=False)
+            # ``position``: the bar's line, where several protocols' bars are shown at once
+            self._bar = tqdm(
+                total=total,
+                desc=name,
+                unit=unit,
+                file=stream,
+                dynamic_ncols=True,
+                leave=False,
+                position=position,
+            )
 
     def update(self, n: int = 1) -> None:
         self.done += n
@@ -58,6 +69,19 @@ class Progress:
         if self._bar is not None:
             self._bar.close()
             self._bar = None
+
+
+class EngineCancelled(RuntimeError):
+    """A ``map`` stopped by :meth:`Engine.cancel` (another protocol of the run failed)."""
+
+
+@dataclasses.dataclass
+class Usage:
+    """The tasks one caller of :meth:`Engine.map` ran and their CPU seconds (each task's own
+    thread's), kept apart from other callers' when protocols share the engine at once."""
+
+    tasks: int = 0
+    cpu_s: float = 0.0
 
 
 def _warm_up() -> None:
@@ -105,6 +129,8 @@ class Engine:
         self.workers, self.serial = workers, serial
         self._client: Any = None
         self._cluster: Any = None
+        self._lock = threading.Lock()  # callers in several threads: one cluster, one tally
+        self._cancelled = threading.Event()
         self.start_s = 0.0  # cluster start and warm-up, not counted in any protocol's time
         self.tasks = 0  # tasks run so far, and their CPU seconds (each its own thread's)
         self.task_cpu_s = 0.0
@@ -123,50 +149,86 @@ class Engine:
         n = len(self._client.nthreads()) if self._client is not None else self._ran_workers or self.workers
         return f"Dask LocalCluster, {n or 'one per core'} single-threaded worker processes"
 
+    def start(self) -> None:
+        """Start the cluster and warm its workers now (``map`` does it on first use); nothing
+        with ``serial``."""
+        if not self.serial:
+            self._ensure_client()
+
     def _ensure_client(self) -> Any:
-        if self._client is None:
-            from fzascan.service.batch import make_client
+        with self._lock:
+            if self._client is None:
+                from fzascan.service.batch import make_client
 
-            t0 = time.perf_counter()
-            self._client, self._cluster = make_client(self.workers, None)
-            self._client.run(_warm_up)
-            self.start_s = time.perf_counter() - t0
-        return self._client
+                t0 = time.perf_counter()
+                self._client, self._cluster = make_client(self.workers, None)
+                self._client.run(_warm_up)
+                self.start_s += time.perf_counter() - t0
+            return self._client
 
-    def map(self, fn: Callable[[T], R], items: Sequence[T], progress: Progress | None = None) -> list[R]:
+    def map(
+        self,
+        fn: Callable[[T], R],
+        items: Sequence[T],
+        progress: Progress | None = None,
+        priority: int = 0,
+        usage: Usage | None = None,
+    ) -> list[R]:
+        """``[fn(item) for item in items]``, in input order. On the cluster, ``priority``
+        orders the queued tasks of callers that share it (higher first); ``usage``, if given,
+        also counts this call's tasks and their CPU."""
         try:
             if self.serial:
                 out = []
                 for item in items:
                     c0 = time.thread_time()
                     out.append(fn(item))
-                    self._count(time.thread_time() - c0)
+                    self._count(time.thread_time() - c0, usage)
                     if progress is not None:
                         progress.update()
                 return out
-            return self._map_dask(fn, items, progress)
+            return self._map_dask(fn, items, progress, priority, usage)
         finally:
             if progress is not None:
                 progress.close()
 
-    def _map_dask(self, fn: Callable[[T], R], items: Sequence[T], progress: Progress | None) -> list[R]:
+    def _map_dask(
+        self,
+        fn: Callable[[T], R],
+        items: Sequence[T],
+        progress: Progress | None,
+        priority: int,
+        usage: Usage | None,
+    ) -> list[R]:
         from fzascan.service.batch import completed_in_window
 
         client = self._ensure_client()
         results: dict[int, R] = {}
-        for pos, fut in completed_in_window(client, _task, items, fn):
+        for pos, fut in completed_in_window(client, _task, items, fn, priority=priority):
+            if self._cancelled.is_set():
+                fut.release()
+                raise EngineCancelled("another caller of the engine failed")
             try:
                 results[pos], cpu_s = fut.result()  # a protocol's bug fails the run, as in serial
             finally:
                 fut.release()
-            self._count(cpu_s)
+            self._count(cpu_s, usage)
             if progress is not None:
                 progress.update()
         return [results[i] for i in range(len(items))]
 
-    def _count(self, cpu_s: float) -> None:
-        self.tasks += 1
-        self.task_cpu_s += cpu_s
+    def _count(self, cpu_s: float, usage: Usage | None) -> None:
+        with self._lock:
+            self.tasks += 1
+            self.task_cpu_s += cpu_s
+        if usage is not None:  # a caller's own: only its thread updates it
+            usage.tasks += 1
+            usage.cpu_s += cpu_s
+
+    def cancel(self) -> None:
+        """Make every ``map`` on the cluster, now or later, raise :class:`EngineCancelled`
+        at its next result (its tasks in flight finish on the workers)."""
+        self._cancelled.set()
 
     def close(self) -> None:
         """Stop the cluster (a later ``map`` starts a new one)."""

@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Any, TextIO, TypeVar
 from typing import Protocol as _Typing
 
 if TYPE_CHECKING:
-    from fzascan.bench.engine import Engine, Progress
+    from fzascan.bench.engine import Engine, Progress, Usage
 
 #: Modules whose ``PROTOCOLS`` tuples make the registry, in the order a run takes them.
 MODULES: tuple[str, ...] = (
@@ -47,7 +47,11 @@ class Size(_Typing):
 @dataclasses.dataclass(frozen=True)
 class Context:
     """What a protocol's ``run`` gets besides its size: the seed, where to write, and the
-    engine its frames go through (``map``) with a progress display."""
+    engine its frames go through (``map``) with a progress display.
+
+    Protocols on the engine may share it at once (``fzascan bench`` runs them as one
+    pipeline): ``priority`` orders their queued tasks (higher first), ``usage`` counts this
+    protocol's own, and ``position`` is its progress bar's line on a terminal."""
 
     name: str
     seed: int
@@ -55,18 +59,21 @@ class Context:
     out: Path
     engine: Engine
     progress_stream: TextIO
+    priority: int = 0
+    usage: Usage | None = None
+    position: int | None = None
 
     def map(self, fn: Callable[[T], R], items: Sequence[T], unit: str = "frame") -> list[R]:
         """``[fn(item) for item in items]`` on the engine (the batch engine's Dask workers, or
         this process with ``--serial``), in input order, with progress. ``fn`` must be a
         module-level function and the items picklable: they travel to worker processes."""
-        return self.engine.map(fn, items, self.progress(len(items), unit))
+        return self.engine.map(fn, items, self.progress(len(items), unit), self.priority, self.usage)
 
     def progress(self, total: int, unit: str = "step") -> Progress:
         """A progress display for work this process does itself (``update()`` once a unit)."""
         from fzascan.bench.engine import Progress
 
-        return Progress(self.name, total, unit, self.progress_stream)
+        return Progress(self.name, total, unit, self.progress_stream, self.position)
 
 
 @dataclasses.dataclass(frozen=True)

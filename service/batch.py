@@ -217,12 +217,13 @@ def make_client(workers: int | None, scheduler: str | None) -> tuple[Any, Any]:
 
 
 def completed_in_window(
-    client: Any, fn: Callable[..., Any], items: Sequence[Any], *args: Any
+    client: Any, fn: Callable[..., Any], items: Sequence[Any], *args: Any, priority: int = 0
 ) -> Iterator[tuple[int, Any]]:
     """Submit ``fn(item, *args)`` for every item on ``client``, with at most
     :data:`IN_FLIGHT_PER_WORKER` tasks per worker thread in flight, and yield ``(index,
     future)`` as each completes (the next item is submitted before it is yielded); the caller
-    reads and releases the future."""
+    reads and releases the future. ``priority`` is Dask's: where several callers share the
+    cluster, the scheduler hands out the higher one's queued tasks first."""
     from distributed import as_completed
 
     nthreads = client.nthreads()  # worker -> threads; an operator's workers may have several
@@ -234,7 +235,7 @@ def completed_in_window(
     def submit_next() -> None:
         item = next(queue, None)
         if item is not None:
-            fut = client.submit(fn, item[1], *args, pure=False)
+            fut = client.submit(fn, item[1], *args, pure=False, priority=priority)
             position[fut] = item[0]
             ac.add(fut)
 

@@ -92,3 +92,76 @@ def test_the_engine_is_closed_before_protocols_that_need_it_no_more(tmp_path, mo
     assert seen == {"roots": [1.0, 2.0, 3.0], "cluster_up": False}
     results = json.loads((tmp_path / "results.json").read_text())
     assert "1 single-threaded" in results["engine"]
+
+
+def _nap(seconds: float) -> float:
+    """A task that sleeps, then says when it ended (epoch seconds)."""
+    import time
+
+    time.sleep(seconds)
+    return time.time()
+
+
+def test_engine_protocols_run_as_one_pipeline_in_priority_order(tmp_path, monkeypatch):
+    """Every engine protocol starts at once, the earlier one's queued tasks first: with one
+    worker, the later protocol's frames wait behind the earlier one's (but for what the worker
+    took before the earlier one's arrived), each protocol's own tasks are counted apart, the
+    walls add up to the pipeline's span, and the record keeps the registry's order."""
+    from fzascan.bench import run as bench_run
+    from fzascan.bench.registry import Protocol
+
+    ends: dict[str, list[float]] = {}
+
+    def slow(ctx, size):
+        ends["slow"] = ctx.map(_nap, [0.4] * 4)
+        return {"ok": True}
+
+    def quick(ctx, size):
+        ends["quick"] = ctx.map(_nap, [0.01] * 6)
+        return {"ok": True}
+
+    registry = {
+        "slow": Protocol("slow", "first", slow, lambda r: ["## slow"], _Size(4), _Size(4)),
+        "quick": Protocol("quick", "second", quick, lambda r: ["## quick"], _Size(6), _Size(6)),
+    }
+    monkeypatch.setattr(bench_run, "protocols", lambda: registry)
+    assert bench_run.main(["--quick", "--workers", "1", "--out", str(tmp_path)], io.StringIO()) == 0
+    # the worker holds at most two tasks at once: at most two of the second protocol's ran
+    # before the first protocol's were queued, and the rest waited for all of the first's
+    assert sum(t < max(ends["slow"]) for t in ends["quick"]) <= 2
+    assert max(ends["quick"]) > max(ends["slow"])
+    results = json.loads((tmp_path / "results.json").read_text())
+    runs = results["protocols"]
+    assert list(runs) == ["slow", "quick"]
+    assert [runs[n]["tasks"] for n in runs] == [4, 6] and all(runs[n]["pipelined"] for n in runs)
+    assert runs["slow"]["task_cpu_s"] < 0.2  # sleeping costs no CPU: each counted its own
+    span = max(r["finished_s"] for r in runs.values())
+    assert sum(r["wall_s"] for r in runs.values()) == pytest.approx(span)
+    assert "ran first, as one pipeline" in (tmp_path / "report.md").read_text()
+
+
+def test_a_failing_engine_protocol_stops_the_pipeline(tmp_path, monkeypatch):
+    """A protocol's bug ends the run with its own error, without waiting for the others'
+    frames: they stop at their next result."""
+    import time
+
+    from fzascan.bench import run as bench_run
+    from fzascan.bench.registry import Protocol
+
+    def long(ctx, size):
+        ctx.map(_nap, [0.5] * 40)  # 20 s on one worker
+        return {"ok": True}
+
+    def broken(ctx, size):
+        raise ValueError("a protocol's bug")
+
+    registry = {
+        "long": Protocol("long", "first", long, lambda r: ["## long"], _Size(40), _Size(40)),
+        "broken": Protocol("broken", "second", broken, lambda r: ["## broken"], _Size(1), _Size(1)),
+    }
+    monkeypatch.setattr(bench_run, "protocols", lambda: registry)
+    t0 = time.perf_counter()
+    with pytest.raises(ValueError, match="a protocol's bug"):
+        bench_run.main(["--quick", "--workers", "1", "--out", str(tmp_path)], io.StringIO())
+    assert time.perf_counter() - t0 < 15
+    assert not (tmp_path / "results.json").exists()  # nothing ended: nothing was recorded
