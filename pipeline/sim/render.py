@@ -430,14 +430,19 @@ def shadow_convolution(
     terms = shadow_terms(a2, ocfg)
 
     if ocfg.aperture_radius_mm is None and ocfg.band_nm is None:
-        # separable: per term, Re(C_y sub C_x^T) with Toeplitz chirp matrices
+        # separable: per term, Re(C_y sub C_x^T) with Toeplitz chirp matrices, in real
+        # arithmetic: Re(C_y sub) Re(C_x)^T - Im(C_y sub) Im(C_x)^T, as two real products
+        # (half the flops of the complex ones, and no imaginary part computed to be dropped)
         oy = (np.arange(rows)[:, None] - (np.arange(r0, r1) - margin)[None, :]) * p
         ox = (np.arange(cols)[:, None] - (np.arange(c0, c1) - margin)[None, :]) * p
         frame = np.full((rows, cols), 0.5 * float(sub.sum()))
         for weight, a2k in terms:
             cy = chirp_vector(oy, a2k, width)
             cx = chirp_vector(ox, a2k, width)
-            frame += weight * np.real(cy @ sub @ cx.T)
+            left = np.concatenate([cy.real, cy.imag]) @ sub  # [Re; Im] of C_y sub
+            left[rows:] *= -1.0
+            right = np.concatenate([cx.real, cx.imag], axis=1).T
+            frame += weight * (np.concatenate([left[:rows], left[rows:]], axis=1) @ right)
         return frame
 
     # general: the kernel on the grid of all offsets, then an FFT convolution
