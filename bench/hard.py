@@ -152,15 +152,20 @@ def frames_mismatched(n: int, seed: int) -> Iterator[FrameSpec]:
         yield _frame("mismatched-mask", scene, PRESETS["paper-sim"], [(payload, z)])
 
 
-def _low_light_scenes(n: int, seed: int) -> Iterator[tuple[Scene, str, float]]:
+def _low_light_scenes(n: int, seed: int, photons: float = 5e4) -> Iterator[tuple[Scene, str, float]]:
+    """bench.realistic's optics with shot noise at ``photons`` full scale (5e4: its low-light
+    condition); the codes and their distances do not depend on ``photons``."""
+    effects = [
+        {**e, "photons": photons} if e["name"] == "shot_noise" else e for e in realistic.effects("shot-5e4")
+    ]
     rng = np.random.default_rng([seed, 2])
     for i in range(n):
-        yield _one_code("B", i, rng, realistic.effects("shot-5e4"), seed * 1000 + 200 + i)
+        yield _one_code("B", i, rng, effects, seed * 1000 + 200 + i)
 
 
-def frames_low_light(n: int, seed: int) -> Iterator[FrameSpec]:
+def frames_low_light(n: int, seed: int, photons: float = 5e4) -> Iterator[FrameSpec]:
     aware = realistic.cameras()["aware"]
-    for scene, payload, z in _low_light_scenes(n, seed):
+    for scene, payload, z in _low_light_scenes(n, seed, photons):
         yield _frame("low-light", scene, aware, [(payload, z)])
 
 

@@ -446,25 +446,51 @@ def shadow_convolution(
         return frame
 
     # general: the kernel on the grid of all offsets, then an FFT convolution
-    ky = (np.arange(-(r1 - 1 - margin), rows - (r0 - margin))) * p
-    kx = (np.arange(-(c1 - 1 - margin), cols - (c0 - margin))) * p
-    kernel = np.full((ky.size, kx.size), 0.5)
+    blur = 0 if ocfg.band_nm is None else band_blur_px(camera, distance_mm, ocfg)
+    ky = (np.arange(-(r1 - 1 - margin) - blur, rows + blur - (r0 - margin))) * p
+    kx = (np.arange(-(c1 - 1 - margin) - blur, cols + blur - (c0 - margin))) * p
+    # 1/2 + sum_k w_k Re(cy_k cx_k^T): one real product of rank twice the terms' count
+    rows_of, cols_of = [], []
     for weight, a2k in terms:
         cy, cx = chirp_vector(ky, a2k, width), chirp_vector(kx, a2k, width)
-        kernel += weight * (np.multiply.outer(cy.real, cx.real) - np.multiply.outer(cy.imag, cx.imag))
+        rows_of += [weight * cy.real, -weight * cy.imag]
+        cols_of += [cx.real, cx.imag]
+    kernel = np.stack(rows_of, axis=1) @ np.stack(cols_of)
+    kernel += 0.5
     if ocfg.aperture_radius_mm is not None:
         radius = ocfg.aperture_radius_mm * camera.magnification(distance_mm)
         kernel *= (ky[:, None] ** 2 + kx[None, :] ** 2) <= radius * radius
-    if ocfg.band_nm is not None:
-        d = camera.mask_distance_mm
-        pad = (
-            scipy.fft.next_fast_len(2 * ky.size, real=True),
-            scipy.fft.next_fast_len(2 * kx.size, real=True),
-        )
-        spec = scipy.fft.rfft2(kernel, s=pad, workers=-1)
-        spec *= _band_filter(pad, p, d * camera.magnification(distance_mm), ocfg)
-        kernel = scipy.fft.irfft2(spec, s=pad, workers=-1)[: ky.size, : kx.size]
-    return scipy.signal.fftconvolve(sub, kernel, mode="valid")
+    shadow = scipy.signal.fftconvolve(sub, kernel, mode="valid")
+    if ocfg.band_nm is None:
+        return shadow
+    # the band's diffraction blurs the shadow on the sensor: the shadow is cast on the sensor
+    # grown by the blur's reach on every side, blurred there, and the sensor cut out. (Blurring
+    # the kernel on its own grid instead cuts its fringes off at the grid's edge, and the cut
+    # rang into a band of the frame's edges as wide as the blur, by up to the fringes' own
+    # amplitude.)
+    pad = (
+        scipy.fft.next_fast_len(shadow.shape[0], real=True),
+        scipy.fft.next_fast_len(shadow.shape[1], real=True),
+    )
+    spec = scipy.fft.rfft2(shadow, s=pad, workers=-1)
+    spec *= _band_filter(pad, p, camera.mask_distance_mm * camera.magnification(distance_mm), ocfg)
+    return scipy.fft.irfft2(spec, s=pad, workers=-1)[blur : blur + rows, blur : blur + cols]
+
+
+#: The margin :func:`shadow_convolution` gives the band's blur, in multiples of its reach at
+#: the grid's highest frequency: a frame's edges then match the same pixels of a larger
+#: sensor's frame (``tests/pipeline/test_sim_effects.py``).
+BAND_BLUR_MARGIN = 2.0
+
+
+def band_blur_px(camera: CameraModel, distance_mm: float, ocfg: OpticsConfig) -> int:
+    """How far (pixels) the band's diffraction spreads the shadow, with the margin
+    :data:`BAND_BLUR_MARGIN`: Fresnel diffraction over ``L`` moves frequency ``rho`` by
+    ``lambda L rho``, at most ``lambda_max L sqrt(2) / (2 p)`` on the pixel grid's diagonal."""
+    assert ocfg.band_nm is not None
+    length = camera.mask_distance_mm * camera.magnification(distance_mm)
+    reach = ocfg.band_nm[1] * 1e-6 * length * math.sqrt(2.0) / (2.0 * camera.pitch_mm)
+    return math.ceil(BAND_BLUR_MARGIN * reach / camera.pitch_mm)
 
 
 #: Farthest an object may reach beyond the sensor's edge, in sensor sizes: beyond it the
@@ -618,7 +644,9 @@ def render(scene: Scene, frame_index: int = 0) -> tuple[FloatArray, dict[str, An
 
 
 __all__ = [
+    "BAND_BLUR_MARGIN",
     "ObjectPose",
+    "band_blur_px",
     "chirp_vector",
     "in_view_fraction",
     "object_strips",

@@ -29,14 +29,16 @@ from tests.conftest import qr_frame
 AWARE = realistic.cameras()["aware"]
 SMALL = dataclasses.replace(AWARE, shape=(256, 256))
 LOW_LIGHT = tuple(realistic.effects("shot-5e4"))
-#: A bench.hard low-light frame (seed 1601) that the scan lost before the low-passed focus and
-#: the smooth rungs: a 157 mm code focused 28 % too near.
-LOST_BEFORE = 24
+#: A bench.hard low-light frame (seed 1601) that the scan loses without the low-passed focus
+#: and the smooth rung: a 160 mm code. (Frame 24, a 157 mm code, was this frame until the
+#: simulator's band-edge fix re-rendered the frames: of the first 40 frames, 38 read before it
+#: and after, the borderline ones 24 and 27 changing places.)
+LOST_BEFORE = 35
 
 
 @functools.lru_cache(maxsize=4)
-def low_light_frame(index: int) -> tuple[np.ndarray, str, float]:
-    spec = list(hard.frames_low_light(index + 1, 1601))[index]
+def low_light_frame(index: int, photons: float = 5e4) -> tuple[np.ndarray, str, float]:
+    spec = list(hard.frames_low_light(index + 1, 1601, photons))[index]
     ((payload, z),) = spec.codes
     frame, _ = render(spec.scene)
     frame.setflags(write=False)
@@ -60,7 +62,9 @@ def test_a_near_low_light_code_lost_before_now_decodes(monkeypatch):
 
 
 def test_the_low_passed_focus_finds_a_near_code_the_plain_one_misses():
-    frame, _, z = low_light_frame(26)  # a 173 mm code the plain search put at 274 mm
+    # at 2e4 photons (about -10 dB) a 160 mm code the plain search puts 64 % too far; over the
+    # first 40 such frames the plain search's mean error is 20 %, the low-passed one's 4.5 %
+    frame, _, z = low_light_frame(35, 2e4)
     prep = prepare(frame, AWARE, ScanOptions())
     assert prep.noise.snr_db < LOW_LIGHT_FOCUS_DB
     model_z = z / 1.02  # the model's d is 2 % short: its shadow matches the truth's there

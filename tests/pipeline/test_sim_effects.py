@@ -77,33 +77,17 @@ def test_broadband_lowers_fringe_contrast_but_not_the_light():
     assert np.std(band) < np.std(clean)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known defect: the band's blur is applied to the shadow kernel cut at its grid's edge, "
-    "and the cut rings into a band of the frame's edges (a quarter to a third of the frame's spread "
-    "here); blurring the shadow cast on the sensor and a margin instead is the fix, which re-renders "
-    "every broadband frame the benchmarks' figures were measured on",
-)
 @pytest.mark.parametrize(("distance_mm", "side_mm"), [(150, 60), (250, 60), (350, 100)])
 def test_broadband_frame_edges_are_what_a_larger_sensor_sees_there(distance_mm, side_mm):
     """A frame equals the centre of the frame of a sensor twice its size (same pitch, same
-    optical axis), at the edges too."""
+    optical axis), at the edges too: the band's blur is applied to the shadow cast on the
+    sensor and a margin, not to a kernel cut at its grid's edge (whose cut rang into the
+    frame's edges by a quarter to a third of the frame's spread here)."""
     effects = [{"name": "binary_mask"}, {"name": "broadband", "band_nm": [440, 700]}]
     big_camera = {**SMALL, "shape": [256, 256]}
     small, _ = render_clean(scene(effects, distance_mm=distance_mm, side_mm=side_mm))
     big, _ = render_clean(scene(effects, camera=big_camera, distance_mm=distance_mm, side_mm=side_mm))
     assert np.abs(small - big[64:192, 64:192]).max() < 0.01 * np.std(small)
-
-
-def test_a_broadband_frame_equals_a_larger_sensors_away_from_its_edges():
-    """What the defect above leaves alone: away from the edges, by more than the band's reach,
-    the frame already equals the larger sensor's."""
-    effects = [{"name": "binary_mask"}, {"name": "broadband", "band_nm": [440, 700]}]
-    big_camera = {**SMALL, "shape": [256, 256]}
-    small, _ = render_clean(scene(effects))
-    big, _ = render_clean(scene(effects, camera=big_camera))
-    inner = (slice(32, 96), slice(32, 96))
-    assert np.abs(small[inner] - big[64:192, 64:192][inner]).max() < 0.01 * np.std(small)
 
 
 def test_pixel_integration_averages_the_chirp_over_the_pixel():
