@@ -163,9 +163,10 @@ def _pipeline(
                         error = exc
                         engine.cancel()
                     continue
-                r = _record(p, size, False, finished - last, usage, cpu)
+                # two protocols ending together may be seen in either order
+                r = _record(p, size, False, max(0.0, finished - last), usage, cpu)
                 r.update(started_s=started - t0, finished_s=finished - t0, pipelined=True)
-                last = finished
+                last = max(last, finished)
                 results[p.name], results["protocols"][p.name] = section, r
                 _print_done(p.name, r, "its thread", stream)
                 save()
