@@ -129,11 +129,9 @@ class Engine:
         self.workers, self.serial = workers, serial
         self._client: Any = None
         self._cluster: Any = None
-        self._lock = threading.Lock()  # callers in several threads: one cluster, one tally
+        self._lock = threading.Lock()  # callers in several threads: one cluster
         self._cancelled = threading.Event()
         self.start_s = 0.0  # cluster start and warm-up, not counted in any protocol's time
-        self.tasks = 0  # tasks run so far, and their CPU seconds (each its own thread's)
-        self.task_cpu_s = 0.0
         self._ran_workers: int | None = None  # the cluster's size, kept after it is closed
 
     def __enter__(self) -> Engine:
@@ -217,10 +215,8 @@ class Engine:
                 progress.update()
         return [results[i] for i in range(len(items))]
 
-    def _count(self, cpu_s: float, usage: Usage | None) -> None:
-        with self._lock:
-            self.tasks += 1
-            self.task_cpu_s += cpu_s
+    @staticmethod
+    def _count(cpu_s: float, usage: Usage | None) -> None:
         if usage is not None:  # a caller's own: only its thread updates it
             usage.tasks += 1
             usage.cpu_s += cpu_s

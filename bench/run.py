@@ -20,7 +20,6 @@ import dataclasses
 import json
 import os
 import sys
-import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -219,12 +218,11 @@ def main(argv: list[str] | None = None, progress_stream: TextIO | None = None) -
             serial = True
     results: dict[str, Any] = {"machine": machine(), "seed": args.seed, "quick": args.quick, "protocols": {}}
     args.out.mkdir(parents=True, exist_ok=True)
-    lock = threading.Lock()
 
     def save() -> None:
-        # after every protocol, so that an interrupted run keeps what it measured
-        with lock:
-            (args.out / "results.json").write_text(json.dumps(results, indent=1, default=float))
+        # after every protocol (always from this thread), so that an interrupted run keeps
+        # what it measured
+        (args.out / "results.json").write_text(json.dumps(results, indent=1, default=float))
 
     on_engine = [p for p in chosen if p.engine and not serial]
     t0 = time.perf_counter()
