@@ -159,6 +159,25 @@ class DriverStats:
         }
 
 
+@dataclasses.dataclass(frozen=True)
+class ControlLimits:
+    """What a control accepts: its bounds (``None``: not known, or unbounded) and whether it
+    can be written now (a camera may expose a control read-only, or lock it while its own
+    automatic mode drives it). An exposure controller clamps what it asks to the bounds."""
+
+    minimum: float | None = None
+    maximum: float | None = None
+    writable: bool = True
+
+    def clamp(self, value: float) -> float:
+        """``value`` within the bounds."""
+        if self.minimum is not None:
+            value = max(value, self.minimum)
+        if self.maximum is not None:
+            value = min(value, self.maximum)
+        return value
+
+
 @runtime_checkable
 class Driver(Protocol):
     """The capture protocol. ``read`` returns within ``timeout_s`` or raises a
@@ -180,6 +199,7 @@ class Driver(Protocol):
     def supported_controls(self) -> frozenset[str]: ...
     def get_control(self, name: str) -> Any: ...
     def set_control(self, name: str, value: Any) -> None: ...
+    def control_limits(self, name: str) -> ControlLimits: ...
     def __enter__(self) -> Driver: ...
     def __exit__(
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
@@ -341,6 +361,12 @@ class BaseDriver:
         self._check_control(name)
         self._set_control(name, value)
 
+    def control_limits(self, name: str) -> ControlLimits:
+        """The bounds and writability of a supported control (:class:`UnsupportedControl`
+        for another)."""
+        self._check_control(name)
+        return self._control_limits(name)
+
     # the device part; the defaults suit sources without a device to open (replay, sim)
     def _open(self) -> None:
         pass
@@ -372,3 +398,6 @@ class BaseDriver:
 
     def _set_control(self, name: str, value: Any) -> None:
         raise UnsupportedControl(f"{self.camera_id}: {name!r} cannot be set")
+
+    def _control_limits(self, name: str) -> ControlLimits:
+        return ControlLimits()

@@ -7,7 +7,7 @@ An effect belongs to one stage of the simulation:
             fields of :class:`OpticsConfig`; the renderer builds the kernel from it.
 ``object``  changes the pinhole image before it is convolved: ``display_pixels``,
             ``motion_blur``.
-``frame``   acts on the sensor frame: ``vignetting``, ``ambient_light``,
+``frame``   acts on the sensor frame: ``vignetting``, ``ambient_light``, ``flicker``,
             ``exposure_drift``, ``shot_noise``, ``read_noise``, ``gaussian_noise``,
             ``saturation``, ``quantize``, ``black_level``.
 
@@ -286,6 +286,106 @@ def ambient_light(
     return frame + extra
 
 
+def _fractions(v: Any) -> bool:
+    return (
+        isinstance(v, Sequence)
+        and len(v) <= 8
+        and all(isinstance(x, (int, float)) and not isinstance(x, bool) and 0 <= x <= 1 for x in v)
+    )
+
+
+def _angles(v: Any) -> bool:
+    return (
+        isinstance(v, Sequence)
+        and len(v) <= 8
+        and all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v)
+    )
+
+
+def flicker_gain(
+    rows: int,
+    *,
+    mains_hz: float,
+    depth: float,
+    harmonics: Sequence[float],
+    harmonic_phases_deg: Sequence[float],
+    line_time_us: float,
+    exposure_us: float,
+    start_s: float,
+    phase_deg: float,
+) -> FloatArray:
+    """Each row's gain under a light ``1 + depth * sum_k h_k sin(2 pi k f t + phi_k)`` that
+    flickers at ``f = 2 mains_hz`` (``h_1 = 1``, ``phi_1 = phase_deg``, ``h_k`` for k >= 2 the
+    ``harmonics``): row ``y`` of a rolling shutter integrates the light over
+    ``[t_y, t_y + T]`` with ``t_y = start_s + y * line_time`` and ``T`` the exposure, which
+    scales harmonic k by ``sinc(k f T)`` and delays it by half the exposure. An exposure of a
+    whole number of flicker periods gives every row the same light."""
+    f = 2.0 * mains_hz
+    t = start_s + np.arange(rows) * (line_time_us * 1e-6) + 0.5 * exposure_us * 1e-6
+    gain = np.ones(rows)
+    amps = [1.0, *harmonics]
+    phases = [phase_deg, *harmonic_phases_deg, *([0.0] * len(harmonics))]
+    for k, (h, phi) in enumerate(zip(amps, phases, strict=False), start=1):
+        if h:
+            gain += (
+                depth
+                * h
+                * np.sinc(k * f * exposure_us * 1e-6)
+                * np.sin(2 * np.pi * k * f * t + math.radians(phi))
+            )
+    return gain
+
+
+@_effect(
+    "flicker",
+    "frame",
+    "a lamp on the mains seen through a rolling shutter: the light `1 + depth sum_k h_k "
+    "sin(2 pi k f t + phi_k)` at f = 2 `mains_hz` (h_1 = 1, phi_1 = `phase_deg`; `harmonics` "
+    "[h_2, h_3, ...] at `harmonic_phases_deg`), row y exposed from `line_time_us` y for "
+    "`exposure_us` (0: an instant; whole flicker periods average it out); frame i starts at "
+    "i / `frame_rate_hz`. The light lights the fringes and the ambient alike, so list it after "
+    "ambient_light and before the sensor's noise; the exposure reference rises to the brightest row",
+    depth=Param(float, check=lambda v: math.isfinite(v) and 0 <= v <= 1, rule="in [0, 1]"),
+    mains_hz=Param(
+        float, default=50.0, check=lambda v: math.isfinite(v) and 1 <= v <= 1000, rule="in [1, 1000] Hz"
+    ),
+    harmonics=Param(list, default=[], check=_fractions, rule="a list of at most 8 numbers in [0, 1]"),
+    harmonic_phases_deg=Param(list, default=[], check=_angles, rule="a list of at most 8 finite numbers"),
+    line_time_us=Param(float, default=10.0, check=_pos, rule="a positive number"),
+    exposure_us=Param(float, default=0.0, check=_nonneg, rule="a number >= 0"),
+    phase_deg=Param(float, default=0.0, check=math.isfinite, rule="a finite number"),
+    frame_rate_hz=Param(float, default=30.0, check=_pos, rule="a positive number"),
+)
+def flicker(
+    frame: FloatArray,
+    rng: np.random.Generator,
+    ctx: dict[str, Any],
+    depth: float,
+    mains_hz: float = 50.0,
+    harmonics: Sequence[float] = (),
+    harmonic_phases_deg: Sequence[float] = (),
+    line_time_us: float = 10.0,
+    exposure_us: float = 0.0,
+    phase_deg: float = 0.0,
+    frame_rate_hz: float = 30.0,
+) -> FloatArray:
+    gain = flicker_gain(
+        frame.shape[0],
+        mains_hz=mains_hz,
+        depth=depth,
+        harmonics=harmonics,
+        harmonic_phases_deg=harmonic_phases_deg,
+        line_time_us=line_time_us,
+        exposure_us=exposure_us,
+        start_s=int(ctx.get("frame_index", 0)) / frame_rate_hz,
+        phase_deg=phase_deg,
+    )
+    if ctx.get("units") == "signal":
+        # the exposure is set for the brightest band, as a metering camera sets it
+        ctx["full_scale"] = ctx["full_scale"] * float(np.max(gain))
+    return frame * gain[:, None]
+
+
 @_effect(
     "exposure_drift",
     "frame",
@@ -432,6 +532,12 @@ def validate_effect(effect: Any) -> None:
             raise ValueError(f"effect {name!r} parameter {pname!r} must be {param.rule}, got {value!r}")
 
 
+#: Effects of the sensor and its ADC: a change of the light (``flicker``) comes before them.
+SENSOR_EFFECTS = frozenset(
+    {"shot_noise", "read_noise", "gaussian_noise", "saturation", "quantize", "black_level"}
+)
+
+
 def validate_effects(effects: Sequence[Any]) -> None:
     """Each effect valid, each named at most once, ADU effects after ``quantize``."""
     seen: set[str] = set()
@@ -442,6 +548,22 @@ def validate_effects(effects: Sequence[Any]) -> None:
             raise ValueError(f"effect {name!r} is listed twice")
         if name == "black_level" and "quantize" not in seen:
             raise ValueError("effect 'black_level' is in ADU and must come after 'quantize'")
+        if name == "flicker":
+            after = sorted(seen & SENSOR_EFFECTS)
+            if after:
+                raise ValueError(
+                    f"effect 'flicker' modulates the light and must come before {', '.join(after)}"
+                )
+            amplitude = effect["depth"] * (1.0 + sum(effect.get("harmonics", [])))
+            if amplitude > 1.0:
+                raise ValueError(
+                    f"effect 'flicker' parameters 'depth' and 'harmonics' make the light negative "
+                    f"(depth x (1 + sum of harmonics) = {amplitude:.3g} > 1)"
+                )
+            if len(effect.get("harmonic_phases_deg", [])) > len(effect.get("harmonics", [])):
+                raise ValueError(
+                    "effect 'flicker' parameter 'harmonic_phases_deg' is longer than 'harmonics'"
+                )
         seen.add(name)
 
 
