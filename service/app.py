@@ -30,7 +30,7 @@ from .retention import Retention
 from .security import HostOriginGuard, default_hosts, install_log_scrubber
 from .settings import Settings
 from .uploads import UploadPool
-from .worker import Worker
+from .worker import Worker, WorkerOptions
 
 log = logging.getLogger("fzascan.service")
 
@@ -99,20 +99,13 @@ def create_app(settings: Settings, driver: Driver | None = None) -> FastAPI:
 
         drv.open()
         worker = Worker(
-            drv,
-            camera,
-            settings.scan_options(),
-            journal,
-            publish,
-            repeat_window_s=settings.repeat_window_s,
-            log_payloads=settings.log_payloads,
-            read_timeout_s=settings.read_timeout_s,
-            accumulate_frames=settings.accumulate_frames,
-            motion_threshold=settings.motion_threshold,
-            lossless=settings.driver == "replay" and settings.replay_lossless,
-            scan_workers=settings.scan_workers,
-            zone_mm=settings.zone_mm,
-            live=settings.live_options(),
+            driver=drv,
+            camera=camera,
+            scan_options=settings.scan_options(),
+            live_options=settings.live_options(),
+            worker_options=WorkerOptions.from_settings(settings),
+            journal=journal,
+            publish=publish,
             repeats=repeats,
         )
         uploads = UploadPool(settings.upload_workers, settings.upload_queue, settings.upload_timeout_s)

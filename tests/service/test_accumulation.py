@@ -9,7 +9,7 @@ from fzascan.pipeline.optics import PRESETS
 from fzascan.pipeline.scan import ScanOptions
 from fzascan.pipeline.sim import qr_scene, render
 from fzascan.service.results import Journal
-from fzascan.service.worker import Worker
+from fzascan.service.worker import Worker, WorkerOptions
 
 EFFECTS = [{"name": "gaussian_noise", "snr_db": 10}, {"name": "quantize", "bits": 12}]
 
@@ -30,12 +30,12 @@ def frame(seq: int, payload: str, center=(0.0, 0.0)) -> Frame:
 def test_still_frames_are_averaged_and_motion_restarts(tmp_path):
     published = []
     worker = Worker(
-        NoDriver(),  # type: ignore[arg-type]
-        PRESETS["paper-sim"],
-        ScanOptions(keep_images=False, confirm=False),
-        Journal(tmp_path / "j.sqlite3"),
-        published.append,
-        accumulate_frames=3,
+        driver=NoDriver(),  # type: ignore[arg-type]
+        camera=PRESETS["paper-sim"],
+        scan_options=ScanOptions(keep_images=False, confirm=False),
+        journal=Journal(tmp_path / "j.sqlite3"),
+        publish=published.append,
+        worker_options=WorkerOptions(accumulate_frames=3),
     )
     frames = [frame(i, "STILL") for i in range(4)] + [frame(4, "MOVED", center=(3.0, 0.0))]
     records = [worker.process(f) for f in frames]

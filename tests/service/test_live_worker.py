@@ -11,7 +11,7 @@ from fzascan.drivers.base import DriverStats, Frame, FrameTimeout
 from fzascan.pipeline.optics import PRESETS
 from fzascan.pipeline.scan import ScanOptions
 from fzascan.service.results import Journal
-from fzascan.service.worker import Worker
+from fzascan.service.worker import Worker, WorkerOptions, bin_for_scan, warm_up_frame
 from tests.conftest import qr_frame
 
 CAM = PRESETS["paper-sim"]
@@ -59,12 +59,12 @@ def wait_for(cond, timeout: float = 60.0) -> None:
 
 def make_worker(driver: ListDriver, tmp_path, published: list, camera=CAM, **kw) -> Worker:
     worker = Worker(
-        driver,  # type: ignore[arg-type]
-        camera,
-        ScanOptions(keep_images=False, confirm=False),
-        Journal(tmp_path / "j.sqlite3"),
-        published.append,
-        **kw,
+        driver=driver,  # type: ignore[arg-type]
+        camera=camera,
+        scan_options=ScanOptions(keep_images=False, confirm=False),
+        journal=Journal(tmp_path / "j.sqlite3"),
+        publish=published.append,
+        worker_options=WorkerOptions(**kw),
     )
     driver.worker = worker
     return worker
@@ -201,7 +201,7 @@ def test_the_refinement_thread_yields_the_cores_to_the_scan_threads(tmp_path):
     worker.start()
     try:
         wait_for(lambda: len(published) == 1)
-        threads = {t.name: t.native_id for t in worker._threads if t.is_alive()}
+        threads = {t.name: t.native_id for t in worker.threads() if t.is_alive()}
         base = _nice(threads["fzascan-scan-0"])
         assert _nice(threads["fzascan-scan-1"]) == base
         assert _nice(threads["fzascan-refine"]) == min(19, base + REFINE_NICE)
@@ -215,6 +215,7 @@ def test_a_refinement_whose_measurement_was_replaced_is_dropped_unrun(tmp_path):
 
     from fzascan.pipeline.live import Refined, Track
     from fzascan.pipeline.refine import Refinement
+    from fzascan.service.worker import RefineJob
 
     published: list = []
     worker = make_worker(ListDriver([]), tmp_path, published)
@@ -226,20 +227,29 @@ def test_a_refinement_whose_measurement_was_replaced_is_dropped_unrun(tmp_path):
         ran.append(1)
         return Refined(fit, np.zeros((4, 4), np.float32))
 
-    worker._track = dataclasses.replace(measured, distance_mm=240.0, distance_sequence=7)  # moved since
-    worker._run_refine(job, measured, 3)
-    assert ran == [] and worker.state.refinements_dropped == 1 and worker._track.distance_mm == 240.0
-    worker._track = None  # the code left
-    worker._run_refine(job, measured, 3)
+    worker.tracks.reset(dataclasses.replace(measured, distance_mm=240.0, distance_sequence=7))  # moved since
+    worker.refiner.run(RefineJob(job, measured, 3))
+    current = worker.tracks.current()
+    assert (
+        ran == []
+        and worker.state.refinements_dropped == 1
+        and current is not None
+        and current.distance_mm == 240.0
+    )
+    worker.tracks.reset(None)  # the code left
+    worker.refiner.run(RefineJob(job, measured, 3))
     assert ran == [] and worker.state.refinements_dropped == 2
-    worker._track = measured  # still the measurement: the job runs and lands
-    worker._run_refine(job, measured, 3)
-    assert ran == [1] and worker.state.refinements == 1 and worker._track.distance_mm == 203.0
+    worker.tracks.reset(measured)  # still the measurement: the job runs and lands
+    worker.refiner.run(RefineJob(job, measured, 3))
+    current = worker.tracks.current()
+    assert (
+        ran == [1] and worker.state.refinements == 1 and current is not None and current.distance_mm == 203.0
+    )
     # several codes: the job runs even when replaced (a newer measurement of the same still
     # scene takes its per-code distances, pipeline.live.refined_track)
     pair = Track(frozenset({"A", "B"}), 200.0, "focus", 3, 200.0)
-    worker._track = dataclasses.replace(pair, distance_sequence=9)
-    worker._run_refine(job, pair, 3)
+    worker.tracks.reset(dataclasses.replace(pair, distance_sequence=9))
+    worker.refiner.run(RefineJob(job, pair, 3))
     assert ran == [1, 1]
 
 
@@ -273,11 +283,11 @@ def test_the_warm_up_frame_has_the_size_and_pitch_a_binned_camera_frame_is_scann
 
     dfm = PRESETS["dfm37ux178"]
     worker = make_worker(ListDriver([]), tmp_path, [], camera=dfm)
-    warm = worker._warm_up_frame()
+    warm = warm_up_frame(dfm, worker.options)
     assert warm is not None
     pixels, camera = warm
     full = np.zeros(dfm.shape, np.float32)
-    binned, live_camera, factor, options = worker._bin(full, worker.options)
+    binned, live_camera, factor, options = bin_for_scan(full, dfm, worker.options)
     assert factor > 1 and pixels.shape == binned.shape and camera == live_camera
     scanned = scan_live(pixels, camera, options, LiveOptions(), None, True).result
     assert [c.text for c in scanned.codes] == ["FZASCAN WARM-UP"]

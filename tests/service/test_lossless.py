@@ -10,7 +10,7 @@ from fzascan.drivers.replay import ReplayDriver
 from fzascan.pipeline.optics import PRESETS
 from fzascan.pipeline.scan import ScanOptions
 from fzascan.service.results import Journal
-from fzascan.service.worker import Mailbox, Worker
+from fzascan.service.worker import Mailbox, Worker, WorkerOptions
 from tests.service.conftest import PAYLOADS, wait_for
 
 
@@ -39,12 +39,12 @@ def run_replay(recording, tmp_path, lossless: bool) -> Worker:
     driver = ReplayDriver(recording, fps=0, loop=False)  # as fast as the files read
     driver.open()
     worker = Worker(
-        driver,
-        PRESETS["paper-sim"],
-        ScanOptions(keep_images=False, confirm=False),
-        Journal(tmp_path / f"j-{lossless}.sqlite3"),
-        published.append,
-        lossless=lossless,
+        driver=driver,
+        camera=PRESETS["paper-sim"],
+        scan_options=ScanOptions(keep_images=False, confirm=False),
+        journal=Journal(tmp_path / f"j-{lossless}.sqlite3"),
+        publish=published.append,
+        worker_options=WorkerOptions(lossless=lossless),
     )
     worker.start()
     try:

@@ -19,7 +19,7 @@ from fzascan.pipeline.scan import ScanOptions, scan
 from fzascan.service.results import Journal, RepeatTracker
 from fzascan.service.schema import Result
 from fzascan.service.settings import Settings
-from fzascan.service.worker import Captured, Worker, _Outcome
+from fzascan.service.worker import Captured, Outcome, Worker, WorkerOptions
 from tests.conftest import qr_frame
 from tests.pipeline.test_live_multicode import NEAR_MM, TOLERANCE, TRUTH, scene_frame
 from tests.pipeline.test_multicode import two_codes
@@ -36,16 +36,13 @@ def frame(seq: int, payload: str, z: float) -> Frame:
 
 def worker(journal: Journal, zone, repeats: RepeatTracker | None = None) -> Worker:
     return Worker(
-        NoDriver(),  # type: ignore[arg-type]
-        PRESETS["paper-sim"],
-        ScanOptions(keep_images=False, confirm=False),
-        journal,
-        lambda record: None,
-        repeat_window_s=60.0,
-        accumulate_frames=1,
-        zone_mm=zone,
+        driver=NoDriver(),  # type: ignore[arg-type]
+        camera=PRESETS["paper-sim"],
+        scan_options=ScanOptions(keep_images=False, confirm=False),
+        journal=journal,
+        publish=lambda record: None,
+        worker_options=WorkerOptions(repeat_window_s=60.0, accumulate_frames=1, zone_mm=zone, warm_up=False),
         repeats=repeats,
-        warm_up=False,
     )
 
 
@@ -71,11 +68,10 @@ def test_each_code_of_a_frame_is_in_or_out_of_the_zone_by_its_own_distance(tmp_p
     # the worker: the frame's distance is the near code's, yet the far one is outside
     pixels, _ = two_codes()
     w = worker(Journal(tmp_path / "j.sqlite3"), (150.0, 260.0))
-    with w._take_lock:
-        job = w._take(Captured(Frame(pixels, 0, 0.0, "zone", "Mono16"), time.time(), time.monotonic()))
+    job = w.intake.take(Captured(Frame(pixels, 0, 0.0, "zone", "Mono16"), time.time(), time.monotonic()), 0)
     assert job.pixels is not None and job.camera is not None
     result = scan(job.pixels, job.camera, job.options)
-    record = w._finish(_Outcome(job, scan=LiveScan(result, None)))
+    record = w._publish(Outcome(job, scan=LiveScan(result, None)))
     assert record is not None
     Result.model_validate(record)
     assert 150.0 <= record["distance_mm"] <= 260.0

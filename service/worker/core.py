@@ -1,0 +1,377 @@
+"""The worker: the parts of this package composed into the service's threads.
+
+``fzascan-capture`` warms up (:mod:`.warmup`), starts the driver and runs the capture loop
+(:class:`.capture.Capture`: driver -> frame hooks -> mailbox). Each ``fzascan-scan-<i>`` takes
+a frame in order (mailbox -> ticket from the :class:`.outbox.Outbox` -> :class:`.intake.Intake`),
+scans it (:func:`.scanning.scan_taken`) and releases its ticket with the outcome.
+``fzascan-publish`` takes outcomes in ticket order and publishes each (:meth:`Worker._publish`:
+the track adopted, the record built by :mod:`.record`, journaled, broadcast).
+``fzascan-refine`` runs what the :class:`.refine.RefineScheduler` says is due. ``process()``
+takes the same path in the calling thread, one frame at a time.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+from pydantic import ValidationError
+
+from fzascan.drivers.base import Driver, Frame
+from fzascan.pipeline.accumulate import FrameAccumulator
+from fzascan.pipeline.live import LiveOptions
+from fzascan.pipeline.operators import set_thread_fft_workers
+from fzascan.pipeline.optics import CameraModel
+from fzascan.pipeline.scan import ScanOptions, ScanResult
+
+from ..results import Journal, JournalError, RepeatTracker, payload_hash
+from ..schema import Result
+from .capture import Capture, Captured, FrameHook, Mailbox
+from .intake import Intake, Taken
+from .outbox import Outbox
+from .record import build_record, codes_in_zone
+from .refine import REFINE_NICE, RefineJob, RefineScheduler, lower_thread_priority
+from .scanning import Outcome, scan_taken
+from .state import WorkerOptions, WorkerState
+from .track import TrackState
+from .warmup import WarmFrame, warm_up_frame, warm_up_kernels, warm_up_thread
+
+log = logging.getLogger("fzascan.worker")
+
+#: The interpreter's switch interval while a worker runs (seconds; Python's default is 5 ms).
+GIL_SWITCH_S = 0.001
+
+
+class Worker:
+    """Frames from ``driver`` scanned and published in frame order (see the module docstring).
+
+    ``scan_options`` and ``live_options``: how frames are scanned (``update_options`` changes
+    the scan options while running); ``worker_options``: how the worker runs; ``journal`` and
+    ``publish``: where each record goes (journaled first, then given to ``publish``);
+    ``repeats``: the repeat tracker (for example one restored from the journal, so a restart
+    does not mark a payload seen moments ago as new), a fresh one by default; ``frame_hooks``:
+    called on the capture thread with each raw frame and the driver (:class:`.capture.FrameHook`)."""
+
+    def __init__(
+        self,
+        *,
+        driver: Driver,
+        camera: CameraModel,
+        scan_options: ScanOptions,
+        journal: Journal,
+        publish: Callable[[dict[str, Any]], None],
+        worker_options: WorkerOptions | None = None,
+        live_options: LiveOptions | None = None,
+        repeats: RepeatTracker | None = None,
+        frame_hooks: Sequence[FrameHook] = (),
+    ) -> None:
+        opts = worker_options or WorkerOptions()
+        self.driver = driver
+        self.camera = camera
+        self.worker_options = opts
+        self.live = live_options or LiveOptions()
+        self.journal = journal
+        self.publish = publish
+        self.repeats = repeats if repeats is not None else RepeatTracker(opts.repeat_window_s)
+        self.state = WorkerState()
+        self.mailbox = Mailbox()
+        self.tracks = TrackState()
+        self.intake = Intake(
+            camera=camera,
+            options=scan_options,
+            tracks=self.tracks,
+            accumulate_frames=opts.accumulate_frames,
+            motion_threshold=opts.motion_threshold,
+        )
+        self.outbox: Outbox[Outcome] = Outbox()
+        self.refiner = RefineScheduler(tracks=self.tracks, state=self.state)
+        self.capture = Capture(
+            driver=driver,
+            mailbox=self.mailbox,
+            state=self.state,
+            read_timeout_s=opts.read_timeout_s,
+            lossless=opts.lossless,
+            hooks=frame_hooks,
+        )
+        self.latest_images: dict[str, np.ndarray] = {}
+        self.latest_focus: dict[str, Any] | None = None
+        self._stop = threading.Event()
+        self._take_lock = threading.Lock()  # frame order: mailbox, ticket, intake
+        self._threads_lock = threading.Lock()  # the thread lists, against a stop mid-start
+        self._threads: list[threading.Thread] = []
+        self._scan_threads: list[threading.Thread] = []
+
+    # -- settings --------------------------------------------------------------------------
+    @property
+    def options(self) -> ScanOptions:
+        """The scan options frames are taken with now."""
+        return self.intake.options
+
+    @property
+    def accumulator(self) -> FrameAccumulator:
+        """The still-scene accumulator frames are folded into now."""
+        return self.intake.accumulator
+
+    def update_options(
+        self,
+        options: ScanOptions,
+        repeat_window_s: float,
+        accumulate_frames: int | None = None,
+        motion_threshold: float | None = None,
+    ) -> None:
+        """Apply a settings change: the next frame is scanned afresh with it."""
+        self.repeats.window_s = repeat_window_s
+        self.intake.configure(options, accumulate_frames, motion_threshold)
+
+    # -- lifecycle -------------------------------------------------------------------------
+    def start(self) -> None:
+        """Start warming up in the background; capture starts once every scan thread is warm.
+
+        The interpreter's switch interval is lowered to :data:`GIL_SWITCH_S` (never raised):
+        the scan threads hold the GIL only between their compiled stages, and a thread back
+        from an FFT waits up to one interval for the GIL while another runs Python code."""
+        if sys.getswitchinterval() > GIL_SWITCH_S:
+            sys.setswitchinterval(GIL_SWITCH_S)
+        self._spawn(self._startup, "fzascan-capture")
+
+    def stop(self, timeout_s: float = 10.0) -> None:
+        """Stop every thread, waiting up to ``timeout_s`` in all (a hung driver read or scan
+        must not hold shutdown): what is scanned by then is still published."""
+        with self._threads_lock:
+            self._stop.set()
+            threads = list(self._threads)
+        self.mailbox.close()
+        self.outbox.wake()
+        self.refiner.wake()
+        deadline = time.monotonic() + timeout_s
+        for t in threads:
+            t.join(max(0.0, deadline - time.monotonic()))
+        with self.state.lock:
+            self.state.state = "stopped"
+
+    def threads(self) -> list[threading.Thread]:
+        """The worker's threads, in the order they were started."""
+        with self._threads_lock:
+            return list(self._threads)
+
+    def threads_alive(self) -> dict[str, bool]:
+        """Whether each of the worker's threads still runs (name -> alive), for health checks.
+        The capture thread ends normally with a recording (``state`` is then ``ended``)."""
+        return {t.name: t.is_alive() for t in self.threads()}
+
+    def _spawn(self, target: Callable[..., None], name: str, *args: Any, scan: bool = False) -> None:
+        with self._threads_lock:
+            if self._stop.is_set():
+                return
+            t = threading.Thread(target=target, args=args, name=name, daemon=True)
+            self._threads.append(t)
+            if scan:
+                self._scan_threads.append(t)
+            t.start()
+
+    def _scanning(self) -> bool:
+        """Whether any scan thread still runs (one may hold a ticket)."""
+        with self._threads_lock:
+            return any(t.is_alive() for t in self._scan_threads)
+
+    def _startup(self) -> None:
+        t0 = time.monotonic()
+        warm_up_kernels()  # compiled once per machine (numba's disk cache), loaded per start
+        frame = warm_up_frame(self.camera, self.options) if self.worker_options.warm_up else None
+        warm = [threading.Event() for _ in range(self.worker_options.scan_workers)]
+        for i, event in enumerate(warm):
+            self._spawn(self._scan_loop, f"fzascan-scan-{i}", frame, event, scan=True)
+        self._spawn(self._publish_loop, "fzascan-publish")
+        self._spawn(self._refine_loop, "fzascan-refine")
+        for event in warm:
+            while not event.wait(0.2):
+                if self._stop.is_set():
+                    return
+        with self.state.lock:
+            self.state.warm_up_s = round(time.monotonic() - t0, 3)
+        if self._stop.is_set():
+            return
+        try:
+            self.driver.start()
+        except Exception as exc:  # the health state says why nothing arrives
+            self.state.fault(f"driver start failed: {type(exc).__name__}: {exc}", "degraded")
+            log.exception("driver start failed")
+        else:
+            with self.state.lock:
+                self.state.state = "running"
+        log.info("warm in %.2f s; capturing", self.state.warm_up_s)
+        self.capture.run(self._stop)
+
+    # -- one path for every frame: take, scan, release, publish ----------------------------
+    def _take(self, source: Callable[[], Captured | None]) -> Taken | None:
+        """The next frame from ``source`` with its ticket, taken in frame order."""
+        with self._take_lock:
+            captured = source()
+            if captured is None:
+                return None
+            ticket = self.outbox.issue()
+            try:
+                return self.intake.take(captured, ticket)
+            except Exception as exc:  # the ticket is held: it must still reach the outbox
+                log.exception("taking frame %s failed", captured.frame.sequence)
+                error = f"take failed: {type(exc).__name__}: {exc}"
+                return Taken(ticket, captured, None, self.options, error=error)
+            except BaseException:
+                self.outbox.release(ticket, Outcome(Taken(ticket, captured, None, self.options)))
+                raise
+
+    def _scan(self, taken: Taken) -> None:
+        """Scan ``taken`` and release its ticket with the outcome, whatever happens."""
+        with self.state.lock:
+            self.state.in_flight += 1
+            self.state.max_in_flight = max(self.state.max_in_flight, self.state.in_flight)
+        outcome = Outcome(taken, error="scan ended abnormally")
+        try:
+            outcome = scan_taken(taken, self.live)
+        finally:
+            with self.state.lock:
+                self.state.in_flight -= 1
+            self.outbox.release(taken.ticket, outcome)
+
+    def _publish_next(self, timeout_s: float) -> tuple[bool, dict[str, Any] | None]:
+        """Publish the next outcome in frame order, if one is ready within ``timeout_s``:
+        whether one was, and its record (``None`` for a failed scan)."""
+        outcome = self.outbox.next(timeout_s)
+        if outcome is None:
+            return False, None
+        try:
+            record = self._publish(outcome)
+        except Exception as exc:  # never let one record end the publisher
+            with self.state.lock:
+                self.state.scan_errors += 1
+                self.state.last_error = f"publish failed: {type(exc).__name__}: {exc}"
+            log.exception("publishing frame %s failed", outcome.taken.captured.frame.sequence)
+            return True, None
+        if record is not None:
+            try:
+                self.publish(record)
+            except Exception:
+                log.exception("broadcast of result %s failed", record.get("id"))
+        return True, record
+
+    def process(self, frame: Frame) -> dict[str, Any] | None:
+        """Scan one frame now, in the calling thread, through the path the threads take
+        (take, scan, outbox, publish), and return the journaled record; the refinement it asks
+        for is run at once. For offline use and tests, on a worker that was not started."""
+        captured = Captured.now(frame)
+        taken = self._take(lambda: captured)
+        assert taken is not None
+        self._scan(taken)
+        _, record = self._publish_next(0.0)
+        job = self.refiner.take_waiting()
+        if job is not None:
+            self.refiner.run(job)
+        return record
+
+    # -- threads ---------------------------------------------------------------------------
+    def _scan_loop(self, warm_frame: WarmFrame | None, warm: threading.Event) -> None:
+        # one FFT worker per scanning thread when several scan at once: set once, here
+        set_thread_fft_workers(1 if self.worker_options.scan_workers > 1 else None)
+        warm_up_thread(warm_frame, self.options, self.live)
+        warm.set()
+        while not self._stop.is_set():
+            taken = self._take(lambda: self.mailbox.get(0.2))
+            if taken is not None:
+                self._scan(taken)
+
+    def _publish_loop(self) -> None:
+        while True:
+            published, _ = self._publish_next(0.2)
+            # stopping: publish what is scanned, wait for no scan that has ended
+            if not published and self._stop.is_set():
+                if self.outbox.outstanding() == 0 or not self._scanning():
+                    return
+
+    def _refine_loop(self) -> None:
+        set_thread_fft_workers(1 if self.worker_options.scan_workers > 1 else None)
+        lower_thread_priority(REFINE_NICE)
+        while not self._stop.is_set():
+            job = self.refiner.next_job(0.2)
+            if job is not None:
+                self.refiner.run(job)
+
+    # -- publishing one outcome ------------------------------------------------------------
+    def _publish(self, outcome: Outcome) -> dict[str, Any] | None:
+        """Track update, counters, record, journal and refinement job for one finished scan
+        (in frame order); ``None`` for a failed scan."""
+        taken = outcome.taken
+        frame = taken.captured.frame
+        live = outcome.scan
+        if live is None:
+            with self.state.lock:
+                self.state.scan_errors += 1
+                self.state.last_error = outcome.error
+            return None
+        result = live.result
+        if self.tracks.adopt(live):
+            self.refiner.poke()  # the still scene's refinement is due now
+        now = time.monotonic()
+        with self.state.lock:
+            self.state.frames_scanned += 1
+            self.state.paths[result.path] = self.state.paths.get(result.path, 0) + 1
+            self.state.last_scan_ms = result.timings_ms.get("total")
+            self.state.last_lag_s = now - taken.captured.mono_s
+        self._keep_previews(frame, result)
+        in_zone = codes_in_zone(result, taken.options, self.worker_options.zone_mm)
+        # a code outside the zone is not a sighting: it must not make the same code,
+        # brought into the zone a moment later, a repeat
+        new = [
+            inside and self.repeats.check(c.text, now)
+            for c, inside in zip(result.codes, in_zone, strict=True)
+        ]
+        latency_ms = round((time.monotonic() - taken.captured.mono_s) * 1e3, 2)
+        record = build_record(result=result, taken=taken, in_zone=in_zone, new=new, latency_ms=latency_ms)
+        stored = self._journal(record, frame.sequence)
+        with self.state.lock:
+            self.state.last_result_s = now
+            self.state.last_latency_ms = latency_ms
+        for code in result.codes:
+            shown = code.text if self.worker_options.log_payloads else f"hmac:{payload_hash(code.text)}"
+            log.info(
+                "decoded %s (result %s, frame %s, %.0f mm, %s)",
+                shown,
+                stored["id"],
+                frame.sequence,
+                result.distance_mm,
+                result.path,
+            )
+        if live.refine is not None and live.track is not None:
+            self.refiner.submit(RefineJob(live.refine, live.track, frame.sequence))
+        return stored
+
+    def _journal(self, record: dict[str, Any], sequence: int) -> dict[str, Any]:
+        """Validate and journal ``record``; the stored record (with its id, ``None`` when the
+        journal refused it: it is still broadcast, never dropped silently)."""
+        try:
+            Result.model_validate(record)
+        except ValidationError as exc:  # a field nobody declared: journaled all the same
+            with self.state.lock:
+                self.state.schema_errors += 1
+            log.error("result of frame %s does not match the declared record: %s", sequence, exc)
+        try:
+            return self.journal.append(record)
+        except JournalError as exc:
+            with self.state.lock:
+                self.state.journal_errors += 1
+                self.state.last_error = str(exc)
+            log.error("result of frame %s not journaled: %s", sequence, exc)
+            return {"id": None, **record}
+
+    def _keep_previews(self, frame: Frame, result: ScanResult) -> None:
+        images = {"raw": frame.pixels}  # read-only; converted only when a preview is asked for
+        if result.backprop is not None:
+            images["bp"] = result.backprop
+        if result.reconstruction is not None:
+            images["recon"] = result.reconstruction
+        self.latest_images = images
+        self.latest_focus = result.focus.to_dict()
