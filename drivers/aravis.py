@@ -30,6 +30,20 @@ deploy/README.md for the kernel and udev side):
 - **Reconnect.** Unplugging or losing control (``control-lost``) marks the camera gone; reads
   reopen it with backoff and restore every setting.
 - **Throughput cap** (``DeviceLinkThroughputLimit``), for a camera sharing a controller.
+
+Exposure and gain for an exposure controller: :meth:`AravisDriver.control_limits` gives each
+one's bounds (the camera's own) and whether it can be written now (the feature's access mode,
+its lock, and the automatic mode). Setting exposure or gain switches the camera's own
+``ExposureAuto`` / ``GainAuto`` off first; the ``auto_exposure`` control (and constructor
+option) switches both off, or to ``Continuous`` when the camera is to drive them itself, and
+while it is continuous the driver refuses to set them. Each frame carries the exposure and gain
+it was exposed with, as far as the host can tell (:class:`~.base.ExposureHistory`): the values
+the camera reports back after a change, from the first frame to arrive a settling time
+(:func:`~.base.settle_s`) after the change; frames that arrived before a change always carry
+the values before it, frames in the settling time the old values too (so a frame exposed with
+the new values just after the change may carry the old ones), and while the camera's own
+automatic mode drives them the values are re-read from the camera at most every
+``AUTO_POLL_S``, so a frame may carry values a poll old.
 """
 
 from __future__ import annotations
@@ -41,7 +55,20 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from .base import BaseDriver, CorruptFrame, DeviceGone, DriverError, Frame, FrameTimeout, UnsupportedControl
+from .base import (
+    AUTO_EXPOSURE_MODES,
+    AutoExposure,
+    BaseDriver,
+    ControlLimits,
+    CorruptFrame,
+    DeviceGone,
+    DriverError,
+    ExposureHistory,
+    Frame,
+    FrameTimeout,
+    UnsupportedControl,
+    settle_s,
+)
 from .formats import BAYER, PixelFormatError, canonical, packed_row_bytes, unpack
 from .usb import SUPERSPEED_MBPS, link_speed_mbps, speed_name
 
@@ -58,6 +85,7 @@ SETTING_ORDER = (
     "frame_rate",
     "exposure_us",
     "gain_db",
+    "auto_exposure",  # after exposure and gain, each of which switches the automatic mode off
     "black_level",
     "throughput_limit_bps",
     "trigger",
@@ -67,6 +95,16 @@ PAYLOAD_SETTINGS = frozenset({"binning", "pixel_format", "roi"})
 #: Buffer statuses that mean data went missing on the way; the others not listed as success
 #: mean the buffer was given up (aborted, cleared, unknown).
 INCOMPLETE_STATUSES = frozenset({"timeout", "missing-packets", "wrong-packet-id", "size-mismatch", "filling"})
+#: The numeric controls with bounds, and the GenICam features that may carry each (the first
+#: one the camera has), whose access mode and lock say whether it can be written.
+FEATURES = {
+    "exposure_us": ("ExposureTime", "ExposureTimeAbs"),
+    "gain_db": ("Gain", "GainAbs", "GainRaw"),
+    "frame_rate": ("AcquisitionFrameRate", "AcquisitionFrameRateAbs"),
+    "black_level": ("BlackLevel",),
+}
+#: Seconds between reads of exposure and gain while the camera's own automatic mode drives them.
+AUTO_POLL_S = 0.25
 
 #: PFNC codes of the pixel formats :mod:`drivers.formats` unpacks.
 PFNC = {
@@ -146,6 +184,10 @@ class AravisDriver(BaseDriver):
 
     ``pixel_format``, ``roi``, ``binning``, ``frame_rate``, ``exposure_us``, ``gain_db`` and
     ``throughput_limit_bps`` given here are applied at open, before any streaming.
+    ``auto_exposure``: ``off`` switches the camera's ``ExposureAuto`` and ``GainAuto`` off at
+    open (the service controls exposure and gain), ``continuous`` hands both to the camera
+    (``exposure_us`` / ``gain_db`` given as well are its starting point), ``None`` leaves them
+    as the camera has them until exposure or gain is set.
     ``fake=True`` lets a serial number find Aravis's fake camera (serial ``1``).
     ``link_policy``: ``refuse`` (default) or ``warn`` on a USB link slower than SuperSpeed,
     ``off`` to skip the check. ``link_speed_probe(protocol, serial)`` gives the link speed in
@@ -164,6 +206,7 @@ class AravisDriver(BaseDriver):
             "binning",
             "throughput_limit_bps",
             "trigger",
+            "auto_exposure",
         }
     )
     gone_after_timeouts = 3
@@ -183,6 +226,7 @@ class AravisDriver(BaseDriver):
         exposure_us: float | None = None,
         gain_db: float | None = None,
         throughput_limit_bps: int | None = None,
+        auto_exposure: AutoExposure | None = None,
         link_policy: str = "refuse",
         link_speed_probe: Callable[[str, str], float | None] = link_speed_mbps,
         camera_factory: Callable[[str | None], Any] | None = None,
@@ -194,6 +238,8 @@ class AravisDriver(BaseDriver):
             raise ValueError(f"the stream needs at least {MIN_BUFFERS} buffers, got {buffers}")
         if link_policy not in ("refuse", "warn", "off"):
             raise ValueError(f"link_policy must be refuse, warn or off, got {link_policy!r}")
+        if auto_exposure is not None and auto_exposure not in AUTO_EXPOSURE_MODES:
+            raise ValueError(f"auto_exposure must be off, continuous or None, got {auto_exposure!r}")
         self.device_id = device_id
         self.serial = serial
         self.buffers = buffers
@@ -210,6 +256,9 @@ class AravisDriver(BaseDriver):
         self._lost = threading.Event()
         self._underruns_before = 0  # from streams already closed
         self._settings: dict[str, Any] = {}
+        self._exposure = ExposureHistory()
+        self._auto_on = False  # the camera's own loop drives exposure or gain
+        self._next_poll_s = 0.0
         initial = {
             "binning": binning,
             "pixel_format": pixel_format,
@@ -218,6 +267,7 @@ class AravisDriver(BaseDriver):
             "exposure_us": exposure_us,
             "gain_db": gain_db,
             "throughput_limit_bps": throughput_limit_bps,
+            "auto_exposure": auto_exposure,
         }
         self._settings.update({k: v for k, v in initial.items() if v is not None})
 
@@ -269,6 +319,9 @@ class AravisDriver(BaseDriver):
         for name in SETTING_ORDER:  # a reopened camera gets its settings back
             if name in self._settings:
                 self._apply(name, self._settings[name])
+        self._exposure.reset(*self._camera_exposure())
+        self._auto_on = self._camera_auto_on()
+        self._next_poll_s = 0.0
 
     def _configure_device(self, cam: Any) -> None:
         """Called once the camera is open, before any setting; a hook for benchmarks."""
@@ -342,16 +395,61 @@ class AravisDriver(BaseDriver):
                 self.stream.push_buffer(buf)
             self.stats.unpacked_in(time.monotonic() - arrived)
             self._update_underruns()
+            timestamp_s = self._host_time(buf, arrived)
+            exposure_us, gain_db = self._exposure_at(timestamp_s)
             return Frame(
                 pixels=pixels,
                 sequence=self.next_sequence(),
-                timestamp_s=self._host_time(buf, arrived),
+                timestamp_s=timestamp_s,
                 camera_id=self.camera_id,
                 pixel_format=fmt,
-                exposure_us=self._settings.get("exposure_us"),
-                gain_db=self._settings.get("gain_db"),
+                exposure_us=exposure_us,
+                gain_db=gain_db,
                 sensor_binning=self._sensor_binning(fmt),
             )
+
+    def _exposure_at(self, timestamp_s: float) -> tuple[float | None, float | None]:
+        """The exposure and gain of a frame of time ``timestamp_s``; while the camera's own
+        loop drives them, re-read from the camera at most every ``AUTO_POLL_S``."""
+        if self._auto_on:
+            now = time.monotonic()
+            if now >= self._next_poll_s:
+                self._next_poll_s = now + AUTO_POLL_S
+                exposure_us, gain_db = self._camera_exposure()
+                self._exposure.change(from_s=now, exposure_us=exposure_us, gain_db=gain_db)
+        return self._exposure.at(timestamp_s)
+
+    def _camera_exposure(self) -> tuple[float | None, float | None]:
+        """What the camera reports for exposure and gain (``None`` for what it cannot)."""
+        from gi.repository import GLib
+
+        cam = self.cam
+        exposure_us: float | None = None
+        gain_db: float | None = None
+        try:
+            if cam.is_exposure_time_available():
+                exposure_us = float(cam.get_exposure_time())
+        except GLib.Error:
+            pass
+        try:
+            if cam.is_gain_available():
+                gain_db = float(cam.get_gain())
+        except GLib.Error:
+            pass
+        return exposure_us, gain_db
+
+    def _camera_auto_on(self) -> bool:
+        """Whether the camera's own ``ExposureAuto`` or ``GainAuto`` is anything but off."""
+        from gi.repository import GLib
+
+        cam, off = self.cam, self._aravis.Auto.OFF
+        try:
+            return bool(
+                (cam.is_exposure_auto_available() and cam.get_exposure_time_auto() != off)
+                or (cam.is_gain_auto_available() and cam.get_gain_auto() != off)
+            )
+        except GLib.Error:
+            return False
 
     def _sensor_binning(self, fmt: str) -> int:
         dx, dy = self._settings.get("binning", (1, 1))
@@ -414,6 +512,8 @@ class AravisDriver(BaseDriver):
             out.discard("throughput_limit_bps")
         if not self.cam.is_feature_available("TriggerMode"):
             out.discard("trigger")
+        if not (self.cam.is_exposure_auto_available() or self.cam.is_gain_auto_available()):
+            out.discard("auto_exposure")
         return frozenset(out)
 
     def _throughput_available(self) -> bool:
@@ -449,13 +549,24 @@ class AravisDriver(BaseDriver):
             return cam.get_integer("DeviceLinkThroughputLimit")
         if name == "trigger":
             return self._settings.get("trigger", "off")
+        if name == "auto_exposure":
+            # the camera's own state: off, once or continuous (exposure's, else gain's)
+            mode = cam.get_exposure_time_auto() if cam.is_exposure_auto_available() else cam.get_gain_auto()
+            return str(mode.value_nick)
         return cam.get_pixel_format_as_string()
 
     def _set_control(self, name: str, value: Any) -> None:
         self._require_open()
+        if name in ("exposure_us", "gain_db") and self._auto_driven(name):
+            raise UnsupportedControl(
+                f"{self.camera_id}: {name} = {value!r} refused: the camera's own automatic mode drives it "
+                "(auto_exposure is continuous; set auto_exposure to off first)"
+            )
         if not (self.running and name in PAYLOAD_SETTINGS):
             self._apply(name, value)
             self._settings[name] = value
+            if name in ("exposure_us", "gain_db", "auto_exposure"):
+                self._exposure_changed()
             return
         with self._lock:  # not while a read holds the stream (it returns within its timeout)
             self._stop()  # the payload changes: new buffers of the new size
@@ -464,6 +575,97 @@ class AravisDriver(BaseDriver):
                 self._settings[name] = value
             finally:
                 self._start()
+
+    def _auto_driven(self, name: str) -> bool:
+        """Whether ``auto_exposure`` is continuous and the camera has an automatic mode for
+        ``name`` (exposure or gain), so that the camera, not the driver, sets it."""
+        if self._settings.get("auto_exposure") != "continuous":
+            return False
+        cam = self.cam
+        return bool(
+            cam.is_exposure_auto_available() if name == "exposure_us" else cam.is_gain_auto_available()
+        )
+
+    def _exposure_changed(self) -> None:
+        """Note the exposure and gain now in force (as the camera reports them: it may round
+        what it was asked): for every frame while nothing streams, else for the frames that
+        arrive once the change has settled."""
+        from gi.repository import GLib
+
+        exposure_us, gain_db = self._camera_exposure()
+        self._auto_on = self._camera_auto_on()
+        if not self.running:
+            self._exposure.reset(exposure_us, gain_db)
+            return
+        try:
+            frame_rate = float(self.cam.get_frame_rate()) if self.cam.is_frame_rate_available() else None
+        except GLib.Error:
+            frame_rate = None
+        old_exposure_us, _ = self._exposure.latest
+        wait_s = settle_s(old_exposure_us=old_exposure_us, new_exposure_us=exposure_us, frame_rate=frame_rate)
+        self._exposure.change(from_s=time.monotonic() + wait_s, exposure_us=exposure_us, gain_db=gain_db)
+
+    def _control_limits(self, name: str) -> ControlLimits:
+        """The camera's bounds for exposure, gain, frame rate and black level, and whether the
+        driver can write the control now (not while the camera's automatic mode drives it,
+        nor where the feature is read-only or locked by something the driver does not lift)."""
+        self._require_open()
+        if name not in FEATURES:
+            return ControlLimits()
+        bounds = self._bounds(name)
+        lo, hi = bounds if bounds is not None else (None, None)
+        return ControlLimits(lo, hi, not self._auto_driven(name) and self._feature_writable(name))
+
+    def _bounds(self, name: str) -> tuple[float, float] | None:
+        """The camera's ``(minimum, maximum)`` for a control of :data:`FEATURES`."""
+        from gi.repository import GLib
+
+        cam = self.cam
+        getter: Callable[[], Any] = {
+            "exposure_us": cam.get_exposure_time_bounds,
+            "gain_db": cam.get_gain_bounds,
+            "frame_rate": cam.get_frame_rate_bounds,
+            "black_level": lambda: cam.get_float_bounds("BlackLevel"),
+        }[name]
+        try:
+            b = getter()
+        except GLib.Error:
+            return None
+        lo, hi = (b.min, b.max) if hasattr(b, "min") else b
+        return float(lo), float(hi)
+
+    def _feature_writable(self, name: str) -> bool:
+        """Whether the GenICam feature behind ``name`` can be written: available, with write
+        access, and not locked, or locked only by the automatic mode the driver switches off
+        before writing. (Aravis does not check access itself: it would write a read-only
+        register as readily.)"""
+        from gi.repository import GLib
+
+        aravis, cam = self._aravis, self.cam
+        node = next(
+            (n for n in (cam.get_device().get_feature(f) for f in FEATURES.get(name, ())) if n is not None),
+            None,
+        )
+        if node is None:
+            return True  # nothing to ask: the camera's own methods decide
+        try:
+            if not node.is_available():
+                return False
+            if node.get_actual_access_mode() not in (aravis.GcAccessMode.RW, aravis.GcAccessMode.WO):
+                return False
+            if node.is_locked():
+                return self._has_auto(name)
+        except GLib.Error:
+            return False
+        return True
+
+    def _has_auto(self, name: str) -> bool:
+        cam = self.cam
+        if name == "exposure_us":
+            return bool(cam.is_exposure_auto_available())
+        if name == "gain_db":
+            return bool(cam.is_gain_auto_available())
+        return False
 
     def software_trigger(self) -> None:
         """One frame, with ``trigger`` set to ``software``."""
@@ -475,20 +677,21 @@ class AravisDriver(BaseDriver):
 
         cam = self.cam
         try:
-            if name in ("exposure_us", "gain_db", "frame_rate", "black_level"):
+            if name in FEATURES:
                 v = float(value)
-                bounds = {
-                    "exposure_us": cam.get_exposure_time_bounds,
-                    "gain_db": cam.get_gain_bounds,
-                    "frame_rate": cam.get_frame_rate_bounds,
-                }.get(name)
-                if bounds is not None:
-                    b = bounds()
-                    lo, hi = (b.min, b.max) if hasattr(b, "min") else b
-                    if not (math.isfinite(v) and lo <= v <= hi):
-                        raise UnsupportedControl(
-                            f"{self.camera_id}: {name} must be in [{lo}, {hi}], got {value!r}"
-                        )
+                bounds = self._bounds(name)
+                if not math.isfinite(v) or (bounds is not None and not bounds[0] <= v <= bounds[1]):
+                    where = f"[{bounds[0]}, {bounds[1]}]" if bounds is not None else "a finite number"
+                    raise UnsupportedControl(f"{self.camera_id}: {name} must be in {where}, got {value!r}")
+                if name == "exposure_us" and cam.is_exposure_auto_available():
+                    cam.set_exposure_time_auto(self._aravis.Auto.OFF)  # the driver sets it now
+                elif name == "gain_db" and cam.is_gain_auto_available():
+                    cam.set_gain_auto(self._aravis.Auto.OFF)
+                if not self._feature_writable(name):
+                    range_ = f" (range [{bounds[0]}, {bounds[1]}])" if bounds is not None else ""
+                    raise UnsupportedControl(
+                        f"{self.camera_id}: {name} is read-only on this camera: refused {value!r}{range_}"
+                    )
                 {
                     "exposure_us": cam.set_exposure_time,
                     "gain_db": cam.set_gain,
@@ -517,6 +720,8 @@ class AravisDriver(BaseDriver):
                 self._apply_throughput(int(value))
             elif name == "trigger":
                 self._apply_trigger(str(value))
+            elif name == "auto_exposure":
+                self._apply_auto(value)
         except GLib.Error as exc:
             raise UnsupportedControl(f"{self.camera_id}: cannot set {name}: {exc.message}") from None
         except (TypeError, ValueError, PixelFormatError) as exc:
@@ -539,6 +744,21 @@ class AravisDriver(BaseDriver):
         if not lo <= limit_bps <= hi:
             raise UnsupportedControl(f"{self.camera_id}: throughput limit must be in [{lo}, {hi}] bytes/s")
         cam.set_integer("DeviceLinkThroughputLimit", limit_bps)
+
+    def _apply_auto(self, mode: Any) -> None:
+        """``ExposureAuto`` and ``GainAuto`` (each where the camera has it) off or continuous."""
+        if mode not in AUTO_EXPOSURE_MODES:
+            raise UnsupportedControl(
+                f"{self.camera_id}: auto_exposure must be off or continuous, got {mode!r}"
+            )
+        cam = self.cam
+        auto = self._aravis.Auto.OFF if mode == "off" else self._aravis.Auto.CONTINUOUS
+        if not (cam.is_exposure_auto_available() or cam.is_gain_auto_available()):
+            raise UnsupportedControl(f"{self.camera_id}: the camera has neither ExposureAuto nor GainAuto")
+        if cam.is_exposure_auto_available():
+            cam.set_exposure_time_auto(auto)
+        if cam.is_gain_auto_available():
+            cam.set_gain_auto(auto)
 
     def _apply_trigger(self, mode: str) -> None:
         cam = self.cam

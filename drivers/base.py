@@ -17,7 +17,7 @@ import time
 from collections import deque
 from collections.abc import Mapping
 from types import TracebackType
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
 import numpy.typing as npt
@@ -33,7 +33,13 @@ CONTROLS = {
     "binning": "sensor binning (horizontal, vertical), pixels per output pixel",
     "throughput_limit_bps": "device link throughput limit, bytes per second",
     "trigger": "trigger mode: off (free running), software or hardware",
+    "auto_exposure": "the camera's own automatic exposure and gain: off or continuous",
 }
+
+#: What ``auto_exposure`` takes: ``off`` while the service sets exposure and gain itself,
+#: ``continuous`` while the camera's own loop drives them.
+AutoExposure = Literal["off", "continuous"]
+AUTO_EXPOSURE_MODES: tuple[AutoExposure, ...] = ("off", "continuous")
 
 
 class DriverError(RuntimeError):
@@ -176,6 +182,72 @@ class ControlLimits:
         if self.maximum is not None:
             value = min(value, self.maximum)
         return value
+
+
+def settle_s(
+    *, old_exposure_us: float | None, new_exposure_us: float | None, frame_rate: float | None
+) -> float:
+    """How long after a change of exposure or gain a frame must arrive to be taken as exposed
+    with the new values: the new exposure itself, after the frame that may have been under
+    way at the change (the longer of the old exposure and one frame period). A camera applies
+    a change from the next frame it starts; this errs towards giving the old values to a frame
+    that straddles the change."""
+    period_s = 1.0 / frame_rate if frame_rate and math.isfinite(frame_rate) and frame_rate > 0 else 0.0
+    old_s = (old_exposure_us or 0.0) / 1e6
+    new_s = (new_exposure_us or 0.0) / 1e6
+    return new_s + max(old_s, period_s)
+
+
+class ExposureHistory:
+    """The exposure and gain in force over time, so that each frame carries the values it was
+    exposed with rather than the values last asked for.
+
+    Each change takes effect from a time on the frames' clock (``timestamp_s``, monotonic):
+    :meth:`at` gives a frame the values of the latest change that took effect at or before the
+    frame's time. Frames are read in order, so older changes are dropped once a frame is past
+    them. Thread-safe: a control change and a read may come from different threads.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._changes: deque[tuple[float, float | None, float | None]] = deque([(-math.inf, None, None)])
+
+    def reset(self, exposure_us: float | None, gain_db: float | None) -> None:
+        """The values in force for every frame from now on (at open, or a change made while
+        nothing streams)."""
+        with self._lock:
+            self._changes = deque([(-math.inf, exposure_us, gain_db)])
+
+    @property
+    def latest(self) -> tuple[float | None, float | None]:
+        """The values last set, whether or not a frame carries them yet."""
+        with self._lock:
+            _, exposure_us, gain_db = self._changes[-1]
+        return exposure_us, gain_db
+
+    def change(
+        self, *, from_s: float, exposure_us: float | None = None, gain_db: float | None = None
+    ) -> None:
+        """New values (``None``: unchanged) for frames from ``from_s`` on."""
+        with self._lock:
+            last_s, last_exposure, last_gain = self._changes[-1]
+            self._changes.append(
+                (
+                    max(from_s, last_s),  # changes take effect in the order they were made
+                    last_exposure if exposure_us is None else exposure_us,
+                    last_gain if gain_db is None else gain_db,
+                )
+            )
+            while len(self._changes) > 64:  # a burst of changes with no frame read between
+                self._changes.popleft()
+
+    def at(self, t_s: float) -> tuple[float | None, float | None]:
+        """``(exposure_us, gain_db)`` for a frame of time ``t_s``."""
+        with self._lock:
+            while len(self._changes) > 1 and self._changes[1][0] <= t_s:
+                self._changes.popleft()
+            _, exposure_us, gain_db = self._changes[0]
+        return exposure_us, gain_db
 
 
 @runtime_checkable

@@ -27,6 +27,7 @@ from typing import Any
 
 from .base import (
     BaseDriver,
+    ControlLimits,
     CorruptFrame,
     DeviceGone,
     DriverError,
@@ -68,6 +69,10 @@ class Fault:
 
 
 class ReplayDriver(BaseDriver):
+    """A recording played as a camera. Its only control is the playback rate: a recording
+    cannot be re-exposed, so exposure and gain are not controls here (an exposure controller
+    finds them missing from :meth:`supported_controls`)."""
+
     controls = frozenset({"frame_rate"})
 
     def __init__(
@@ -170,6 +175,9 @@ class ReplayDriver(BaseDriver):
 
     def _get_control(self, name: str) -> Any:
         return self.fps
+
+    def _control_limits(self, name: str) -> ControlLimits:
+        return ControlLimits(minimum=0.0)  # frame_rate: 0 plays as fast as the reader reads
 
     def _set_control(self, name: str, value: Any) -> None:
         rate = float(value)

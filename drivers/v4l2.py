@@ -27,6 +27,19 @@ five ioctls. Without the extension mapping the standard UVC controls are used:
 ``Exposure Time, Absolute`` counts 100 us, ``Gain`` is in the device's own units
 (``ControlMap.gain_units_per_db``).
 
+Exposure and gain for an exposure controller: :meth:`V4L2Driver.control_limits` converts each
+control's range (``VIDIOC_QUERYCTRL``, asked afresh, since its flags change with the automatic
+modes) into the driver's units, and says it is writable unless the control is read-only or
+grabbed, or inactive because of an automatic mode the driver does not switch off. Setting
+exposure or gain switches its automatic mode to manual first; ``auto_exposure`` switches both
+to manual (``off``) or to the camera's own (``continuous``: ``Auto Shutter`` / ``Gain Auto`` on
+the 37U, aperture priority, else full auto, for UVC's ``Auto Exposure``). Frames carry the
+values in force when they were exposed, told apart by the buffer's kernel timestamp (OpenCV's
+``CAP_PROP_POS_MSEC``, the monotonic clock) against the time of a change plus a settling time
+(:func:`~.base.settle_s`): frames already in the kernel's queue at a change carry the values
+before it, exactly; a frame that straddles the change may carry the old ones. While the
+camera's own loop drives them the values are re-read at most every ``AUTO_POLL_S``.
+
 No V4L2 device exists on the test machines: the capture object (``capture_factory``) and the
 ioctl call (``V4L2Device(ioctl=...)``) are the seams, and the tests drive them with a fake
 capture and a fake kernel that answers the ioctls with the real struct layouts.
@@ -48,7 +61,20 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from .base import BaseDriver, CorruptFrame, DeviceGone, DriverError, Frame, FrameTimeout, UnsupportedControl
+from .base import (
+    AUTO_EXPOSURE_MODES,
+    AutoExposure,
+    BaseDriver,
+    ControlLimits,
+    CorruptFrame,
+    DeviceGone,
+    DriverError,
+    ExposureHistory,
+    Frame,
+    FrameTimeout,
+    UnsupportedControl,
+    settle_s,
+)
 from .formats import BAYER, PixelFormatError, unpack
 
 
@@ -85,10 +111,14 @@ VIDIOC_S_CTRL = _ioc(_READWRITE, 28, CONTROL.size)
 VIDIOC_QUERYCTRL = _ioc(_READWRITE, 36, QUERYCTRL.size)
 BUF_TYPE_VIDEO_CAPTURE = 1
 CTRL_FLAG_DISABLED = 0x0001
+CTRL_FLAG_GRABBED = 0x0002  # in use by another handle (streaming, a sequence of writes)
+CTRL_FLAG_READ_ONLY = 0x0004
+CTRL_FLAG_INACTIVE = 0x0010  # has no effect now, as exposure while an automatic mode runs
 CTRL_FLAG_NEXT_CTRL = 0x80000000
 CTRL_TYPES = {1: "integer", 2: "boolean", 3: "menu", 4: "button", 5: "integer64", 6: "class", 7: "string"}
 
 # standard UVC controls (V4L2_CID_*) and The Imaging Source's 37U extension (usb37.json)
+CID_AUTOGAIN = 0x00980912
 CID_GAIN = 0x00980913
 CID_EXPOSURE_AUTO = 0x009A0901
 CID_EXPOSURE_ABSOLUTE = 0x009A0902
@@ -98,7 +128,14 @@ TIS_GAIN_CDB = 0x0199E204
 TIS_GAIN_AUTO = 0x0199E205
 TIS_TRIGGER_MODE = 0x0199E208
 TIS_SOFTWARE_TRIGGER = 0x0199E209
+EXPOSURE_AUTO = 0  # V4L2_EXPOSURE_AUTO
 EXPOSURE_MANUAL = 1  # V4L2_EXPOSURE_MANUAL
+EXPOSURE_APERTURE_PRIORITY = 3  # V4L2_EXPOSURE_APERTURE_PRIORITY: what UVC cameras offer as auto
+#: Seconds between reads of exposure and gain while the camera's own automatic mode drives them.
+AUTO_POLL_S = 0.25
+#: The order settings are applied in at open: exposure and gain each switch their automatic
+#: mode to manual, so ``auto_exposure`` comes after them.
+SETTING_ORDER = ("pixel_format", "roi", "frame_rate", "exposure_us", "gain_db", "auto_exposure", "trigger")
 
 
 def _cstr(raw: bytes) -> str:
@@ -181,6 +218,12 @@ class V4L2Device:
             _, _, _, desc, code, *_ = FMTDESC.unpack(raw)
             out.append((fourcc_str(code), _cstr(desc)))
         return out
+
+    def query(self, cid: int) -> ControlInfo:
+        """One control's range and flags as they are now (``VIDIOC_QUERYCTRL`` by id)."""
+        raw = self._call(VIDIOC_QUERYCTRL, QUERYCTRL.pack(cid, 0, b"", 0, 0, 0, 0, 0, 0, 0))
+        cid, ctype, name, lo, hi, step, default, flags, *_ = QUERYCTRL.unpack(raw)
+        return ControlInfo(cid, _cstr(name), CTRL_TYPES.get(ctype, str(ctype)), lo, hi, step, default, flags)
 
     def controls(self) -> list[ControlInfo]:
         """Every enabled control, by ``VIDIOC_QUERYCTRL`` with ``V4L2_CTRL_FLAG_NEXT_CTRL``."""
@@ -289,11 +332,32 @@ def describe_device(node: str, device_factory: Callable[[str], V4L2Device] = V4L
         dev.close()
 
 
+@dataclasses.dataclass(frozen=True)
+class _Knob:
+    """A device control behind a driver control: its id, driver units per device unit, and
+    its automatic mode (id, manual value, automatic values to try in order)."""
+
+    cid: int
+    units: float
+    auto: int | None
+    manual: int
+    automatic: tuple[int, ...]
+
+
+def _num(x: float) -> str:
+    return f"{x:.15g}"
+
+
 class V4L2Driver(BaseDriver):
     """``pixel_format`` one of :data:`FORMATS`; ``msb_aligned`` for 16-bit formats carrying
-    12-bit data in the top bits (The Imaging Source), shifted down by 4."""
+    12-bit data in the top bits (The Imaging Source), shifted down by 4. ``auto_exposure``:
+    ``off`` switches the camera's automatic exposure and gain to manual at open (the service
+    controls them), ``continuous`` hands both to the camera, ``None`` leaves them as they are
+    until exposure or gain is set."""
 
-    controls = frozenset({"exposure_us", "gain_db", "frame_rate", "pixel_format", "roi", "trigger"})
+    controls = frozenset(
+        {"exposure_us", "gain_db", "frame_rate", "pixel_format", "roi", "trigger", "auto_exposure"}
+    )
 
     def __init__(
         self,
@@ -303,10 +367,14 @@ class V4L2Driver(BaseDriver):
         control_map: ControlMap | None = None,
         capture_factory: Callable[[str], CaptureLike] = opencv_capture,
         device_factory: Callable[[str], V4L2Device] = V4L2Device,
+        *,
+        auto_exposure: AutoExposure | None = None,
     ) -> None:
         super().__init__(camera_id=f"v4l2:{device}")
         if pixel_format not in FORMATS:
             raise ValueError(f"V4L2 pixel format must be one of {', '.join(FORMATS)}, got {pixel_format!r}")
+        if auto_exposure is not None and auto_exposure not in AUTO_EXPOSURE_MODES:
+            raise ValueError(f"auto_exposure must be off, continuous or None, got {auto_exposure!r}")
         self.device = device
         self.pixel_format = pixel_format
         self.msb_aligned = msb_aligned
@@ -317,6 +385,11 @@ class V4L2Driver(BaseDriver):
         self.dev: V4L2Device | None = None
         self.ctrl: dict[int, ControlInfo] = {}
         self._settings: dict[str, Any] = {}
+        if auto_exposure is not None:
+            self._settings["auto_exposure"] = auto_exposure
+        self._exposure = ExposureHistory()
+        self._auto_on = False  # the camera's own loop drives exposure or gain
+        self._next_poll_s = 0.0
 
     def _cv2(self) -> Any:
         import cv2
@@ -341,8 +414,12 @@ class V4L2Driver(BaseDriver):
         if cap.get(cv2.CAP_PROP_CONVERT_RGB):
             raise DriverError(f"{self.camera_id}: OpenCV would not switch off its RGB conversion")
         self._set_format(self.pixel_format)
-        for name, value in self._settings.items():
-            self._apply(name, value)
+        for name in SETTING_ORDER:
+            if name in self._settings:
+                self._apply(name, self._settings[name])
+        self._exposure.reset(*self._camera_exposure())
+        self._auto_on = self._camera_auto_on()
+        self._next_poll_s = 0.0
 
     def _set_format(self, pixel_format: str) -> None:
         cv2 = self._cv2()
@@ -383,16 +460,38 @@ class V4L2Driver(BaseDriver):
         pixels = self.convert(np.asarray(data))
         self.stats.unpacked_in(time.monotonic() - started)
         shifted = self.pixel_format == "Mono16" and self.msb_aligned
+        timestamp_s = self._buffer_time(self.cap.get(cv2.CAP_PROP_POS_MSEC))
+        exposure_us, gain_db = self._exposure_at(timestamp_s)
         return Frame(
             pixels=pixels,
             sequence=self.next_sequence(),
-            timestamp_s=time.monotonic(),
+            timestamp_s=timestamp_s,
             camera_id=self.camera_id,
             pixel_format="Mono12" if shifted else self.pixel_format,
-            exposure_us=self._settings.get("exposure_us"),
-            gain_db=self._settings.get("gain_db"),
+            exposure_us=exposure_us,
+            gain_db=gain_db,
             sensor_binning=2 if self.pixel_format in BAYER else 1,
         )
+
+    @staticmethod
+    def _buffer_time(stamp_ms: float) -> float:
+        """The frame's time on the monotonic clock: the kernel's buffer timestamp, which OpenCV
+        reports in ms (uvcvideo stamps buffers on the monotonic clock), taken when plausible,
+        else now."""
+        now = time.monotonic()
+        stamp_s = stamp_ms / 1e3 if math.isfinite(stamp_ms) else 0.0
+        return stamp_s if stamp_s > 0 and 0.0 <= now - stamp_s < 10.0 else now
+
+    def _exposure_at(self, timestamp_s: float) -> tuple[float | None, float | None]:
+        """The exposure and gain of a frame of time ``timestamp_s``; while the camera's own
+        loop drives them, re-read from the device at most every ``AUTO_POLL_S``."""
+        if self._auto_on:
+            now = time.monotonic()
+            if now >= self._next_poll_s:
+                self._next_poll_s = now + AUTO_POLL_S
+                exposure_us, gain_db = self._camera_exposure()
+                self._exposure.change(from_s=now, exposure_us=exposure_us, gain_db=gain_db)
+        return self._exposure.at(timestamp_s)
 
     def convert(self, data: np.ndarray) -> np.ndarray:
         """What OpenCV hands back, as a 2-D integer frame: ``GREY``/``Y16`` as a
@@ -437,7 +536,31 @@ class V4L2Driver(BaseDriver):
             out.discard("gain_db")
         if TIS_TRIGGER_MODE not in self.ctrl:
             out.discard("trigger")
+        knobs = (self._knob(n) for n in ("exposure_us", "gain_db"))
+        if not any(k is not None and k.auto is not None for k in knobs):
+            out.discard("auto_exposure")
         return frozenset(out)
+
+    def _knob(self, name: str) -> _Knob | None:
+        """The device control behind ``exposure_us`` or ``gain_db`` (the 37U's own where
+        mapped, else the standard UVC one), with its automatic mode where the device has one."""
+        ctrl = self.ctrl
+        if name == "exposure_us":
+            if TIS_EXPOSURE_US in ctrl:  # microseconds
+                return _Knob(TIS_EXPOSURE_US, 1.0, self._has(TIS_AUTO_SHUTTER), 0, (1,))
+            if CID_EXPOSURE_ABSOLUTE in ctrl:
+                auto = self._has(CID_EXPOSURE_AUTO)
+                modes = (EXPOSURE_APERTURE_PRIORITY, EXPOSURE_AUTO)
+                return _Knob(CID_EXPOSURE_ABSOLUTE, self.map.exposure_unit_us, auto, EXPOSURE_MANUAL, modes)
+        if name == "gain_db":
+            if TIS_GAIN_CDB in ctrl:  # hundredths of a dB
+                return _Knob(TIS_GAIN_CDB, 0.01, self._has(TIS_GAIN_AUTO), 0, (1,))
+            if CID_GAIN in ctrl:
+                return _Knob(CID_GAIN, 1.0 / self.map.gain_units_per_db, self._has(CID_AUTOGAIN), 0, (1,))
+        return None
+
+    def _has(self, cid: int) -> int | None:
+        return cid if cid in self.ctrl else None
 
     def _get_control(self, name: str) -> Any:
         if self.cap is None or self.dev is None:
@@ -455,6 +578,8 @@ class V4L2Driver(BaseDriver):
             return self._settings.get("trigger", "on" if dev.get(TIS_TRIGGER_MODE) else "off")
         if name == "frame_rate":
             return self.cap.get(self._cv2().CAP_PROP_FPS)
+        if name == "auto_exposure":
+            return "continuous" if self._camera_auto_on() else "off"
         if name == "pixel_format":
             return self.pixel_format
         if name in self._settings:
@@ -464,8 +589,141 @@ class V4L2Driver(BaseDriver):
     def _set_control(self, name: str, value: Any) -> None:
         if self.cap is None:
             raise DriverError(f"{self.camera_id}: open the driver first")
+        if name in ("exposure_us", "gain_db") and self._auto_driven(name):
+            raise UnsupportedControl(
+                f"{self.camera_id}: {name} = {value!r} refused: the camera's own automatic mode drives it "
+                "(auto_exposure is continuous; set auto_exposure to off first)"
+            )
         self._apply(name, value)
         self._settings[name] = value
+        if name in ("exposure_us", "gain_db", "auto_exposure"):
+            self._exposure_changed()
+
+    def _auto_driven(self, name: str) -> bool:
+        """Whether ``auto_exposure`` is continuous and ``name`` has an automatic mode."""
+        knob = self._knob(name)
+        return (
+            self._settings.get("auto_exposure") == "continuous" and knob is not None and knob.auto is not None
+        )
+
+    def _camera_exposure(self) -> tuple[float | None, float | None]:
+        """What the device reports for exposure and gain, in the driver's units."""
+        out: list[float | None] = []
+        for name in ("exposure_us", "gain_db"):
+            knob = self._knob(name)
+            try:
+                out.append(None if knob is None or self.dev is None else self.dev.get(knob.cid) * knob.units)
+            except OSError:
+                out.append(None)
+        return out[0], out[1]
+
+    def _camera_auto_on(self) -> bool:
+        """Whether the automatic mode of exposure or gain is anything but manual."""
+        for name in ("exposure_us", "gain_db"):
+            knob = self._knob(name)
+            if knob is None or knob.auto is None or self.dev is None:
+                continue
+            try:
+                if self.dev.get(knob.auto) != knob.manual:
+                    return True
+            except OSError:
+                pass
+        return False
+
+    def _exposure_changed(self) -> None:
+        """Note the values now in force (as the device reports them): for every frame when
+        nothing streams, else for the frames stamped once the change has settled."""
+        exposure_us, gain_db = self._camera_exposure()
+        self._auto_on = self._camera_auto_on()
+        if not self.running:
+            self._exposure.reset(exposure_us, gain_db)
+            return
+        assert self.cap is not None
+        frame_rate = self.cap.get(self._cv2().CAP_PROP_FPS)
+        old_exposure_us, _ = self._exposure.latest
+        wait_s = settle_s(old_exposure_us=old_exposure_us, new_exposure_us=exposure_us, frame_rate=frame_rate)
+        self._exposure.change(from_s=time.monotonic() + wait_s, exposure_us=exposure_us, gain_db=gain_db)
+
+    def _fresh(self, cid: int) -> ControlInfo:
+        """A control's range and flags now (the ones found at open if the query fails)."""
+        assert self.dev is not None
+        try:
+            return self.dev.query(cid)
+        except OSError:
+            return self.ctrl[cid]
+
+    def _control_limits(self, name: str) -> ControlLimits:
+        """Exposure and gain: the device control's range in the driver's units, writable
+        unless read-only, grabbed, inactive for an automatic mode the driver does not switch
+        off, or driven by the camera while ``auto_exposure`` is continuous."""
+        knob = self._knob(name) if self.dev is not None else None
+        if knob is None:
+            return ControlLimits()
+        info = self._fresh(knob.cid)
+        writable = self._refusal(knob, info) is None and not self._auto_driven(name)
+        return ControlLimits(info.minimum * knob.units, info.maximum * knob.units, writable)
+
+    @staticmethod
+    def _refusal(knob: _Knob, info: ControlInfo) -> str | None:
+        """Why the device would not take a value for this control now, or ``None``."""
+        if info.flags & CTRL_FLAG_READ_ONLY:
+            return "read-only"
+        if info.flags & CTRL_FLAG_GRABBED:
+            return "grabbed by another user of the device"
+        if info.flags & CTRL_FLAG_INACTIVE and knob.auto is None:
+            return "inactive"
+        return None  # inactive for its automatic mode: switched to manual before the write
+
+    def _set_knob(self, name: str, value: float) -> None:
+        """Exposure or gain in the driver's units: checked against the range and flags the
+        device reports now, the automatic mode switched to manual first."""
+        knob = self._knob(name)
+        if knob is None:
+            raise UnsupportedControl(f"{self.camera_id}: the device has no control for {name}")
+        info = self._fresh(knob.cid)
+        lo, hi = info.minimum * knob.units, info.maximum * knob.units
+        unit = f" ({info.unit})" if info.unit else ""
+        device_range = f"{info.name!r} must be in [{info.minimum}, {info.maximum}]{unit}"
+        raw = round(value / knob.units)
+        if not info.minimum <= raw <= info.maximum:
+            raise UnsupportedControl(
+                f"{self.camera_id}: {name} must be in [{_num(lo)}, {_num(hi)}], got {_num(value)} "
+                f"({device_range}, got {raw})"
+            )
+        why = self._refusal(knob, info)
+        if why is not None:
+            raise UnsupportedControl(
+                f"{self.camera_id}: {name} is {why}: refused {_num(value)} (range [{_num(lo)}, {_num(hi)}], {device_range})"
+            )
+        self._write(knob.cid, raw, auto_off=knob.auto, manual=knob.manual)
+
+    def _set_auto(self, mode: Any) -> None:
+        """The automatic modes of exposure and gain, manual (``off``) or the camera's own."""
+        if mode not in AUTO_EXPOSURE_MODES:
+            raise UnsupportedControl(
+                f"{self.camera_id}: auto_exposure must be off or continuous, got {mode!r}"
+            )
+        assert self.dev is not None
+        knobs = [
+            k
+            for k in (self._knob("exposure_us"), self._knob("gain_db"))
+            if k is not None and k.auto is not None
+        ]
+        if not knobs:
+            raise UnsupportedControl(f"{self.camera_id}: the device has no automatic exposure or gain")
+        for knob in knobs:
+            assert knob.auto is not None
+            values = (knob.manual,) if mode == "off" else knob.automatic
+            for i, v in enumerate(values):
+                try:
+                    self.dev.set(knob.auto, v)
+                    break
+                except OSError as exc:
+                    if i + 1 == len(values):  # the menu may lack a mode: try the next
+                        name = self.ctrl[knob.auto].name
+                        raise UnsupportedControl(
+                            f"{self.camera_id}: the device refused {name!r} = {v} for auto_exposure {mode}: {exc}"
+                        ) from None
 
     def software_trigger(self) -> None:
         """One frame, with ``trigger`` set to ``software`` (the 37U's ``Software Trigger``)."""
@@ -524,21 +782,17 @@ class V4L2Driver(BaseDriver):
                 )
             self._write(TIS_TRIGGER_MODE, 0 if value == "off" else 1)
             return
-        v = float(value)
+        if name == "auto_exposure":
+            self._set_auto(value)
+            return
+        try:
+            v = float(value)
+        except (TypeError, ValueError):
+            raise UnsupportedControl(f"{self.camera_id}: {name} must be a number, got {value!r}") from None
         if not (math.isfinite(v) and v >= 0):
             raise UnsupportedControl(f"{self.camera_id}: {name} must be a number >= 0, got {value!r}")
-        if name == "exposure_us":
-            if TIS_EXPOSURE_US in self.ctrl:
-                self._write(TIS_EXPOSURE_US, v, auto_off=TIS_AUTO_SHUTTER)  # microseconds
-            else:
-                self._write(
-                    CID_EXPOSURE_ABSOLUTE, v / self.map.exposure_unit_us, CID_EXPOSURE_AUTO, EXPOSURE_MANUAL
-                )
-        elif name == "gain_db":
-            if TIS_GAIN_CDB in self.ctrl:
-                self._write(TIS_GAIN_CDB, v * 100.0, auto_off=TIS_GAIN_AUTO)  # hundredths of a dB
-            else:
-                self._write(CID_GAIN, v * self.map.gain_units_per_db)
+        if name in ("exposure_us", "gain_db"):
+            self._set_knob(name, v)
         elif not self.cap.set(cv2.CAP_PROP_FPS, v):
             raise UnsupportedControl(f"{self.camera_id}: the device refused {name} = {value!r}")
 

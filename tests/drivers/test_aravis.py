@@ -360,3 +360,192 @@ def test_a_region_change_while_another_thread_reads():
         t.join(5)
     assert crashes == []
     assert shapes[-1] == (40, 80)
+
+
+# -- what an exposure controller needs: bounds, writability, the automatic modes, and frames
+# that carry the exposure they were exposed with --------------------------------------------
+from fzascan.drivers.base import ControlLimits  # noqa: E402
+
+#: Added to the fake camera's own description: an ``ExposureAuto`` that locks the exposure
+#: while it is on (as real cameras' descriptions do), and a read-only ``BlackLevel``. The
+#: registers are plain memory of the fake camera, outside the ones it interprets.
+AUTO_FEATURES = """
+	<Enumeration Name="ExposureAuto" NameSpace="Standard">
+		<EnumEntry Name="Off" NameSpace="Standard"><Value>0</Value></EnumEntry>
+		<EnumEntry Name="Continuous" NameSpace="Standard"><Value>2</Value></EnumEntry>
+		<pValue>ExposureAutoRegister</pValue>
+	</Enumeration>
+	<IntReg Name="ExposureAutoRegister" NameSpace="Custom">
+		<Address>0x500</Address><Length>4</Length><AccessMode>RW</AccessMode>
+		<pPort>Device</pPort><Sign>Unsigned</Sign><Endianess>BigEndian</Endianess>
+	</IntReg>
+	<IntSwissKnife Name="ExposureAutoOn" NameSpace="Custom">
+		<pVariable Name="MODE">ExposureAutoRegister</pVariable>
+		<Formula>MODE &lt;&gt; 0</Formula>
+	</IntSwissKnife>
+	<Float Name="BlackLevel" NameSpace="Standard">
+		<pValue>BlackLevelConverter</pValue><Min>0</Min><Max>64</Max>
+	</Float>
+	<Converter Name="BlackLevelConverter" NameSpace="Custom">
+		<FormulaTo>FROM</FormulaTo><FormulaFrom>TO</FormulaFrom><pValue>BlackLevelRegister</pValue>
+	</Converter>
+	<IntReg Name="BlackLevelRegister" NameSpace="Custom">
+		<Address>0x504</Address><Length>4</Length><AccessMode>RO</AccessMode>
+		<pPort>Device</pPort><Sign>Unsigned</Sign><Endianess>BigEndian</Endianess>
+	</IntReg>
+"""
+
+
+def _stock_fake_xml() -> str:
+    Aravis.enable_interface("Fake")
+    xml = Aravis.Camera.new("Fake_1").get_device().get_genicam_xml()
+    xml = xml[0] if isinstance(xml, tuple) else xml
+    return (xml.decode() if isinstance(xml, bytes) else xml).lstrip()
+
+
+@pytest.fixture
+def fake_with_auto(tmp_path):
+    """Fake cameras opened meanwhile have ``ExposureAuto`` and a read-only ``BlackLevel``;
+    afterwards they get the stock description back (Aravis keeps the file name process-wide)."""
+    stock = _stock_fake_xml()
+    assert "<!-- Analog control -->" in stock and "<pValue>ExposureTimeAbsConverter</pValue>" in stock
+    patched = stock.replace("\t<!-- Analog control -->", AUTO_FEATURES + "\n\t<!-- Analog control -->", 1)
+    patched = patched.replace(
+        "<pValue>ExposureTimeAbsConverter</pValue>",
+        "<pIsLocked>ExposureAutoOn</pIsLocked><pValue>ExposureTimeAbsConverter</pValue>",
+        1,
+    )
+    (tmp_path / "stock.xml").write_text(stock)
+    (tmp_path / "auto.xml").write_text(patched)
+    Aravis.set_fake_camera_genicam_filename(str(tmp_path / "auto.xml"))
+    try:
+        yield
+    finally:
+        Aravis.set_fake_camera_genicam_filename(str(tmp_path / "stock.xml"))
+
+
+def test_limits_are_the_fake_cameras_bounds():
+    with AravisDriver("Fake_1") as d:
+        cam = d.cam
+        for name, bounds in [
+            ("exposure_us", cam.get_exposure_time_bounds()),
+            ("gain_db", cam.get_gain_bounds()),
+            ("frame_rate", cam.get_frame_rate_bounds()),
+        ]:
+            assert d.control_limits(name) == ControlLimits(bounds.min, bounds.max, True), name
+        assert d.control_limits("exposure_us") == ControlLimits(10.0, 10_000_000.0, True)
+        assert d.control_limits("roi") == ControlLimits()
+        assert "black_level" not in d.supported_controls()  # the stock fake has none
+        with pytest.raises(UnsupportedControl, match="does not support 'black_level'"):
+            d.control_limits("black_level")
+
+
+def test_out_of_range_values_are_refused_naming_the_range():
+    with AravisDriver("Fake_1") as d:
+        before = d.get_control("exposure_us")
+        with pytest.raises(
+            UnsupportedControl, match=r"exposure_us must be in \[10.0, 10000000.0\], got 20000000"
+        ):
+            d.set_control("exposure_us", 20_000_000)
+        with pytest.raises(UnsupportedControl, match=r"gain_db must be in \[0.0, 10.0\], got 11"):
+            d.set_control("gain_db", 11)
+        with pytest.raises(UnsupportedControl, match=r"exposure_us must be in \[10.0, 10000000.0\], got nan"):
+            d.set_control("exposure_us", float("nan"))
+        with pytest.raises(UnsupportedControl, match="bad value for exposure_us"):
+            d.set_control("exposure_us", "bright")
+        assert d.get_control("exposure_us") == before  # nothing written
+
+
+def test_setting_gain_switches_the_cameras_gain_auto_off():
+    with AravisDriver("Fake_1") as d:
+        d.cam.set_string("GainAuto", "Continuous")
+        d.set_control("gain_db", 3.0)
+        assert d.cam.get_string("GainAuto") == "Off"
+        assert d.get_control("gain_db") == pytest.approx(3.0)
+
+
+def test_setting_exposure_switches_exposure_auto_off(fake_with_auto):
+    with AravisDriver("Fake_1") as d:
+        d.cam.set_string("ExposureAuto", "Continuous")  # the camera's state, as found
+        assert d.cam.get_device().get_feature("ExposureTimeAbs").is_locked()
+        # the driver lifts that lock (it switches the automatic mode off before writing)
+        assert d.control_limits("exposure_us").writable
+        d.set_control("exposure_us", 2500)
+        assert d.cam.get_string("ExposureAuto") == "Off"
+        assert d.get_control("exposure_us") == pytest.approx(2500)
+        assert d.get_control("auto_exposure") == "off"
+
+
+def test_camera_mode_hands_exposure_and_gain_to_the_camera(fake_with_auto):
+    with AravisDriver("Fake_1", auto_exposure="continuous", exposure_us=4000) as d:
+        assert d.cam.get_string("ExposureAuto") == "Continuous"
+        assert d.cam.get_string("GainAuto") == "Continuous"
+        assert d.get_control("auto_exposure") == "continuous"
+        assert d.get_control("exposure_us") == pytest.approx(4000)  # its starting point
+        assert not d.control_limits("exposure_us").writable
+        assert not d.control_limits("gain_db").writable
+        with pytest.raises(UnsupportedControl, match=r"exposure_us = 3000 refused: .*automatic"):
+            d.set_control("exposure_us", 3000)
+        d.start()
+        frame = d.read(2.0)
+        assert frame.exposure_us == pytest.approx(4000) and frame.gain_db is not None
+        # the service takes over again
+        d.set_control("auto_exposure", "off")
+        assert d.cam.get_string("ExposureAuto") == "Off" and d.cam.get_string("GainAuto") == "Off"
+        assert d.control_limits("exposure_us").writable
+        d.set_control("exposure_us", 3000)
+        assert d.get_control("exposure_us") == pytest.approx(3000)
+        with pytest.raises(UnsupportedControl, match="off or continuous"):
+            d.set_control("auto_exposure", "once")
+
+
+def test_service_mode_switches_the_automatic_modes_off_at_open(fake_with_auto):
+    with AravisDriver("Fake_1", auto_exposure="off") as d:
+        assert d.cam.get_string("ExposureAuto") == "Off" and d.cam.get_string("GainAuto") == "Off"
+    with pytest.raises(ValueError, match="auto_exposure"):
+        AravisDriver("Fake_1", auto_exposure="sometimes")  # type: ignore[arg-type]
+
+
+def test_a_read_only_feature_is_reported_and_refused(fake_with_auto):
+    with AravisDriver("Fake_1") as d:
+        assert "black_level" in d.supported_controls()
+        assert d.control_limits("black_level") == ControlLimits(0.0, 64.0, False)
+        with pytest.raises(
+            UnsupportedControl, match=r"black_level is read-only .*refused 3 \(range \[0.0, 64.0\]\)"
+        ):
+            d.set_control("black_level", 3)
+        with pytest.raises(UnsupportedControl, match=r"black_level must be in \[0.0, 64.0\], got 100"):
+            d.set_control("black_level", 100)
+
+
+def test_frames_carry_the_cameras_exposure_when_none_was_set():
+    with AravisDriver("Fake_1", roi=(0, 0, 64, 48)) as d:
+        exposure_us, gain_db = d.get_control("exposure_us"), d.get_control("gain_db")
+        d.start()
+        frame = d.read(2.0)
+    assert frame.exposure_us == exposure_us and frame.exposure_us is not None
+    assert frame.gain_db == gain_db and frame.gain_db is not None
+
+
+def test_frames_after_a_change_carry_the_new_exposure():
+    with AravisDriver("Fake_1", roi=(0, 0, 64, 48), frame_rate=100.0, exposure_us=5000, gain_db=1.0) as d:
+        d.start()
+        assert d.read(2.0).exposure_us == 5000
+        # let frames queue up in the stream: they were exposed before the change
+        deadline = time.monotonic() + 5
+        while d.stream.get_n_buffers()[1] < 2 and time.monotonic() < deadline:
+            time.sleep(0.005)
+        assert d.stream.get_n_buffers()[1] >= 2
+        changed_at = time.monotonic()
+        d.set_control("exposure_us", 2000)
+        d.set_control("gain_db", 4.0)
+        frames = [d.read(2.0)]
+        while frames[-1].exposure_us != 2000 and len(frames) < 100:
+            frames.append(d.read(2.0))
+        later = [d.read(2.0) for _ in range(10)]
+    assert frames[-1].exposure_us == 2000, [f.exposure_us for f in frames]
+    queued = [f for f in frames if f.timestamp_s < changed_at]
+    assert len(queued) >= 2 and all(f.exposure_us == 5000 and f.gain_db == 1.0 for f in queued)
+    assert {f.exposure_us for f in frames[:-1]} == {5000}
+    assert all(f.exposure_us == 2000 and f.gain_db == 4.0 for f in later)
+    assert [f.sequence for f in frames + later] == list(range(1, 1 + len(frames) + len(later)))

@@ -130,3 +130,17 @@ def test_controls_and_bad_arguments(recording):
         ReplayDriver(recording, faults=[{"kind": "explode", "at": 0}])
     with pytest.raises(ValueError, match="duration_s"):
         ReplayDriver(recording, faults=[{"kind": "stall", "at": 0}])
+
+
+def test_a_recording_cannot_be_re_exposed(recording):
+    from fzascan.drivers.base import ControlLimits
+
+    with ReplayDriver(recording, fps=0) as d:
+        assert not {"exposure_us", "gain_db", "auto_exposure"} & d.supported_controls()
+        for name in ("exposure_us", "gain_db"):
+            with pytest.raises(UnsupportedControl, match=f"does not support '{name}'"):
+                d.control_limits(name)
+        assert d.control_limits("frame_rate") == ControlLimits(minimum=0.0)
+        d.start()
+        frame = d.read(1.0)
+    assert frame.exposure_us is None and frame.gain_db is None  # the manifest stores none

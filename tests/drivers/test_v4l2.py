@@ -4,6 +4,7 @@ linux/videodev2.h, so the packing and unpacking are the real ones."""
 
 import errno
 import glob
+import time
 
 import cv2
 import numpy as np
@@ -41,12 +42,15 @@ FORMATS = [("GREY", "8-bit Greyscale"), ("Y16 ", "16-bit Greyscale"), ("RG16", "
 
 
 class FakeKernel:
-    """A V4L2 node's ioctls: controls with ranges, formats, the capability."""
+    """A V4L2 node's ioctls: controls with ranges and flags, formats, the capability.
+    ``refuse`` holds ``(id, value)`` writes answered with EINVAL (a menu without that entry)."""
 
-    def __init__(self, controls=TIS_37U, formats=FORMATS):
+    def __init__(self, controls=TIS_37U, formats=FORMATS, flags=None, refuse=()):
         self.controls = {c[0]: c for c in controls}
         self.values = {c[0]: c[6] for c in controls}
+        self.flags = dict(flags or {})
         self.formats = formats
+        self.refuse = set(refuse)
         self.writes = []
 
     def __call__(self, fd, request, buf):
@@ -62,19 +66,24 @@ class FakeKernel:
             buf[:] = v4l2.FMTDESC.pack(index, kind, 0, desc.encode(), fourcc_code(code), 0, 0, 0, 0)
         elif request == v4l2.VIDIOC_QUERYCTRL:
             wanted = v4l2.QUERYCTRL.unpack(bytes(buf))[0]
-            assert wanted & v4l2.CTRL_FLAG_NEXT_CTRL
-            after = [i for i in sorted(self.controls) if i > (wanted & ~v4l2.CTRL_FLAG_NEXT_CTRL)]
-            if not after and (wanted & ~v4l2.CTRL_FLAG_NEXT_CTRL) == 0:
-                after = sorted(self.controls)
+            if wanted & v4l2.CTRL_FLAG_NEXT_CTRL:
+                after = [i for i in sorted(self.controls) if i > (wanted & ~v4l2.CTRL_FLAG_NEXT_CTRL)]
+            else:  # one control by its id
+                after = [wanted] if wanted in self.controls else []
             if not after:
                 raise OSError(errno.EINVAL, "Invalid argument")
             cid, ctype, name, lo, hi, step, default = self.controls[after[0]]
-            buf[:] = v4l2.QUERYCTRL.pack(cid, ctype, name.encode(), lo, hi, step, default, 0, 0, 0)
+            flags = self.flags.get(cid, 0)
+            buf[:] = v4l2.QUERYCTRL.pack(cid, ctype, name.encode(), lo, hi, step, default, flags, 0, 0)
         elif request in (v4l2.VIDIOC_G_CTRL, v4l2.VIDIOC_S_CTRL):
             cid, value = v4l2.CONTROL.unpack(bytes(buf))
             if cid not in self.controls:
                 raise OSError(errno.EINVAL, "Invalid argument")
             if request == v4l2.VIDIOC_S_CTRL:
+                if (cid, value) in self.refuse:
+                    raise OSError(errno.EINVAL, "Invalid argument")
+                if self.flags.get(cid, 0) & v4l2.CTRL_FLAG_READ_ONLY:
+                    raise OSError(errno.EACCES, "Permission denied")
                 self.values[cid] = value
                 self.writes.append((self.controls[cid][2], value))
             buf[:] = v4l2.CONTROL.pack(cid, self.values[cid])
@@ -244,6 +253,144 @@ def test_missing_device_and_end_of_stream():
         cap.opened = False
         with pytest.raises(DeviceGone):
             d.read(0.5)
+
+
+# -- what an exposure controller needs ----------------------------------------------------------
+from fzascan.drivers.base import ControlLimits  # noqa: E402
+
+
+class StampedCapture(FakeCapture):
+    """A capture whose frames carry the kernel's buffer timestamps (``CAP_PROP_POS_MSEC``, the
+    monotonic clock): ``stamps`` for frames already queued, then a camera streaming at
+    ``fps`` from the first read past them, a read waiting for its frame as the kernel's does."""
+
+    def __init__(self, stamps=(), fps=200.0):
+        super().__init__([])
+        self.stamps = list(stamps)
+        self.fps = fps
+        self.next_s = None
+
+    def read(self):
+        if self.stamps:
+            stamp = self.stamps.pop(0)
+        else:
+            now = time.monotonic()
+            stamp = now if self.next_s is None else max(self.next_s, now - 1.0 / self.fps)
+            self.next_s = stamp + 1.0 / self.fps
+            time.sleep(max(0.0, stamp - now))  # the camera's frame clock
+        self.props[cv2.CAP_PROP_POS_MSEC] = stamp * 1e3
+        return True, np.zeros((2, 4), np.uint16)
+
+
+def test_limits_in_the_drivers_units():
+    with driver(FakeCapture([])) as d:  # the 37U's own controls
+        assert d.control_limits("exposure_us") == ControlLimits(1.0, 30_000_000.0, True)
+        assert d.control_limits("gain_db") == ControlLimits(0.0, 48.0, True)
+        assert d.control_limits("frame_rate") == ControlLimits()  # OpenCV reports none
+    uvc = ControlMap(exposure_unit_us=100.0, gain_units_per_db=10.0)
+    with driver(FakeCapture([]), FakeKernel(UVC_ONLY), control_map=uvc) as d:
+        assert d.control_limits("exposure_us") == ControlLimits(100.0, 30_000_000.0, True)
+        assert d.control_limits("gain_db") == ControlLimits(0.0, 48.0, True)
+
+
+def test_flags_say_what_cannot_be_written():
+    flags = {v4l2.TIS_EXPOSURE_US: v4l2.CTRL_FLAG_READ_ONLY, v4l2.TIS_GAIN_CDB: v4l2.CTRL_FLAG_GRABBED}
+    kernel = FakeKernel(flags=flags)
+    with driver(FakeCapture([]), kernel) as d:
+        assert d.control_limits("exposure_us") == ControlLimits(1.0, 30_000_000.0, False)
+        assert not d.control_limits("gain_db").writable
+        with pytest.raises(
+            UnsupportedControl, match=r"exposure_us is read-only: refused 5000 \(range \[1, 30000000\]"
+        ):
+            d.set_control("exposure_us", 5000)
+        with pytest.raises(UnsupportedControl, match=r"gain_db is grabbed .*refused 2"):
+            d.set_control("gain_db", 2)
+        # flags change while the device is open (a control grabbed, then released): asked afresh
+        del kernel.flags[v4l2.TIS_GAIN_CDB]
+        assert d.control_limits("gain_db").writable
+    assert kernel.writes == []  # nothing written, not even the automatic modes
+    # inactive because the automatic mode runs: the driver switches it to manual, so writable
+    kernel = FakeKernel(UVC_ONLY, flags={v4l2.CID_EXPOSURE_ABSOLUTE: v4l2.CTRL_FLAG_INACTIVE})
+    with driver(FakeCapture([]), kernel) as d:
+        assert d.control_limits("exposure_us").writable
+        d.set_control("exposure_us", 5000)
+    assert kernel.writes == [("Auto Exposure", 1), ("Exposure Time, Absolute", 50)]
+
+
+def test_out_of_range_values_name_the_range_in_the_drivers_units():
+    with driver(FakeCapture([])) as d:
+        with pytest.raises(UnsupportedControl, match=r"exposure_us must be in \[1, 30000000\], got 40000000"):
+            d.set_control("exposure_us", 40_000_000)
+        with pytest.raises(UnsupportedControl, match=r"gain_db must be in \[0, 48\], got 60"):
+            d.set_control("gain_db", 60)
+        with pytest.raises(UnsupportedControl, match="exposure_us must be a number, got 'long'"):
+            d.set_control("exposure_us", "long")
+
+
+def test_camera_mode_and_service_mode_on_the_37u():
+    kernel = FakeKernel()
+    with driver(FakeCapture([]), kernel, auto_exposure="continuous") as d:
+        assert d.get_control("auto_exposure") == "continuous"
+        assert not d.control_limits("exposure_us").writable and not d.control_limits("gain_db").writable
+        with pytest.raises(UnsupportedControl, match=r"exposure_us = 5000 refused: .*automatic"):
+            d.set_control("exposure_us", 5000)
+        d.set_control("auto_exposure", "off")
+        assert d.get_control("auto_exposure") == "off"
+        d.set_control("exposure_us", 5000)
+    assert kernel.writes == [
+        ("Auto Shutter", 1),
+        ("Gain Auto", 1),
+        ("Auto Shutter", 0),
+        ("Gain Auto", 0),
+        ("Auto Shutter", 0),
+        ("Exposure Time (us)", 5000),
+    ]
+    kernel = FakeKernel()
+    with driver(FakeCapture([]), kernel, auto_exposure="off") as d:
+        assert d.get_control("auto_exposure") == "off"
+        with pytest.raises(UnsupportedControl, match="off or continuous"):
+            d.set_control("auto_exposure", "once")
+    assert kernel.writes == [("Auto Shutter", 0), ("Gain Auto", 0)]
+
+
+def test_camera_mode_on_standard_uvc_controls():
+    kernel = FakeKernel(UVC_ONLY)
+    with driver(FakeCapture([]), kernel, auto_exposure="continuous") as d:
+        assert d.get_control("auto_exposure") == "continuous"
+        assert d.control_limits("gain_db").writable  # no automatic gain among these controls
+    assert kernel.writes == [("Auto Exposure", v4l2.EXPOSURE_APERTURE_PRIORITY)]
+    # a menu without aperture priority: full auto
+    kernel = FakeKernel(UVC_ONLY, refuse={(v4l2.CID_EXPOSURE_AUTO, v4l2.EXPOSURE_APERTURE_PRIORITY)})
+    with driver(FakeCapture([]), kernel, auto_exposure="continuous"):
+        pass
+    assert kernel.writes == [("Auto Exposure", v4l2.EXPOSURE_AUTO)]
+
+
+def test_frames_carry_the_devices_values_when_none_was_set():
+    with driver(StampedCapture()) as d:
+        d.start()
+        f = d.read(1.0)
+    assert f.exposure_us == 33333.0 and f.gain_db == 0.0  # the fake 37U's defaults
+
+
+def test_frames_after_a_change_carry_the_new_values():
+    now = time.monotonic()
+    queued = [now - 0.03, now - 0.02, now - 0.01]  # in the kernel's queue: exposed before
+    cap = StampedCapture(queued, fps=200.0)
+    with driver(cap, auto_exposure="off") as d:
+        d.set_control("exposure_us", 4000)
+        d.set_control("gain_db", 1.0)
+        d.start()
+        d.set_control("exposure_us", 2000)
+        d.set_control("gain_db", 3.0)
+        frames = [d.read(1.0)]
+        while frames[-1].exposure_us != 2000 and len(frames) < 200:
+            frames.append(d.read(1.0))
+        later = [d.read(1.0) for _ in range(10)]
+    assert [f.timestamp_s for f in frames[:3]] == queued  # the buffers' own times
+    assert all(f.exposure_us == 4000 and f.gain_db == 1.0 for f in frames[:3])
+    assert frames[-1].exposure_us == 2000 and {f.exposure_us for f in frames[:-1]} == {4000}
+    assert all(f.exposure_us == 2000 and f.gain_db == 3.0 for f in later)
 
 
 @pytest.mark.skipif(not glob.glob("/dev/video*"), reason="no V4L2 device on this machine")
