@@ -61,6 +61,7 @@ class CameraModel:
     wavelength_band_nm: the illumination band; when given, the transfer function includes
         the mask's broadband Fresnel diffraction over d (:func:`diffraction_contrast`),
         sampled every ``wavelength_step_nm``. Without it, the paper's geometric model.
+    line_time_us: the rolling shutter's row-to-row time, where known (flicker periods).
     """
 
     pitch_mm: float
@@ -72,6 +73,10 @@ class CameraModel:
     name: str = "custom"
     wavelength_band_nm: tuple[float, float] | None = None
     wavelength_step_nm: float = 10.0
+    #: the rolling shutter's time from one sensor row's exposure to the next's, where known;
+    #: with the mains frequency it fixes the period of a lamp's flicker bands
+    #: (pipeline.flicker). Not optics: the operator caches keyed by the camera ignore it.
+    line_time_us: float | None = dataclasses.field(default=None, compare=False)
 
     def __post_init__(self) -> None:
         for field in ("pitch_mm", "zone_radius_mm", "mask_distance_mm"):
@@ -94,6 +99,11 @@ class CameraModel:
             object.__setattr__(self, "wavelength_band_nm", band)
         if not (math.isfinite(self.wavelength_step_nm) and self.wavelength_step_nm > 0):
             raise ValueError(f"camera wavelength_step_nm must be positive, got {self.wavelength_step_nm!r}")
+        lt = self.line_time_us
+        if lt is not None and (
+            isinstance(lt, bool) or not (isinstance(lt, (int, float)) and math.isfinite(lt) and lt > 0)
+        ):
+            raise ValueError(f"camera line_time_us must be a positive number, got {lt!r}")
 
     # -- geometry ---------------------------------------------------------------------------
     def magnification(self, distance_mm: float) -> float:
@@ -168,6 +178,7 @@ class CameraModel:
                 if self.wavelength_band_nm is not None
                 else {}
             ),
+            **({"line_time_us": self.line_time_us} if self.line_time_us is not None else {}),
         }
 
     @classmethod
@@ -180,7 +191,16 @@ class CameraModel:
         missing = [k for k in required if k not in data]
         if missing:
             raise ValueError(f"camera description lacks {', '.join(missing)}")
-        known = {"name", "shape", "bit_depth", "mask", "wavelength_band_nm", "wavelength_step_nm", *required}
+        known = {
+            "name",
+            "shape",
+            "bit_depth",
+            "mask",
+            "wavelength_band_nm",
+            "wavelength_step_nm",
+            "line_time_us",
+            *required,
+        }
         unknown = sorted(set(data) - known)
         if unknown:
             raise ValueError(f"camera description has unknown keys: {', '.join(unknown)}")
@@ -205,6 +225,8 @@ class CameraModel:
             kwargs["wavelength_band_nm"] = (float(band[0]), float(band[1]))
         if "wavelength_step_nm" in data:
             kwargs["wavelength_step_nm"] = float(data["wavelength_step_nm"])
+        if data.get("line_time_us") is not None:
+            kwargs["line_time_us"] = data["line_time_us"]
         kwargs["name"] = str(data.get("name", "custom"))
         return cls(**kwargs)
 

@@ -36,6 +36,7 @@ from .autofocus import (
 )
 from .backprop import BackPropagator
 from .decode import DEFAULT_ORDER, Code, check_decoders, confirm, decode, to_gray8
+from .flicker import FlickerEstimate, FlickerOptions, remove_flicker
 from .memory import retain_freed_memory
 from .multicode import NOT_MEASURED, CodeDepth, measure_code_depths
 from .noise import NoiseEstimate, estimate_noise, noise_frame
@@ -104,6 +105,9 @@ class ScanOptions:
     # where more than one decoded or the code's region focuses elsewhere (pipeline.multicode);
     # each by its shadow fit, so only with refine_distance
     per_code_depth: bool = True
+    # a lamp's rolling-shutter bands estimated and divided out before anything reads the frame
+    # (pipeline.flicker); the camera's line time is used where the options give none
+    flicker: FlickerOptions = dataclasses.field(default_factory=FlickerOptions)
 
     def __post_init__(self) -> None:
         z0, z1 = self.z_range_mm
@@ -133,6 +137,8 @@ class Quality:
     dual_residual: float | None
     fringe_rms: float
     distance_refinement: Refinement | None = None
+    #: the rolling-shutter flicker divided out of the frame (``None``: none was found)
+    flicker: FlickerEstimate | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """The record's ``quality`` (service.schema.Quality)."""
@@ -149,6 +155,7 @@ class Quality:
             "distance_refinement": None
             if self.distance_refinement is None
             else self.distance_refinement.to_dict(),
+            "flicker": None if self.flicker is None else self.flicker.to_dict(),
         }
 
 
@@ -369,6 +376,7 @@ class PreparedFrame:
     metric: str
     z_range_mm: tuple[float, float]
     timer: StageTimer
+    flicker: FlickerEstimate | None = None
 
     @functools.cached_property
     def reference(self) -> BackPropagator | None:
@@ -403,8 +411,16 @@ class PreparedFrame:
         return admm
 
 
+def flicker_options(camera: CameraModel, options: ScanOptions) -> FlickerOptions:
+    """The flicker estimate's options, with the camera's line time where they give none."""
+    flicker = options.flicker
+    if flicker.line_time_us is None and camera.line_time_us is not None:
+        flicker = dataclasses.replace(flicker, line_time_us=camera.line_time_us)
+    return flicker
+
+
 def prepare(frame: npt.ArrayLike, camera: CameraModel, options: ScanOptions) -> PreparedFrame:
-    """Validate, bin, window and transform a frame, and estimate its noise."""
+    """Validate, bin, remove flicker, window and transform a frame, and estimate its noise."""
     timer = StageTimer()
     data = check_frame(frame)
     shape = (int(data.shape[0]), int(data.shape[1]))
@@ -415,15 +431,26 @@ def prepare(frame: npt.ArrayLike, camera: CameraModel, options: ScanOptions) -> 
     )
     factor = max(1, min(factor, min(shape)))
     data = bin_frame(data, factor)
+    timer.lap("bin")
+    data, flicker = remove_flicker(data, binning=factor, options=flicker_options(camera, options))
+    timer.lap("flicker")
     r0, c0, rows, cols = fast_window(data.shape)
     data = data[r0 : r0 + rows, c0 : c0 + cols]
     cam = camera.binned(factor).with_shape(data.shape)
-    timer.lap("bin")
     propagator = BackPropagator(data, cam)
     noise = estimate_noise(propagator.spectrum, propagator.shape, cam, data)
     timer.lap("fft")
     return PreparedFrame(
-        data, cam, factor, (r0, c0, rows, cols), propagator, noise, options.metric, options.z_range_mm, timer
+        data,
+        cam,
+        factor,
+        (r0, c0, rows, cols),
+        propagator,
+        noise,
+        options.metric,
+        options.z_range_mm,
+        timer,
+        flicker,
     )
 
 
@@ -589,4 +616,5 @@ def solver_quality(
         dual_residual=None if last is None else last.dual_residual,
         fringe_rms=fringe_rms,
         distance_refinement=refinement,
+        flicker=prep.flicker,
     )

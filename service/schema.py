@@ -118,6 +118,24 @@ class DistanceRefinement(_Record):
     object_scale: float
 
 
+class Flicker(_Record):
+    """The rolling-shutter flicker divided out of the frame (pipeline.flicker)."""
+
+    depth: float = Field(description="the fundamental's amplitude relative to the mean row (0.1: 0.9-1.1)")
+    period_rows: float = Field(description="the bands' period in sensor rows")
+    phase_rad: float = Field(
+        description="the fundamental's phase at sensor row 0 (A sin(2 pi y / P + phase))"
+    )
+    harmonics: list[float] = Field(
+        description="amplitudes of harmonics 2, 3, ... relative to the fundamental"
+    )
+    peak_to_peak: float = Field(description="the range of the row gain that was divided out")
+    mains_hz: float | None = Field(
+        description="the mains frequency the period matches; null: line time unknown"
+    )
+    null_depth: float = Field(description="the amplitude the scene alone reaches (its column means)")
+
+
 class Quality(_Record):
     noise: Noise
     admm_status: str | None = Field(description="the solver's stopping reason; null when ADMM did not run")
@@ -129,6 +147,7 @@ class Quality(_Record):
     dual_residual: float | None
     fringe_rms: float
     distance_refinement: DistanceRefinement | None
+    flicker: Flicker | None = Field(None, description="the flicker divided out; null: none found")
 
 
 class RetryAttempt(_Record):

@@ -286,11 +286,11 @@ def ambient_light(
     return frame + extra
 
 
-def _fractions(v: Any) -> bool:
+def _harmonic_amplitudes(v: Any) -> bool:
     return (
         isinstance(v, Sequence)
         and len(v) <= 8
-        and all(isinstance(x, (int, float)) and not isinstance(x, bool) and 0 <= x <= 1 for x in v)
+        and all(isinstance(x, (int, float)) and not isinstance(x, bool) and 0 <= x <= 10 for x in v)
     )
 
 
@@ -349,7 +349,9 @@ def flicker_gain(
     mains_hz=Param(
         float, default=50.0, check=lambda v: math.isfinite(v) and 1 <= v <= 1000, rule="in [1, 1000] Hz"
     ),
-    harmonics=Param(list, default=[], check=_fractions, rule="a list of at most 8 numbers in [0, 1]"),
+    harmonics=Param(
+        list, default=[], check=_harmonic_amplitudes, rule="a list of at most 8 numbers in [0, 10]"
+    ),
     harmonic_phases_deg=Param(list, default=[], check=_angles, rule="a list of at most 8 finite numbers"),
     line_time_us=Param(float, default=10.0, check=_pos, rule="a positive number"),
     exposure_us=Param(float, default=0.0, check=_nonneg, rule="a number >= 0"),
@@ -383,6 +385,7 @@ def flicker(
     if ctx.get("units") == "signal":
         # the exposure is set for the brightest band, as a metering camera sets it
         ctx["full_scale"] = ctx["full_scale"] * float(np.max(gain))
+    ctx["row_gain"] = gain
     return frame * gain[:, None]
 
 
@@ -437,13 +440,16 @@ def read_noise(
 @_effect(
     "gaussian_noise",
     "frame",
-    "white Gaussian noise at `snr_db` against the fringe signal (the variance of the frame about its mean)",
+    "white Gaussian noise at `snr_db` against the fringe signal (the variance of the frame about its "
+    "mean, a flicker's row gain divided out)",
     snr_db=Param(float, check=math.isfinite, rule="a finite number"),
 )
 def gaussian_noise(
     frame: FloatArray, rng: np.random.Generator, ctx: dict[str, Any], snr_db: float
 ) -> FloatArray:
-    signal_var = float(np.var(frame))
+    # the fringe signal is the scene's, not a lamp's bands across it (flicker keeps its gain)
+    gain = ctx.get("row_gain")
+    signal_var = float(np.var(frame if gain is None else frame / gain[:, None]))
     sigma = math.sqrt(signal_var / 10.0 ** (snr_db / 10.0)) if signal_var > 0 else 0.0
     return frame + rng.normal(0.0, sigma, frame.shape)
 

@@ -81,7 +81,7 @@ def test_each_kind_of_frame_takes_its_path(live_run):
     for live, _ in results:
         if live.result.path == "blank":
             assert live.track is None and live.result.focus.planes_evaluated == 0
-            assert set(live.result.timings_ms) == {"bin", "fft", "total"}
+            assert set(live.result.timings_ms) == {"bin", "flicker", "fft", "total"}
 
 
 def test_tracked_results_carry_the_refined_distance(live_run):

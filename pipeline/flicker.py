@@ -1,0 +1,386 @@
+"""Rolling-shutter flicker: each row's gain estimated from the frame and divided out.
+
+A lamp on the mains flickers at twice the mains frequency. A rolling shutter exposes row
+``y`` from ``t_y = t_0 + y * line_time`` for the exposure ``T``, so each row collects its own
+share of the light: the frame is ``g(y) * S(y, x)`` with
+
+    g(y) = 1 + sum_k A_k sin(k w y + phi_k),     w = 2 pi / P,     P = 1 / (2 f_mains line_time)
+
+(the exposure scales harmonic ``k`` by ``sinc(k 2 f_mains T)`` and delays it, which keeps the
+form; an exposure of whole flicker periods makes every ``A_k`` zero). The whole frame is
+modulated, fringes and ambient light alike, and a lensless frame's fringes are a small part
+of its light, so a few per cent of banding is larger than the signal.
+
+Only the frame's row means ``m(y)`` carry ``g``: the flicker is constant along a row. The
+scene's own row means are a smooth trend (vignetting, ambient light) plus a small residue of
+the shadow (the chirp a centred zone plate leaves in them, the code's projection); the
+estimate models
+
+    m(y) / mean(m) = s(y) g(y),     s(y) = a Legendre polynomial of degree :data:`TREND_DEGREE`
+
+and fits ``g`` by linear least squares at a given period, the period by the best fit: the
+variance the harmonics explain is evaluated on a frequency grid and its best peak refined by
+a bounded scalar search (the fundamental kept where a sub-harmonic explains no more). The fit is
+linear in the trend; the product ``s g`` is fitted as ``s + s_i h`` with ``s_i`` the previous
+pass's trend, whose fixed point is the product itself.
+
+Flicker is told from the scene by what is not in the columns: the shadow of a zone plate is
+radially symmetric, so the column means ``n(x)`` carry the same kind of residue as the rows,
+and no flicker at all. The same search over the columns gives the amplitude the scene alone
+reaches (the "null"); the rows' fit is taken as flicker only when it is at least
+:data:`NULL_RATIO` times that and at least ``min_depth``. A frame without flicker is returned
+unchanged (the same array), so everything downstream of it is the same bits.
+
+A known period (the mains frequency and the camera's line time) replaces the search by a
+refinement within :data:`KNOWN_PERIOD_TOLERANCE` of it; a known line time alone compares the
+50 Hz and 60 Hz periods and says which mains it found.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import scipy.optimize
+
+FloatArray = npt.NDArray[np.floating[Any]]
+
+#: Degree of the Legendre polynomial that models the scene's own trend along the rows.
+TREND_DEGREE = 3
+#: Harmonics of the flicker fitted (the fundamental included).
+HARMONICS = 3
+#: How many times the columns' best fit the rows' must reach to be flicker.
+NULL_RATIO = 3.0
+#: Relative tolerance of a period computed from the mains frequency and the line time.
+KNOWN_PERIOD_TOLERANCE = 0.03
+#: Lowest gain a row is divided by: a row that saw almost no light cannot be restored.
+MIN_ROW_GAIN = 0.05
+#: Grid points of the period search per frequency resolution (one cycle over the frame).
+GRID_OVERSAMPLING = 8
+#: Passes of the product fit (each reweights the harmonics by the last pass's trend).
+PRODUCT_PASSES = 4
+#: Longest period searched by default, as a share of the frame's height.
+MAX_PERIOD_SHARE = 0.8
+#: Fewest rows a frame needs for an estimate.
+MIN_ROWS = 32
+#: Share of the explained variance by which a sub-harmonic's fit must beat the candidate's to
+#: be taken as the fundamental (a pure sinusoid is fitted as well at half its frequency).
+SUBHARMONIC_GAIN = 0.02
+
+
+@dataclasses.dataclass(frozen=True)
+class FlickerOptions:
+    """What the estimate knows and how strict it is.
+
+    ``mains_hz`` 50, 60 or ``None`` (unknown); ``line_time_us`` the sensor's time from one
+    row's exposure to the next's (``None``: unknown). With both the period is known, with the
+    line time alone it is one of two. ``min_period_rows`` and ``max_period_rows`` bound the
+    search in sensor rows (``None``: :data:`MAX_PERIOD_SHARE` of the frame's height; a longer
+    period shows less than a cycle and a quarter, which a smooth trend explains as well).
+    ``min_depth`` is the smallest amplitude taken as flicker.
+    """
+
+    enabled: bool = True
+    mains_hz: float | None = None
+    line_time_us: float | None = None
+    min_period_rows: float = 16.0
+    max_period_rows: float | None = None
+    min_depth: float = 0.003
+
+    def __post_init__(self) -> None:
+        if self.mains_hz is not None and self.mains_hz not in (50.0, 60.0):
+            raise ValueError(f"mains_hz must be 50, 60 or None (auto), got {self.mains_hz!r}")
+        if self.line_time_us is not None and not (math.isfinite(self.line_time_us) and self.line_time_us > 0):
+            raise ValueError(f"line_time_us must be positive, got {self.line_time_us!r}")
+        if not (math.isfinite(self.min_period_rows) and self.min_period_rows >= 4):
+            raise ValueError(f"min_period_rows must be >= 4, got {self.min_period_rows!r}")
+        if self.max_period_rows is not None and not self.max_period_rows > self.min_period_rows:
+            raise ValueError("max_period_rows must exceed min_period_rows")
+        if not (math.isfinite(self.min_depth) and 0 < self.min_depth < 1):
+            raise ValueError(f"min_depth must be in (0, 1), got {self.min_depth!r}")
+
+    def known_periods_rows(self) -> tuple[float, ...]:
+        """The flicker periods in sensor rows that the mains and line time allow (empty:
+        the line time is unknown)."""
+        if self.line_time_us is None:
+            return ()
+        mains = (self.mains_hz,) if self.mains_hz is not None else (50.0, 60.0)
+        return tuple(1e6 / (2.0 * f * self.line_time_us) for f in mains)
+
+
+@dataclasses.dataclass(frozen=True)
+class FlickerEstimate:
+    """The row gain that was divided out of a frame.
+
+    ``depth`` is the fundamental's amplitude (0.1: rows from 0.9 to 1.1 of the mean),
+    ``period_rows`` its period and ``phase_rad`` its phase at sensor row 0 (``A sin(2 pi y /
+    P + phase)``), both in sensor rows; ``harmonics`` the amplitudes of harmonics 2, 3, ...
+    relative to the fundamental; ``peak_to_peak`` the divided gain's range; ``mains_hz`` the
+    mains frequency the period matches where the line time is known (else ``None``);
+    ``null_depth`` the amplitude the scene alone reaches (the columns' fit)."""
+
+    depth: float
+    period_rows: float
+    phase_rad: float
+    harmonics: tuple[float, ...]
+    peak_to_peak: float
+    mains_hz: float | None
+    null_depth: float
+
+    def to_dict(self) -> dict[str, Any]:
+        """The record's ``quality.flicker``."""
+        return {
+            "depth": round(self.depth, 6),
+            "period_rows": round(self.period_rows, 3),
+            "phase_rad": round(self.phase_rad, 6),
+            "harmonics": [round(h, 6) for h in self.harmonics],
+            "peak_to_peak": round(self.peak_to_peak, 6),
+            "mains_hz": self.mains_hz,
+            "null_depth": round(self.null_depth, 6),
+        }
+
+
+@dataclasses.dataclass(frozen=True)
+class _Fit:
+    frequency: float  # cycles per (binned) row
+    explained: float  # sum of squares the harmonics explain beyond the trend
+    residual: float  # sum of squares left
+    coefficients: FloatArray  # [a_1, b_1, a_2, b_2, ...]: a_k cos + b_k sin
+    trend: FloatArray  # the polynomial part of the fit
+
+    @property
+    def amplitudes(self) -> FloatArray:
+        c = self.coefficients.reshape(-1, 2)
+        return np.hypot(c[:, 0], c[:, 1])
+
+
+class _Profile:
+    """One normalised profile (row or column means) and the fits of the harmonic model to it."""
+
+    def __init__(self, values: FloatArray) -> None:
+        n = values.size
+        self.values = values
+        self.positions = np.arange(n, dtype=np.float64)
+        u = (self.positions - (n - 1) / 2.0) / max(1.0, n / 2.0)
+        self.legendre = np.polynomial.legendre.legvander(u, TREND_DEGREE)
+        q, _ = np.linalg.qr(self.legendre)
+        self._q = q
+        self.detrended = values - q @ (q.T @ values)
+
+    def harmonic_basis(self, frequency: float) -> FloatArray:
+        count = sum(1 for k in range(1, HARMONICS + 1) if k * frequency < 0.5)  # below Nyquist
+        basis = np.empty((self.positions.size, 2 * count))
+        fundamental = np.exp(2j * np.pi * frequency * self.positions)
+        power = fundamental
+        for k in range(count):  # harmonic k + 1 as a power of the fundamental's phasor
+            if k:
+                power = power * fundamental
+            basis[:, 2 * k] = power.real
+            basis[:, 2 * k + 1] = power.imag
+        return basis
+
+    def explained(self, frequency: float) -> float:
+        """The sum of squares the harmonics at ``frequency`` explain beyond the trend: the
+        search's objective, by normal equations on the basis with the trend projected out."""
+        harmonic = self.harmonic_basis(frequency)
+        harmonic -= self._q @ (self._q.T @ harmonic)
+        rhs = harmonic.T @ self.detrended
+        try:
+            coef = np.linalg.solve(harmonic.T @ harmonic, rhs)
+        except np.linalg.LinAlgError:
+            return 0.0
+        return float(rhs @ coef)
+
+    def fit(self, frequency: float, weight: FloatArray | None = None) -> _Fit:
+        """Least squares of ``trend + weight * harmonics`` at ``frequency``."""
+        harmonic = self.harmonic_basis(frequency)
+        if weight is not None:
+            harmonic = harmonic * weight[:, None]
+        design = np.hstack([self.legendre, harmonic])
+        coef, *_ = np.linalg.lstsq(design, self.values, rcond=None)
+        fitted_trend = self.legendre @ coef[: self.legendre.shape[1]]
+        residual = float(np.sum((self.values - design @ coef) ** 2))
+        explained = float(np.sum(self.detrended**2)) - residual
+        coefficients = np.zeros(2 * HARMONICS)
+        coefficients[: harmonic.shape[1]] = coef[self.legendre.shape[1] :]
+        return _Fit(frequency, explained, residual, coefficients, fitted_trend)
+
+    def explained_on_grid(self, bins: npt.NDArray[np.intp], nfft: int) -> FloatArray:
+        """:meth:`explained` at the frequencies ``bins / nfft`` at once, with every sum the
+        normal equations need read off four FFTs: the data's (right-hand side), the trend
+        basis's (its projection) and a constant's (the Gram matrix of the harmonics, through
+        ``cos a cos b = (cos(a - b) + cos(a + b)) / 2`` and its kin). Harmonics above the
+        Nyquist frequency alias, which a coarse search may ignore."""
+        n = self.values.size
+        ffts = np.fft.fft(np.column_stack([self.detrended, self._q, np.ones(n)]), nfft, axis=0)
+        data, trend, ones = ffts[:, 0], ffts[:, 1:-1], ffts[:, -1]
+        k = np.arange(1, HARMONICS + 1)
+
+        def at(spectrum: npt.NDArray[Any], multiple: npt.NDArray[np.intp]) -> npt.NDArray[Any]:
+            return spectrum[np.outer(bins, multiple) % nfft]
+
+        h = 2 * HARMONICS
+        # sums of v(y) cos(k w y) and v(y) sin(k w y): Re X and -Im X at bin k j
+        rhs = np.empty((bins.size, h))
+        d = at(data, k)
+        rhs[:, 0::2], rhs[:, 1::2] = d.real, -d.imag
+        qb = np.empty((bins.size, self._q.shape[1], h))
+        t = trend[np.outer(bins, k) % nfft]  # (bins, harmonics, trend columns)
+        qb[:, :, 0::2], qb[:, :, 1::2] = t.real.transpose(0, 2, 1), -t.imag.transpose(0, 2, 1)
+        diff = (k[:, None] - k[None, :]).ravel()
+        summ = (k[:, None] + k[None, :]).ravel()
+        o_diff = at(ones, diff).reshape(bins.size, HARMONICS, HARMONICS)
+        o_sum = at(ones, summ).reshape(bins.size, HARMONICS, HARMONICS)
+        gram = np.empty((bins.size, h, h))
+        gram[:, 0::2, 0::2] = 0.5 * (o_diff.real + o_sum.real)  # cos_k cos_l
+        gram[:, 1::2, 1::2] = 0.5 * (o_diff.real - o_sum.real)  # sin_k sin_l
+        # cos_k sin_l = (sin((l + k) t) + sin((l - k) t)) / 2, and sum sin(m t) = -Im X(m)
+        cs = 0.5 * (-o_sum.imag + o_diff.imag)
+        gram[:, 0::2, 1::2] = cs
+        gram[:, 1::2, 0::2] = cs.transpose(0, 2, 1)
+        gram -= qb.transpose(0, 2, 1) @ qb
+        gram += np.eye(h) * (1e-9 * np.trace(gram, axis1=1, axis2=2)[:, None, None] + 1e-300)
+        coef = np.linalg.solve(gram, rhs[:, :, None])[:, :, 0]
+        return np.einsum("nk,nk->n", rhs, coef)
+
+    def refine(self, frequency: float, lo: float, hi: float) -> _Fit:
+        """The best fit in ``[lo, hi]`` about ``frequency`` (bounded Brent on :meth:`explained`)."""
+        if not hi > lo:
+            return self.fit(frequency)
+        res = scipy.optimize.minimize_scalar(
+            lambda f: -self.explained(f),
+            bounds=(lo, hi),
+            method="bounded",
+            options={"xatol": 1e-3 / self.values.size},
+        )
+        best = float(res.x) if -float(res.fun) >= self.explained(frequency) else frequency
+        return self.fit(best)
+
+    def search(self, f_lo: float, f_hi: float, *, subharmonics: bool = True) -> _Fit | None:
+        """The best fit over ``[f_lo, f_hi]``: the explained variance on a grid of
+        1 / :data:`GRID_OVERSAMPLING` of the frequency resolution, its best peak refined. A pure sinusoid is explained as
+        well at a half or a third of its frequency (the harmonics then fit it), so with
+        ``subharmonics`` the highest-frequency peak within :data:`SUBHARMONIC_GAIN` of the
+        best is taken: the fundamental, unless it explains clearly more than its harmonic."""
+        n = self.values.size
+        nfft = 1 << math.ceil(math.log2(GRID_OVERSAMPLING * n))
+        bins = np.arange(math.ceil(f_lo * nfft), math.floor(f_hi * nfft) + 1)
+        if bins.size < 3:
+            return None
+        grid = bins / nfft
+        step = 1.0 / nfft
+        explained = self.explained_on_grid(bins, nfft)
+        peak = np.ones(grid.size, dtype=bool)
+        peak[1:] &= explained[1:] >= explained[:-1]
+        peak[:-1] &= explained[:-1] >= explained[1:]
+        peaks = np.flatnonzero(peak)
+        best = int(peaks[np.argmax(explained[peaks])])
+        if subharmonics:
+            residual = float(np.sum(self.detrended**2)) - float(explained[best])
+            # four more parameters explain about four residual variances of noise alone
+            floor = max(SUBHARMONIC_GAIN * float(explained[best]), 20.0 * residual / n)
+            near = peaks[explained[peaks] >= explained[best] - floor]
+            best = int(near.max())
+        f = float(grid[best])
+        return self.refine(f, max(f_lo, f - step), min(f_hi, f + step))
+
+
+def _normalised(values: FloatArray) -> FloatArray | None:
+    mean = float(np.mean(values))
+    if not (math.isfinite(mean) and mean > 0):
+        return None
+    return values / mean
+
+
+def estimate_flicker(
+    frame: FloatArray, *, binning: int = 1, options: FlickerOptions | None = None
+) -> tuple[FloatArray, FlickerEstimate] | None:
+    """The row gain of ``frame`` (binned ``binning`` x from the sensor: periods and phases
+    are reported in sensor rows) and its estimate, or ``None`` where the frame shows no
+    flicker above the scene's own (or is too small, dark or flat to tell)."""
+    options = options or FlickerOptions()
+    rows, cols = frame.shape
+    if not options.enabled or rows < MIN_ROWS or cols < 2:
+        return None
+    row_means = _normalised(np.mean(frame, axis=1, dtype=np.float64))
+    col_means = _normalised(np.mean(frame, axis=0, dtype=np.float64))
+    if row_means is None or col_means is None:
+        return None
+    b = float(binning)
+    p_lo = max(4.0, options.min_period_rows / b)
+    p_hi = (options.max_period_rows / b) if options.max_period_rows else MAX_PERIOD_SHARE * rows
+    if not p_hi > p_lo:
+        return None
+    f_lo, f_hi = 1.0 / p_hi, 1.0 / p_lo
+
+    profile = _Profile(row_means)
+    # a cheap bound first: a frame whose periodogram is far below the smallest depth stops here
+    amplitude_bound = 2.0 * float(np.max(np.abs(np.fft.rfft(profile.detrended)))) / rows
+    if amplitude_bound < 0.5 * options.min_depth:
+        return None
+
+    known = [p / b for p in options.known_periods_rows()]
+    mains: float | None = None
+    fit: _Fit | None = None
+    if known:
+        fits = [
+            profile.refine(1.0 / p, (1 - KNOWN_PERIOD_TOLERANCE) / p, (1 + KNOWN_PERIOD_TOLERANCE) / p)
+            for p in known
+        ]
+        i = int(np.argmax([f.explained for f in fits]))
+        fit = fits[i]
+        mains = options.mains_hz if options.mains_hz is not None else (50.0, 60.0)[i]
+    else:
+        fit = profile.search(f_lo, f_hi)
+    if fit is None:
+        return None
+    depth = float(fit.amplitudes[0])
+    if depth < options.min_depth:
+        return None
+    # the scene alone: its strongest periodicity in the columns (a fundamental is what counts)
+    null = _Profile(col_means).search(f_lo, min(f_hi, 0.5), subharmonics=False)
+    null_depth = 0.0 if null is None else float(null.amplitudes[0])
+    if depth < NULL_RATIO * null_depth:
+        return None
+
+    # the product trend x gain: the harmonics weighted by the previous pass's trend, whose
+    # fixed point is the exact product (a deep, long flicker biases the first, additive pass)
+    final = fit
+    for _ in range(PRODUCT_PASSES):
+        final = profile.fit(fit.frequency, weight=final.trend)
+    harmonic = profile.harmonic_basis(fit.frequency)
+    gain = 1.0 + harmonic @ final.coefficients[: harmonic.shape[1]]
+    gain = np.maximum(gain, MIN_ROW_GAIN)
+
+    amps = final.amplitudes
+    a1, b1 = final.coefficients[0], final.coefficients[1]
+    period_binned = 1.0 / fit.frequency
+    # binned row j is the mean of sensor rows j b .. j b + b - 1, centred at j b + (b - 1) / 2
+    attenuation = float(np.sinc(b / (period_binned * b))) if b > 1 else 1.0
+    phase_binned = math.atan2(a1, b1)  # A sin(w j + phi) = A cos(phi) sin + A sin(phi) cos
+    phase_sensor = phase_binned - 2.0 * math.pi * ((b - 1.0) / 2.0) / (period_binned * b)
+    estimate = FlickerEstimate(
+        depth=float(amps[0]) / attenuation,
+        period_rows=period_binned * b,
+        phase_rad=math.remainder(phase_sensor, 2.0 * math.pi),
+        harmonics=tuple(float(a / amps[0]) for a in amps[1:]) if amps[0] > 0 else (),
+        peak_to_peak=float(np.max(gain) - np.min(gain)),
+        mains_hz=mains,
+        null_depth=null_depth,
+    )
+    return gain, estimate
+
+
+def remove_flicker(
+    frame: FloatArray, *, binning: int = 1, options: FlickerOptions | None = None
+) -> tuple[FloatArray, FlickerEstimate | None]:
+    """``frame`` with its row gain divided out, and what was removed; a frame without
+    flicker is returned as it is (the same array) with ``None``."""
+    found = estimate_flicker(frame, binning=binning, options=options)
+    if found is None:
+        return frame, None
+    gain, estimate = found
+    return (frame / gain[:, None]).astype(frame.dtype, copy=False), estimate
