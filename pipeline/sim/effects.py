@@ -8,8 +8,8 @@ An effect belongs to one stage of the simulation:
 ``object``  changes the pinhole image before it is convolved: ``display_pixels``,
             ``motion_blur``.
 ``frame``   acts on the sensor frame: ``vignetting``, ``ambient_light``, ``flicker``,
-            ``exposure_drift``, ``shot_noise``, ``read_noise``, ``gaussian_noise``,
-            ``saturation``, ``quantize``, ``black_level``.
+            ``exposure_drift``, ``light_schedule``, ``shot_noise``, ``read_noise``,
+            ``gaussian_noise``, ``saturation``, ``quantize``, ``black_level``.
 
 An effect a scene does not name is never called, so it costs nothing. Unknown names, bad
 parameters and impossible orders (``black_level`` before ``quantize``) are refused with a
@@ -17,7 +17,8 @@ message naming them.
 
 Frame effects share a context: ``full_scale`` is the clean frame's maximum (the exposure
 reference that noise and the ADC refer to; ambient light raises it, as exposure control would), ``units`` becomes ``"adu"`` after ``quantize``,
-``frame_index`` numbers frames of a recording (for ``exposure_drift``).
+``frame_index`` numbers frames of a recording (for ``exposure_drift``; with ``fps``, or
+``time_s`` where a stream gives it, the time of ``light_schedule``).
 """
 
 from __future__ import annotations
@@ -401,6 +402,73 @@ def exposure_drift(
     index = int(ctx.get("frame_index", 0))
     steps = np.random.default_rng(ctx.get("drift_seed", 0)).standard_normal(index + 1)
     return frame * math.exp(sigma * float(np.sum(steps[1:])) + sigma * float(steps[0]))
+
+
+#: The rate a frame's time is reckoned at (frame i at i / rate) where the frame context
+#: names no ``fps``: the flicker effect's default rate.
+DEFAULT_FRAME_RATE_HZ = 30.0
+#: Most steps of one light schedule.
+MAX_SCHEDULE_STEPS = 4096
+
+
+def _schedule(v: Any) -> bool:
+    """Whether ``v`` is a light schedule. A malformed step raises :class:`ValueError` naming
+    the step, so that the error of a long schedule points at the entry instead of repeating
+    the whole list (``validate_effect`` lets it through)."""
+    if not (isinstance(v, Sequence) and not isinstance(v, str) and 0 < len(v) <= MAX_SCHEDULE_STEPS):
+        return False
+    before: float | None = None
+    for i, step in enumerate(v):
+        what = f"effect 'light_schedule' parameter 'levels' step {i} ({step!r})"
+        if not (
+            isinstance(step, Sequence)
+            and not isinstance(step, str)
+            and len(step) == 2
+            and all(
+                isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in step
+            )
+        ):
+            raise ValueError(f"{what} must be a pair [t_s, level] of finite numbers")
+        t, level = float(step[0]), float(step[1])
+        if t < 0:
+            raise ValueError(f"{what}: its time must be >= 0 s")
+        if before is not None and t <= before:
+            raise ValueError(f"{what}: times must increase strictly (the step before is at {before} s)")
+        if not level > 0:
+            raise ValueError(f"{what}: its level must be positive")
+        before = t
+    return True
+
+
+def light_level(levels: Sequence[Sequence[float]], time_s: float) -> float:
+    """The level of a stepwise light schedule at ``time_s``: that of the last step at or
+    before it; 1 (the scene's nominal light) before the first step."""
+    k = int(np.searchsorted([float(step[0]) for step in levels], time_s, side="right"))
+    return float(levels[k - 1][1]) if k else 1.0
+
+
+@_effect(
+    "light_schedule",
+    "frame",
+    "the scene's light stepping over time: `levels` [[t_s, level], ...], each level (relative "
+    "to the scene's nominal light) holding from its time until the next step's, 1 before the "
+    "first; frame i is at i / the scene's fps (the sim driver: its stream's time). The exposure "
+    "reference stays where it was, as a camera's fixed exposure does: list it before the "
+    "sensor's noise",
+    levels=Param(
+        list,
+        check=_schedule,
+        rule=f"a list of 1 to {MAX_SCHEDULE_STEPS} pairs [t_s, level] (times >= 0, strictly increasing; levels > 0)",
+    ),
+)
+def light_schedule(
+    frame: FloatArray, rng: np.random.Generator, ctx: dict[str, Any], levels: Sequence[Sequence[float]]
+) -> FloatArray:
+    if "time_s" in ctx:
+        t = float(ctx["time_s"])
+    else:
+        t = int(ctx.get("frame_index", 0)) / float(ctx.get("fps") or DEFAULT_FRAME_RATE_HZ)
+    return frame * light_level(levels, t)
 
 
 @_effect(

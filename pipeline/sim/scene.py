@@ -158,16 +158,27 @@ class SceneObject:
 
 @dataclasses.dataclass(frozen=True)
 class Scene:
-    """A camera, the objects in front of it, the effects to simulate (in order) and a seed."""
+    """A camera, the objects in front of it, the effects to simulate (in order), a seed, and
+    the frame rate of the scene's stream.
+
+    ``fps`` (frames per second, positive; ``None``: not set) is the rate a simulated camera
+    streams the scene at unless it is told another, and the rate frame indices become times
+    at (a ``light_schedule``'s steps are in seconds of the stream)."""
 
     camera: CameraModel
     objects: tuple[SceneObject, ...]
     effects: tuple[Mapping[str, Any], ...] = ()
     seed: int = 0
+    fps: float | None = None
 
     def __post_init__(self) -> None:
         if not self.objects:
             raise ValueError("a scene needs at least one object")
+        fps = self.fps
+        if fps is not None and (
+            isinstance(fps, bool) or not (isinstance(fps, (int, float)) and math.isfinite(fps) and fps > 0)
+        ):
+            raise ValueError(f"scene fps must be a positive number, got {fps!r}")
         from .effects import validate_effects  # local: effects imports nothing from here
 
         validate_effects(self.effects)
@@ -176,7 +187,7 @@ class Scene:
     def from_dict(cls, data: Mapping[str, Any], image_loader: ImageLoader | None = None) -> Scene:
         if not isinstance(data, Mapping):
             raise ValueError("a scene must be a JSON object")
-        unknown = sorted(set(data) - {"camera", "objects", "effects", "seed"})
+        unknown = sorted(set(data) - {"camera", "objects", "effects", "seed", "fps"})
         if unknown:
             raise ValueError(f"scene has unknown keys: {', '.join(unknown)}")
         objects = data.get("objects")
@@ -185,20 +196,27 @@ class Scene:
         effects = data.get("effects", [])
         if not isinstance(effects, Sequence) or isinstance(effects, (str, bytes)):
             raise ValueError("scene 'effects' must be a list")
+        fps = data.get("fps")
+        if fps is not None and (isinstance(fps, bool) or not isinstance(fps, (int, float))):
+            raise ValueError(f"scene fps must be a positive number, got {fps!r}")
         return cls(
             camera=get_camera(data.get("camera", "paper-sim")),
             objects=tuple(SceneObject.from_dict(o, image_loader) for o in objects),
             effects=tuple(dict(e) if isinstance(e, Mapping) else e for e in effects),
             seed=int(data.get("seed", 0)),
+            fps=None if fps is None else float(fps),
         )
 
     def to_dict(self) -> dict[str, Any]:
-        return {
+        out: dict[str, Any] = {
             "camera": self.camera.to_dict(),
             "objects": [o.to_dict() for o in self.objects],
             "effects": [dict(e) for e in self.effects],
             "seed": self.seed,
         }
+        if self.fps is not None:
+            out["fps"] = self.fps
+        return out
 
 
 def qr_scene(
