@@ -222,7 +222,8 @@ class Worker:
                 error = f"take failed: {type(exc).__name__}: {exc}"
                 return Taken(ticket, captured, None, self.options, error=error)
             except BaseException:
-                self.outbox.release(ticket, Outcome(Taken(ticket, captured, None, self.options)))
+                lost = Taken(ticket, captured, None, self.options, error="take ended abnormally")
+                self.outbox.release(ticket, Outcome(lost, error=lost.error))
                 raise
 
     def _scan(self, taken: Taken) -> None:
