@@ -11,7 +11,7 @@ import math
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import Field, SecretStr, field_validator, model_validator
+from pydantic import BeforeValidator, Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from fzascan.drivers.factory import DriverSpec
@@ -20,6 +20,22 @@ from fzascan.pipeline.decode import DEFAULT_ORDER, check_decoders
 from fzascan.pipeline.live import LiveOptions
 from fzascan.pipeline.metrics import metric_names
 from fzascan.pipeline.scan import ScanOptions
+
+from .exposure import (
+    DEFAULT_EXPOSURE_MAX_US,
+    EXPOSURE_MAX_US_MAX,
+    EXPOSURE_MAX_US_MIN,
+    ExposureConfig,
+    ExposureMode,
+    check_exposure_mode,
+    parse_mains_hz,
+)
+
+# the exposure loop's settings, each type with its bounds once: the environment and a live
+# change (``PUT /config``) validate the mode and the cap alike
+ExposureModeSetting = Annotated[ExposureMode, BeforeValidator(check_exposure_mode)]
+ExposureMaxUs = Annotated[float, Field(ge=EXPOSURE_MAX_US_MIN, le=EXPOSURE_MAX_US_MAX, allow_inf_nan=False)]
+MainsHzSetting = Annotated[Literal[50, 60, "auto"], BeforeValidator(parse_mains_hz)]
 
 
 def is_loopback(host: str) -> bool:
@@ -52,6 +68,22 @@ class Settings(BaseSettings):
     frame_rate: float | None = Field(None, gt=0, le=1000, description="aravis: AcquisitionFrameRate")
     exposure_us: float | None = Field(None, gt=0, description="aravis: ExposureTime at start")
     gain_db: float | None = Field(None, ge=0, description="aravis: Gain at start")
+    # -- exposure control (service/exposure.py); a replay or the simulator is always manual --
+    exposure: ExposureModeSetting = Field(
+        "auto",
+        description="auto: the service meters each raw frame and sets exposure, gain and "
+        "accumulation; manual: exposure is never touched; camera: the camera's own "
+        "ExposureAuto/GainAuto, the service only reports",
+    )
+    exposure_max_us: ExposureMaxUs = Field(
+        DEFAULT_EXPOSURE_MAX_US,
+        description="longest exposure the loop sets (motion blur); beyond it gain, then accumulation",
+    )
+    mains_hz: MainsHzSetting = Field(
+        "auto",
+        description="mains frequency of the room's lamps (they flicker at twice it): exposures "
+        "in whole flicker periods where the cap allows; auto: as detected in the frames",
+    )
     throughput_limit_bps: int | None = Field(
         None, gt=0, description="aravis: DeviceLinkThroughputLimit, bytes per second"
     )
@@ -303,6 +335,14 @@ class Settings(BaseSettings):
             throughput_limit_bps=self.throughput_limit_bps,
             link_policy=self.link_policy,
             buffers=self.stream_buffers,
+        )
+
+    def exposure_config(self) -> ExposureConfig:
+        """The exposure loop's configuration (:class:`service.exposure.ExposureConfig`)."""
+        return ExposureConfig(
+            mode=self.exposure,
+            max_exposure_us=self.exposure_max_us,
+            mains_hz=None if self.mains_hz == "auto" else self.mains_hz,
         )
 
     def live_options(self) -> LiveOptions:
