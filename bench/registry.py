@@ -30,6 +30,7 @@ MODULES: tuple[str, ...] = (
     "fzascan.bench.suite",
     "fzascan.bench.realistic",
     "fzascan.bench.hard",
+    "fzascan.bench.light",
     "fzascan.bench.live",
 )
 

@@ -386,6 +386,18 @@ EFFECT_LADDERS: dict[str, list[dict[str, Any]]] = {
     "distance_error": [{"name": "mask_misalignment", "distance_error": e} for e in (0.01, 0.02, 0.05)],
     "mask_shift": [{"name": "mask_misalignment", "shift_mm": [s, 0.0]} for s in (0.05, 0.2)],
     "shot_noise": [{"name": "shot_noise", "photons": p} for p in (2e6, 2e5, 5e4)],
+    # a 100 Hz lamp through the rolling shutter: bands of the period, a second harmonic at 30 %
+    "flicker": [
+        {
+            "name": "flicker",
+            "depth": depth,
+            "mains_hz": 50.0,
+            "line_time_us": round(1e6 / (100.0 * period), 4),
+            "harmonics": [0.3],
+            "phase_deg": 40.0,
+        }
+        for depth, period in ((0.1, 180), (0.3, 60), (0.3, 400))
+    ],
 }
 LEVELS = sum(len(ladder) for ladder in EFFECT_LADDERS.values())
 

@@ -19,8 +19,9 @@ estimate models
     m(y) / mean(m) = s(y) g(y),     s(y) = a Legendre polynomial of degree :data:`TREND_DEGREE`
 
 and fits ``g`` by linear least squares at a given period, the period by the best fit: the
-variance the harmonics explain is evaluated on a frequency grid and its best peak refined by
-a bounded scalar search (the fundamental kept where a sub-harmonic explains no more). The fit is
+variance a sinusoid explains is evaluated on a frequency grid and its best peak refined by a
+bounded scalar search; a half or a third of that frequency is taken where its harmonics
+explain clearly more (a harmonic stronger than its fundamental). The fit is
 linear in the trend; the product ``s g`` is fitted as ``s + s_i h`` with ``s_i`` the previous
 pass's trend, whose fixed point is the product itself.
 
@@ -50,6 +51,8 @@ FloatArray = npt.NDArray[np.floating[Any]]
 
 #: Degree of the Legendre polynomial that models the scene's own trend along the rows.
 TREND_DEGREE = 3
+#: Degree of the trend the period is searched against (see :class:`_Profiles`).
+SEARCH_TREND_DEGREE = 1
 #: Harmonics of the flicker fitted (the fundamental included).
 HARMONICS = 3
 #: How many times the columns' best fit the rows' must reach to be flicker.
@@ -160,18 +163,18 @@ class _Fit:
 class _Profile:
     """One normalised profile (row or column means) and the fits of the harmonic model to it."""
 
-    def __init__(self, values: FloatArray) -> None:
+    def __init__(self, values: FloatArray, degree: int = TREND_DEGREE) -> None:
         n = values.size
         self.values = values
         self.positions = np.arange(n, dtype=np.float64)
         u = (self.positions - (n - 1) / 2.0) / max(1.0, n / 2.0)
-        self.legendre = np.polynomial.legendre.legvander(u, TREND_DEGREE)
+        self.legendre = np.polynomial.legendre.legvander(u, degree)
         q, _ = np.linalg.qr(self.legendre)
         self._q = q
         self.detrended = values - q @ (q.T @ values)
 
-    def harmonic_basis(self, frequency: float) -> FloatArray:
-        count = sum(1 for k in range(1, HARMONICS + 1) if k * frequency < 0.5)  # below Nyquist
+    def harmonic_basis(self, frequency: float, harmonics: int = HARMONICS) -> FloatArray:
+        count = sum(1 for k in range(1, harmonics + 1) if k * frequency < 0.5)  # below Nyquist
         basis = np.empty((self.positions.size, 2 * count))
         fundamental = np.exp(2j * np.pi * frequency * self.positions)
         power = fundamental
@@ -182,10 +185,11 @@ class _Profile:
             basis[:, 2 * k + 1] = power.imag
         return basis
 
-    def explained(self, frequency: float) -> float:
-        """The sum of squares the harmonics at ``frequency`` explain beyond the trend: the
-        search's objective, by normal equations on the basis with the trend projected out."""
-        harmonic = self.harmonic_basis(frequency)
+    def explained(self, frequency: float, harmonics: int = HARMONICS) -> float:
+        """The sum of squares the first ``harmonics`` harmonics at ``frequency`` explain
+        beyond the trend: the search's objective, by normal equations on the basis with the
+        trend projected out."""
+        harmonic = self.harmonic_basis(frequency, harmonics)
         harmonic -= self._q @ (self._q.T @ harmonic)
         rhs = harmonic.T @ self.detrended
         try:
@@ -208,7 +212,7 @@ class _Profile:
         coefficients[: harmonic.shape[1]] = coef[self.legendre.shape[1] :]
         return _Fit(frequency, explained, residual, coefficients, fitted_trend)
 
-    def explained_on_grid(self, bins: npt.NDArray[np.intp], nfft: int) -> FloatArray:
+    def explained_on_grid(self, bins: npt.NDArray[np.intp], nfft: int, harmonics: int = 1) -> FloatArray:
         """:meth:`explained` at the frequencies ``bins / nfft`` at once, with every sum the
         normal equations need read off four FFTs: the data's (right-hand side), the trend
         basis's (its projection) and a constant's (the Gram matrix of the harmonics, through
@@ -217,12 +221,12 @@ class _Profile:
         n = self.values.size
         ffts = np.fft.fft(np.column_stack([self.detrended, self._q, np.ones(n)]), nfft, axis=0)
         data, trend, ones = ffts[:, 0], ffts[:, 1:-1], ffts[:, -1]
-        k = np.arange(1, HARMONICS + 1)
+        k = np.arange(1, harmonics + 1)
 
         def at(spectrum: npt.NDArray[Any], multiple: npt.NDArray[np.intp]) -> npt.NDArray[Any]:
             return spectrum[np.outer(bins, multiple) % nfft]
 
-        h = 2 * HARMONICS
+        h = 2 * harmonics
         # sums of v(y) cos(k w y) and v(y) sin(k w y): Re X and -Im X at bin k j
         rhs = np.empty((bins.size, h))
         d = at(data, k)
@@ -232,8 +236,8 @@ class _Profile:
         qb[:, :, 0::2], qb[:, :, 1::2] = t.real.transpose(0, 2, 1), -t.imag.transpose(0, 2, 1)
         diff = (k[:, None] - k[None, :]).ravel()
         summ = (k[:, None] + k[None, :]).ravel()
-        o_diff = at(ones, diff).reshape(bins.size, HARMONICS, HARMONICS)
-        o_sum = at(ones, summ).reshape(bins.size, HARMONICS, HARMONICS)
+        o_diff = at(ones, diff).reshape(bins.size, harmonics, harmonics)
+        o_sum = at(ones, summ).reshape(bins.size, harmonics, harmonics)
         gram = np.empty((bins.size, h, h))
         gram[:, 0::2, 0::2] = 0.5 * (o_diff.real + o_sum.real)  # cos_k cos_l
         gram[:, 1::2, 1::2] = 0.5 * (o_diff.real - o_sum.real)  # sin_k sin_l
@@ -246,46 +250,75 @@ class _Profile:
         coef = np.linalg.solve(gram, rhs[:, :, None])[:, :, 0]
         return np.einsum("nk,nk->n", rhs, coef)
 
-    def refine(self, frequency: float, lo: float, hi: float) -> _Fit:
-        """The best fit in ``[lo, hi]`` about ``frequency`` (bounded Brent on :meth:`explained`)."""
+    def refine(self, frequency: float, lo: float, hi: float, harmonics: int = HARMONICS) -> _Fit:
+        """The best fit in ``[lo, hi]`` about ``frequency`` (bounded Brent on :meth:`explained`
+        with ``harmonics`` harmonics; the fit returned has all :data:`HARMONICS`)."""
         if not hi > lo:
             return self.fit(frequency)
         res = scipy.optimize.minimize_scalar(
-            lambda f: -self.explained(f),
+            lambda f: -self.explained(f, harmonics),
             bounds=(lo, hi),
             method="bounded",
             options={"xatol": 1e-3 / self.values.size},
         )
-        best = float(res.x) if -float(res.fun) >= self.explained(frequency) else frequency
+        best = float(res.x) if -float(res.fun) >= self.explained(frequency, harmonics) else frequency
         return self.fit(best)
 
+
+class _Profiles:
+    """One profile's fits against trends of several degrees. The period is searched against
+    a straight line (:data:`SEARCH_TREND_DEGREE`): a cubic trend and a long period's harmonics
+    can mimic a shorter period over a frame that shows little more than a cycle, a line
+    cannot. The amplitudes are fitted at that period against the full trend
+    (:data:`TREND_DEGREE`)."""
+
+    def __init__(self, values: FloatArray) -> None:
+        self.values = values
+        self._by_degree: dict[int, _Profile] = {}
+
+    def at(self, degree: int) -> _Profile:
+        if degree not in self._by_degree:
+            self._by_degree[degree] = _Profile(self.values, degree)
+        return self._by_degree[degree]
+
+
+    def fit_near(self, frequency: float, *, lobe: float, f_lo: float, f_hi: float) -> _Fit:
+        """The harmonics' best fit within ``lobe`` of ``frequency``: the sinusoid's peak,
+        then with its harmonics (which pull a long period's sinusoid-alone peak)."""
+        profile = self.at(SEARCH_TREND_DEGREE)
+        step = lobe / 4.0
+        f = profile.refine(frequency, max(f_lo, frequency - step), min(f_hi, frequency + step), 1).frequency
+        return profile.refine(f, max(f_lo, f - lobe), min(f_hi, f + lobe))
+
     def search(self, f_lo: float, f_hi: float, *, subharmonics: bool = True) -> _Fit | None:
-        """The best fit over ``[f_lo, f_hi]``: the explained variance on a grid of
-        1 / :data:`GRID_OVERSAMPLING` of the frequency resolution, its best peak refined. A pure sinusoid is explained as
-        well at a half or a third of its frequency (the harmonics then fit it), so with
-        ``subharmonics`` the highest-frequency peak within :data:`SUBHARMONIC_GAIN` of the
-        best is taken: the fundamental, unless it explains clearly more than its harmonic."""
+        """The best fit over ``[f_lo, f_hi]``. The period is that of the sinusoid alone that explains most beyond a
+        straight line (:data:`SEARCH_TREND_DEGREE`), on a grid of 1 / :data:`GRID_OVERSAMPLING`
+        of the frequency resolution, refined. A half or a
+        third of its frequency is taken where its harmonics explain clearly more (by
+        :data:`SUBHARMONIC_GAIN`, and beyond the noise that four more parameters explain):
+        a harmonic stronger than its fundamental."""
         n = self.values.size
         nfft = 1 << math.ceil(math.log2(GRID_OVERSAMPLING * n))
         bins = np.arange(math.ceil(f_lo * nfft), math.floor(f_hi * nfft) + 1)
         if bins.size < 3:
             return None
-        grid = bins / nfft
-        step = 1.0 / nfft
-        explained = self.explained_on_grid(bins, nfft)
-        peak = np.ones(grid.size, dtype=bool)
-        peak[1:] &= explained[1:] >= explained[:-1]
-        peak[:-1] &= explained[:-1] >= explained[1:]
-        peaks = np.flatnonzero(peak)
-        best = int(peaks[np.argmax(explained[peaks])])
-        if subharmonics:
-            residual = float(np.sum(self.detrended**2)) - float(explained[best])
+        explained = self.at(SEARCH_TREND_DEGREE).explained_on_grid(bins, nfft, harmonics=1)
+        f = float(bins[int(np.argmax(explained))] / nfft)
+        fit = self.fit_near(f, lobe=0.5 / n, f_lo=f_lo, f_hi=f_hi)
+        f = fit.frequency
+        best = fit
+        for divisor in (2, 3) if subharmonics else ():
+            sub_f = f / divisor
+            if sub_f < f_lo:
+                continue
+            profile = self.at(SEARCH_TREND_DEGREE)
+            again = profile.fit(f)
+            sub = profile.refine(sub_f, max(f_lo, sub_f - 0.5 / n), sub_f + 0.5 / n)
             # four more parameters explain about four residual variances of noise alone
-            floor = max(SUBHARMONIC_GAIN * float(explained[best]), 20.0 * residual / n)
-            near = peaks[explained[peaks] >= explained[best] - floor]
-            best = int(near.max())
-        f = float(grid[best])
-        return self.refine(f, max(f_lo, f - step), min(f_hi, f + step))
+            floor = max(SUBHARMONIC_GAIN * again.explained, 20.0 * sub.residual / n)
+            if sub.explained - again.explained > floor and (best is fit or sub.explained > best.explained):
+                best = sub
+        return best
 
 
 def _normalised(values: FloatArray) -> FloatArray | None:
@@ -316,39 +349,40 @@ def estimate_flicker(
         return None
     f_lo, f_hi = 1.0 / p_hi, 1.0 / p_lo
 
-    profile = _Profile(row_means)
+    rows_profiles, cols_profiles = _Profiles(row_means), _Profiles(col_means)
     # a cheap bound first: a frame whose periodogram is far below the smallest depth stops here
-    amplitude_bound = 2.0 * float(np.max(np.abs(np.fft.rfft(profile.detrended)))) / rows
+    detrended = rows_profiles.at(TREND_DEGREE).detrended
+    amplitude_bound = 2.0 * float(np.max(np.abs(np.fft.rfft(detrended)))) / rows
     if amplitude_bound < 0.5 * options.min_depth:
         return None
 
     known = [p / b for p in options.known_periods_rows()]
     mains: float | None = None
-    fit: _Fit | None = None
+    fit: _Fit | None
     if known:
         fits = [
-            profile.refine(1.0 / p, (1 - KNOWN_PERIOD_TOLERANCE) / p, (1 + KNOWN_PERIOD_TOLERANCE) / p)
+            rows_profiles.at(SEARCH_TREND_DEGREE).refine(
+                1.0 / p, (1 - KNOWN_PERIOD_TOLERANCE) / p, (1 + KNOWN_PERIOD_TOLERANCE) / p
+            )
             for p in known
         ]
         i = int(np.argmax([f.explained for f in fits]))
         fit = fits[i]
         mains = options.mains_hz if options.mains_hz is not None else (50.0, 60.0)[i]
     else:
-        fit = profile.search(f_lo, f_hi)
-    if fit is None:
+        fit = rows_profiles.search(f_lo, f_hi)
+    if fit is None or float(fit.amplitudes[0]) < options.min_depth:
         return None
-    depth = float(fit.amplitudes[0])
-    if depth < options.min_depth:
-        return None
-    # the scene alone: its strongest periodicity in the columns (a fundamental is what counts)
-    null = _Profile(col_means).search(f_lo, min(f_hi, 0.5), subharmonics=False)
+    # the scene alone: the columns' strongest periodicity in the same range
+    null = cols_profiles.search(f_lo, min(f_hi, 0.5), subharmonics=False)
     null_depth = 0.0 if null is None else float(null.amplitudes[0])
-    if depth < NULL_RATIO * null_depth:
+    if float(fit.amplitudes[0]) < NULL_RATIO * null_depth:
         return None
+    profile = rows_profiles.at(TREND_DEGREE)
 
     # the product trend x gain: the harmonics weighted by the previous pass's trend, whose
     # fixed point is the exact product (a deep, long flicker biases the first, additive pass)
-    final = fit
+    final = profile.fit(fit.frequency)
     for _ in range(PRODUCT_PASSES):
         final = profile.fit(fit.frequency, weight=final.trend)
     harmonic = profile.harmonic_basis(fit.frequency)
