@@ -281,7 +281,6 @@ class _Profiles:
             self._by_degree[degree] = _Profile(self.values, degree)
         return self._by_degree[degree]
 
-
     def fit_near(self, frequency: float, *, lobe: float, f_lo: float, f_hi: float) -> _Fit:
         """The harmonics' best fit within ``lobe`` of ``frequency``: the sinusoid's peak,
         then with its harmonics (which pull a long period's sinusoid-alone peak)."""
