@@ -23,9 +23,25 @@ tilt-10/20/30     codes tilted about an in-plane axis at a random angle (centres
 partial-view      codes shifted so that 5 / 15 / 25 % of their width (quiet zone included)
                   is outside the field of view (the truth's ``in_view_fraction``)
 motion-1/1.5/2    codes moving 1, 1.5 or 2 modules during the exposure, in a random direction
+screen-5/20/50/100  a phone's code on its self-lit screen (the ``screen`` effect: pixel grid,
+                  black level, the room's light at the code's full-brightness signal) at 5, 20,
+                  50 or 100 % of the backlight's brightness
+screen-glare-5/10/15  the same at 50 % with a lamp's glare spot over 5, 10 or 15 % of the
+                  code (peak as bright as the screen's full white, at a random place on it)
+screen-tilt       the same at 50 %, the phone tilted by 20-30 degrees about a random axis
 
 Rows from ``rotation`` on are the paper's conditions (Gabor plate, 25 dB, 12-bit, 200 mm
 codes, QR v1-6, 150-350 mm) plus that one effect, so the row shows what the effect costs.
+
+The screen rows are a phone held at a kiosk: 50 mm codes (quiet zone included) of QR v1-4 at
+100-150 mm, a Gabor plate, 12-bit. The field of view there is 200-300 mm wide, so the phone
+is in it whole, and the scan's distance search starts at 100 mm; farther, a 50 mm code's
+modules shrink below the two sensor pixels or so the reconstruction resolves (a v4 at
+160 mm already fails without any effect). The noise is the sensor's shot noise, its photon
+budget set for the room with the screen at full brightness (the exposure fixed there): the
+paper's 25 dB against the fringe signal of that frame (rendered per scene on the worker), so
+a dimmer screen gives fewer photons over the same room light and the 100 % row is the paper's
+condition.
 
 A code's distance is its own where the scan measured the frame per code
 (``ScanResult.code_depths``), otherwise the frame's; a code that is not decoded is scored with the frame's distance too (what a client
@@ -58,7 +74,7 @@ from fzascan.pipeline.accumulate import FrameAccumulator
 from fzascan.pipeline.decode import decode
 from fzascan.pipeline.optics import PRESETS, CameraModel
 from fzascan.pipeline.scan import ScanOptions, ScanResult, scan
-from fzascan.pipeline.sim import Scene, SceneObject, render
+from fzascan.pipeline.sim import EFFECTS, Scene, SceneObject, render
 
 from . import realistic
 from .common import NOISE, machine, percent
@@ -75,6 +91,21 @@ TILTS_DEG = (10.0, 20.0, 30.0)
 OUTSIDE_FRACTIONS = (0.05, 0.15, 0.25)
 MOTION_MODULES = (1.0, 1.5, 2.0)
 ACCUMULATED_FRAMES = 4
+SCREEN_BRIGHTNESS = (0.05, 0.2, 0.5, 1.0)
+SCREEN_GLARE_AREAS = (0.05, 0.10, 0.15)
+#: The glare rows' and the tilt row's brightness.
+SCREEN_DIM = 0.5
+SCREEN_TILT_DEG = (20.0, 30.0)
+#: A phone's code at a kiosk: its width (quiet zone included), versions and distances.
+SCREEN_SIDE_MM = 50.0
+SCREEN_VERSIONS = (1, 2, 3, 4)
+SCREEN_Z_RANGE_MM = (100, 150)
+#: The fringe signal against the shot noise of the frame with the screen at full brightness.
+SCREEN_SNR_AT_FULL_DB = 25.0
+#: The glare spot's peak, relative to the screen's full-brightness white, and how far its
+#: centre may be from the code's, per axis in code widths.
+SCREEN_GLARE_INTENSITY = 1.0
+SCREEN_GLARE_REACH = 0.25
 #: Tilted 200 mm codes from 200 mm on: nearer, a 30 degree tilt brings the near edge so close
 #: that it leaves the field of view (which is the partial-view row's effect, not this one's)
 TILT_Z_RANGE_MM = (200, 350)
@@ -88,6 +119,9 @@ TARGETS = {
     "tilt": ">= 95 % (up to 30 deg)",
     "partial-view": "(none set)",
     "motion": ">= 90 % (2 modules)",
+    "screen": ">= 98 % (brightness >= 20 %)",
+    "screen-glare": ">= 90 % (glare <= 10 %)",
+    "screen-tilt": "(none set)",
 }
 
 
@@ -103,6 +137,9 @@ class FrameSpec:
     codes: tuple[tuple[str, float], ...]
     detail: dict[str, Any]
     accumulate: int = 1
+    #: where set, the scene's ``shot_noise`` photons are set on the worker so that its frame with
+    #: the screen at full brightness and no glare is at this ratio (dB) to the fringe signal
+    photons_at_full_db: float | None = None
 
 
 def _payload(tag: str, i: int, rng: np.random.Generator) -> str:
@@ -272,6 +309,93 @@ def frames_motion(modules: float, n: int, seed: int) -> Iterator[FrameSpec]:
         )
 
 
+#: The screen rows' sensor: shot noise (its photons replaced per scene, see
+#: :func:`screen_photons`) and a 12-bit ADC.
+SCREEN_NOISE: list[dict[str, Any]] = [
+    {"name": "shot_noise", "photons": 1e6},
+    {"name": "quantize", "bits": 12},
+]
+
+
+def screen_photons(scene: Scene, snr_db: float) -> float:
+    """The shot noise's photons at full scale for an exposure set for the room with the
+    screen at full brightness: those that put the scene's frame with its screen at full
+    brightness, no glare and no noise at ``snr_db`` against its fringe signal (the frame's
+    variance about its mean, as ``gaussian_noise`` measures it). A pixel's shot-noise variance
+    is its signal times full scale over the photons, so the frame's is its mean times that."""
+    bright = tuple(
+        {**e, "brightness": 1.0, "glare_area": 0.0} if e["name"] == "screen" else e
+        for e in scene.effects
+        if EFFECTS[e["name"]].stage != "frame"
+    )
+    frame, truth = render(dataclasses.replace(scene, effects=bright))
+    full_scale = float(truth["screen"]["full_scale"])
+    return 10.0 ** (snr_db / 10.0) * float(np.mean(frame)) * full_scale / float(np.var(frame))
+
+
+def _screen_code(
+    tag: str, i: int, rng: np.random.Generator, screen: dict[str, Any], seed: int, **pose: Any
+) -> tuple[Scene, str, float]:
+    """A phone's code (:data:`SCREEN_SIDE_MM`, QR :data:`SCREEN_VERSIONS` in turn, ECC cycling)
+    at a random distance in :data:`SCREEN_Z_RANGE_MM`, shown through ``screen``."""
+    version = SCREEN_VERSIONS[i % len(SCREEN_VERSIONS)]
+    ecc = "LMQH"[(i // len(SCREEN_VERSIONS)) % 4]
+    z = float(rng.integers(SCREEN_Z_RANGE_MM[0], SCREEN_Z_RANGE_MM[1] + 1))
+    payload = _payload(tag, i, rng)
+    obj = SceneObject(
+        kind="qr", distance_mm=z, side_mm=SCREEN_SIDE_MM, payload=payload, version=version, ecc=ecc, **pose
+    )
+    effects = (screen, *SCREEN_NOISE)
+    return Scene(camera=PRESETS["paper-sim"], objects=(obj,), effects=effects, seed=seed), payload, z
+
+
+def _screen_frame(kind: str, scene: Scene, codes: list[tuple[str, float]], **detail: Any) -> FrameSpec:
+    return FrameSpec(
+        kind, scene, PRESETS["paper-sim"], tuple(codes), detail, photons_at_full_db=SCREEN_SNR_AT_FULL_DB
+    )
+
+
+def frames_screen(brightness: float, n: int, seed: int) -> Iterator[FrameSpec]:
+    """The same codes, distances and noise seeds at every brightness (the rows pair up)."""
+    rng = np.random.default_rng([seed, 8])
+    for i in range(n):
+        screen = {"name": "screen", "brightness": brightness}
+        scene, payload, z = _screen_code("S", i, rng, screen, seed * 1000 + 800 + i)
+        yield _screen_frame(f"screen-{100 * brightness:.0f}", scene, [(payload, z)], brightness=brightness)
+
+
+def frames_screen_glare(area: float, n: int, seed: int) -> Iterator[FrameSpec]:
+    """The same codes, distances, glare places and noise seeds at every glare area."""
+    rng = np.random.default_rng([seed, 9])
+    for i in range(n):
+        centre = [round(float(c), 3) for c in rng.uniform(-SCREEN_GLARE_REACH, SCREEN_GLARE_REACH, 2)]
+        screen = {
+            "name": "screen",
+            "brightness": SCREEN_DIM,
+            "glare_area": area,
+            "glare_center": centre,
+            "glare_intensity": SCREEN_GLARE_INTENSITY,
+        }
+        scene, payload, z = _screen_code("T", i, rng, screen, seed * 1000 + 850 + i)
+        yield _screen_frame(
+            f"screen-glare-{100 * area:.0f}", scene, [(payload, z)], glare_area=area, glare_center=centre
+        )
+
+
+def frames_screen_tilt(n: int, seed: int) -> Iterator[FrameSpec]:
+    rng = np.random.default_rng([seed, 10])
+    for i in range(n):
+        tilt = float(rng.uniform(*SCREEN_TILT_DEG))
+        axis = float(rng.uniform(0.0, 180.0))
+        screen = {"name": "screen", "brightness": SCREEN_DIM}
+        scene, payload, z = _screen_code(
+            "U", i, rng, screen, seed * 1000 + 900 + i, tilt_deg=tilt, tilt_axis_deg=axis
+        )
+        yield _screen_frame(
+            "screen-tilt", scene, [(payload, z)], tilt_deg=round(tilt, 1), tilt_axis_deg=round(axis, 1)
+        )
+
+
 @dataclasses.dataclass(frozen=True)
 class Kind:
     name: str
@@ -310,6 +434,23 @@ def kinds() -> list[Kind]:
                 sized(16, 2, functools.partial(frames_motion, modules)),
             )
         )
+    for brightness in SCREEN_BRIGHTNESS:
+        out.append(
+            Kind(
+                f"screen-{100 * brightness:.0f}",
+                "screen",
+                sized(20, 2, functools.partial(frames_screen, brightness)),
+            )
+        )
+    for area in SCREEN_GLARE_AREAS:
+        out.append(
+            Kind(
+                f"screen-glare-{100 * area:.0f}",
+                "screen-glare",
+                sized(20, 2, functools.partial(frames_screen_glare, area)),
+            )
+        )
+    out.append(Kind("screen-tilt", "screen-tilt", sized(20, 2, frames_screen_tilt)))
     return out
 
 
@@ -330,11 +471,16 @@ def code_distance(result: ScanResult, text: str) -> tuple[float, str]:
 def hard_frame(spec: FrameSpec) -> dict[str, Any]:
     """Render one frame (the accumulator's mean where the spec asks for it), scan it and score
     each of its codes; module level, so that it runs on the engine's workers."""
+    scene, budget = spec.scene, {}
+    if spec.photons_at_full_db is not None:
+        photons = screen_photons(scene, spec.photons_at_full_db)
+        effects = tuple({**e, "photons": photons} if e["name"] == "shot_noise" else e for e in scene.effects)
+        scene, budget = dataclasses.replace(scene, effects=effects), {"photons": photons}
     acc = FrameAccumulator(spec.accumulate)
     for k in range(spec.accumulate):
-        pixels, truth = render(spec.scene, frame_index=k)
+        pixels, truth = render(scene, frame_index=k)
         stack = acc.add(pixels)
-    detail = dict(spec.detail, **_truth_detail(truth, list(spec.codes)))
+    detail = dict(spec.detail, **budget, **_truth_detail(truth, list(spec.codes)))
     if spec.accumulate > 1:
         detail.update(accumulated=stack.frames, reset=stack.reset)
     result = scan(np.asarray(stack.frame), spec.camera, ScanOptions(keep_images=False))
@@ -476,7 +622,8 @@ def main(argv: list[str] | None = None) -> int:
 PROTOCOLS = (
     Protocol(
         "hard",
-        "issue 16's hard scenes: mismatched mask, low light, two codes, rotation, tilt, partial view, motion",
+        "issue 16's hard scenes: mismatched mask, low light, two codes, rotation, tilt, partial view, "
+        "motion, phone screens",
         run,
         report,
         quick=HardSize(quick=True),

@@ -6,7 +6,8 @@ An effect belongs to one stage of the simulation:
             ``broadband``, ``pixel_integration``, ``mask_misalignment``. These only set
             fields of :class:`OpticsConfig`; the renderer builds the kernel from it.
 ``object``  changes the pinhole image before it is convolved: ``display_pixels``,
-            ``motion_blur``.
+            ``motion_blur``, ``screen`` (which also lights the room and fixes the
+            exposure reference the frame effects see).
 ``frame``   acts on the sensor frame: ``vignetting``, ``ambient_light``, ``flicker``,
             ``exposure_drift``, ``light_schedule``, ``shot_noise``, ``read_noise``,
             ``gaussian_noise``, ``saturation``, ``quantize``, ``black_level``.
@@ -85,6 +86,8 @@ class ObjectConfig:
     blur_length_mm: float = 0.0
     blur_length_modules: float = 0.0
     blur_angle_deg: float = 0.0
+    #: the objects are shown on a self-lit screen (the ``screen`` effect); None: printed
+    screen: ScreenConfig | None = None
 
     def blur_mm(self, side_mm: float, cells: int) -> float:
         """The motion's length in the object plane for an object ``side_mm`` wide of
@@ -248,6 +251,132 @@ def motion_offsets(length_mm: float, angle_deg: float, scale: float, pitch_mm: f
     s = (np.arange(n) + 0.5) / n - 0.5  # midpoint rule: the exposure's mean, not its ends twice
     t = math.radians(angle_deg)
     return np.stack([s * length_mm * math.cos(t), -s * length_mm * math.sin(t)], axis=1)
+
+
+@dataclasses.dataclass(frozen=True)
+class ScreenConfig:
+    """What the ``screen`` effect asks of the render: the display's light, the glare spot on
+    its glass and the room around it (the model is :func:`screen`'s)."""
+
+    brightness: float = 1.0
+    black_level: float = 0.003
+    black_rise: float = 0.01
+    room_light: float = 1.0
+    glare_area: float = 0.0
+    glare_center: tuple[float, float] = (0.0, 0.0)
+    glare_intensity: float = 1.0
+
+    def black_at(self, cos_view: float) -> float:
+        """The display's black relative to its white, seen at the viewing angle whose cosine
+        is ``cos_view``: ``black_level + black_rise sin^2``."""
+        return self.black_level + self.black_rise * max(0.0, 1.0 - cos_view * cos_view)
+
+    def emission(self, cells: FloatArray, cos_view: float) -> FloatArray:
+        """The light of cells (1 white, 0 black) shown at the backlight's brightness: white at
+        ``brightness``, black at ``brightness`` times the black level."""
+        black = self.black_at(cos_view)
+        return self.brightness * (black + (1.0 - black) * cells)
+
+    @property
+    def glare(self) -> bool:
+        return self.glare_area > 0
+
+    def glare_sigma_mm(self, width_mm: float, height_mm: float) -> float:
+        """The Gaussian spot's standard deviation: its half-maximum contour, a circle of radius
+        ``sigma sqrt(2 ln 2)``, encloses ``glare_area`` of the object's ``width x height``."""
+        return math.sqrt(self.glare_area * width_mm * height_mm / (2.0 * math.pi * math.log(2.0)))
+
+
+def _glare_centre(v: Any) -> bool:
+    return _pair(v) and all(-0.5 <= x <= 0.5 for x in v)
+
+
+@_effect(
+    "screen",
+    "object",
+    "the code on a phone's self-lit screen in a lit room: white at `brightness` of the "
+    "display's full white, black at `black_level` + `black_rise` sin^2(viewing angle) of white, "
+    "through a pixel grid of `pitch_mm` lit over `fill` (display_pixels' model); a lamp's glare "
+    "on the glass, a Gaussian spot at `glare_center` [u, v] (object widths from its centre) "
+    "whose half-maximum contour covers `glare_area` of the object, peak `glare_intensity` times "
+    "the full-brightness white; the room's light at `room_light` times the full-brightness "
+    "objects' mean signal, and the exposure reference fixed at the full-brightness frame in the "
+    "room (list shot_noise / read_noise after it: a dim screen then gives fewer photons)",
+    brightness=Param(float, default=1.0, check=_unit, rule="in (0, 1]"),
+    black_level=Param(
+        float, default=0.003, check=lambda v: math.isfinite(v) and 0 <= v < 1, rule="in [0, 1)"
+    ),
+    black_rise=Param(float, default=0.01, check=lambda v: math.isfinite(v) and 0 <= v < 1, rule="in [0, 1)"),
+    pitch_mm=Param(float, default=0.06, check=_pos, rule="a positive number"),
+    fill=Param(float, default=0.7, check=_unit, rule="in (0, 1]"),
+    room_light=Param(float, default=1.0, check=_nonneg, rule="a number >= 0"),
+    glare_area=Param(float, default=0.0, check=lambda v: math.isfinite(v) and 0 <= v <= 1, rule="in [0, 1]"),
+    glare_center=Param(list, default=[0.0, 0.0], check=_glare_centre, rule="[u, v], each in [-0.5, 0.5]"),
+    glare_intensity=Param(float, default=1.0, check=_pos, rule="a positive number"),
+)
+def screen(
+    cfg: ObjectConfig,
+    brightness: float = 1.0,
+    black_level: float = 0.003,
+    black_rise: float = 0.01,
+    pitch_mm: float = 0.06,
+    fill: float = 0.7,
+    room_light: float = 1.0,
+    glare_area: float = 0.0,
+    glare_center: Sequence[float] = (0.0, 0.0),
+    glare_intensity: float = 1.0,
+) -> None:
+    """The objects shown on a self-lit display (a phone's screen) in a lit room.
+
+    Emission. The display emits the cells (1 white, 0 black) at the backlight's
+    ``brightness`` of its full white: a white cell at ``brightness``, a dark one at
+    ``brightness`` times the display's black level ``k = black_level + black_rise sin^2 theta``
+    relative to white. The black is backlight leaking through closed pixels (an LCD's is a few
+    tenths of a per cent of white head-on and grows off-axis; an OLED's is near 0), so it
+    dims with the backlight. ``theta`` is the viewing angle of the object's centre: between
+    the screen's normal and the line from its centre to the camera, so it grows with the
+    object's tilt and its offset from the axis. The white is taken independent of the angle.
+
+    Pixel grid. The light passes the display's pixels, ``pitch_mm`` apart in the object plane
+    and each lit over ``fill`` of its area (the black matrix between them dark):
+    ``display_pixels``' model and fields, so a white area's mean light at full brightness
+    is ``fill``; "white" below means that.
+
+    Glare. A lamp's specular reflection on the cover glass, smoothed by the lamp's diffuser
+    and the glass's smudges: a Gaussian spot added to the object image, centred at
+    ``glare_center`` [u, v] (in the object's widths and heights from its centre, along its
+    columns and rows as its cells are printed, so it stays on the same modules whatever the
+    pose), with a peak of ``glare_intensity`` times the full-brightness white and a
+    half-maximum contour (where it washes the modules out most) enclosing ``glare_area`` of
+    the object's area; 0 draws none. It is room light reflected, so it neither dims with the
+    backlight nor passes the pixel grid; it is drawn over the object's area only (the rest of
+    the glass is not in the scene) and does not follow a ``motion_blur`` (a mirror moving in
+    its own plane does not move the lamp's image).
+
+    Room and exposure. The room's light that reaches the sensor but that the screen does not
+    emit (walls, ceiling, the kiosk's lamp: an extended source, whose shadow has no fringes)
+    is uniform on the sensor at ``room_light`` times the mean signal of the objects at full
+    brightness without glare, whatever the brightness. The camera's exposure and gain are
+    set once, for the room with the screen at full brightness: the frame effects' exposure
+    reference (``full_scale``) is the maximum of that frame (the objects at full brightness,
+    no glare, plus the room light), not of the frame rendered. The sensor's photons and
+    electrons at full scale (``shot_noise``, ``read_noise``) are then a fixed budget: a dim
+    screen gives the code fewer photons and fewer ADC codes over the same room light and
+    sensor noise, so its fringes' contrast against the noise falls, and a glare spot's light
+    adds above the reference, where it can clip. (``gaussian_noise``, at a ratio to the
+    frame's own fringes, would cancel the brightness: pair this effect with the sensor's noise.)
+    """
+    cfg.display_pitch_mm = pitch_mm
+    cfg.display_fill = fill
+    cfg.screen = ScreenConfig(
+        brightness=brightness,
+        black_level=black_level,
+        black_rise=black_rise,
+        room_light=room_light,
+        glare_area=glare_area,
+        glare_center=(float(glare_center[0]), float(glare_center[1])),
+        glare_intensity=glare_intensity,
+    )
 
 
 # -- frame ---------------------------------------------------------------------------------
@@ -637,6 +766,19 @@ def validate_effects(effects: Sequence[Any]) -> None:
             if len(effect.get("harmonic_phases_deg", [])) > len(effect.get("harmonics", [])):
                 raise ValueError(
                     "effect 'flicker' parameter 'harmonic_phases_deg' is longer than 'harmonics'"
+                )
+        if {name} | seen >= {"screen", "display_pixels"}:
+            raise ValueError(
+                "effects 'screen' and 'display_pixels' both set the display's pixel grid: "
+                "give the grid as 'screen' parameters 'pitch_mm' and 'fill'"
+            )
+        if name == "screen":
+            params = EFFECTS["screen"].params
+            black = sum(effect.get(k, params[k].default) for k in ("black_level", "black_rise"))
+            if black >= 1.0:
+                raise ValueError(
+                    f"effect 'screen' parameters 'black_level' and 'black_rise' make black as "
+                    f"bright as white off-axis (black_level + black_rise = {black:.3g} >= 1)"
                 )
         seen.add(name)
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -30,6 +31,7 @@ from ..optics import CameraModel, diffraction_contrast
 from .effects import (
     ObjectConfig,
     OpticsConfig,
+    ScreenConfig,
     apply_frame_effects,
     motion_offsets,
     object_config,
@@ -102,10 +104,14 @@ def object_strips(
     sample points are traced through the mask centre to the object's plane, so the
     perspective foreshortening of a tilted object is exact, and each sample goes to the
     strip of its depth (:func:`strip_count` strips of equal depth span). ``mask_centre_mm``
-    is the mask centre's offset on the sensor, [x, y].
+    is the mask centre's offset on the sensor, [x, y]. On a screen the cells are the display's
+    light (:meth:`~pipeline.sim.effects.ScreenConfig.emission`; its glare is
+    :func:`glare_strips`'s).
     """
     ocfg = ObjectConfig() if ocfg is None else ocfg
     cells = object_cells(obj)
+    if ocfg.screen is not None:
+        cells = ocfg.screen.emission(cells, viewing_cosine(obj))
     blur_mm = ocfg.blur_mm(obj.side_mm, cells.shape[1])
     if not obj.posed:
         return [(obj.distance_mm, _facing_image(obj, cells, camera, margin, mask_centre_mm, ocfg, blur_mm))]
@@ -241,10 +247,13 @@ def _ray_traced(
     ocfg: ObjectConfig,
     offsets: FloatArray,
     strips: tuple[float, float, int],
+    *,
+    values: Callable[[FloatArray, FloatArray], FloatArray] | None = None,
 ) -> FloatArray:
     """Per-strip pinhole images ``(n, rows + 2 margin, cols + 2 margin)`` of a posed object:
     the mean over the pixel's sample points and the motion's time samples of the cell under
-    each sample's ray."""
+    each sample's ray (or of ``values(u, v)`` at the ray's object-plane point, mm from the
+    centre along the columns and rows; 0 outside the object)."""
     rows, cols = camera.shape
     p, d = camera.pitch_mm, camera.mask_distance_mm
     z_near, z_far, n_strips = strips
@@ -290,7 +299,10 @@ def _ray_traced(
             v = (a11 * b2 - a21 * b1) / safe
             z = c[2] + u * e_u[2] + v * e_v[2]
             # a sample's footprint in the object plane: its spacing on the sensor times z / d
-            value = _cell_values(cells, u, v, cell_mm, ocfg, (p / S) * np.abs(z) / d)
+            if values is None:
+                value = _cell_values(cells, u, v, cell_mm, ocfg, (p / S) * np.abs(z) / d)
+            else:
+                value = values(u, v)
             value[(det == 0.0) | ~(z > 0)] = 0.0
             strip = np.clip(((z - z_near) / step).astype(np.intp) if step > 0 else 0, 0, n_strips - 1)
             keep = value.ravel() != 0
@@ -373,6 +385,100 @@ def _display_image(
     wy, iy = axis(rows, center[0], ey)
     wx, ix = axis(cols, center[1], ex)
     return wy @ cells[np.ix_(iy, ix)] @ wx.T
+
+
+def viewing_cosine(obj: SceneObject) -> float:
+    """The cosine of the viewing angle of the object's centre: the angle between the object's
+    normal and the line from its centre to the camera (the mask, at the origin); 1 for an
+    object on the axis facing the camera."""
+    pose = ObjectPose.of(obj, (1, 1))  # the plane's directions do not depend on its cells
+    normal = np.cross(pose.e_u, pose.e_v)
+    return abs(float(normal @ pose.center)) / float(np.linalg.norm(normal) * np.linalg.norm(pose.center))
+
+
+def glare_strips(
+    obj: SceneObject,
+    camera: CameraModel,
+    margin: int,
+    mask_centre_mm: tuple[float, float] = (0.0, 0.0),
+    ocfg: ObjectConfig | None = None,
+) -> list[tuple[float, FloatArray]]:
+    """The glare spot on a screen's glass over the object
+    (:class:`~pipeline.sim.effects.ScreenConfig`) as ``(distance_mm, image)`` strips at the
+    distances of :func:`object_strips`' (added to them, they are what the camera sees); none
+    without a screen or its glare.
+
+    The spot is a Gaussian in the object's plane, cut at the object's outline. Facing the
+    camera, its image is the Gaussian scaled by ``d / z`` and integrated over each pixel
+    exactly (a product of error functions per axis); posed, it is ray-traced as the object's
+    cells are. It is reflected light: the mean over a motion is not taken."""
+    screen = None if ocfg is None else ocfg.screen
+    if screen is None or not screen.glare:
+        return []
+    assert ocfg is not None
+    cells_shape = obj.cells_shape()
+    pose = ObjectPose.of(obj, cells_shape)
+    sigma = screen.glare_sigma_mm(pose.width_mm, pose.height_mm)
+    peak = screen.glare_intensity * ocfg.display_fill  # the full-brightness white's mean light
+    gu, gv = screen.glare_center[0] * pose.width_mm, screen.glare_center[1] * pose.height_mm
+    if not obj.posed:
+        image = _facing_glare(pose, camera, margin, mask_centre_mm, spot=(gu, gv, sigma), peak=peak)
+        return [(obj.distance_mm, image)]
+    hw, hh = 0.5 * pose.width_mm, 0.5 * pose.height_mm
+
+    def spot(u: FloatArray, v: FloatArray) -> FloatArray:
+        inside = (np.abs(u) <= hw) & (np.abs(v) <= hh)
+        return np.where(inside, peak * np.exp(-((u - gu) ** 2 + (v - gv) ** 2) / (2.0 * sigma * sigma)), 0.0)
+
+    z_near, z_far = pose.depth_range_mm()
+    n = strip_count(z_near, z_far, camera, margin)
+    still = np.zeros((1, 2))
+    images = _ray_traced(
+        pose,
+        np.zeros(cells_shape),
+        camera,
+        margin,
+        mask_centre_mm,
+        ocfg,
+        still,
+        (z_near, z_far, n),
+        values=spot,
+    )
+    step = (z_far - z_near) / n
+    return [(z_near + (k + 0.5) * step, images[k]) for k in range(n)]
+
+
+def _facing_glare(
+    pose: ObjectPose,
+    camera: CameraModel,
+    margin: int,
+    mask_centre_mm: tuple[float, float],
+    *,
+    spot: tuple[float, float, float],
+    peak: float,
+) -> FloatArray:
+    """The glare spot ``spot`` (``u``, ``v`` of its centre and ``sigma``, mm in the object
+    plane) of an object facing the camera, as each pixel's mean over its area within the
+    object's outline."""
+    gu, gv, sigma = spot
+    rows, cols = camera.shape
+    p = camera.pitch_mm
+    centre = pose.center + gu * pose.e_u + gv * pose.e_v
+    q = project(centre[None, :], camera, mask_centre_mm)[0]  # [x, y] on the sensor
+    outline = project(pose.corners(), camera, mask_centre_mm)
+    s = sigma * camera.image_scale(float(pose.center[2]))
+    k = 1.0 / (math.sqrt(2.0) * s)
+
+    def axis(edges: FloatArray, at: float, lo: float, hi: float) -> FloatArray:
+        a, b = np.clip(edges[:-1], lo, hi), np.clip(edges[1:], lo, hi)
+        # the integral of exp(-(t - at)^2 / 2 s^2) over [a, b], per pixel pitch
+        return (scipy.special.erf((b - at) * k) - scipy.special.erf((a - at) * k)) * (
+            s * math.sqrt(0.5 * math.pi) / p
+        )
+
+    wy = axis(_edges(rows, p, margin), float(q[1]), float(outline[:, 1].min()), float(outline[:, 1].max()))
+    wx = axis(_edges(cols, p, margin), float(q[0]), float(outline[:, 0].min()), float(outline[:, 0].max()))
+    return peak * np.outer(wy, wx)
 
 
 # -- shadow kernel terms -------------------------------------------------------------------
@@ -583,12 +689,17 @@ def true_camera(scene: Scene) -> tuple[CameraModel, OpticsConfig]:
 
 
 def render_clean(scene: Scene) -> tuple[FloatArray, FloatArray]:
-    """The frame before any frame-stage effect, and the objects' pinhole image on the sensor."""
-    frame, truth, _ = _render_objects(scene)
+    """The frame before any frame-stage effect (on a ``screen``, its room light included), and
+    the objects' pinhole image on the sensor."""
+    frame, truth, _, _ = _render_objects(scene)
     return frame, truth
 
 
-def _render_objects(scene: Scene) -> tuple[FloatArray, FloatArray, list[dict[str, Any]]]:
+def _render_objects(
+    scene: Scene,
+) -> tuple[FloatArray, FloatArray, list[dict[str, Any]], dict[str, float] | None]:
+    """The objects' frame, their pinhole image, a record per object, and on a screen what its
+    light is (:func:`_screen_light`)."""
     cam, ocfg = true_camera(scene)
     ocfg_obj = object_config(scene.effects)
     centre = ocfg.mask_offset_mm
@@ -596,12 +707,17 @@ def _render_objects(scene: Scene) -> tuple[FloatArray, FloatArray, list[dict[str
     rows, cols = cam.shape
     frame = np.zeros((rows, cols))
     truth = np.zeros((rows, cols))
+    glare = np.zeros((rows, cols)) if ocfg_obj.screen is not None and ocfg_obj.screen.glare else None
     records = []
     for obj in scene.objects:
         strips = object_strips(obj, cam, margin, centre, ocfg_obj)
         for distance, img in strips:
             frame += shadow_convolution(img, cam, distance, margin, ocfg)
             truth += img[margin : margin + rows, margin : margin + cols]
+        if glare is not None:
+            for distance, img in glare_strips(obj, cam, margin, centre, ocfg_obj):
+                glare += shadow_convolution(img, cam, distance, margin, ocfg)
+                truth += img[margin : margin + rows, margin : margin + cols]
         fraction = in_view_fraction(obj, cam, centre)
         records.append(
             {
@@ -614,7 +730,31 @@ def _render_objects(scene: Scene) -> tuple[FloatArray, FloatArray, list[dict[str
                 "partial_view": fraction < 1.0,
             }
         )
-    return frame, truth, records
+        if ocfg_obj.screen is not None:
+            records[-1]["viewing_angle_deg"] = math.degrees(math.acos(min(1.0, viewing_cosine(obj))))
+    if ocfg_obj.screen is None:
+        return frame, truth, records, None
+    lit, light = _screen_light(frame, glare, ocfg_obj.screen)
+    return lit, truth, records, light
+
+
+def _screen_light(
+    emitted: FloatArray, glare: FloatArray | None, screen: ScreenConfig
+) -> tuple[FloatArray, dict[str, float]]:
+    """A screen's frame: the display's light ``emitted`` (at its brightness), the glare's, and
+    the room's, uniform at ``room_light`` times the mean of the display's frame at full
+    brightness; and what the frame effects must know of it: ``full_scale``, the exposure
+    reference, set for the room with the screen at full brightness and no glare (the maximum
+    of that frame). The display's light is linear in its brightness, black level included."""
+    full = emitted / screen.brightness
+    room = screen.room_light * float(np.mean(full))
+    frame = emitted + room if glare is None else emitted + glare + room
+    light = {
+        "brightness": screen.brightness,
+        "room_light": room,
+        "full_scale": float(np.max(full)) + room,
+    }
+    return frame, light
 
 
 def render(scene: Scene, frame_index: int = 0) -> tuple[FloatArray, dict[str, Any]]:
@@ -623,7 +763,7 @@ def render(scene: Scene, frame_index: int = 0) -> tuple[FloatArray, dict[str, An
     ``frame_index`` numbers frames of a recording: it reseeds the noise and drives
     ``exposure_drift``.
     """
-    frame, object_image, objects = _render_objects(scene)
+    frame, object_image, objects, screen = _render_objects(scene)
     cam, ocfg = true_camera(scene)
     rng = np.random.default_rng([scene.seed, frame_index])
     ctx: dict[str, Any] = {
@@ -633,6 +773,8 @@ def render(scene: Scene, frame_index: int = 0) -> tuple[FloatArray, dict[str, An
         "frame_index": frame_index,
         "drift_seed": scene.seed,
     }
+    if screen is not None:  # the exposure set for the room with the screen at full brightness
+        ctx["full_scale"] = screen["full_scale"]
     frame = apply_frame_effects(frame, scene.effects, rng, ctx)
     truth = {
         "distances_mm": [o.distance_mm for o in scene.objects],
@@ -640,6 +782,8 @@ def render(scene: Scene, frame_index: int = 0) -> tuple[FloatArray, dict[str, An
         "object_image": object_image,
         "objects": objects,
     }
+    if screen is not None:
+        truth["screen"] = screen
     return frame, truth
 
 
@@ -648,6 +792,7 @@ __all__ = [
     "ObjectPose",
     "band_blur_px",
     "chirp_vector",
+    "glare_strips",
     "in_view_fraction",
     "object_strips",
     "overlap_matrix",
@@ -658,4 +803,5 @@ __all__ = [
     "shadow_convolution",
     "shadow_terms",
     "strip_count",
+    "viewing_cosine",
 ]
