@@ -51,6 +51,9 @@ class DriverSpec:
     throughput_limit_bps: int | None = None
     link_policy: Literal["refuse", "warn", "off"] = "refuse"
     buffers: int = 8
+    #: the camera's own automatic exposure and gain: "off" while the service controls them,
+    #: "continuous" where the camera does (aravis, v4l2); None leaves the camera as it is
+    auto_exposure: Literal["off", "continuous"] | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in DRIVER_KINDS:
@@ -72,9 +75,10 @@ def make_driver(spec: DriverSpec) -> Driver:
         from .sim import SimDriver, load_scene
 
         assert spec.source is not None
-        return SimDriver(
-            load_scene(spec.source), fps=spec.fps or DEFAULT_SIM_FPS
-        )  # 0 too: a sim renders no faster
+        scene = load_scene(spec.source)
+        # the scene's own rate where it names one; 0 too falls back: a sim renders no faster
+        fps = spec.fps or (None if scene.fps is not None else DEFAULT_SIM_FPS)
+        return SimDriver(scene, fps=fps, exposure_us=spec.exposure_us, gain_db=spec.gain_db)
     if spec.kind == "aravis":
         from .aravis import AravisDriver
 
@@ -91,13 +95,14 @@ def make_driver(spec: DriverSpec) -> Driver:
             gain_db=spec.gain_db,
             throughput_limit_bps=spec.throughput_limit_bps,
             link_policy=spec.link_policy,
+            auto_exposure=spec.auto_exposure,
         )
     from .v4l2 import V4L2Driver
 
     node = spec.device or DEFAULT_V4L2_NODE
     if spec.pixel_format is None:
-        return V4L2Driver(node)
-    return V4L2Driver(node, pixel_format=spec.pixel_format)
+        return V4L2Driver(node, auto_exposure=spec.auto_exposure)
+    return V4L2Driver(node, pixel_format=spec.pixel_format, auto_exposure=spec.auto_exposure)
 
 
 def load_camera(spec: str) -> CameraModel:

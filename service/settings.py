@@ -335,6 +335,12 @@ class Settings(BaseSettings):
             throughput_limit_bps=self.throughput_limit_bps,
             link_policy=self.link_policy,
             buffers=self.stream_buffers,
+            # the service's loop drives exposure and gain, or the camera's own does
+            auto_exposure="off"
+            if self.exposure == "auto"
+            else "continuous"
+            if self.exposure == "camera"
+            else None,
         )
 
     def exposure_config(self) -> ExposureConfig:
