@@ -24,6 +24,7 @@ from fzascan.drivers.factory import make_driver, resolve_camera
 
 from . import api
 from .context import Metrics, ServiceContext
+from .exposure import ExposureLoop, effective_mode
 from .health import HealthWatch, LimitsCollector
 from .results import Broadcaster, Journal, RepeatTracker, load_payload_key, set_payload_key
 from .retention import Retention
@@ -98,6 +99,9 @@ def create_app(settings: Settings, driver: Driver | None = None) -> FastAPI:
                 fleet.notify()  # never waits: the publisher reads the journal itself
 
         drv.open()
+        # the exposure follows the light where the camera can be re-exposed (not a replay)
+        mode = effective_mode(settings.exposure, drv.supported_controls())
+        exposure = ExposureLoop(settings.exposure_config(), drv) if mode == "auto" else None
         worker = Worker(
             driver=drv,
             camera=camera,
@@ -107,6 +111,7 @@ def create_app(settings: Settings, driver: Driver | None = None) -> FastAPI:
             journal=journal,
             publish=publish,
             repeats=repeats,
+            frame_hooks=() if exposure is None else (exposure,),
         )
         uploads = UploadPool(settings.upload_workers, settings.upload_queue, settings.upload_timeout_s)
         journal_pool = ThreadPoolExecutor(settings.journal_threads, thread_name_prefix="fzascan-journal")
@@ -123,8 +128,11 @@ def create_app(settings: Settings, driver: Driver | None = None) -> FastAPI:
             HealthWatch(settings.health_stale_s, settings.health_window_s, settings.health_error_burst),
             retention,
             fleet,
+            exposure,
         )
         metrics.registry.register(LimitsCollector(app.state.ctx))
+        if exposure is not None:
+            exposure.register_metrics(metrics.registry)
         if fleet is not None:
             fleet.start()
         worker.start()

@@ -25,6 +25,7 @@ from .uploads import UploadPool
 from .worker import Worker
 
 if TYPE_CHECKING:
+    from .exposure import ExposureLoop
     from .fleet import FleetPublisher
 
 
@@ -84,3 +85,4 @@ class ServiceContext:
     health: HealthWatch
     retention: Retention
     fleet: FleetPublisher | None = None  # results to NATS JetStream (service/fleet.py)
+    exposure: ExposureLoop | None = None  # the exposure loop on the capture thread (service/exposure.py)

@@ -99,7 +99,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Collection
+import threading
+from collections.abc import Callable, Collection
 from typing import Any, Literal, get_args
 
 import numpy as np
@@ -823,3 +824,88 @@ def _whole_periods(exposure_us: float, period_us: float, *, round_down: bool = F
         return math.floor(k + 0.05)
     n = round(k)
     return n if n >= 1 and abs(k - n) <= 0.02 * n else 0
+
+
+# -- the loop on a stream --------------------------------------------------------------------
+
+
+class ExposureLoop:
+    """The controller on a camera's stream: a frame hook of the worker's capture thread
+    (:class:`fzascan.service.worker.capture.FrameHook`). Each raw frame, before binning and
+    before the mailbox (so a frame the scans never see still counts for the latency), is
+    metered, the controller updated, and what it asks written through the driver's
+    ``set_control``; a value the camera refuses leaves the loop in its error state (shown on
+    ``/health``), never an exception on the capture thread. Accumulation is the worker's
+    still-scene accumulator's (``FZASCAN_ACCUMULATE_FRAMES``), which averages a still code
+    whatever the light: the loop asks for none (``max_accumulate`` 1).
+
+    ``snapshot()`` is what ``/health`` and ``/metrics`` read, from any thread."""
+
+    def __init__(self, config: ExposureConfig, driver: Any) -> None:
+        self._controller = ExposureController(
+            dataclasses.replace(config, max_accumulate=1), limits_of(driver)
+        )
+        self._lock = threading.Lock()
+        self._state = self._controller.initial(_controls_now(driver))
+
+    @property
+    def state(self) -> ExposureState:
+        with self._lock:
+            return self._state
+
+    def snapshot(self) -> dict[str, Any]:
+        return self.state.to_dict()
+
+    def register_metrics(self, registry: Any) -> None:
+        """Gauges of the loop read at scrape time: exposure, gain, level, clipped share."""
+        from prometheus_client import Gauge
+
+        def read(key: str) -> Callable[[], float]:
+            def value() -> float:
+                v = self.snapshot().get(key)
+                return float("nan") if v is None else float(v)
+
+            return value
+
+        for name, key, doc in (
+            ("fzascan_exposure_us", "exposure_us", "Exposure time of the last metered frame, microseconds"),
+            ("fzascan_gain_db", "gain_db", "Analogue gain of the last metered frame, dB"),
+            ("fzascan_exposure_level", "level", "High percentile of the last raw frame over full scale"),
+            ("fzascan_clipped_fraction", "clipped_fraction", "Share of the last raw frame's pixels at full scale"),
+        ):
+            Gauge(name, doc, registry=registry).set_function(read(key))
+
+    def __call__(self, frame: Frame, driver: Any) -> None:
+        state = self.state
+        stats = meter(frame.pixels, full_scale_of(frame.pixel_format))
+        flicker_hz = self._controller.config.fixed_flicker_hz
+        state, request = self._controller.update(
+            state, stats, exposed_controls(frame, state), flicker_hz=flicker_hz
+        )
+        if request is not None:
+            for name in state.changed:
+                if name == "accumulate_frames":
+                    continue
+                value = getattr(request, name)
+                try:
+                    driver.set_control(name, value)
+                except DriverError as exc:
+                    state = self._controller.refused(state, control=name, value=value, reason=str(exc))
+                    break
+        with self._lock:
+            self._state = state
+
+
+def _controls_now(driver: Any) -> Controls | None:
+    """The exposure and gain the camera has now, where it says (None: unknown)."""
+    try:
+        exposure = float(driver.get_control("exposure_us"))
+    except (DriverError, TypeError, ValueError):
+        return None
+    try:
+        gain = float(driver.get_control("gain_db")) if "gain_db" in driver.supported_controls() else 0.0
+    except (DriverError, TypeError, ValueError):
+        gain = 0.0
+    if not (_finite_positive(exposure) and math.isfinite(gain)):
+        return None
+    return Controls(exposure, gain)

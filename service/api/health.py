@@ -10,6 +10,7 @@ from fastapi import APIRouter
 from fastapi.responses import Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
+from ..exposure import effective_mode
 from .deps import CtxDep
 
 public = APIRouter(tags=["health"])
@@ -26,6 +27,15 @@ async def health(ctx: CtxDep) -> dict[str, Any]:
     ctx.metrics.dropped.set(w.frames_dropped)
     ctx.metrics.observe_driver(stats)
     problems = ctx.health.problems(ctx.worker, now)
+    if ctx.exposure is not None:
+        exposure = ctx.exposure.snapshot()
+        if exposure["state"] == "error":
+            problems.append(f"exposure: {exposure['problem']}")
+    else:  # no loop: the camera's own (camera), or nothing moves it (manual, a replay)
+        exposure = {
+            "mode": effective_mode(ctx.settings.exposure, ctx.driver.supported_controls()),
+            "state": "off",
+        }
     status = w.state
     if w.state == "running":
         status = "degraded" if problems else "ok"
@@ -49,6 +59,7 @@ async def health(ctx: CtxDep) -> dict[str, Any]:
             "refinements_dropped": w.refinements_dropped,
             "since_last_result_s": None if w.last_result_s is None else now - w.last_result_s,
         },
+        "exposure": exposure,
         "uploads": ctx.uploads.stats(),
         "retention": ctx.retention.stats(),
         "clients": len(ctx.broadcaster.subscribers),

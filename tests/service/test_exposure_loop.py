@@ -1,0 +1,124 @@
+"""The exposure loop on a stream: the sim driver's physical sensor under a light that steps
+x20 up, x0.05 down and back, metered and re-exposed frame by frame through the driver."""
+
+import types
+
+import numpy as np
+import pytest
+
+from fzascan.drivers import base as driver_base
+from fzascan.drivers import sim as sim_driver
+from fzascan.drivers.base import UnsupportedControl
+from fzascan.drivers.sim import SimDriver
+from fzascan.pipeline.sim import Scene
+from fzascan.service.exposure import ExposureConfig, ExposureLoop, full_scale_of, meter
+
+CAMERA = {"pitch_mm": 0.01, "zone_radius_mm": 0.3, "mask_distance_mm": 2.5, "shape": [128, 128]}
+QR = {"kind": "qr", "payload": "LIGHT", "version": 1, "side_mm": 120, "distance_mm": 250}
+FPS = 30.0
+#: light relative to the scene's nominal one, from each time on (seconds of stream time)
+STEPS = [(0.0, 1.0), (1.0, 20.0), (2.0, 1.0), (3.0, 0.05), (4.0, 1.0)]
+
+
+class FakeClock:
+    """The drivers' ``time``: sleeping advances the clock at once (no test waits on a wall clock)."""
+
+    def __init__(self) -> None:
+        self.now = 1000.0
+
+    def monotonic(self) -> float:
+        return self.now
+
+    def sleep(self, seconds: float) -> None:
+        self.now += max(0.0, seconds)
+
+
+@pytest.fixture
+def clock(monkeypatch):
+    fake = FakeClock()
+    stub = types.SimpleNamespace(monotonic=fake.monotonic, sleep=fake.sleep)
+    monkeypatch.setattr(sim_driver, "time", stub)
+    monkeypatch.setattr(driver_base, "time", stub)
+    return fake
+
+
+def stepping_scene():
+    effects = [{"name": "light_schedule", "levels": [list(s) for s in STEPS]}]
+    return Scene.from_dict({"camera": CAMERA, "objects": [QR], "effects": effects, "seed": 3, "fps": FPS})
+
+
+def run(driver, loop, frames):
+    out = []
+    for _ in range(frames):
+        frame = driver.read(1.0)
+        loop(frame, driver)
+        stats = meter(frame.pixels, full_scale_of(frame.pixel_format))
+        out.append((frame, stats, loop.state))
+    return out
+
+
+def test_the_loop_follows_x20_steps_of_the_light_within_five_frames(clock):
+    config = ExposureConfig(max_exposure_us=50_000.0)
+    with SimDriver(stepping_scene()) as driver:
+        driver.start()
+        loop = ExposureLoop(config, driver)
+        seen = run(driver, loop, int(STEPS[-1][0] * FPS + 2 * FPS))
+    exposures = np.array([f.exposure_us for f, _, _ in seen])
+    assert np.isfinite(exposures).all() and (exposures > 0).all()  # every frame says its own
+    low, high = config.target * (1 - config.dead_band), config.target * (1 + config.dead_band)
+    for i, (t0, _) in enumerate(STEPS):
+        first = round(t0 * FPS)
+        end = round(STEPS[i + 1][0] * FPS) if i + 1 < len(STEPS) else len(seen)
+        segment = seen[first:end]
+        settled = next(k for k, (_, s, _) in enumerate(segment) if low <= s.level <= high and not s.clipped)
+        assert settled <= 5, f"step at {t0} s took {settled} frames"
+        after = segment[settled:]
+        # no clipped shadow once settled, and no change of exposure at steady light
+        assert all(s.clipped_fraction < 0.02 for _, s, _ in after)
+        assert len({f.exposure_us for f, _, _ in after[2:]}) == 1
+    # the light went up 20-fold: the exposure came down by about as much, and back
+    bright = exposures[round(1.9 * FPS)]
+    nominal = exposures[round(0.9 * FPS)]
+    assert nominal / bright == pytest.approx(20.0, rel=0.2)
+    state = seen[-1][2]
+    assert state.status == "settled" and state.problem is None
+
+
+def test_a_light_too_dim_for_the_cap_raises_the_gain(clock):
+    scene = Scene.from_dict(
+        {
+            "camera": CAMERA,
+            "objects": [QR],
+            "effects": [{"name": "light_schedule", "levels": [[0.0, 0.05]]}],
+            "seed": 3,
+            "fps": FPS,
+        }
+    )
+    config = ExposureConfig(max_exposure_us=4000.0)
+    with SimDriver(scene) as driver:
+        driver.start()
+        loop = ExposureLoop(config, driver)
+        seen = run(driver, loop, 20)
+    last = seen[-1][0]
+    assert last.exposure_us == pytest.approx(4000.0) and last.gain_db > 0
+    assert seen[-1][1].level == pytest.approx(config.target, rel=config.dead_band)
+
+
+class RefusingSim(SimDriver):
+    """A camera that takes no exposure time (as one whose feature is locked would)."""
+
+    def _set_control(self, name, value):
+        if name == "exposure_us":
+            raise UnsupportedControl(f"sim: {name} is read-only")
+        super()._set_control(name, value)
+
+
+def test_a_refused_exposure_leaves_a_clear_error_and_the_stream_going(clock):
+    with RefusingSim(stepping_scene()) as driver:
+        driver.start()
+        loop = ExposureLoop(ExposureConfig(), driver)
+        seen = run(driver, loop, 45)  # through the x20 step
+    state = seen[-1][2]
+    assert state.status == "error"
+    assert "exposure_us" in state.problem and "read-only" in state.problem
+    assert len(seen) == 45  # every frame was delivered and metered
