@@ -24,7 +24,7 @@ from fzascan.drivers.factory import make_driver, resolve_camera
 
 from . import api
 from .context import Metrics, ServiceContext
-from .exposure import ExposureLoop, effective_mode
+from .exposure import ExposureLoop
 from .health import HealthWatch, LimitsCollector
 from .results import Broadcaster, Journal, RepeatTracker, load_payload_key, set_payload_key
 from .retention import Retention
@@ -99,9 +99,10 @@ def create_app(settings: Settings, driver: Driver | None = None) -> FastAPI:
                 fleet.notify()  # never waits: the publisher reads the journal itself
 
         drv.open()
-        # the exposure follows the light where the camera can be re-exposed (not a replay)
-        mode = effective_mode(settings.exposure, drv.supported_controls())
-        exposure = ExposureLoop(settings.exposure_config(), drv) if mode == "auto" else None
+        # the exposure follows the light where the camera can be re-exposed (not a replay);
+        # in the manual and camera modes the loop only meters
+        can_expose = "exposure_us" in drv.supported_controls()
+        exposure = ExposureLoop(settings.exposure_config(), drv) if can_expose else None
         worker = Worker(
             driver=drv,
             camera=camera,

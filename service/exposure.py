@@ -837,7 +837,8 @@ class ExposureLoop:
     ``set_control``; a value the camera refuses leaves the loop in its error state (shown on
     ``/health``), never an exception on the capture thread. Accumulation is the worker's
     still-scene accumulator's (``FZASCAN_ACCUMULATE_FRAMES``), which averages a still code
-    whatever the light: the loop asks for none (``max_accumulate`` 1).
+    whatever the light: the loop asks for none (``max_accumulate`` 1). In the ``manual`` and
+    ``camera`` modes the loop only meters (``/health`` shows the light all the same).
 
     ``snapshot()`` is what ``/health`` and ``/metrics`` read, from any thread."""
 
@@ -871,15 +872,32 @@ class ExposureLoop:
             ("fzascan_exposure_us", "exposure_us", "Exposure time of the last metered frame, microseconds"),
             ("fzascan_gain_db", "gain_db", "Analogue gain of the last metered frame, dB"),
             ("fzascan_exposure_level", "level", "High percentile of the last raw frame over full scale"),
-            ("fzascan_clipped_fraction", "clipped_fraction", "Share of the last raw frame's pixels at full scale"),
+            (
+                "fzascan_clipped_fraction",
+                "clipped_fraction",
+                "Share of the last raw frame's pixels at full scale",
+            ),
         ):
             Gauge(name, doc, registry=registry).set_function(read(key))
 
+    def configure(self, config: ExposureConfig, driver: Any) -> None:
+        """A new mode or cap, from the next frame on (``PUT /config``); the state carries
+        over, so the loop goes on from the controls in force. The camera's own automatic
+        exposure is switched on for ``camera`` and off otherwise, where it has one."""
+        if "auto_exposure" in driver.supported_controls():
+            driver.set_control("auto_exposure", "continuous" if config.mode == "camera" else "off")
+        with self._lock:
+            limits = self._controller.limits
+            self._controller = ExposureController(dataclasses.replace(config, max_accumulate=1), limits)
+            status: LoopStatus = "settling" if config.mode == "auto" else "off"
+            self._state = dataclasses.replace(self._state, mode=config.mode, status=status, problem=None)
+
     def __call__(self, frame: Frame, driver: Any) -> None:
-        state = self.state
+        with self._lock:
+            state, controller = self._state, self._controller
         stats = meter(frame.pixels, full_scale_of(frame.pixel_format))
-        flicker_hz = self._controller.config.fixed_flicker_hz
-        state, request = self._controller.update(
+        flicker_hz = controller.config.fixed_flicker_hz
+        state, request = controller.update(
             state, stats, exposed_controls(frame, state), flicker_hz=flicker_hz
         )
         if request is not None:
@@ -890,10 +908,11 @@ class ExposureLoop:
                 try:
                     driver.set_control(name, value)
                 except DriverError as exc:
-                    state = self._controller.refused(state, control=name, value=value, reason=str(exc))
+                    state = controller.refused(state, control=name, value=value, reason=str(exc))
                     break
         with self._lock:
-            self._state = state
+            if controller is self._controller:  # else a new configuration came in meanwhile
+                self._state = state
 
 
 def _controls_now(driver: Any) -> Controls | None:

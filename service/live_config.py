@@ -14,6 +14,8 @@ at once. The bounds, and why:
   frame is under 200 pixels a side, 8x already loses codes, and 16x turns paper-sim's 512
   pixels into 32.
 - repeat window up to a day, accumulation 1-64 frames, motion threshold 1-100 (still ~1).
+- exposure mode ``auto``, ``manual`` or ``camera``, and its cap within the bounds the
+  environment's setting has (a cap bounds motion blur; past 0.1 s a moving code is a smear).
 
 Every number must be finite (no NaN, no Infinity, which JSON cannot even read back), and an
 unknown key is an error (``extra="forbid"``). A change is a :class:`ConfigUpdate` (each key
@@ -31,6 +33,8 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validat
 
 from fzascan.pipeline.decode import check_decoders
 from fzascan.pipeline.metrics import metric_names
+
+from .exposure import EXPOSURE_MAX_US_MAX, EXPOSURE_MAX_US_MIN, ExposureMode
 
 MAX_BODY_BYTES = 16 * 1024  # a configuration change is a few hundred bytes
 
@@ -66,6 +70,7 @@ Binning = Annotated[int | Literal["auto"], AfterValidator(_binning_factor)]
 RepeatWindowS = Annotated[float, Field(ge=0.0, le=86_400.0)]
 AccumulateFrames = Annotated[int, Field(ge=1, le=64)]
 MotionThreshold = Annotated[float, Field(gt=1.0, le=100.0)]
+ExposureMaxUs = Annotated[float, Field(ge=EXPOSURE_MAX_US_MIN, le=EXPOSURE_MAX_US_MAX)]
 
 
 class LiveConfig(BaseModel):
@@ -85,6 +90,8 @@ class LiveConfig(BaseModel):
     repeat_window_s: RepeatWindowS
     accumulate_frames: AccumulateFrames
     motion_threshold: MotionThreshold
+    exposure: ExposureMode
+    exposure_max_us: ExposureMaxUs
 
     @model_validator(mode="after")
     def _range(self) -> LiveConfig:
@@ -108,6 +115,8 @@ class ConfigView(BaseModel):
     repeat_window_s: float
     accumulate_frames: int
     motion_threshold: float
+    exposure: ExposureMode
+    exposure_max_us: float
 
 
 class ConfigUpdate(BaseModel):
@@ -128,6 +137,8 @@ class ConfigUpdate(BaseModel):
     repeat_window_s: RepeatWindowS | None = None
     accumulate_frames: AccumulateFrames | None = None
     motion_threshold: MotionThreshold | None = None
+    exposure: ExposureMode | None = None
+    exposure_max_us: ExposureMaxUs | None = None
 
     @field_validator("*", mode="before")
     @classmethod

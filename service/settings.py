@@ -384,6 +384,8 @@ LIVE_SETTINGS = (
     "repeat_window_s",
     "accumulate_frames",
     "motion_threshold",
+    "exposure",
+    "exposure_max_us",
 )
 
 

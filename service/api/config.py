@@ -16,6 +16,8 @@ from typing import Any
 from fastapi import APIRouter, HTTPException, Request
 from pydantic import ValidationError
 
+from fzascan.drivers.base import DriverError
+
 from ..live_config import MAX_BODY_BYTES, ConfigError, ConfigUpdate, ConfigView, parse_change, validate_change
 from ..settings import LIVE_SETTINGS, Settings, format_errors
 from .deps import CtxDep, SettingsDep, read_bounded
@@ -64,6 +66,14 @@ async def put_config(request: Request, ctx: CtxDep) -> dict[str, Any]:
         options = new.scan_options()
     except (ValidationError, ValueError) as exc:
         raise HTTPException(400, format_errors(exc)) from None
+    if ctx.exposure is not None and (new.exposure, new.exposure_max_us) != (
+        ctx.settings.exposure,
+        ctx.settings.exposure_max_us,
+    ):
+        try:
+            ctx.exposure.configure(new.exposure_config(), ctx.driver)
+        except DriverError as exc:
+            raise HTTPException(400, f"exposure: {exc}") from None
     ctx.worker.update_options(options, new.repeat_window_s, new.accumulate_frames, new.motion_threshold)
     ctx.settings = new
     return live_settings(new)

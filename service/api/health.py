@@ -31,7 +31,7 @@ async def health(ctx: CtxDep) -> dict[str, Any]:
         exposure = ctx.exposure.snapshot()
         if exposure["state"] == "error":
             problems.append(f"exposure: {exposure['problem']}")
-    else:  # no loop: the camera's own (camera), or nothing moves it (manual, a replay)
+    else:  # no loop: a source that cannot be re-exposed (a replay)
         exposure = {
             "mode": effective_mode(ctx.settings.exposure, ctx.driver.supported_controls()),
             "state": "off",

@@ -122,3 +122,43 @@ def test_a_refused_exposure_leaves_a_clear_error_and_the_stream_going(clock):
     assert state.status == "error"
     assert "exposure_us" in state.problem and "read-only" in state.problem
     assert len(seen) == 45  # every frame was delivered and metered
+
+
+def test_the_service_runs_the_loop_on_a_sim_camera_and_switches_its_mode(tmp_path):
+    import json
+    import warnings
+
+    from fzascan.service.app import create_app
+    from fzascan.service.settings import Settings
+    from tests.service.conftest import wait_for
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", "Using `httpx` with `starlette.testclient`")
+        from fastapi.testclient import TestClient
+
+    scene = tmp_path / "scene.json"
+    scene.write_text(json.dumps({"camera": CAMERA, "objects": [QR], "effects": [], "seed": 3, "fps": 20}))
+    settings = Settings(
+        driver="sim",
+        source=scene,
+        camera="paper-sim",
+        journal_path=tmp_path / "journal.sqlite",
+        web=False,
+        allowed_hosts=["testserver"],
+    )
+    with TestClient(create_app(settings)) as client:
+        # the loop meters the camera's frames and reports them; auto is the cameras' default
+        wait_for(lambda: client.get("/health").json()["exposure"]["frames"] >= 3, timeout=60)
+        exposure = client.get("/health").json()["exposure"]
+        assert exposure["mode"] == "auto" and exposure["exposure_us"] > 0 and exposure["level"] > 0
+        metrics = client.get("/metrics").text
+        assert "fzascan_exposure_us " in metrics and "fzascan_clipped_fraction " in metrics
+        r = client.put(
+            "/config",
+            content='{"exposure": "manual", "exposure_max_us": 2000}',
+            headers={"content-type": "application/json"},
+        )
+        assert r.status_code == 200 and r.json()["exposure"] == "manual"
+        assert r.json()["exposure_max_us"] == 2000
+        wait_for(lambda: client.get("/health").json()["exposure"]["state"] == "off", timeout=30)
+        assert client.app.state.ctx.exposure.state.mode == "manual"

@@ -196,6 +196,9 @@ def put(client, body: bytes | str, headers=AUTH):
         ('{"binning": 0}', "binning"),
         ('{"binning": 16}', "binning"),  # 512 / 16 < 64 binned pixels
         ('{"motion_threshold": 1.0}', "motion_threshold"),
+        ('{"exposure": "sometimes"}', "exposure"),
+        ('{"exposure_max_us": 5}', "exposure_max_us"),
+        ('{"exposure_max_us": 1e6}', "exposure_max_us"),
         ("[]", "JSON object"),
     ],
 )
