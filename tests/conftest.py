@@ -1,8 +1,9 @@
-"""Shared fixtures: simulated frames from the scene simulator."""
+"""Shared fixtures: simulated frames from the scene simulator, and a clock for the drivers."""
 
 from __future__ import annotations
 
 import functools
+import types
 
 import numpy as np
 import pytest
@@ -40,3 +41,33 @@ def numpy_errors_raise():
     must be handled by design, not by luck of a NaN that nobody looks at."""
     with np.errstate(all="raise", under="ignore"):
         yield
+
+
+class FakeClock:
+    """``time`` for the driver modules: sleeping advances the clock at once, and every due
+    time the driver waited for is kept."""
+
+    def __init__(self) -> None:
+        self.now = 1000.0
+        self.waits: list[float] = []
+
+    def monotonic(self) -> float:
+        return self.now
+
+    def sleep(self, seconds: float) -> None:
+        if seconds > 0:
+            self.now += seconds
+            self.waits.append(self.now)
+
+
+@pytest.fixture
+def clock(monkeypatch):
+    """The simulated and base drivers read this clock (no test waits on a wall clock)."""
+    from fzascan.drivers import base as driver_base
+    from fzascan.drivers import sim as sim_driver
+
+    fake = FakeClock()
+    stub = types.SimpleNamespace(monotonic=fake.monotonic, sleep=fake.sleep)
+    monkeypatch.setattr(sim_driver, "time", stub)
+    monkeypatch.setattr(driver_base, "time", stub)
+    return fake

@@ -3,12 +3,10 @@ frame rate as controls and the scene's light changing over its stream's time."""
 
 import dataclasses
 import math
-import types
 
 import numpy as np
 import pytest
 
-from fzascan.drivers import base as driver_base
 from fzascan.drivers import sim as sim_driver
 from fzascan.drivers.base import ControlLimits, UnsupportedControl
 from fzascan.drivers.sim import (
@@ -32,32 +30,6 @@ def scene(effects=(), fps=None, camera=None, **obj):
     if fps is not None:
         data["fps"] = fps
     return Scene.from_dict(data)
-
-
-class FakeClock:
-    """``time`` for the driver modules: sleeping advances the clock at once, and every due
-    time the driver waited for is kept."""
-
-    def __init__(self) -> None:
-        self.now = 1000.0
-        self.waits: list[float] = []
-
-    def monotonic(self) -> float:
-        return self.now
-
-    def sleep(self, seconds: float) -> None:
-        if seconds > 0:
-            self.now += seconds
-            self.waits.append(self.now)
-
-
-@pytest.fixture
-def clock(monkeypatch):
-    fake = FakeClock()
-    stub = types.SimpleNamespace(monotonic=fake.monotonic, sleep=fake.sleep)
-    monkeypatch.setattr(sim_driver, "time", stub)
-    monkeypatch.setattr(driver_base, "time", stub)
-    return fake
 
 
 @pytest.fixture

@@ -1,13 +1,9 @@
 """The exposure loop on a stream: the sim driver's physical sensor under a light that steps
 x20 up, x0.05 down and back, metered and re-exposed frame by frame through the driver."""
 
-import types
-
 import numpy as np
 import pytest
 
-from fzascan.drivers import base as driver_base
-from fzascan.drivers import sim as sim_driver
 from fzascan.drivers.base import UnsupportedControl
 from fzascan.drivers.sim import SimDriver
 from fzascan.pipeline.sim import Scene
@@ -18,28 +14,6 @@ QR = {"kind": "qr", "payload": "LIGHT", "version": 1, "side_mm": 120, "distance_
 FPS = 30.0
 #: light relative to the scene's nominal one, from each time on (seconds of stream time)
 STEPS = [(0.0, 1.0), (1.0, 20.0), (2.0, 1.0), (3.0, 0.05), (4.0, 1.0)]
-
-
-class FakeClock:
-    """The drivers' ``time``: sleeping advances the clock at once (no test waits on a wall clock)."""
-
-    def __init__(self) -> None:
-        self.now = 1000.0
-
-    def monotonic(self) -> float:
-        return self.now
-
-    def sleep(self, seconds: float) -> None:
-        self.now += max(0.0, seconds)
-
-
-@pytest.fixture
-def clock(monkeypatch):
-    fake = FakeClock()
-    stub = types.SimpleNamespace(monotonic=fake.monotonic, sleep=fake.sleep)
-    monkeypatch.setattr(sim_driver, "time", stub)
-    monkeypatch.setattr(driver_base, "time", stub)
-    return fake
 
 
 def stepping_scene():
