@@ -95,6 +95,9 @@ def create_app(settings: Settings, driver: Driver | None = None) -> FastAPI:
             if total is not None:
                 metrics.scan_seconds.observe(total / 1000.0)
             broadcaster.publish(record)
+            flicker = record.get("quality", {}).get("flicker")
+            if exposure is not None and flicker is not None:
+                exposure.flicker_seen(flicker.get("mains_hz"))  # anti-flicker where the mains is "auto"
             if fleet is not None:
                 fleet.notify()  # never waits: the publisher reads the journal itself
 

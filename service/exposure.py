@@ -848,6 +848,7 @@ class ExposureLoop:
         )
         self._lock = threading.Lock()
         self._state = self._controller.initial(_controls_now(driver))
+        self._detected_hz: float | None = None
 
     @property
     def state(self) -> ExposureState:
@@ -892,11 +893,20 @@ class ExposureLoop:
             status: LoopStatus = "settling" if config.mode == "auto" else "off"
             self._state = dataclasses.replace(self._state, mode=config.mode, status=status, problem=None)
 
+    def flicker_seen(self, mains_hz: float | None) -> None:
+        """A scan found a lamp's bands of this mains frequency (``quality.flicker.mains_hz``:
+        known where the camera's line time is): the next frame's update hears of it once,
+        and the controller keeps it while its exposures average it out."""
+        if mains_hz is not None and math.isfinite(mains_hz) and mains_hz > 0:
+            with self._lock:
+                self._detected_hz = 2.0 * float(mains_hz)
+
     def __call__(self, frame: Frame, driver: Any) -> None:
         with self._lock:
             state, controller = self._state, self._controller
+            detected, self._detected_hz = self._detected_hz, None
         stats = meter(frame.pixels, full_scale_of(frame.pixel_format))
-        flicker_hz = controller.config.fixed_flicker_hz
+        flicker_hz = controller.config.fixed_flicker_hz or detected
         state, request = controller.update(
             state, stats, exposed_controls(frame, state), flicker_hz=flicker_hz
         )

@@ -136,3 +136,26 @@ def test_the_service_runs_the_loop_on_a_sim_camera_and_switches_its_mode(tmp_pat
         assert r.json()["exposure_max_us"] == 2000
         wait_for(lambda: client.get("/health").json()["exposure"]["state"] == "off", timeout=30)
         assert client.app.state.ctx.exposure.state.mode == "manual"
+
+
+def test_a_detected_mains_lamp_makes_the_exposure_whole_flicker_periods(clock):
+    # dim enough that the nominal exposure is over one 10 ms period of a 100 Hz lamp
+    effects = [
+        {"name": "light_schedule", "levels": [[0.0, 0.1]]},
+        {"name": "flicker", "depth": 0.3, "mains_hz": 50.0, "line_time_us": 60.0},
+    ]
+    scene = Scene.from_dict({"camera": CAMERA, "objects": [QR], "effects": effects, "seed": 3, "fps": FPS})
+    config = ExposureConfig(max_exposure_us=50_000.0)  # mains "auto": only what scans detect
+    with SimDriver(scene) as driver:
+        driver.start()
+        loop = ExposureLoop(config, driver)
+        free = run(driver, loop, 10)[-1][0].exposure_us
+        assert free % 10_000.0 > 100.0  # without a detection: any exposure
+        for _ in range(20):  # the scans report the lamp in every frame's record
+            loop.flicker_seen(50.0)
+            run(driver, loop, 1)
+        seen = run(driver, loop, 10)
+    exposure = seen[-1][0].exposure_us
+    assert exposure >= 10_000.0 and exposure / 10_000.0 == pytest.approx(round(exposure / 10_000.0), abs=0.01)
+    assert seen[-1][2].flicker_hz == 100.0
+    assert seen[-1][1].level == pytest.approx(config.target, rel=config.dead_band)
