@@ -67,6 +67,10 @@ GRID_OVERSAMPLING = 8
 PRODUCT_PASSES = 4
 #: Longest period searched by default, as a share of the frame's height.
 MAX_PERIOD_SHARE = 0.8
+#: Terms of the radial envelope divided out of both profiles first (r^0, r^2, ... ).
+ENVELOPE_TERMS = 4
+#: How many times the noise's share the envelope must explain of the columns to be used.
+ENVELOPE_SIGNIFICANCE = 25.0
 #: Fewest rows a frame needs for an estimate.
 MIN_ROWS = 32
 #: Share of the explained variance by which a sub-harmonic's fit must beat the candidate's to
@@ -320,6 +324,44 @@ class _Profiles:
         return best
 
 
+def radial_envelope(col_means: FloatArray, rows: int) -> tuple[FloatArray, FloatArray]:
+    """The scene's smooth envelope in the row means and in the column means, from the
+    columns alone (which no lamp bands): a radial ``E(r) = sum_k c_k r^(2k)`` about the
+    frame's centre (vignetting, the mask's aperture), fitted to the column means as
+    ``mean_y E(sqrt(x^2 + y^2))`` and predicted for the rows as ``mean_x E(...)``, both linear
+    in ``c`` through the moments of ``x`` and ``y``. A smooth envelope explained by a long
+    period in both profiles would raise the columns' null above a lamp's bands; divided out
+    first, it leaves the bands. Ones where the fit is not positive or not significant (no
+    envelope to trust)."""
+    cols = col_means.size
+    scale = 2.0 / max(rows, cols)
+    x = (np.arange(cols) - (cols - 1) / 2.0) * scale
+    y = (np.arange(rows) - (rows - 1) / 2.0) * scale
+    k = ENVELOPE_TERMS
+
+    def basis(t: FloatArray, other: FloatArray) -> FloatArray:
+        # mean over ``other`` of (t^2 + o^2)^j = sum_i C(j, i) t^(2(j - i)) mean(o^(2i))
+        moments = [float(np.mean(other ** (2 * i))) for i in range(k)]
+        out = np.empty((t.size, k))
+        for j in range(k):
+            out[:, j] = sum(math.comb(j, i) * t ** (2 * (j - i)) * moments[i] for i in range(j + 1))
+        return out
+
+    col_basis, row_basis = basis(x, y), basis(y, x)
+    coef, *_ = np.linalg.lstsq(col_basis, col_means, rcond=None)
+    cols_env, rows_env = col_basis @ coef, row_basis @ coef
+    flat = (np.ones(rows), np.ones(cols))
+    if not (np.all(np.isfinite(coef)) and cols_env.min() > 0.05 and rows_env.min() > 0.05):
+        return flat
+    # an envelope fitted to noise alone would carry its error into the rows: it must explain
+    # clearly more of the columns than its k - 1 shape terms explain of noise
+    residual = float(np.sum((col_means - cols_env) ** 2))
+    explained = float(np.sum((col_means - np.mean(col_means)) ** 2)) - residual
+    if explained <= ENVELOPE_SIGNIFICANCE * (k - 1) * residual / max(1, cols - k):
+        return flat
+    return rows_env / rows_env.mean(), cols_env / cols_env.mean()
+
+
 def _normalised(values: FloatArray) -> FloatArray | None:
     mean = float(np.mean(values))
     if not (math.isfinite(mean) and mean > 0):
@@ -348,7 +390,9 @@ def estimate_flicker(
         return None
     f_lo, f_hi = 1.0 / p_hi, 1.0 / p_lo
 
-    rows_profiles, cols_profiles = _Profiles(row_means), _Profiles(col_means)
+    rows_envelope, cols_envelope = radial_envelope(col_means, rows)
+    rows_profiles = _Profiles(row_means / rows_envelope)
+    cols_profiles = _Profiles(col_means / cols_envelope)
     # a cheap bound first: a frame whose periodogram is far below the smallest depth stops here
     detrended = rows_profiles.at(TREND_DEGREE).detrended
     amplitude_bound = 2.0 * float(np.max(np.abs(np.fft.rfft(detrended)))) / rows

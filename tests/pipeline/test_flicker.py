@@ -215,3 +215,17 @@ def test_a_scan_reads_through_the_bands_and_says_what_it_removed():
     record = r.to_dict()["quality"]["flicker"]
     assert record["depth"] == pytest.approx(0.3, rel=0.02)
     assert scan(clean_frame(), PRESETS["paper-sim"], ScanOptions(keep_images=False)).quality.flicker is None
+
+
+@pytest.mark.parametrize("power", [1.0, 4.0])
+def test_bands_under_a_strong_vignetting_are_found_and_the_envelope_is_not_flicker(power):
+    # cos^4 over the paper-sim sensor 2.5 mm behind the mask: the corners get a quarter of the
+    # centre's light, a smooth envelope that a long "period" would explain in rows and columns alike
+    vignetting = {"name": "vignetting", "power": power}
+    plain = frame([vignetting], z=260.0, version=2, seed=5)
+    assert remove_flicker(plain)[1] is None
+    banded = frame([vignetting, flicker(0.2, 180.0, 70.0, harmonics=[0.3])], z=260.0, version=2, seed=5)
+    out, est = remove_flicker(banded)
+    assert est is not None
+    assert est.depth == pytest.approx(0.2, rel=0.03) and est.period_rows == pytest.approx(180.0, rel=0.01)
+    assert row_banding(out) < 2 * row_banding(plain)
