@@ -17,6 +17,7 @@ from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 from fzascan.drivers.factory import DriverSpec
 from fzascan.pipeline.admm import ADMMParams
 from fzascan.pipeline.decode import DEFAULT_ORDER, check_decoders
+from fzascan.pipeline.flicker import FlickerOptions
 from fzascan.pipeline.live import LiveOptions
 from fzascan.pipeline.metrics import metric_names
 from fzascan.pipeline.scan import ScanOptions
@@ -368,6 +369,8 @@ class Settings(BaseSettings):
             decoders=tuple(self.decoders),
             binning=self.binning,
             keep_images=True,
+            # the lamps' mains: with the camera's line time it fixes the bands' period
+            flicker=FlickerOptions(mains_hz=None if self.mains_hz == "auto" else float(self.mains_hz)),
         )
 
 

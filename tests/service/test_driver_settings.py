@@ -8,15 +8,9 @@ from pydantic import ValidationError
 
 from fzascan.drivers.factory import make_driver
 from fzascan.service.settings import Settings, format_errors
+from tests.skips import require_aravis
 
-gi = pytest.importorskip("gi")
-try:
-    gi.require_version("Aravis", "0.8")
-    from gi.repository import Aravis
-except (ValueError, ImportError):
-    pytest.skip("Aravis 0.8 typelib not installed", allow_module_level=True)
-
-Aravis.disable_interface("GigEVision")  # before any other Aravis call in this process
+Aravis = require_aravis()  # GigE Vision disabled before any other Aravis call in this process
 
 
 def test_aravis_options_from_the_environment_are_applied_to_the_fake_camera(monkeypatch):
@@ -70,3 +64,10 @@ def test_bad_camera_options_are_refused_by_name(monkeypatch, env, field):
     with pytest.raises((ValidationError, ValueError)) as info:
         Settings()
     assert field in format_errors(info.value)
+
+
+def test_the_mains_setting_reaches_the_flicker_estimate():
+    def mains(value):
+        return Settings(driver="aravis", mains_hz=value).scan_options().flicker.mains_hz
+
+    assert mains("auto") is None and mains(60) == 60.0 and mains("50") == 50.0
