@@ -1,4 +1,4 @@
-"""Where single low-light frames are lost (issue 16): focus, solver or decoders.
+"""Where single low-light frames are lost: focus, solver or decoders.
 
     .venv/bin/python -m fzascan.bench.lowlight [--frames N] [--seed N] [--out DIR]
 

@@ -52,6 +52,7 @@ piece runs and serialises track updates.
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable, Mapping
 from typing import Any, Literal
 
@@ -65,8 +66,10 @@ from .decode import Code, confirm, decode, to_gray8, zxing_available
 from .memory import retain_freed_memory
 from .multicode import CodeDepth, CodeDepths, measure_code_depths
 from .optics import CameraModel
-from .refine import Refinement, refine_distance
+from .refine import Refinement, distance_uncertainty_mm, focus_uncertainty_mm, refine_distance
+from .retry import other_peaks
 from .scan import (
+    COMPARABLE_PEAK,
     WARM_START_TOLERANCE,
     DistanceSource,
     FloatArray,
@@ -127,6 +130,9 @@ class Track:
     #: text -> the code's own distance, where the measurement was made per code
     #: (pipeline.multicode, in the refinement job); ``distance_mm`` is then the nearest code's
     code_depths: Mapping[str, CodeDepth] = dataclasses.field(default_factory=dict, compare=False)
+    #: the standard uncertainty of ``distance_mm`` (pipeline.refine.distance_uncertainty_mm:
+    #: the fit's once one landed, the focus search's bound before), which tracked results carry
+    distance_uncertainty_mm: float | None = None
 
     @property
     def scan_mm(self) -> float:
@@ -166,6 +172,7 @@ class Track:
             distance_mm=nearest.distance_mm,
             distance_source=nearest.distance_source,
             code_depths=dict(depths),
+            distance_uncertainty_mm=nearest.distance_uncertainty_mm,
             **changes,
         )
 
@@ -178,6 +185,9 @@ class Track:
             distance_mm=refinement.distance_mm,
             distance_source="refined",
             distance_sequence=sequence,
+            distance_uncertainty_mm=distance_uncertainty_mm(
+                refinement.distance_mm, refinement=refinement, snr_db=math.nan
+            ),
         )
 
 
@@ -233,8 +243,10 @@ def _result(
     quality: Quality,
     recon: FloatArray | None = None,
     bp: FloatArray | None = None,
+    distance_uncertainty_mm: float | None = None,
 ) -> ScanResult:
-    """The frame's result at ``focus.distance_mm``, the distance its path scanned at."""
+    """The frame's result at ``focus.distance_mm``, the distance its path scanned at, and
+    that distance's uncertainty."""
     return ScanResult(
         sequence=sequence,
         distance_mm=focus.distance_mm,
@@ -248,7 +260,16 @@ def _result(
         reconstruction=None if recon is None or not options.keep_images else np.ascontiguousarray(recon),
         distance_source=distance_source,
         path=path,
+        distance_uncertainty_mm=distance_uncertainty_mm,
     )
+
+
+def focus_uncertainty(prep: PreparedFrame, focus: FocusResult) -> float | None:
+    """The uncertainty of a frame's distance where it is its focus search's: the search's
+    conservative bound (pipeline.refine.focus_uncertainty_mm), widened to the curve's other
+    peaks of about the found one's height, as :func:`pipeline.scan.scan` gives it."""
+    peaks = other_peaks(focus, min_share=COMPARABLE_PEAK)
+    return focus_uncertainty_mm(focus.distance_mm, snr_db=prep.noise.snr_db, peaks_mm=peaks)
 
 
 def tracked_decoders(options: ScanOptions) -> tuple[str, ...]:
@@ -316,7 +337,7 @@ def refine_job(
         gray = to_gray8(image)
         fit = None
         if options.refine_distance and not (per_code and len(codes) > 1):
-            fit = refine_distance(data, cam, image, codes[0], z, gray=gray)
+            fit = refine_distance(data, cam, image, codes[0], z, gray=gray, noise_sigma=prep.noise.sigma)
         checked = tuple(confirm(gray, codes, options.decoders)) if options.confirm else ()
         depths = measure_code_depths(prep, options, focus, codes, image, fit) if per_code else None
         if depths is not None:
@@ -332,11 +353,13 @@ def refine_job(
 
 def _own_distances(result: ScanResult, codes: list[Code], depths: Mapping[str, CodeDepth]) -> bool:
     """Give the result's codes that have one their own distance from ``depths``, the frame the
-    nearest's; whether any had one."""
+    nearest's (and its uncertainty); whether any had one."""
     own = {c.text: depths[c.text] for c in codes if c.text in depths}
     if own:
+        nearest = min(own.values(), key=lambda d: d.distance_mm)
         result.code_depths = own
-        result.distance_mm = min(d.distance_mm for d in own.values())
+        result.distance_mm = nearest.distance_mm
+        result.distance_uncertainty_mm = nearest.distance_uncertainty_mm
     return bool(own)
 
 
@@ -402,7 +425,18 @@ def scan_live(
             codes = [dataclasses.replace(c, confirmed_by=track.confirmed_by.get(c.text, ())) for c in codes]
             quality = solver_quality(prep, solved, admm, warm is not None, spectrum[1])
             focus = _no_search(options, z, "tracked")
-            result = _result(prep, options, sequence, focus, "tracked", "tracked", codes, quality, recon)
+            result = _result(
+                prep,
+                options,
+                sequence,
+                focus,
+                "tracked",
+                "tracked",
+                codes,
+                quality,
+                recon,
+                distance_uncertainty_mm=track.distance_uncertainty_mm,
+            )
             _own_distances(result, codes, track.code_depths)  # each code keeps its own
             return LiveScan(result, track.with_solve(solved))
         seen = codes
@@ -494,12 +528,14 @@ def _measured(
     track's measurement did; codes it knows keep their distances (``distance_source``
     "tracked") until this frame's own job replaces them."""
     z = focus.distance_mm
-    result = _result(prep, options, sequence, focus, path, "focus", codes, quality, recon, bp)
+    sigma = focus_uncertainty(prep, focus)
+    result = _result(prep, options, sequence, focus, path, "focus", codes, quality, recon, bp, sigma)
     if not codes:
         return LiveScan(result, None)
     sensor = None if recon is None else np.rot90(recon, 2)
     state = None if solved is None else solved.state
-    track = Track(frozenset(c.text for c in codes), z, "focus", sequence, z, sensor, state)
+    texts = frozenset(c.text for c in codes)
+    track = Track(texts, z, "focus", sequence, z, sensor, state, distance_uncertainty_mm=sigma)
     if still is not None and track.texts <= still.known_texts:
         if _own_distances(result, codes, still.code_depths):
             result.distance_source = "tracked"

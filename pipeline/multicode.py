@@ -51,7 +51,7 @@ from .backprop import BackPropagator
 from .decode import Code, confirm, decode, to_gray8
 from .operators import irfft2, rfft2
 from .optics import CameraModel, transfer_function
-from .refine import Refinement, code_object, refine_distance
+from .refine import Refinement, code_object, distance_uncertainty_mm, refine_distance
 
 if TYPE_CHECKING:  # scan imports this module
     from .scan import PreparedFrame, ScanOptions
@@ -113,6 +113,9 @@ class CodeDepth:
     distance_source: CodeDistanceSource
     focus: CodeFocus
     refinement: Refinement | None
+    #: the standard uncertainty of ``distance_mm`` (pipeline.refine.distance_uncertainty_mm);
+    #: the frame's result carries the nearest code's
+    distance_uncertainty_mm: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """The fields of a code's record it fills (pipeline.scan.ScanResult.to_dict; a code
@@ -267,10 +270,17 @@ class _Candidate:
             return self.refinement.distance_mm
         return self.focus.distance_mm
 
-    def depth(self) -> CodeDepth:
+    def depth(self, snr_db: float) -> CodeDepth:
+        """The code's depth; ``snr_db`` the frame's, for the focus's bound where the fit failed."""
         refined = self.refinement is not None and self.refinement.accepted
+        z = self.distance_mm
         return CodeDepth(
-            self.code.text, self.distance_mm, "refined" if refined else "focus", self.focus, self.refinement
+            self.code.text,
+            z,
+            "refined" if refined else "focus",
+            self.focus,
+            self.refinement,
+            distance_uncertainty_mm(z, refinement=self.refinement, snr_db=snr_db),
         )
 
 
@@ -370,7 +380,18 @@ class _Measurement:
         for c, frame in zip(candidates, without, strict=True):
             fit = None
             if self.options.refine_distance:
-                fit = refine_distance(frame.astype(np.float32), prep.camera, c.image, c.code, c.distance_mm)
+                # within the span of the code's own focus, not beyond it: a code that focuses
+                # apart from the frame (blurred by motion, say) has a fit that runs to its
+                # bound, and the frame's answer is then kept
+                fit = refine_distance(
+                    frame.astype(np.float32),
+                    prep.camera,
+                    c.image,
+                    c.code,
+                    c.distance_mm,
+                    extensions=0,
+                    noise_sigma=prep.noise.sigma,
+                )
             if fit is not None:
                 c.refinement = fit
                 left.append(_norm2(frame) * (1.0 - fit.correlation**2))
@@ -461,4 +482,4 @@ def measure_code_depths(
             return None
     known = {c.text for c in codes}
     out_codes = [*codes, *(c.code for c in candidates if c.code.text not in known)]
-    return CodeDepths(out_codes, {c.code.text: c.depth() for c in candidates})
+    return CodeDepths(out_codes, {c.code.text: c.depth(prep.noise.snr_db) for c in candidates})

@@ -33,21 +33,24 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable, Sequence
 from typing import Any, Literal
 
 import cv2
 import numpy as np
 import numpy.typing as npt
 import scipy.fft
+import scipy.ndimage
 import scipy.optimize
 
 from . import kernels
+from .autofocus import LOW_LIGHT_FOCUS_DB
 from .cores import helper, map_split
 from .decode import Code, decode_zxing, to_gray8, zxing_available
 from .depth import s_of_z, s_tolerance, z_of_s
 from .operators import ifft, irfft, rfft2
 from .optics import CameraModel, transfer_factors, transfer_function
-from .qrgrid import locate
+from .qrgrid import QUIET_ZONE, locate, symbol_size
 
 FloatArray = npt.NDArray[np.floating[Any]]
 ComplexArray = npt.NDArray[np.complexfloating[Any, Any]]
@@ -60,6 +63,18 @@ MAX_SCALE_CHANGE = 0.01
 SCALE_STEP = 0.004
 #: Smallest code region (pixels) worth fitting.
 MIN_CODE_PIXELS = 64
+#: The fit's uncertainty (:meth:`ShadowFit.uncertainty`): the slope of the model in distance
+#: as a central difference of this relative step in ``z``, and the residual's power spectrum
+#: smoothed over this many frequency bins a side.
+UNCERTAINTY_STEP = 2e-3
+SPECTRUM_SMOOTHING = 9
+#: The profiled objective's curvature at the fit's end: a central difference of this relative
+#: step in ``z`` (its peak is broad: a step of the models' own would read rounding).
+PROFILE_STEP = 1e-2
+#: The fewest module cells, quiet zone included, a QR symbol's object has (version 1): what
+#: the model error of an object without a located grid is spread over
+#: (:meth:`ShadowFit.uncertainty`).
+MIN_CELLS = (symbol_size(1) + 2 * QUIET_ZONE) ** 2
 
 #: What the fit took as the code's object: its module grid located in the reconstruction
 #: ("modules"), or the reconstruction's pixels thresholded where no grid was found ("pixels").
@@ -80,6 +95,10 @@ class Refinement:
     accepted: bool = True
     object: FitObject = "modules"
     object_scale: float = 0.0
+    #: the fitted distance's standard uncertainty (mm, :meth:`ShadowFit.uncertainty`); ``None``
+    #: where it could not be estimated or the fit is not accepted. The published record carries
+    #: it as the result's ``distance_uncertainty_mm``, not in the fit's own record.
+    uncertainty_mm: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -91,6 +110,20 @@ class Refinement:
             "object": self.object,
             "object_scale": round(self.object_scale, 5),
         }
+
+
+@dataclasses.dataclass(frozen=True)
+class FitUncertainty:
+    """The parts of a fit's standard uncertainty in ``s`` (:meth:`ShadowFit.uncertainty`):
+    the noise's, the scale's and the model's; they add in quadrature."""
+
+    noise: float
+    scale: float
+    model: float
+
+    @property
+    def total(self) -> float:
+        return math.sqrt(self.noise**2 + self.scale**2 + self.model**2)
 
 
 def _version(reconstruction: FloatArray, code: Code, gray: npt.NDArray[np.uint8] | None = None) -> int | None:
@@ -114,15 +147,25 @@ def code_object(
     respect to the grid's scale about its centre; ``"pixels"``, where no grid is found, the
     reconstruction's pixels thresholded (:func:`pixel_object`) and no derivative. ``None``
     without corners or area."""
+    made = _code_object(reconstruction, code, gray)
+    return None if made is None else (made[0], made[1])
+
+
+def _code_object(
+    reconstruction: FloatArray, code: Code, gray: npt.NDArray[np.uint8] | None = None
+) -> tuple[list[FloatArray], FitObject, int] | None:
+    """:func:`code_object`, and the number of module cells the object has (the located
+    grid's, quiet zone included; for thresholded pixels, the fewest any symbol has,
+    :data:`MIN_CELLS`)."""
     grid = locate(reconstruction, code.corners, version=_version(reconstruction, code, gray))
     if grid is not None:
         h = SCALE_STEP
         shape = reconstruction.shape
         grids = [grid, grid.scaled(1.0 + h), grid.scaled(1.0 - h)]
         drawn, wider, narrower = map_split(lambda g: g.render(shape), grids, helper())
-        return [drawn, (wider - narrower) / np.float32(2 * h)], "modules"
+        return [drawn, (wider - narrower) / np.float32(2 * h)], "modules", int(grid.modules.size)
     obj = pixel_object(reconstruction, code, gray=gray)
-    return None if obj is None else ([obj], "pixels")
+    return None if obj is None else ([obj], "pixels", MIN_CELLS)
 
 
 def pixel_object(
@@ -173,45 +216,52 @@ def _best_fit(gram: FloatArray, y: FloatArray, b_norm2: float) -> tuple[float, f
     return ((num**2 / (den * b_norm2)) if den > 0 else 0.0), a
 
 
-def refine_distance(
-    frame: FloatArray,
-    camera: CameraModel,
-    reconstruction: FloatArray,
-    code: Code,
-    start_mm: float,
-    span: float = 0.12,
-    tolerance: float = 2e-4,
-    max_evaluations: int = 20,
-    gray: npt.NDArray[np.uint8] | None = None,
-) -> Refinement | None:
-    """Refine ``start_mm`` by fitting the shadow of ``code``'s pattern to ``frame``.
+#: A fit that ends on a bound of its span starts again, centred on that bound, at most this
+#: many times (see :func:`refine_distance`).
+MAX_EXTENSIONS = 2
 
-    ``reconstruction`` is the image the code was decoded from, in display orientation (the
-    scan's, rotated by 180 degrees from the sensor); ``camera`` has the frame's pitch and
-    shape; ``gray``, where the caller has it, the 8-bit image the decoders read. ``None`` when
-    the code gives no object to fit.
-    """
-    b = np.asarray(frame, dtype=np.float64)
-    b = b - b.mean()
-    b_norm2 = float(np.vdot(b, b))
-    if not b_norm2 > 0:
-        return None  # a flat frame: no shadow to fit
-    # the frame's padded spectrum needs no object: on the second core while the grid is located
+
+@dataclasses.dataclass(frozen=True)
+class _Search:
+    """One bounded search of the fit over ``[s_lo, s_hi]``: where it ended, the squared
+    normalised correlation there, the fitted scale, whether it ended inside the span, the
+    model evaluations it took, and the objective it maximised (the squared normalised
+    correlation as a function of ``s``, from the interpolated Gram matrix)."""
+
+    s: float
+    value: float
+    scale: float
+    interior: bool
+    evaluations: int
+    objective: Callable[[float], float]
+
+    def curvature(self, step: float) -> float:
+        """``-d^2 value / ds^2`` at the search's end, a central difference of ``step``."""
+        return (2.0 * self.value - self.objective(self.s + step) - self.objective(self.s - step)) / (
+            step * step
+        )
+
+
+def _search(
+    fit: ShadowFit,
+    *,
+    b_norm2: float,
+    centre_mm: float,
+    span: float,
+    tolerance: float,
+    max_evaluations: int,
+) -> _Search:
+    """The bounded Brent search in ``s`` within ``span`` (relative, in ``z``) of
+    ``centre_mm``."""
     pool = helper()
-    padded = ShadowFit.padded_shape(b.shape)
-    frame_spectrum = pool.submit(padded_spectrum, b, padded) if pool is not None else None
-    made = code_object(reconstruction, code, gray)
-    if made is None:
-        return None
-    objects, kind = made
-    fit = ShadowFit(b, camera, objects, None if frame_spectrum is None else frame_spectrum.result())
-    d = camera.mask_distance_mm
-    s0 = s_of_z(d, start_mm)
+    d = fit.d
+    s0 = s_of_z(d, centre_mm)
     xatol = s_tolerance(s0, tolerance)
-    s_lo, s_hi = s_of_z(d, start_mm * (1.0 + span)), s_of_z(d, start_mm * (1.0 - span))
-    # The models' energies change slowly and smoothly across the span, their products with the frame sharply; but the fit's peak is broad enough that
-    # the energies' slope moves it, so the Gram matrix is interpolated (quadratic in s, from
-    # the span's ends and its start), not frozen.
+    s_lo, s_hi = s_of_z(d, centre_mm * (1.0 + span)), s_of_z(d, centre_mm * (1.0 - span))
+    # The models' energies change slowly and smoothly across the span, their products with the
+    # frame sharply; but the fit's peak is broad enough that the energies' slope moves it, so
+    # the Gram matrix is interpolated (quadratic in s, from the span's ends and its centre),
+    # not frozen.
     nodes = (s_lo, s0, s_hi)
     # the nodes are independent: some on the scan's second core
     grams = map_split(lambda node: fit.gram(node, own_buffers=pool is not None), nodes, pool)
@@ -242,12 +292,170 @@ def refine_distance(
         options={"xatol": xatol, "maxiter": max_evaluations},
     )
     s_best = float(opt.x)
-    value = -float(opt.fun)
-    scale = scales.get(s_best, 0.0)
-    if not (math.isfinite(value) and value > 0):
-        return None
     interior = min(s_best - s_lo, s_hi - s_best) > 2.0 * xatol
-    return Refinement(z_of_s(d, s_best), start_mm, evaluations, math.sqrt(value), interior, kind, scale)
+
+    def objective(s: float) -> float:
+        return _best_fit(gram_at(s), fit.products(s), b_norm2)[0]
+
+    return _Search(s_best, -float(opt.fun), scales.get(s_best, 0.0), interior, evaluations, objective)
+
+
+def refine_distance(
+    frame: FloatArray,
+    camera: CameraModel,
+    reconstruction: FloatArray,
+    code: Code,
+    start_mm: float,
+    span: float = 0.12,
+    tolerance: float = 2e-4,
+    max_evaluations: int = 20,
+    gray: npt.NDArray[np.uint8] | None = None,
+    *,
+    extensions: int = MAX_EXTENSIONS,
+    noise_sigma: float | None = None,
+) -> Refinement | None:
+    """Refine ``start_mm`` by fitting the shadow of ``code``'s pattern to ``frame``.
+
+    ``reconstruction`` is the image the code was decoded from, in display orientation (the
+    scan's, rotated by 180 degrees from the sensor); ``camera`` has the frame's pitch and
+    shape; ``gray``, where the caller has it, the 8-bit image the decoders read;
+    ``noise_sigma`` the frame's noise (pipeline.noise), which tells the residual's noise from
+    the model's error in the fit's uncertainty (unknown: all of it counts as the model's).
+    ``None`` when the code gives no object to fit.
+
+    The search runs within ``span`` of ``start_mm``. One that ends on a bound of its span
+    starts again centred on that bound, at most ``extensions`` times: the fit's objective is
+    one broad peak over the distance, and at low light the focus search that gives
+    ``start_mm`` can be off by more than the span, so the first search climbs that peak's
+    flank to its bound; the peak lies beyond it. A fit still on a bound after its extensions
+    is not accepted (a small noise-free code can run to any bound), nor one found beyond the
+    first span whose own uncertainty (:meth:`ShadowFit.uncertainty`) is as wide as a span:
+    its objective is then as flat as the model's error allows (a code blurred by motion,
+    whose drawn object is not the scene's, climbs such a plateau past the bound), and leaving
+    the first span needs a peak resolved there. An accepted fit carries its uncertainty; a
+    fit not accepted ends where it got, and carries none.
+    """
+    b = np.asarray(frame, dtype=np.float64)
+    b = b - b.mean()
+    b_norm2 = float(np.vdot(b, b))
+    if not b_norm2 > 0:
+        return None  # a flat frame: no shadow to fit
+    # the frame's padded spectrum needs no object: on the second core while the grid is located
+    pool = helper()
+    padded = ShadowFit.padded_shape(b.shape)
+    frame_spectrum = pool.submit(padded_spectrum, b, padded) if pool is not None else None
+    made = _code_object(reconstruction, code, gray)
+    if made is None:
+        return None
+    objects, kind, cells = made
+    fit = ShadowFit(b, camera, objects, None if frame_spectrum is None else frame_spectrum.result())
+    d = camera.mask_distance_mm
+
+    def search(centre_mm: float) -> _Search:
+        return _search(
+            fit,
+            b_norm2=b_norm2,
+            centre_mm=centre_mm,
+            span=span,
+            tolerance=tolerance,
+            max_evaluations=max_evaluations,
+        )
+
+    first = best = search(start_mm)
+    evaluations = best.evaluations
+    for _ in range(max(0, extensions)):
+        if best.interior or not (math.isfinite(best.value) and best.value > 0):
+            break
+        again = search(z_of_s(d, best.s))
+        evaluations += again.evaluations
+        if not again.value > best.value:
+            break  # no better beyond the bound: the bound was a wall, not a flank
+        best = again
+    if not (math.isfinite(best.value) and best.value > 0):
+        return None
+    z = z_of_s(d, best.s)
+    accepted = best.interior
+    uncertainty = None
+    if accepted:
+        parts = fit.uncertainty(
+            best.s,
+            best.scale,
+            step=s_tolerance(best.s, UNCERTAINTY_STEP),
+            curvature=best.curvature(s_tolerance(best.s, PROFILE_STEP)),
+            cells=cells,
+            noise_sigma=noise_sigma,
+        )
+        if parts is None:
+            # no curvature to read: the fit knows the distance no better than its span
+            uncertainty = span * z
+        else:
+            # sigma_z from sigma_s (pipeline.depth: dz/z = ds/s sqrt(s) / (2 (sqrt(s) - 1))),
+            # with the search's own tolerance beside it
+            root = math.sqrt(best.s)
+            z_sigma = z * parts.total / best.s * root / (2.0 * (root - 1.0))
+            uncertainty = math.hypot(z_sigma, tolerance * z)
+            if not math.isfinite(uncertainty):
+                uncertainty = None
+        if best is not first and not (uncertainty is not None and uncertainty < span * z):
+            accepted, uncertainty = False, None  # beyond the span, it resolved no peak
+    return Refinement(
+        z, start_mm, evaluations, math.sqrt(best.value), accepted, kind, best.scale, uncertainty
+    )
+
+
+#: How far the focus search's distance is trusted where it is the result's: a conservative
+#: relative standard uncertainty. The sharpness metrics peak a few per cent off the true
+#: distance on noise-free frames (the module docstring), and further where noise dominates
+#: the fringes (below :data:`pipeline.autofocus.LOW_LIGHT_FOCUS_DB`), where the
+#: larger bound applies; a curve with other peaks of about the found one's height, or a fit
+#: that ran far from the focus and was not accepted, widens it (:func:`focus_uncertainty_mm`).
+FOCUS_UNCERTAINTY = 0.05
+LOW_LIGHT_FOCUS_UNCERTAINTY = 0.10
+
+
+def focus_uncertainty_mm(
+    distance_mm: float,
+    *,
+    snr_db: float,
+    peaks_mm: Sequence[float] = (),
+    rejected: Refinement | None = None,
+) -> float | None:
+    """A conservative standard uncertainty (mm) of a distance found by the focus search: the
+    relative bound of :data:`FOCUS_UNCERTAINTY` (:data:`LOW_LIGHT_FOCUS_UNCERTAINTY` below
+    :data:`pipeline.autofocus.LOW_LIGHT_FOCUS_DB`, and where the SNR is unknown), at least
+    as wide as the distance to any of the focus curve's other comparable peaks
+    (``peaks_mm``: the search could as well have settled there) and to where a shadow fit
+    that was not accepted ended (``rejected``: the fit's objective still rose there, so the
+    frame's shadow matches better at least that far away). ``None`` for a distance that is
+    not finite and positive."""
+    if not (math.isfinite(distance_mm) and distance_mm > 0):
+        return None
+    low_light = not (math.isfinite(snr_db) and snr_db >= LOW_LIGHT_FOCUS_DB)
+    sigma = (LOW_LIGHT_FOCUS_UNCERTAINTY if low_light else FOCUS_UNCERTAINTY) * distance_mm
+    for z in peaks_mm:
+        if math.isfinite(z):
+            sigma = max(sigma, abs(z - distance_mm))
+    if rejected is not None and not rejected.accepted and math.isfinite(rejected.distance_mm):
+        sigma = max(sigma, abs(rejected.distance_mm - distance_mm))
+    return sigma
+
+
+def distance_uncertainty_mm(
+    distance_mm: float,
+    *,
+    refinement: Refinement | None,
+    snr_db: float,
+    peaks_mm: Sequence[float] = (),
+) -> float | None:
+    """The standard uncertainty (mm) of a result's ``distance_mm``: the shadow fit's own
+    where the distance is the accepted fit's, the focus search's conservative bound
+    (:func:`focus_uncertainty_mm`) where it is the focus search's (an accepted fit whose
+    uncertainty is not defined counts as none). ``None`` only for a distance that is not
+    finite and positive; never NaN."""
+    if refinement is not None and refinement.accepted and refinement.uncertainty_mm is not None:
+        if math.isfinite(refinement.uncertainty_mm) and refinement.distance_mm == distance_mm:
+            return refinement.uncertainty_mm
+    return focus_uncertainty_mm(distance_mm, snr_db=snr_db, peaks_mm=peaks_mm, rejected=refinement)
 
 
 def padded_spectrum(image: FloatArray, padded: tuple[int, int]) -> ComplexArray:
@@ -353,3 +561,113 @@ class ShadowFit:
         models = self.models(s, own_buffers)
         out: FloatArray = models @ models.T
         return out
+
+    def uncertainty(
+        self,
+        s: float,
+        scale: float,
+        *,
+        step: float,
+        curvature: float,
+        cells: int,
+        noise_sigma: float | None,
+    ) -> FitUncertainty | None:
+        """The standard uncertainty of the fitted ``s``, in three parts (``None`` where it is
+        not defined): the noise's, the scale's and the model's.
+
+        **Noise.** The fitted shadow is ``M = alpha (m_0 + a m_1)``; about the optimum the
+        frame is ``b = M + dM/ds ds + r``, and least squares in ``(s, alpha, a)`` gives
+        ``ds = <r, g> / ||g||^2`` with ``g`` the part of ``dM/ds`` outside the span of the
+        models (``m_0`` and ``m_1``, or ``m_0 + a m_1`` alone where ``a`` sits on its bound
+        and is not free): what distance and scale share is not counted as knowledge of the
+        distance, and its variance is ``g' C g / H^2``. ``H`` is the curvature of half the
+        profiled least-squares objective, ``||b||^2 (1 - c(s)^2) / 2`` with ``c`` the
+        normalised correlation the search maximised (``curvature``: ``-d^2 c^2 / ds^2`` there,
+        from the search's own objective): ``||g||^2`` where the model explains the frame up
+        to noise (Gauss-Newton), but smaller where it leaves much unexplained, whose own
+        curvature then flattens the objective, and the flat objective is the honest one.
+        ``C``, the residual's covariance, is taken as stationary with the residual's own power
+        spectrum smoothed over :data:`SPECTRUM_SMOOTHING` bins a side (a periodogram alone is
+        too noisy): ``g' C g = sum_k S_k |G_k|^2 / N^2``. White noise of variance
+        ``sigma^2`` and a model that explains the rest give back ``sigma^2 / ||g||^2``.
+
+        **Model.** What the residual holds beyond the frame's noise (``||r||^2 - N
+        noise_sigma^2``; all of it where the noise is unknown) is the model's error: the drawn
+        object is not the scene's (a blurred or mis-drawn module, the display's pixels) nor
+        the camera model the optics. Such an error is no sum of ``N`` independent pixel
+        errors, which is what the noise part takes it for and what makes that part shrink
+        with the frame's size: it is made in the object, so it is counted as ``cells``
+        independent errors, one per module cell of the drawn symbol, each of the error's
+        mean energy. Their projection on ``g`` has the variance
+        ``(||r||^2 - N noise_sigma^2) / cells ||g||^2 / H^2``: a frame the model leaves
+        largely unexplained at high SNR is limited by that, not by its noise.
+
+        **Scale.** Distance and scale trade against each other along a valley of the
+        objective, ``ds/da = -<g_s, g_a> / ||g_s||^2`` (``g_s``, ``g_a`` the model's slopes in
+        ``s`` and ``a`` outside the shadow itself). The fitted ``a`` is how far the grid
+        located in the reconstruction was off in scale; what of that error the linear scale
+        term does not capture (the grid's own distortion) moves the distance along the
+        valley, by up to ``|ds/da| |a|``.
+
+        ``dM/ds`` is a central difference of ``step``.
+        """
+        hessian = 0.5 * float(self.b @ self.b) * curvature
+        if not (math.isfinite(s) and math.isfinite(scale) and step > 0 and cells > 0):
+            return None
+        if not (math.isfinite(hessian) and hessian > 0):
+            return None  # no peak at this scale: the objective is flat or falls nowhere
+        upper = self.models(s + step, own_buffers=True)
+        lower = self.models(s - step, own_buffers=True)
+        models = 0.5 * (upper + lower)
+        slopes = (upper - lower) / (2.0 * step)
+        two = len(models) > 1
+        a = scale if two else 0.0
+        shape = models[0] + a * models[1] if two else models[0]
+        slope = slopes[0] + a * slopes[1] if two else slopes[0]
+        shape_norm2 = float(shape @ shape)
+        if not (math.isfinite(shape_norm2) and shape_norm2 > 0):
+            return None
+        alpha = float(shape @ self.b) / shape_norm2
+        free = two and abs(a) < MAX_SCALE_CHANGE
+        basis = models if free else shape[np.newaxis]
+        gram = basis @ basis.T
+        try:
+            coef = np.linalg.solve(gram, basis @ self.b)
+            along = np.linalg.solve(gram, basis @ slope)
+        except np.linalg.LinAlgError:
+            return None
+        residual = self.b - coef @ basis
+        # the fitted shadow's amplitude scales its slopes
+        g = alpha * (slope - along @ basis)
+        g_norm2 = float(g @ g)
+        if not (math.isfinite(g_norm2) and g_norm2 > 0 and np.all(np.isfinite(residual))):
+            return None
+        shape2 = (self.rows, self.cols)
+        power = np.abs(rfft2(residual.reshape(shape2).astype(np.float32))).astype(np.float64) ** 2
+        size = (min(SPECTRUM_SMOOTHING, power.shape[0]), min(SPECTRUM_SMOOTHING, power.shape[1]))
+        # the half spectrum's rows wrap around (negative frequencies); its columns do not
+        power = scipy.ndimage.uniform_filter(power, size=size, mode=("wrap", "reflect"))
+        # the half spectrum's columns stand for themselves and their mirror images, but for
+        # the zero frequency and (even widths) the Nyquist column
+        weights = np.full(power.shape[1], 2.0)
+        weights[0] = 1.0
+        if self.cols % 2 == 0:
+            weights[-1] = 1.0
+        spectrum = np.abs(rfft2(g.reshape(shape2).astype(np.float32))).astype(np.float64) ** 2
+        n = float(self.rows * self.cols)
+        noise = float(np.sum(power * spectrum * weights)) / (n * n) / (hessian * hessian)
+        residual_norm2 = float(residual @ residual)
+        floor = (
+            n * noise_sigma * noise_sigma if noise_sigma is not None and math.isfinite(noise_sigma) else 0.0
+        )
+        model = max(residual_norm2 - floor, 0.0) / cells * g_norm2 / (hessian * hessian)
+        valley = 0.0
+        if two and a != 0.0:
+            # both slopes outside the shadow itself (its amplitude is free)
+            g_s = alpha * (slope - (float(shape @ slope) / shape_norm2) * shape)
+            g_a = alpha * (models[1] - (float(shape @ models[1]) / shape_norm2) * shape)
+            g_s_norm2 = float(g_s @ g_s)
+            if g_s_norm2 > 0:
+                valley = abs(float(g_s @ g_a) / g_s_norm2 * a)
+        parts = FitUncertainty(math.sqrt(max(noise, 0.0)), valley, math.sqrt(model))
+        return parts if all(math.isfinite(v) for v in dataclasses.astuple(parts)) else None

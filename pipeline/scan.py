@@ -41,7 +41,7 @@ from .memory import retain_freed_memory
 from .multicode import NOT_MEASURED, CodeDepth, measure_code_depths
 from .noise import NoiseEstimate, estimate_noise, noise_frame
 from .optics import CameraModel
-from .refine import Refinement, refine_distance
+from .refine import Refinement, distance_uncertainty_mm, refine_distance
 from .retry import RetryOptions, RetryOutcome, climb, other_peaks
 
 FloatArray = npt.NDArray[np.floating[Any]]
@@ -165,7 +165,10 @@ class ScanResult:
 
     ``distance_mm`` is the distance refined by fitting the decoded code's shadow
     (``quality.distance_refinement``, when accepted) or the focus search's
-    (``focus.distance_mm``); ``codes`` the decoded QR codes (corners in the
+    (``focus.distance_mm``; ``quality.distance_refinement`` not accepted says that a fit ran
+    and failed); ``distance_uncertainty_mm`` its standard uncertainty
+    (:func:`pipeline.refine.distance_uncertainty_mm`: the fit's own, or the focus search's
+    conservative bound; ``None`` for a blank frame); ``codes`` the decoded QR codes (corners in the
     coordinates of ``reconstruction``); ``quality`` the noise, the solver and the shadow fit;
     ``timings_ms`` per stage. Images are kept for previews unless disabled.
     """
@@ -188,6 +191,8 @@ class ScanResult:
     #: each code's own distance by text, where the frame was measured per code
     #: (pipeline.multicode; ``distance_mm`` is then the nearest code's)
     code_depths: dict[str, CodeDepth] | None = None
+    #: the standard uncertainty of ``distance_mm`` (see above)
+    distance_uncertainty_mm: float | None = None
 
     def to_dict(self, include_curve: bool = True) -> dict[str, Any]:
         focus = self.focus.to_dict()
@@ -197,6 +202,7 @@ class ScanResult:
             "sequence": self.sequence,
             "distance_mm": self.distance_mm,
             "distance_source": self.distance_source,
+            "distance_uncertainty_mm": self.distance_uncertainty_mm,
             "path": self.path,
             "codes": [self._code_dict(c) for c in self.codes],
             "focus": focus,
@@ -515,9 +521,12 @@ def _scan(
         # the cross-check only annotates the codes the fit starts from: it runs beside the fit
         checked = _side_thread().submit(confirm, gray, codes, options.decoders) if cross_check else None
         prep.timer.lap("decode")
-        refinement = refine_distance(data, cam, recon, codes[0], z, gray=gray)
+        sigma = prep.noise.sigma
+        refinement = refine_distance(data, cam, recon, codes[0], z, gray=gray, noise_sigma=sigma)
         if refinement is not None and not refinement.accepted:
-            refinement = _refine_from_other_peaks(data, cam, recon, codes[0], gray, focus, refinement)
+            refinement = _refine_from_other_peaks(
+                data, cam, recon, codes[0], gray, focus, refinement, noise_sigma=sigma
+            )
         if refinement is not None and refinement.accepted:
             z = refinement.distance_mm
         if checked is not None:
@@ -547,6 +556,9 @@ def _scan(
         prep.timer.lap("decode_backprop")
 
     quality = solver_quality(prep, result, admm, warm is not None, spectrum[1], refinement)
+    # a code's own focus (per-code depths) has no curve of the frame's to take peaks from
+    peaks = other_peaks(focus, min_share=COMPARABLE_PEAK) if code_depths is None else []
+    uncertainty = distance_uncertainty_mm(z, refinement=refinement, snr_db=prep.noise.snr_db, peaks_mm=peaks)
     return ScanResult(
         sequence=sequence,
         distance_mm=z,
@@ -562,6 +574,7 @@ def _scan(
         distance_source="refined" if refinement is not None and refinement.accepted else "focus",
         retry=retry,
         code_depths=code_depths,
+        distance_uncertainty_mm=uncertainty,
     )
 
 
@@ -578,6 +591,8 @@ def _refine_from_other_peaks(
     gray: npt.NDArray[np.uint8],
     focus: FocusResult,
     rejected: Refinement,
+    *,
+    noise_sigma: float | None = None,
 ) -> Refinement:
     """A shadow fit that ran into its search's bound from the focus found started in the wrong
     basin: a focus curve with two peaks of about one height (a motion-blurred code's, say) can
@@ -588,7 +603,7 @@ def _refine_from_other_peaks(
     taken (the rejected fit's correlation at its bound is a floor of what lies beyond it). A
     frame whose fit is accepted at once never comes here."""
     for start_mm in other_peaks(focus, min_share=COMPARABLE_PEAK):
-        again = refine_distance(data, camera, recon, code, start_mm, gray=gray)
+        again = refine_distance(data, camera, recon, code, start_mm, gray=gray, noise_sigma=noise_sigma)
         if again is not None and again.accepted and again.correlation >= rejected.correlation:
             return again
     return rejected

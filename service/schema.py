@@ -182,6 +182,14 @@ class ScanRecord(_Record):
     """What one frame's scan found (pipeline.scan.ScanResult.to_dict)."""
 
     distance_mm: float = Field(description="the object distance; see distance_source")
+    distance_uncertainty_mm: float | None = Field(
+        None,
+        description="the standard uncertainty of distance_mm: refined, the shadow fit's own (noise, "
+        "model error and the grid's scale, from the fit's linearisation); focus, a conservative bound (a share of the "
+        "distance, wider at low light, widened to the focus curve's comparable peaks and to where a "
+        "fit that was not accepted ended, quality.distance_refinement); tracked, the track's; "
+        "null: no measurement (a blank frame)",
+    )
     distance_source: DistanceSource = Field(
         "focus",
         description="refined: this frame's shadow fit; focus: this frame's focus search; "

@@ -1,4 +1,4 @@
-"""Low light (issue 16): single frames at 5e4 photons, the low-passed focus search and the
+"""Low light: single frames at 5e4 photons, the low-passed focus search and the
 ladder's ``smooth`` rung; neither invents a code where there is none."""
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ from fzascan.pipeline.autofocus import (
 from fzascan.pipeline.backprop import BackPropagator
 from fzascan.pipeline.operators import LinearOperator, dot_test
 from fzascan.pipeline.optics import PRESETS
+from fzascan.pipeline.refine import refine_distance
 from fzascan.pipeline.retry import DEFAULT_RUNGS, SMOOTH_BELOW_SNR_DB, RetryOptions, smoothed
 from fzascan.pipeline.scan import ScanOptions, focus_prepared, prepare, scan
 from fzascan.pipeline.sim import Scene, SceneObject, render
@@ -167,3 +168,29 @@ def test_no_code_from_white_noise_frames(sigma):
     result = scan(frame, SMALL, ScanOptions(retry=RetryOptions(solver_runs=99)))
     assert result.codes == []
     assert result.retry is not None and result.retry.skipped in ("blank", "noise-explained")
+
+
+def test_a_low_light_frame_focused_beyond_the_fits_span_gets_the_fits_distance():
+    """bench.hard's low-light frame 31 of seed 9102: a 187 mm code the low-light focus puts 16 %
+    near, more than the shadow fit's span. The fit from there climbed its objective's one broad
+    peak to the span's bound and was rejected, and the decoded frame kept the focus's distance;
+    started again from that bound it ends at the code, and the result says how far to trust it."""
+    spec = list(hard.frames_low_light(32, 9102))[31]
+    ((payload, z),) = spec.codes
+    frame, _ = render(spec.scene)
+    result = scan(frame, AWARE, ScanOptions(keep_images=True))
+    assert [c.text for c in result.codes] == [payload]
+    assert abs(result.focus.distance_mm - z) / z > 0.12  # the case this covers
+    assert result.distance_source == "refined"
+    assert abs(result.distance_mm - z) / z < 0.05
+    sigma = result.distance_uncertainty_mm
+    assert sigma is not None and math.isfinite(sigma) and 0 < sigma < 0.05 * z
+    # the model's own distance for the code (its d is 2 % short) lies within the uncertainty
+    assert abs(result.distance_mm - z / 1.02) <= 3.0 * sigma
+    # one span alone is what lost it
+    assert result.reconstruction is not None
+    prep = prepare(frame, AWARE, ScanOptions())
+    one = refine_distance(
+        prep.data, prep.camera, result.reconstruction, result.codes[0], result.focus.distance_mm, extensions=0
+    )
+    assert one is not None and not one.accepted

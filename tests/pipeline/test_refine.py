@@ -191,7 +191,7 @@ def test_the_restart_takes_an_interior_fit_no_worse_than_the_rejected_one(monkey
     rejected = _refinement(270.0, 0.70, False)
     tried = []
 
-    def fit(data, camera, recon, code, start_mm, gray=None):
+    def fit(data, camera, recon, code, start_mm, gray=None, noise_sigma=None):
         tried.append(start_mm)
         return outcomes[start_mm]
 
@@ -223,3 +223,25 @@ def test_the_restart_takes_an_interior_fit_no_worse_than_the_rejected_one(monkey
     )
     assert tried == [170.0]
     assert 0.8 < scan_module.COMPARABLE_PEAK * 0.95 < 0.93  # 250 mm's 0.8 is below the bar, 170's 0.93 above
+
+
+def test_a_fit_started_beyond_its_span_continues_past_the_bound():
+    """A start farther from the code than the fit's span (the focus search at low light): one
+    span runs to its bound and is not accepted; the search, started again from that bound,
+    ends at the code with an uncertainty that covers it."""
+    z = 240.0
+    camera = PRESETS["paper-sim"]
+    scene = qr_scene("BEYOND-SPAN", z, 3, "M", 200.0, "paper-sim", EFFECTS[-2:], 9)
+    frame = render(scene)[0]
+    result = scan(frame, camera, ScanOptions(confirm=False, keep_images=True))
+    assert result.codes and result.reconstruction is not None
+    prep = prepare(frame, camera, ScanOptions())
+    args = (prep.data, prep.camera, result.reconstruction, result.codes[0], 0.85 * z)
+    alone = refine_distance(*args, extensions=0)
+    assert alone is not None and not alone.accepted and alone.uncertainty_mm is None
+    assert alone.distance_mm > 0.85 * z * 1.1  # ran to the span's far bound
+    on = refine_distance(*args, noise_sigma=prep.noise.sigma)
+    assert on is not None and on.accepted and on.start_mm == 0.85 * z
+    assert abs(on.distance_mm - z) / z < 0.01
+    assert on.uncertainty_mm is not None and abs(on.distance_mm - z) <= 3.0 * on.uncertainty_mm
+    assert on.distance_mm == pytest.approx(result.distance_mm, rel=2e-3)  # where the scan's own fit ends
