@@ -285,43 +285,59 @@ class _Profiles:
             self._by_degree[degree] = _Profile(self.values, degree)
         return self._by_degree[degree]
 
-    def fit_near(self, frequency: float, *, lobe: float, f_lo: float, f_hi: float) -> _Fit:
-        """The harmonics' best fit within ``lobe`` of ``frequency``: the sinusoid's peak,
-        then with its harmonics (which pull a long period's sinusoid-alone peak)."""
-        profile = self.at(SEARCH_TREND_DEGREE)
-        step = lobe / 4.0
-        f = profile.refine(frequency, max(f_lo, frequency - step), min(f_hi, frequency + step), 1).frequency
-        return profile.refine(f, max(f_lo, f - lobe), min(f_hi, f + lobe))
-
     def search(self, f_lo: float, f_hi: float, *, subharmonics: bool = True) -> _Fit | None:
-        """The best fit over ``[f_lo, f_hi]``. The period is that of the sinusoid alone that explains most beyond a
-        straight line (:data:`SEARCH_TREND_DEGREE`), on a grid of 1 / :data:`GRID_OVERSAMPLING`
-        of the frequency resolution, refined. A half or a
-        third of its frequency is taken where its harmonics explain clearly more (by
-        :data:`SUBHARMONIC_GAIN`, and beyond the noise that four more parameters explain):
-        a harmonic stronger than its fundamental."""
+        """The best fit over ``[f_lo, f_hi]``. The period is that of the sinusoid alone that
+        explains most beyond a straight line (:data:`SEARCH_TREND_DEGREE`), on a grid of
+        1 / :data:`GRID_OVERSAMPLING` of the frequency resolution, its peak interpolated by a
+        parabola, then refined with the harmonics within half a resolution (they pull a long
+        period's sinusoid-alone peak; bounded Brent). With ``subharmonics`` a half or a third
+        of that frequency is taken where its harmonics explain clearly more (by
+        :data:`SUBHARMONIC_GAIN`, and beyond the noise that four more parameters explain): a
+        harmonic stronger than its fundamental. Without, the sinusoid's peak alone (the
+        columns' null needs no more)."""
         n = self.values.size
         nfft = 1 << math.ceil(math.log2(GRID_OVERSAMPLING * n))
         bins = np.arange(math.ceil(f_lo * nfft), math.floor(f_hi * nfft) + 1)
         if bins.size < 3:
             return None
-        explained = self.at(SEARCH_TREND_DEGREE).explained_on_grid(bins, nfft, harmonics=1)
-        f = float(bins[int(np.argmax(explained))] / nfft)
-        fit = self.fit_near(f, lobe=0.5 / n, f_lo=f_lo, f_hi=f_hi)
+        profile = self.at(SEARCH_TREND_DEGREE)
+        explained = profile.explained_on_grid(bins, nfft, harmonics=1)
+        f = _parabolic_peak(bins / nfft, explained)
+        if not subharmonics:
+            return profile.fit(f)
+        lobe = 0.5 / n
+        fit = profile.refine(f, max(f_lo, f - lobe), min(f_hi, f + lobe))
         f = fit.frequency
         best = fit
-        for divisor in (2, 3) if subharmonics else ():
+        for divisor in (2, 3):
             sub_f = f / divisor
-            if sub_f < f_lo:
+            near = bins[np.abs(bins / nfft - sub_f) <= lobe]
+            if sub_f < f_lo or near.size == 0:
                 continue
-            profile = self.at(SEARCH_TREND_DEGREE)
-            again = profile.fit(f)
-            sub = profile.refine(sub_f, max(f_lo, sub_f - 0.5 / n), sub_f + 0.5 / n)
+            # on the grid first (cheap); refined only where it wins
+            sub_explained = profile.explained_on_grid(near, nfft, harmonics=HARMONICS)
+            top = int(np.argmax(sub_explained))
+            residual = float(np.sum(profile.detrended**2)) - float(sub_explained[top])
             # four more parameters explain about four residual variances of noise alone
-            floor = max(SUBHARMONIC_GAIN * again.explained, 20.0 * sub.residual / n)
-            if sub.explained - again.explained > floor and (best is fit or sub.explained > best.explained):
-                best = sub
+            floor = max(SUBHARMONIC_GAIN * fit.explained, 20.0 * residual / n)
+            if float(sub_explained[top]) - fit.explained > floor and (
+                best is fit or float(sub_explained[top]) > best.explained
+            ):
+                g = float(near[top] / nfft)
+                best = profile.refine(g, max(f_lo, g - 1.0 / nfft), g + 1.0 / nfft)
         return best
+
+
+def _parabolic_peak(x: FloatArray, y: FloatArray) -> float:
+    """The abscissa of the parabola through the highest sample and its neighbours."""
+    i = int(np.argmax(y))
+    if i == 0 or i == y.size - 1:
+        return float(x[i])
+    y0, y1, y2 = float(y[i - 1]), float(y[i]), float(y[i + 1])
+    curvature = y0 - 2.0 * y1 + y2
+    if not curvature < 0:
+        return float(x[i])
+    return float(x[i] + 0.5 * (y0 - y2) / curvature * (x[i + 1] - x[i]))
 
 
 def radial_envelope(col_means: FloatArray, rows: int) -> tuple[FloatArray, FloatArray]:
