@@ -1,4 +1,5 @@
-"""Shared fixtures: simulated frames from the scene simulator, and a clock for the drivers."""
+"""Shared fixtures: simulated frames from the scene simulator, and a clock for the drivers;
+the hooks that fail a skipped test under ``CI=true`` (``tests/skips.py``)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,11 @@ import numpy as np
 import pytest
 
 from fzascan.pipeline.sim import qr_scene, render
+from tests.skips import (  # noqa: F401  (the hooks)
+    pytest_configure,
+    pytest_make_collect_report,
+    pytest_runtest_makereport,
+)
 
 NOISY = ({"name": "gaussian_noise", "snr_db": 25}, {"name": "quantize", "bits": 12})
 

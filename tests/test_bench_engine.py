@@ -17,8 +17,9 @@ from fzascan.bench.engine import Engine, Progress
 from fzascan.pipeline.optics import PRESETS
 from fzascan.pipeline.scan import ScanOptions, scan
 from fzascan.pipeline.sim import render
+from tests.skips import require
 
-pytest.importorskip("distributed")
+require("distributed")
 
 FRAMES = [(1, "L", 170, 5), (3, "Q", 260, 5), (6, "H", 340, 5)]
 

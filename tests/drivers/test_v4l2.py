@@ -393,6 +393,7 @@ def test_frames_after_a_change_carry_the_new_values():
     assert all(f.exposure_us == 2000 and f.gain_db == 3.0 for f in later)
 
 
+@pytest.mark.hardware
 @pytest.mark.skipif(not glob.glob("/dev/video*"), reason="no V4L2 device on this machine")
 def test_real_device_delivers_a_frame():  # pragma: no cover - needs hardware
     with V4L2Driver(sorted(glob.glob("/dev/video*"))[0]) as d:

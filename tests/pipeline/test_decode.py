@@ -3,6 +3,7 @@ import pytest
 
 from fzascan.pipeline import decode as D
 from fzascan.pipeline.sim.qr import qr_modules
+from tests.skips import missing
 
 
 def _rendered(payload, module_px=4, invert=False):
@@ -14,7 +15,7 @@ def _rendered(payload, module_px=4, invert=False):
 @pytest.mark.parametrize("decoder", ["zbar", "wechat", "opencv", "zxing"])
 def test_each_decoder_reads_a_clean_symbol(decoder):
     if decoder == "zxing" and not D.zxing_available():
-        pytest.skip("zxing-cpp not installed")
+        missing("test dependency 'zxing-cpp' is not installed")
     codes = D.decode(_rendered("PAY 42.00 EUR"), decoders=(decoder,))
     assert [c.text for c in codes] == ["PAY 42.00 EUR"]
     assert codes[0].decoder == decoder and len(codes[0].corners) >= 4

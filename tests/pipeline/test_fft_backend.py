@@ -12,8 +12,9 @@ from fzascan.pipeline import operators
 from fzascan.pipeline.optics import PRESETS
 from fzascan.pipeline.scan import ScanOptions, scan
 from tests.conftest import qr_frame
+from tests.skips import require
 
-mkl = pytest.importorskip("mkl_fft", reason="mkl_fft is installed on x86_64 only")
+mkl = require("mkl_fft", reason="test dependency 'mkl_fft' is not installed (x86_64 only)")
 
 
 @pytest.fixture

@@ -8,6 +8,7 @@ import segno
 
 from fzascan.pipeline.qrgrid import QUIET_ZONE, ModuleGrid, function_patterns, locate, symbol_size
 from fzascan.pipeline.sim.qr import rasterize_cells
+from tests.skips import missing
 
 
 def symbol(version: int, payload: str = "FZA-GRID") -> np.ndarray:
@@ -80,7 +81,7 @@ def test_zxing_reports_the_version_the_fit_can_start_from():
     from fzascan.pipeline.decode import decode_zxing, zxing_available
 
     if not zxing_available():
-        pytest.skip("zxing-cpp not installed")
+        missing("test dependency 'zxing-cpp' is not installed")
     image, _, _ = drawn(4, 5.0, (20.0, 20.0), seed=4)
     codes = decode_zxing(np.clip(image * 255, 0, 255).astype(np.uint8))
     assert [c.version for c in codes] == [4]

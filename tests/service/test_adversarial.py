@@ -35,7 +35,7 @@ from fzascan.drivers.recording import read_recording
 from fzascan.drivers.replay import ReplayDriver
 from fzascan.service.results import Journal, RepeatTracker, load_payload_key
 from tests.service.conftest import PAYLOADS, health, live, live_server, settings_for, wait_for
-from tests.service.test_kiosk import CHROMIUM, FLAGS
+from tests.service.test_kiosk import CHROMIUM, FLAGS, needs_chromium
 
 KIOSK_FLAGS = [CHROMIUM, *FLAGS]
 
@@ -523,7 +523,7 @@ def test_browser_token_as_websocket_subprotocol_opens_the_stream(recording, tmp_
     assert (ok, wrong) == (101, 403)
 
 
-@pytest.mark.skipif(CHROMIUM is None, reason="chromium not installed")
+@needs_chromium
 def test_kiosk_page_with_a_token_keeps_it_out_of_the_logs(recording, tmp_path):
     with (
         live(settings_for(recording, tmp_path, replay_fps=3.0, token=TOKEN)) as server,

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import socket
 import subprocess
 import sys
@@ -19,8 +18,9 @@ from fzascan.drivers.frame_files import write_frame
 from fzascan.service.batch import FrameTask, read_done, summarise
 from tests.conftest import qr_frame
 from tests.service.conftest import PAYLOADS
+from tests.skips import require, require_command
 
-pytest.importorskip("distributed")
+require("distributed")
 ROOT = Path(__file__).resolve().parents[2]
 DASK = Path(sys.executable).with_name("dask")
 TIMEOUT_S = 240
@@ -126,9 +126,7 @@ def free_port() -> int:
 @pytest.fixture
 def dask_cluster(tmp_path):
     """``dask scheduler`` and two single-threaded ``dask worker`` processes on 127.0.0.1."""
-    if not DASK.exists() and shutil.which("dask") is None:
-        pytest.skip("the dask command is not installed")
-    dask = str(DASK) if DASK.exists() else "dask"
+    dask = str(DASK) if DASK.exists() else require_command("dask")
     port = free_port()
     address = f"tcp://127.0.0.1:{port}"
     env = {**os.environ, "DASK_DISTRIBUTED__WORKER__DAEMON": "False"}

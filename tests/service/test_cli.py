@@ -9,6 +9,7 @@ import pytest
 from fzascan.drivers.frame_files import write_frame
 from fzascan.service.cli import main
 from tests.conftest import qr_frame
+from tests.skips import require_aravis
 
 SAMPLE = Path(__file__).resolve().parents[2] / "service" / "samples" / "paper-sim-qr.png"
 
@@ -235,7 +236,7 @@ def test_cli_on_every_hard_frame(tmp_path, capsys):
 
 
 def test_record_from_the_fake_aravis_camera_replays(tmp_path, capsys):
-    pytest.importorskip("gi")
+    require_aravis()
     from fzascan.drivers.recording import read_recording
     from fzascan.drivers.replay import ReplayDriver
 
@@ -279,7 +280,7 @@ def test_record_errors_are_one_line(tmp_path, capsys):
 
 
 def test_devices_lists_the_fake_camera_only_when_asked(capsys):
-    pytest.importorskip("gi")
+    require_aravis()
     assert main(["devices", "--fake"]) == 0
     lines = [json.loads(x) for x in capsys.readouterr().out.strip().splitlines()]
     assert {"driver": "aravis", "id": "Fake_1"}.items() <= lines[0].items()

@@ -11,6 +11,10 @@ import pytest
 from tests.service.conftest import PAYLOADS, live, settings_for, wait_for
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+#: skipped locally without Chromium; under CI=true the skip fails (tests/skips.py)
+needs_chromium = pytest.mark.skipif(
+    CHROMIUM is None, reason="test dependency: command 'chromium' is not installed"
+)
 FLAGS = [
     "--headless",
     "--no-sandbox",
@@ -32,7 +36,7 @@ def latest_texts(server) -> list[str]:
     return [c["text"] for c in response.json()["codes"]]
 
 
-@pytest.mark.skipif(CHROMIUM is None, reason="chromium not installed")
+@needs_chromium
 def test_kiosk_page_shows_the_last_code_live(recording, tmp_path):
     with live(settings_for(recording, tmp_path, replay_fps=3.0)) as server:
         # the latest result must be the last frame's (earlier frames may be dropped when a
