@@ -68,14 +68,11 @@ import json
 import math
 import os
 import shutil
-import socket
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
-import urllib.error
-import urllib.request
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -84,7 +81,9 @@ import numpy as np
 import numpy.typing as npt
 import websockets
 
+from fzascan.bench import harness
 from fzascan.bench.common import NOISE, machine
+from fzascan.bench.harness import free_port, get_health  # noqa: F401  (importable from here, as before)
 from fzascan.bench.registry import Context, Protocol
 from fzascan.drivers.frame_files import read_frame, write_frame
 from fzascan.drivers.recording import FORMAT, MANIFEST, read_recording
@@ -301,12 +300,6 @@ def make_recording(spec: RecordingSpec, seed: int, cache_dir: Path) -> tuple[Pat
 
 
 # -- the server and the client ---------------------------------------------------------------
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 CLOCK_TICK_S = 1.0 / os.sysconf("SC_CLK_TCK")
 
 
@@ -344,15 +337,6 @@ def machine_busy_s() -> float:
         parts = [int(v) for v in f.readline().split()[1:]]
     idle = parts[3] + (parts[4] if len(parts) > 4 else 0)
     return (sum(parts[:8]) - idle) * CLOCK_TICK_S
-
-
-def get_health(port: int) -> dict[str, Any] | None:
-    try:
-        with urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=2) as r:
-            data: dict[str, Any] = json.loads(r.read())
-            return data
-    except (urllib.error.URLError, OSError, ValueError):
-        return None
 
 
 @dataclasses.dataclass
@@ -444,33 +428,15 @@ async def _session(port: int, proc: subprocess.Popen[bytes], duration_s: float) 
 
 def replay(recording: Path, duration_s: float, work: Path) -> tuple[Capture, dict[str, Any]]:
     """Serve ``recording`` live in a subprocess and receive every result by websocket."""
-    port = free_port()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("FZASCAN_")}  # defaults only
-    env.update(
-        FZASCAN_JOURNAL_PATH=str(work / "journal.sqlite3"),
-        FZASCAN_REPLAY_LOOP="false",
-        FZASCAN_REPLAY_LOSSLESS="false",
-        PYTHONPATH=os.pathsep.join([str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])]),
+    defaults = {k: v for k, v in os.environ.items() if not k.startswith("FZASCAN_")}  # defaults only
+    env = harness.serve_env(
+        work / "journal.sqlite3", defaults, FZASCAN_REPLAY_LOOP="false", FZASCAN_REPLAY_LOSSLESS="false"
     )
-    cmd = [
-        sys.executable,
-        "-m",
-        "fzascan.service.cli",
-        "serve",
-        "--driver",
-        "replay",
-        "--source",
-        str(recording),
-        "--host",
-        "127.0.0.1",
-        "--port",
-        str(port),
-        "--no-web",
-    ]
     log_path = work / "serve.log"
     with open(log_path, "wb") as log:
         spawned = time.time()
-        proc = subprocess.Popen(cmd, env=env, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+        server = harness.start(recording, env, "--no-web", driver="replay", log=log)
+        cmd, port, proc = server.cmd, server.port, server.proc
         try:
             cap = asyncio.run(_session(port, proc, duration_s))
             cap.spawned_s = spawned
@@ -479,12 +445,7 @@ def replay(recording: Path, duration_s: float, work: Path) -> tuple[Capture, dic
             print(f"bench.live: the server's log ends:\n{tail}", file=sys.stderr)
             raise
         finally:
-            proc.terminate()
-            try:
-                proc.wait(20)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(10)
+            harness.stop(proc)
     settings = {
         "command": " ".join(["fzascan", *cmd[3:]]),
         "env": {k: v for k, v in env.items() if k.startswith("FZASCAN_") and k != "FZASCAN_JOURNAL_PATH"},

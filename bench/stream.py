@@ -42,7 +42,6 @@ import socket
 import statistics
 import struct
 import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -54,7 +53,9 @@ from typing import Any
 import httpx
 import websockets
 
+from fzascan.bench import harness
 from fzascan.bench.common import machine
+from fzascan.bench.harness import free_port  # noqa: F401  (importable from here, as before)
 
 ROOT = Path(__file__).resolve().parents[1]
 RECORDING = ROOT / "service" / "samples" / "recording"
@@ -118,51 +119,11 @@ async def phase(port: int, readers: int, stalled: int, seconds: float) -> dict[s
     }
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def fanout(args: argparse.Namespace) -> int:
-    port = free_port()
-    with tempfile.TemporaryDirectory() as tmp:
-        env = dict(
-            os.environ,
-            FZASCAN_JOURNAL_PATH=str(Path(tmp) / "journal.sqlite3"),
-            FZASCAN_REPLAY_FPS="0",
-            FZASCAN_CLIENT_QUEUE="64",
-            PYTHONPATH=str(ROOT),
-        )
-        cmd = [
-            sys.executable,
-            "-m",
-            "fzascan.service.cli",
-            "serve",
-            "--source",
-            str(RECORDING),
-            "--port",
-            str(port),
-            "--no-web",
-        ]
-        server = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        try:
-            deadline = time.monotonic() + 60
-            while True:
-                try:
-                    if httpx.get(f"http://127.0.0.1:{port}/health", timeout=2).json()["last_result_id"] > 0:
-                        break
-                except httpx.HTTPError:
-                    pass
-                if time.monotonic() > deadline:
-                    raise RuntimeError("the server did not start")
-                time.sleep(0.2)
-            readers = args.clients - args.stalled
-            a = asyncio.run(phase(port, readers, 0, args.seconds))
-            b = asyncio.run(phase(port, readers, args.stalled, args.seconds))
-        finally:
-            server.terminate()
-            server.wait(20)
+    with tempfile.TemporaryDirectory() as tmp, serve(Path(tmp)) as (port, _server):
+        readers = args.clients - args.stalled
+        a = asyncio.run(phase(port, readers, 0, args.seconds))
+        b = asyncio.run(phase(port, readers, args.stalled, args.seconds))
     ratio = b["rate_median"] / a["rate_median"] if a["rate_median"] else float("nan")
     print(
         f"## Websocket fan-out, {args.clients} clients ({args.stalled} never read), {args.seconds:.0f} s per phase"
@@ -188,43 +149,14 @@ def fanout(args: argparse.Namespace) -> int:
 # -- a server in a subprocess ---------------------------------------------------------------
 @contextlib.contextmanager
 def serve(tmp: Path, **env_extra: str) -> Iterator[tuple[int, subprocess.Popen[bytes]]]:
-    """``fzascan serve`` on the bundled recording (looping as fast as it scans), port and process."""
-    port = free_port()
-    env = dict(
-        os.environ,
-        FZASCAN_JOURNAL_PATH=str(tmp / "journal.sqlite3"),
-        FZASCAN_REPLAY_FPS="0",
-        FZASCAN_CLIENT_QUEUE="64",
-        PYTHONPATH=str(ROOT),
-        **env_extra,
+    """``fzascan serve`` on the bundled recording (looping as fast as it scans), port and
+    process, once it has journaled a first result."""
+    env = harness.serve_env(
+        tmp / "journal.sqlite3", FZASCAN_REPLAY_FPS="0", FZASCAN_CLIENT_QUEUE="64", **env_extra
     )
-    cmd = [
-        sys.executable,
-        "-m",
-        "fzascan.service.cli",
-        "serve",
-        "--source",
-        str(RECORDING),
-        "--port",
-        str(port),
-        "--no-web",
-    ]
-    server = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        deadline = time.monotonic() + 90
-        while True:
-            try:
-                if httpx.get(f"http://127.0.0.1:{port}/health", timeout=2).json()["last_result_id"] > 0:
-                    break
-            except httpx.HTTPError:
-                pass
-            if time.monotonic() > deadline or server.poll() is not None:
-                raise RuntimeError("the server did not start")
-            time.sleep(0.2)
-        yield port, server
-    finally:
-        server.terminate()
-        server.wait(30)
+    ready = lambda h: h["last_result_id"] > 0  # noqa: E731
+    with harness.serve(RECORDING, env, "--no-web", ready=ready) as server:
+        yield server.port, server.proc
 
 
 def _tree(pid: int) -> list[int]:

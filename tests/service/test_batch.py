@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 import time
@@ -14,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from fzascan.bench.harness import free_port
 from fzascan.drivers.frame_files import write_frame
 from fzascan.service.batch import FrameTask, read_done, summarise
 from tests.conftest import qr_frame
@@ -115,12 +115,6 @@ def test_an_output_that_is_not_ours_is_refused(tmp_path, inputs):
     run = fzascan("batch", inputs["recording"], "--out", str(out), "--workers", "1")
     assert run.returncode == 2 and "not a batch output line" in run.stderr
     assert out.read_text() == "shopping list\n"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @pytest.fixture

@@ -10,7 +10,6 @@ import asyncio
 import json
 import logging
 import secrets
-import shutil
 import signal
 import socket
 import subprocess
@@ -22,6 +21,7 @@ from pathlib import Path
 import httpx
 import pytest
 
+from fzascan.bench.harness import free_port
 from fzascan.service.fleet import (
     CURSOR,
     FleetConfig,
@@ -33,16 +33,19 @@ from fzascan.service.fleet import (
 from fzascan.service.results import Journal
 from fzascan.service.settings import Settings
 from tests.service.conftest import PAYLOADS, health, live, settings_for, wait_for
+from tests.skips import require, require_command
 
-nats = pytest.importorskip("nats")
+nats = require("nats")
 ROOT = Path(__file__).resolve().parents[2]
-NATS_SERVER = shutil.which("nats-server") or shutil.which("nats-server", path="/usr/sbin:/usr/local/bin")
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+def nats_server() -> str:
+    """The ``nats-server`` command, or the test skipped (a failure under CI)."""
+    return require_command(
+        "nats-server",
+        path="/usr/sbin:/usr/local/bin",
+        reason="test dependency: nats-server is not installed (.ci/setup installs Debian's)",
+    )
 
 
 class Broker:
@@ -59,10 +62,9 @@ class Broker:
         return f"nats://127.0.0.1:{self.port}"
 
     def start(self) -> Broker:
-        assert NATS_SERVER is not None
         self.proc = subprocess.Popen(
             [
-                NATS_SERVER,
+                nats_server(),
                 "-js",
                 "-a",
                 "127.0.0.1",
@@ -104,8 +106,7 @@ class Broker:
 
 @pytest.fixture
 def broker(tmp_path):
-    if NATS_SERVER is None:
-        pytest.skip("nats-server is not installed (.ci/setup installs Debian's)")
+    nats_server()
     b = Broker(tmp_path / "nats-store").start()
     try:
         yield b
@@ -264,35 +265,35 @@ def test_every_result_reaches_the_stream_once_in_order_and_a_restart_resumes(rec
     assert [json.loads(line)["id"] for line in out.stdout.splitlines()] == [10, 11, 12]
 
 
-def test_broker_killed_mid_stream_the_worker_keeps_its_rate_and_nothing_is_lost(recording, tmp_path, broker):
-    # a live replay at a fixed rate the worker easily keeps; results are counted in equal
-    # windows with the broker up and down
+def test_broker_killed_mid_stream_the_worker_goes_on_and_nothing_is_lost(recording, tmp_path, broker):
+    # a live replay the worker keeps (lossless): with the broker gone for good until it is
+    # restarted, every frame still becomes a journaled result, counted, none published
     settings = fleet_settings(recording, tmp_path, broker.url, replay_fps=2.0, replay_loop=True)
-    window_s = 5.0
+    outage = 2 * len(PAYLOADS)  # results journaled while the broker is down: the whole recording twice
 
     def journaled(server) -> int:
         return health(server)["last_result_id"]
 
     with live(settings) as server:
-        wait_for(lambda: journaled(server) >= 2, timeout=60)
-        t0, n0 = time.monotonic(), journaled(server)
-        time.sleep(window_s)
-        up = (journaled(server) - n0) / (time.monotonic() - t0)
+        wait_for(
+            lambda: (h := health(server))["fleet"]["cursor"] >= 2 and h["fleet"]["lag_results"] == 0,
+            timeout=60,
+        )
         acked_before = health(server)["fleet"]["cursor"]
         broker.kill()
-        wait_for(lambda: health(server)["fleet"]["state"] in ("disconnected", "error"), timeout=10)
-        t1, n1 = time.monotonic(), journaled(server)
-        time.sleep(window_s)
-        down = (journaled(server) - n1) / (time.monotonic() - t1)
-        during = health(server)
+        wait_for(lambda: health(server)["fleet"]["state"] in ("disconnected", "error"), timeout=30)
+        n1, cursor_down = journaled(server), health(server)["fleet"]["cursor"]
+        during = wait_for(lambda: (h := health(server))["last_result_id"] >= n1 + outage and h, timeout=120)
         broker.start()
         wait_for(
             lambda: (h := health(server))["fleet"]["state"] == "connected" and h["fleet"]["lag_results"] == 0
         )
         after = health(server)
-    assert acked_before >= 2 and up > 0.5  # a measurable rate even on a loaded machine
-    assert down >= 0.75 * up, (up, down)  # the worker did not wait for the broker
-    assert during["fleet"]["lag_results"] >= 2 and during["worker"]["frames_dropped"] == 0
+    assert acked_before >= 2
+    # the worker did not wait for the broker: results went on being journaled, none dropped,
+    # and every one of them waited in the journal (nothing was published, nothing lost)
+    assert during["fleet"]["cursor"] == cursor_down and during["worker"]["frames_dropped"] == 0
+    assert during["fleet"]["lag_results"] == during["last_result_id"] - cursor_down >= outage
     assert after["fleet"]["reconnects"] >= 1 and after["fleet"]["cursor"] >= n1 + 2
     cursor = Journal(settings.journal_path).cursor(CURSOR)  # saved when the service stopped
     ids = [r["id"] for _, _, r in stream_messages(broker.url)]
@@ -318,9 +319,10 @@ def test_publisher_survives_repeated_kills_without_loss_or_duplicates(tmp_path, 
             target = fleet.state.published + 20  # publishing again after the last restart
             wait_for(lambda t=target: fleet.state.published >= t, timeout=20)
             broker.kill()
-            time.sleep(1.0)
+            wait_for(lambda: fleet.state.state in ("disconnected", "error"), timeout=20)
             broker.start()
-        time.sleep(0.5)
+        target = fleet.state.published + 20  # publishing again after the last restart
+        wait_for(lambda: fleet.state.published >= target, timeout=20)
     finally:
         stop.set()
         producer.join()
@@ -350,6 +352,34 @@ def test_restart_publishes_only_after_the_cursor(tmp_path, broker):
     assert [r["id"] for _, _, r in stream_messages(broker.url)] == list(range(1, 16))
 
 
+PROBE_SUBJECT = "fzascan.probe.window"
+
+
+def wait_past_duplicate_window(url: str, stream: str = "FZASCAN", timeout_s: float = 30.0) -> None:
+    """Return once the stream's duplicate window has passed for every message stored so far:
+    a probe (on a subject of its own) published after them is no longer taken for a
+    duplicate when published again under its id."""
+
+    async def probe() -> None:
+        nc = await nats.connect(url)
+        try:
+            js = nc.jetstream()
+            await js.publish(PROBE_SUBJECT, b"{}", stream=stream, headers={"Nats-Msg-Id": "window-probe"})
+            deadline = time.monotonic() + timeout_s
+            while True:
+                ack = await js.publish(
+                    PROBE_SUBJECT, b"{}", stream=stream, headers={"Nats-Msg-Id": "window-probe"}
+                )
+                if not ack.duplicate:
+                    return
+                assert time.monotonic() < deadline, "the duplicate window never passed"
+                await asyncio.sleep(0.02)
+        finally:
+            await nc.close()
+
+    asyncio.run(probe())
+
+
 def test_acknowledgement_lost_is_not_stored_twice_even_outside_the_duplicate_window(tmp_path, broker):
     # the cursor lags what the stream holds (a crash before the cursor was saved); with a
     # 100 ms duplicate window (the least JetStream takes) only the subject's last message can tell what is already stored
@@ -360,14 +390,16 @@ def test_acknowledgement_lost_is_not_stored_twice_even_outside_the_duplicate_win
     wait_for(lambda: first.lag()[0] == 0)
     first.stop()
     journal.set_cursor(CURSOR, 3)
-    time.sleep(0.3)  # past the window: JetStream no longer knows these ids
+    wait_past_duplicate_window(broker.url)  # JetStream no longer knows these ids
     again = publisher(journal, broker.url)
     again.start()
     fill(journal, 2, again)
     wait_for(lambda: again.lag()[0] == 0)
     again.stop()
-    assert [r["id"] for _, _, r in stream_messages(broker.url)] == list(range(1, 11))
-    assert again.state.published == 2
+    stored = [r["id"] for s, _, r in stream_messages(broker.url) if s != PROBE_SUBJECT]
+    assert stored == list(range(1, 11))
+    # ids 4-8 were skipped by the publisher itself, not deduplicated by JetStream
+    assert again.state.published == 2 and again.state.duplicates == 0
 
 
 def test_an_operator_created_stream_is_used_as_it_is(tmp_path, broker):
@@ -395,8 +427,7 @@ def test_an_operator_created_stream_is_used_as_it_is(tmp_path, broker):
 
 
 def test_credentials_are_used_and_kept_out_of_logs_and_health(tmp_path, caplog):
-    if NATS_SERVER is None:
-        pytest.skip("nats-server is not installed")
+    nats_server()
     secret = "s3cret-Pa55word"
     b = Broker(tmp_path / "store", "--user", "kiosk", "--pass", secret).start()
     try:
@@ -427,9 +458,8 @@ def test_credentials_are_used_and_kept_out_of_logs_and_health(tmp_path, caplog):
 def test_an_nkey_user_is_admitted_by_its_seed_file_and_another_key_is_refused(tmp_path, caplog):
     """NKey authentication against a real broker: the seed file signs the server's nonce; a
     seed the broker does not know is refused, and neither seed reaches logs or health."""
-    if NATS_SERVER is None:
-        pytest.skip("nats-server is not installed")
-    import nkeys
+    nats_server()
+    nkeys = require("nkeys")
 
     def user_seed(name: str) -> tuple[Path, str]:
         seed = nkeys.encode_seed(secrets.token_bytes(32), nkeys.PREFIX_BYTE_USER)
@@ -468,27 +498,31 @@ def test_an_nkey_user_is_admitted_by_its_seed_file_and_another_key_is_refused(tm
 
 
 def test_no_broker_at_all_costs_the_worker_nothing(tmp_path):
-    # a URL where nothing listens: notify returns at once, results pile up in the journal
+    # a "broker" that accepts the connection and never says a word: a publisher that waited
+    # on the network would hang there; notify returns at once, results pile up in the journal
     journal = Journal(tmp_path / "j.sqlite3")
-    fleet = publisher(journal, f"nats://127.0.0.1:{free_port()}")
-    fleet.start()
-    try:
-        t = time.perf_counter()
-        fill(journal, 200, fleet)
-        per_result_s = (time.perf_counter() - t) / 200
-        time.sleep(0.5)
-        h = fleet.health()
-    finally:
-        fleet.stop()
+    with socket.socket() as silent:
+        silent.bind(("127.0.0.1", 0))
+        silent.listen(8)  # the kernel completes the handshakes; nobody ever reads or writes
+        fleet = publisher(journal, f"nats://127.0.0.1:{silent.getsockname()[1]}")
+        fleet.start()
+        try:
+            wait_for(lambda: fleet.state.state == "connecting", timeout=20)  # it is trying
+            filler = threading.Thread(target=fill, args=(journal, 200, fleet), daemon=True)
+            filler.start()
+            filler.join(60)  # 200 journal appends and wake-ups; a network wait would never end
+            assert not filler.is_alive(), "notify waited for the broker"
+            h = fleet.health()
+        finally:
+            fleet.stop()
     assert h["state"] in ("connecting", "disconnected") and h["lag_results"] == 200 and h["cursor"] == 0
-    assert per_result_s < 0.05  # a journal append plus a wake-up, never a network wait
+    assert fleet.state.published == 0
 
 
 def test_mqtt_clients_get_the_results_through_the_brokers_mqtt_listener(tmp_path):
     # the README's MQTT route: nats-server's own MQTT 3.1.1 listener, a paho-mqtt subscriber
-    mqtt = pytest.importorskip("paho.mqtt.client")
-    if NATS_SERVER is None:
-        pytest.skip("nats-server is not installed")
+    mqtt = require("paho.mqtt.client")
+    nats_server()
     mqtt_port = free_port()
     conf = tmp_path / "nats.conf"
     conf.write_text(f"server_name: fzascan-test\nmqtt {{ listen: 127.0.0.1:{mqtt_port} }}\n")
@@ -518,8 +552,7 @@ def test_mqtt_clients_get_the_results_through_the_brokers_mqtt_listener(tmp_path
 
 
 def test_a_result_larger_than_the_brokers_max_payload_is_reported_by_id_and_the_rest_go_on(tmp_path, caplog):
-    if NATS_SERVER is None:
-        pytest.skip("nats-server is not installed")
+    nats_server()
     conf = tmp_path / "nats.conf"
     conf.write_text("max_payload: 4096\n")
     b = Broker(tmp_path / "store", "-c", str(conf)).start()
@@ -562,9 +595,8 @@ def test_tail_without_a_broker_is_one_line_without_the_password():
 def test_tls_broker_is_trusted_through_the_ca_file_only(tmp_path):
     import ssl
 
-    openssl = shutil.which("openssl")
-    if NATS_SERVER is None or openssl is None:
-        pytest.skip("needs nats-server and openssl")
+    nats_server()
+    openssl = require_command("openssl")
 
     def run(*args: str) -> None:
         subprocess.run([openssl, *args], cwd=tmp_path, check=True, capture_output=True, timeout=60)

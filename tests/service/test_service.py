@@ -3,11 +3,7 @@
 from __future__ import annotations
 
 import asyncio
-import json
-import os
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -16,6 +12,7 @@ import numpy as np
 import pytest
 import websockets
 
+from fzascan.bench import harness
 from fzascan.drivers.frame_files import write_frame
 from fzascan.drivers.replay import ReplayDriver
 from fzascan.service.settings import Settings
@@ -24,17 +21,17 @@ from tests.service.conftest import PAYLOADS, health, live, settings_for, wait_fo
 ROOT = Path(__file__).resolve().parents[2]
 
 
-async def collect(url: str, n: int, timeout: float = 60.0) -> list[dict]:
-    out = []
-    async with websockets.connect(url, max_size=2**24) as ws:
-        while len(out) < n:
-            out.append(json.loads(await asyncio.wait_for(ws.recv(), timeout)))
-    return out
+def collect(server, n: int, after: int = 0, query: str = "") -> list[dict]:
+    """The first ``n`` results the websocket sends after ``after``."""
+    got = harness.collect_results(server.port, lambda got: len(got) >= n, after, 120.0, query)
+    assert len(got) >= n, f"{len(got)} of {n} results within 120 s"
+    return got[:n]
 
 
 def test_every_frame_yields_a_result_with_the_right_payload(recording, tmp_path):
+    started = time.time()
     with live(settings_for(recording, tmp_path, replay_fps=2.0, replay_lossless=True)) as server:
-        results = asyncio.run(collect(server.ws_url + "/ws/results?after=0", len(PAYLOADS)))
+        results = collect(server, len(PAYLOADS))
         h = health(server)
     texts = [[c["text"] for c in r["codes"]] for r in results]
     assert texts == [[p] for p in PAYLOADS]
@@ -51,11 +48,12 @@ def test_every_frame_yields_a_result_with_the_right_payload(recording, tmp_path)
         assert any(abs(hint - r["distance_mm"]) / r["distance_mm"] < 0.03 for r in results[:i])
     assert h["worker"]["frames_scanned"] == len(PAYLOADS) and h["worker"]["frames_dropped"] == 0
     # every result says when its frame was captured and how long it took to be journaled
+    # (in order of events: captured after the server started, journaled before received)
     received = time.time()
     for r in results:
         assert r["distance_source"] in ("focus", "refined", "tracked")
-        assert 0 < r["latency_ms"] < 30_000
-        assert received - 120 < r["frame"]["captured_s"] < received
+        assert started < r["frame"]["captured_s"] < received
+        assert 0 < r["latency_ms"] and r["frame"]["captured_s"] + r["latency_ms"] / 1e3 < received
     captured = [r["frame"]["captured_s"] for r in results]
     assert captured == sorted(captured)
 
@@ -65,9 +63,9 @@ def test_every_frame_yields_a_result_with_the_right_payload(recording, tmp_path)
 # machine would drop frames (measured: 2 fps failed with both cores busy).
 def test_reconnect_with_after_gets_exactly_the_missed_results(recording, tmp_path):
     with live(settings_for(recording, tmp_path, replay_fps=4.0, replay_lossless=True)) as server:
-        first = asyncio.run(collect(server.ws_url + "/ws/results?after=0", 2))
+        first = collect(server, 2)
         wait_for(lambda: health(server)["last_result_id"] >= len(PAYLOADS))
-        rest = asyncio.run(collect(server.ws_url + f"/ws/results?after={first[-1]['id']}", len(PAYLOADS) - 2))
+        rest = collect(server, len(PAYLOADS) - 2, after=first[-1]["id"])
     assert [r["id"] for r in first + rest] == list(range(1, len(PAYLOADS) + 1))
 
 
@@ -176,7 +174,7 @@ def test_token_guards_everything_but_health(recording, tmp_path):
             return 0
 
         assert asyncio.run(ws_denied()) == 403
-        got = asyncio.run(collect(server.ws_url + f"/ws/results?after=0&token={token}", 1))
+        got = collect(server, 1, query=f"&token={token}")
         assert got[0]["id"] == 1
 
 
@@ -205,50 +203,21 @@ def test_faults_show_in_health_and_results_continue(recording, tmp_path):
 
 
 def test_killed_server_loses_no_journaled_result(recording, tmp_path):
-    journal = tmp_path / "journal.sqlite3"
-    env = dict(os.environ, FZASCAN_JOURNAL_PATH=str(journal), FZASCAN_REPLAY_FPS="3", PYTHONPATH=str(ROOT))
-    port = 18000 + os.getpid() % 1000
-
-    def start() -> subprocess.Popen:
-        cmd = [
-            sys.executable,
-            "-m",
-            "fzascan.service.cli",
-            "serve",
-            "--driver",
-            "replay",
-            "--source",
-            str(recording),
-            "--port",
-            str(port),
-            "--no-web",
-        ]
-        return subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT)
-
-    def get(path: str):
-        return httpx.get(f"http://127.0.0.1:{port}{path}", timeout=5)
-
-    proc = start()
+    env = harness.serve_env(tmp_path / "journal.sqlite3", FZASCAN_REPLAY_FPS="3")
+    server = harness.start(recording, env, "--no-web", driver="replay")
     try:
-        wait_for(lambda: _ok(get, "/health") and get("/health").json()["last_result_id"] >= 2, timeout=60)
-        seen = get("/results?after=0").json()["results"]
-        proc.send_signal(signal.SIGKILL)  # no shutdown at all
-        proc.wait(10)
-        proc = start()
-        wait_for(lambda: _ok(get, "/health"), timeout=60)
-        after = get("/results?after=0&limit=1000").json()["results"]
+        harness.wait_healthy(server.port, server.proc, lambda h: h["last_result_id"] >= 2, timeout_s=60)
+        seen = httpx.get(server.url + "/results?after=0", timeout=5).json()["results"]
+        server.proc.send_signal(signal.SIGKILL)  # no shutdown at all
+        server.proc.wait(10)
+        server = harness.start(recording, env, "--no-web", driver="replay")  # on a port of its own
+        harness.wait_healthy(server.port, server.proc, timeout_s=60)
+        after = httpx.get(server.url + "/results?after=0&limit=1000", timeout=5).json()["results"]
     finally:
-        proc.kill()
-        proc.wait(10)
+        server.proc.kill()
+        server.proc.wait(10)
     ids = [r["id"] for r in after]
     assert ids == list(range(1, len(ids) + 1))  # monotonic, no gaps
     by_id = {r["id"]: r for r in after}
     for r in seen:
         assert by_id[r["id"]]["codes"] == r["codes"]
-
-
-def _ok(get, path: str) -> bool:
-    try:
-        return get(path).status_code == 200
-    except httpx.HTTPError:
-        return False

@@ -1,0 +1,188 @@
+"""``fzascan serve`` in a subprocess on loopback, for the benchmarks and the tests.
+
+A port from the OS (:func:`free_port`), the serve command and its environment
+(:func:`serve_command`, :func:`serve_env`), readiness by polling ``/health`` until a
+condition holds (:func:`wait_healthy`), a stop that never leaves the process behind
+(:func:`stop`), all four in :func:`serve`; and the results a websocket client receives
+(:func:`collect_results`). Everything listens and connects on 127.0.0.1 only; every wait is
+bounded.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from collections.abc import Callable, Iterator, Mapping
+from pathlib import Path
+from typing import IO, Any
+
+import websockets
+
+ROOT = Path(__file__).resolve().parents[1]
+LOOPBACK = "127.0.0.1"
+
+Health = dict[str, Any]
+
+
+def free_port(host: str = LOOPBACK) -> int:
+    """A TCP port the OS has just given out on ``host`` (bound to port 0, then released)."""
+    with socket.socket() as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+def serve_command(source: Path | str, port: int, *extra: str, driver: str | None = None) -> list[str]:
+    """``fzascan serve`` (this interpreter's) on loopback at ``port``, reading ``source``."""
+    cmd = [sys.executable, "-m", "fzascan.service.cli", "serve"]
+    if driver is not None:
+        cmd += ["--driver", driver]
+    return [*cmd, "--source", str(source), "--host", LOOPBACK, "--port", str(port), *extra]
+
+
+def serve_env(journal: Path, base: Mapping[str, str] | None = None, **settings: str) -> dict[str, str]:
+    """``base`` (default: this process's environment) with the journal at ``journal``, the
+    checkout first on ``PYTHONPATH`` and ``settings`` (``FZASCAN_...`` names) on top."""
+    env = dict(os.environ if base is None else base)
+    env["FZASCAN_JOURNAL_PATH"] = str(journal)
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), *filter(None, [env.get("PYTHONPATH")])])
+    env.update(settings)
+    return env
+
+
+def get_health(port: int, timeout_s: float = 2.0) -> Health | None:
+    """``/health`` of the server at ``port``, or None while it does not answer."""
+    try:
+        with urllib.request.urlopen(f"http://{LOOPBACK}:{port}/health", timeout=timeout_s) as r:
+            data: Health = json.loads(r.read())
+            return data
+    except (urllib.error.URLError, OSError, ValueError):
+        return None
+
+
+def wait_healthy(
+    port: int,
+    proc: subprocess.Popen[bytes] | None = None,
+    ready: Callable[[Health], bool] = lambda h: True,
+    timeout_s: float = 90.0,
+    interval_s: float = 0.1,
+) -> Health:
+    """Poll ``/health`` until ``ready`` holds for it; ``RuntimeError`` if ``proc`` exits
+    first or ``timeout_s`` passes."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        health = get_health(port)
+        if health is not None and ready(health):
+            return health
+        if proc is not None and proc.poll() is not None:
+            raise RuntimeError(f"the server exited with status {proc.returncode} before it was ready")
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"the server on port {port} was not ready within {timeout_s:g} s")
+        time.sleep(interval_s)
+
+
+def stop(proc: subprocess.Popen[bytes], timeout_s: float = 20.0) -> None:
+    """SIGTERM, then SIGKILL if it has not exited within ``timeout_s``."""
+    if proc.poll() is None:
+        proc.terminate()
+    try:
+        proc.wait(timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(timeout_s)
+
+
+@dataclasses.dataclass
+class Server:
+    """A running ``fzascan serve``: its port, process and command line."""
+
+    port: int
+    proc: subprocess.Popen[bytes]
+    cmd: list[str]
+
+    @property
+    def url(self) -> str:
+        return f"http://{LOOPBACK}:{self.port}"
+
+    @property
+    def ws_url(self) -> str:
+        return f"ws://{LOOPBACK}:{self.port}"
+
+    def health(self) -> Health | None:
+        return get_health(self.port)
+
+
+def start(
+    source: Path | str,
+    env: Mapping[str, str],
+    *extra: str,
+    driver: str | None = None,
+    port: int | None = None,
+    log: IO[bytes] | None = None,
+) -> Server:
+    """``fzascan serve`` started (not waited for) at ``port`` (default: a free one); its
+    output to ``log`` (default: discarded)."""
+    port = free_port() if port is None else port
+    cmd = serve_command(source, port, *extra, driver=driver)
+    out: IO[bytes] | int = subprocess.DEVNULL if log is None else log
+    err = subprocess.DEVNULL if log is None else subprocess.STDOUT
+    proc = subprocess.Popen(cmd, env=dict(env), cwd=ROOT, stdout=out, stderr=err)
+    return Server(port, proc, cmd)
+
+
+@contextlib.contextmanager
+def serve(
+    source: Path | str,
+    env: Mapping[str, str],
+    *extra: str,
+    driver: str | None = None,
+    ready: Callable[[Health], bool] = lambda h: True,
+    timeout_s: float = 90.0,
+    log: IO[bytes] | None = None,
+) -> Iterator[Server]:
+    """``fzascan serve`` on loopback, yielded once ``/health`` answers and ``ready`` holds;
+    stopped on the way out."""
+    server = start(source, env, *extra, driver=driver, log=log)
+    try:
+        wait_healthy(server.port, server.proc, ready, timeout_s)
+        yield server
+    finally:
+        stop(server.proc)
+
+
+async def _collect(
+    url: str, until: Callable[[list[dict[str, Any]]], bool], timeout_s: float
+) -> list[dict[str, Any]]:
+    got: list[dict[str, Any]] = []
+    deadline = time.monotonic() + timeout_s
+    async with websockets.connect(url, max_size=2**26, open_timeout=timeout_s) as ws:
+        while not until(got):
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            try:
+                got.append(json.loads(await asyncio.wait_for(ws.recv(), left)))
+            except TimeoutError:
+                break
+    return got
+
+
+def collect_results(
+    port: int,
+    until: Callable[[list[dict[str, Any]]], bool],
+    after: int = 0,
+    timeout_s: float = 60.0,
+    query: str = "",
+) -> list[dict[str, Any]]:
+    """The results ``/ws/results?after=after`` (``query``: more, e.g. ``&token=...``) sends,
+    received until ``until`` holds for them or ``timeout_s`` passes (then what came)."""
+    url = f"ws://{LOOPBACK}:{port}/ws/results?after={after}{query}"
+    return asyncio.run(_collect(url, until, timeout_s))
