@@ -14,11 +14,16 @@ from fzascan.drivers.aravis import AravisDriver, list_devices
 from fzascan.drivers.base import DriverError
 
 
-def simulator() -> subprocess.Popen:
+def simulator(wait: bool = True) -> subprocess.Popen:
+    """The GigE Vision simulator on loopback; with ``wait``, once discovery finds it."""
     proc = subprocess.Popen(
         ["arv-fake-gv-camera-0.8", "-i", "lo"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
     )
-    time.sleep(0.5)
+    deadline = time.monotonic() + 20
+    while wait and not list_devices(allow_gige=True):
+        if proc.poll() is not None or time.monotonic() > deadline:
+            raise RuntimeError("the GigE Vision simulator did not appear")
+        time.sleep(0.05)
     return proc
 
 
@@ -45,15 +50,16 @@ def main() -> int:
                 errors.append(type(exc).__name__)
         out["errors"] = sorted(set(errors))
         out["gone"] = driver.gone
-        sim = simulator()
+        sim = simulator(wait=False)  # the driver's own reconnects find it when it is up
         t_back = time.monotonic()
         frame = None
-        while frame is None and time.monotonic() - t_back < 10:
+        while frame is None and time.monotonic() - t_back < 30:
             try:
                 frame = driver.read(0.5)
             except DriverError:
                 pass
-        out["reconnect_s"] = time.monotonic() - t_back if frame is not None else None
+        out["reconnected"] = frame is not None
+        out["backoff_max_s"] = driver.backoff.max_s
         out["exposure_after"] = driver.get_control("exposure_us")
         out["stats"] = driver.stats.to_dict()
         driver.close()

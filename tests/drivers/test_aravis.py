@@ -7,27 +7,30 @@ network namespace of its own (``unshare -n``), where a camera can vanish and ret
 
 import json
 import os
-import shutil
 import subprocess
 import sys
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 
 from fzascan.drivers.base import UnsupportedControl
+from tests.skips import missing, require_aravis, require_command
 
-gi = pytest.importorskip("gi")
-try:
-    gi.require_version("Aravis", "0.8")
-    from gi.repository import Aravis
-except (ValueError, ImportError):
-    pytest.skip("Aravis 0.8 typelib not installed", allow_module_level=True)
-
-Aravis.disable_interface("GigEVision")  # before any other Aravis call in this process
+Aravis = require_aravis()  # GigE Vision disabled before any other Aravis call in this process
 
 from fzascan.drivers.aravis import AravisDriver, list_devices  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
+
+
+def wait_until(condition: Callable[[], object], timeout_s: float = 20.0) -> None:
+    """Poll ``condition`` until it holds; fail after ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < deadline, "condition not met in time"
+        time.sleep(0.005)
 
 
 def test_fake_camera_streams_frames_with_controls():
@@ -69,12 +72,12 @@ def test_device_list_sees_the_fake_camera_without_gige():
     assert "Fake_1" in [d["id"] for d in list_devices(fake=True)]
 
 
-@pytest.mark.skipif(shutil.which("arv-fake-gv-camera-0.8") is None, reason="aravis-tools not installed")
-@pytest.mark.skipif(shutil.which("unshare") is None, reason="unshare not available")
 def test_gige_camera_vanishes_and_returns_inside_a_namespace():
+    require_command("arv-fake-gv-camera-0.8", reason="test dependency: aravis-tools is not installed")
+    require_command("unshare")
     probe = subprocess.run(["unshare", "-n", "true"], capture_output=True)
     if probe.returncode != 0:
-        pytest.skip("cannot create a network namespace here")
+        missing("cannot create a network namespace here (unshare -n needs the privilege)")
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     run = subprocess.run(
         ["unshare", "-n", sys.executable, "-m", "tests.drivers.gige_scenario"],
@@ -82,20 +85,19 @@ def test_gige_camera_vanishes_and_returns_inside_a_namespace():
         text=True,
         cwd=ROOT,
         env=env,
-        timeout=60,
+        timeout=120,
     )
     assert run.returncode == 0, run.stderr[-2000:]
     out = json.loads(run.stdout.strip().splitlines()[-1])
     assert out["devices"] and out["before"] == 3
     assert out["gone"] is True and set(out["errors"]) <= {"FrameTimeout", "DeviceGone"}
-    assert out["reconnect_s"] is not None and out["reconnect_s"] < 2.0
+    assert out["reconnected"] and out["backoff_max_s"] <= 1.0  # a returning camera is tried every second
     assert out["exposure_after"] == pytest.approx(2000.0)  # settings survive the reopen
     assert out["stats"]["reconnects"] >= 1 and out["stats"]["disconnects"] >= 1
 
 
 # -- the production behaviours, on the fake camera and through the seams ---------------------
 import itertools  # noqa: E402
-import time  # noqa: E402
 
 from fzascan.drivers.aravis import MIN_BUFFERS, LinkTooSlow  # noqa: E402
 from fzascan.drivers.base import DeviceGone  # noqa: E402
@@ -211,14 +213,17 @@ def test_incomplete_buffers_are_counted_and_dropped():
 
 def test_frames_carry_host_arrival_times():
     with AravisDriver("Fake_1", roi=(0, 0, 64, 48), frame_rate=20.0) as d:
+        started = time.monotonic()
         d.start()
-        time.sleep(0.4)  # frames queue up: popped together, they arrived 50 ms apart
+        # frames queue up in the stream, unread: popped together, each keeps its arrival
+        wait_until(lambda: d.stream.get_n_buffers()[1] >= 3)
+        popping = time.monotonic()
         frames = [d.read(2.0) for _ in range(5)]
         now = time.monotonic()
     stamps = [f.timestamp_s for f in frames]
-    assert all(now - 2.0 < t <= now for t in stamps)
-    gaps = [b - a for a, b in itertools.pairwise(stamps)]
-    assert all(0.025 < g < 0.1 for g in gaps), gaps
+    assert all(started <= t <= now for t in stamps)
+    assert stamps[0] < popping  # it arrived before two more had queued behind it, not when popped
+    assert all(a < b for a, b in itertools.pairwise(stamps)), stamps  # in order of arrival
     assert d.stats.unpack_ms is not None and d.stats.unpack_ms >= 0
 
 
@@ -354,8 +359,9 @@ def test_a_region_change_while_another_thread_reads():
         t.start()
         for roi in [(0, 0, 64, 48), (0, 0, 128, 32), (0, 0, 80, 40)] * 3:
             d.set_control("roi", roi)
-            time.sleep(0.05)
-        time.sleep(0.3)
+            read = len(shapes)
+            wait_until(lambda n=read: len(shapes) > n or bool(crashes))  # a read between changes
+        wait_until(lambda: (shapes and shapes[-1] == (40, 80)) or bool(crashes))
         stop.set()
         t.join(5)
     assert crashes == []

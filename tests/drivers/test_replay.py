@@ -1,4 +1,5 @@
 import time
+import types
 
 import numpy as np
 import pytest
@@ -35,19 +36,40 @@ def read_all(driver, n, timeout=1.0):
     return out
 
 
-def test_plays_frames_with_truth_at_the_recorded_pace(recording):
+@pytest.fixture
+def replay_clock(clock, monkeypatch):
+    """The fake clock for the replay driver too: its pacing and timeouts, exactly."""
+    from fzascan.drivers import replay
+
+    monkeypatch.setattr(replay, "time", types.SimpleNamespace(monotonic=clock.monotonic, sleep=clock.sleep))
+    return clock
+
+
+def test_plays_frames_with_truth_at_the_recorded_pace(recording, replay_clock):
     with ReplayDriver(recording) as d:
         assert isinstance(d, Driver)
+        t = replay_clock.now
         d.start()
-        t = time.monotonic()
         frames = read_all(d, 6)
-        elapsed = time.monotonic() - t
     assert [int(f.pixels[0, 0]) for f in frames] == [0, 1, 2, 3, 4, 5]
     assert [f.sequence for f in frames] == list(range(6))
     assert frames[3].truth["codes"] == ["c3"]
-    assert 0.2 <= elapsed < 0.6  # 5 intervals of 50 ms
+    # each frame at its recorded time after the start, neither earlier nor later
+    assert [f.timestamp_s - t for f in frames] == pytest.approx([0.05 * i for i in range(6)], abs=1e-9)
     assert not frames[0].pixels.flags.writeable
     assert d.camera.shape == (8, 8)
+
+
+def test_on_the_real_clock_no_frame_comes_before_its_time(recording):
+    # a lower bound: a loaded machine can only make frames later
+    with ReplayDriver(recording) as d:
+        t = time.monotonic()
+        d.start()
+        frames = read_all(d, 6)
+        arrived = time.monotonic()
+    assert [int(f.pixels[0, 0]) for f in frames] == [0, 1, 2, 3, 4, 5]
+    assert all(f.timestamp_s - t >= 0.05 * i - 1e-6 for i, f in enumerate(frames))
+    assert all(f.timestamp_s <= arrived for f in frames)
 
 
 def test_end_of_recording_and_loop(recording):
@@ -78,34 +100,37 @@ def test_drop_and_corrupt_faults(recording):
     assert d.stats.dropped == 1 and d.stats.incomplete == 1 and d.stats.delivered == 3
 
 
-def test_stall_times_out_then_resumes(recording):
+def test_stall_times_out_then_resumes(recording, replay_clock):
     with ReplayDriver(recording, fps=100, faults=[{"kind": "stall", "at": 2, "duration_s": 0.3}]) as d:
         d.start()
         read_all(d, 2)
-        t = time.monotonic()
+        t = replay_clock.now
         with pytest.raises(FrameTimeout):
             d.read(0.1)
-        assert 0.09 <= time.monotonic() - t < 0.2  # never past the timeout
+        assert replay_clock.now - t == pytest.approx(0.1)  # the whole timeout, never past it
         frame = d.read(1.0)
         assert int(frame.pixels[0, 0]) == 2 and d.stats.timeouts == 1
+        stalled_at = t + 0.01  # frame 2 was due 10 ms after frame 1 (100 fps)
+        assert frame.timestamp_s == pytest.approx(stalled_at + 0.3)  # as soon as the stall ends
 
 
-def test_disconnect_reconnects_with_backoff(recording):
+def test_disconnect_reconnects_with_backoff(recording, replay_clock):
     with ReplayDriver(recording, fps=0, faults=[{"kind": "disconnect", "at": 1, "duration_s": 0.25}]) as d:
         d.start()
         d.read(1.0)
         with pytest.raises(DeviceGone):
             d.read(1.0)
-        t = time.monotonic()
-        frame = None
-        while frame is None and time.monotonic() - t < 3:
+        t = replay_clock.now
+        frame, gone_reads = None, 0
+        while frame is None and gone_reads < 10:
             try:
                 frame = d.read(0.5)
             except DeviceGone:
-                pass
+                gone_reads += 1
         assert frame is not None and int(frame.pixels[0, 0]) == 1
         assert d.stats.disconnects == 1 and d.stats.reconnects == 1
-        assert time.monotonic() - t < 1.5
+        # attempts 0.1 s after the loss (still gone: the next in 0.2 s) and 0.3 s after (back)
+        assert gone_reads == 1 and frame.timestamp_s - t == pytest.approx(0.3)
 
 
 def test_damaged_file_in_the_recording_is_a_corrupt_frame(recording):
