@@ -18,6 +18,10 @@ first that reads a code the decoders agree on, or when the budget is spent. Rung
 ``contrast``    the reconstruction with its local mean removed and its local contrast
                 equalised (a Gaussian window, :data:`CONTRAST_SIGMA_PX`), for images whose
                 brightness varies across the symbol;
+``flatten``     the reconstruction less its Gaussian low-pass (:data:`FLATTEN_SIGMAS_PX`,
+                an image each, no solver): a lamp's glare on a phone's glass adds a bright
+                smooth spot over the modules that the decoders' binarisation cannot see past,
+                and the reconstruction keeps the modules under it;
 ``peaks``       ADMM (at the lowered weight) at the focus curve's other local maxima, for
                 frames whose focus search settled on the wrong peak;
 ``neighbours``  ADMM (at the lowered weight) a few per cent either side of the found
@@ -30,8 +34,8 @@ first that reads a code the decoders agree on, or when the budget is spent. Rung
                 enlarged too (:func:`read_views`). A reconstruction without a direction of
                 weak gradients offers no candidate and costs only its structure tensor.
 
-The default order (:data:`DEFAULT_RUNGS`: motion, tau, smooth, smooth-tau, neighbours,
-backprop, peaks, contrast) is by frames recovered per millisecond on the hard scenes
+The default order (:data:`DEFAULT_RUNGS`: motion, flatten, tau, smooth, smooth-tau,
+neighbours, backprop, peaks, contrast) is by frames recovered per millisecond on the hard scenes
 (``python -m fzascan.bench.ladder`` measures each rung alone and the ladder as a whole).
 ``motion`` comes first because it offers an image only for a reconstruction blurred along a
 line, where the other rungs rarely read anything; there, at the default budget, its one solve
@@ -176,6 +180,24 @@ def smoothed(image: FloatArray, sigma_px: float = SMOOTH_SIGMAS_PX[0]) -> FloatA
     return np.asarray(cv2.GaussianBlur(x, (0, 0), sigma_px, borderType=cv2.BORDER_REFLECT), dtype=np.float32)
 
 
+#: The ``flatten`` rung's Gaussian sigmas, in pixels of the scanned grid: wider than a
+#: module's edge, narrower than a glare spot; two images, so that one decoder's read on each
+#: confirms a code.
+FLATTEN_SIGMAS_PX = (3.0, 6.0)
+
+
+def flattened(image: FloatArray, sigma_px: float = FLATTEN_SIGMAS_PX[0]) -> FloatArray:
+    """``image`` less its Gaussian low-pass of ``sigma_px`` (reflected edges): a smooth
+    background (a glare spot) gone, the modules' edges kept; finite in, finite out."""
+    x = np.ascontiguousarray(image, dtype=np.float32)
+    return np.asarray(x - smoothed(x, sigma_px), dtype=np.float32)
+
+
+def _flatten(ctx: _Context) -> Iterator[Candidate]:
+    for sigma in FLATTEN_SIGMAS_PX:
+        yield Candidate(flattened(ctx.recon, sigma), ctx.focus.distance_mm, ctx.admm.tau)
+
+
 def _smooth(ctx: _Context) -> Iterator[Candidate]:
     """The focused reconstruction low-passed for the decoders (low light only,
     :data:`SMOOTH_BELOW_SNR_DB`; no solver run)."""
@@ -254,6 +276,7 @@ RUNGS: dict[str, Rung] = {
     for r in (
         Rung("tau", 1, _tau),
         Rung("smooth", 0, _smooth),
+        Rung("flatten", 0, _flatten),
         Rung("smooth-tau", 1, _smooth_tau),
         Rung("backprop", 0, _backprop),
         Rung("contrast", 0, _contrast),
@@ -267,6 +290,7 @@ RUNGS: dict[str, Rung] = {
 #: ``smooth-tau`` nothing above low light
 DEFAULT_RUNGS: tuple[str, ...] = (
     "motion",
+    "flatten",
     "tau",
     "smooth",
     "smooth-tau",

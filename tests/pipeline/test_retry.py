@@ -28,7 +28,7 @@ from fzascan.service.schema import ScanRecord
 from tests.conftest import qr_frame
 
 CAM = PRESETS["paper-sim"]
-#: issue 16's mismatched mask: a binary plate with a finite aperture, scanned with the Gabor model
+#: bench.hard's mismatched mask: a binary plate with a finite aperture, scanned with the Gabor model
 MISMATCHED = (
     {"name": "binary_mask"},
     {"name": "finite_aperture", "radius_mm": 4.5},
@@ -47,8 +47,9 @@ def mismatched(payload: str, z: float, version: int, ecc: str, seed: int) -> np.
 
 
 # near, large codes of this scene that the focused reconstruction does not read (measured:
-# 7 of 64 such frames, all 150-172 mm; these two are among them)
+# 7 of 64 such frames, all 150-172 mm; these two are among them), and the rung that reads each
 LOST = [("L5H159-10", 159.0, 5, "H", 1601010), ("L6H170-22", 170.0, 6, "H", 1601022)]
+READ_BY = {"L5H159-10": "tau", "L6H170-22": "flatten"}
 
 
 def record(result) -> dict:
@@ -66,8 +67,9 @@ def test_a_frame_the_focus_does_not_read_is_read_by_a_confirmed_rung(payload, z,
     on = scan(frame, CAM, UNLIMITED)
     assert [c.text for c in on.codes] == [payload]
     assert on.codes[0].confirmed_by, "a rung's code is returned only when a second decoder read it"
-    assert on.retry is not None and on.retry.rung == "tau"
-    assert record(on)["retry"]["rung"] == "tau" and record(on)["retry"]["attempts"][-1]["read"]
+    rung = READ_BY[payload]
+    assert on.retry is not None and on.retry.rung == rung
+    assert record(on)["retry"]["rung"] == rung and record(on)["retry"]["attempts"][-1]["read"]
     assert "retry" in on.timings_ms
     # the shadow fit runs on the rung's code: the distance is the fitted one
     assert on.distance_source == "refined" and abs(on.distance_mm - z) / z < 0.01
@@ -97,7 +99,7 @@ def test_the_solver_run_budget_leaves_the_rungs_without_a_solver():
     frame = mismatched(payload, z, version, ecc, seed)
     result = scan(frame, CAM, ScanOptions(retry=RetryOptions(solver_runs=0)))
     assert result.retry is not None and result.retry.solver_runs == 0
-    assert [a.rung for a in result.retry.attempts] == ["backprop", "contrast"]
+    assert [a.rung for a in result.retry.attempts] == ["flatten", "backprop", "contrast"]
     assert result.retry.stopped == "solver-runs" and result.codes == []
     # the default: three solver runs at most, the first of which reads this frame
     default = scan(frame, CAM).retry
@@ -254,3 +256,30 @@ def test_options_are_checked():
     for bad in (-1.0, math.nan):
         with pytest.raises(ValueError, match="budget"):
             RetryOptions(budget_ms=bad)
+
+
+def test_flattening_removes_a_smooth_background_and_keeps_the_modules():
+    from fzascan.pipeline.retry import flattened
+
+    modules = np.kron(qr_modules("FLAT", 2, "M").astype(np.float32), np.ones((6, 6), np.float32))
+    y, x = np.mgrid[: modules.shape[0], : modules.shape[1]].astype(np.float32)
+    glare = 3.0 * np.exp(-((x - 60.0) ** 2 + (y - 80.0) ** 2) / (2 * 40.0**2))  # brighter than white
+    plain, lit = flattened(modules, 3.0), flattened(modules + glare, 3.0)
+    inner = (slice(12, -12), slice(12, -12))
+    assert np.abs(lit - plain)[inner].max() < 0.05 * np.abs(plain).max()
+    assert np.all(np.isfinite(flattened(np.zeros((30, 30), np.float32))))
+
+
+def test_a_code_under_a_glare_spot_is_read_by_the_flatten_rung():
+    from fzascan.bench import hard
+
+    spec = next(hard.frames_screen_glare(0.10, 1, 4242))  # a 10 % spot the focus does not read past
+    photons = hard.screen_photons(spec.scene, spec.photons_at_full_db)
+    effects = tuple({**e, "photons": photons} if e["name"] == "shot_noise" else e for e in spec.scene.effects)
+    frame, _ = render(dataclasses.replace(spec.scene, effects=effects))
+    payload = spec.codes[0][0]
+    without = RetryOptions(rungs=tuple(r for r in DEFAULT_RUNGS if r != "flatten"))
+    assert payload not in [c.text for c in scan(frame, CAM, ScanOptions(retry=without)).codes]
+    read = scan(frame, CAM)
+    assert [c.text for c in read.codes] == [payload] and read.retry is not None
+    assert read.retry.rung == "flatten" and read.retry.solver_runs == 0
