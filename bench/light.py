@@ -280,7 +280,7 @@ STEP_SEED_BASE = 24_100
 #: The server's start (imports, every scan thread's warm-up) may take this long on a loaded
 #: machine before the stream begins.
 SERVER_START_TIMEOUT_S = 180.0
-#: How long the session waits, once the camera has passed the schedule's end, for the scans in
+#: How long the client waits, once the camera has passed the schedule's end, for the scans in
 #: flight to come back.
 STREAM_END_WAIT_S = 15.0
 
@@ -344,7 +344,7 @@ def _number(v: Any) -> TypeGuard[float]:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
-async def _step_session(
+async def _step_client(
     port: int, proc: subprocess.Popen[bytes], size: LightStepSize
 ) -> tuple[Capture, list[dict[str, Any]]]:
     """Every result from ``/ws/results`` (from the journal's start) and ``/health`` every
@@ -432,10 +432,10 @@ def serve_light_steps(
 ) -> tuple[Capture, list[dict[str, Any]], dict[str, Any]]:
     """``fzascan serve --driver sim`` of :func:`step_scene` on 127.0.0.1 in a subprocess (a
     temporary journal, ``FZASCAN_EXPOSURE=auto``, every other setting at its default) while
-    this process reads its websocket and ``/health`` (:func:`_step_session`): the capture, the
+    this process reads its websocket and ``/health`` (:func:`_step_client`): the capture, the
     exposure samples and how the server was run. ``settings``: more ``FZASCAN_...`` variables,
     to see what a setting changes (the protocol runs the defaults). The sim camera never ends
-    its stream, so the session ends it once the schedule has passed (bench.live's replays end
+    its stream, so the client ends it once the schedule has passed (bench.live's replays end
     by themselves)."""
     scene_path = work / "scene.json"
     scene_path.write_text(json.dumps(step_scene(size, seed), indent=1))
@@ -454,7 +454,7 @@ def serve_light_steps(
         spawned = time.time()
         proc = subprocess.Popen(cmd, env=env, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
         try:
-            cap, samples = asyncio.run(_step_session(port, proc, size))
+            cap, samples = asyncio.run(_step_client(port, proc, size))
             cap.spawned_s = spawned
         except BaseException:
             tail = log_path.read_text(errors="replace")[-2000:]
