@@ -11,11 +11,13 @@ change (:meth:`Intake.configure`, which also drops the track) is seen by a frame
 from __future__ import annotations
 
 import dataclasses
+import math
 import threading
 from typing import NamedTuple
 
 import numpy as np
 
+from fzascan.drivers.base import Frame
 from fzascan.pipeline.accumulate import Accumulated, FrameAccumulator
 from fzascan.pipeline.live import Track
 from fzascan.pipeline.optics import CameraModel
@@ -78,6 +80,15 @@ def bin_for_scan(
     )
 
 
+def exposure_of(frame: Frame) -> float | None:
+    """``exposure_us x 10^(gain_db / 20)``: what a frame's counts scale with (None where the
+    frame does not say)."""
+    if frame.exposure_us is None or not math.isfinite(frame.exposure_us) or frame.exposure_us <= 0:
+        return None
+    gain = frame.gain_db if frame.gain_db is not None and math.isfinite(frame.gain_db) else 0.0
+    return float(frame.exposure_us) * 10.0 ** (gain / 20.0)
+
+
 class Intake:
     """Frames in, :class:`Taken` frames out, with the stream's accumulation and track."""
 
@@ -96,6 +107,7 @@ class Intake:
         self._options = options
         self._accumulator = FrameAccumulator(accumulate_frames, motion_threshold)
         self._motion = FrameAccumulator(2, motion_threshold)  # the motion test alone
+        self._exposure: float | None = None  # exposure x gain of the last frame accumulated
 
     @property
     def options(self) -> ScanOptions:
@@ -139,6 +151,13 @@ class Intake:
             binned = bin_for_scan(raw, self.camera, options, max(1, int(frame.sensor_binning)))
         except InvalidFrameError as exc:
             return Taken(ticket, captured, track, options, error=f"frame {frame.sequence}: {exc}")
+        # a frame exposed otherwise (the exposure loop's step) is another scene to the mean: a
+        # stack of both would hold frames of the old light, which its motion test cannot tell
+        exposure = exposure_of(frame)
+        if exposure is not None and self._exposure is not None and abs(exposure / self._exposure - 1) > 0.01:
+            accumulator.reset()
+            motion.reset()
+        self._exposure = exposure
         # the running mean of a still scene (the frame itself when accumulation is off or
         # the scene moved); a private copy, since the next frame updates the mean in place
         stack = accumulator.add(binned.pixels)

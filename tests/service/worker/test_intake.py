@@ -78,3 +78,23 @@ def test_a_frame_that_cannot_be_scanned_is_taken_with_its_error():
     taker, _ = intake()
     bad = taker.take(captured(3, pixels=np.full((8, 8), np.nan, np.float32)), 9)
     assert bad.ticket == 9 and bad.pixels is None and bad.error is not None and "frame 3" in bad.error
+
+
+def test_a_frame_exposed_otherwise_starts_the_accumulation_again():
+    taker, _ = intake(accumulate_frames=4)
+
+    def exposed(seq: int, exposure_us: float, gain_db: float = 0.0):
+        c = captured(seq)
+        return dataclasses.replace(
+            c, frame=dataclasses.replace(c.frame, exposure_us=exposure_us, gain_db=gain_db)
+        )
+
+    frames = [
+        taker.take(exposed(0, 1000.0), 0),
+        taker.take(exposed(1, 1000.0), 1),
+        taker.take(exposed(2, 50.0), 2),  # the exposure loop stepped: a new stack
+        taker.take(exposed(3, 50.0), 3),
+        taker.take(exposed(4, 25.0, 6.0206), 4),  # the same exposure x gain: the stack goes on
+        taker.take(exposed(5, 50.0, 0.2), 5),  # 0.2 dB is 2 % brighter: a new stack
+    ]
+    assert [t.stack.frames for t in frames if t.stack is not None] == [1, 2, 1, 2, 3, 1]
