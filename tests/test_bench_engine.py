@@ -141,16 +141,25 @@ def test_engine_protocols_run_as_one_pipeline_in_priority_order(tmp_path, monkey
     assert "ran first, as one pipeline" in (tmp_path / "report.md").read_text()
 
 
+def _nap_counted(started: str, seconds: float) -> float:
+    """:func:`_nap`, saying first (a line in file ``started``) that it started."""
+    with open(started, "a") as f:
+        f.write("nap\n")
+    return _nap(seconds)
+
+
 def test_a_failing_engine_protocol_stops_the_pipeline(tmp_path, monkeypatch):
     """A protocol's bug ends the run with its own error, without waiting for the others'
     frames: they stop at their next result."""
-    import time
+    import functools
 
     from fzascan.bench import run as bench_run
     from fzascan.bench.registry import Protocol
 
+    started = tmp_path / "started"
+
     def long(ctx, size):
-        ctx.map(_nap, [0.5] * 40)  # 20 s on one worker
+        ctx.map(functools.partial(_nap_counted, str(started)), [0.5] * 40)  # 20 s on one worker
         return {"ok": True}
 
     def broken(ctx, size):
@@ -161,8 +170,12 @@ def test_a_failing_engine_protocol_stops_the_pipeline(tmp_path, monkeypatch):
         "broken": Protocol("broken", "second", broken, lambda r: ["## broken"], _Size(1), _Size(1)),
     }
     monkeypatch.setattr(bench_run, "protocols", lambda: registry)
-    t0 = time.perf_counter()
     with pytest.raises(ValueError, match="a protocol's bug"):
         bench_run.main(["--quick", "--workers", "1", "--out", str(tmp_path)], io.StringIO())
-    assert time.perf_counter() - t0 < 15
+    # a count, not a time: the engine keeps a window of tasks in flight on the one worker and
+    # submits one more at each result; the run stops at the first, so few of the 40 ever ran
+    from fzascan.service.batch import IN_FLIGHT_PER_WORKER
+
+    started_naps = len(started.read_text().splitlines()) if started.exists() else 0
+    assert 1 <= started_naps <= IN_FLIGHT_PER_WORKER + 1 < 40, started_naps
     assert not (tmp_path / "results.json").exists()  # nothing ended: nothing was recorded

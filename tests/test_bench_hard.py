@@ -94,8 +94,19 @@ def test_main_prints_the_table_and_writes_json(tmp_path, monkeypatch, capsys):
     assert hard.main(["--quick", "--out", str(tmp_path)]) == 0
     results = json.loads((tmp_path / "results.json").read_text())
     assert set(results["kinds"]) == {"motion-2"} and results["seed"] == 1601
-    assert results["kinds"]["motion-2"]["ideal_image_pct"] in (0.0, 100.0)
+    assert results["kinds"]["motion-2"]["ideal_image_pct"] == 100.0  # a 2-module blur still reads
     out = capsys.readouterr().out
     assert "| motion-2 | 1 | 1 |" in out and hard.TARGETS["motion"] in out
     with pytest.raises(SystemExit):
         hard.main(["--kind", "fog"])
+
+
+def test_the_ideal_image_column_tells_a_readable_code_from_one_mostly_out_of_view():
+    """Its two outcomes on the render's truth alone: the ideal image of a whole code decodes,
+    that of a code with 60 % of it off the sensor cannot."""
+    for spec, readable in [
+        (next(hard.frames_motion(2.0, 1, seed=1601)), True),
+        (next(hard.frames_partial(0.6, 1, seed=1601)), False),
+    ]:
+        _, truth = render(spec.scene)
+        assert hard._truth_detail(truth, list(spec.codes))["ideal_decoded"] == [readable], spec.kind

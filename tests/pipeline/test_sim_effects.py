@@ -31,15 +31,32 @@ def test_every_effect_has_a_doc_and_a_stage():
 
 
 def test_unnamed_effects_cost_nothing(monkeypatch):
+    """Every effect wrapped to say it was called (and then do its work): a scene naming none
+    calls none; the positive control, a scene naming one of each stage, calls exactly those."""
     called = []
+
+    def counted(name, fn):
+        def run(*a, **k):
+            called.append(name)
+            return fn(*a, **k)
+
+        return run
+
     for name, spec in list(EFFECTS.items()):
         monkeypatch.setitem(
-            EFFECTS,
-            name,
-            type(spec)(spec.stage, lambda *a, _n=name, **k: called.append(_n), spec.params, spec.doc),
+            EFFECTS, name, type(spec)(spec.stage, counted(name, spec.fn), spec.params, spec.doc)
         )
-    render(scene())
+    plain, _ = render(scene())
     assert called == []
+    named = [
+        {"name": "finite_aperture", "radius_mm": 0.5},
+        {"name": "motion_blur", "length_modules": 1.0},
+        {"name": "gaussian_noise", "snr_db": 20},
+    ]
+    assert {EFFECTS[e["name"]].stage for e in named} == {"optics", "object", "frame"}
+    affected, _ = render(scene(named))
+    assert set(called) == {e["name"] for e in named}  # each named one, and no other
+    assert not np.array_equal(plain, affected)  # and their work was done
 
 
 def test_binary_mask_is_the_square_wave_shadow():
