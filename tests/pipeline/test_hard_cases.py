@@ -247,26 +247,26 @@ def test_inverted_and_mirrored_codes():
         assert 0 <= min(xs) and max(xs) < img.shape[1]
 
 
-def test_full_sensor_frame_stays_bounded():
-    import time
+def test_full_sensor_frame_stays_bounded(monkeypatch):
+    # (its time is the benchmarks' to measure: their dfm37ux178 rows)
     import tracemalloc
 
     dfm = PRESETS["dfm37ux178"]
     frame = np.random.default_rng(1).integers(0, 4096, dfm.shape).astype(np.uint16)
     tracemalloc.start()
-    t = time.perf_counter()
     result = scan(frame, dfm, ScanOptions(keep_images=False))
-    elapsed = time.perf_counter() - t
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     assert result.binning == 5
-    # generous bounds that only an O(N^3) step or an unbounded buffer would break
-    assert peak < 400e6 and elapsed < 30
-    # NoG's SVD stays bounded whatever the plane size
+    # a generous bound that only an unbounded buffer would break
+    assert peak < 400e6
+    # NoG's SVD stays bounded whatever the plane size: it factors the pooled gradient energy
+    shapes = []
+    nuclear_norm = M.nuclear_norm
+    monkeypatch.setattr(M, "nuclear_norm", lambda m: shapes.append(m.shape) or nuclear_norm(m))
     big = np.random.default_rng(2).standard_normal((2048, 3072)).astype(np.float32)
-    t = time.perf_counter()
     assert math.isfinite(M.nuclear_norm_of_gradient(big))
-    assert time.perf_counter() - t < 10
+    assert len(shapes) == 1 and max(shapes[0]) <= 256, shapes  # not the 2048 x 3072 plane
 
 
 def test_scale_invariance():

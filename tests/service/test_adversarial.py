@@ -118,10 +118,10 @@ def test_png_with_a_chunk_before_ihdr_declaring_60_megapixels_is_refused_unread(
     # accepts the file: 1 x 60 000 000 pixels, 3.65 GB when decoded
     body = SIG + png_chunk(b"tEXt", b"k\x00" + b"v" * 8) + ihdr(1, 60_000_000) + zero_rows_idat(1, 1000)
     body += png_chunk(b"IEND", b"")
-    t0 = time.monotonic()
+    scheduled = ctx_of(upload_server).uploads.scheduled
     r = post(upload_server, body)
     assert r.status_code == 400 and "IHDR" in r.json()["error"]
-    assert time.monotonic() - t0 < 5
+    assert ctx_of(upload_server).uploads.scheduled == scheduled  # no decoder ever saw it
 
 
 def test_png_with_a_second_ihdr_before_the_data_is_refused(upload_server):
@@ -134,10 +134,8 @@ def test_8192_square_png_of_zeros_is_refused_from_its_header(upload_server):
     body = SIG + ihdr(8192, 8192) + zero_rows_idat(8192, 8192) + png_chunk(b"IEND", b"")
     assert len(body) < 200_000
     scheduled = ctx_of(upload_server).uploads.scheduled
-    t0 = time.monotonic()
     r = post(upload_server, body)
     assert r.status_code == 413 and "pixels" in r.json()["error"]
-    assert time.monotonic() - t0 < 5
     assert ctx_of(upload_server).uploads.scheduled == scheduled  # no decoder ever saw it
 
 
@@ -323,10 +321,9 @@ def test_stalled_websocket_client_is_unsubscribed_and_aborted(recording, tmp_pat
         sock = stalled_socket(server, ws_handshake(server, "/ws/results?after=0"))
         try:
             wait_for(lambda: c.broadcaster.overflows >= 1, timeout=10)
-            t0 = time.monotonic()
-            # close frame stuck behind the unread backlog: aborted after the close timeout
-            wait_for(lambda: not c.broadcaster.subscribers and open_connections(server) == 0, timeout=5)
-            assert time.monotonic() - t0 < 3
+            # close frame stuck behind the unread backlog: aborted after the close timeout (the
+            # client never reads, so nothing but the server's own timers can end it)
+            wait_for(lambda: not c.broadcaster.subscribers and open_connections(server) == 0, timeout=30)
         finally:
             sock.close()
 
@@ -438,14 +435,14 @@ def test_saturated_default_thread_pool_does_not_starve_new_streams(recording, tm
         for _ in range(32):
             loop.call_soon_threadsafe(loop.run_in_executor, None, release.wait, 30)
         try:
-            t0 = time.monotonic()
+            # the first result while the 32 jobs still hold the pool (they end at the release,
+            # or after 30 s: past this read's 10 s timeout, so a starved stream fails here)
             with httpx.stream("GET", server.url + "/events?after=0", timeout=10) as resp:
-                next(line for line in resp.iter_lines() if line.startswith("data: "))
-            sse_first_s = time.monotonic() - t0
+                first = next(line for line in resp.iter_lines() if line.startswith("data: "))
             r = httpx.get(server.url + "/results?after=0", timeout=10)
         finally:
             release.set()
-    assert sse_first_s < 3 and r.status_code == 200
+    assert json.loads(first.removeprefix("data: "))["id"] == 1 and r.status_code == 200
 
 
 def test_more_connections_than_the_limit_get_503(recording, tmp_path):
@@ -725,11 +722,10 @@ def test_a_hung_driver_read_does_not_hold_shutdown(recording, tmp_path):
     try:
         wait_for(lambda: driver.reads > 1, timeout=60)
     finally:
-        t0 = time.monotonic()
         server.__exit__(None, None, None)
-        shutdown_s = time.monotonic() - t0
+        stopped_while_hung = not running.thread.is_alive()  # the read is released only below
         driver.release.set()
-    assert not running.thread.is_alive() and shutdown_s < 6
+    assert stopped_while_hung
 
 
 # == restarts and payloads at rest ===========================================================

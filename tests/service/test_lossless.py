@@ -1,7 +1,6 @@
 """The worker's one-slot mailbox, and lossless replay: a recording whose every frame counts."""
 
 import threading
-import time
 
 import numpy as np
 
@@ -26,8 +25,7 @@ def test_mailbox_keeps_the_newest_and_says_when_it_is_taken():
     assert not box.wait_empty(0.05)
     taker = threading.Timer(0.1, lambda: box.get(1.0))
     taker.start()
-    t = time.monotonic()
-    assert box.wait_empty(5.0) and time.monotonic() - t < 4.0  # woken by the get, not the timeout
+    assert box.wait_empty(5.0)  # woken by the get: a timeout returns False (as above)
     taker.join()
     box.put(frame(3))
     box.close()
