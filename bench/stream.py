@@ -151,10 +151,12 @@ def fanout(args: argparse.Namespace) -> int:
 def serve(tmp: Path, **env_extra: str) -> Iterator[tuple[int, subprocess.Popen[bytes]]]:
     """``fzascan serve`` on the bundled recording (looping as fast as it scans), port and
     process, once it has journaled a first result."""
-    env = harness.serve_env(
-        tmp / "journal.sqlite3", FZASCAN_REPLAY_FPS="0", FZASCAN_CLIENT_QUEUE="64", **env_extra
-    )
-    ready = lambda h: h["last_result_id"] > 0  # noqa: E731
+    env = harness.serve_env(tmp / "journal.sqlite3", FZASCAN_REPLAY_FPS="0", FZASCAN_CLIENT_QUEUE="64")
+    env.update(env_extra)
+
+    def ready(health: harness.Health) -> bool:
+        return bool(health["last_result_id"] > 0)
+
     with harness.serve(RECORDING, env, "--no-web", ready=ready) as server:
         yield server.port, server.proc
 
