@@ -34,8 +34,8 @@ first that reads a code the decoders agree on, or when the budget is spent. Rung
                 enlarged too (:func:`read_views`). A reconstruction without a direction of
                 weak gradients offers no candidate and costs only its structure tensor.
 
-The default order (:data:`DEFAULT_RUNGS`: motion, flatten, tau, smooth, smooth-tau,
-neighbours, backprop, peaks, contrast) is by frames recovered per millisecond on the hard scenes
+The default order (:data:`DEFAULT_RUNGS`: motion, tau, smooth, smooth-tau, neighbours,
+flatten, backprop, peaks, contrast) is by frames recovered per millisecond on the hard scenes
 (``python -m fzascan.bench.ladder`` measures each rung alone and the ladder as a whole).
 ``motion`` comes first because it offers an image only for a reconstruction blurred along a
 line, where the other rungs rarely read anything; there, at the default budget, its one solve
@@ -290,11 +290,11 @@ RUNGS: dict[str, Rung] = {
 #: ``smooth-tau`` nothing above low light
 DEFAULT_RUNGS: tuple[str, ...] = (
     "motion",
-    "flatten",
     "tau",
     "smooth",
     "smooth-tau",
     "neighbours",
+    "flatten",
     "backprop",
     "peaks",
     "contrast",

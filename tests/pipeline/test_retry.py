@@ -49,7 +49,7 @@ def mismatched(payload: str, z: float, version: int, ecc: str, seed: int) -> np.
 # near, large codes of this scene that the focused reconstruction does not read (measured:
 # 7 of 64 such frames, all 150-172 mm; these two are among them), and the rung that reads each
 LOST = [("L5H159-10", 159.0, 5, "H", 1601010), ("L6H170-22", 170.0, 6, "H", 1601022)]
-READ_BY = {"L5H159-10": "tau", "L6H170-22": "flatten"}
+READ_BY = {"L5H159-10": "tau", "L6H170-22": "tau"}
 
 
 def record(result) -> dict:
@@ -282,4 +282,4 @@ def test_a_code_under_a_glare_spot_is_read_by_the_flatten_rung():
     assert payload not in [c.text for c in scan(frame, CAM, ScanOptions(retry=without)).codes]
     read = scan(frame, CAM)
     assert [c.text for c in read.codes] == [payload] and read.retry is not None
-    assert read.retry.rung == "flatten" and read.retry.solver_runs == 0
+    assert read.retry.rung == "flatten"
