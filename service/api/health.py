@@ -64,7 +64,9 @@ async def health(ctx: CtxDep) -> dict[str, Any]:
         "retention": ctx.retention.stats(),
         "clients": len(ctx.broadcaster.subscribers),
         "client_overflows": ctx.broadcaster.overflows,
-        "last_result_id": ctx.journal.last_id(),
+        # the publisher's own counter: the journal's lock is held through every fsync'd
+        # commit, and a route on the event loop must never wait on the disk
+        "last_result_id": w.last_result_id,
         # the NATS JetStream publisher (service/fleet.py): broker state and publish lag
         "fleet": ctx.fleet.health() if ctx.fleet is not None else None,
     }

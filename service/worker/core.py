@@ -78,7 +78,7 @@ class Worker:
         self.journal = journal
         self.publish = publish
         self.repeats = repeats if repeats is not None else RepeatTracker(opts.repeat_window_s)
-        self.state = WorkerState()
+        self.state = WorkerState(last_result_id=journal.last_id())
         self.mailbox = Mailbox()
         self.tracks = TrackState()
         self.intake = Intake(
@@ -334,6 +334,8 @@ class Worker:
         record = build_record(result=result, taken=taken, in_zone=in_zone, new=new, latency_ms=latency_ms)
         stored = self._journal(record, frame.sequence)
         with self.state.lock:
+            if stored["id"] is not None:
+                self.state.last_result_id = stored["id"]
             self.state.last_result_s = now
             self.state.last_latency_ms = latency_ms
         for code in result.codes:

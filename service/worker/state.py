@@ -76,6 +76,7 @@ class WorkerState:
     last_error: str | None = None
     last_frame_s: float | None = None
     last_result_s: float | None = None
+    last_result_id: int = 0  # the id the publisher last journaled (the journal's at start)
     last_lag_s: float | None = None
     last_scan_ms: float | None = None
     last_latency_ms: float | None = None

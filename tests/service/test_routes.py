@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import base64
 import json
+import threading
 import warnings
 
 import pytest
@@ -70,6 +71,19 @@ def ctx_of(client):
 def test_http_routes_refuse_a_missing_or_wrong_token(client, path, headers):
     r = client.get(path, headers=headers)
     assert r.status_code == 401 and r.json() == {"error": "missing or wrong bearer token"}
+
+
+def test_health_answers_while_the_journals_lock_is_held(client):
+    """A commit holds the journal's lock through its fsync: ``/health`` (on the event loop)
+    must answer from the publisher's counter without waiting for it."""
+    ctx = ctx_of(client)
+    got: list[dict] = []
+    with ctx.journal._lock:  # what a commit on a slow disk holds
+        asker = threading.Thread(target=lambda: got.append(client.get("/health").json()), daemon=True)
+        asker.start()
+        wait_for(lambda: not asker.is_alive(), timeout=60)
+        assert ctx.journal._lock.locked()  # answered while the lock was still held
+    assert got[0]["last_result_id"] == ctx.worker.state.last_result_id >= len(PAYLOADS)
 
 
 def test_http_routes_accept_the_token_and_health_needs_none(client):
