@@ -102,16 +102,59 @@ class IterationStats:
     dual_residual: float
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class ADMMState:
+    """Where a solve stopped, besides its iterate ``x`` (:attr:`ADMMResult.x`): what a later
+    run needs to go on from there (:func:`solve_tv_admm`).
+
+    In the scaled form the solver runs (``u_q = y_q / eta``, ``u_w = y_w / mu``), with the
+    Fourier-side quantities kept on the half spectrum weighted by ``sqrt(w |D|^2)`` (see
+    ``_solve``):
+
+    ``u_q_weighted``
+        ``U``, the fidelity split's scaled multiplier ``u_q = D U`` (complex, the half
+        spectrum's shape).
+    ``u_w``
+        The prior split's scaled multiplier, one plane per difference direction
+        (``(2, rows, cols)``, real).
+    ``q_weighted``
+        ``Q``, the fidelity split ``q = D A x`` as the last q-step left it (``q = D Q``;
+        complex, the half spectrum's shape).
+    ``w``
+        The prior split ``w = D x`` after the last soft threshold (``(2, rows, cols)``, real).
+
+    The multipliers alone warm-start a frame of the same scene; resuming the same problem
+    bit for bit needs the splits too. ``q_weighted`` and ``w`` are ``None`` in a state that
+    carries the multipliers only (:meth:`multipliers`). The solver copies what it starts
+    from and never writes these arrays.
+    """
+
+    u_q_weighted: ComplexArray
+    u_w: FloatArray
+    q_weighted: ComplexArray | None = None
+    w: FloatArray | None = None
+
+    @property
+    def resumable(self) -> bool:
+        """Whether the state holds the splits too, which resuming a solve needs."""
+        return self.q_weighted is not None and self.w is not None
+
+    def multipliers(self) -> ADMMState:
+        """The state without its splits: what a warm start for another frame uses."""
+        return dataclasses.replace(self, q_weighted=None, w=None)
+
+
 @dataclasses.dataclass
 class ADMMResult:
     """The reconstruction ``x`` (zero mean, in units of the normalised measurement),
-    per-iteration statistics, why the solver stopped, and the dual state for warm starts."""
+    per-iteration statistics, why the solver stopped, and the solver's state for warm starts
+    and resumes (:class:`ADMMState`)."""
 
     x: FloatArray
     history: list[IterationStats]
     status: ADMMStatus
     iterations: int
-    state: dict[str, Any] = dataclasses.field(default_factory=dict, repr=False)
+    state: ADMMState = dataclasses.field(repr=False)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -268,10 +311,11 @@ def solve_tv_admm(
     problem: TVDeconvolution,
     params: ADMMParams,
     x0: FloatArray | None = None,
-    state: dict[str, Any] | None = None,
+    state: ADMMState | None = None,
     resume: bool = False,
 ) -> ADMMResult:
-    """Run ADMM on ``problem`` from ``x0`` (default zero) and optional dual ``state``.
+    """Run ADMM on ``problem`` from ``x0`` (default zero) and an optional ``state`` (its
+    multipliers; the splits too when resuming).
 
     ``resume``: ``x0`` and ``state`` are an earlier run's on this very problem, which goes
     on exactly where it stopped (its splits too): a run of ``k`` iterations resumed for
@@ -282,7 +326,7 @@ def solve_tv_admm(
     fidelity split ``q`` and its multiplier on the half spectrum. Floating-point warnings
     are silenced inside: a non-finite value is detected after each iteration and stops it.
     """
-    if resume and (x0 is None or not state or not {"q_weighted", "w"} <= state.keys()):
+    if resume and (x0 is None or state is None or not state.resumable):
         raise ValueError("resuming a solve needs its x and its whole state (an ADMMResult's)")
     with np.errstate(all="ignore"):
         return _solve(problem, params, x0, state, resume)
@@ -292,7 +336,7 @@ def _solve(
     problem: TVDeconvolution,
     params: ADMMParams,
     x0: FloatArray | None,
-    state: dict[str, Any] | None,
+    state: ADMMState | None,
     resume: bool = False,
 ) -> ADMMResult:
     # The fidelity split lives on the half spectrum, where it collapses exactly: D is
@@ -325,12 +369,16 @@ def _solve(
         x = np.array(x0, dtype=rdtype, order="C")
         X = rfft2(x).astype(cdtype, copy=False)
         X[0, 0] = 0.0
-    state = state or {}
-    U = np.array(state.get("u_q_weighted", np.zeros_like(X)), dtype=cdtype)
-    uw = np.array(state.get("u_w", np.zeros((2, *shape), dtype=rdtype)), dtype=rdtype)
+    if state is None:
+        U = np.zeros_like(X)
+        uw = np.zeros((2, *shape), dtype=rdtype)
+    else:  # copies: a state is never written
+        U = np.array(state.u_q_weighted, dtype=cdtype)
+        uw = np.array(state.u_w, dtype=rdtype)
     if resume:  # the splits where the run stopped (checked by solve_tv_admm)
-        Q = np.array(state["q_weighted"], dtype=cdtype)
-        w = np.array(state["w"], dtype=rdtype)
+        assert state is not None and state.q_weighted is not None and state.w is not None
+        Q = np.array(state.q_weighted, dtype=cdtype)
+        w = np.array(state.w, dtype=rdtype)
         zsum = w + uw  # what the prior step leaves: the shrunk differences plus multipliers
     else:
         Q = np.empty_like(X)
@@ -405,7 +453,7 @@ def _solve(
         history=history,
         status=status,
         iterations=iterations,
-        state={"u_q_weighted": U, "u_w": uw, "q_weighted": Q, "w": w},
+        state=ADMMState(u_q_weighted=U, u_w=uw, q_weighted=Q, w=w),
     )
 
 
@@ -433,7 +481,7 @@ def reconstruct(
     x0: FloatArray | None = None,
     dtype: npt.DTypeLike = np.float32,
     spectrum: tuple[ComplexArray, float] | None = None,
-    state: dict[str, Any] | None = None,
+    state: ADMMState | None = None,
     resume: bool = False,
 ) -> ADMMResult:
     """Normalise ``frame`` and remove the twin image by TV-ADMM at ``distance_mm``.

@@ -60,7 +60,7 @@ import numpy as np
 import numpy.typing as npt
 
 from . import metrics as M
-from .admm import ADMMResult, continued, reconstruct
+from .admm import ADMMResult, ADMMState, continued, reconstruct
 from .autofocus import FocusResult, FocusStrategy, PlaneScorer
 from .decode import Code, confirm, decode, to_gray8, zxing_available
 from .memory import retain_freed_memory
@@ -115,7 +115,7 @@ class Track:
     """What the stream's earlier frames found: the decoded texts, the distance to scan at
     (``distance_source`` "refined" once a shadow fit landed, else "focus"), the frame that
     distance was measured on, and the solve to continue from: the reconstruction (sensor
-    orientation) and the solver's multipliers (``admm_state``)."""
+    orientation) and the solver's state (``admm_state``)."""
 
     texts: frozenset[str]
     distance_mm: float
@@ -123,8 +123,8 @@ class Track:
     distance_sequence: int | None
     focus_distance_mm: float
     recon: FloatArray | None = dataclasses.field(default=None, repr=False, compare=False)
-    #: the ADMM multipliers of the solve that gave ``recon`` (pipeline.admm.ADMMResult.state)
-    admm_state: Mapping[str, Any] | None = dataclasses.field(default=None, repr=False, compare=False)
+    #: the solver state of the solve that gave ``recon`` (pipeline.admm.ADMMResult.state)
+    admm_state: ADMMState | None = dataclasses.field(default=None, repr=False, compare=False)
     #: text -> the other decoders that read it (the cross-check, run off the critical path)
     confirmed_by: Mapping[str, tuple[str, ...]] = dataclasses.field(default_factory=dict, compare=False)
     #: text -> the code's own distance, where the measurement was made per code
@@ -152,13 +152,13 @@ class Track:
         measured afresh: it would otherwise take another code's distance)."""
         return self.texts <= texts <= self.known_texts
 
-    def warm_start(self, shape: tuple[int, ...]) -> tuple[FloatArray, dict[str, Any]] | None:
+    def warm_start(self, shape: tuple[int, ...]) -> tuple[FloatArray, ADMMState] | None:
         """The solve to continue (iterate and multipliers) on a frame of ``shape``; ``None``
         without both (two iterations from the iterate alone read fewer frames than two that
         also continue the multipliers) or for another shape."""
         if self.recon is None or self.admm_state is None or self.recon.shape != tuple(shape):
             return None
-        return self.recon, dict(self.admm_state)
+        return self.recon, self.admm_state
 
     def with_solve(self, solved: ADMMResult) -> Track:
         """The track continuing from ``solved`` (a frame re-read at its distance)."""
@@ -216,8 +216,8 @@ class Refined:
     #: each code's own distance, where the frame was measured per code
     #: (:func:`pipeline.multicode.measure_code_depths`; ``refinement`` is then the nearest code's)
     depths: CodeDepths | None = None
-    #: the multipliers of the solve that gave ``recon``, where the job ran it
-    admm_state: Mapping[str, Any] | None = None
+    #: the solver state of the solve that gave ``recon``, where the job ran it
+    admm_state: ADMMState | None = None
 
 
 def _no_search(options: ScanOptions, z: float, strategy: FocusStrategy) -> FocusResult:
@@ -474,7 +474,9 @@ def scan_live(
     admm = prep.admm_params(options)
     early = live.early_iterations
 
-    def solve(iterations: int, x0: Any, state: Any, resume: bool = False) -> ADMMResult:
+    def solve(
+        iterations: int, x0: FloatArray | None, state: ADMMState | None, resume: bool = False
+    ) -> ADMMResult:
         params = dataclasses.replace(admm, iterations=iterations)
         return reconstruct(
             prep.data, prep.camera, z, params, x0=x0, state=state, spectrum=spectrum, resume=resume

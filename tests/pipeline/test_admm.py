@@ -8,6 +8,7 @@ from fzascan.pipeline import kernels
 from fzascan.pipeline.admm import (
     KERNEL_CACHE_BYTES,
     ADMMParams,
+    ADMMState,
     TVDeconvolution,
     clear_kernel_cache,
     continued,
@@ -126,10 +127,34 @@ def test_resuming_needs_the_whole_state():
     frame = qr_frame(250.0, 3)
     cam = PRESETS["paper-sim"]
     first = reconstruct(frame, cam, 250.0, ADMMParams(iterations=2))
-    partial = {k: first.state[k] for k in ("u_q_weighted", "u_w")}
+    partial = first.state.multipliers()
+    assert first.state.resumable and not partial.resumable
     for x0, state in ((None, first.state), (first.x, partial), (first.x, None)):
         with pytest.raises(ValueError, match="resuming"):
             reconstruct(frame, cam, 250.0, ADMMParams(iterations=2), x0=x0, state=state, resume=True)
+
+
+def test_a_state_rebuilt_from_its_fields_resumes_to_the_bits_of_one_run():
+    """The state round-trips: rebuilt field by field from copies of its arrays, a stopped
+    solve's state resumes to the uninterrupted run's bits, and resuming leaves the state it
+    was given as it was (the solver copies it, so one state serves any number of resumes)."""
+    frame = qr_frame(250.0, 3)
+    cam = PRESETS["paper-sim"]
+    whole = reconstruct(frame, cam, 250.0, ADMMParams(iterations=12, tol=0))
+    first = reconstruct(frame, cam, 250.0, ADMMParams(iterations=5, tol=0))
+    fields = {f.name: np.array(getattr(first.state, f.name)) for f in dataclasses.fields(ADMMState)}
+    rebuilt = ADMMState(**fields)
+    for state in (first.state, rebuilt):
+        rest = reconstruct(
+            frame, cam, 250.0, ADMMParams(iterations=7, tol=0), x0=first.x, state=state, resume=True
+        )
+        assert np.array_equal(continued(first, rest).x, whole.x)
+        for name, kept in fields.items():
+            assert np.array_equal(getattr(first.state, name), kept)
+    assert np.array_equal(rest.state.u_q_weighted, whole.state.u_q_weighted)
+    assert np.array_equal(rest.state.w, whole.state.w)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        rebuilt.w = None  # type: ignore[misc]
 
 
 def test_a_multiplier_warm_start_rereads_the_next_frame_in_few_iterations():
