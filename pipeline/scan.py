@@ -527,6 +527,12 @@ def _scan(
             refinement = _refine_from_other_peaks(
                 data, cam, recon, codes[0], gray, focus, refinement, noise_sigma=sigma
             )
+        if (
+            refinement is not None
+            and refinement.accepted
+            and abs(refinement.distance_mm - z) > REFIT_SHIFT * z
+        ):
+            refinement = _refit_where_fitted(prep, cam, admm, codes[0], refinement, options.decoders)
         if refinement is not None and refinement.accepted:
             z = refinement.distance_mm
         if checked is not None:
@@ -581,6 +587,36 @@ def _scan(
 #: A focus peak of at least this share of the found peak's score counts as one of about its
 #: height, where a fit that runs into its bound starts again.
 COMPARABLE_PEAK = 0.95
+
+
+#: A fit that moved the distance by more than this (relative) from where the code's image was
+#: reconstructed is fitted again on an image reconstructed where it landed.
+REFIT_SHIFT = 0.08
+
+
+def _refit_where_fitted(
+    prep: PreparedFrame,
+    camera: CameraModel,
+    admm: ADMMParams,
+    code: Code,
+    fitted: Refinement,
+    decoders: tuple[str, ...],
+) -> Refinement:
+    """The shadow fit again, from an image reconstructed at the distance the first fit found.
+    The object the fit draws is the code's module grid located on the image it was decoded
+    from; one reconstructed far from the code's distance (a low-light focus can be a fifth
+    off) blurs the grid's edges, and the fit then settles short of the true distance. The
+    second fit is kept where the same text decodes there and it is accepted."""
+    again = reconstruct(prep.data, camera, fitted.distance_mm, admm, spectrum=prep.normalised)
+    image = np.rot90(again.x, 2)
+    gray = to_gray8(image)
+    found = [c for c in decode(gray, decoders) if c.text == code.text]
+    if not found:
+        return fitted
+    second = refine_distance(
+        prep.data, camera, image, found[0], fitted.distance_mm, gray=gray, noise_sigma=prep.noise.sigma
+    )
+    return second if second is not None and second.accepted else fitted
 
 
 def _refine_from_other_peaks(

@@ -194,3 +194,21 @@ def test_a_low_light_frame_focused_beyond_the_fits_span_gets_the_fits_distance()
         prep.data, prep.camera, result.reconstruction, result.codes[0], result.focus.distance_mm, extensions=0
     )
     assert one is not None and not one.accepted
+
+
+def test_a_fit_that_lands_far_from_its_image_is_fitted_again_on_one_made_there(monkeypatch):
+    """bench.hard's low-light frame 30 of seed 9105: a 228 mm code the focus puts at 180 mm.
+    The fit from the image reconstructed there continues past its span and lands 5 % short;
+    fitted again on an image reconstructed where it landed, the code's grid is sharp and the
+    fit ends within 3 %."""
+    spec = list(hard.frames_low_light(32, 9105))[30]
+    ((payload, z),) = spec.codes
+    frame, _ = render(spec.scene)
+    result = scan(frame, AWARE, ScanOptions(keep_images=False))
+    assert [c.text for c in result.codes] == [payload] and result.distance_source == "refined"
+    assert abs(result.focus.distance_mm - z) / z > 0.15  # the case this covers
+    assert abs(result.distance_mm - z) / z < 0.03
+    # without the second fit this frame is the one more than 5 % off
+    monkeypatch.setattr(scan_module, "REFIT_SHIFT", math.inf)
+    once = scan(frame, AWARE, ScanOptions(keep_images=False))
+    assert abs(once.distance_mm - z) / z > 0.05
