@@ -242,7 +242,7 @@ class FourierKernels:
         return sum(a.nbytes for a in (self.k_tv, self.k_s, self.g_w, self.root_w))
 
 
-def fourier_kernels(g: FloatArray, shape: tuple[int, int], eta: float, mu: float) -> FourierKernels:
+def fourier_kernels(g: FloatArray, shape: tuple[int, int], *, eta: float, mu: float) -> FourierKernels:
     """The :class:`FourierKernels` of transfer function ``g`` for penalties ``eta``, ``mu``."""
     rdtype = g.dtype
     eta_, mu_ = rdtype.type(eta), rdtype.type(mu)
@@ -276,6 +276,7 @@ _kernel_lock = threading.Lock()
 def cached_operators(
     camera: CameraModel,
     distance_mm: float,
+    *,
     shape: tuple[int, int],
     dtype: npt.DTypeLike,
     eta: float,
@@ -292,7 +293,7 @@ def cached_operators(
             _kernel_cache.move_to_end(key)
             return found
     g = fringe_transfer_function(camera, distance_mm, shape, rdtype)
-    built = (g, fourier_kernels(g, shape, eta, mu))
+    built = (g, fourier_kernels(g, shape, eta=eta, mu=mu))
     if g.nbytes + built[1].nbytes <= KERNEL_CACHE_BYTES:
         with _kernel_lock:
             _kernel_cache[key] = built
@@ -310,6 +311,7 @@ def clear_kernel_cache() -> None:
 def solve_tv_admm(
     problem: TVDeconvolution,
     params: ADMMParams,
+    *,
     x0: FloatArray | None = None,
     state: ADMMState | None = None,
     resume: bool = False,
@@ -329,15 +331,16 @@ def solve_tv_admm(
     if resume and (x0 is None or state is None or not state.resumable):
         raise ValueError("resuming a solve needs its x and its whole state (an ADMMResult's)")
     with np.errstate(all="ignore"):
-        return _solve(problem, params, x0, state, resume)
+        return _solve(problem, params, x0=x0, state=state, resume=resume)
 
 
 def _solve(
     problem: TVDeconvolution,
     params: ADMMParams,
+    *,
     x0: FloatArray | None,
     state: ADMMState | None,
-    resume: bool = False,
+    resume: bool,
 ) -> ADMMResult:
     # The fidelity split lives on the half spectrum, where it collapses exactly: D is
     # diagonal there, D_k = d_k, so if u_q,k = d_k U then r_q,k = d_k R, q_k = d_k Q and
@@ -355,7 +358,7 @@ def _solve(
     thresh = rdtype.type(params.tau / params.mu)
     kern = problem.kernels
     if kern is None or (kern.eta, kern.mu) != (float(params.eta), float(params.mu)):
-        kern = fourier_kernels(problem.transfer, shape, params.eta, params.mu)
+        kern = fourier_kernels(problem.transfer, shape, eta=params.eta, mu=params.mu)
     c_b, c_u = one / (one + eta), eta / (one + eta)
 
     def flat(a: Any) -> Any:
@@ -403,7 +406,17 @@ def _solve(
             lo, hi = k
             c = slice(2 * lo, 2 * hi)  # its real and imaginary parts
             out = kernels.fourier_step(
-                fX[c], fk_tv[lo:hi], fk_s[lo:hi], fg_w[lo:hi], fb[c], fQ[c], fU[c], c_b, c_u, beta, form_x
+                X=fX[c],
+                k_tv=fk_tv[lo:hi],
+                k_s=fk_s[lo:hi],
+                g_w=fg_w[lo:hi],
+                b=fb[c],
+                Q=fQ[c],
+                U=fU[c],
+                c_b=c_b,
+                c_u=c_u,
+                beta=beta,
+                form_x=form_x,
             )
             return out  # type: ignore[no-any-return]
 
@@ -478,6 +491,7 @@ def reconstruct(
     camera: CameraModel,
     distance_mm: float,
     params: ADMMParams | None = None,
+    *,
     x0: FloatArray | None = None,
     dtype: npt.DTypeLike = np.float32,
     spectrum: tuple[ComplexArray, float] | None = None,
@@ -496,6 +510,6 @@ def reconstruct(
     shape = (int(frame.shape[0]), int(frame.shape[1]))
     spec, _ = normalise_measurement(frame, dtype) if spectrum is None else spectrum
     # the DC bin of G is zero; it would not matter here either: D removes DC from the fidelity
-    g, kern = cached_operators(camera, distance_mm, shape, dtype, params.eta, params.mu)
+    g, kern = cached_operators(camera, distance_mm, shape=shape, dtype=dtype, eta=params.eta, mu=params.mu)
     problem = TVDeconvolution(spec, g, shape, params.tau, kernels=kern)
     return solve_tv_admm(problem, params, x0=x0, state=state, resume=resume)

@@ -58,6 +58,7 @@ def _prior_pixel(
 
 @_jit
 def fourier_step(
+    *,
     X: Any,
     k_tv: Any,
     k_s: Any,
@@ -291,11 +292,20 @@ def warm_up() -> None:
         spec = np.zeros(4, dtype=cplx)
         weights = np.zeros(4, dtype=real)
         flat = spec.view(real)
-        fourier_step(flat, weights, weights, weights, flat, flat.copy(), flat.copy(), 0.5, 0.5, 1.0, True)
-        scalar = real(0.5)  # ADMM passes its scalars in the arrays' precision
-        fourier_step(
-            flat, weights, weights, weights, flat, flat.copy(), flat.copy(), scalar, scalar, scalar, True
-        )
+        for c, beta in ((0.5, 1.0), (real(0.5), real(0.5))):  # ADMM's scalars: the arrays' precision
+            fourier_step(
+                X=flat,
+                k_tv=weights,
+                k_s=weights,
+                g_w=weights,
+                b=flat,
+                Q=flat.copy(),
+                U=flat.copy(),
+                c_b=c,
+                c_u=c,
+                beta=beta,
+                form_x=True,
+            )
         x = np.zeros((2, 2), dtype=real)
         stack = np.zeros((2, 2, 2), dtype=real)
         prior_step(x, stack, stack.copy(), stack.copy(), 0.1, 1.0)

@@ -110,7 +110,7 @@ class LiveOptions:
             raise ValueError(f"depth_check must lie in [0, 0.5), got {self.depth_check}")
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, kw_only=True)
 class Track:
     """What the stream's earlier frames found: the decoded texts, the distance to scan at
     (``distance_source`` "refined" once a shadow fit landed, else "focus"), the frame that
@@ -202,7 +202,7 @@ class LiveScan:
     refine: Callable[[], Refined] | None = None
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, kw_only=True)
 class Refined:
     """What a refinement job gives: the shadow fit (``None`` when the grid could not be
     located or the fit is off), the reconstruction it fitted against, in sensor orientation
@@ -235,6 +235,7 @@ def _no_search(options: ScanOptions, z: float, strategy: FocusStrategy) -> Focus
 def _result(
     prep: PreparedFrame,
     options: ScanOptions,
+    *,
     sequence: int | None,
     focus: FocusResult,
     path: ScanPath,
@@ -281,7 +282,7 @@ def tracked_decoders(options: ScanOptions) -> tuple[str, ...]:
     return primary
 
 
-def still_in_focus(prep: PreparedFrame, metric: str, focus_mm: float, step: float) -> bool:
+def still_in_focus(prep: PreparedFrame, metric: str, *, focus_mm: float, step: float) -> bool:
     """Whether the plane the track was focused at is still the sharpest of it and its two
     neighbours a relative ``step`` nearer and farther.
 
@@ -300,6 +301,7 @@ def still_in_focus(prep: PreparedFrame, metric: str, focus_mm: float, step: floa
 def refine_job(
     prep: PreparedFrame,
     options: ScanOptions,
+    *,
     focus: FocusResult,
     codes: list[Code],
     recon: FloatArray | None,
@@ -346,7 +348,9 @@ def refine_job(
             # codes found in the residual come confirmed (pipeline.multicode)
             if options.confirm:
                 checked = (*checked, *(c for c in depths.codes if c.text not in known))
-        return Refined(fit, np.rot90(image, 2), checked, depths, state)
+        return Refined(
+            refinement=fit, recon=np.rot90(image, 2), confirmed=checked, depths=depths, admm_state=state
+        )
 
     return run
 
@@ -383,6 +387,7 @@ def scan_live(
     frame: npt.ArrayLike,
     camera: CameraModel,
     options: ScanOptions,
+    *,
     live: LiveOptions,
     track: Track | None,
     moved: bool,
@@ -397,14 +402,24 @@ def scan_live(
     if noise.snr_db < live.blank_snr_db:
         z = track.distance_mm if track is not None else float(np.sqrt(np.prod(options.z_range_mm)))
         quality = solver_quality(prep, None, options.admm, False, noise.fringe_rms)
-        return LiveScan(
-            _result(prep, options, sequence, _no_search(options, z, "blank"), "blank", "none", [], quality),
-            None,
+        focus = _no_search(options, z, "blank")
+        blank = _result(
+            prep,
+            options,
+            sequence=sequence,
+            focus=focus,
+            path="blank",
+            distance_source="none",
+            codes=[],
+            quality=quality,
         )
+        return LiveScan(blank, None)
     spectrum = prep.normalised
 
     if track is not None and not moved and live.depth_check > 0:
-        moved = not still_in_focus(prep, options.metric, track.focus_distance_mm, live.depth_check)
+        moved = not still_in_focus(
+            prep, options.metric, focus_mm=track.focus_distance_mm, step=live.depth_check
+        )
         prep.timer.lap("focus")
     # what a tracked attempt read in this frame: a cold path must not report fewer codes
     seen: list[Code] = []
@@ -428,13 +443,13 @@ def scan_live(
             result = _result(
                 prep,
                 options,
-                sequence,
-                focus,
-                "tracked",
-                "tracked",
-                codes,
-                quality,
-                recon,
+                sequence=sequence,
+                focus=focus,
+                path="tracked",
+                distance_source="tracked",
+                codes=codes,
+                quality=quality,
+                recon=recon,
                 distance_uncertainty_mm=track.distance_uncertainty_mm,
             )
             _own_distances(result, codes, track.code_depths)  # each code keeps its own
@@ -465,7 +480,18 @@ def scan_live(
         # would be measured anew frame after frame, and its own distance never land
         if codes and seen_texts <= {c.text for c in codes}:
             quality = solver_quality(prep, None, options.admm, False, spectrum[1])
-            return _measured(prep, options, sequence, focus, "bp", codes, quality, None, bp, still)
+            return _measured(
+                prep,
+                options,
+                sequence=sequence,
+                focus=focus,
+                path="bp",
+                codes=codes,
+                quality=quality,
+                recon=None,
+                bp=bp,
+                still=still,
+            )
 
     warm = None
     if track is not None and abs(z - track.scan_mm) <= WARM_START_TOLERANCE * z:
@@ -494,7 +520,17 @@ def scan_live(
             if codes and seen_texts <= {c.text for c in codes}:
                 quality = solver_quality(prep, part, admm, warm is not None, spectrum[1])
                 return _measured(
-                    prep, options, sequence, focus, "early", codes, quality, recon, bp, still, part
+                    prep,
+                    options,
+                    sequence=sequence,
+                    focus=focus,
+                    path="early",
+                    codes=codes,
+                    quality=quality,
+                    recon=recon,
+                    bp=bp,
+                    still=still,
+                    solved=part,
                 )
             solved = continued(part, solve(admm.iterations - early, part.x, part.state, resume=True))
     else:
@@ -507,12 +543,25 @@ def scan_live(
         codes += [c for c in seen if c.text not in texts]
     prep.timer.lap("decode")
     quality = solver_quality(prep, solved, admm, warm is not None, spectrum[1])
-    return _measured(prep, options, sequence, focus, "full", codes, quality, recon, bp, still, solved)
+    return _measured(
+        prep,
+        options,
+        sequence=sequence,
+        focus=focus,
+        path="full",
+        codes=codes,
+        quality=quality,
+        recon=recon,
+        bp=bp,
+        still=still,
+        solved=solved,
+    )
 
 
 def _measured(
     prep: PreparedFrame,
     options: ScanOptions,
+    *,
     sequence: int | None,
     focus: FocusResult,
     path: Literal["bp", "early", "full"],
@@ -531,19 +580,42 @@ def _measured(
     "tracked") until this frame's own job replaces them."""
     z = focus.distance_mm
     sigma = focus_uncertainty(prep, focus)
-    result = _result(prep, options, sequence, focus, path, "focus", codes, quality, recon, bp, sigma)
+    result = _result(
+        prep,
+        options,
+        sequence=sequence,
+        focus=focus,
+        path=path,
+        distance_source="focus",
+        codes=codes,
+        quality=quality,
+        recon=recon,
+        bp=bp,
+        distance_uncertainty_mm=sigma,
+    )
     if not codes:
         return LiveScan(result, None)
     sensor = None if recon is None else np.rot90(recon, 2)
     state = None if solved is None else solved.state
     texts = frozenset(c.text for c in codes)
-    track = Track(texts, z, "focus", sequence, z, sensor, state, distance_uncertainty_mm=sigma)
+    track = Track(
+        texts=texts,
+        distance_mm=z,
+        distance_source="focus",
+        distance_sequence=sequence,
+        focus_distance_mm=z,
+        recon=sensor,
+        admm_state=state,
+        distance_uncertainty_mm=sigma,
+    )
     if still is not None and track.texts <= still.known_texts:
         if _own_distances(result, codes, still.code_depths):
             result.distance_source = "tracked"
             track = track.with_code_depths(still.code_depths, confirmed_by=still.confirmed_by)
     partial = solved if path == "early" else None
-    job = refine_job(prep, options, focus, codes, None if partial is not None else recon, partial)
+    job = refine_job(
+        prep, options, focus=focus, codes=codes, recon=None if partial is not None else recon, partial=partial
+    )
     return LiveScan(result, track, job)
 
 
@@ -560,7 +632,7 @@ def next_track(current: Track | None, live: LiveScan) -> Track | None:
 
 
 def refined_track(
-    current: Track | None, measured: Track, refined: Refined, sequence: int | None
+    current: Track | None, *, measured: Track, refined: Refined, sequence: int | None
 ) -> Track | None:
     """The track after the shadow fit of the frame whose measurement ``measured`` is: applied
     only while the track still stems from that measurement (a newer one, after the code

@@ -36,7 +36,15 @@ def scan_taken(taken: Taken, live: LiveOptions) -> Outcome:
     # a first frame, a restarted accumulation or no motion test: the scene may have moved
     moved = stack is None or stack.motion is None or stack.reset is not None
     try:
-        scan = scan_live(taken.pixels, taken.camera, taken.options, live, taken.track, moved, sequence)
+        scan = scan_live(
+            taken.pixels,
+            taken.camera,
+            taken.options,
+            live=live,
+            track=taken.track,
+            moved=moved,
+            sequence=sequence,
+        )
     except InvalidFrameError as exc:
         return Outcome(taken, error=f"frame {sequence}: {exc}")
     except Exception as exc:  # keep serving; the fault is in /health

@@ -44,7 +44,7 @@ class TrackState:
     def land(self, measured: Track, refined: Refined, sequence: int | None) -> None:
         """Apply a refinement job's outcome for the measurement ``measured``."""
         with self._lock:
-            self._track = refined_track(self._track, measured, refined, sequence)
+            self._track = refined_track(self._track, measured=measured, refined=refined, sequence=sequence)
 
     def reset(self, track: Track | None = None) -> None:
         """Start over from ``track`` (``None``: the next frame is scanned afresh)."""

@@ -66,11 +66,11 @@ def warm_up_thread(frame: WarmFrame | None, options: ScanOptions, live: LiveOpti
     options = dataclasses.replace(options, binning=1)  # rendered at the binned pitch
     try:
         cold = dataclasses.replace(live, backprop_first=False, early_iterations=0)
-        first = scan_live(frame.pixels, frame.camera, options, cold, None, True)
+        first = scan_live(frame.pixels, frame.camera, options, live=cold, track=None, moved=True)
         if first.refine is not None:
             first.refine()
         if first.track is not None:
-            scan_live(frame.pixels, frame.camera, options, live, first.track, False)
-        scan_live(frame.pixels, frame.camera, options, live, None, True)
+            scan_live(frame.pixels, frame.camera, options, live=live, track=first.track, moved=False)
+        scan_live(frame.pixels, frame.camera, options, live=live, track=None, moved=True)
     except Exception:
         log.exception("warm-up scan failed")

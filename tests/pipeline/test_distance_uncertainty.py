@@ -122,7 +122,9 @@ def test_tracked_results_carry_the_tracks_uncertainty():
     z = 200.0
     options = ScanOptions(keep_images=False, confirm=False)
     live = LiveOptions()
-    first = scan_live(qr_frame(z, 3, "M", "TRACK-U", seed=21), CAM, options, live, None, True, 0)
+    first = scan_live(
+        qr_frame(z, 3, "M", "TRACK-U", seed=21), CAM, options, live=live, track=None, moved=True, sequence=0
+    )
     assert first.result.codes and first.result.distance_source == "focus" and first.track is not None
     focus_sigma = first.result.distance_uncertainty_mm
     assert focus_sigma is not None and focus_sigma >= FOCUS_UNCERTAINTY * first.result.distance_mm
@@ -130,17 +132,19 @@ def test_tracked_results_carry_the_tracks_uncertainty():
     track = next_track(None, first)
     assert first.refine is not None
     refined = first.refine()
-    track = refined_track(track, first.track, refined, 0)
+    track = refined_track(track, measured=first.track, refined=refined, sequence=0)
     assert track is not None and track.distance_source == "refined" and refined.refinement is not None
     assert track.distance_uncertainty_mm == refined.refinement.uncertainty_mm
     assert track.distance_uncertainty_mm is not None and track.distance_uncertainty_mm < focus_sigma
-    second = scan_live(qr_frame(z, 3, "M", "TRACK-U", seed=22), CAM, options, live, track, False, 1)
+    second = scan_live(
+        qr_frame(z, 3, "M", "TRACK-U", seed=22), CAM, options, live=live, track=track, moved=False, sequence=1
+    )
     assert second.result.path == "tracked" and second.result.distance_source == "tracked"
     assert second.result.distance_uncertainty_mm == track.distance_uncertainty_mm
     assert abs(second.result.distance_mm - z) <= 3.0 * track.distance_uncertainty_mm
     # a blank frame measures nothing
     blank = np.full(CAM.shape, 1000.0) + np.random.default_rng(1).normal(0.0, 0.5, CAM.shape)
-    nothing = scan_live(blank, CAM, options, live, track, True, 2)
+    nothing = scan_live(blank, CAM, options, live=live, track=track, moved=True, sequence=2)
     assert nothing.result.distance_source == "none" and nothing.result.distance_uncertainty_mm is None
 
 

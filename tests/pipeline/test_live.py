@@ -46,10 +46,12 @@ def run_live(frames, live: LiveOptions | None = None) -> list[tuple[LiveScan, np
         stack = acc.add(frame)
         pixels = np.array(stack.frame)
         moved = stack.motion is None or stack.reset is not None
-        result = scan_live(pixels, CAM, OPTIONS, live or LiveOptions(), track, moved, seq)
+        result = scan_live(
+            pixels, CAM, OPTIONS, live=live or LiveOptions(), track=track, moved=moved, sequence=seq
+        )
         track = next_track(track, result)
         if result.refine is not None and result.track is not None:
-            track = refined_track(track, result.track, result.refine(), seq)
+            track = refined_track(track, measured=result.track, refined=result.refine(), sequence=seq)
         out.append((result, pixels))
     return out
 
@@ -109,17 +111,35 @@ def test_the_moved_code_is_refocused_not_carried(live_run):
 
 
 def test_a_stale_refinement_does_not_overwrite_a_newer_measurement():
-    old = Track(frozenset({"X"}), 200.0, "focus", 3, 200.0)
-    new = Track(frozenset({"X"}), 240.0, "focus", 7, 240.0)
+    old = Track(
+        texts=frozenset({"X"}),
+        distance_mm=200.0,
+        distance_source="focus",
+        distance_sequence=3,
+        focus_distance_mm=200.0,
+    )
+    new = Track(
+        texts=frozenset({"X"}),
+        distance_mm=240.0,
+        distance_source="focus",
+        distance_sequence=7,
+        focus_distance_mm=240.0,
+    )
     recon = np.zeros((4, 4), np.float32)
     fit = Refinement(distance_mm=201.0, start_mm=200.0, evaluations=9, correlation=0.9)
-    assert refined_track(new, old, Refined(fit, recon), 3) is new  # frame 3's fit after frame 7's focus
-    adopted = refined_track(old, old, Refined(fit, recon), 3)
+    # frame 3's fit after frame 7's focus
+    assert refined_track(new, measured=old, refined=Refined(refinement=fit, recon=recon), sequence=3) is new
+    adopted = refined_track(old, measured=old, refined=Refined(refinement=fit, recon=recon), sequence=3)
     assert adopted is not None and adopted.distance_mm == 201.0 and adopted.distance_source == "refined"
     assert adopted.recon is recon  # a track decoded on its back propagation takes the job's image
-    rejected = refined_track(old, old, Refined(dataclasses.replace(fit, accepted=False), recon), 3)
+    rejected = refined_track(
+        old,
+        measured=old,
+        refined=Refined(refinement=dataclasses.replace(fit, accepted=False), recon=recon),
+        sequence=3,
+    )
     assert rejected is not None and rejected.distance_mm == 200.0
-    assert refined_track(None, old, Refined(fit, recon), 3) is None
+    assert refined_track(None, measured=old, refined=Refined(refinement=fit, recon=recon), sequence=3) is None
 
 
 def test_noise_only_frames_never_decode_at_any_level():
@@ -128,15 +148,23 @@ def test_noise_only_frames_never_decode_at_any_level():
         frame = blank_frame(100 + seed, like) if scale else np.full(like.shape, 500.0)
         if scale:
             frame = float(like.mean()) + (frame - float(like.mean())) * scale / 0.02
-        result = scan_live(frame, CAM, OPTIONS, LiveOptions(), None, True, seed).result
+        result = scan_live(
+            frame, CAM, OPTIONS, live=LiveOptions(), track=None, moved=True, sequence=seed
+        ).result
         assert result.codes == [] and np.isfinite(result.distance_mm)
 
 
 def test_a_lost_code_drops_the_track_and_a_wrong_track_is_not_reported():
     """A tracked text the frame does not show is never reported: the frame is scanned afresh."""
     frame = qr_frame(220.0, 2, "M", "REAL", seed=5)
-    ghost = Track(frozenset({"GHOST"}), 220.0, "refined", 0, 220.0)
-    result = scan_live(frame, CAM, OPTIONS, LiveOptions(), ghost, False, 1)
+    ghost = Track(
+        texts=frozenset({"GHOST"}),
+        distance_mm=220.0,
+        distance_source="refined",
+        distance_sequence=0,
+        focus_distance_mm=220.0,
+    )
+    result = scan_live(frame, CAM, OPTIONS, live=LiveOptions(), track=ghost, moved=False, sequence=1)
     assert [c.text for c in result.result.codes] == ["REAL"]
     assert result.result.path in ("bp", "early", "full") and result.track is not None
     assert result.track.texts == {"REAL"}
@@ -149,24 +177,24 @@ def test_the_depth_check_sees_a_code_that_moved_in_depth():
 
     here = prepare(qr_frame(250.0, 3, "M", "DEPTH", seed=90), CAM, OPTIONS)
     found = focus_prepared(here, OPTIONS, None).distance_mm
-    assert still_in_focus(here, OPTIONS.metric, found, 0.02)
+    assert still_in_focus(here, OPTIONS.metric, focus_mm=found, step=0.02)
     moved = prepare(qr_frame(275.0, 3, "M", "DEPTH", seed=91), CAM, OPTIONS)
-    assert not still_in_focus(moved, OPTIONS.metric, found, 0.02)
+    assert not still_in_focus(moved, OPTIONS.metric, focus_mm=found, step=0.02)
     nearer = prepare(qr_frame(225.0, 3, "M", "DEPTH", seed=92), CAM, OPTIONS)
-    assert not still_in_focus(nearer, OPTIONS.metric, found, 0.02)
+    assert not still_in_focus(nearer, OPTIONS.metric, focus_mm=found, step=0.02)
 
 
 def test_the_cross_check_runs_in_the_job_and_reaches_the_tracked_results():
     options = ScanOptions(keep_images=False, confirm=True)
     frames = [qr_frame(260.0, 2, "M", "CHECKED", seed=95 + s) for s in range(2)]
-    first = scan_live(frames[0], CAM, options, LiveOptions(), None, True, 0)
+    first = scan_live(frames[0], CAM, options, live=LiveOptions(), track=None, moved=True, sequence=0)
     assert first.refine is not None and first.track is not None
     assert all(c.confirmed_by == () for c in first.result.codes)  # not on the critical path
     refined = first.refine()
     assert refined.confirmed and set(refined.confirmed[0].confirmed_by) >= {"wechat"}
-    track = refined_track(first.track, first.track, refined, 0)
+    track = refined_track(first.track, measured=first.track, refined=refined, sequence=0)
     assert track is not None
-    second = scan_live(frames[1], CAM, options, LiveOptions(), track, False, 1)
+    second = scan_live(frames[1], CAM, options, live=LiveOptions(), track=track, moved=False, sequence=1)
     assert second.result.path == "tracked"
     assert second.result.codes[0].confirmed_by == refined.confirmed[0].confirmed_by
 
@@ -175,9 +203,17 @@ def test_an_early_read_is_the_full_solve_stopped_and_its_job_finishes_it():
     """A new code decoded after ``early_iterations``: the same code as the full scan, and the
     job the shadow fit runs in resumes that very solve, so the fit sees the full scan's image."""
     frame = qr_frame(230.0, 3, "M", "EARLY", seed=61)
-    early = scan_live(frame, CAM, OPTIONS, LiveOptions(backprop_first=False), None, True, 0)
+    early = scan_live(
+        frame, CAM, OPTIONS, live=LiveOptions(backprop_first=False), track=None, moved=True, sequence=0
+    )
     full = scan_live(
-        frame, CAM, OPTIONS, LiveOptions(backprop_first=False, early_iterations=0), None, True, 0
+        frame,
+        CAM,
+        OPTIONS,
+        live=LiveOptions(backprop_first=False, early_iterations=0),
+        track=None,
+        moved=True,
+        sequence=0,
     )
     assert early.result.path == "early" and full.result.path == "full"
     assert [c.text for c in early.result.codes] == [c.text for c in full.result.codes] == ["EARLY"]
@@ -197,9 +233,15 @@ def test_a_frame_the_early_read_misses_resumes_to_the_full_solve():
     frame = like + np.random.default_rng(1).normal(0.0, 5.0 * float(like.std()), like.shape)
     options = dataclasses.replace(OPTIONS, keep_images=True)
     live = LiveOptions(blank_snr_db=-200.0, backprop_first=False)
-    missed = scan_live(frame, CAM, options, live, None, True, 0).result
+    missed = scan_live(frame, CAM, options, live=live, track=None, moved=True, sequence=0).result
     straight = scan_live(
-        frame, CAM, options, dataclasses.replace(live, early_iterations=0), None, True, 0
+        frame,
+        CAM,
+        options,
+        live=dataclasses.replace(live, early_iterations=0),
+        track=None,
+        moved=True,
+        sequence=0,
     ).result
     assert missed.path == straight.path == "full" and missed.codes == straight.codes == []
     assert "decode_early" in missed.timings_ms and "decode_early" not in straight.timings_ms
@@ -213,11 +255,13 @@ def test_tracked_frames_continue_the_previous_frames_solve():
     own on; a track without multipliers (an image from elsewhere) is solved cold for the
     early read's iterations."""
     frames = [qr_frame(240.0, 3, "M", "CONTINUE", seed=70 + s) for s in range(3)]
-    first = scan_live(frames[0], CAM, OPTIONS, LiveOptions(backprop_first=False), None, True, 0)
+    first = scan_live(
+        frames[0], CAM, OPTIONS, live=LiveOptions(backprop_first=False), track=None, moved=True, sequence=0
+    )
     assert first.track is not None and first.track.admm_state is not None
     track = first.track
     for seq, frame in enumerate(frames[1:], start=1):
-        live = scan_live(frame, CAM, OPTIONS, LiveOptions(), track, False, seq)
+        live = scan_live(frame, CAM, OPTIONS, live=LiveOptions(), track=track, moved=False, sequence=seq)
         assert live.result.path == "tracked" and live.result.quality.warm_start
         assert live.result.quality.admm_iterations == LiveOptions().tracked_iterations
         nxt = next_track(track, live)
@@ -226,6 +270,6 @@ def test_tracked_frames_continue_the_previous_frames_solve():
         track = nxt
     bare = dataclasses.replace(track, admm_state=None)
     assert bare.warm_start(frames[0].shape) is None
-    again = scan_live(frames[2], CAM, OPTIONS, LiveOptions(), bare, False, 3).result
+    again = scan_live(frames[2], CAM, OPTIONS, live=LiveOptions(), track=bare, moved=False, sequence=3).result
     assert again.path == "tracked" and not again.quality.warm_start
     assert again.quality.admm_iterations == LiveOptions().early_iterations

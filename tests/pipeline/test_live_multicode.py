@@ -53,10 +53,10 @@ def run_stream(frames: list[np.ndarray], track: Track | None = None) -> list[Liv
     for seq, frame in enumerate(frames):
         probe = motion.add(frame)
         moved = probe.motion is None or probe.reset is not None
-        live = scan_live(frame, CAM, OPTIONS, LiveOptions(), track, moved, seq)
+        live = scan_live(frame, CAM, OPTIONS, live=LiveOptions(), track=track, moved=moved, sequence=seq)
         track = next_track(track, live)
         if live.refine is not None and live.track is not None:
-            track = refined_track(track, live.track, live.refine(), seq)
+            track = refined_track(track, measured=live.track, refined=live.refine(), sequence=seq)
         out.append(live)
     return out
 
@@ -109,7 +109,7 @@ def test_a_code_that_leaves_is_measured_afresh_not_given_its_old_distance(two_co
     track = next_track(None, last)
     assert track is not None and len(track.code_depths) == 2
     near_only = scene_frame(700, ("NEAR-CODE",))
-    live = scan_live(near_only, CAM, OPTIONS, LiveOptions(), track, False, 10)
+    live = scan_live(near_only, CAM, OPTIONS, live=LiveOptions(), track=track, moved=False, sequence=10)
     assert [c.text for c in live.result.codes] == ["NEAR-CODE"]
     assert live.result.path in ("bp", "early", "full")  # the tracked pair is not what the frame shows
     assert abs(live.result.distance_mm - NEAR_MM) / NEAR_MM < 0.05
@@ -123,7 +123,9 @@ def test_a_still_scene_measured_afresh_keeps_every_codes_own_distance(two_code_s
     track = next_track(None, last)
     assert track is not None
     ghost = dataclasses.replace(track, texts=track.texts | {"GHOST"})
-    live = scan_live(scene_frame(730), CAM, OPTIONS, LiveOptions(), ghost, False, 11)
+    live = scan_live(
+        scene_frame(730), CAM, OPTIONS, live=LiveOptions(), track=ghost, moved=False, sequence=11
+    )
     r = live.result
     assert r.path in ("bp", "early", "full") and {c.text for c in r.codes} == set(TRUTH)
     assert r.code_depths is not None and r.distance_source == "tracked"
@@ -138,7 +140,9 @@ def test_a_code_that_joins_a_tracked_one_is_measured_afresh():
     assert alone[-1].result.path == "tracked"
     track = next_track(None, alone[-1])
     assert track is not None and track.texts == {"NEAR-CODE"}
-    joined = scan_live(scene_frame(720), CAM, OPTIONS, LiveOptions(), track, False, 5)
+    joined = scan_live(
+        scene_frame(720), CAM, OPTIONS, live=LiveOptions(), track=track, moved=False, sequence=5
+    )
     # never reported as tracked at the near code's distance: measured as a new scene
     assert joined.result.path != "tracked"
     assert joined.refine is not None and joined.track is not None
@@ -154,31 +158,85 @@ def _depth(text: str, z: float) -> CodeDepth:
 
 
 def test_a_per_code_job_gives_the_track_every_codes_distance_and_the_nearest_for_the_frame():
-    measured = Track(frozenset({"A", "B"}), 240.0, "focus", 4, 240.0)
+    measured = Track(
+        texts=frozenset({"A", "B"}),
+        distance_mm=240.0,
+        distance_source="focus",
+        distance_sequence=4,
+        focus_distance_mm=240.0,
+    )
     depths = CodeDepths([], {"A": _depth("A", 181.0), "B": _depth("B", 299.0)})
     recon = np.zeros((4, 4), np.float32)
-    track = refined_track(measured, measured, Refined(depths.nearest.refinement, recon, (), depths), 4)
+    track = refined_track(
+        measured,
+        measured=measured,
+        refined=Refined(refinement=depths.nearest.refinement, recon=recon, confirmed=(), depths=depths),
+        sequence=4,
+    )
     assert track is not None and track.distance_mm == 181.0 and track.distance_source == "refined"
     assert {t: d.distance_mm for t, d in track.code_depths.items()} == {"A": 181.0, "B": 299.0}
     assert track.scan_mm == 240.0  # several codes: re-read where the frame read them all
     # a newer measurement after the codes moved in depth wins over the older frame's job
-    newer = Track(frozenset({"A", "B"}), 250.0, "focus", 9, 250.0)
-    assert refined_track(newer, measured, Refined(None, recon, (), depths), 4) is newer
+    newer = Track(
+        texts=frozenset({"A", "B"}),
+        distance_mm=250.0,
+        distance_source="focus",
+        distance_sequence=9,
+        focus_distance_mm=250.0,
+    )
+    assert (
+        refined_track(
+            newer,
+            measured=measured,
+            refined=Refined(refinement=None, recon=recon, confirmed=(), depths=depths),
+            sequence=4,
+        )
+        is newer
+    )
     # one of the same still scene takes the job's distances, and its own job still lands later
-    again = Track(frozenset({"A", "B"}), 241.0, "focus", 9, 241.0)
-    taken = refined_track(again, measured, Refined(None, recon, (), depths), 4)
+    again = Track(
+        texts=frozenset({"A", "B"}),
+        distance_mm=241.0,
+        distance_source="focus",
+        distance_sequence=9,
+        focus_distance_mm=241.0,
+    )
+    taken = refined_track(
+        again,
+        measured=measured,
+        refined=Refined(refinement=None, recon=recon, confirmed=(), depths=depths),
+        sequence=4,
+    )
     assert taken is not None and taken.distance_mm == 181.0 and len(taken.code_depths) == 2
     assert taken.distance_sequence == 9
     later = CodeDepths([], {"A": _depth("A", 180.0), "B": _depth("B", 300.0)})
-    landed = refined_track(taken, again, Refined(None, recon, (), later), 9)
+    landed = refined_track(
+        taken,
+        measured=again,
+        refined=Refined(refinement=None, recon=recon, confirmed=(), depths=later),
+        sequence=9,
+    )
     assert landed is not None and landed.code_depths["B"].distance_mm == 300.0
     # one code keeps scanning at its own distance
-    one = Track(frozenset({"A"}), 201.0, "refined", 2, 196.0)
+    one = Track(
+        texts=frozenset({"A"}),
+        distance_mm=201.0,
+        distance_source="refined",
+        distance_sequence=2,
+        focus_distance_mm=196.0,
+    )
     assert one.scan_mm == 201.0
 
 
 def test_what_a_tracked_frame_must_read():
-    track = Track(frozenset({"A", "B"}), 181.0, "refined", 4, 240.0, code_depths={"C": _depth("C", 320.0)})
+    track = Track(
+        texts=frozenset({"A", "B"}),
+        distance_mm=181.0,
+        distance_source="refined",
+        distance_sequence=4,
+        focus_distance_mm=240.0,
+        code_depths={"C": _depth("C", 320.0)},
+    )
     assert track.reads({"A", "B"}) and track.reads({"A", "B", "C"})  # C: found by the job
     assert not track.reads({"A"})  # B left or was not read: measured afresh
     assert not track.reads({"A", "B", "D"})  # D joined: measured afresh

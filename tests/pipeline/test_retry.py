@@ -145,7 +145,9 @@ def test_the_motion_rung_needs_three_solver_runs_of_the_budget():
 
 def test_the_live_path_does_not_climb():
     payload, z, version, ecc, seed = LOST[0]
-    live = scan_live(mismatched(payload, z, version, ecc, seed), CAM, UNLIMITED, LiveOptions(), None, True)
+    live = scan_live(
+        mismatched(payload, z, version, ecc, seed), CAM, UNLIMITED, live=LiveOptions(), track=None, moved=True
+    )
     assert live.result.codes == [] and live.result.retry is None
 
 

@@ -219,13 +219,19 @@ def test_a_refinement_whose_measurement_was_replaced_is_dropped_unrun(tmp_path):
 
     published: list = []
     worker = make_worker(ListDriver([]), tmp_path, published)
-    measured = Track(frozenset({"X"}), 200.0, "focus", 3, 200.0)
+    measured = Track(
+        texts=frozenset({"X"}),
+        distance_mm=200.0,
+        distance_source="focus",
+        distance_sequence=3,
+        focus_distance_mm=200.0,
+    )
     fit = Refinement(distance_mm=203.0, start_mm=200.0, evaluations=9, correlation=0.9)
     ran: list[int] = []
 
     def job() -> Refined:
         ran.append(1)
-        return Refined(fit, np.zeros((4, 4), np.float32))
+        return Refined(refinement=fit, recon=np.zeros((4, 4), np.float32))
 
     worker.tracks.reset(dataclasses.replace(measured, distance_mm=240.0, distance_sequence=7))  # moved since
     worker.refiner.run(RefineJob(job, measured, 3))
@@ -247,7 +253,13 @@ def test_a_refinement_whose_measurement_was_replaced_is_dropped_unrun(tmp_path):
     )
     # several codes: the job runs even when replaced (a newer measurement of the same still
     # scene takes its per-code distances, pipeline.live.refined_track)
-    pair = Track(frozenset({"A", "B"}), 200.0, "focus", 3, 200.0)
+    pair = Track(
+        texts=frozenset({"A", "B"}),
+        distance_mm=200.0,
+        distance_source="focus",
+        distance_sequence=3,
+        focus_distance_mm=200.0,
+    )
     worker.tracks.reset(dataclasses.replace(pair, distance_sequence=9))
     worker.refiner.run(RefineJob(job, pair, 3))
     assert ran == [1, 1]
@@ -289,5 +301,5 @@ def test_the_warm_up_frame_has_the_size_and_pitch_a_binned_camera_frame_is_scann
     full = np.zeros(dfm.shape, np.float32)
     binned, live_camera, factor, options = bin_for_scan(full, dfm, worker.options)
     assert factor > 1 and pixels.shape == binned.shape and camera == live_camera
-    scanned = scan_live(pixels, camera, options, LiveOptions(), None, True).result
+    scanned = scan_live(pixels, camera, options, live=LiveOptions(), track=None, moved=True).result
     assert [c.text for c in scanned.codes] == ["FZASCAN WARM-UP"]

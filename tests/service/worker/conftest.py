@@ -34,7 +34,7 @@ def frame(seq: int, pixels: np.ndarray | None = None, **kw: object) -> Frame:
 @functools.lru_cache(maxsize=1)
 def blank_result() -> ScanResult:
     """A real scan of a frame with no code (the blank path ends after the transform)."""
-    result = scan_live(noise(0), CAM, OPTIONS, LiveOptions(), None, True).result
+    result = scan_live(noise(0), CAM, OPTIONS, live=LiveOptions(), track=None, moved=True).result
     assert result.path == "blank"
     return result
 
@@ -46,7 +46,13 @@ def result_with(*texts: str, distance_mm: float = 200.0, path: str = "bp") -> Sc
 
 
 def track(*texts: str, sequence: int = 3, distance_mm: float = 200.0) -> Track:
-    return Track(frozenset(texts), distance_mm, "focus", sequence, distance_mm)
+    return Track(
+        texts=frozenset(texts),
+        distance_mm=distance_mm,
+        distance_source="focus",
+        distance_sequence=sequence,
+        focus_distance_mm=distance_mm,
+    )
 
 
 def wait_for(cond: Callable[[], object], timeout_s: float = 60.0) -> None:

@@ -19,7 +19,7 @@ FIT = Refinement(distance_mm=203.0, start_mm=200.0, evaluations=9, correlation=0
 def job(measured, ran: list[int], tag: int = 1) -> RefineJob:
     def run() -> Refined:
         ran.append(tag)
-        return Refined(FIT, np.zeros((4, 4), np.float32))
+        return Refined(refinement=FIT, recon=np.zeros((4, 4), np.float32))
 
     return RefineJob(run, measured, measured.distance_sequence)
 

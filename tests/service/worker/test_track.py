@@ -26,12 +26,12 @@ def test_a_refinement_lands_only_on_its_own_measurement_and_reset_starts_over():
     measured = track("X", sequence=1)
     tracks = TrackState(measured)
     fit = Refinement(distance_mm=205.0, start_mm=200.0, evaluations=9, correlation=0.9)
-    tracks.land(measured, Refined(fit, np.zeros((4, 4), np.float32)), 1)
+    tracks.land(measured, Refined(refinement=fit, recon=np.zeros((4, 4), np.float32)), 1)
     landed = tracks.current()
     assert landed is not None and landed.distance_mm == 205.0
     newer = track("X", sequence=9, distance_mm=250.0)
     tracks.reset(newer)
-    tracks.land(measured, Refined(fit, np.zeros((4, 4), np.float32)), 1)  # stale: ignored
+    tracks.land(measured, Refined(refinement=fit, recon=np.zeros((4, 4), np.float32)), 1)  # stale: ignored
     assert tracks.current() == newer
     tracks.reset()
     assert tracks.current() is None
