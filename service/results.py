@@ -18,6 +18,7 @@ the worker's writes never wait long.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import hashlib
 import hmac
 import json
@@ -28,7 +29,7 @@ import sqlite3
 import threading
 import time
 from collections import deque
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -79,6 +80,7 @@ class Journal:
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self._lock = threading.Lock()
+        self.commits = 0  # write transactions of results committed (each one fsync)
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
@@ -95,15 +97,42 @@ class Journal:
 
     def append(self, record: dict[str, Any]) -> dict[str, Any]:
         """Store ``record`` and return it with its ``id`` (and ``created_s``)."""
-        created = time.time()
+        return self.append_many([record])[0]
+
+    def append_many(self, records: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+        """Store ``records`` in one transaction and return them with their ids, in order.
+
+        Synchronous FULL makes every commit an fsync (10-100 ms on a kiosk's SD card): the
+        publisher journals the results of one wake-up together, so a burst costs one fsync,
+        not one per result. All or none: a failure rolls the group back (``JournalError``)."""
+        if not records:
+            return []
+        stored: list[dict[str, Any]] = []
         with self._lock:
             try:
-                cur = self._db.execute(
-                    "INSERT INTO results (created_s, record) VALUES (?, ?)", (created, json.dumps(record))
-                )
+                self._db.execute("BEGIN IMMEDIATE")
+                try:
+                    for record in records:
+                        created = time.time()
+                        cur = self._db.execute(
+                            "INSERT INTO results (created_s, record) VALUES (?, ?)",
+                            (created, json.dumps(record)),
+                        )
+                        stored.append({"id": int(cur.lastrowid or 0), "created_s": created, **record})
+                    self._commit()
+                except BaseException:
+                    with contextlib.suppress(sqlite3.Error):
+                        self._db.execute("ROLLBACK")
+                    raise
             except sqlite3.Error as exc:
                 raise JournalError(f"{self.path}: cannot write a result: {exc}") from None
-        return {"id": int(cur.lastrowid or 0), "created_s": created, **record}
+        return stored
+
+    def _commit(self) -> None:
+        """End the open write transaction: the fsync a group of results shares (called with
+        the lock held); :attr:`commits` counts them."""
+        self._db.execute("COMMIT")
+        self.commits += 1
 
     def _rows(self, sql: str, args: Iterable[Any]) -> list[dict[str, Any]]:
         with self._lock:

@@ -5,7 +5,8 @@
 a frame in order (mailbox -> ticket from the :class:`.outbox.Outbox` -> :class:`.intake.Intake`),
 scans it (:func:`.scanning.scan_taken`) and releases its ticket with the outcome.
 ``fzascan-publish`` takes outcomes in ticket order and publishes each (:meth:`Worker._publish`:
-the track adopted, the record built by :mod:`.record`, journaled, broadcast).
+the track adopted, the record built by :mod:`.record`, journaled with the others of its
+wake-up in one transaction, broadcast after the commit).
 ``fzascan-refine`` runs what the :class:`.refine.RefineScheduler` says is due. ``process()``
 takes the same path in the calling thread, one frame at a time.
 """
@@ -42,6 +43,9 @@ from .track import TrackState
 from .warmup import WarmFrame, warm_up_frame, warm_up_kernels, warm_up_thread
 
 log = logging.getLogger("fzascan.worker")
+
+#: Most outcomes the publisher journals in one transaction (one wake-up's).
+PUBLISH_GROUP = 64
 
 #: The interpreter's switch interval while a worker runs (seconds; Python's default is 5 ms).
 GIL_SWITCH_S = 0.001
@@ -239,26 +243,49 @@ class Worker:
                 self.state.in_flight -= 1
             self.outbox.release(taken.ticket, outcome)
 
-    def _publish_next(self, timeout_s: float) -> tuple[bool, dict[str, Any] | None]:
-        """Publish the next outcome in frame order, if one is ready within ``timeout_s``:
-        whether one was, and its record (``None`` for a failed scan)."""
-        outcome = self.outbox.next(timeout_s)
-        if outcome is None:
-            return False, None
-        try:
-            record = self._publish(outcome)
-        except Exception as exc:  # never let one record end the publisher
-            with self.state.lock:
-                self.state.scan_errors += 1
-                self.state.last_error = f"publish failed: {type(exc).__name__}: {exc}"
-            log.exception("publishing frame %s failed", outcome.taken.captured.frame.sequence)
-            return True, None
-        if record is not None:
+    def _publish_next(self, timeout_s: float) -> tuple[bool, list[dict[str, Any]]]:
+        """Publish the outcomes ready in frame order, waiting up to ``timeout_s`` for the
+        first: whether one was, and the records published (none for a failed scan).
+
+        One wake-up's outcomes (up to :data:`PUBLISH_GROUP`) are journaled in one transaction,
+        one fsync for the group, and each is broadcast only after that commit: a client never
+        sees a result the journal could still lose."""
+        first = self.outbox.next(timeout_s)
+        if first is None:
+            return False, []
+        outcomes = [first]
+        while len(outcomes) < PUBLISH_GROUP and (more := self.outbox.next(0.0)) is not None:
+            outcomes.append(more)
+        ready: list[tuple[Outcome, dict[str, Any]]] = []
+        for outcome in outcomes:
             try:
-                self.publish(record)
+                record = self._publish(outcome)
+            except Exception as exc:  # never let one record end the publisher
+                self._publish_failed(outcome, exc)
+                continue
+            if record is not None:
+                ready.append((outcome, record))
+        published: list[dict[str, Any]] = []
+        for (outcome, _), stored in zip(ready, self._journal_group(ready), strict=True):
+            if stored is None:
+                continue
+            try:
+                self._published(outcome, stored)
+            except Exception as exc:
+                self._publish_failed(outcome, exc)
+                continue
+            try:
+                self.publish(stored)
             except Exception:
-                log.exception("broadcast of result %s failed", record.get("id"))
-        return True, record
+                log.exception("broadcast of result %s failed", stored.get("id"))
+            published.append(stored)
+        return True, published
+
+    def _publish_failed(self, outcome: Outcome, exc: Exception) -> None:
+        with self.state.lock:
+            self.state.scan_errors += 1
+            self.state.last_error = f"publish failed: {type(exc).__name__}: {exc}"
+        log.exception("publishing frame %s failed", outcome.taken.captured.frame.sequence, exc_info=exc)
 
     def process(self, frame: Frame) -> dict[str, Any] | None:
         """Scan one frame now, in the calling thread, through the path the threads take
@@ -268,7 +295,8 @@ class Worker:
         taken = self._take(lambda: captured)
         assert taken is not None
         self._scan(taken)
-        _, record = self._publish_next(0.0)
+        _, records = self._publish_next(0.0)
+        record = records[0] if records else None
         job = self.refiner.take_waiting()
         if job is not None:
             self.refiner.run(job)
@@ -303,8 +331,8 @@ class Worker:
 
     # -- publishing one outcome ------------------------------------------------------------
     def _publish(self, outcome: Outcome) -> dict[str, Any] | None:
-        """Track update, counters, record, journal and refinement job for one finished scan
-        (in frame order); ``None`` for a failed scan."""
+        """Track update, counters and record of one finished scan (in frame order), to be
+        journaled with its group (:meth:`_journal_group`); ``None`` for a failed scan."""
         taken = outcome.taken
         frame = taken.captured.frame
         live = outcome.scan
@@ -331,13 +359,21 @@ class Worker:
             for c, inside in zip(result.codes, in_zone, strict=True)
         ]
         latency_ms = round((time.monotonic() - taken.captured.mono_s) * 1e3, 2)
-        record = build_record(result=result, taken=taken, in_zone=in_zone, new=new, latency_ms=latency_ms)
-        stored = self._journal(record, frame.sequence)
+        return build_record(result=result, taken=taken, in_zone=in_zone, new=new, latency_ms=latency_ms)
+
+    def _published(self, outcome: Outcome, stored: dict[str, Any]) -> None:
+        """What follows the commit of one record (its counters, log lines and refinement job),
+        in frame order."""
+        taken = outcome.taken
+        frame = taken.captured.frame
+        live = outcome.scan
+        assert live is not None
+        result = live.result
         with self.state.lock:
             if stored["id"] is not None:
                 self.state.last_result_id = stored["id"]
-            self.state.last_result_s = now
-            self.state.last_latency_ms = latency_ms
+            self.state.last_result_s = time.monotonic()
+            self.state.last_latency_ms = stored.get("latency_ms")
         for code in result.codes:
             shown = code.text if self.worker_options.log_payloads else f"hmac:{payload_hash(code.text)}"
             log.info(
@@ -350,17 +386,33 @@ class Worker:
             )
         if live.refine is not None and live.track is not None:
             self.refiner.submit(RefineJob(live.refine, live.track, frame.sequence))
-        return stored
 
-    def _journal(self, record: dict[str, Any], sequence: int) -> dict[str, Any]:
-        """Validate and journal ``record``; the stored record (with its id, ``None`` when the
-        journal refused it: it is still broadcast, never dropped silently)."""
+    def _journal_group(self, ready: list[tuple[Outcome, dict[str, Any]]]) -> list[dict[str, Any] | None]:
+        """Validate and journal the records of ``ready`` in one transaction; the stored records
+        in order (with their ids; an id of ``None`` when the journal refused one: it is still
+        broadcast, never dropped silently; ``None`` for a record that could not be journaled
+        at all, counted like a failed publish). A group the journal refuses is retried record
+        by record, so one record's failure costs no other its id."""
+        if not ready:
+            return []
+        records = [record for _, record in ready]
+        for outcome, record in ready:
+            self._validate(record, outcome.taken.captured.frame.sequence)
+        try:
+            return list(self.journal.append_many(records))
+        except Exception:
+            return [self._journal_one(outcome, record) for outcome, record in ready]
+
+    def _validate(self, record: dict[str, Any], sequence: int) -> None:
         try:
             Result.model_validate(record)
         except ValidationError as exc:  # a field nobody declared: journaled all the same
             with self.state.lock:
                 self.state.schema_errors += 1
             log.error("result of frame %s does not match the declared record: %s", sequence, exc)
+
+    def _journal_one(self, outcome: Outcome, record: dict[str, Any]) -> dict[str, Any] | None:
+        sequence = outcome.taken.captured.frame.sequence
         try:
             return self.journal.append(record)
         except JournalError as exc:
@@ -369,6 +421,9 @@ class Worker:
                 self.state.last_error = str(exc)
             log.error("result of frame %s not journaled: %s", sequence, exc)
             return {"id": None, **record}
+        except Exception as exc:
+            self._publish_failed(outcome, exc)
+            return None
 
     def _keep_previews(self, frame: Frame, result: ScanResult) -> None:
         images = {"raw": frame.pixels}  # read-only; converted only when a preview is asked for

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import base64
 import json
+import sqlite3
 import threading
 import warnings
 
@@ -17,6 +18,7 @@ from starlette.websockets import WebSocketDisconnect
 from fzascan.service import api
 from fzascan.service.app import create_app
 from fzascan.service.live_config import ConfigUpdate
+from fzascan.service.results import JournalError
 from fzascan.service.settings import LIVE_SETTINGS
 from tests.service.conftest import make_recording, settings_for, wait_for
 
@@ -84,6 +86,42 @@ def test_health_answers_while_the_journals_lock_is_held(client):
         wait_for(lambda: not asker.is_alive(), timeout=60)
         assert ctx.journal._lock.locked()  # answered while the lock was still held
     assert got[0]["last_result_id"] == ctx.worker.state.last_result_id >= len(PAYLOADS)
+
+
+def test_routes_answer_while_a_commit_is_held(client, monkeypatch):
+    """A commit held in the journal's commit path (a slow disk's fsync, with the journal's
+    lock held): ``/health`` and ``/config`` answer before it ends. The held commit then fails
+    like a full disk's, so the shared journal keeps the rows the other tests count."""
+    ctx = ctx_of(client)
+    journal = ctx.journal
+    release, entered = threading.Event(), threading.Event()
+    errors: list[Exception] = []
+
+    def held_commit() -> None:
+        entered.set()
+        release.wait(120.0)
+        raise sqlite3.OperationalError("disk I/O error")
+
+    def write() -> None:
+        try:
+            journal.append({"held": True})
+        except JournalError as exc:
+            errors.append(exc)
+
+    monkeypatch.setattr(journal, "_commit", held_commit)
+    last = journal.last_id()
+    writer = threading.Thread(target=write, daemon=True)
+    writer.start()
+    try:
+        wait_for(entered.is_set, timeout=60)
+        health = client.get("/health")
+        config = client.get("/config", headers=AUTH)
+        assert writer.is_alive() and not release.is_set()  # both answered while it was held
+        assert health.status_code == 200 and config.status_code == 200
+    finally:
+        release.set()
+        writer.join(60)
+    assert not writer.is_alive() and len(errors) == 1 and journal.last_id() == last
 
 
 def test_http_routes_accept_the_token_and_health_needs_none(client):
