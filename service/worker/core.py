@@ -14,7 +14,6 @@ takes the same path in the calling thread, one frame at a time.
 from __future__ import annotations
 
 import logging
-import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -40,6 +39,7 @@ from .refine import REFINE_NICE, RefineJob, RefineScheduler, lower_thread_priori
 from .scanning import Outcome, scan_taken
 from .state import WorkerOptions, WorkerState
 from .track import TrackState
+from .tuning import ProcessTuning
 from .warmup import WarmFrame, warm_up_frame, warm_up_kernels, warm_up_thread
 
 log = logging.getLogger("fzascan.worker")
@@ -109,6 +109,8 @@ class Worker:
         self._threads_lock = threading.Lock()  # the thread lists, against a stop mid-start
         self._threads: list[threading.Thread] = []
         self._scan_threads: list[threading.Thread] = []
+        #: the process-wide settings applied while the worker runs, restored by stop()
+        self.tuning = ProcessTuning(switch_interval_s=GIL_SWITCH_S)
 
     # -- settings --------------------------------------------------------------------------
     @property
@@ -136,11 +138,11 @@ class Worker:
     def start(self) -> None:
         """Start warming up in the background; capture starts once every scan thread is warm.
 
-        The interpreter's switch interval is lowered to :data:`GIL_SWITCH_S` (never raised):
-        the scan threads hold the GIL only between their compiled stages, and a thread back
-        from an FFT waits up to one interval for the GIL while another runs Python code."""
-        if sys.getswitchinterval() > GIL_SWITCH_S:
-            sys.setswitchinterval(GIL_SWITCH_S)
+        The interpreter's switch interval is lowered to :data:`GIL_SWITCH_S` (never raised)
+        until :meth:`stop` (:attr:`tuning`): the scan threads hold the GIL only between their
+        compiled stages, and a thread back from an FFT waits up to one interval for the GIL
+        while another runs Python code."""
+        self.tuning.apply()
         self._spawn(self._startup, "fzascan-capture")
 
     def stop(self, timeout_s: float = 10.0) -> None:
@@ -157,6 +159,7 @@ class Worker:
             t.join(max(0.0, deadline - time.monotonic()))
         with self.state.lock:
             self.state.state = "stopped"
+        self.tuning.restore()
 
     def threads(self) -> list[threading.Thread]:
         """The worker's threads, in the order they were started."""
