@@ -631,6 +631,23 @@ def next_track(current: Track | None, live: LiveScan) -> Track | None:
     return live.track
 
 
+def stems_from(current: Track | None, measured: Track) -> bool:
+    """Whether ``current`` is still the track the measurement ``measured`` started: no newer
+    measurement (the code moved, or left) replaced it since. A refinement job's outcome
+    applies in full only then (:func:`refined_track`)."""
+    return current is not None and current.distance_sequence == measured.distance_sequence
+
+
+def superseded(measured: Track, current: Track | None) -> bool:
+    """Whether the refinement job of ``measured`` can be dropped unrun, ``current`` being the
+    stream's track now: a newer measurement replaced ``measured`` (:func:`stems_from`), so
+    :func:`refined_track` would discard its fit. Never for a measurement of several codes:
+    their own distances go to a newer measurement of the same still scene too."""
+    if len(measured.texts) > 1:
+        return False
+    return not stems_from(current, measured)
+
+
 def refined_track(
     current: Track | None, *, measured: Track, refined: Refined, sequence: int | None
 ) -> Track | None:
@@ -645,7 +662,7 @@ def refined_track(
     measured afresh now and then would otherwise wait for them again each time."""
     if current is None:
         return current
-    if current.distance_sequence != measured.distance_sequence:
+    if not stems_from(current, measured):
         depths = refined.depths
         if depths is None or len(depths.depths) < 2 or current.code_depths:
             return current

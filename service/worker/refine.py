@@ -4,10 +4,11 @@ A new measurement's live scan returns a job (:attr:`pipeline.live.LiveScan.refin
 fit, the decoders' cross-check and, for several codes, each code's own distance); only the
 newest waits (:meth:`RefineScheduler.submit` replaces an older one). A job is
 
-- **superseded** (:func:`superseded`) when a newer measurement replaced the one it fits (the
-  code moved, or left): its outcome would be discarded, so it is dropped unrun and counted
-  (``refinements_dropped``). The per-code distances of several codes are never superseded:
-  a newer measurement of the same still scene takes them.
+- **superseded** (:func:`pipeline.live.superseded`, beside the rules that apply an outcome
+  to the track) when a newer measurement replaced the one it fits (the code moved, or left):
+  its outcome would be discarded, so it is dropped unrun and counted (``refinements_dropped``).
+  The per-code distances of several codes are never superseded: a newer measurement of the
+  same still scene takes them.
 - **due** (:func:`due`) once a later frame re-read the code where it was measured: while a
   code moves, every frame is measured afresh and a fit of any one of them would be stale
   before it lands. Several codes' own distances are due at once: their results wait for them
@@ -27,7 +28,7 @@ import sys
 import threading
 from collections.abc import Callable
 
-from fzascan.pipeline.live import Refined, Track
+from fzascan.pipeline.live import Refined, Track, superseded
 
 from .state import WorkerState
 from .track import TrackState
@@ -61,16 +62,6 @@ class RefineJob:
     run: Callable[[], Refined]
     measured: Track
     sequence: int | None
-
-
-def superseded(measured: Track, current: Track | None) -> bool:
-    """Whether a newer measurement (the code moved, or left) replaced ``measured`` in
-    ``current``: the job's outcome would be discarded (pipeline.live.refined_track), except
-    the per-code distances of several codes, which a newer measurement of the same still
-    scene takes."""
-    if len(measured.texts) > 1:
-        return False
-    return current is None or current.distance_sequence != measured.distance_sequence
 
 
 def due(measured: Track, tracked_on: int | None) -> bool:

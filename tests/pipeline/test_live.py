@@ -8,7 +8,17 @@ import numpy as np
 import pytest
 
 from fzascan.pipeline.accumulate import FrameAccumulator
-from fzascan.pipeline.live import LiveOptions, LiveScan, Refined, Track, next_track, refined_track, scan_live
+from fzascan.pipeline.live import (
+    LiveOptions,
+    LiveScan,
+    Refined,
+    Track,
+    next_track,
+    refined_track,
+    scan_live,
+    stems_from,
+    superseded,
+)
 from fzascan.pipeline.optics import PRESETS
 from fzascan.pipeline.refine import Refinement
 from fzascan.pipeline.scan import ScanOptions, scan
@@ -108,6 +118,30 @@ def test_the_moved_code_is_refocused_not_carried(live_run):
     moved = results[6][0].result
     assert moved.path in ("bp", "early", "full") and abs(moved.distance_mm - 240.0) / 240.0 < 0.05
     assert abs(results[5][0].result.distance_mm - 200.0) / 200.0 < 0.01  # the track before it
+
+
+def test_a_job_is_superseded_where_the_track_would_discard_its_fit():
+    """The worker drops a single code's job unrun where :func:`superseded` says so: exactly
+    where the track no longer stems from the job's measurement, which :func:`refined_track`
+    then leaves as it is; a job of several codes is never dropped (a newer measurement of the
+    same still scene takes its distances)."""
+    measured = Track(
+        texts=frozenset({"X"}),
+        distance_mm=200.0,
+        distance_source="focus",
+        distance_sequence=3,
+        focus_distance_mm=200.0,
+    )
+    newer = dataclasses.replace(measured, distance_mm=240.0, distance_sequence=7, focus_distance_mm=240.0)
+    fit = Refinement(distance_mm=201.0, start_mm=200.0, evaluations=9, correlation=0.9)
+    refined = Refined(refinement=fit, recon=np.zeros((4, 4), np.float32))
+    for current in (measured, newer, None):
+        dropped = superseded(measured, current)
+        assert dropped is (not stems_from(current, measured))
+        landed = refined_track(current, measured=measured, refined=refined, sequence=3)
+        assert (landed is current) is dropped
+    pair = dataclasses.replace(measured, texts=frozenset({"A", "B"}))
+    assert not superseded(pair, None) and not superseded(pair, dataclasses.replace(newer, texts=pair.texts))
 
 
 def test_a_stale_refinement_does_not_overwrite_a_newer_measurement():
