@@ -1,7 +1,8 @@
 """The FastAPI application: ``create_app(settings, driver)``.
 
 The lifespan owns the driver and the worker: it opens the driver, starts acquisition and the
-worker, and on shutdown stops both and closes the journal. Everything lives on
+worker, and on shutdown stops both and closes the journal. Startup goes through one
+``AsyncExitStack``: whatever was opened before a failure is closed again, last first. Everything lives on
 ``app.state.ctx`` (:class:`~service.context.ServiceContext`), which the routes reach through
 typed dependencies (``CtxDep``, ``SettingsDep``: :mod:`service.api.deps`); the routes are the
 routers of :mod:`service.api`, included here once.
@@ -66,94 +67,101 @@ def create_app(settings: Settings, driver: Driver | None = None) -> FastAPI:
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         install_log_scrubber()  # after uvicorn has configured its loggers
-        drv = driver if driver is not None else make_driver(settings.driver_spec())
-        camera = resolve_camera(drv, settings.camera)
-        journal = Journal(settings.journal_path)
-        # logs name payloads by an HMAC under this installation's key (beside the journal), and
-        # the repeat state comes back from the journal: a restart never calls a code seen
-        # within the window new
-        set_payload_key(load_payload_key(settings.journal_path))
-        repeats = RepeatTracker.from_journal(journal, settings.repeat_window_s)
-        retention = Retention(
-            journal, settings.retention_days, settings.retention_max_mb, settings.retention_interval_s
-        )
-        loop = asyncio.get_running_loop()
-        broadcaster = Broadcaster(loop, settings.client_queue)
-        metrics = Metrics.create()
-        fleet = None  # results to NATS JetStream, read from the journal (service/fleet.py)
-        if settings.nats_url is not None:
-            from .fleet import FleetConfig, FleetPublisher
+        async with contextlib.AsyncExitStack() as stack:
+            # every resource is registered on the stack as soon as it is opened, so a failure
+            # at any later step of startup closes what was opened before it (last first), and
+            # shutdown closes all of it in the same order: clients' pools, the worker (before
+            # the driver and the journal it uses), the fleet publisher, retention, the driver,
+            # the journal
+            stack.callback(log.info, "stopped")
+            drv = driver if driver is not None else make_driver(settings.driver_spec())
+            stack.callback(drv.close)  # also a driver whose open failed part-way
+            camera = resolve_camera(drv, settings.camera)
+            journal = Journal(settings.journal_path)
+            stack.callback(journal.close)
+            # logs name payloads by an HMAC under this installation's key (beside the journal),
+            # and the repeat state comes back from the journal: a restart never calls a code
+            # seen within the window new
+            set_payload_key(load_payload_key(settings.journal_path))
+            repeats = RepeatTracker.from_journal(journal, settings.repeat_window_s)
+            retention = Retention(
+                journal, settings.retention_days, settings.retention_max_mb, settings.retention_interval_s
+            )
+            loop = asyncio.get_running_loop()
+            broadcaster = Broadcaster(loop, settings.client_queue)
+            metrics = Metrics.create()
+            fleet = None  # results to NATS JetStream, read from the journal (service/fleet.py)
+            if settings.nats_url is not None:
+                from .fleet import FleetConfig, FleetPublisher
 
-            fleet = FleetPublisher(journal, FleetConfig.from_settings(settings, drv.camera_id))
-            fleet.register_metrics(metrics.registry)
+                fleet = FleetPublisher(journal, FleetConfig.from_settings(settings, drv.camera_id))
+                fleet.register_metrics(metrics.registry)
 
-        def publish(record: dict[str, Any]) -> None:
-            metrics.results.inc()
-            for code in record.get("codes", []):
-                metrics.codes.labels(new=str(bool(code.get("new"))).lower()).inc()
-            total = record.get("timings_ms", {}).get("total")
-            if total is not None:
-                metrics.scan_seconds.observe(total / 1000.0)
-            broadcaster.publish(record)
-            flicker = record.get("quality", {}).get("flicker")
-            if exposure is not None and flicker is not None:
-                exposure.flicker_seen(flicker.get("mains_hz"))  # anti-flicker where the mains is "auto"
+            def publish(record: dict[str, Any]) -> None:
+                metrics.results.inc()
+                for code in record.get("codes", []):
+                    metrics.codes.labels(new=str(bool(code.get("new"))).lower()).inc()
+                total = record.get("timings_ms", {}).get("total")
+                if total is not None:
+                    metrics.scan_seconds.observe(total / 1000.0)
+                broadcaster.publish(record)
+                flicker = record.get("quality", {}).get("flicker")
+                if exposure is not None and flicker is not None:
+                    exposure.flicker_seen(flicker.get("mains_hz"))  # anti-flicker where the mains is "auto"
+                if fleet is not None:
+                    fleet.notify()  # never waits: the publisher reads the journal itself
+
+            drv.open()
+            # the exposure follows the light where the camera can be re-exposed (not a replay);
+            # in the manual and camera modes the loop only meters
+            can_expose = "exposure_us" in drv.supported_controls()
+            exposure = ExposureLoop(settings.exposure_config(), drv) if can_expose else None
+            worker = Worker(
+                driver=drv,
+                camera=camera,
+                scan_options=settings.scan_options(),
+                live_options=settings.live_options(),
+                worker_options=WorkerOptions.from_settings(settings),
+                journal=journal,
+                publish=publish,
+                repeats=repeats,
+                frame_hooks=() if exposure is None else (exposure,),
+            )
+            retention.start()
+            stack.callback(retention.stop)
             if fleet is not None:
-                fleet.notify()  # never waits: the publisher reads the journal itself
-
-        drv.open()
-        # the exposure follows the light where the camera can be re-exposed (not a replay);
-        # in the manual and camera modes the loop only meters
-        can_expose = "exposure_us" in drv.supported_controls()
-        exposure = ExposureLoop(settings.exposure_config(), drv) if can_expose else None
-        worker = Worker(
-            driver=drv,
-            camera=camera,
-            scan_options=settings.scan_options(),
-            live_options=settings.live_options(),
-            worker_options=WorkerOptions.from_settings(settings),
-            journal=journal,
-            publish=publish,
-            repeats=repeats,
-            frame_hooks=() if exposure is None else (exposure,),
-        )
-        uploads = UploadPool(settings.upload_workers, settings.upload_queue, settings.upload_timeout_s)
-        journal_pool = ThreadPoolExecutor(settings.journal_threads, thread_name_prefix="fzascan-journal")
-        app.state.ctx = ServiceContext(
-            settings,
-            drv,
-            camera,
-            journal,
-            worker,
-            broadcaster,
-            metrics,
-            uploads,
-            journal_pool,
-            HealthWatch(settings.health_stale_s, settings.health_window_s, settings.health_error_burst),
-            retention,
-            fleet,
-            exposure,
-        )
-        metrics.registry.register(LimitsCollector(app.state.ctx))
-        if exposure is not None:
-            exposure.register_metrics(metrics.registry)
-        if fleet is not None:
-            fleet.start()
-        worker.start()
-        retention.start()
-        log.info("serving %s with camera %s, journal %s", drv.camera_id, camera.name, settings.journal_path)
-        try:
+                fleet.start()
+                stack.callback(fleet.stop)
+            # a hung driver read or scan must not hold shutdown; a stop before the start (or
+            # after one that failed part-way) only restores what the start changed
+            stack.callback(worker.stop, settings.shutdown_timeout_s)
+            worker.start()
+            journal_pool = ThreadPoolExecutor(settings.journal_threads, thread_name_prefix="fzascan-journal")
+            stack.callback(journal_pool.shutdown, wait=False, cancel_futures=True)
+            uploads = UploadPool(settings.upload_workers, settings.upload_queue, settings.upload_timeout_s)
+            stack.callback(uploads.close)
+            app.state.ctx = ServiceContext(
+                settings,
+                drv,
+                camera,
+                journal,
+                worker,
+                broadcaster,
+                metrics,
+                uploads,
+                journal_pool,
+                HealthWatch(settings.health_stale_s, settings.health_window_s, settings.health_error_burst),
+                retention,
+                fleet,
+                exposure,
+            )
+            metrics.registry.register(LimitsCollector(app.state.ctx))
+            if exposure is not None:
+                exposure.register_metrics(metrics.registry)
+            log.info(
+                "serving %s with camera %s, journal %s", drv.camera_id, camera.name, settings.journal_path
+            )
             yield
-        finally:
-            uploads.close()
-            journal_pool.shutdown(wait=False, cancel_futures=True)
-            worker.stop(settings.shutdown_timeout_s)  # a hung driver read or scan must not hold shutdown
-            if fleet is not None:
-                fleet.stop()
-            retention.stop()
-            drv.close()
-            journal.close()
-            log.info("stopped")
 
     app = ServiceApp(title="fzascan", version="0.1.0", lifespan=lifespan)
 
