@@ -91,3 +91,26 @@ def test_a_group_is_committed_all_or_none(tmp_path):
     assert journal.last_id() == 2 and journal.commits == 1
     assert [r["id"] for r in journal.append_many([{"n": 2}])] == [3]
     journal.close()
+
+
+class FullDiskJournal(Journal):
+    """A journal whose every commit fails the way a full disk's does."""
+
+    def _commit(self) -> None:
+        raise sqlite3.OperationalError("database or disk is full")
+
+
+def test_a_refused_commit_still_broadcasts_each_record_without_an_id(tmp_path):
+    published: list[dict] = []
+    worker = Worker(
+        driver=ListDriver([]),
+        camera=CAM,
+        scan_options=OPTIONS,
+        journal=FullDiskJournal(tmp_path / "j.sqlite3"),
+        publish=published.append,
+        worker_options=WorkerOptions(warm_up=False),
+    )
+    records = [worker.process(frame(i)) for i in range(2)]
+    assert [r["id"] for r in records if r is not None] == [None, None] and published == records
+    assert worker.state.journal_errors == 2 and "disk is full" in (worker.state.last_error or "")
+    assert worker.state.last_result_id == 0 and worker.journal.last_id() == 0
