@@ -16,7 +16,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 import numpy as np
@@ -396,15 +396,22 @@ class Worker:
         broadcast, never dropped silently; ``None`` for a record that could not be journaled
         at all, counted like a failed publish). A group the journal refuses is retried record
         by record, so one record's failure costs no other its id."""
-        if not ready:
-            return []
-        records = [record for _, record in ready]
+        valid: list[bool] = []
         for outcome, record in ready:
-            self._validate(record, outcome.taken.captured.frame.sequence)
+            try:
+                self._validate(record, outcome.taken.captured.frame.sequence)
+            except Exception as exc:  # not a record at all: counted, never journaled
+                self._publish_failed(outcome, exc)
+                valid.append(False)
+            else:
+                valid.append(True)
+        group = [item for item, ok in zip(ready, valid, strict=True) if ok]
+        stored: Iterator[dict[str, Any] | None]
         try:
-            return list(self.journal.append_many(records))
+            stored = iter(self.journal.append_many([record for _, record in group]))
         except Exception:
-            return [self._journal_one(outcome, record) for outcome, record in ready]
+            stored = iter([self._journal_one(outcome, record) for outcome, record in group])
+        return [next(stored) if ok else None for ok in valid]
 
     def _validate(self, record: dict[str, Any], sequence: int) -> None:
         try:
