@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import asyncio
 import json
 
 import httpx
@@ -46,7 +45,7 @@ def test_a_field_nobody_declared_is_refused():
 
 def test_every_surface_sends_the_declared_record(recording, tmp_path):
     with live(settings_for(recording, tmp_path, replay_fps=4.0, replay_lossless=True)) as server:
-        ws = asyncio.run(collect(server.ws_url + "/ws/results?after=0", len(PAYLOADS)))
+        ws = collect(server, len(PAYLOADS))
         wait_for(lambda: health(server)["last_result_id"] >= len(PAYLOADS))
         page = httpx.get(server.url + "/results?after=0&limit=100").json()
         latest = httpx.get(server.url + "/results/latest").json()
