@@ -387,7 +387,8 @@ def test_frames_after_a_change_carry_the_new_values():
         while frames[-1].exposure_us != 2000 and len(frames) < 200:
             frames.append(d.read(1.0))
         later = [d.read(1.0) for _ in range(10)]
-    assert [f.timestamp_s for f in frames[:3]] == queued  # the buffers' own times
+    # the buffers' own times (through the capture's milliseconds: equal to a microsecond)
+    assert [f.timestamp_s for f in frames[:3]] == pytest.approx(queued, abs=1e-6)
     assert all(f.exposure_us == 4000 and f.gain_db == 1.0 for f in frames[:3])
     assert frames[-1].exposure_us == 2000 and {f.exposure_us for f in frames[:-1]} == {4000}
     assert all(f.exposure_us == 2000 and f.gain_db == 3.0 for f in later)
