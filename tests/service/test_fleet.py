@@ -330,7 +330,8 @@ def test_publisher_survives_repeated_kills_without_loss_or_duplicates(tmp_path, 
     fleet.stop()
     last = journal.last_id()
     ids = [r["id"] for _, _, r in stream_messages(broker.url)]
-    assert ids == list(range(1, last + 1)) and last > 150
+    # every result once, in order, across three kills; at least the 4 x 20 publishes waited for
+    assert ids == list(range(1, last + 1)) and last >= 80
     assert fleet.state.reconnects >= 3 and journal.cursor(CURSOR) == last
 
 
