@@ -9,11 +9,13 @@ the median and, where a spread says something, the min and max of the same sampl
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import platform
 import statistics
 import time
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -41,6 +43,15 @@ def machine() -> dict[str, Any]:
 def make_scene(camera: str, z: float, version: int, ecc: str, side_mm: float, seed: int) -> tuple[Scene, str]:
     payload = f"F{version}{ecc}{int(z)}-{seed % 100:02d}"  # fits a version 1-H symbol
     return qr_scene(payload, z, version, ecc, side_mm, camera, NOISE, seed), payload
+
+
+def finish(results: dict[str, Any], out: Path, *, heading: str, lines: Sequence[str]) -> None:
+    """Print a standalone run's report (``heading``, then ``lines``) and write its
+    ``results.json`` into ``out`` (``results['seconds']``: the run's wall time)."""
+    print("\n".join(["", f"## {heading}", "", *lines]))
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(json.dumps(results, indent=1, default=float))
+    print(f"\nwrote {out / 'results.json'} ({results['seconds']:.0f} s)")
 
 
 def percent(values: Sequence[bool] | Sequence[float]) -> float:

@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import statistics
 import time
 from pathlib import Path
@@ -46,7 +45,7 @@ from fzascan.pipeline.scan import PreparedFrame, ScanOptions, focus_prepared, pr
 from fzascan.pipeline.sim import render
 
 from . import hard, realistic
-from .common import machine, percent
+from .common import finish, machine, percent
 
 #: A focus more than this far (relative) from the model's distance for the code is an outlier.
 OUTLIER = 0.10
@@ -208,10 +207,7 @@ def main(argv: list[str] | None = None) -> int:
             )
     results = summarise(rows)
     results.update(machine=machine(), seed=args.seed, seconds=time.perf_counter() - t)
-    print("\n".join(["", "## Low light: where single frames are lost", "", *report_lines(results)]))
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "results.json").write_text(json.dumps(results, indent=1, default=float))
-    print(f"\nwrote {args.out / 'results.json'} ({results['seconds']:.0f} s)")
+    finish(results, args.out, heading="Low light: where single frames are lost", lines=report_lines(results))
     return 0
 
 

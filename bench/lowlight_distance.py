@@ -21,7 +21,6 @@ uncertainty that covers the truth within three sigma. Prints a table and writes
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import time
 from pathlib import Path
@@ -34,7 +33,7 @@ from fzascan.pipeline.scan import ScanOptions, scan
 from fzascan.pipeline.sim import render
 
 from . import hard
-from .common import machine, percent
+from .common import finish, machine, percent
 
 #: A decoded frame whose distance is more than this far (relative) from the truth is far off.
 FAR_OFF = 0.05
@@ -135,10 +134,9 @@ def main(argv: list[str] | None = None) -> int:
             print("  " + _row_line(i, rows[-1]), flush=True)
     results = summarise(rows)
     results.update(machine=machine(), seed=args.seed, seconds=time.perf_counter() - t)
-    print("\n".join(["", "## Low light: distance of decoded single frames", "", *report_lines(results)]))
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "results.json").write_text(json.dumps(results, indent=1, default=float))
-    print(f"\nwrote {args.out / 'results.json'} ({results['seconds']:.0f} s)")
+    finish(
+        results, args.out, heading="Low light: distance of decoded single frames", lines=report_lines(results)
+    )
     return 0
 
 

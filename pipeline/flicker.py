@@ -452,7 +452,7 @@ def estimate_flicker(
     a1, b1 = final.coefficients[0], final.coefficients[1]
     period_binned = 1.0 / fit.frequency
     # binned row j is the mean of sensor rows j b .. j b + b - 1, centred at j b + (b - 1) / 2
-    attenuation = float(np.sinc(b / (period_binned * b))) if b > 1 else 1.0
+    attenuation = float(np.sinc(1.0 / period_binned)) if b > 1 else 1.0
     phase_binned = math.atan2(a1, b1)  # A sin(w j + phi) = A cos(phi) sin + A sin(phi) cos
     phase_sensor = phase_binned - 2.0 * math.pi * ((b - 1.0) / 2.0) / (period_binned * b)
     estimate = FlickerEstimate(
