@@ -42,7 +42,7 @@ def free_port(host: str = LOOPBACK) -> int:
 
 def serve_command(source: Path | str, port: int, *extra: str, driver: str | None = None) -> list[str]:
     """``fzascan serve`` (this interpreter's) on loopback at ``port``, reading ``source``."""
-    cmd = [sys.executable, "-m", "fzascan.service.cli", "serve"]
+    cmd = [sys.executable, "-m", "fzascan.cli", "serve"]
     if driver is not None:
         cmd += ["--driver", driver]
     return [*cmd, "--source", str(source), "--host", LOOPBACK, "--port", str(port), *extra]

@@ -447,7 +447,7 @@ def serve_light_steps(
         PYTHONPATH=os.pathsep.join([str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])]),
     )
     env.update(settings or {})
-    cmd = [sys.executable, "-m", "fzascan.service.cli", "serve", "--driver", "sim"]
+    cmd = [sys.executable, "-m", "fzascan.cli", "serve", "--driver", "sim"]
     cmd += ["--source", str(scene_path), "--host", "127.0.0.1", "--port", str(port), "--no-web"]
     log_path = work / "serve.log"
     with open(log_path, "wb") as log:

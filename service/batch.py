@@ -124,7 +124,7 @@ def scan_task(task: FrameTask, options: ScanOptions) -> dict[str, Any]:
     from fzascan.pipeline.operators import set_thread_fft_workers
     from fzascan.pipeline.scan import InvalidFrameError, scan
 
-    from .cli import _result_json
+    from .schema import scan_line
 
     set_thread_fft_workers(1)  # one core per worker process: frames in parallel, not FFTs
     where = {"recording": task.recording, "frame_index": task.frame_index}
@@ -134,7 +134,7 @@ def scan_task(task: FrameTask, options: ScanOptions) -> dict[str, Any]:
         return {"file": task.file, **where, "error": str(exc)}
     except Exception as exc:  # a bug on one frame must not end the batch
         return {"file": task.file, **where, "error": f"scan failed: {type(exc).__name__}: {exc}"}
-    return {**_result_json(task.file, result), **where}
+    return {**scan_line(task.file, result), **where}
 
 
 def read_done(out: Path) -> set[tuple[str | None, int | None, str]]:

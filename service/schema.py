@@ -258,6 +258,14 @@ class ResultPage(_Record):
     last_id: int
 
 
+def scan_line(file: str, result: Any) -> dict[str, Any]:
+    """The :class:`ScanLine` of ``file`` scanned as ``result`` (a :class:`pipeline.scan.ScanResult`):
+    ``fzascan scan --json`` prints it, ``fzascan batch`` extends it to a :class:`BatchLine`."""
+    out = {"file": file, **result.to_dict(include_curve=False)}
+    out.pop("sequence")
+    return out
+
+
 def result_schema() -> dict[str, Any]:
     """The JSON Schema of :class:`Result` (the record every stream and endpoint sends)."""
     return Result.model_json_schema()

@@ -10,7 +10,7 @@ from fzascan.bench.engine import Progress
 from fzascan.bench.registry import MODULES, Protocol, protocols
 from fzascan.bench.run import build_parser, report
 from fzascan.bench.suite import _pareto
-from fzascan.service.cli import main
+from fzascan.cli import main
 
 #: every protocol ``fzascan bench`` had before the registry, and bench.core's (its speed is
 #: the stages protocol's, its decoders the paper protocol's)

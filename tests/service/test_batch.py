@@ -28,7 +28,7 @@ TIMEOUT_S = 240
 
 def fzascan(*args: str, check: bool = False) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "fzascan.service.cli", *args],
+        [sys.executable, "-m", "fzascan.cli", *args],
         capture_output=True,
         text=True,
         timeout=TIMEOUT_S,

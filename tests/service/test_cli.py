@@ -6,8 +6,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from fzascan.cli import main
 from fzascan.drivers.frame_files import write_frame
-from fzascan.service.cli import main
 from tests.conftest import qr_frame
 from tests.skips import require_aravis
 
@@ -17,7 +17,7 @@ SAMPLE = Path(__file__).resolve().parents[2] / "service" / "samples" / "paper-si
 def test_sample_frame_decodes_through_the_console_script():
     # the README's main command, as a user runs it
     out = subprocess.run(
-        [sys.executable, "-m", "fzascan.service.cli", "scan", str(SAMPLE), "--json"],
+        [sys.executable, "-m", "fzascan.cli", "scan", str(SAMPLE), "--json"],
         capture_output=True,
         text=True,
         check=True,
@@ -184,7 +184,7 @@ def test_record_shows_progress_as_plain_lines_when_piped(tmp_path):
         [
             sys.executable,
             "-m",
-            "fzascan.service.cli",
+            "fzascan.cli",
             "record",
             "--scene",
             str(scene),

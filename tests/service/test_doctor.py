@@ -230,7 +230,7 @@ def test_a_usb3_vision_camera_lists_its_formats_through_aravis(tmp_path):
 
 
 def test_the_cli_prints_every_check_and_exits_by_them(tmp_path, capsys, monkeypatch):
-    from fzascan.service import cli
+    from fzascan import cli
 
     monkeypatch.setattr(doctor, "Host", lambda: machine(tmp_path))
     assert cli.main(["doctor"]) == 0

@@ -247,7 +247,7 @@ def test_every_result_reaches_the_stream_once_in_order_and_a_restart_resumes(rec
         [
             sys.executable,
             "-m",
-            "fzascan.service.cli",
+            "fzascan.cli",
             "tail",
             "--nats",
             broker.url,
@@ -578,7 +578,7 @@ def test_tail_without_a_broker_is_one_line_without_the_password():
         [
             sys.executable,
             "-m",
-            "fzascan.service.cli",
+            "fzascan.cli",
             "tail",
             "--nats",
             f"nats://op:pw-SECRET@127.0.0.1:{free_port()}",

@@ -8,7 +8,7 @@ import httpx
 import pydantic
 import pytest
 
-from fzascan.service.cli import main
+from fzascan.cli import main
 from fzascan.service.schema import SCHEMA_PATH, BatchLine, Result, ScanLine, ScanRecord, _dump, result_schema
 from tests.service.conftest import PAYLOADS, health, live, settings_for, wait_for
 from tests.service.test_cli import SAMPLE
