@@ -39,7 +39,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Sequence
-from typing import TYPE_CHECKING, Any, Literal
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -51,10 +51,9 @@ from .backprop import BackPropagator
 from .decode import Code, confirm, decode, to_gray8
 from .operators import irfft2, rfft2
 from .optics import CameraModel, transfer_function
+from .options import ScanOptions
+from .prepared import PreparedFrame
 from .refine import Refinement, code_object, distance_uncertainty_mm, refine_distance
-
-if TYPE_CHECKING:  # scan imports this module
-    from .scan import PreparedFrame, ScanOptions
 
 FloatArray = npt.NDArray[np.floating[Any]]
 #: Where a code's focus comes from (see :class:`CodeFocus`), and its distance (:class:`CodeDepth`).

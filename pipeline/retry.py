@@ -65,7 +65,7 @@ import dataclasses
 import math
 import time
 from collections.abc import Callable, Iterator
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import cv2
 import numpy as np
@@ -75,9 +75,10 @@ from . import deblur
 from .admm import ADMMParams, reconstruct
 from .autofocus import FocusResult
 from .decode import DECODERS, Code, to_gray8, zxing_available
-
-if TYPE_CHECKING:
-    from .scan import PreparedFrame, ScanOptions
+from .options import DEFAULT_RUNGS as DEFAULT_RUNGS
+from .options import RetryOptions as RetryOptions
+from .options import ScanOptions
+from .prepared import PreparedFrame
 
 FloatArray = npt.NDArray[np.floating[Any]]
 
@@ -285,49 +286,6 @@ RUNGS: dict[str, Rung] = {
         Rung("motion", deblur.ITERATIONS_FACTOR, _motion),
     )
 }
-#: By frames recovered per millisecond (bench.ladder: mismatched-mask, low-light and
-#: motion-blur scenes); ``motion`` offers nothing on a frame without a motion, ``smooth`` and
-#: ``smooth-tau`` nothing above low light
-DEFAULT_RUNGS: tuple[str, ...] = (
-    "motion",
-    "tau",
-    "smooth",
-    "smooth-tau",
-    "neighbours",
-    "flatten",
-    "backprop",
-    "peaks",
-    "contrast",
-)
-
-
-@dataclasses.dataclass(frozen=True)
-class RetryOptions:
-    """The ladder's rungs, in order, and its budget per frame: at most ``solver_runs`` ADMM
-    runs (the rung budget: what a frame may cost does not depend on the machine's load), and
-    optionally a wall-time cap ``budget_ms`` for callers with a deadline. ``budget_ms`` 0 or
-    no rungs turns the ladder off."""
-
-    solver_runs: int = 3
-    budget_ms: float = math.inf
-    rungs: tuple[str, ...] = DEFAULT_RUNGS
-
-    def __post_init__(self) -> None:
-        if not self.budget_ms >= 0:  # NaN fails too; math.inf is no limit
-            raise ValueError(f"retry budget must be >= 0 ms, got {self.budget_ms}")
-        if not (isinstance(self.solver_runs, int) and self.solver_runs >= 0):
-            raise ValueError(f"retry solver_runs must be an integer >= 0, got {self.solver_runs!r}")
-        unknown = [r for r in self.rungs if r not in RUNGS]
-        if unknown:
-            raise ValueError(
-                f"unknown retry rung(s) {', '.join(map(repr, unknown))}; known: {', '.join(RUNGS)}"
-            )
-        if len(set(self.rungs)) != len(self.rungs):
-            raise ValueError(f"retry rungs repeat: {self.rungs}")
-
-    @property
-    def enabled(self) -> bool:
-        return self.budget_ms > 0 and bool(self.rungs)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -7,6 +7,10 @@ pattern itself would alias on the binned grid, so finer pixels carry no more res
 
 The reconstruction is rotated by 180 degrees before decoding and display, because the
 pinhole geometry inverts the scene on the sensor.
+
+The types the scan shares with its stages (:class:`ScanOptions`, :class:`RetryOptions`,
+:class:`PreparedFrame`, :class:`StageTimer`) live below it and them, in
+:mod:`pipeline.options` and :mod:`pipeline.prepared`, and are re-exported here.
 """
 
 from __future__ import annotations
@@ -15,7 +19,6 @@ import concurrent.futures
 import dataclasses
 import functools
 import math
-import time
 from typing import Any, Literal
 
 import numpy as np
@@ -24,25 +27,27 @@ import scipy.fft
 from threadpoolctl import ThreadpoolController
 
 from . import kernels
-from .admm import ADMMParams, ADMMResult, ADMMStatus, normalise_spectrum, reconstruct
-from .autofocus import (
-    LOW_LIGHT_FOCUS_DB,
-    FocusResult,
-    NoisePlanes,
-    NoiseTrend,
-    autofocus,
-    excess_over_noise,
-    low_pass_planes,
-)
+from .admm import ADMMParams, ADMMResult, ADMMStatus, reconstruct
+from .autofocus import FocusResult, NoisePlanes, autofocus, excess_over_noise
 from .backprop import BackPropagator
-from .decode import DEFAULT_ORDER, Code, check_decoders, confirm, decode, to_gray8
+from .decode import Code, confirm, decode, to_gray8
 from .flicker import FlickerEstimate, FlickerOptions, remove_flicker
 from .memory import retain_freed_memory
 from .multicode import NOT_MEASURED, CodeDepth, measure_code_depths
-from .noise import NoiseEstimate, estimate_noise, noise_frame
+from .noise import NoiseEstimate, estimate_noise
 from .optics import CameraModel
+from .options import DEFAULT_RUNGS as DEFAULT_RUNGS
+from .options import RetryOptions as RetryOptions
+from .options import ScanOptions as ScanOptions
+from .prepared import MIN_SIGNAL_SHARE as MIN_SIGNAL_SHARE
+from .prepared import NOISE_CORRECTED_FOCUS_DB as NOISE_CORRECTED_FOCUS_DB
+from .prepared import PreparedFrame as PreparedFrame
+from .prepared import StageTimer as StageTimer
+from .prepared import noise_reference as noise_reference
+from .prepared import noise_trend as noise_trend
+from .prepared import signal_share as signal_share
 from .refine import Refinement, distance_uncertainty_mm, refine_distance
-from .retry import RetryOptions, RetryOutcome, climb, other_peaks
+from .retry import RetryOutcome, climb, other_peaks
 
 FloatArray = npt.NDArray[np.floating[Any]]
 
@@ -57,67 +62,10 @@ ScanPath = Literal["full", "blank", "tracked", "bp", "early"]
 
 #: Relative change of distance within which a previous reconstruction warm-starts ADMM.
 WARM_START_TOLERANCE = 0.02
-#: Below this estimated SNR (dB) the focus search scores each plane against noise alone
-#: (pipeline.autofocus, "Noise"); above it the correction changes nothing measurable and
-#: would double the cost of every plane.
-NOISE_CORRECTED_FOCUS_DB = 10.0
-#: Smallest share of signal in the normalised measurement that the TV weight is scaled to.
-MIN_SIGNAL_SHARE = 0.3
-
-
-def signal_share(noise: NoiseEstimate) -> float:
-    """``sqrt(signal variance / fringe variance)``: the part of the normalised measurement
-    (divided by the noisy fringe RMS) that is signal. ADMM's ``tau`` is meant relative to the
-    signal, so the scan multiplies it by this share: noise inflates the normalising RMS and
-    would otherwise raise the effective regularisation as the light falls, while noisy
-    frames decode at least as well with a smaller ``tau`` as with the default (the README
-    gives the measurement). The share never falls below :data:`MIN_SIGNAL_SHARE`.
-    """
-    if not (math.isfinite(noise.sigma) and noise.fringe_rms > 0):
-        return 1.0
-    share2 = 1.0 - (noise.sigma / noise.fringe_rms) ** 2
-    return max(MIN_SIGNAL_SHARE, math.sqrt(max(share2, 0.0)))
 
 
 class InvalidFrameError(ValueError):
     """The frame cannot be scanned (wrong dimensionality, empty, non-finite values)."""
-
-
-@dataclasses.dataclass(frozen=True)
-class ScanOptions:
-    z_range_mm: tuple[float, float] = (100.0, 400.0)
-    focus: Literal["fast", "sweep"] = "fast"
-    metric: str = "wtn"
-    sweep_step_mm: float = 5.0
-    admm: ADMMParams = dataclasses.field(default_factory=ADMMParams)
-    decoders: tuple[str, ...] = DEFAULT_ORDER
-    binning: int | str = "auto"
-    decode_backprop: bool = False
-    keep_images: bool = True
-    confirm: bool = True  # run the other decoders on a decoded image: their agreement is the confidence
-    noise_scaled_tau: bool = True  # tau relative to the signal, not to signal + noise (signal_share)
-    # fit the decoded code's shadow to the frame (pipeline.refine): the known object measures
-    # the distance better than any sharpness metric (bench.core and bench.realistic report both)
-    refine_distance: bool = True
-    # what a frame whose focus decodes nothing tries next, within a budget (pipeline.retry)
-    retry: RetryOptions = dataclasses.field(default_factory=RetryOptions)
-    # several codes at several depths: each code focused, reconstructed and fitted on its own
-    # where more than one decoded or the code's region focuses elsewhere (pipeline.multicode);
-    # each by its shadow fit, so only with refine_distance
-    per_code_depth: bool = True
-    # a lamp's rolling-shutter bands estimated and divided out before anything reads the frame
-    # (pipeline.flicker); the camera's line time is used where the options give none
-    flicker: FlickerOptions = dataclasses.field(default_factory=FlickerOptions)
-
-    def __post_init__(self) -> None:
-        z0, z1 = self.z_range_mm
-        if not (math.isfinite(z0) and math.isfinite(z1) and 0 < z0 < z1):
-            raise ValueError(f"z range must satisfy 0 < min < max, got {self.z_range_mm}")
-        if self.focus not in ("fast", "sweep"):
-            raise ValueError(f"focus strategy must be 'fast' or 'sweep', got {self.focus!r}")
-        if not (isinstance(self.binning, int) and self.binning >= 1) and self.binning != "auto":
-            raise ValueError(f"binning must be 'auto' or an integer >= 1, got {self.binning!r}")
-        check_decoders(self.decoders)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -194,12 +142,14 @@ class ScanResult:
     #: the standard uncertainty of ``distance_mm`` (see above)
     distance_uncertainty_mm: float | None = None
 
-    def to_dict(self, include_curve: bool = True) -> dict[str, Any]:
+    def to_dict(self, *, include_curve: bool = True) -> dict[str, Any]:
+        """The scan's record, as :class:`service.schema.ScanRecord` declares it (the frame's
+        ``sequence`` is not part of it: the service publishes it in its ``frame`` block);
+        ``include_curve=False`` leaves out the focus curve."""
         focus = self.focus.to_dict()
         if not include_curve:
             focus.pop("curve")
         out: dict[str, Any] = {
-            "sequence": self.sequence,
             "distance_mm": self.distance_mm,
             "distance_source": self.distance_source,
             "distance_uncertainty_mm": self.distance_uncertainty_mm,
@@ -221,23 +171,6 @@ class ScanResult:
         """The code's record, with its own distance where the frame was measured per code."""
         depth = None if self.code_depths is None else self.code_depths.get(code.text)
         return {**code.to_dict(), **(NOT_MEASURED if depth is None else depth.to_dict())}
-
-
-def noise_reference(propagator: BackPropagator, noise: NoiseEstimate) -> BackPropagator | None:
-    """The back propagation of a noise-only frame at the estimated level (``None`` when the
-    frame is noise-free or the level unknown)."""
-    if math.isfinite(noise.sigma) and noise.sigma > 0:
-        return BackPropagator(noise_frame(propagator.shape, noise.sigma), propagator.camera)
-    return None
-
-
-def noise_trend(
-    reference: BackPropagator | None, noise: NoiseEstimate, metric: str, z_range_mm: tuple[float, float]
-) -> NoiseTrend | None:
-    """The noise trend the focus search scores against below :data:`NOISE_CORRECTED_FOCUS_DB`."""
-    if reference is not None and noise.snr_db < NOISE_CORRECTED_FOCUS_DB:
-        return NoiseTrend(reference, metric, z_range_mm)
-    return None
 
 
 def check_frame(frame: npt.ArrayLike) -> npt.NDArray[Any]:
@@ -346,75 +279,6 @@ def scan(
     single_threaded_blas()
     retain_freed_memory()
     return _scan(frame, camera, options or ScanOptions(), sequence, hint_mm, x0, x0_distance_mm)
-
-
-class StageTimer:
-    """Milliseconds per stage, each stage timed from the end of the previous one."""
-
-    def __init__(self) -> None:
-        self.timings_ms: dict[str, float] = {}
-        self._t = time.perf_counter()
-
-    def lap(self, stage: str) -> None:
-        now = time.perf_counter()
-        self.timings_ms[stage] = round(self.timings_ms.get(stage, 0.0) + (now - self._t) * 1e3, 3)
-        self._t = now
-
-    def total(self) -> dict[str, float]:
-        out = dict(self.timings_ms)
-        out["total"] = round(sum(out.values()), 3)
-        return out
-
-
-@dataclasses.dataclass
-class PreparedFrame:
-    """A frame ready for focusing: binned, cut to its FFT-friendly window, transformed once,
-    with its noise estimate. Every later stage of a scan (full or live) starts from this.
-    The noise references the focus search needs are built on first use (a frame that ends
-    early, a blank one in a live stream, never pays for them)."""
-
-    data: FloatArray
-    camera: CameraModel  # binned and shaped to ``data``
-    binning: int
-    window: tuple[int, int, int, int]
-    propagator: BackPropagator
-    noise: NoiseEstimate
-    metric: str
-    z_range_mm: tuple[float, float]
-    timer: StageTimer
-    flicker: FlickerEstimate | None = None
-
-    @functools.cached_property
-    def reference(self) -> BackPropagator | None:
-        return noise_reference(self.propagator, self.noise)
-
-    @functools.cached_property
-    def corrected(self) -> NoiseTrend | None:
-        return noise_trend(self.reference, self.noise, self.metric, self.z_range_mm)
-
-    @functools.cached_property
-    def focus_planes(self) -> tuple[BackPropagator, NoiseTrend | None]:
-        """The planes the focus search scores and the noise trend it scores them against:
-        the frame's own, or below :data:`pipeline.autofocus.LOW_LIGHT_FOCUS_DB` both
-        low-passed (pipeline.autofocus, "Low light")."""
-        if self.reference is not None and self.noise.snr_db < LOW_LIGHT_FOCUS_DB:
-            return low_pass_planes(self.propagator, self.reference, self.metric, self.z_range_mm)
-        return self.propagator, self.corrected
-
-    @functools.cached_property
-    def normalised(self) -> tuple[npt.NDArray[np.complexfloating[Any, Any]], float]:
-        """The frame's half spectrum divided by its fringe RMS, and that RMS (what ADMM
-        takes), from the transform the back propagation already made."""
-        return normalise_spectrum(self.propagator.spectrum, self.propagator.shape)
-
-    def admm_params(self, options: ScanOptions, iterations: int | None = None) -> ADMMParams:
-        """The scan's ADMM parameters: ``tau`` relative to the signal when the options say so."""
-        admm = options.admm
-        if options.noise_scaled_tau:
-            admm = dataclasses.replace(admm, tau=admm.tau * signal_share(self.noise))
-        if iterations is not None:
-            admm = dataclasses.replace(admm, iterations=iterations)
-        return admm
 
 
 def flicker_options(camera: CameraModel, options: ScanOptions) -> FlickerOptions:
