@@ -261,9 +261,7 @@ class ResultPage(_Record):
 def scan_line(file: str, result: Any) -> dict[str, Any]:
     """The :class:`ScanLine` of ``file`` scanned as ``result`` (a :class:`pipeline.scan.ScanResult`):
     ``fzascan scan --json`` prints it, ``fzascan batch`` extends it to a :class:`BatchLine`."""
-    out = {"file": file, **result.to_dict(include_curve=False)}
-    out.pop("sequence")
-    return out
+    return {"file": file, **result.to_dict(include_curve=False)}
 
 
 def result_schema() -> dict[str, Any]:

@@ -224,7 +224,6 @@ def scan_upload(
         out = scan(frame, camera, options).to_dict()
     except InvalidFrameError as exc:
         raise UploadRefused(400, str(exc)) from None
-    out.pop("sequence", None)
     return out
 
 

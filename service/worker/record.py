@@ -70,6 +70,5 @@ def build_record(
         body["live"].update(taken.stack.to_dict())
     if frame.truth is not None:
         body["truth"] = dict(frame.truth)
-    body.pop("sequence", None)
     body["latency_ms"] = latency_ms
     return body

@@ -54,7 +54,6 @@ READ_BY = {"L5H159-10": "tau", "L6H170-22": "tau"}
 
 def record(result) -> dict:
     out = result.to_dict()
-    out.pop("sequence")
     ScanRecord.model_validate(out)
     return out
 

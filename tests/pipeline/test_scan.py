@@ -53,13 +53,12 @@ def test_the_typed_result_is_the_declared_record():
     assert record["quality"]["distance_refinement"] == fit.to_dict()
     assert record["quality"]["noise"] == result.quality.noise.to_dict()
     assert list(record["quality"]) == list(schema.Quality.model_fields)
-    record.pop("sequence")  # the frame's, which the service and the CLI publish elsewhere
     schema.ScanRecord.model_validate(record)
     live = scan_live(
         qr_frame(250.0, 2, "M", "typed"), CAM, ScanOptions(), live=LiveOptions(), track=None, moved=True
     )
     assert live.result.quality.distance_refinement is None and live.result.distance_source == "focus"
-    schema.ScanRecord.model_validate({k: v for k, v in live.result.to_dict().items() if k != "sequence"})
+    schema.ScanRecord.model_validate(live.result.to_dict())
     assert set(typing.get_args(DistanceSource)) == set(typing.get_args(schema.DistanceSource))
     assert set(typing.get_args(ScanPath)) == set(typing.get_args(schema.LivePath))
 
