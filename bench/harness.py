@@ -16,6 +16,7 @@ import dataclasses
 import json
 import os
 import socket
+import ssl
 import subprocess
 import sys
 import time
@@ -58,10 +59,12 @@ def serve_env(journal: Path, base: Mapping[str, str] | None = None, **settings: 
     return env
 
 
-def get_health(port: int, timeout_s: float = 2.0) -> Health | None:
-    """``/health`` of the server at ``port``, or None while it does not answer."""
+def get_health(port: int, timeout_s: float = 2.0, tls: ssl.SSLContext | None = None) -> Health | None:
+    """``/health`` of the server at ``port`` (over HTTPS with the client context ``tls``), or
+    None while it does not answer."""
+    url = f"{'https' if tls is not None else 'http'}://{LOOPBACK}:{port}/health"
     try:
-        with urllib.request.urlopen(f"http://{LOOPBACK}:{port}/health", timeout=timeout_s) as r:
+        with urllib.request.urlopen(url, timeout=timeout_s, context=tls) as r:
             data: Health = json.loads(r.read())
             return data
     except (urllib.error.URLError, OSError, ValueError):
@@ -74,12 +77,13 @@ def wait_healthy(
     ready: Callable[[Health], bool] = lambda h: True,
     timeout_s: float = 90.0,
     interval_s: float = 0.1,
+    tls: ssl.SSLContext | None = None,
 ) -> Health:
-    """Poll ``/health`` until ``ready`` holds for it; ``RuntimeError`` if ``proc`` exits
-    first or ``timeout_s`` passes."""
+    """Poll ``/health`` (over HTTPS with ``tls``) until ``ready`` holds for it;
+    ``RuntimeError`` if ``proc`` exits first or ``timeout_s`` passes."""
     deadline = time.monotonic() + timeout_s
     while True:
-        health = get_health(port)
+        health = get_health(port, tls=tls)
         if health is not None and ready(health):
             return health
         if proc is not None and proc.poll() is not None:

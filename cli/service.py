@@ -107,19 +107,27 @@ def cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn  # the web stack, only for serve
 
     from fzascan.service.app import create_app, server_options
+    from fzascan.service.tls import ServerTls, TlsError
 
     settings = _serve_settings(args)
     logs.configure(args.log_format or ("json" if not settings.web else "text"))
     try:
-        app = create_app(settings)
+        # HTTPS and WSS where a certificate is set: checked here, before anything opens
+        tls = ServerTls.from_settings(settings)
+    except TlsError as exc:
+        raise CliError(f"invalid settings: {exc}") from None
+    try:
+        app = create_app(settings, tls=tls)
         if settings.web:
-            print(f"fzascan: kiosk page at http://{settings.host}:{settings.port}/", flush=True)
+            scheme = "https" if tls is not None else "http"
+            print(f"fzascan: kiosk page at {scheme}://{settings.host}:{settings.port}/", flush=True)
         uvicorn.run(
             app,
             host=settings.host,
             port=settings.port,
             log_config=None,
             **server_options(settings),  # connection limit, websocket implementation, shutdown bound
+            **(tls.uvicorn_options() if tls is not None else {}),  # the context SIGHUP reloads
         )
     except (DriverError, RecordingError, JournalError, CameraError, SceneError) as exc:
         raise CliError(str(exc)) from None

@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import signal
 from collections.abc import AsyncIterator
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
@@ -31,6 +32,7 @@ from .results import Broadcaster, Journal, RepeatTracker, load_payload_key, set_
 from .retention import Retention
 from .security import HostOriginGuard, default_hosts, install_log_scrubber
 from .settings import Settings
+from .tls import ServerTls, plain_beyond_loopback
 from .uploads import UploadPool
 from .worker import Worker, WorkerOptions
 
@@ -61,8 +63,11 @@ def server_options(settings: Settings) -> dict[str, Any]:
     }
 
 
-def create_app(settings: Settings, driver: Driver | None = None) -> FastAPI:
-    """Build the app; ``driver`` overrides the one the settings name (tests, embedding)."""
+def create_app(settings: Settings, driver: Driver | None = None, tls: ServerTls | None = None) -> FastAPI:
+    """Build the app; ``driver`` overrides the one the settings name (tests, embedding).
+    ``tls`` is the TLS the server serves with (``fzascan serve`` builds it from the settings):
+    the lifespan reloads it on SIGHUP and ``/health`` lists its problems; without it, a bind
+    beyond loopback is warned about and listed as a problem (plain HTTP)."""
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -140,6 +145,22 @@ def create_app(settings: Settings, driver: Driver | None = None) -> FastAPI:
             stack.callback(journal_pool.shutdown, wait=False, cancel_futures=True)
             uploads = UploadPool(settings.upload_workers, settings.upload_queue, settings.upload_timeout_s)
             stack.callback(uploads.close)
+            health = HealthWatch(
+                settings.health_stale_s, settings.health_window_s, settings.health_error_burst
+            )
+            plain = plain_beyond_loopback(settings) if tls is None else None
+            if plain is not None:
+                log.warning("%s", plain)
+                health.checks.append(lambda worker, now: plain)
+            if tls is not None:
+                health.checks.append(lambda worker, now: tls.problem())
+                if tls.listen_for_reload(loop):
+                    stack.callback(loop.remove_signal_handler, signal.SIGHUP)
+                log.info(
+                    "TLS with %s%s",
+                    tls.info.describe(),
+                    "; client certificates required" if tls.client_ca is not None else "",
+                )
             app.state.ctx = ServiceContext(
                 settings,
                 drv,
@@ -150,7 +171,7 @@ def create_app(settings: Settings, driver: Driver | None = None) -> FastAPI:
                 metrics,
                 uploads,
                 journal_pool,
-                HealthWatch(settings.health_stale_s, settings.health_window_s, settings.health_error_burst),
+                health,
                 retention,
                 fleet,
                 exposure,

@@ -12,6 +12,10 @@ credentials out of the logs.
   this service's own origin (or listed) is refused, so no other page in the kiosk's browser
   can read the stream or start scans, with or without a token. Requests without ``Origin``
   (curl, scripts) are not browsers acting for another site.
+- **Client certificates.** Where the server requires them (``FZASCAN_TLS_CLIENT_CA``,
+  :mod:`service.tls`), every connection that reaches the app has presented a certificate the
+  CA signed; :func:`client_certificate` reads it from the connection, and it stands in for
+  the token in both token checks.
 - **Logs.** Uvicorn logs every request's path with its query string; ``token`` values in it
   are replaced before any handler sees the record.
 """
@@ -51,6 +55,18 @@ def subprotocol_token(offered: Iterable[str]) -> str | None:
             except (ValueError, UnicodeDecodeError):
                 return ""
     return None
+
+
+def client_certificate(scope: Any) -> dict[str, Any] | None:
+    """The verified certificate the connection's TLS client presented, or None (plain HTTP,
+    no client certificates required). ``ssl`` gives a certificate's fields only once it has
+    been verified against the CA; the transport is the one :class:`~service.app.ServiceApp`
+    puts in the scope."""
+    transport = scope.get("fzascan.transport")
+    if transport is None:
+        return None
+    cert = transport.get_extra_info("peercert")
+    return dict(cert) if cert else None
 
 
 def default_hosts(bind_host: str) -> list[str]:

@@ -1,7 +1,8 @@
 """Service settings: ``FZASCAN_*`` environment variables, an optional env file, defaults.
 
 Invalid settings are refused at start with a message naming the setting. Unsafe
-combinations are refused too: bound to anything but loopback, the service needs a token.
+combinations are refused too: bound to anything but loopback, the service needs a token (or
+client certificates), and ``FZASCAN_REQUIRE_TLS`` refuses to start without a certificate.
 """
 
 from __future__ import annotations
@@ -114,6 +115,25 @@ class Settings(BaseSettings):
     port: int = Field(8000, ge=0, le=65535)
     token: SecretStr | None = None
     web: bool = True
+    # -- TLS on the service's own port (service/tls.py); plain HTTP and WS without it --------
+    tls_cert: Path | None = Field(
+        None,
+        description="PEM certificate (its chain may follow) the service serves HTTPS and WSS with; "
+        "read again on SIGHUP, so a renewed one needs no restart",
+    )
+    tls_key: Path | None = Field(
+        None, description="the unencrypted PEM private key of tls_cert; read again with it on SIGHUP"
+    )
+    tls_client_ca: Path | None = Field(
+        None,
+        description="PEM CA bundle: every client must present a certificate it signed, which then "
+        "stands in for the bearer token (no FZASCAN_TOKEN needed beyond loopback; read at start)",
+    )
+    require_tls: bool = Field(
+        False,
+        description="refuse to start without tls_cert and tls_key (unset: plain HTTP beyond "
+        "loopback is warned about at start and listed as a /health problem)",
+    )
 
     journal_path: Path = Path("fzascan-journal.sqlite3")
     repeat_window_s: float = Field(10.0, ge=0, description="a payload seen again within this is a repeat")
@@ -310,8 +330,21 @@ class Settings(BaseSettings):
     def _consistent(self) -> Settings:
         if not (math.isfinite(self.z_min_mm) and self.z_min_mm < self.z_max_mm):
             raise ValueError("z_min_mm must be smaller than z_max_mm")
-        if not is_loopback(self.host) and (self.token is None or len(self.token.get_secret_value()) < 16):
-            raise ValueError(f"host {self.host!r} is not loopback: set FZASCAN_TOKEN (16 characters or more)")
+        if (
+            not is_loopback(self.host)
+            and self.tls_client_ca is None  # a verified client certificate stands in for it
+            and (self.token is None or len(self.token.get_secret_value()) < 16)
+        ):
+            raise ValueError(
+                f"host {self.host!r} is not loopback: set FZASCAN_TOKEN (16 characters or more) "
+                "or require client certificates (FZASCAN_TLS_CLIENT_CA)"
+            )
+        if (self.tls_cert is None) != (self.tls_key is None):
+            raise ValueError("FZASCAN_TLS_CERT and FZASCAN_TLS_KEY go together")
+        if self.tls_client_ca is not None and self.tls_cert is None:
+            raise ValueError("FZASCAN_TLS_CLIENT_CA needs FZASCAN_TLS_CERT and FZASCAN_TLS_KEY")
+        if self.require_tls and self.tls_cert is None:
+            raise ValueError("FZASCAN_REQUIRE_TLS is set: give FZASCAN_TLS_CERT and FZASCAN_TLS_KEY")
         if self.driver in ("replay", "sim") and self.source is None:
             raise ValueError(f"driver {self.driver!r} needs FZASCAN_SOURCE")
         if self.device and self.camera_serial:

@@ -25,7 +25,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from starlette.requests import HTTPConnection
 
 from ..context import ServiceContext
-from ..security import SUBPROTOCOL, same_secret, subprotocol_token
+from ..security import SUBPROTOCOL, client_certificate, same_secret, subprotocol_token
 from ..settings import Settings
 
 T = TypeVar("T")
@@ -60,9 +60,10 @@ def _token_matches(settings: Settings, credentials: HTTPAuthorizationCredentials
     return credentials is not None and same_secret(credentials.credentials, token.get_secret_value())
 
 
-async def require_token(settings: SettingsDep, credentials: BearerDep) -> None:
-    """Refuse an HTTP request without the service's bearer token (when it has one)."""
-    if not _token_matches(settings, credentials):
+async def require_token(request: Request, settings: SettingsDep, credentials: BearerDep) -> None:
+    """Refuse an HTTP request without the service's bearer token (when it has one) or a
+    verified client certificate (``FZASCAN_TLS_CLIENT_CA``), which stands in for it."""
+    if client_certificate(request.scope) is None and not _token_matches(settings, credentials):
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, "missing or wrong bearer token")
 
 
@@ -74,7 +75,8 @@ async def websocket_subprotocol(
     offered = [p.strip() for p in websocket.headers.get("sec-websocket-protocol", "").split(",")]
     subprotocol = SUBPROTOCOL if SUBPROTOCOL in offered else None
     token = settings.token
-    if token is None or _token_matches(settings, credentials):
+    certified = client_certificate(websocket.scope) is not None
+    if token is None or certified or _token_matches(settings, credentials):
         return subprotocol
     expected = token.get_secret_value()
     offered_token = subprotocol_token(offered)
