@@ -31,6 +31,7 @@ MODULES: tuple[str, ...] = (
     "fzascan.bench.realistic",
     "fzascan.bench.hard",
     "fzascan.bench.light",
+    "fzascan.bench.journal",
     "fzascan.bench.live",
 )
 
