@@ -222,6 +222,18 @@ def check_decoders(names: Sequence[str]) -> tuple[str, ...]:
 #: or a sensor read out flipped). Corner points are mapped back to the original image.
 FALLBACKS: tuple[str, ...] = ("invert", "mirror")
 
+#: The variants each decoder reads by itself, on the image as it is: trying it on the variant
+#: too would only repeat its failure. zbar, OpenCV and zxing-cpp read a mirrored symbol (ISO
+#: 18004 lets a reader accept one); WeChat's and zxing-cpp's binarisers read a negative. The
+#: two views cost WeChat most: on an image without a code its detector costs 30-50 times
+#: its time on a code, so a frame that reads nothing paid it three times per image.
+READS_ITSELF: dict[str, frozenset[str]] = {
+    "zbar": frozenset({"mirror"}),
+    "opencv": frozenset({"mirror"}),
+    "wechat": frozenset({"invert", "mirror"}),
+    "zxing": frozenset({"invert", "mirror"}),
+}
+
 
 def _variant(gray: GrayImage, name: str) -> GrayImage:
     if name == "invert":
@@ -245,16 +257,20 @@ def decode(
     """Decode every QR code a real image (any range) or an 8-bit image shows.
 
     Decoders run in order (all of them with ``stop_at_first=False``); only when none finds
-    a code are the ``fallbacks`` variants of the image tried.
+    a code are the ``fallbacks`` variants of the image tried, each by the decoders that do
+    not read it by themselves (:data:`READS_ITSELF`).
     """
     arr = np.asarray(image)
     gray: GrayImage = np.ascontiguousarray(arr if arr.dtype == np.uint8 else to_gray8(arr))
     if gray.ndim != 2 or min(gray.shape) < 21:  # a version 1 symbol has 21 modules
         return []
     for variant in ("", *fallbacks):
+        names = [n for n in decoders if variant not in READS_ITSELF.get(n, frozenset())]
+        if not names:
+            continue
         img = gray if not variant else _variant(gray, variant)
         found: dict[str, Code] = {}
-        for name in decoders:
+        for name in names:
             for code in DECODERS[name](img):
                 if variant == "mirror":
                     code = _unmirror(code, gray.shape[1])

@@ -21,6 +21,32 @@ def test_each_decoder_reads_a_clean_symbol(decoder):
     assert codes[0].decoder == decoder and len(codes[0].corners) >= 4
 
 
+@pytest.mark.parametrize("decoder", ["zbar", "wechat", "opencv", "zxing"])
+def test_each_decoder_reads_the_variants_it_is_spared_and_only_those_are_spared(decoder):
+    """READS_ITSELF is a claim about each decoder: it reads those variants by itself, so the
+    fallbacks never show them to it; the variants it cannot read it is still shown."""
+    if decoder == "zxing" and not D.zxing_available():
+        missing("test dependency 'zxing-cpp' is not installed")
+    plain = _rendered("SPARED 7")
+    views = {"invert": 1 - plain, "mirror": plain[:, ::-1].copy()}
+    for variant, image in views.items():
+        gray = D.to_gray8(image)
+        own = [c.text for c in D.DECODERS[decoder](gray)]
+        if variant in D.READS_ITSELF[decoder]:
+            assert own == ["SPARED 7"], f"{decoder} does not read a {variant}ed symbol by itself"
+        else:  # the fallback reads it for this decoder
+            assert own == [] and [c.text for c in D.decode(image, decoders=(decoder,))] == ["SPARED 7"]
+
+
+def test_a_variant_every_decoder_reads_by_itself_is_not_tried(monkeypatch):
+    shown: list[str] = []
+    monkeypatch.setattr(D, "_variant", lambda gray, name: shown.append(name) or gray)
+    assert D.decode(np.zeros((64, 64), np.uint8), decoders=("wechat",)) == []
+    assert shown == []  # WeChat reads negatives and mirrored symbols: no view repeats it
+    assert D.decode(np.zeros((64, 64), np.uint8), decoders=("zbar", "wechat")) == []
+    assert shown == ["invert"]  # zbar reads no negative: the inverted view, for zbar alone
+
+
 def test_order_and_stop_at_first():
     codes = D.decode(_rendered("first"), decoders=("opencv", "zbar"))
     assert [c.decoder for c in codes] == ["opencv"]
