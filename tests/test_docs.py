@@ -158,3 +158,15 @@ def test_command_parsing_sees_the_options() -> None:
         "```sh\n.venv/bin/fzascan scan a.png --json  # one line\nbash .ci/setup && x\n```\n"
     )
     assert words == [[".venv/bin/fzascan", "scan", "a.png", "--json"], ["bash", ".ci/setup"], ["x"]]
+
+
+def test_python_api_example_scans_the_sample(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    page = (ROOT / "docs" / "reference" / "python.md").read_text()
+    examples = [body for lang, body in FENCE.findall(page) if lang == "python"]
+    assert examples
+    monkeypatch.chdir(ROOT)
+    for body in examples:
+        exec(compile(body, "docs/reference/python.md", "exec"), {})
+    assert "fzascan sample v3-M 230mm" in capsys.readouterr().out
