@@ -51,6 +51,9 @@ plugins:
             docstring_style: sphinx
             show_if_no_docstring: false
             filters: ["!^_"]
+            # the docstrings' Sphinx roles and ``literals`` as Markdown code spans
+            extensions:
+              - docs/griffe_roles.py:SphinxRolesAsCode
 validation:
   omitted_files: warn
   absolute_links: warn
