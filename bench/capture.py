@@ -26,18 +26,16 @@ from __future__ import annotations
 import argparse
 import json
 import resource
-import socket
 import statistics
 import tempfile
-import threading
 import time
 from pathlib import Path
 from typing import Any
 
 import httpx
 import numpy as np
-import uvicorn
 
+from fzascan.bench import harness
 from fzascan.bench.common import machine
 from fzascan.drivers.aravis import AravisDriver, load_aravis
 from fzascan.drivers.formats import packed_row_bytes, unpack
@@ -62,13 +60,7 @@ def fake_formats() -> list[str]:
     return list(cam.dup_available_pixel_formats_as_strings())
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-class Service:
+class Service(harness.AppServer):
     """The app on uvicorn in a thread of this process, on loopback."""
 
     def __init__(self, driver: AravisDriver, journal: Path) -> None:
@@ -76,28 +68,10 @@ class Service:
         from fzascan.service.settings import Settings
 
         settings = Settings(driver="aravis", camera="dfm37ux178", journal_path=journal, web=False)
-        self.port = free_port()
-        config = uvicorn.Config(
-            create_app(settings, driver), host="127.0.0.1", port=self.port, log_level="warning"
-        )
-        self.server = uvicorn.Server(config)
-        self.thread = threading.Thread(target=self.server.run, daemon=True)
-
-    def __enter__(self) -> Service:
-        self.thread.start()
-        deadline = time.monotonic() + 30
-        while not self.server.started:
-            if time.monotonic() > deadline or not self.thread.is_alive():
-                raise RuntimeError("the service did not start")
-            time.sleep(0.05)
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.server.should_exit = True
-        self.thread.join(30)
+        super().__init__(create_app(settings, driver))
 
     def health(self) -> dict[str, Any]:
-        return dict(httpx.get(f"http://127.0.0.1:{self.port}/health", timeout=10).json())
+        return dict(httpx.get(f"{self.url}/health", timeout=10).json())
 
 
 def cpu_s() -> float:

@@ -3,7 +3,9 @@
 A port from the OS (:func:`free_port`), the serve command and its environment
 (:func:`serve_command`, :func:`serve_env`), readiness by polling ``/health`` until a
 condition holds (:func:`wait_healthy`), a stop that never leaves the process behind
-(:func:`stop`), all four in :func:`serve`; and the results a websocket client receives
+(:func:`stop`), all four in :func:`serve`; an app served by uvicorn in a thread of this
+process (:class:`AppServer`, for a driver or settings made in the test); a websocket client
+connected once the server accepts it (:func:`connect_websocket`) and the results it receives
 (:func:`collect_results`). Everything listens and connects on 127.0.0.1 only; every wait is
 bounded.
 """
@@ -19,13 +21,15 @@ import socket
 import ssl
 import subprocess
 import sys
+import threading
 import time
 import urllib.error
 import urllib.request
 from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, Self
 
+import uvicorn
 import websockets
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -190,3 +194,58 @@ def collect_results(
     received until ``until`` holds for them or ``timeout_s`` passes (then what came)."""
     url = f"ws://{LOOPBACK}:{port}/ws/results?after={after}{query}"
     return asyncio.run(_collect(url, until, timeout_s))
+
+
+async def connect_websocket(
+    url: str, proc: subprocess.Popen[bytes] | None = None, timeout_s: float = 120.0, max_size: int = 2**26
+) -> Any:
+    """A websocket client of ``url``, connected as soon as the server accepts it (tried again
+    every 20 ms); ``RuntimeError`` if ``proc`` exits first or ``timeout_s`` passes."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        if proc is not None and proc.poll() is not None:
+            raise RuntimeError(f"the server exited with status {proc.returncode} before accepting clients")
+        try:
+            return await websockets.connect(url, max_size=max_size, open_timeout=5)
+        except (OSError, websockets.exceptions.InvalidHandshake, TimeoutError):
+            if time.monotonic() > deadline:
+                raise RuntimeError(
+                    f"the server did not accept a websocket client within {timeout_s:g} s"
+                ) from None
+            await asyncio.sleep(0.02)
+
+
+class AppServer:
+    """``app`` on uvicorn in a thread of this process, on ``host`` at a port from the OS:
+    started on entry (``RuntimeError`` if uvicorn has not said so within ``timeout_s``),
+    asked to exit and joined on the way out. ``config``: more ``uvicorn.Config`` options;
+    ``server.config`` may be changed before entry."""
+
+    def __init__(self, app: Any, host: str = LOOPBACK, timeout_s: float = 30.0, **config: Any) -> None:
+        self.host = host
+        self.port = free_port(host)
+        self.timeout_s = timeout_s
+        options = {"log_level": "warning", **config}
+        self.server = uvicorn.Server(uvicorn.Config(app, host=host, port=self.port, **options))
+        self.thread = threading.Thread(target=self.server.run, daemon=True)
+
+    @property
+    def url(self) -> str:
+        return f"http://{self.host}:{self.port}"
+
+    @property
+    def ws_url(self) -> str:
+        return f"ws://{self.host}:{self.port}"
+
+    def __enter__(self) -> Self:
+        self.thread.start()
+        deadline = time.monotonic() + self.timeout_s
+        while not self.server.started:
+            if time.monotonic() > deadline or not self.thread.is_alive():
+                raise RuntimeError("uvicorn did not start")
+            time.sleep(0.02)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.server.should_exit = True
+        self.thread.join(self.timeout_s)

@@ -65,8 +65,9 @@ from fzascan.pipeline.scan import ScanOptions, scan
 from fzascan.pipeline.sim import Scene, qr_scene, render
 from fzascan.service.exposure import ExposureConfig
 
+from . import harness
 from .common import ECC, NOISE, percent
-from .live import ROOT, Capture, _connect, free_port, machine_busy_s, process_cpu_s
+from .live_client import Capture, machine_busy_s, process_cpu_s
 from .registry import Context, Protocol
 
 #: Relative amplitude of the lamp's second harmonic, as in the acceptance frames.
@@ -351,8 +352,8 @@ async def _step_client(
     :data:`HEALTH_POLL_S` until a frame past the schedule's end has come back (or the server
     exits, the socket closes, or the time runs out): the capture and the exposure samples."""
     cap = Capture(loadavg_start=os.getloadavg())
-    ws = await _connect(
-        f"ws://127.0.0.1:{port}/ws/results?after=0", proc, time.monotonic() + SERVER_START_TIMEOUT_S
+    ws = await harness.connect_websocket(
+        f"ws://{harness.LOOPBACK}:{port}/ws/results?after=0", proc, SERVER_START_TIMEOUT_S
     )
     cap.connected_s = time.time()
     last_t = [-math.inf]
@@ -439,20 +440,13 @@ def serve_light_steps(
     by themselves)."""
     scene_path = work / "scene.json"
     scene_path.write_text(json.dumps(step_scene(size, seed), indent=1))
-    port = free_port()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("FZASCAN_")}  # defaults only
-    env.update(
-        FZASCAN_JOURNAL_PATH=str(work / "journal.sqlite3"),
-        FZASCAN_EXPOSURE="auto",
-        PYTHONPATH=os.pathsep.join([str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])]),
-    )
-    env.update(settings or {})
-    cmd = [sys.executable, "-m", "fzascan.cli", "serve", "--driver", "sim"]
-    cmd += ["--source", str(scene_path), "--host", "127.0.0.1", "--port", str(port), "--no-web"]
+    defaults = {k: v for k, v in os.environ.items() if not k.startswith("FZASCAN_")}  # defaults only
+    env = harness.serve_env(work / "journal.sqlite3", defaults, FZASCAN_EXPOSURE="auto", **(settings or {}))
     log_path = work / "serve.log"
     with open(log_path, "wb") as log:
         spawned = time.time()
-        proc = subprocess.Popen(cmd, env=env, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+        server = harness.start(scene_path, env, "--no-web", driver="sim", log=log)
+        cmd, port, proc = server.cmd, server.port, server.proc
         try:
             cap, samples = asyncio.run(_step_client(port, proc, size))
             cap.spawned_s = spawned
@@ -461,12 +455,7 @@ def serve_light_steps(
             print(f"bench.light: the server's log ends:\n{tail}", file=sys.stderr)
             raise
         finally:
-            proc.terminate()
-            try:
-                proc.wait(20)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(10)
+            harness.stop(proc)
     run_as: dict[str, Any] = {
         "command": " ".join(["fzascan", *cmd[3:]]).replace(str(scene_path), "scene.json"),
         "env": {k: v for k, v in env.items() if k.startswith("FZASCAN_") and k != "FZASCAN_JOURNAL_PATH"},

@@ -85,7 +85,6 @@ from fzascan.bench.live_analysis import (
 from fzascan.bench.live_client import (
     CLOCK_TICK_S,
     Capture,
-    _connect,
     machine_busy_s,
     process_cpu_s,
     replay,
@@ -144,7 +143,6 @@ __all__ = [
     "LiveSize",
     "RecordingSpec",
     "Segment",
-    "_connect",
     "analyse",
     "clean_adu",
     "cold_scans",

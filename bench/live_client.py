@@ -79,18 +79,6 @@ class Capture:
     loadavg_end: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
-async def _connect(url: str, proc: subprocess.Popen[bytes], deadline: float) -> Any:
-    while True:
-        if proc.poll() is not None:
-            raise RuntimeError(f"the server exited with status {proc.returncode} before accepting clients")
-        try:
-            return await websockets.connect(url, max_size=2**26, open_timeout=5)
-        except (OSError, websockets.exceptions.InvalidHandshake, TimeoutError):
-            if time.monotonic() > deadline:
-                raise RuntimeError("the server did not accept a websocket client within 120 s") from None
-            await asyncio.sleep(0.02)
-
-
 def _poll(port: int, pid: int) -> tuple[dict[str, Any] | None, float, float, float]:
     """``/health``, then the wall time and the CPU counters (in a thread: the /proc scan must
     not delay the event loop's receive timestamps)."""
@@ -100,7 +88,7 @@ def _poll(port: int, pid: int) -> tuple[dict[str, Any] | None, float, float, flo
 
 async def _session(port: int, proc: subprocess.Popen[bytes], duration_s: float) -> Capture:
     cap = Capture(loadavg_start=os.getloadavg())
-    ws = await _connect(f"ws://127.0.0.1:{port}/ws/results?after=0", proc, time.monotonic() + 120)
+    ws = await harness.connect_websocket(f"ws://{harness.LOOPBACK}:{port}/ws/results?after=0", proc, 120.0)
     cap.connected_s = time.time()
     last_message = [time.monotonic()]
 

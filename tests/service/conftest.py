@@ -4,16 +4,14 @@ from __future__ import annotations
 
 import contextlib
 import functools
-import socket
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
 import pytest
-import uvicorn
 
+from fzascan.bench import harness
 from fzascan.drivers.recording import RecordingWriter
 from fzascan.pipeline.optics import PRESETS
 from fzascan.pipeline.sim import Scene, render
@@ -60,45 +58,12 @@ def recording(tmp_path_factory) -> Path:
     return _cached_recording(str(tmp_path_factory.mktemp("recording")))
 
 
-class LiveServer:
+class LiveServer(harness.AppServer):
+    """``app`` on uvicorn in a thread (:class:`fzascan.bench.harness.AppServer`), with the
+    sans-I/O websocket implementation and a 2 s graceful shutdown."""
+
     def __init__(self, app, host: str = "127.0.0.1") -> None:
-        sock = socket.socket()
-        sock.bind((host, 0))
-        self.port = sock.getsockname()[1]
-        sock.close()
-        self.host = host
-        self.server = uvicorn.Server(
-            uvicorn.Config(
-                app,
-                host=host,
-                port=self.port,
-                log_level="warning",
-                ws="websockets-sansio",
-                timeout_graceful_shutdown=2,
-            )
-        )
-        self.thread = threading.Thread(target=self.server.run, daemon=True)
-
-    @property
-    def url(self) -> str:
-        return f"http://{self.host}:{self.port}"
-
-    @property
-    def ws_url(self) -> str:
-        return f"ws://{self.host}:{self.port}"
-
-    def __enter__(self) -> LiveServer:
-        self.thread.start()
-        deadline = time.monotonic() + 20
-        while not self.server.started:
-            if time.monotonic() > deadline or not self.thread.is_alive():
-                raise RuntimeError("uvicorn did not start")
-            time.sleep(0.02)
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.server.should_exit = True
-        self.thread.join(20)
+        super().__init__(app, host, timeout_s=20.0, ws="websockets-sansio", timeout_graceful_shutdown=2)
 
 
 @contextlib.contextmanager
