@@ -18,8 +18,7 @@ from collections.abc import AsyncIterator
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
-from fastapi import FastAPI, HTTPException, Request
-from fastapi.responses import JSONResponse
+from fastapi import FastAPI
 
 from fzascan.drivers.base import Driver
 from fzascan.drivers.factory import make_driver, resolve_camera
@@ -186,11 +185,7 @@ def create_app(settings: Settings, driver: Driver | None = None, tls: ServerTls 
 
     app = ServiceApp(title="fzascan", version="0.1.0", lifespan=lifespan)
 
-    app.include_router(api.router)
-
-    @app.exception_handler(HTTPException)
-    async def http_error(request: Request, exc: HTTPException) -> JSONResponse:
-        return JSONResponse({"error": exc.detail}, status_code=exc.status_code, headers=exc.headers)
+    api.install(app, token=settings.token is not None)  # the routes, their Error bodies, /openapi.json
 
     app.add_middleware(
         HostOriginGuard,

@@ -25,10 +25,38 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from starlette.requests import HTTPConnection
 
 from ..context import ServiceContext
+from ..schema import Error
 from ..security import SUBPROTOCOL, client_certificate, same_secret, subprotocol_token
 from ..settings import Settings
 
 T = TypeVar("T")
+
+#: what each refusal means where a route does not say more
+REFUSED = {
+    400: "a request the route cannot take (the body, or a Host this service does not serve)",
+    401: "missing or wrong bearer token",
+    403: "a cross-origin request: an Origin that is not this service's page nor allowed",
+    404: "nothing there yet",
+    409: "valid on its own, but in conflict with the configuration in force or the camera",
+    413: "a body larger than the route's limit",
+    415: "an unsupported content type, or a body that is not of its type",
+    422: "a parameter outside its declared type or bounds",
+    503: "busy: retry after the Retry-After header's seconds",
+}
+
+
+def refusals(*codes: int | tuple[int, str]) -> dict[int | str, dict[str, Any]]:
+    """OpenAPI ``responses`` for refusals, each with the :class:`~service.schema.Error` body:
+    a status code (described by :data:`REFUSED`) or a ``(code, description)`` pair."""
+    out: dict[int | str, dict[str, Any]] = {}
+    for item in codes:
+        code, description = item if isinstance(item, tuple) else (item, REFUSED[item])
+        out[code] = {"model": Error, "description": description}
+    return out
+
+
+#: what the Host and Origin guard (service.security.HostOriginGuard) answers on every route
+GUARD_REFUSALS = refusals(400, 403)
 
 #: SQLite's INTEGER; a larger id is a client error, never a 500
 MAX_ID = 2**63 - 1
@@ -111,7 +139,9 @@ async def in_journal_pool(ctx: ServiceContext, fn: Callable[..., T], *args: Any)
 
 
 __all__ = [
+    "GUARD_REFUSALS",
     "MAX_ID",
+    "REFUSED",
     "CtxDep",
     "SettingsDep",
     "WsSubprotocolDep",
@@ -119,6 +149,7 @@ __all__ = [
     "get_settings",
     "in_journal_pool",
     "read_bounded",
+    "refusals",
     "require_token",
     "websocket_subprotocol",
 ]

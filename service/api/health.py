@@ -11,13 +11,14 @@ from fastapi.responses import Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from ..exposure import effective_mode
+from ..schema import Health
 from .deps import CtxDep
 
 public = APIRouter(tags=["health"])
 router = APIRouter(tags=["health"])
 
 
-@public.get("/health")
+@public.get("/health", response_model=Health)
 async def health(ctx: CtxDep) -> dict[str, Any]:
     """The worker's and the driver's state; ``status`` is ``starting``, ``ok``, ``degraded``
     (with ``problems``) or the worker's state when it is not running."""

@@ -3,7 +3,7 @@ latest frame's previews and focus curve."""
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import cv2
 from fastapi import APIRouter, HTTPException, Query
@@ -12,15 +12,15 @@ from fastapi.responses import Response
 
 from fzascan.pipeline.decode import to_gray8
 
-from ..schema import Result, ResultPage
-from .deps import MAX_ID, CtxDep, in_journal_pool
+from ..schema import Focus, Result, ResultPage
+from .deps import MAX_ID, CtxDep, in_journal_pool, refusals
 
 router = APIRouter(tags=["results"])
 
 PREVIEW_SIDE = 512
 
 
-@router.get("/results", response_model=ResultPage)
+@router.get("/results", response_model=ResultPage, responses=refusals(422))
 async def results(
     ctx: CtxDep,
     after: Annotated[int, Query(ge=0, le=MAX_ID)] = 0,
@@ -32,7 +32,7 @@ async def results(
     return {"results": rows, "last_id": rows[-1]["id"] if rows else after}
 
 
-@router.get("/results/latest", response_model=Result, responses={404: {"description": "no result yet"}})
+@router.get("/results/latest", response_model=Result, responses=refusals((404, "no result yet")))
 async def latest(ctx: CtxDep) -> dict[str, Any]:
     row = await in_journal_pool(ctx, ctx.journal.latest)
     if row is None:
@@ -40,7 +40,7 @@ async def latest(ctx: CtxDep) -> dict[str, Any]:
     return row
 
 
-@router.get("/results/{result_id}", response_model=Result, responses={404: {"description": "no such result"}})
+@router.get("/results/{result_id}", response_model=Result, responses=refusals((404, "no such result"), 422))
 async def result(ctx: CtxDep, result_id: Annotated[int, FastPath(ge=0, le=MAX_ID)]) -> dict[str, Any]:
     row = await in_journal_pool(ctx, ctx.journal.get, result_id)
     if row is None:
@@ -51,13 +51,19 @@ async def result(ctx: CtxDep, result_id: Annotated[int, FastPath(ge=0, le=MAX_ID
 @router.get(
     "/frames/latest.png",
     response_class=Response,
-    responses={200: {"content": {"image/png": {}}}, 404: {"description": "no frame yet"}},
+    responses={
+        200: {"content": {"image/png": {}}, "description": "a greyscale PNG"},
+        **refusals((404, "no frame yet"), 422),
+    },
 )
-async def latest_frame(ctx: CtxDep, stage: str = "recon") -> Response:
-    """The latest scanned frame at ``stage`` (raw, bp: back propagation, recon: ADMM), at
-    most 512 pixels a side."""
-    if stage not in ("raw", "bp", "recon"):
-        raise HTTPException(400, "stage must be raw, bp or recon")
+async def latest_frame(
+    ctx: CtxDep,
+    stage: Annotated[
+        Literal["raw", "bp", "recon"],
+        Query(description="raw: the frame; bp: its back propagation; recon: the ADMM reconstruction"),
+    ] = "recon",
+) -> Response:
+    """The latest scanned frame at ``stage``, at most 512 pixels a side."""
     image = ctx.worker.latest_images.get(stage)
     if image is None:
         raise HTTPException(404, "no frame yet")
@@ -71,7 +77,7 @@ async def latest_frame(ctx: CtxDep, stage: str = "recon") -> Response:
     return Response(png.tobytes(), media_type="image/png", headers={"Cache-Control": "no-store"})
 
 
-@router.get("/focus/latest", responses={404: {"description": "no frame yet"}})
+@router.get("/focus/latest", response_model=Focus, responses=refusals((404, "no frame yet")))
 async def latest_focus(ctx: CtxDep) -> dict[str, Any]:
     """The latest frame's focus search: planes, scores, the chosen distance."""
     focus = ctx.worker.latest_focus

@@ -16,7 +16,7 @@ from starlette.formparsers import MultiPartException, MultiPartParser
 
 from ..schema import ScanRecord
 from ..uploads import UploadRefused, check_declared, sniff
-from .deps import CtxDep, read_bounded
+from .deps import CtxDep, read_bounded, refusals
 
 router = APIRouter(tags=["scan"])
 
@@ -48,18 +48,31 @@ async def _multipart_frame(request: Request, body: bytes) -> tuple[bytes, str]:
     return data, ctype if ctype in UPLOAD_TYPES else "application/octet-stream"
 
 
-_FRAME_BODY = {"schema": {"type": "string", "format": "binary"}}
+_FRAME_BODY = {
+    "schema": {
+        "type": "string",
+        "format": "binary",
+        "description": "one greyscale frame: an 8- or 16-bit PNG, a one-page TIFF or a 2-D .npy array "
+        "(octet-stream: any of the three, told by its magic bytes)",
+    }
+}
 
 
 @router.post(
     "/scan",
     response_model=ScanRecord,
-    responses={
-        400: {"description": "a body that is not a valid frame"},
-        413: {"description": "larger than max_upload_bytes or max_upload_pixels"},
-        415: {"description": "an unsupported content type, or one the body contradicts"},
-        503: {"description": "every upload worker busy and the queue full (Retry-After)"},
-    },
+    responses=refusals(
+        (
+            400,
+            "a body of its type that is not a valid frame (a PNG or TIFF that is not greyscale, a damaged file)",
+        ),
+        (413, "larger than max_upload_bytes or max_upload_pixels"),
+        (
+            415,
+            "an unsupported content type, or a body that is not a PNG, TIFF or .npy file (or not the type it names)",
+        ),
+        (503, "every upload worker busy and the queue full, or the scan past its time budget (Retry-After)"),
+    ),
     openapi_extra={
         "requestBody": {
             "required": True,
@@ -70,7 +83,8 @@ _FRAME_BODY = {"schema": {"type": "string", "format": "binary"}}
                         "type": "object",
                         "properties": {"frame": {"type": "string", "format": "binary"}},
                         "required": ["frame"],
-                    }
+                    },
+                    "encoding": {"frame": {"contentType": "image/png, image/tiff, application/x-npy"}},
                 },
             },
         }

@@ -22,7 +22,7 @@ from fastapi.responses import Response, StreamingResponse
 from pydantic_core import to_json
 
 from ..context import ServiceContext
-from .deps import MAX_ID, CtxDep, WsSubprotocolDep, in_journal_pool
+from .deps import MAX_ID, CtxDep, WsSubprotocolDep, in_journal_pool, refusals
 
 router = APIRouter(tags=["stream"])
 ws_router = APIRouter(tags=["stream"])
@@ -183,22 +183,21 @@ class _TimedStreamingResponse(StreamingResponse):
     response_class=StreamingResponse,
     responses={
         200: {"content": {"text/event-stream": {}}, "description": "results as server-sent events"},
-        503: {"description": "max_stream_clients connected (Retry-After)"},
+        **refusals(422, (503, "max_stream_clients connected (Retry-After)")),
     },
 )
 async def events(
     c: CtxDep,
     after: Annotated[int, Query(ge=0, le=MAX_ID)] = 0,
-    last_event_id: Annotated[str | None, Header(description="an EventSource's reconnect id")] = None,
+    last_event_id: Annotated[
+        int | None, Header(ge=0, le=MAX_ID, description="an EventSource's reconnect id: the last id it read")
+    ] = None,
 ) -> Response:
     """Results with an id above ``after`` (or ``Last-Event-ID``) from the journal, then live,
     as server-sent events (``id:`` the result's id); a comment every ``sse_heartbeat_s``; an
     ``overflow`` event, and the end, when the client fell behind its queue."""
-    header_id = last_event_id
-    if header_id:
-        if not (header_id.isascii() and header_id.isdigit() and int(header_id) <= MAX_ID):
-            raise HTTPException(400, f"Last-Event-ID must be a result id in 0..{MAX_ID}")
-        after = max(after, int(header_id))
+    if last_event_id is not None:
+        after = max(after, last_event_id)
     sub = _subscribe(c)
     if sub is None:
         raise HTTPException(503, "too many streaming clients", headers={"Retry-After": "5"})

@@ -386,9 +386,9 @@ def test_huge_result_ids_get_4xx_not_500(upload_server, path):
     assert 400 <= r.status_code < 500, r.text
 
 
-def test_huge_last_event_id_gets_400(upload_server):
+def test_huge_last_event_id_gets_422(upload_server):
     r = httpx.get(upload_server.url + "/events", headers={"last-event-id": str(10**20)}, timeout=10)
-    assert r.status_code == 400
+    assert r.status_code == 422 and "last-event-id" in r.json()["error"], r.text
 
 
 def test_websocket_with_a_huge_after_is_refused_at_the_handshake(upload_server):
@@ -625,7 +625,7 @@ def test_out_of_range_or_malformed_config_is_refused_and_the_old_one_kept(config
         headers={"content-type": "application/json"},
         timeout=10,
     )
-    assert r.status_code in (400, 413), r.text
+    assert r.status_code in (400, 409, 413), r.text  # 409: each key valid, the whole not
     assert httpx.get(config_server.url + "/config").json() == before
     assert c.worker.options is options
 

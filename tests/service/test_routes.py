@@ -208,12 +208,31 @@ def test_results_page_by_after_and_limit(client):
         ("/results?limit=0", 422),
         ("/results?limit=1001", 422),
         ("/results?after=-1", 422),
-        ("/frames/latest.png?stage=nope", 400),
+        ("/frames/latest.png?stage=nope", 422),
+        ("/frames/latest.png?stage=", 422),
         ("/no-such-route", 404),
     ],
 )
 def test_bad_result_requests_get_their_status(client, path, status):
-    assert client.get(path, headers=AUTH).status_code == status
+    r = client.get(path, headers=AUTH)
+    assert r.status_code == status and set(r.json()) == {"error"}, r.text  # the one Error body
+
+
+def test_a_parameter_out_of_bounds_is_a_422_naming_it(client):
+    r = client.get("/results", params={"limit": 0}, headers=AUTH)
+    assert r.status_code == 422 and r.json()["error"].startswith("query.limit: "), r.text
+
+
+@pytest.mark.parametrize("value", ["seven", "-1", "1.5", "", str(2**63)])
+def test_events_refuse_a_last_event_id_that_is_no_result_id(client, value):
+    r = client.get("/events", headers={**AUTH, "Last-Event-ID": value})
+    assert r.status_code == 422 and "last-event-id" in r.json()["error"], r.text
+
+
+def test_a_method_a_route_does_not_take_is_a_405_with_its_allow(client):
+    for method, path, allow in (("GET", "/scan", "POST"), ("DELETE", "/config", "GET, PUT")):
+        r = client.request(method, path, headers=AUTH)
+        assert r.status_code == 405 and r.headers["allow"] == allow and set(r.json()) == {"error"}, r.text
 
 
 def test_a_missing_result_is_a_404_naming_it(client):
@@ -235,18 +254,21 @@ def put(client, body: bytes | str, headers=AUTH):
 @pytest.mark.parametrize(
     "body, named",
     [
+        ('{"binning": null}', "binning"),
+        ('{"admm_iterations": "12"}', "admm_iterations"),  # a number is a JSON number
+        ('{"admm_iterations": true}', "admm_iterations"),
+        ('{"admm_iterations": 12.5}', "admm_iterations"),
         ('{"turbo": true}', "turbo"),
         ('{"port": 1}', "port"),
         ('{"admm_iterations": 201}', "admm_iterations"),
         ('{"z_min_mm": 9}', "z_min_mm"),
-        ('{"z_min_mm": 300, "z_max_mm": 200}', "z_min_mm"),
         ('{"admm_tau": null}', "admm_tau"),
         ('{"admm_tau": NaN}', "NaN is not a JSON number"),
         ('{"admm_tau": 1e999}', "admm_tau"),  # JSON reads it as infinity
         ('{"metric": "sharpest"}', "metric"),
         ('{"decoders": []}', "decoders"),
         ('{"binning": 0}', "binning"),
-        ('{"binning": 16}', "binning"),  # 512 / 16 < 64 binned pixels
+        ('{"binning": 17}', "binning"),
         ('{"motion_threshold": 1.0}', "motion_threshold"),
         ('{"exposure": "sometimes"}', "exposure"),
         ('{"exposure_max_us": 5}', "exposure_max_us"),
@@ -255,12 +277,39 @@ def put(client, body: bytes | str, headers=AUTH):
     ],
 )
 def test_config_update_is_validated_and_the_old_one_kept(client, body, named):
+    refused_with(client, body, 400, named)
+
+
+@pytest.mark.parametrize(
+    "body, named",
+    [
+        ('{"z_min_mm": 300, "z_max_mm": 200}', "z_min_mm"),
+        ('{"z_min_mm": 1500}', "z_min_mm"),  # above the z_max_mm in force
+        ('{"binning": 16}', "binning"),  # 512 / 16 < 64 binned pixels
+    ],
+)
+def test_a_config_update_valid_key_by_key_that_conflicts_is_a_409(client, body, named):
+    """What the body's schema cannot say (across keys, against the camera) is a conflict."""
+    refused_with(client, body, 409, named)
+
+
+def refused_with(client, body: str, status: int, named: str) -> None:
     before = client.get("/config", headers=AUTH).json()
     settings, options = ctx_of(client).settings, ctx_of(client).worker.options
     r = put(client, body)
-    assert r.status_code == 400 and named in r.json()["error"], r.text
+    assert r.status_code == status and named in r.json()["error"], r.text
     assert client.get("/config", headers=AUTH).json() == before
     assert ctx_of(client).settings is settings and ctx_of(client).worker.options is options
+
+
+def test_a_config_update_s_integral_number_is_an_integer(client):
+    before = client.get("/config", headers=AUTH).json()
+    try:
+        r = put(client, '{"admm_iterations": 12.0, "admm_tau": 1}')
+        assert r.status_code == 200 and r.json()["admm_iterations"] == 12 and r.json()["admm_tau"] == 1.0
+        assert isinstance(ctx_of(client).settings.admm_iterations, int)
+    finally:
+        assert put(client, json.dumps(before)).status_code == 200
 
 
 def test_config_update_model_covers_exactly_the_live_settings():
@@ -322,3 +371,52 @@ def test_openapi_lists_every_route_with_its_models_and_security(client):
     for path, method in listed:
         op = paths[path][method]
         assert (op.get("security") == [{"HTTPBearer": []}]) == (path != "/health"), path
+    for path, method in listed:
+        responses = paths[path][method]["responses"]
+        assert ("401" in responses) == (path != "/health"), path
+        for status, answer in responses.items():
+            if status.startswith(("4", "5")):
+                assert answer["content"]["application/json"]["schema"]["$ref"].endswith("/Error"), (
+                    path,
+                    status,
+                )
+    assert not {"HTTPValidationError", "ValidationError"} & set(doc["components"]["schemas"])
+    assert ref(paths["/health"]["get"]).endswith("/Health") and ref(paths["/focus/latest"]["get"]).endswith(
+        "/Focus"
+    )
+    stage = next(p for p in paths["/frames/latest.png"]["get"]["parameters"] if p["name"] == "stage")
+    assert stage["schema"]["enum"] == ["raw", "bp", "recon"]
+    last_event_id = next(p for p in paths["/events"]["get"]["parameters"] if p["name"] == "last-event-id")
+    assert {"type": "integer", "minimum": 0, "maximum": 2**63 - 1} in last_event_id["schema"]["anyOf"]
+    # the body's schema is what the server checks key by key: nothing nullable, names enumerated
+    for name, prop in update["properties"].items():
+        assert "null" not in json.dumps(prop), name
+    assert set(update["properties"]["metric"]["enum"]) >= {"wtn"}
+    assert {"type": "integer", "minimum": 1, "maximum": 16} in update["properties"]["binning"]["anyOf"]
+    assert set(paths["/config"]["put"]["responses"]) >= {"200", "400", "401", "409", "413"}
+    assert set(paths["/scan"]["post"]["responses"]) >= {"200", "400", "401", "413", "415", "503"}
+
+
+def test_without_a_token_the_document_asks_for_no_credentials(tmp_path):
+    """The document describes the service as it runs: no token, no security scheme, no 401."""
+    app = create_app(settings_for(make_recording(tmp_path / "rec", ["OPEN-0"]), tmp_path, web=False))
+    doc = app.openapi()
+    assert "securitySchemes" not in doc.get("components", {})
+    ops = [op for path_ops in doc["paths"].values() for op in path_ops.values()]
+    assert ops and not any("security" in op or "401" in op["responses"] for op in ops)
+
+
+def test_the_kiosk_page_leaves_an_api_route_s_other_methods_a_405():
+    """Mounted at /, the kiosk's files would answer every path; an API path with a method its
+    route does not take is the router's 405 with the route's Allow, not the files' answer."""
+    from fastapi import FastAPI
+
+    app = FastAPI()
+    api.install(app, token=False)
+    api.mount_kiosk(app)
+    with TestClient(app) as c:
+        assert c.get("/").status_code == 200  # the page itself
+        for method, path, allow in (("GET", "/scan", "POST"), ("PATCH", "/config", "GET, PUT")):
+            r = c.request(method, path)
+            assert r.status_code == 405 and r.headers["allow"] == allow and set(r.json()) == {"error"}, r.text
+        assert c.get("/no-such-page").json() == {"error": "Not Found"}

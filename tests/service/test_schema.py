@@ -1,23 +1,74 @@
-"""The declared result record (service/schema.py): every surface sends what it declares."""
+"""The declared outputs (service/schema.py): every surface sends what it declares, and the JSON
+Schemas in docs/ are the code's and hold for what each command really writes."""
 
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import httpx
+import jsonschema
 import pydantic
 import pytest
 
 from fzascan.cli import main
-from fzascan.service.schema import SCHEMA_PATH, BatchLine, Result, ScanLine, ScanRecord, _dump, result_schema
+from fzascan.service.schema import (
+    SCHEMAS,
+    BatchLine,
+    BatchOutput,
+    Health,
+    Result,
+    ScanLine,
+    ScanRecord,
+    dump,
+    json_schema,
+    schema_path,
+)
 from tests.service.conftest import PAYLOADS, health, live, settings_for, wait_for
 from tests.service.test_cli import SAMPLE
+from tests.service.test_fleet import broker, done, fleet_settings, stream_messages  # noqa: F401 (a fixture)
 from tests.service.test_service import collect
 
+ROOT = Path(__file__).resolve().parents[2]
 
-def test_the_schema_file_in_docs_is_the_code_s():
-    """Regenerate with ``python -m fzascan.service.schema --write`` after changing the record."""
-    assert SCHEMA_PATH.read_text() == _dump(result_schema())
+
+def validator(name: str) -> jsonschema.protocols.Validator:
+    """A validator of the JSON Schema in ``docs/<name>.schema.json``, as a client reads it."""
+    schema = json.loads(schema_path(name).read_text())
+    cls = jsonschema.validators.validator_for(schema)
+    cls.check_schema(schema)
+    return cls(schema)
+
+
+def valid(name: str, documents: list) -> None:
+    """Every document valid against the published schema ``name``; at least one given."""
+    assert documents
+    check = validator(name)
+    for doc in documents:
+        errors = [f"{'/'.join(map(str, e.absolute_path))}: {e.message}" for e in check.iter_errors(doc)]
+        assert not errors, errors[:5]
+
+
+@pytest.mark.parametrize("name", sorted(SCHEMAS))
+def test_each_schema_file_in_docs_is_the_code_s(name):
+    """Regenerate with ``python -m fzascan.service.schema --write`` after changing a model."""
+    assert schema_path(name).read_text() == dump(json_schema(name))
+
+
+def test_the_schemas_tell_the_outputs_apart():
+    """A positive control for the validations below: each schema refuses what it does not declare."""
+    line = {"file": "x.png", "error": "no such file", "recording": None, "frame_index": None}
+    valid("batch-line", [line])
+    with pytest.raises(AssertionError):
+        valid("batch-line", [{**line, "id": 3}])
+    with pytest.raises(AssertionError):
+        valid("result", [minimal_record() | {"distance_source": "guessed"}])
+    with pytest.raises(AssertionError):
+        valid("scan-line", [minimal_record()])  # a service result is not a scan line
+    with pytest.raises(AssertionError):
+        valid("fleet-message", [minimal_record()])  # a published message has its id
 
 
 def minimal_record() -> dict:
@@ -37,6 +88,7 @@ def minimal_record() -> dict:
 def test_a_field_nobody_declared_is_refused():
     record = minimal_record()
     Result.model_validate(record)  # a record of the first release (no live fields) still reads
+    valid("result", [record])
     with pytest.raises(pydantic.ValidationError, match="surprise"):
         Result.model_validate({**record, "surprise": 1})
     with pytest.raises(pydantic.ValidationError):
@@ -63,27 +115,83 @@ def test_every_surface_sends_the_declared_record(recording, tmp_path):
             headers={"content-type": "image/png"},
             timeout=60,
         )
+        focus = httpx.get(server.url + "/focus/latest").json()
         openapi = httpx.get(server.url + "/openapi.json").json()
         h = health(server)
-    for record in [*ws, *page["results"], latest, one, *sse]:
+    records = [*ws, *page["results"], latest, one, *sse]
+    for record in records:
         Result.model_validate(record)
+    valid("result", records)
+    Health.model_validate(h)
+    valid("health", [h])
     assert upload.status_code == 200, upload.text
     scanned = ScanRecord.model_validate(upload.json())
     assert scanned.codes and scanned.distance_source == "refined"
     assert [r["id"] for r in ws] == [r["id"] for r in sse] == list(range(1, len(PAYLOADS) + 1))
-    assert h["worker"]["schema_errors"] == 0
+    assert h["worker"]["schema_errors"] == 0 and h["fleet"] is None
     # the websocket and SSE send the journaled record itself; REST the same, as declared
     assert ws[1]["codes"] == one["codes"] and ws[1]["frame"] == one["frame"]
+    assert focus["planes_evaluated"] >= 1 and focus["curve"]["distance_mm"]
     schemas = openapi["components"]["schemas"]
-    assert {"Result", "ResultPage", "Code", "Focus", "Quality", "FrameInfo", "LiveInfo"} <= set(schemas)
-    ok = openapi["paths"]["/results/{result_id}"]["get"]["responses"]["200"]["content"]["application/json"]
+    assert {
+        "Result",
+        "ResultPage",
+        "Code",
+        "Focus",
+        "Quality",
+        "FrameInfo",
+        "LiveInfo",
+        "Health",
+        "Error",
+    } <= set(schemas)
+    paths = openapi["paths"]
+    ok = paths["/results/{result_id}"]["get"]["responses"]["200"]["content"]["application/json"]
     assert ok["schema"]["$ref"].endswith("/Result")
+    for path, answer in (("/health", "Health"), ("/focus/latest", "Focus")):
+        ok = paths[path]["get"]["responses"]["200"]["content"]["application/json"]
+        assert ok["schema"]["$ref"].endswith(f"/{answer}")
 
 
 def test_scan_lines_are_declared_too(capsys):
     assert main(["scan", str(SAMPLE), "--json"]) == 0
     line = json.loads(capsys.readouterr().out)
     ScanLine.model_validate(line)
+    valid("scan-line", [line])
     BatchLine.model_validate({**line, "recording": None, "frame_index": None})
     with pytest.raises(pydantic.ValidationError):
         ScanLine.model_validate({**line, "id": 3})  # a scan line is not a service result
+    assert line["codes"] and "sequence" not in line
+
+
+def test_batch_lines_are_declared(recording, tmp_path):
+    out = tmp_path / "lines.jsonl"
+    corrupt = tmp_path / "corrupt.png"
+    corrupt.write_bytes(b"\x89PNG\r\n\x1a\n....")
+    sources = [str(recording / "000000.png"), str(SAMPLE), str(corrupt)]
+    run = subprocess.run(
+        [sys.executable, "-m", "fzascan.cli", "batch", *sources, "--out", str(out), "--workers", "1"],
+        capture_output=True,
+        text=True,
+        timeout=240,
+        cwd=ROOT,
+        check=False,
+    )
+    assert run.returncode == 2, run.stderr  # the corrupt frame failed; the batch went on
+    lines = [json.loads(s) for s in out.read_text().splitlines()]
+    assert len(lines) == len(sources)
+    valid("batch-line", lines)
+    for line in lines:
+        BatchOutput.model_validate(line)
+    assert [("error" in line) for line in lines] == [False, False, True]
+    assert lines[0]["codes"] and lines[1]["codes"]
+
+
+def test_fleet_messages_and_the_fleet_s_health_are_declared(recording, tmp_path, broker):  # noqa: F811
+    with live(fleet_settings(recording, tmp_path, broker.url)) as server:
+        h = wait_for(lambda: done(server, len(PAYLOADS)), timeout=90)
+    stored = stream_messages(broker.url)
+    messages = [record for _, _, record in stored]
+    assert [m["id"] for m in messages] == list(range(1, len(PAYLOADS) + 1))
+    valid("fleet-message", messages)
+    valid("health", [h])
+    assert h["fleet"]["state"] == "connected" and h["fleet"]["published"] == len(PAYLOADS)

@@ -93,7 +93,7 @@ def test_rest_results_and_preview(recording, tmp_path):
         assert httpx.get(server.url + "/results/latest").json()["id"] >= 3
         png = httpx.get(server.url + "/frames/latest.png?stage=bp")
         assert png.status_code == 200 and png.content.startswith(b"\x89PNG")
-        assert httpx.get(server.url + "/frames/latest.png?stage=x").status_code == 400
+        assert httpx.get(server.url + "/frames/latest.png?stage=x").status_code == 422
         metrics = httpx.get(server.url + "/metrics").text
         assert "fzascan_results_total" in metrics and "fzascan_scan_seconds_bucket" in metrics
         assert httpx.get(server.url + "/").text.startswith("<!doctype html>")
@@ -104,8 +104,8 @@ def test_config_is_validated_and_applied_live(recording, tmp_path):
         assert httpx.get(server.url + "/config").json()["admm_iterations"] == 20
         ok = httpx.put(server.url + "/config", json={"admm_iterations": 10, "focus": "sweep"})
         assert ok.status_code == 200 and ok.json()["focus"] == "sweep"
-        bad = httpx.put(server.url + "/config", json={"z_min_mm": 500})
-        assert bad.status_code == 400 and "z_min_mm" in bad.json()["error"]
+        bad = httpx.put(server.url + "/config", json={"z_min_mm": 500})  # beyond z_max_mm: a conflict
+        assert bad.status_code == 409 and "z_min_mm" in bad.json()["error"]
         fixed = httpx.put(server.url + "/config", json={"port": 1})
         assert fixed.status_code == 400 and "port" in fixed.json()["error"]
         still = httpx.put(server.url + "/config", json={"accumulate_frames": 2, "motion_threshold": 2.0})
