@@ -6,13 +6,14 @@ condition holds (:func:`wait_healthy`), a stop that never leaves the process beh
 (:func:`stop`), all four in :func:`serve`; an app served by uvicorn in a thread of this
 process (:class:`AppServer`, for a driver or settings made in the test); a websocket client
 connected once the server accepts it (:func:`connect_websocket`) and the results it receives
-(:func:`collect_results`). Everything listens and connects on 127.0.0.1 only; every wait is
+(:func:`collect_results`); a client that never reads (:func:`stalled_client`). Everything listens and connects on 127.0.0.1 only; every wait is
 bounded.
 """
 
 from __future__ import annotations
 
 import asyncio
+import base64
 import contextlib
 import dataclasses
 import json
@@ -194,6 +195,26 @@ def collect_results(
     received until ``until`` holds for them or ``timeout_s`` passes (then what came)."""
     url = f"ws://{LOOPBACK}:{port}/ws/results?after={after}{query}"
     return asyncio.run(_collect(url, until, timeout_s))
+
+
+def websocket_request(port: int, path: str, extra: str = "") -> bytes:
+    """The raw websocket upgrade request for ``path`` on loopback at ``port`` (a fresh key;
+    ``extra``: more header lines, each ending in CRLF)."""
+    key = base64.b64encode(os.urandom(16)).decode()
+    return (
+        f"GET {path} HTTP/1.1\r\nHost: {LOOPBACK}:{port}\r\nUpgrade: websocket\r\n"
+        f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n{extra}\r\n"
+    ).encode()
+
+
+def stalled_client(port: int, request: bytes, rcvbuf: int = 2048) -> socket.socket:
+    """A client on loopback at ``port`` that sends ``request`` and then never reads (a receive
+    buffer of ``rcvbuf`` bytes, so the server's sends back up at once)."""
+    sock = socket.socket()
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
+    sock.connect((LOOPBACK, port))
+    sock.sendall(request)
+    return sock
 
 
 async def connect_websocket(

@@ -34,10 +34,8 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import base64
 import contextlib
 import json
-import os
 import socket
 import statistics
 import struct
@@ -55,7 +53,6 @@ import websockets
 
 from fzascan.bench import harness
 from fzascan.bench.common import machine
-from fzascan.bench.harness import free_port  # noqa: F401  (importable from here, as before)
 
 ROOT = Path(__file__).resolve().parents[1]
 RECORDING = ROOT / "service" / "samples" / "recording"
@@ -79,17 +76,7 @@ async def reader(url: str, seconds: float, start: asyncio.Event) -> int:
 
 def stalled_client(port: int, after: int) -> socket.socket:
     """A websocket client that handshakes and then never reads."""
-    s = socket.socket()
-    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 2048)
-    s.connect(("127.0.0.1", port))
-    key = base64.b64encode(os.urandom(16)).decode()
-    s.sendall(
-        (
-            f"GET /ws/results?after={after} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\n"
-            f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n"
-        ).encode()
-    )
-    return s
+    return harness.stalled_client(port, harness.websocket_request(port, f"/ws/results?after={after}"))
 
 
 async def phase(port: int, readers: int, stalled: int, seconds: float) -> dict[str, Any]:
@@ -425,11 +412,8 @@ def run_stalled(tmp: Path, n: int = 3) -> dict[str, Any]:
                 if kind == "websocket":
                     socks.append(stalled_client(port, 0))
                 else:
-                    s = socket.socket()
-                    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 2048)
-                    s.connect(("127.0.0.1", port))
-                    s.sendall(f"GET /events?after=0 HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n\r\n".encode())
-                    socks.append(s)
+                    request = f"GET /events?after=0 HTTP/1.1\r\nHost: {harness.LOOPBACK}:{port}\r\n\r\n"
+                    socks.append(harness.stalled_client(port, request.encode()))
             seen_all = False
             dropped_s = None
             while time.monotonic() - t0 < 60:
