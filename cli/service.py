@@ -48,6 +48,9 @@ def add_parsers(sub: Any) -> None:
 
     sdr = sub.add_parser("doctor", help="check the camera install (udev, usbfs, link, formats, ...)")
     sdr.add_argument("--json", action="store_true", help="one JSON list of the checks")
+    sdr.add_argument(
+        "--env-file", type=Path, help="the service's settings file (FZASCAN_* lines): its TLS is checked too"
+    )
     sdr.set_defaults(run=cmd_doctor)
 
     st = sub.add_parser("tail", help="follow results from NATS JetStream as JSON lines")
@@ -75,7 +78,16 @@ def cmd_devices(args: argparse.Namespace) -> int:
 
 
 def cmd_doctor(args: argparse.Namespace) -> int:
-    results = doctor.run(doctor.Host())
+    host = doctor.Host()
+    if args.env_file is not None:
+        from dotenv import dotenv_values  # pydantic-settings reads env files with it
+
+        if not args.env_file.is_file():
+            raise CliError(f"{args.env_file}: no such settings file")
+        # as the service reads them: the environment before the file
+        values = {k: v for k, v in dotenv_values(args.env_file).items() if v is not None}
+        host = doctor.Host(environ=lambda: {**values, **os.environ})
+    results = doctor.run(host)
     print(json.dumps(doctor.to_json(results)) if args.json else doctor.render(results))
     return doctor.exit_status(results)
 

@@ -1,9 +1,16 @@
 """``fzascan doctor``: what a first install of the DFM 37UX178 gets wrong, one check each,
 with the fix for each that fails.
 
-Every check reads the machine through :class:`Host` (sysfs, /etc, /dev, imports, the clock),
-so the tests lay out a machine of their own. A check passes, fails or is skipped because
-what it needs is missing (a camera); the exit status is 0 only when every check passes.
+Every check reads the machine through :class:`Host` (sysfs, /etc, /dev, imports, the clock,
+the service's ``FZASCAN_*`` settings), so the tests lay out a machine of their own. A check
+passes, warns (it passes, with something to act on soon: a certificate about to expire),
+fails or is skipped because what it needs is missing (a camera); the exit status is 0 only
+when every check passes.
+
+Where the service serves TLS (``FZASCAN_TLS_CERT``) or is bound beyond loopback, the TLS
+checks follow: plain HTTP beyond loopback, the certificate's expiry (a warning within
+:data:`EXPIRY_WARN_DAYS`), its names against the bind address (against this machine's
+names when bound to every interface) and its key.
 """
 
 from __future__ import annotations
@@ -13,16 +20,22 @@ import ctypes.util
 import dataclasses
 import getpass
 import grp
+import ipaddress
 import math
 import os
+import socket
 import stat
 import tempfile
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 from fzascan.drivers.usb import SUPERSPEED_MBPS, TIS_VENDOR, UsbDevice, find_devices, speed_name
+
+from . import tls
+from .security import WILDCARD_BINDS
+from .settings import is_loopback
 
 RULE_NAME = "99-fzascan-camera.rules"
 RULE_DIRS = ("etc/udev/rules.d", "lib/udev/rules.d", "usr/lib/udev/rules.d")
@@ -46,18 +59,20 @@ DEEP_FORMATS = frozenset(
     | {"Y16 ", "Y12 ", "RG16", "GR16", "GB16", "BYR2"}
 )
 TIME_ERROR = 5  # adjtimex(2): the clock is not synchronised
+#: a certificate that expires within this many days is warned about
+EXPIRY_WARN_DAYS = 14
 
 
 @dataclasses.dataclass(frozen=True)
 class Result:
     name: str
-    status: str  # "ok", "fail" or "skip"
+    status: str  # "ok", "warn", "fail" or "skip"
     detail: str
     fix: str = ""
 
     @property
     def passed(self) -> bool:
-        return self.status == "ok"
+        return self.status in ("ok", "warn")
 
 
 def _adjtimex_state() -> int:
@@ -122,6 +137,13 @@ def _default_journal() -> Path:
         return Path("fzascan-journal.sqlite3")
 
 
+def _hostnames() -> list[str]:
+    """This machine's names other machines may reach it by: its host name and its fully
+    qualified one (not localhost, which getfqdn answers where the name does not resolve)."""
+    found = (n.lower() for n in (socket.gethostname(), socket.getfqdn()) if n)
+    return list(dict.fromkeys(n for n in found if n != "localhost" and not n.startswith("localhost.")))
+
+
 def _default_numba_cache() -> Path:
     env = os.environ.get("NUMBA_CACHE_DIR")
     if env:
@@ -149,6 +171,8 @@ class Host:
     numba_cache: Callable[[], Path] = _default_numba_cache
     journal_path: Callable[[], Path] = _default_journal
     user: Callable[[], str] = getpass.getuser
+    environ: Callable[[], Mapping[str, str]] = lambda: os.environ  # the service's FZASCAN_* settings
+    hostnames: Callable[[], list[str]] = _hostnames
 
     def path(self, absolute: str) -> Path:
         return self.root / absolute.lstrip("/")
@@ -497,6 +521,197 @@ def check_clock(host: Host) -> Result:
     return Result(name, "ok", f"synchronised, {time.strftime('%Y-%m-%d %H:%M:%S UTC', time.gmtime(now))}")
 
 
+# -- TLS on the service's port (service/tls.py) ----------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class TlsSetup:
+    """The settings the TLS checks read: the bind address and the three files."""
+
+    host: str
+    cert: Path | None
+    key: Path | None
+    client_ca: Path | None
+
+    @classmethod
+    def of(cls, environ: Mapping[str, str]) -> TlsSetup:
+        def path(name: str) -> Path | None:
+            value = environ.get(name, "").strip()
+            return Path(value) if value else None
+
+        host = environ.get("FZASCAN_HOST", "").strip() or "127.0.0.1"
+        return cls(host, path(tls.CERT), path(tls.KEY), path(tls.CLIENT_CA))
+
+    @property
+    def wanted(self) -> bool:
+        """Whether the TLS checks apply: a certificate or key is set, or the bind is not loopback."""
+        return self.cert is not None or self.key is not None or not is_loopback(self.host)
+
+
+_RENEW = (
+    "renew it with its CA and replace the files, then `systemctl kill -s HUP fzascan` "
+    "(the service reads them again on SIGHUP)"
+)
+
+
+def _utc(host: Host) -> Any:
+    import datetime as dt
+
+    return dt.datetime.fromtimestamp(host.wall_time(), dt.UTC)
+
+
+def check_tls_served(host: Host) -> Result:
+    name = "TLS on the service's port"
+    setup = TlsSetup.of(host.environ())
+    if setup.cert is None and setup.key is None:
+        return Result(
+            name,
+            "fail",
+            f"bound to {setup.host!r} without TLS: the token and every result cross the network in clear",
+            f"set {tls.CERT} and {tls.KEY} (deploy/fzascan.env), or bind to 127.0.0.1",
+        )
+    if setup.cert is None or setup.key is None:
+        return Result(
+            name, "fail", f"{tls.CERT} and {tls.KEY} go together", f"set both {tls.CERT} and {tls.KEY}"
+        )
+    if setup.client_ca is None:
+        return Result(name, "ok", f"HTTPS and WSS on {setup.host}")
+    try:
+        cas = tls.read_certificates(setup.client_ca, tls.CLIENT_CA)
+    except tls.TlsError as exc:
+        return Result(name, "fail", str(exc), f"give {tls.CLIENT_CA} the PEM certificate of the clients' CA")
+    expired = [c for c in cas if tls.validity_problem(c, _utc(host)) is not None]
+    if len(expired) == len(cas):
+        return Result(
+            name,
+            "fail",
+            f"{tls.CLIENT_CA}: {setup.client_ca}: {tls.validity_problem(cas[0], _utc(host))}: no client can connect",
+            f"give {tls.CLIENT_CA} the clients' current CA certificate",
+        )
+    subjects = ", ".join(c.subject.rfc4514_string() for c in cas if c not in expired)
+    return Result(name, "ok", f"HTTPS and WSS on {setup.host}; client certificates from {subjects} required")
+
+
+def _served_certificate(host: Host, name: str) -> tuple[TlsSetup, Any] | Result:
+    """The configured certificate, or the result of a check that cannot look at it."""
+    setup = TlsSetup.of(host.environ())
+    if setup.cert is None:
+        return Result(name, "skip", f"no certificate ({tls.CERT} is not set)")
+    try:
+        return setup, tls.read_certificates(setup.cert)[0]
+    except tls.TlsError as exc:
+        return Result(name, "fail", str(exc), f"give {tls.CERT} the PEM certificate the service serves")
+
+
+def check_tls_expiry(host: Host) -> Result:
+    name = "TLS certificate expiry"
+    got = _served_certificate(host, name)
+    if isinstance(got, Result):
+        return got
+    _, cert = got
+    now = _utc(host)
+    problem = tls.validity_problem(cert, now)
+    if problem is not None:
+        fix = (
+            _RENEW
+            if now > cert.not_valid_after_utc
+            else "check the clock (see 'clock') and the certificate's dates"
+        )
+        return Result(name, "fail", problem, fix)
+    left = cert.not_valid_after_utc - now
+    until = f"{cert.not_valid_after_utc:%Y-%m-%d %H:%M} UTC"
+    if left.days < EXPIRY_WARN_DAYS:
+        return Result(name, "warn", f"expires on {until}, in {left.days} days", _RENEW)
+    return Result(name, "ok", f"valid until {until} ({left.days} days)")
+
+
+def check_tls_names(host: Host) -> Result:
+    from service_identity import CertificateError, VerificationError
+    from service_identity.cryptography import verify_certificate_hostname, verify_certificate_ip_address
+
+    name = "TLS certificate names"
+    got = _served_certificate(host, name)
+    if isinstance(got, Result):
+        return got
+    setup, cert = got
+    listed = ", ".join(tls.names(cert)) or "none"
+    fix = (
+        "issue the certificate with a subjectAltName for every name and address clients use (DNS:..., IP:...)"
+    )
+
+    def covers(target: str) -> bool:
+        try:
+            ipaddress.ip_address(target)
+            is_ip = True
+        except ValueError:
+            is_ip = False
+        try:
+            if is_ip:
+                verify_certificate_ip_address(cert, target)
+            else:
+                verify_certificate_hostname(cert, target)
+        except (VerificationError, CertificateError):
+            return False
+        return True
+
+    bind = setup.host.strip("[]")
+    if setup.host in WILDCARD_BINDS or bind in WILDCARD_BINDS:
+        own = host.hostnames()
+        if not own:
+            return Result(
+                name,
+                "warn",
+                f"bound to every interface, and this machine has no name beyond localhost to "
+                f"compare the certificate's names ({listed}) with",
+                "give the machine the name clients reach it by (hostnamectl) and the certificate that name",
+            )
+        matched = [n for n in own if covers(n)]
+        if matched:
+            return Result(
+                name, "ok", f"bound to every interface; the certificate covers {', '.join(matched)}"
+            )
+        return Result(
+            name,
+            "warn",
+            f"bound to every interface; the certificate names {listed}, not this machine's "
+            f"{', '.join(own) or 'name'}: clients must reach it by a name it lists",
+            fix,
+        )
+    if covers(bind):
+        return Result(name, "ok", f"{bind} is among its names ({listed})")
+    return Result(name, "fail", f"its names ({listed}) do not cover {bind}, the address it is served on", fix)
+
+
+def check_tls_key(host: Host) -> Result:
+    name = "TLS certificate key"
+    got = _served_certificate(host, name)
+    if isinstance(got, Result):
+        return got
+    setup, cert = got
+    if setup.key is None:
+        return Result(
+            name, "fail", f"{tls.KEY} is not set", f"set {tls.KEY} to the certificate's private key"
+        )
+    try:
+        key = tls.read_key(setup.key)
+    except tls.TlsError as exc:
+        return Result(name, "fail", str(exc), f"give {tls.KEY} the certificate's unencrypted PEM key")
+    if not tls.key_matches(cert, key):
+        return Result(
+            name,
+            "fail",
+            f"{tls.KEY}: {setup.key} is not the key of the certificate in {tls.CERT} ({setup.cert})",
+            "give the key the certificate was issued for (renewals often come with a new key)",
+        )
+    return Result(name, "ok", f"{setup.key} is the certificate's key")
+
+
+TLS_CHECKS: Sequence[Callable[[Host], Result]] = (
+    check_tls_served,
+    check_tls_expiry,
+    check_tls_names,
+    check_tls_key,
+)
+
+
 CHECKS: Sequence[Callable[[Host], Result]] = (
     check_udev_installed,
     check_camera_present,
@@ -516,9 +731,11 @@ CHECKS: Sequence[Callable[[Host], Result]] = (
 
 
 def run(host: Host | None = None) -> list[Result]:
+    """Every check of :data:`CHECKS`, and those of :data:`TLS_CHECKS` where they apply."""
     host = host or Host()
+    checks = [*CHECKS, *(TLS_CHECKS if TlsSetup.of(host.environ()).wanted else ())]
     out = []
-    for check in CHECKS:
+    for check in checks:
         try:
             out.append(check(host))
         except Exception as exc:
@@ -535,7 +752,7 @@ def render(results: list[Result]) -> str:
     lines = []
     for r in results:
         lines.append(f"{r.status.upper():4}  {r.name:<{width}}  {r.detail}")
-        if r.fix and not r.passed:
+        if r.fix and r.status != "ok":
             lines.append(f"{'':4}  {'':<{width}}  fix: {r.fix}")
     passed = sum(r.passed for r in results)
     lines.append(f"{passed} of {len(results)} checks pass")
