@@ -31,6 +31,9 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, RootModel
 
+from fzascan.pipeline.multicode import CodeDistanceSource, CodeFocusSource
+from fzascan.pipeline.scan import DistanceSource, ScanPath
+
 DOCS = Path(__file__).resolve().parents[1] / "docs"
 
 
@@ -57,7 +60,7 @@ class Code(_Record):
     # a frame measured per code (several codes, or one focused apart from the frame:
     # pipeline.multicode); null otherwise: the code is at the frame's distance_mm
     distance_mm: float | None = Field(None, description="this code's own distance; null: the frame's")
-    distance_source: Literal["refined", "focus"] | None = Field(
+    distance_source: CodeDistanceSource | None = Field(
         None,
         description="refined: the code's shadow fit, the other codes' shadows removed; focus: its own focus",
     )
@@ -71,7 +74,7 @@ class CodeFocus(_Record):
     """Where a code's own focus search put it (pipeline.multicode)."""
 
     distance_mm: float
-    source: Literal["region", "residual", "frame"] = Field(
+    source: CodeFocusSource = Field(
         description="region: the sharpness of the code's region over the frame's back propagations; "
         "residual: the focus of the frame with the other codes' shadows removed, where the code was "
         "found; frame: the frame's own (a region too small to score)"
@@ -178,8 +181,8 @@ class Retry(_Record):
     attempts: list[RetryAttempt]
 
 
-DistanceSource = Literal["refined", "focus", "tracked", "none"]
-LivePath = Literal["full", "blank", "tracked", "bp", "early"]
+# the pipeline's own types: one declaration of what a distance stems from and how a frame was scanned
+LivePath = ScanPath
 
 
 class ScanRecord(_Record):
