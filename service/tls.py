@@ -10,13 +10,15 @@
   ``ssl_context_factory``.
 - **SIGHUP** (:meth:`ServerTls.listen_for_reload`, installed by the app's lifespan) reads and
   checks the files again and loads them into that same context: connections made after it get
-  the renewed certificate, open ones keep theirs. What is loaded is what was checked (both
-  files are read once, into a private copy). A reload that fails keeps the certificate being
-  served, is logged, and stays a ``/health`` problem until a reload succeeds.
+  the renewed certificate, open ones keep theirs. What is loaded is what was checked: both
+  files are read once and OpenSSL loads those bytes (from memory files, so the key is not
+  copied to a disk). A reload that fails keeps the certificate being served, is logged, and
+  stays a ``/health`` problem until a reload succeeds.
 - **Client certificates.** With ``FZASCAN_TLS_CLIENT_CA`` every connection must present a
-  certificate that CA signed (``CERT_REQUIRED``); the handshake of any other fails. Such a
-  certificate then stands in for the bearer token (:func:`service.security.client_certificate`).
-  The CA bundle is read at start only.
+  certificate that CA signed (``CERT_REQUIRED``); for any other the server ends the handshake
+  by closing the connection (asyncio sends no TLS alert, so a client sees the connection
+  closed, not a reason). A verified certificate stands in for the bearer token
+  (:func:`service.security.client_certificate`). The CA bundle is read at start only.
 - **Plain HTTP beyond loopback** (:func:`plain_beyond_loopback`): the token and every result
   would cross the network in clear; the service warns at start and ``/health`` lists it
   (``FZASCAN_REQUIRE_TLS`` refuses to start instead: :mod:`service.settings`).
@@ -28,6 +30,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 import datetime as dt
 import logging
@@ -36,7 +39,7 @@ import signal
 import ssl
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -160,6 +163,33 @@ def plain_beyond_loopback(settings: Settings) -> str | None:
     )
 
 
+@contextlib.contextmanager
+def _pem_files(*contents: bytes) -> Iterator[list[str]]:
+    """Paths that read as ``contents`` (``load_cert_chain`` takes paths only): memory files
+    where Linux has them, so the key is never written to a disk; else files in a private
+    temporary directory."""
+    if hasattr(os, "memfd_create") and os.path.isdir("/proc/self/fd"):
+        fds: list[int] = []
+        try:
+            for data in contents:
+                fds.append(os.memfd_create("fzascan-tls", os.MFD_CLOEXEC))
+                with os.fdopen(os.dup(fds[-1]), "wb") as f:
+                    f.write(data)
+            yield [f"/proc/self/fd/{fd}" for fd in fds]  # each open reads from the start
+        finally:
+            for fd in fds:
+                os.close(fd)
+    else:
+        with tempfile.TemporaryDirectory(prefix="fzascan-tls-") as tmp:  # mode 0700
+            paths = []
+            for i, data in enumerate(contents):
+                path = os.path.join(tmp, f"{i}.pem")
+                with os.fdopen(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600), "wb") as f:
+                    f.write(data)
+                paths.append(path)
+            yield paths
+
+
 class ServerTls:
     """The certificate the service serves and the ``SSLContext`` that serves it (see the
     module docstring); ``clock`` gives the time its validity is checked at."""
@@ -209,12 +239,7 @@ class ServerTls:
         problem = validity_problem(certs[0], self._now())
         if problem is not None:
             raise TlsError(CERT, self.cert_path, problem)
-        with tempfile.TemporaryDirectory(prefix="fzascan-tls-") as tmp:  # mode 0700
-            cert_copy, key_copy = Path(tmp, "cert.pem"), Path(tmp, "key.pem")
-            cert_copy.write_bytes(cert_pem)
-            fd = os.open(key_copy, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-            with os.fdopen(fd, "wb") as f:
-                f.write(key_pem)
+        with _pem_files(cert_pem, key_pem) as (cert_copy, key_copy):
             try:
                 # a scratch context first: a failed load leaves the served one as it was
                 ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER).load_cert_chain(cert_copy, key_copy)
