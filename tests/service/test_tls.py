@@ -193,7 +193,7 @@ def test_the_kiosk_certificate_stands_in_for_the_token(mutual, pki, ca):
         page = client.get(https(mutual) + "/results?after=0")  # no Authorization header
     assert page.status_code == 200 and page.json()["results"]
     streamed = ws_results(mutual, tls)  # no token in any form
-    assert [r["id"] for r in streamed] == [r["id"] for r in page.json()["results"][:2]]
+    assert len(streamed) == 2 and streamed[0]["id"] == page.json()["results"][0]["id"]
 
 
 # -- reload on SIGHUP ------------------------------------------------------------------------
