@@ -33,6 +33,7 @@ MODULES: tuple[str, ...] = (
     "fzascan.bench.light",
     "fzascan.bench.journal",
     "fzascan.bench.live",
+    "fzascan.bench.uploads",
 )
 
 T = TypeVar("T")

@@ -142,8 +142,12 @@ def create_app(settings: Settings, driver: Driver | None = None, tls: ServerTls 
             worker.start()
             journal_pool = ThreadPoolExecutor(settings.journal_threads, thread_name_prefix="fzascan-journal")
             stack.callback(journal_pool.shutdown, wait=False, cancel_futures=True)
-            uploads = UploadPool(settings.upload_workers, settings.upload_queue, settings.upload_timeout_s)
+            uploads = UploadPool(
+                settings.upload_workers, settings.upload_queue, settings.upload_timeout_s, live=worker.state
+            )
             stack.callback(uploads.close)
+            if settings.upload_prestart:  # warmed in the background; /health says starting till then
+                uploads.start(camera, settings.scan_options())
             health = HealthWatch(
                 settings.health_stale_s, settings.health_window_s, settings.health_error_burst
             )

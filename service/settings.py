@@ -181,6 +181,9 @@ class Settings(BaseSettings):
     upload_workers: int = Field(2, ge=1, le=64, description="upload scans at a time, each in its own process")
     upload_queue: int = Field(2, ge=0, le=1000, description="uploads waiting for a worker; more get 503")
     upload_timeout_s: float = Field(20.0, gt=0, le=3600, description="time budget of one upload scan")
+    upload_prestart: bool = Field(
+        True, description="start and warm the upload processes with the service (/health: starting till then)"
+    )
     max_connections: int = Field(
         128, ge=4, le=100_000, description="open connections uvicorn serves; more get 503"
     )

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import asyncio
 import io
+import logging
 import math
 import multiprocessing
 import struct
@@ -219,6 +220,7 @@ def scan_upload(
     body: bytes, suffix: str, shape: tuple[int, int], camera: CameraModel, options: ScanOptions
 ) -> dict[str, Any]:
     """Decode and scan one upload (runs in a pool process); the result as the REST API gives it."""
+    _follow_live()
     frame = decode(body, suffix, shape)
     try:
         out = scan(frame, camera, options).to_dict()
@@ -227,27 +229,128 @@ def scan_upload(
     return out
 
 
-UPLOAD_NICENESS = 10  # uploads yield the cores to the live camera's scans
+UPLOAD_NICENESS = 10  # uploads yield the cores to the live camera's scans while it shows a code
+
+#: A live frame scanned on any path but the blank one within this many seconds means the
+#: camera shows something to scan.
+LIVE_HOLD_S = 1.0
+
+# set in each pool process by its initializer
+_live_busy: Any = None
+_base_nice = 0
+_can_lower = False
 
 
-def _init_upload_process() -> None:
-    """Each pool process runs at a lower CPU priority than the service (the live stream is
-    what the kiosk is for; an upload flood must not starve it) and loads the compiled kernels."""
+def _threads_nice(value: int) -> None:
+    """Set the niceness of every thread of this process (Linux's niceness is per thread, and
+    the scan's helper threads and FFT workers are made by the thread that first needs them)."""
     import os
+
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            os.setpriority(os.PRIO_PROCESS, int(tid), value)
+        except ProcessLookupError:  # the thread ended between the listing and the call
+            continue
+
+
+def _follow_live() -> None:
+    """This process's niceness for the next scan: :data:`UPLOAD_NICENESS` above the service
+    while the live camera shows something to scan, the service's own while it shows nothing.
+    Lowering it again needs the right to (root, ``CAP_SYS_NICE``, or ``RLIMIT_NICE``, e.g.
+    systemd's ``LimitNICE=``); a process without it keeps :data:`UPLOAD_NICENESS` throughout."""
+    if not _can_lower:
+        return
+    _threads_nice(_base_nice + (UPLOAD_NICENESS if _live_busy is not None and _live_busy.value else 0))
+
+
+def _init_upload_process(live_busy: Any, warmed: Any, camera: CameraModel | None, options: Any) -> None:
+    """Each pool process loads the compiled kernels and scans one simulated frame at the
+    camera's size (FFT plans, caches, the decoders' models), so the first upload pays for
+    none of it, then counts itself in ``warmed``. Its priority follows the live camera
+    (:func:`_follow_live`), the warm-up's too; where it cannot be lowered again it stays at
+    :data:`UPLOAD_NICENESS` (an upload flood must not starve the live stream)."""
+    import os
+
+    global _live_busy, _base_nice, _can_lower
+    _live_busy = live_busy
+    _base_nice = os.getpriority(os.PRIO_PROCESS, 0)
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, _base_nice + 1)
+        os.setpriority(os.PRIO_PROCESS, 0, _base_nice)
+        _can_lower = True
+    except PermissionError:
+        _can_lower = False
+    if _can_lower:
+        _follow_live()  # the warm-up yields to the live stream as a scan would
+    else:
+        _threads_nice(_base_nice + UPLOAD_NICENESS)
+    try:
+        _warm_up(camera, options)
+    except Exception:  # the first upload pays for what was not warmed; the pool still serves
+        logging.getLogger("fzascan.uploads").exception("upload pool warm-up failed")
+    if not _can_lower:
+        _threads_nice(_base_nice + UPLOAD_NICENESS)  # the threads the warm-up made too
+    with warmed.get_lock():
+        warmed.value += 1
+
+
+def _warm_up(camera: CameraModel | None, options: Any) -> None:
+    import dataclasses
 
     from fzascan.pipeline import kernels
 
-    os.nice(UPLOAD_NICENESS)
     kernels.warm_up()
+    if camera is None or options is None:
+        return
+    from .worker.warmup import warm_up_frame
+
+    frame = warm_up_frame(camera, options)
+    if frame is not None:  # rendered at the binned pitch
+        scan(frame.pixels, frame.camera, dataclasses.replace(options, binning=1, keep_images=False))
+
+
+def _started() -> int:
+    """A task that does nothing: scheduling it starts the pool's processes."""
+    import os
+
+    return os.getpid()
+
+
+class LiveActivity:
+    """Whether the live camera shows something to scan: a frame scanned on any path but the
+    blank one (``WorkerState.paths``) within :data:`LIVE_HOLD_S`."""
+
+    def __init__(self, state: Any, hold_s: float = LIVE_HOLD_S) -> None:
+        self.state = state
+        self.hold_s = hold_s
+        self._scanned = self._count()  # what was scanned before counts for nothing
+        self._seen_s: float | None = None
+
+    def _count(self) -> int:
+        return sum(n for path, n in dict(self.state.paths).items() if path != "blank")
+
+    def busy(self) -> bool:
+        import time
+
+        scanned = self._count()
+        now = time.monotonic()
+        if scanned != self._scanned:
+            self._scanned, self._seen_s = scanned, now
+        return self._seen_s is not None and now - self._seen_s <= self.hold_s
 
 
 # -- the pool --------------------------------------------------------------------------------
 class UploadPool:
     """At most ``workers`` upload scans at a time in their own processes, ``queue`` more
-    waiting; each scan gets ``timeout_s`` once it starts. Created on first use, so a service
-    that never gets an upload starts no process."""
+    waiting; each scan gets ``timeout_s`` once it starts.
 
-    def __init__(self, workers: int, queue: int, timeout_s: float) -> None:
+    :meth:`start` (the service's lifespan) starts the processes and has each warm up on a
+    simulated frame of the camera; :attr:`ready` says when all of them have. Without it the
+    pool is created on first use, cold. ``live`` (the worker's state) says whether the
+    camera shows something to scan (:class:`LiveActivity`): each scan's process yields the
+    cores to the live stream then, and runs at the service's priority otherwise."""
+
+    def __init__(self, workers: int, queue: int, timeout_s: float, live: Any = None) -> None:
         self.workers = workers
         self.capacity = workers + queue
         self.timeout_s = timeout_s
@@ -256,8 +359,28 @@ class UploadPool:
         self.refused_busy = 0
         self.timed_out = 0
         self.abandoned = 0
+        self.activity = None if live is None else LiveActivity(live)
+        self._context = multiprocessing.get_context("spawn")
+        self._live_busy = self._context.RawValue("b", 0)
+        self._warmed = self._context.Value("i", 0)
+        self._warm_with: tuple[CameraModel | None, ScanOptions | None] = (None, None)
+        self._started = False
         self._pool: Any = None
         self._lock = threading.Lock()
+        self._closed = threading.Event()
+
+    def start(self, camera: CameraModel, options: ScanOptions) -> None:
+        """Start the pool's processes now, each warming up on a frame of ``camera`` scanned
+        with ``options``, in the background (:attr:`ready` says when they are done)."""
+        self._warm_with = (camera, options)
+        self._started = True
+        self._get_pool().schedule(_started)  # the first task starts every process
+
+    @property
+    def ready(self) -> bool:
+        """Every process has warmed up, or the pool was never started (it starts cold, on
+        first use)."""
+        return not self._started or self._warmed.value >= self.workers
 
     def _get_pool(self) -> Any:
         with self._lock:
@@ -268,9 +391,20 @@ class UploadPool:
                 self._pool = ProcessPool(
                     max_workers=self.workers,
                     initializer=_init_upload_process,
-                    context=multiprocessing.get_context("spawn"),
+                    initargs=(self._live_busy, self._warmed, *self._warm_with),
+                    context=self._context,
                 )
+                if self.activity is not None:  # the live camera watched as long as the pool runs
+                    threading.Thread(
+                        target=self._watch_live, name="fzascan-uploads-live", daemon=True
+                    ).start()
             return self._pool
+
+    def _watch_live(self, interval_s: float = 0.2) -> None:
+        """Keep the processes' shared flag on what the live camera shows."""
+        assert self.activity is not None
+        while not self._closed.wait(interval_s):
+            self._live_busy.value = self.activity.busy()
 
     def retry_after_s(self) -> int:
         return max(1, math.ceil(self.timeout_s / 2))
@@ -293,6 +427,8 @@ class UploadPool:
         self.in_flight += 1
         try:
             pool = await asyncio.to_thread(self._get_pool) if self._pool is None else self._pool
+            if self.activity is not None:
+                self._live_busy.value = self.activity.busy()
             future = pool.schedule(
                 scan_upload, (body, suffix, shape, camera, options), timeout=self.timeout_s
             )
@@ -336,6 +472,7 @@ class UploadPool:
 
     def close(self, timeout_s: float = 2.0) -> None:
         """End the pool's processes without waiting for running scans beyond ``timeout_s``."""
+        self._closed.set()
         with self._lock:
             pool, self._pool = self._pool, None
         if pool is not None:

@@ -39,7 +39,7 @@ async def health(ctx: CtxDep) -> dict[str, Any]:
         }
     status = w.state
     if w.state == "running":
-        status = "degraded" if problems else "ok"
+        status = "degraded" if problems else "ok" if ctx.uploads.ready else "starting"
     return {
         "status": status,
         "problems": problems,

@@ -179,7 +179,8 @@ def test_npy_declaring_a_huge_string_dtype_is_refused(upload_server):
 def test_flood_of_uploads_beyond_the_pool_gets_503_and_cannot_outrank_the_live_stream(
     recording, tmp_path, frame_png
 ):
-    s = settings_for(recording, tmp_path, replay_fps=0, upload_workers=1, upload_queue=0)
+    # the recording looped: the camera shows codes throughout, so the uploads yield to it
+    s = settings_for(recording, tmp_path, replay_fps=0, replay_loop=True, upload_workers=1, upload_queue=0)
     with live(s) as server:
         first: list[httpx.Response] = []
         t = threading.Thread(target=lambda: first.append(post(server, frame_png, timeout=60)))

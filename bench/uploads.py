@@ -1,0 +1,250 @@
+"""``POST /scan`` through the running service: the first upload after start, one client, four.
+
+    .venv/bin/fzascan bench --protocol uploads [--quick]
+
+``fzascan serve`` (paper-sim, 512 x 512) is started through
+:mod:`bench.harness` and the bundled sample PNG (``service/samples/paper-sim-qr.png``) is
+posted to it. Rows, each from a server of its own:
+
+- **cold**: the service started, ``/health`` polled until ``ok``, then the first and second
+  upload; once with the upload pool started and warmed with the service (the default) and
+  once with ``FZASCAN_UPLOAD_PRESTART=false`` (the pool made on first use), back to back, so
+  their ratio is measured under one load of the machine;
+- **one client**: ``uploads`` posts one after another, p50 / p95 of the answer's time and
+  the scans per second, the camera showing nothing (a replayed recording of noise alone at
+  the sample's level) and showing a code (``--driver sim`` of
+  ``service/samples/kiosk.scene.json``);
+- **four clients**: as many posts from four threads at once: throughput, p50 and p95, the
+  camera showing nothing and a code, and then the live stream's results per second beside
+  them (from ``/health``'s frame counters).
+
+Every figure is wall time at the client on loopback, on this machine under whatever else it
+runs: compare rows of one run.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import dataclasses
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+
+from fzascan.bench import harness
+from fzascan.bench.common import machine
+from fzascan.bench.registry import Context, Protocol
+
+SAMPLES = harness.ROOT / "service" / "samples"
+SAMPLE_PNG = SAMPLES / "paper-sim-qr.png"
+CODE_SCENE = SAMPLES / "kiosk.scene.json"
+BLANK_FRAMES = 8
+CLIENTS = 4
+#: the targets (this machine, medians): the first upload after start, one client's p50 and
+#: p95 while the camera shows nothing, four clients' throughput and p95
+TARGETS = {
+    "first_ms": 500.0,
+    "one_p50_ms": 100.0,
+    "one_p95_ms": 200.0,
+    "four_per_s": 10.0,
+    "four_p95_ms": 600.0,
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class UploadsSize:
+    """``uploads`` posts for one client and per client of four, in each camera state."""
+
+    uploads: int
+
+    @property
+    def frames(self) -> int:
+        return 2 * 2 + 2 * self.uploads * (1 + CLIENTS)
+
+
+def _post(client: httpx.Client, url: str, body: bytes) -> tuple[float, int, list[str]]:
+    t = time.perf_counter()
+    r = client.post(url + "/scan", content=body, headers={"content-type": "image/png"}, timeout=120)
+    ms = (time.perf_counter() - t) * 1e3
+    texts = [c["text"] for c in r.json().get("codes", [])] if r.status_code == 200 else []
+    return ms, r.status_code, texts
+
+
+def _percentile(values: list[float], q: float) -> float:
+    ordered = sorted(values)
+    k = max(0, min(len(ordered) - 1, round(q * (len(ordered) - 1))))
+    return ordered[k]
+
+
+def _stats(times: list[float], statuses: list[int], texts: list[list[str]], wall_s: float) -> dict[str, Any]:
+    return {
+        "uploads": len(times),
+        "ok": sum(s == 200 for s in statuses),
+        "decoded": sum(bool(t) for t in texts),
+        "p50_ms": round(statistics.median(times), 1),
+        "p95_ms": round(_percentile(times, 0.95), 1),
+        "max_ms": round(max(times), 1),
+        "per_s": round(len(times) / wall_s, 2),
+    }
+
+
+def blank_recording(root: Path, seed: int) -> Path:
+    """A recording of frames with nothing before the camera: its noise at the sample's level."""
+    from fzascan.drivers.frame_files import read_frame
+    from fzascan.drivers.recording import RecordingWriter
+    from fzascan.pipeline.optics import PRESETS
+
+    sample = np.asarray(read_frame(SAMPLE_PNG), dtype=np.float64)
+    rng = np.random.default_rng(seed)
+    with RecordingWriter(root, PRESETS["paper-sim"]) as w:
+        for i in range(BLANK_FRAMES):
+            noise = rng.normal(sample.mean(), sample.std() / 10, sample.shape)
+            w.add(np.clip(noise, 0, 4095).astype(np.uint16), i / 30.0)
+    return root
+
+
+def _server(source: Path, journal: Path, **settings: str) -> Any:
+    """``fzascan serve`` of ``source`` (a recording, or a scene file for the simulator)."""
+    env = {**harness.serve_env(journal), "FZASCAN_WEB": "false", **settings}
+    driver = "sim" if source.suffix == ".json" else "replay"
+    return harness.serve(source, env, driver=driver, ready=lambda h: h.get("status") == "ok", timeout_s=300.0)
+
+
+def cold(scene: Path, tmp: Path, prestart: bool) -> dict[str, Any]:
+    """Start to ``/health`` ok, then the first two uploads."""
+    body = SAMPLE_PNG.read_bytes()
+    t = time.perf_counter()
+    with _server(scene, tmp / f"cold-{prestart}.sqlite3", FZASCAN_UPLOAD_PRESTART=str(prestart).lower()) as s:
+        ready_s = time.perf_counter() - t
+        with httpx.Client() as client:
+            first = _post(client, s.url, body)
+            second = _post(client, s.url, body)
+    return {
+        "pool": "started with the service" if prestart else "made on first use",
+        "start_to_ok_s": round(ready_s, 2),
+        "first_ms": round(first[0], 1),
+        "second_ms": round(second[0], 1),
+        "status": [first[1], second[1]],
+        "decoded": [bool(first[2]), bool(second[2])],
+    }
+
+
+def load(scene: Path, tmp: Path, uploads: int, camera: str) -> list[dict[str, Any]]:
+    """One client, then four, against one warm server."""
+    body = SAMPLE_PNG.read_bytes()
+    rows = []
+    with _server(scene, tmp / f"load-{camera}.sqlite3") as s, httpx.Client() as client:
+        _post(client, s.url, body)  # a connection and the pool's first answer
+        times, statuses, texts = [], [], []
+        t = time.perf_counter()
+        for _ in range(uploads):
+            ms, status, got = _post(client, s.url, body)
+            times.append(ms)
+            statuses.append(status)
+            texts.append(got)
+        rows.append(
+            {"clients": 1, "camera": camera, **_stats(times, statuses, texts, time.perf_counter() - t)}
+        )
+
+        def one_client(_: int) -> list[tuple[float, int, list[str]]]:
+            with httpx.Client() as c:
+                return [_post(c, s.url, body) for _ in range(uploads)]
+
+        before = s.health() or {}
+        t = time.perf_counter()
+        with concurrent.futures.ThreadPoolExecutor(CLIENTS) as pool:
+            got_all = [r for rs in pool.map(one_client, range(CLIENTS)) for r in rs]
+        wall_s = time.perf_counter() - t
+        after = s.health() or {}
+        row = _stats([g[0] for g in got_all], [g[1] for g in got_all], [g[2] for g in got_all], wall_s)
+        scanned = after.get("worker", {}).get("frames_scanned", 0) - before.get("worker", {}).get(
+            "frames_scanned", 0
+        )
+        rows.append(
+            {"clients": CLIENTS, "camera": camera, **row, "live_scans_per_s": round(scanned / wall_s, 1)}
+        )
+    return rows
+
+
+def run_uploads(ctx: Context, size: UploadsSize) -> dict[str, Any]:
+    progress = ctx.progress(4, "server")
+    rows: list[dict[str, Any]] = []
+    colds = []
+    with tempfile.TemporaryDirectory(prefix="fzascan-uploads-") as tmp_name:
+        tmp = Path(tmp_name)
+        blank = blank_recording(tmp / "blank", ctx.seed)
+        try:
+            for prestart in (True, False):
+                colds.append(cold(blank, tmp, prestart))
+                progress.update()
+            for scene, camera in ((blank, "nothing"), (CODE_SCENE, "a code")):
+                rows += load(scene, tmp, size.uploads, camera)
+                progress.update()
+        finally:
+            progress.close()
+    return {
+        "machine": machine(),
+        "load_average": round(os.getloadavg()[0], 1),
+        "size": dataclasses.asdict(size),
+        "targets": TARGETS,
+        "cold": colds,
+        "rows": rows,
+    }
+
+
+def report_uploads(section: dict[str, Any]) -> list[str]:
+    t = section["targets"]
+    lines = [
+        "## `POST /scan` through the running service",
+        "",
+        "`fzascan serve` (paper-sim 512 x 512) on loopback, the bundled sample PNG "
+        f"posted; load average {section['load_average']:g} at the end. Targets: the first upload after "
+        f"`/health` says ok within {t['first_ms']:g} ms; one client p50 / p95 <= {t['one_p50_ms']:g} / "
+        f"{t['one_p95_ms']:g} ms while the camera shows nothing; four clients >= {t['four_per_s']:g} "
+        f"scans/s at p95 <= {t['four_p95_ms']:g} ms.",
+        "",
+        "| upload pool | start to /health ok (s) | first upload (ms) | second (ms) | answered, decoded |",
+        "|---|---|---|---|---|",
+    ]
+    for c in section["cold"]:
+        lines.append(
+            f"| {c['pool']} | {c['start_to_ok_s']:.1f} | {c['first_ms']:.0f} | {c['second_ms']:.0f} | "
+            f"{c['status']}, {c['decoded']} |"
+        )
+    lines += [
+        "",
+        "| clients | camera shows | uploads (200, decoded) | p50 ms | p95 ms | max ms | scans/s | live scans/s beside |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in section["rows"]:
+        live = r.get("live_scans_per_s")
+        lines.append(
+            f"| {r['clients']} | {r['camera']} | {r['uploads']} ({r['ok']}, {r['decoded']}) | {r['p50_ms']:.0f} | "
+            f"{r['p95_ms']:.0f} | {r['max_ms']:.0f} | {r['per_s']:.2f} | {'' if live is None else live} |"
+        )
+    return lines
+
+
+PROTOCOLS = (
+    Protocol(
+        "uploads",
+        "POST /scan through fzascan serve: the first upload after start, one client's p50/p95, four clients'",
+        run_uploads,
+        report_uploads,
+        quick=UploadsSize(8),
+        full=UploadsSize(40),
+        engine=False,
+    ),
+)
+
+
+if __name__ == "__main__":
+    from fzascan.bench.run import main
+
+    raise SystemExit(main(["--out", "bench-out/uploads", "--protocol", "uploads", *sys.argv[1:]]))
