@@ -2,15 +2,13 @@
 
 from __future__ import annotations
 
-import asyncio
-import json
 import time
 from pathlib import Path
 
 import pytest
-import websockets
 from pydantic import ValidationError
 
+from fzascan.bench import harness
 from fzascan.drivers.base import Frame
 from fzascan.drivers.recording import RecordingWriter
 from fzascan.pipeline.live import LiveScan
@@ -122,20 +120,18 @@ def _measured(record: dict) -> bool:
     return len(codes) == 2 and all(c["distance_mm"] is not None for c in codes)
 
 
-async def results_until_measured(url: str, more: int, timeout_s: float = 180.0) -> list[dict]:
+def results_until_measured(port: int, more: int, timeout_s: float = 180.0) -> list[dict]:
     """Every result from the start until one carries both codes' own distances, and ``more``
     results after it."""
-    out: list[dict] = []
-    deadline = time.monotonic() + timeout_s
-    async with websockets.connect(url, max_size=2**24) as ws:
-        while time.monotonic() < deadline:
-            record = json.loads(await asyncio.wait_for(ws.recv(), max(deadline - time.monotonic(), 0.1)))
-            out.append(record)
-            first = next((k for k, r in enumerate(out) if _measured(r)), None)
-            if first is not None and len(out) > first + more:
-                return out
+
+    def enough(out: list[dict]) -> bool:
+        first = next((k for k, r in enumerate(out) if _measured(r)), None)
+        return first is not None and len(out) > first + more
+
+    out = harness.collect_results(port, enough, timeout_s=timeout_s)
     paths = [(r["live"]["path"], [c["distance_mm"] for c in r["codes"]]) for r in out[-20:]]
-    raise AssertionError(f"no result with both codes' own distances in {timeout_s} s ({len(out)}): {paths}")
+    assert enough(out), f"no result with both codes' own distances in {timeout_s} s ({len(out)}): {paths}"
+    return out
 
 
 def test_live_streaming_puts_each_code_in_or_out_of_the_zone_by_its_own_distance(tmp_path):
@@ -152,7 +148,7 @@ def test_live_streaming_puts_each_code_in_or_out_of_the_zone_by_its_own_distance
         repeat_window_s=600.0,
     )
     with live(settings) as server:
-        results = asyncio.run(results_until_measured(server.ws_url + "/ws/results?after=0", more=3))
+        results = results_until_measured(server.port, more=3)
     seen = [
         (
             r["live"]["path"],
