@@ -30,6 +30,7 @@ import numpy as np
 import pytest
 import websockets
 
+from fzascan.bench import harness
 from fzascan.drivers.frame_files import write_frame
 from fzascan.drivers.recording import read_recording
 from fzascan.drivers.replay import ReplayDriver
@@ -290,19 +291,11 @@ def strict_loads(text: str):
 
 def stalled_socket(server, request: bytes) -> socket.socket:
     """A client that sends ``request`` and then never reads (a tiny receive buffer)."""
-    sock = socket.socket()
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
-    sock.connect(("127.0.0.1", server.port))
-    sock.sendall(request)
-    return sock
+    return harness.stalled_client(server.port, request, rcvbuf=4096)
 
 
 def ws_handshake(server, path: str, extra: str = "") -> bytes:
-    key = base64.b64encode(os.urandom(16)).decode()
-    return (
-        f"GET {path} HTTP/1.1\r\nHost: 127.0.0.1:{server.port}\r\nUpgrade: websocket\r\n"
-        f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n{extra}\r\n"
-    ).encode()
+    return harness.websocket_request(server.port, path, extra)
 
 
 def open_connections(server) -> int:
