@@ -283,8 +283,8 @@ class FleetMessage(Result):
     the journaled record itself (its ``id`` and ``created_s`` always set), with the header
     ``Nats-Msg-Id: <installation id>:<id>``."""
 
-    id: int = Field(description="journal id, monotonic")  # type: ignore[assignment]
-    created_s: float = Field(description="wall clock when it was journaled")  # type: ignore[assignment]
+    id: int = Field(description="journal id, monotonic")
+    created_s: float = Field(description="wall clock when it was journaled")
 
 
 class Error(_Record):

@@ -10,6 +10,8 @@ method the document lists for the path (:func:`allowed_methods`), not the first 
 
 from __future__ import annotations
 
+import functools
+import re
 from pathlib import Path
 from typing import Any
 
@@ -20,12 +22,17 @@ from starlette.routing import compile_path
 WEB_DIR = Path(__file__).resolve().parents[1] / "web"
 
 
+@functools.cache
+def _pattern(template: str) -> re.Pattern[str]:
+    regex, _, _ = compile_path(template)
+    return regex
+
+
 def allowed_methods(app: Any, path: str) -> list[str]:
     """The methods ``/openapi.json`` lists for the operation at ``path`` (empty: no API path):
     a 405's ``Allow``, whichever routes (one per method) serve the path."""
     for template, operations in app.openapi()["paths"].items():
-        regex, _, _ = compile_path(template)
-        if regex.match(path):
+        if _pattern(template).match(path):
             return sorted(method.upper() for method in operations)
     return []
 

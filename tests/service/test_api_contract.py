@@ -13,6 +13,7 @@ come from :mod:`tests.service.schemathesis_hooks` (a schema can say "bytes", not
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import urllib.request
@@ -38,9 +39,12 @@ def schemathesis(url: str, report: Path, *headers: str) -> subprocess.CompletedP
     cmd += ["--report-junit-path", str(report)]
     for header in headers:
         cmd += ["-H", header]
-    env = harness.serve_env(
-        report.parent / "unused.sqlite3", SCHEMATHESIS_HOOKS="tests.service.schemathesis_hooks"
-    )
+    # the hooks (POST /scan's frames) are imported from the checkout
+    env = {
+        **os.environ,
+        "PYTHONPATH": str(harness.ROOT),
+        "SCHEMATHESIS_HOOKS": "tests.service.schemathesis_hooks",
+    }
     return subprocess.run(
         cmd, cwd=report.parent, env=env, capture_output=True, text=True, timeout=600, check=False
     )
