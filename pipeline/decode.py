@@ -222,16 +222,16 @@ def check_decoders(names: Sequence[str]) -> tuple[str, ...]:
 #: or a sensor read out flipped). Corner points are mapped back to the original image.
 FALLBACKS: tuple[str, ...] = ("invert", "mirror")
 
-#: The variants each decoder reads by itself, on the image as it is: trying it on the variant
-#: too would only repeat its failure. zbar, OpenCV and zxing-cpp read a mirrored symbol (ISO
-#: 18004 lets a reader accept one); WeChat's and zxing-cpp's binarisers read a negative. The
-#: two views cost WeChat most: on an image without a code its detector costs 30-50 times
-#: its time on a code, so a frame that reads nothing paid it three times per image.
+#: The variants a decoder is not shown, because it reads them by itself on the image as it is
+#: and the view has never added a read of its own: WeChat reads a mirrored symbol (ISO 18004
+#: lets a reader accept one), zxing-cpp a negative. Every other view stays, although the
+#: decoder may read the variant too: on a marginal image (a glare spot, a back propagation)
+#: the view is another binarisation, and it reads a code the image as it is does not. On an
+#: image without a code WeChat's detector costs 30-50 times its time on a code, so its views
+#: are what a frame that reads nothing pays most for.
 READS_ITSELF: dict[str, frozenset[str]] = {
-    "zbar": frozenset({"mirror"}),
-    "opencv": frozenset({"mirror"}),
-    "wechat": frozenset({"invert", "mirror"}),
-    "zxing": frozenset({"invert", "mirror"}),
+    "wechat": frozenset({"mirror"}),
+    "zxing": frozenset({"invert"}),
 }
 
 

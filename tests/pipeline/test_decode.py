@@ -32,19 +32,20 @@ def test_each_decoder_reads_the_variants_it_is_spared_and_only_those_are_spared(
     for variant, image in views.items():
         gray = D.to_gray8(image)
         own = [c.text for c in D.DECODERS[decoder](gray)]
-        if variant in D.READS_ITSELF[decoder]:
+        if variant in D.READS_ITSELF.get(decoder, frozenset()):
             assert own == ["SPARED 7"], f"{decoder} does not read a {variant}ed symbol by itself"
-        else:  # the fallback reads it for this decoder
-            assert own == [] and [c.text for c in D.decode(image, decoders=(decoder,))] == ["SPARED 7"]
+        else:  # shown the view, the decoder reads it through the fallback
+            assert [c.text for c in D.decode(image, decoders=(decoder,))] == ["SPARED 7"]
 
 
 def test_a_variant_every_decoder_reads_by_itself_is_not_tried(monkeypatch):
     shown: list[str] = []
     monkeypatch.setattr(D, "_variant", lambda gray, name: shown.append(name) or gray)
     assert D.decode(np.zeros((64, 64), np.uint8), decoders=("wechat",)) == []
-    assert shown == []  # WeChat reads negatives and mirrored symbols: no view repeats it
+    assert shown == ["invert"]  # WeChat reads mirrored symbols: the mirror view is not made
+    shown.clear()
     assert D.decode(np.zeros((64, 64), np.uint8), decoders=("zbar", "wechat")) == []
-    assert shown == ["invert"]  # zbar reads no negative: the inverted view, for zbar alone
+    assert shown == ["invert", "mirror"]  # for zbar, which is shown both
 
 
 def test_order_and_stop_at_first():
