@@ -146,7 +146,8 @@ def replay(recording: Path, duration_s: float, work: Path) -> tuple[Capture, dic
     log_path = work / "serve.log"
     with open(log_path, "wb") as log:
         spawned = time.time()
-        server = harness.start(recording, env, "--no-web", driver="replay", log=log)
+        # absolute: the server runs in the package's folder, not in this process's
+        server = harness.start(recording.resolve(), env, "--no-web", driver="replay", log=log)
         cmd, port, proc = server.cmd, server.port, server.proc
         try:
             cap = asyncio.run(_session(port, proc, duration_s))
@@ -158,7 +159,7 @@ def replay(recording: Path, duration_s: float, work: Path) -> tuple[Capture, dic
         finally:
             harness.stop(proc)
     settings = {
-        "command": " ".join(["fzascan", *cmd[3:]]),
+        "command": " ".join(["fzascan", *cmd[3:]]).replace(str(recording.resolve()), str(recording)),
         "env": {k: v for k, v in env.items() if k.startswith("FZASCAN_") and k != "FZASCAN_JOURNAL_PATH"},
     }
     return cap, settings
