@@ -189,7 +189,8 @@ def create_app(settings: Settings, driver: Driver | None = None, tls: ServerTls 
 
     app = ServiceApp(title="fzascan", version="0.1.0", lifespan=lifespan)
 
-    api.install(app, token=settings.token is not None)  # the routes, their Error bodies, /openapi.json
+    # the routes, their Error bodies, and /openapi.json with the credentials this service asks for
+    api.install(app, token=settings.token is not None, client_certificates=settings.tls_client_ca is not None)
 
     app.add_middleware(
         HostOriginGuard,

@@ -53,6 +53,8 @@ for _module in (health, results, scan, config, stream):
 router.include_router(stream.ws_router)
 
 _VALIDATION_SCHEMAS = ("HTTPValidationError", "ValidationError")
+BEARER = "HTTPBearer"  # the scheme FastAPI names after deps.bearer
+MUTUAL_TLS = "mutualTLS"
 
 
 def _location(loc: Any) -> str:
@@ -64,10 +66,12 @@ def validation_message(exc: RequestValidationError) -> str:
     return "; ".join(f"{_location(e.get('loc', ()))}: {e.get('msg', 'invalid')}" for e in exc.errors())
 
 
-def openapi_document(app: FastAPI, *, token: bool) -> dict[str, Any]:
+def openapi_document(app: FastAPI, *, token: bool, client_certificates: bool = False) -> dict[str, Any]:
     """``/openapi.json`` as the server answers: 422s with the :class:`Error` body; the bearer
     scheme and the 401s only where a token is configured (without one, no route asks for
-    credentials, so the document must not say it does)."""
+    credentials, so the document must not say it does); where the server requires client
+    certificates (``FZASCAN_TLS_CLIENT_CA``), the ``mutualTLS`` scheme, which stands in for
+    the token."""
     if app.openapi_schema is not None:
         return app.openapi_schema
     doc = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
@@ -80,21 +84,33 @@ def openapi_document(app: FastAPI, *, token: bool) -> dict[str, Any]:
                     "description": "a parameter outside its declared type or bounds",
                     "content": {"application/json": {"schema": error}},
                 }
+            if "security" in op:  # a route behind the token
+                op["security"] = [
+                    *([{BEARER: []}] if token else []),
+                    *([{MUTUAL_TLS: []}] if client_certificates else []),
+                ]
+                if not op["security"]:
+                    del op["security"]
             if not token:
-                op.pop("security", None)
                 responses.pop("401", None)
     components = doc.setdefault("components", {})
     for name in _VALIDATION_SCHEMAS:
         components.get("schemas", {}).pop(name, None)
-    if not token:
-        components.pop("securitySchemes", None)
+    schemes = components.pop("securitySchemes", {})
+    if token:
+        components.setdefault("securitySchemes", {})[BEARER] = schemes[BEARER]
+    if client_certificates:
+        components.setdefault("securitySchemes", {})[MUTUAL_TLS] = {
+            "type": "mutualTLS",
+            "description": "a client certificate that FZASCAN_TLS_CLIENT_CA signed (stands in for the token)",
+        }
     app.openapi_schema = doc
     return doc
 
 
-def install(app: FastAPI, *, token: bool) -> None:
+def install(app: FastAPI, *, token: bool, client_certificates: bool = False) -> None:
     """The routes, the :class:`Error` bodies of every refusal and the OpenAPI document of a
-    service that has a token (``token``) or none."""
+    service that has a token (``token``) or none, and requires client certificates or not."""
     app.include_router(router)
 
     async def http_error(request: Request, exc: Exception) -> JSONResponse:
@@ -110,7 +126,9 @@ def install(app: FastAPI, *, token: bool) -> None:
 
     app.add_exception_handler(StarletteHTTPException, http_error)
     app.add_exception_handler(RequestValidationError, invalid_request)
-    app.openapi = lambda: openapi_document(app, token=token)  # type: ignore[method-assign]
+    app.openapi = lambda: openapi_document(  # type: ignore[method-assign]
+        app, token=token, client_certificates=client_certificates
+    )
 
 
 __all__ = ["install", "mount_kiosk", "openapi_document", "router", "validation_message"]

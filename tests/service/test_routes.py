@@ -406,6 +406,23 @@ def test_without_a_token_the_document_asks_for_no_credentials(tmp_path):
     assert ops and not any("security" in op or "401" in op["responses"] for op in ops)
 
 
+@pytest.mark.parametrize("token", [True, False], ids=["token", "no-token"])
+def test_with_client_certificates_the_document_names_mutual_tls(token):
+    """Required client certificates stand in for the token: the document offers them beside it."""
+    from fastapi import FastAPI
+
+    app = FastAPI()
+    api.install(app, token=token, client_certificates=True)
+    doc = app.openapi()
+    schemes = doc["components"]["securitySchemes"]
+    assert schemes["mutualTLS"]["type"] == "mutualTLS" and ("HTTPBearer" in schemes) == token
+    expected = [{"HTTPBearer": []}, {"mutualTLS": []}] if token else [{"mutualTLS": []}]
+    for path, ops in doc["paths"].items():
+        for op in ops.values():
+            assert op.get("security") == (None if path == "/health" else expected), path
+            assert ("401" in op["responses"]) == (token and path != "/health"), path
+
+
 def test_the_kiosk_page_leaves_an_api_route_s_other_methods_a_405():
     """Mounted at /, the kiosk's files would answer every path; an API path with a method its
     route does not take is the router's 405 with the route's Allow, not the files' answer."""
