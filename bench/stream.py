@@ -1,4 +1,4 @@
-"""The live service under hostile or careless clients (issue 14), and streaming fan-out.
+"""The live service under hostile or careless clients, and streaming fan-out.
 
     .venv/bin/python -m fzascan.bench.stream [--protocol fanout|bombs|flood|stalled|soak|hardening]
                                      [--clients 50] [--stalled 5] [--seconds 20] [--out DIR]
@@ -6,7 +6,7 @@
 ``fanout`` (the default) is described below. ``hardening`` runs ``bombs``, ``flood`` and
 ``stalled``:
 
-bombs    each decompression bomb and malformed body of issue 14 posted 5 times: status, median
+bombs    each decompression bomb and malformed body of :func:`bombs` posted 5 times: status, median
          time to refuse, and the server's peak resident memory while refusing it (its
          ``VmHWM`` reset through ``/proc/PID/clear_refs`` before each bomb; children included).
 flood    ``--flooders`` clients post camera-size frames back to back for ``--seconds``, while
@@ -15,11 +15,12 @@ flood    ``--flooders`` clients post camera-size frames back to back for ``--sec
          result, upload outcomes (200 / 503), live results/s before and during the flood.
 stalled  websocket and SSE clients that ask for a 24 MB backlog and never read: how long until
          the server has dropped each (subscriber gone, connection closed).
-soak     ``--seconds`` (600 for the issue's figure) of 10 reading websocket clients plus an
+soak     ``--seconds`` (600 for the published figure) of 10 reading websocket clients plus an
          upload every 2 s: the server's resident memory (with children) every 10 s.
 
 Starts ``fzascan serve`` (replay driver, the bundled recording looping as fast as it scans)
-on 127.0.0.1 in a subprocess, then from this process connects websocket clients:
+on 127.0.0.1 in a subprocess (:mod:`fzascan.bench.harness`), then from this process connects
+websocket clients:
 
 phase A  ``clients - stalled`` reading clients alone, for ``seconds``;
 phase B  the same number of reading clients plus ``stalled`` clients that complete the
