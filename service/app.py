@@ -31,7 +31,7 @@ from .results import Broadcaster, Journal, RepeatTracker, load_payload_key, set_
 from .retention import Retention
 from .security import HostOriginGuard, default_hosts, install_log_scrubber
 from .settings import Settings
-from .tls import ServerTls, plain_beyond_loopback
+from .tls import ServerTls, on_sighup, plain_beyond_loopback
 from .uploads import UploadPool
 from .worker import Worker, WorkerOptions
 
@@ -155,6 +155,9 @@ def create_app(settings: Settings, driver: Driver | None = None, tls: ServerTls 
             if plain is not None:
                 log.warning("%s", plain)
                 health.checks.append(lambda worker, now: plain)
+            if tls is None and on_sighup(loop, lambda: log.info("SIGHUP: no TLS files to read again")):
+                # `systemctl reload` (the unit's ExecReload) must not end a service without TLS
+                stack.callback(loop.remove_signal_handler, signal.SIGHUP)
             if tls is not None:
                 health.checks.append(lambda worker, now: tls.problem())
                 if tls.listen_for_reload(loop):

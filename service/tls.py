@@ -273,14 +273,7 @@ class ServerTls:
     def listen_for_reload(self, loop: asyncio.AbstractEventLoop) -> bool:
         """Reload on SIGHUP from ``loop``; False where signals cannot reach it (a loop off the
         main thread, a platform without SIGHUP)."""
-        sighup = getattr(signal, "SIGHUP", None)
-        if sighup is None:
-            return False
-        try:
-            loop.add_signal_handler(sighup, self.reload)
-        except (RuntimeError, ValueError, NotImplementedError):
-            return False
-        return True
+        return on_sighup(loop, self.reload)
 
     def uvicorn_options(self) -> dict[str, Any]:
         """Keyword arguments for ``uvicorn.Config``: serve with this context."""
@@ -289,3 +282,16 @@ class ServerTls:
             return self.context
 
         return {"ssl_context_factory": factory}
+
+
+def on_sighup(loop: asyncio.AbstractEventLoop, handler: Callable[[], object]) -> bool:
+    """Run ``handler`` on SIGHUP from ``loop``; False where signals cannot reach it (a loop off
+    the main thread, a platform without SIGHUP)."""
+    sighup = getattr(signal, "SIGHUP", None)
+    if sighup is None:
+        return False
+    try:
+        loop.add_signal_handler(sighup, handler)
+    except (RuntimeError, ValueError, NotImplementedError):
+        return False
+    return True

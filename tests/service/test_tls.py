@@ -241,6 +241,25 @@ def test_sighup_serves_a_renewed_certificate_to_new_connections(pki, ca, tmp_pat
     assert log.count("TLS certificate reloaded") == 2 and "TLS reload at" in log
 
 
+def test_sighup_without_tls_is_logged_and_the_service_keeps_serving(tmp_path):
+    """`systemctl reload` (the unit's ExecReload sends SIGHUP) must not end a plain service."""
+    root = tmp_path / "plain"
+    root.mkdir()
+    env = harness.serve_env(root / "journal.sqlite3")
+    with (root / "serve.log").open("wb") as log:
+        server = harness.start(RECORDING, env, "--no-web", driver="replay", log=log)
+        try:
+            first = harness.wait_healthy(server.port, server.proc, lambda h: h["last_result_id"] >= 1)
+            server.proc.send_signal(signal.SIGHUP)
+            wait_for(lambda: "SIGHUP: no TLS files to read again" in (root / "serve.log").read_text())
+            later = harness.wait_healthy(
+                server.port, server.proc, lambda h: h["last_result_id"] > first["last_result_id"]
+            )
+            assert server.proc.poll() is None and later["last_result_id"] > first["last_result_id"]
+        finally:
+            harness.stop(server.proc)
+
+
 # -- refused at start --------------------------------------------------------------------------
 def _serve_error(monkeypatch, capsys, tmp_path, *extra: str, **env: str) -> str:
     for name in list(os.environ):
