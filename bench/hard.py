@@ -622,7 +622,7 @@ def main(argv: list[str] | None = None) -> int:
 PROTOCOLS = (
     Protocol(
         "hard",
-        "issue 16's hard scenes: mismatched mask, low light, two codes, rotation, tilt, partial view, "
+        "the hard scenes: mismatched mask, low light, two codes, rotation, tilt, partial view, "
         "motion, phone screens",
         run,
         report,
