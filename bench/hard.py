@@ -1,4 +1,4 @@
-"""Hard scenes (issue 16): recognition and per-code distance error where the paper's frames
+"""Hard scenes: recognition and per-code distance error where the paper's frames
 are easy.
 
     .venv/bin/python -m fzascan.bench.hard [--quick] [--out DIR] [--seed N] [--kind NAME ...]
