@@ -2,7 +2,7 @@
 
     .venv/bin/python -m fzascan.bench.ladder [--quick] [--out DIR] [--seed N] [--frames N]
 
-Scenes (issue 16's hard rows, on frames of this benchmark's own seeds: QR versions 1-6, ECC
+Scenes (bench.hard's rows, on frames of this benchmark's own seeds: QR versions 1-6, ECC
 and distance 150-350 mm drawn per frame, 200 mm symbols):
 
 mismatched-mask  a binary zone plate with a finite aperture (radius 4.5 mm), 8-bit, 20 dB

@@ -3,7 +3,7 @@ modelling diffraction, noise and calibration buys back.
 
     fzascan bench [--quick] --protocol realistic      (or python -m fzascan.bench.realistic)
 
-Scenes (issue 8's acceptance set): the ``paper-sim`` geometry with a binary mask, broadband
+Scenes (the held-out acceptance set): the ``paper-sim`` geometry with a binary mask, broadband
 light 440-700 nm, the code shown on a monitor (0.25 mm pixels, 80 % fill), ambient light at
 half the signal, the true mask distance 2 % longer than the model's, the mask shifted by
 50 um, 12-bit quantisation; QR versions 1-6 (ECC cycling L/M/Q/H), 200 mm symbols,
