@@ -223,11 +223,15 @@ def cli_page() -> str:
 
 def openapi_document() -> dict[str, Any]:
     """``/openapi.json`` of the service as ``fzascan serve`` builds it: replay driver, bundled
-    recording. ``create_app`` opens nothing until its lifespan runs, which this never starts."""
+    recording, and a token (as beyond loopback, where one is required), so the document shows
+    the bearer scheme and the 401s. ``create_app`` opens nothing until its lifespan runs,
+    which this never starts."""
     from fzascan.service.app import create_app
     from fzascan.service.settings import Settings
 
-    settings = Settings(driver="replay", source=ROOT / "service" / "samples" / "recording")
+    settings = Settings(
+        driver="replay", source=ROOT / "service" / "samples" / "recording", token="documented-token-value"
+    )
     doc: dict[str, Any] = create_app(settings).openapi()
     return doc
 
