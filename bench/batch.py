@@ -81,7 +81,7 @@ def batch(recording: Path, options: ScanOptions, client: Any, tmp: Path) -> tupl
     client.run(_warm, tasks[0].read_path)  # every worker once: not counted
     out = tmp / f"batch-{time.monotonic_ns()}.jsonl"
     cpu0 = sum(client.run(_cpu_s).values())
-    run = run_batch(tasks, options, out, client, progress_stream=io.StringIO())
+    run = run_batch(tasks, options, out=out, client=client, progress_stream=io.StringIO())
     cpu = sum(client.run(_cpu_s).values()) - cpu0
     lines = [json.loads(s) for s in out.read_text().splitlines()]
     assert run.errors == 0 and len(lines) == len(tasks)

@@ -42,7 +42,9 @@ def machine() -> dict[str, Any]:
 
 def make_scene(camera: str, z: float, version: int, ecc: str, side_mm: float, seed: int) -> tuple[Scene, str]:
     payload = f"F{version}{ecc}{int(z)}-{seed % 100:02d}"  # fits a version 1-H symbol
-    return qr_scene(payload, z, version, ecc, side_mm, camera, NOISE, seed), payload
+    return qr_scene(
+        payload, z, version=version, ecc=ecc, side_mm=side_mm, camera=camera, effects=NOISE, seed=seed
+    ), payload
 
 
 def finish(results: dict[str, Any], out: Path, *, heading: str, lines: Sequence[str]) -> None:

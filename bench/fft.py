@@ -72,12 +72,12 @@ def scans(backends: list[str], frames: int) -> list[dict[str, Any]]:
         scene = qr_scene(
             f"FFT-{i}",
             160.0 + 180.0 * i / max(frames - 1, 1),
-            1 + i % 6,
-            "MQ"[i % 2],
-            200.0,
-            cam,
-            [{"name": "gaussian_noise", "snr_db": 25}, {"name": "quantize", "bits": 12}],
-            7_300_000 + i,
+            version=1 + i % 6,
+            ecc="MQ"[i % 2],
+            side_mm=200.0,
+            camera=cam,
+            effects=[{"name": "gaussian_noise", "snr_db": 25}, {"name": "quantize", "bits": 12}],
+            seed=7_300_000 + i,
         )
         images.append((render(scene)[0], f"FFT-{i}", 160.0 + 180.0 * i / max(frames - 1, 1)))
     rows = []

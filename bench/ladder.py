@@ -92,7 +92,16 @@ def frames(kind: SceneKind, n: int, seed: int) -> list[tuple[np.ndarray, str, fl
         effects = kind.effects
         if kind.motion_modules:
             effects = [_motion(kind.motion_modules, float(rng.uniform(0.0, 360.0))), *effects]
-        scene = qr_scene(payload, z, version, ecc, 200.0, "paper-sim", effects, seed * 1000 + i)
+        scene = qr_scene(
+            payload,
+            z,
+            version=version,
+            ecc=ecc,
+            side_mm=200.0,
+            camera="paper-sim",
+            effects=effects,
+            seed=seed * 1000 + i,
+        )
         out.append((render(scene)[0], payload, z))
     return out
 

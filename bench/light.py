@@ -132,7 +132,16 @@ def flicker_effect(f: FlickerFrame) -> dict[str, Any]:
 def flicker_frame(f: FlickerFrame) -> dict[str, Any]:
     """Render, scan, and score one frame."""
     effects = [flicker_effect(f), *NOISE] if f.depth > 0 else list(NOISE)
-    scene = qr_scene(f.payload, f.distance_mm, f.version, f.ecc, f.side_mm, f.camera, effects, f.seed)
+    scene = qr_scene(
+        f.payload,
+        f.distance_mm,
+        version=f.version,
+        ecc=f.ecc,
+        side_mm=f.side_mm,
+        camera=f.camera,
+        effects=effects,
+        seed=f.seed,
+    )
     pixels = render(scene)[0].astype(np.uint16)
     result = scan(pixels, PRESETS[f.camera], ScanOptions(keep_images=False))
     found = result.quality.flicker

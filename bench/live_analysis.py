@@ -266,14 +266,36 @@ def cold_scans(frames: int, seed: int) -> dict[str, Any]:
     """``fzascan scan``'s figure: fresh 512 x 512 frames, no hint, after one warm-up scan."""
     cam = PRESETS["paper-sim"]
     options = ScanOptions()  # the command's defaults
-    warm = render(qr_scene("LIVE-WARM", 250.0, 3, "M", 200.0, "paper-sim", NOISE, seed))[0]
+    warm = render(
+        qr_scene(
+            "LIVE-WARM",
+            250.0,
+            version=3,
+            ecc="M",
+            side_mm=200.0,
+            camera="paper-sim",
+            effects=NOISE,
+            seed=seed,
+        )
+    )[0]
     scan(warm, cam, options)
     rows, ok, err = [], [], []
     for i in range(frames):
         z = 150.0 + 200.0 * ((i * 7) % frames) / max(1, frames - 1)
         version = 1 + i % 6
         payload = f"COLD-{i}-{seed % 1000}"
-        frame = render(qr_scene(payload, z, version, "M", 200.0, "paper-sim", NOISE, seed + 1 + i))[0]
+        frame = render(
+            qr_scene(
+                payload,
+                z,
+                version=version,
+                ecc="M",
+                side_mm=200.0,
+                camera="paper-sim",
+                effects=NOISE,
+                seed=seed + 1 + i,
+            )
+        )[0]
         r = scan(frame, cam, options)
         rows.append(r.timings_ms)
         ok.append(payload in [c.text for c in r.codes])

@@ -113,7 +113,14 @@ def calibration_frames(
             payload = f"CAL-{i}-{version}{ecc}"
             cal_seed = seed + 7919 * (i + 1) + version
             scene = qr_scene(
-                payload, z, version, ecc, setup.side_mm, setup.preset, effects(noise, setup), cal_seed
+                payload,
+                z,
+                version=version,
+                ecc=ecc,
+                side_mm=setup.side_mm,
+                camera=setup.preset,
+                effects=effects(noise, setup),
+                seed=cal_seed,
             )
             frames.append(render(scene)[0])
             distances.append(z)
@@ -180,7 +187,14 @@ def frame_task(item: tuple[str, str, int, int, int, int, dict[str, CameraModel]]
     frame_seed = seed * 100_000 + version * 1000 + z
     payload = f"R{version}{ecc}{z}-{frame_seed % 97:02d}"
     scene = qr_scene(
-        payload, float(z), version, ecc, setup.side_mm, setup.preset, effects(noise, setup), frame_seed
+        payload,
+        float(z),
+        version=version,
+        ecc=ecc,
+        side_mm=setup.side_mm,
+        camera=setup.preset,
+        effects=effects(noise, setup),
+        seed=frame_seed,
     )
     frame, _ = render(scene)
     rows = []

@@ -425,7 +425,18 @@ def effects_frame(item: tuple[dict[str, Any], int, int, int]) -> tuple[bool, flo
     elif effect["name"] != "quantize":
         effects = [effect, {"name": "quantize", "bits": 12}]
     payload = f"E{v}{z}"
-    frame, _ = render(qr_scene(payload, float(z), v, "M", 200.0, "paper-sim", effects, seed + z + v))
+    frame, _ = render(
+        qr_scene(
+            payload,
+            float(z),
+            version=v,
+            ecc="M",
+            side_mm=200.0,
+            camera="paper-sim",
+            effects=effects,
+            seed=seed + z + v,
+        )
+    )
     r = scan(frame, PRESETS["paper-sim"], ScanOptions(keep_images=False))
     return payload in [c.text for c in r.codes], abs(r.distance_mm - z) / z
 

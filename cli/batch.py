@@ -47,8 +47,8 @@ def cmd_batch(args: argparse.Namespace) -> int:
             run = run_batch(
                 tasks,
                 options,
-                args.out,
-                client,
+                out=args.out,
+                client=client,
                 on_error=lambda line: print(f"fzascan: {line['file']}: {line['error']}", file=sys.stderr),
             )
         finally:

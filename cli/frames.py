@@ -168,8 +168,8 @@ def cmd_record(args: argparse.Namespace) -> int:
         done = record_driver(
             driver,
             args.out,
-            args.frames,
-            args.timeout_s,
+            frames=args.frames,
+            timeout_s=args.timeout_s,
             default_camera=lambda: camera_model(args.camera),
             controls=controls,
             on_frame=lambda written, skipped: progress.update(skipped=skipped),
@@ -189,7 +189,13 @@ def _record_scenes(args: argparse.Namespace) -> int:
     scenes = [scene_file(p) for p in args.scene]
     progress = Progress(args.frames, sys.stderr, "fzascan record")
     try:
-        frames = scene_frames(scenes, args.frames, args.fps, args.sweep_distance, args.vary_payload)
+        frames = scene_frames(
+            scenes,
+            frames=args.frames,
+            fps=args.fps,
+            sweep_distance_mm=args.sweep_distance,
+            vary_payload=args.vary_payload,
+        )
         write_recording(args.out, scenes[0].camera, frames, on_frame=lambda written: progress.update())
     except (SceneError, RecordingError) as exc:
         raise CliError(str(exc)) from None

@@ -185,6 +185,7 @@ class DriverRecording:
 def record_driver(
     driver: Driver,
     root: str | os.PathLike[str],
+    *,
     frames: int,
     timeout_s: float,
     default_camera: Callable[[], CameraModel],

@@ -66,6 +66,7 @@ def truth_meta(truth: Mapping[str, Any]) -> dict[str, Any]:
 
 def scene_frames(
     scenes: Sequence[Scene],
+    *,
     frames: int,
     fps: float,
     sweep_distance_mm: tuple[float, float] | None = None,
@@ -82,11 +83,14 @@ def scene_frames(
         raise SceneError("all scenes of one recording must use the same camera")
     if not fps > 0:
         raise SceneError("--fps must be positive")
-    return _scene_frames(scenes, frames, fps, sweep_distance_mm, vary_payload)
+    return _scene_frames(
+        scenes, frames=frames, fps=fps, sweep_distance_mm=sweep_distance_mm, vary_payload=vary_payload
+    )
 
 
 def _scene_frames(
     scenes: Sequence[Scene],
+    *,
     frames: int,
     fps: float,
     sweep_distance_mm: tuple[float, float] | None,

@@ -109,6 +109,7 @@ def calibrate(
     frames: Sequence[npt.ArrayLike],
     distances_mm: Sequence[float],
     camera: CameraModel,
+    *,
     z_range_mm: tuple[float, float] = (80.0, 500.0),
     fit_zone_radius: bool = False,
 ) -> Calibration:

@@ -249,6 +249,7 @@ def completed_in_window(
 def run_batch(
     tasks: Sequence[FrameTask],
     options: ScanOptions,
+    *,
     out: Path,
     client: Any | None,
     progress_stream: TextIO | None = None,

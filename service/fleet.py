@@ -524,6 +524,7 @@ async def follow(
     config: FleetConfig,
     subject: str,
     on_record: Callable[[dict[str, Any]], Awaitable[bool] | bool],
+    *,
     after_id: int = 0,
     new_only: bool = False,
 ) -> None:

@@ -30,7 +30,16 @@ def qr_frame(
     side_mm: float = 200.0,
     seed: int = 1,
 ) -> np.ndarray:
-    scene = qr_scene(payload, distance_mm, version, ecc, side_mm, camera, NOISY if noisy else (), seed)
+    scene = qr_scene(
+        payload,
+        distance_mm,
+        version=version,
+        ecc=ecc,
+        side_mm=side_mm,
+        camera=camera,
+        effects=NOISY if noisy else (),
+        seed=seed,
+    )
     frame, _ = render(scene)
     frame.setflags(write=False)
     return frame

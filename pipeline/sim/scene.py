@@ -222,6 +222,7 @@ class Scene:
 def qr_scene(
     payload: str,
     distance_mm: float,
+    *,
     version: int | None = None,
     ecc: str = "M",
     side_mm: float = 200.0,

@@ -92,16 +92,18 @@ def test_scene_frames_sweep_and_number_and_refuse_mixed_cameras(tmp_path):
     path = tmp_path / "s.json"
     path.write_text(json.dumps(QR_SCENE))
     scene = load_scene(path)
-    frames = list(scene_frames([scene], 3, 10.0, sweep_distance_mm=(180.0, 300.0), vary_payload=True))
+    frames = list(
+        scene_frames([scene], frames=3, fps=10.0, sweep_distance_mm=(180.0, 300.0), vary_payload=True)
+    )
     assert [t for _, t, _ in frames] == [0.0, 0.1, 0.2]
     assert [m["distance_mm"] for _, _, m in frames] == [180.0, 240.0, 300.0]
     assert [m["codes"] for _, _, m in frames] == [["F #0"], ["F #1"], ["F #2"]]
     other = load_scene(path)
     other = type(other)(camera=PRESETS["dfm37ux178"], objects=other.objects, effects=other.effects)
     with pytest.raises(SceneError, match="same camera"):
-        scene_frames([scene, other], 2, 10.0)
+        scene_frames([scene, other], frames=2, fps=10.0)
     with pytest.raises(SceneError, match="--fps"):
-        scene_frames([scene], 2, 0.0)
+        scene_frames([scene], frames=2, fps=0.0)
 
 
 def test_write_recording_reports_each_frame(tmp_path):
@@ -117,8 +119,8 @@ def test_record_driver_skips_damaged_frames_and_reports_progress(recording, tmp_
     done = record_driver(
         driver,
         tmp_path / "out",
-        4,
-        1.0,
+        frames=4,
+        timeout_s=1.0,
         default_camera=lambda: PRESETS["dfm37ux178"],
         on_frame=lambda written, skips: progress.append((written, skips)),
         on_skip=skipped.append,
@@ -134,5 +136,7 @@ def test_record_driver_skips_damaged_frames_and_reports_progress(recording, tmp_
 def test_record_driver_failures_say_how_many_frames_were_written(recording, tmp_path):
     driver = ReplayDriver(recording, fps=0)  # six frames, no loop: the seventh read ends it
     with pytest.raises(RecordingError, match="^after 6 frames: "):
-        record_driver(driver, tmp_path / "out", 10, 1.0, default_camera=lambda: PRESETS["paper-sim"])
+        record_driver(
+            driver, tmp_path / "out", frames=10, timeout_s=1.0, default_camera=lambda: PRESETS["paper-sim"]
+        )
     assert len(read_recording(tmp_path / "out")) == 6  # every frame written stays readable

@@ -18,7 +18,18 @@ EFFECTS = [
 
 def frames(distances, version=3, seed=0):
     return [
-        render(qr_scene("CAL", float(z), version, "M", 200.0, "paper-sim", EFFECTS, seed + z))[0]
+        render(
+            qr_scene(
+                "CAL",
+                float(z),
+                version=version,
+                ecc="M",
+                side_mm=200.0,
+                camera="paper-sim",
+                effects=EFFECTS,
+                seed=seed + z,
+            )
+        )[0]
         for z in distances
     ]
 
@@ -48,7 +59,21 @@ def test_the_mask_offset_is_measured_from_decoded_codes():
         {"name": "gaussian_noise", "snr_db": 25},
     ]
     zs = [200, 300]
-    shots = [render(qr_scene("OFF", float(z), 3, "H", 150.0, "paper-sim", effects, z))[0] for z in zs]
+    shots = [
+        render(
+            qr_scene(
+                "OFF",
+                float(z),
+                version=3,
+                ecc="H",
+                side_mm=150.0,
+                camera="paper-sim",
+                effects=effects,
+                seed=z,
+            )
+        )[0]
+        for z in zs
+    ]
     result = calibrate(shots, zs, CAM)
     assert result.mask_offset_mm is not None
     # one reconstruction pixel is 10 um; decoders place corners to about half a pixel
@@ -87,7 +112,21 @@ def test_an_undecoded_frame_does_not_pull_a_band_camera_calibration():
     band = dataclasses.replace(CAM, mask="binary", wavelength_band_nm=(440.0, 700.0))
     optics = [{"name": "binary_mask"}, {"name": "broadband", "band_nm": [440, 700]}, *EFFECTS]
     zs = [200, 260]
-    shots = [render(qr_scene("BAND", float(z), 2, "M", 200.0, "paper-sim", optics, z))[0] for z in zs]
+    shots = [
+        render(
+            qr_scene(
+                "BAND",
+                float(z),
+                version=2,
+                ecc="M",
+                side_mm=200.0,
+                camera="paper-sim",
+                effects=optics,
+                seed=z,
+            )
+        )[0]
+        for z in zs
+    ]
     blank = np.random.default_rng(0).normal(2000.0, 20.0, shots[0].shape)
     result = calibrate([*shots, blank], [*zs, 230], band)
     assert result.frames_fitted == (0, 1)

@@ -35,7 +35,18 @@ def flicker(depth, period_rows, phase_deg=0.0, mains_hz=50.0, **extra):
 
 
 def frame(effects=(), z=250.0, version=3, seed=1, payload="FLICKER"):
-    f, _ = render(qr_scene(payload, z, version, "M", 200.0, "paper-sim", [*effects, *NOISE], seed))
+    f, _ = render(
+        qr_scene(
+            payload,
+            z,
+            version=version,
+            ecc="M",
+            side_mm=200.0,
+            camera="paper-sim",
+            effects=[*effects, *NOISE],
+            seed=seed,
+        )
+    )
     return f.astype(np.float32)
 
 

@@ -24,7 +24,18 @@ def spectrum(frame):
 def test_snr_of_simulated_frames_is_read_back(snr_db, optics):
     effects = [*optics, {"name": "gaussian_noise", "snr_db": snr_db}]
     for z in (150.0, 300.0):
-        frame, _ = render(qr_scene("NOISE", z, 3, "M", 200.0, "paper-sim", effects, int(z)))
+        frame, _ = render(
+            qr_scene(
+                "NOISE",
+                z,
+                version=3,
+                ecc="M",
+                side_mm=200.0,
+                camera="paper-sim",
+                effects=effects,
+                seed=int(z),
+            )
+        )
         est = estimate_noise(spectrum(frame), frame.shape, CAM, frame)
         assert est.method == "spectrum"
         assert est.snr_db == pytest.approx(snr_db, abs=1.5)
@@ -54,7 +65,16 @@ def test_scan_reports_the_noise_level():
     from fzascan.pipeline.scan import ScanOptions, scan
 
     frame, _ = render(
-        qr_scene("NOISE", 250.0, 3, "M", 200.0, "paper-sim", [{"name": "gaussian_noise", "snr_db": 15}], 4)
+        qr_scene(
+            "NOISE",
+            250.0,
+            version=3,
+            ecc="M",
+            side_mm=200.0,
+            camera="paper-sim",
+            effects=[{"name": "gaussian_noise", "snr_db": 15}],
+            seed=4,
+        )
     )
     quality = scan(frame, CAM, ScanOptions(keep_images=False, confirm=False)).quality
     assert quality.noise.method == "spectrum"

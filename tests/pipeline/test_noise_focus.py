@@ -25,7 +25,16 @@ OPTICS = [
 def low_light_frame(version: int, z: float, photons: float = 5e4):
     effects = [*OPTICS, {"name": "shot_noise", "photons": photons}, {"name": "quantize", "bits": 12}]
     return render(
-        qr_scene(f"N{version}{int(z)}", z, version, "M", 200.0, "paper-sim", effects, version * 7 + int(z))
+        qr_scene(
+            f"N{version}{int(z)}",
+            z,
+            version=version,
+            ecc="M",
+            side_mm=200.0,
+            camera="paper-sim",
+            effects=effects,
+            seed=version * 7 + int(z),
+        )
     )[0]
 
 

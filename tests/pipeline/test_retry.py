@@ -41,7 +41,18 @@ OFF = ScanOptions(retry=RetryOptions(budget_ms=0.0))
 
 @functools.lru_cache(maxsize=8)
 def mismatched(payload: str, z: float, version: int, ecc: str, seed: int) -> np.ndarray:
-    frame, _ = render(qr_scene(payload, z, version, ecc, 200.0, "paper-sim", MISMATCHED, seed))
+    frame, _ = render(
+        qr_scene(
+            payload,
+            z,
+            version=version,
+            ecc=ecc,
+            side_mm=200.0,
+            camera="paper-sim",
+            effects=MISMATCHED,
+            seed=seed,
+        )
+    )
     frame.setflags(write=False)
     return frame
 
@@ -116,7 +127,18 @@ WITHOUT_MOTION = ScanOptions(
 @functools.lru_cache(maxsize=2)
 def moving(payload: str, z: float, version: int, angle_deg: float) -> np.ndarray:
     blur = {"name": "motion_blur", "length_modules": 2.0, "angle_deg": angle_deg}
-    frame, _ = render(qr_scene(payload, z, version, "M", 200.0, "paper-sim", (blur, *NOISE), 7))
+    frame, _ = render(
+        qr_scene(
+            payload,
+            z,
+            version=version,
+            ecc="M",
+            side_mm=200.0,
+            camera="paper-sim",
+            effects=(blur, *NOISE),
+            seed=7,
+        )
+    )
     frame.setflags(write=False)
     return frame
 

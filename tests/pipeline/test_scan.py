@@ -150,7 +150,18 @@ def test_diffraction_aware_camera_decodes_broadband_binary_mask_frames():
     geometric_ok = aware_ok = 0
     for z, v in ((200.0, 6), (320.0, 4), (240.0, 6)):
         payload = f"bb{v}"
-        frame, _ = render(qr_scene(payload, z, v, "M", 200.0, "paper-sim", effects, int(z) + v))
+        frame, _ = render(
+            qr_scene(
+                payload,
+                z,
+                version=v,
+                ecc="M",
+                side_mm=200.0,
+                camera="paper-sim",
+                effects=effects,
+                seed=int(z) + v,
+            )
+        )
         geometric_ok += payload in [c.text for c in scan(frame, CAM).codes]
         aware_ok += payload in [c.text for c in scan(frame, aware).codes]
     assert aware_ok == 3 and geometric_ok < aware_ok

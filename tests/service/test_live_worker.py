@@ -157,7 +157,16 @@ def test_a_frame_the_camera_binned_is_scanned_at_its_coarser_pitch(tmp_path):
     from fzascan.pipeline.sim import qr_scene, render
 
     fine = dataclasses.replace(CAM, pitch_mm=CAM.pitch_mm / 2, shape=(1024, 1024), name="paper-sim/2")
-    scene = qr_scene("BINNED", 240.0, 3, "M", 200.0, fine, [{"name": "gaussian_noise", "snr_db": 25}], 4)
+    scene = qr_scene(
+        "BINNED",
+        240.0,
+        version=3,
+        ecc="M",
+        side_mm=200.0,
+        camera=fine,
+        effects=[{"name": "gaussian_noise", "snr_db": 25}],
+        seed=4,
+    )
     binned = bin_frame(render(scene)[0], 2)  # what the camera's own 2x2 binning delivers
 
     class BinnedDriver(ListDriver):
