@@ -116,8 +116,9 @@ def install(app: FastAPI, *, token: bool, client_certificates: bool = False) -> 
     async def http_error(request: Request, exc: Exception) -> JSONResponse:
         assert isinstance(exc, StarletteHTTPException)
         headers = dict(exc.headers or {})
-        if exc.status_code == 405:
-            headers["Allow"] = ", ".join(allowed_methods(request.app, request.url.path))
+        allow = allowed_methods(request.app, request.url.path) if exc.status_code == 405 else []
+        if allow:  # every method of the path, not the first route's (a path has a route per method)
+            headers["Allow"] = ", ".join(allow)
         return JSONResponse({"error": str(exc.detail)}, status_code=exc.status_code, headers=headers)
 
     async def invalid_request(request: Request, exc: Exception) -> JSONResponse:
