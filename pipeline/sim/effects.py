@@ -136,7 +136,7 @@ def _pair(v: Any) -> bool:
     "harmonics cos((2k+1) pi r^2/r1'^2); `harmonics` 0 keeps all below the sampling limit",
     harmonics=Param(int, default=0, check=lambda v: 0 <= v <= 200, rule="an integer in 0..200"),
 )
-def binary_mask(cfg: OpticsConfig, harmonics: int = 0) -> None:
+def binary_mask(cfg: OpticsConfig, *, harmonics: int = 0) -> None:
     cfg.mask = "binary"
     cfg.harmonics = harmonics
 
@@ -147,7 +147,7 @@ def binary_mask(cfg: OpticsConfig, harmonics: int = 0) -> None:
     "an opaque surround beyond the mask radius `radius_mm` (its shadow is magnified too)",
     radius_mm=Param(float, check=_pos, rule="a positive number"),
 )
-def finite_aperture(cfg: OpticsConfig, radius_mm: float) -> None:
+def finite_aperture(cfg: OpticsConfig, *, radius_mm: float) -> None:
     cfg.aperture_radius_mm = radius_mm
 
 
@@ -161,7 +161,7 @@ def finite_aperture(cfg: OpticsConfig, radius_mm: float) -> None:
     ),
     step_nm=Param(float, default=10.0, check=_pos, rule="a positive number"),
 )
-def broadband(cfg: OpticsConfig, band_nm: Sequence[float] = (440.0, 700.0), step_nm: float = 10.0) -> None:
+def broadband(cfg: OpticsConfig, *, band_nm: Sequence[float] = (440.0, 700.0), step_nm: float = 10.0) -> None:
     cfg.band_nm = (float(band_nm[0]), float(band_nm[1]))
     cfg.band_step_nm = step_nm
 
@@ -173,7 +173,7 @@ def broadband(cfg: OpticsConfig, band_nm: Sequence[float] = (440.0, 700.0), step
     "instead of sampling it at its centre",
     fill_factor=Param(float, default=1.0, check=_unit, rule="in (0, 1]"),
 )
-def pixel_integration(cfg: OpticsConfig, fill_factor: float = 1.0) -> None:
+def pixel_integration(cfg: OpticsConfig, *, fill_factor: float = 1.0) -> None:
     cfg.pixel_integration = True
     cfg.fill_factor = fill_factor
 
@@ -191,6 +191,7 @@ def pixel_integration(cfg: OpticsConfig, fill_factor: float = 1.0) -> None:
 )
 def mask_misalignment(
     cfg: OpticsConfig,
+    *,
     shift_mm: Sequence[float] = (0.0, 0.0),
     rotation_deg: float = 0.0,
     distance_error: float = 0.0,
@@ -209,7 +210,7 @@ def mask_misalignment(
     pitch_mm=Param(float, check=_pos, rule="a positive number"),
     fill=Param(float, default=0.8, check=_unit, rule="in (0, 1]"),
 )
-def display_pixels(cfg: ObjectConfig, pitch_mm: float, fill: float = 0.8) -> None:
+def display_pixels(cfg: ObjectConfig, *, pitch_mm: float, fill: float = 0.8) -> None:
     cfg.display_pitch_mm = pitch_mm
     cfg.display_fill = fill
 
@@ -227,7 +228,7 @@ def display_pixels(cfg: ObjectConfig, pitch_mm: float, fill: float = 0.8) -> Non
     angle_deg=Param(float, default=0.0, check=math.isfinite, rule="a finite number"),
 )
 def motion_blur(
-    cfg: ObjectConfig, length_mm: float = 0.0, length_modules: float = 0.0, angle_deg: float = 0.0
+    cfg: ObjectConfig, *, length_mm: float = 0.0, length_modules: float = 0.0, angle_deg: float = 0.0
 ) -> None:
     cfg.blur_length_mm = length_mm
     cfg.blur_length_modules = length_modules
@@ -316,6 +317,7 @@ def _glare_centre(v: Any) -> bool:
 )
 def screen(
     cfg: ObjectConfig,
+    *,
     brightness: float = 1.0,
     black_level: float = 0.003,
     black_rise: float = 0.01,
@@ -387,7 +389,7 @@ def screen(
     power=Param(float, default=4.0, check=_nonneg, rule="a number >= 0"),
 )
 def vignetting(
-    frame: FloatArray, rng: np.random.Generator, ctx: dict[str, Any], power: float = 4.0
+    frame: FloatArray, rng: np.random.Generator, ctx: dict[str, Any], *, power: float = 4.0
 ) -> FloatArray:
     cam = ctx["camera"]
     rows, cols = frame.shape
@@ -406,7 +408,7 @@ def vignetting(
     fraction=Param(float, check=_nonneg, rule="a number >= 0"),
 )
 def ambient_light(
-    frame: FloatArray, rng: np.random.Generator, ctx: dict[str, Any], fraction: float
+    frame: FloatArray, rng: np.random.Generator, ctx: dict[str, Any], *, fraction: float
 ) -> FloatArray:
     extra = fraction * float(np.mean(frame))
     # the camera's exposure is set for all the light it gets: the exposure reference rises
@@ -492,6 +494,7 @@ def flicker(
     frame: FloatArray,
     rng: np.random.Generator,
     ctx: dict[str, Any],
+    *,
     depth: float,
     mains_hz: float = 50.0,
     harmonics: Sequence[float] = (),
@@ -526,7 +529,7 @@ def flicker(
     sigma=Param(float, check=_nonneg, rule="a number >= 0"),
 )
 def exposure_drift(
-    frame: FloatArray, rng: np.random.Generator, ctx: dict[str, Any], sigma: float
+    frame: FloatArray, rng: np.random.Generator, ctx: dict[str, Any], *, sigma: float
 ) -> FloatArray:
     index = int(ctx.get("frame_index", 0))
     steps = np.random.default_rng(ctx.get("drift_seed", 0)).standard_normal(index + 1)
@@ -591,7 +594,7 @@ def light_level(levels: Sequence[Sequence[float]], time_s: float) -> float:
     ),
 )
 def light_schedule(
-    frame: FloatArray, rng: np.random.Generator, ctx: dict[str, Any], levels: Sequence[Sequence[float]]
+    frame: FloatArray, rng: np.random.Generator, ctx: dict[str, Any], *, levels: Sequence[Sequence[float]]
 ) -> FloatArray:
     if "time_s" in ctx:
         t = float(ctx["time_s"])
@@ -607,7 +610,7 @@ def light_schedule(
     photons=Param(float, check=_pos, rule="a positive number"),
 )
 def shot_noise(
-    frame: FloatArray, rng: np.random.Generator, ctx: dict[str, Any], photons: float
+    frame: FloatArray, rng: np.random.Generator, ctx: dict[str, Any], *, photons: float
 ) -> FloatArray:
     full = ctx["full_scale"]
     if not full > 0:
@@ -627,6 +630,7 @@ def read_noise(
     frame: FloatArray,
     rng: np.random.Generator,
     ctx: dict[str, Any],
+    *,
     electrons: float,
     full_well_electrons: float = 15000.0,
 ) -> FloatArray:
@@ -642,7 +646,7 @@ def read_noise(
     snr_db=Param(float, check=math.isfinite, rule="a finite number"),
 )
 def gaussian_noise(
-    frame: FloatArray, rng: np.random.Generator, ctx: dict[str, Any], snr_db: float
+    frame: FloatArray, rng: np.random.Generator, ctx: dict[str, Any], *, snr_db: float
 ) -> FloatArray:
     # the fringe signal is the scene's, not a lamp's bands across it (flicker keeps its gain)
     gain = ctx.get("row_gain")
@@ -658,7 +662,7 @@ def gaussian_noise(
     level=Param(float, default=1.0, check=_pos, rule="a positive number"),
 )
 def saturation(
-    frame: FloatArray, rng: np.random.Generator, ctx: dict[str, Any], level: float = 1.0
+    frame: FloatArray, rng: np.random.Generator, ctx: dict[str, Any], *, level: float = 1.0
 ) -> FloatArray:
     top = level * ctx["full_scale"] if ctx["units"] == "signal" else level * ctx["adu_max"]
     return np.minimum(frame, top)
@@ -677,6 +681,7 @@ def quantize(
     frame: FloatArray,
     rng: np.random.Generator,
     ctx: dict[str, Any],
+    *,
     bits: int,
     exposure: float = 0.9,
     alignment: str = "lsb",
@@ -696,7 +701,7 @@ def quantize(
     "the sensor's black-level offset of `adu` codes (after quantize), clipped to the code range",
     adu=Param(int, check=lambda v: 0 <= v <= 65535, rule="an integer in 0..65535"),
 )
-def black_level(frame: FloatArray, rng: np.random.Generator, ctx: dict[str, Any], adu: int) -> FloatArray:
+def black_level(frame: FloatArray, rng: np.random.Generator, ctx: dict[str, Any], *, adu: int) -> FloatArray:
     return np.minimum(frame + adu * ctx["adu_step"], ctx["adu_max"])
 
 
