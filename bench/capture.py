@@ -93,12 +93,14 @@ def unpack_bin_ms(pixel_format: str, repeats: int) -> dict[str, float]:
     buf = rng.integers(0, 256, size=size, dtype=np.uint8)
     if pixel_format == "Mono16":
         buf.view("<u2")[:] &= 0x0FFF
-    shape = unpack(buf, WIDTH, HEIGHT, pixel_format).shape  # (compiles or loads the kernels)
+    shape = unpack(
+        buf, width=WIDTH, height=HEIGHT, pixel_format=pixel_format
+    ).shape  # (compiles or loads the kernels)
     factor = auto_binning(PRESETS["dfm37ux178"], shape, 400.0)  # a Bayer plane is half size
     t_unpack, t_total = [], []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        pixels = unpack(buf, WIDTH, HEIGHT, pixel_format)
+        pixels = unpack(buf, width=WIDTH, height=HEIGHT, pixel_format=pixel_format)
         t1 = time.perf_counter()
         bin_frame(check_frame(pixels), factor)  # as the worker does it
         t2 = time.perf_counter()

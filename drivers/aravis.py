@@ -468,7 +468,9 @@ class AravisDriver(BaseDriver):
         x_pad = padding[0] if isinstance(padding, tuple) else padding.x_padding
         try:
             stride = packed_row_bytes(fmt, width) + int(x_pad)  # x padding: bytes after each line
-            return unpack(buf.get_data(), width, height, fmt, stride_bytes=stride), fmt
+            return unpack(
+                buf.get_data(), width=width, height=height, pixel_format=fmt, stride_bytes=stride
+            ), fmt
         except PixelFormatError as exc:
             raise CorruptFrame(f"{self.camera_id}: {exc}") from None
 

@@ -138,6 +138,7 @@ def _bayer_cells(mosaic: Any, out: Any) -> None:  # pragma: no cover - compiled
 
 def unpack(
     buffer: bytes | memoryview | npt.NDArray[Any],
+    *,
     width: int,
     height: int,
     pixel_format: str,

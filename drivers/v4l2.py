@@ -518,7 +518,12 @@ class V4L2Driver(BaseDriver):
             width = int(self.cap.get(cv2.CAP_PROP_FRAME_WIDTH))
             height = int(self.cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
             try:
-                pixels = unpack(data.reshape(-1).view(np.uint8), width, height, self.pixel_format)
+                pixels = unpack(
+                    data.reshape(-1).view(np.uint8),
+                    width=width,
+                    height=height,
+                    pixel_format=self.pixel_format,
+                )
             except PixelFormatError as exc:
                 raise CorruptFrame(f"{self.camera_id}: {exc}") from None
         if self.msb_aligned and self.pixel_format in _SIXTEEN_BIT:
