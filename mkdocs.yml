@@ -71,6 +71,7 @@ nav:
       - Fleet and batch: fleet.md
       - Deployment: deployment.md
       - Security and TLS: security.md
+      - Running the benchmarks: running-benchmarks.md
   - Reference:
       - Configuration: reference/configuration.md
       - CLI: reference/cli.md
