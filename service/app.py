@@ -89,7 +89,10 @@ def create_app(settings: Settings, driver: Driver | None = None, tls: ServerTls 
             set_payload_key(load_payload_key(settings.journal_path))
             repeats = RepeatTracker.from_journal(journal, settings.repeat_window_s)
             retention = Retention(
-                journal, settings.retention_days, settings.retention_max_mb, settings.retention_interval_s
+                journal,
+                max_age_days=settings.retention_days,
+                max_mb=settings.retention_max_mb,
+                interval_s=settings.retention_interval_s,
             )
             loop = asyncio.get_running_loop()
             broadcaster = Broadcaster(loop, settings.client_queue)

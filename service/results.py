@@ -229,6 +229,7 @@ class Journal:
 
     def trim(
         self,
+        *,
         max_age_s: float | None,
         max_bytes: int | None,
         batch: int = 200,

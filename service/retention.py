@@ -20,7 +20,7 @@ log = logging.getLogger("fzascan.retention")
 
 class Retention:
     def __init__(
-        self, journal: Journal, max_age_days: float | None, max_mb: float | None, interval_s: float
+        self, journal: Journal, *, max_age_days: float | None, max_mb: float | None, interval_s: float
     ) -> None:
         self.journal = journal
         self.max_age_days = max_age_days
@@ -46,7 +46,7 @@ class Retention:
         max_age_s = None if self.max_age_days is None else self.max_age_days * 86_400.0
         max_bytes = None if self.max_mb is None else int(self.max_mb * 1024 * 1024)
         try:
-            done = self.journal.trim(max_age_s, max_bytes, stop=self._stop)
+            done = self.journal.trim(max_age_s=max_age_s, max_bytes=max_bytes, stop=self._stop)
             self.summary = self.journal.summary()
         except JournalError as exc:
             self.last_error = str(exc)

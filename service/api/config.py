@@ -128,6 +128,11 @@ async def put_config(request: Request, ctx: CtxDep) -> dict[str, Any]:
             ctx.exposure.configure(new.exposure_config(), ctx.driver)
         except DriverError as exc:
             raise HTTPException(409, f"exposure: {exc}") from None
-    ctx.worker.update_options(options, new.repeat_window_s, new.accumulate_frames, new.motion_threshold)
+    ctx.worker.update_options(
+        options,
+        repeat_window_s=new.repeat_window_s,
+        accumulate_frames=new.accumulate_frames,
+        motion_threshold=new.motion_threshold,
+    )
     ctx.settings = new
     return live_settings(new)

@@ -126,6 +126,7 @@ class Worker:
     def update_options(
         self,
         options: ScanOptions,
+        *,
         repeat_window_s: float,
         accumulate_frames: int | None = None,
         motion_threshold: float | None = None,
