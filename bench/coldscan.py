@@ -12,18 +12,34 @@ fit and the decoders' cross-check, alternating the variants ``--rounds`` times s
 change of the machine's load falls on all of them; it prints stage medians, decoded frames
 and the mean distance error, and writes ``coldscan.json``. The two ways must give the same
 codes and distances (the table says so).
+
+Beside it, what a new user meets: ``fzascan scan`` run as a command on fresh frame files
+(``--cli-frames`` of them in one run, and one alone, so that the difference is the time a
+frame takes with the command's startup removed), and one full DFM 37UX178 frame (3072 x
+2048) scanned both in this process (its time) and as ``fzascan scan`` (the command's peak
+resident memory, from the kernel's accounting of that child process alone), as is a 512 x
+512 frame. ``fzascan bench --protocol coldscan`` runs all of it.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import statistics
+import subprocess
+import sys
+import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from fzascan.bench.common import machine, make_scene
+from fzascan.bench.registry import Context, Protocol
+from fzascan.drivers.frame_files import write_frame
 from fzascan.pipeline import kernels, operators
 from fzascan.pipeline.optics import PRESETS
 from fzascan.pipeline.scan import ScanOptions, scan, single_threaded_blas
@@ -106,6 +122,99 @@ def run(count: int, rounds: int, seed: int) -> dict[str, Any]:
     }
 
 
+def dfm_frame(seed: int, z: float = 250.0) -> tuple[Any, str]:
+    """A full-sensor DFM frame with one 18 cm code at ``z`` (16-bit ADU)."""
+    scene, payload = make_scene("dfm37ux178", z, 3, "M", 180.0, seed)
+    return render(scene)[0].astype(np.uint16), payload
+
+
+#: ``fzascan scan`` run through its ``main`` in a fresh interpreter that reports, on exit,
+#: its peak resident memory (``VmHWM``: the high-water mark of the memory the command's own
+#: program mapped; the kernel's ``ru_maxrss`` of a child also counts the parent's pages a
+#: fork shared before the exec)
+_RUN_AND_REPORT = """
+import re, sys
+from fzascan.cli import main
+code = main(sys.argv[1:])
+status = open("/proc/self/status").read()
+print("peak-rss-kib", re.search(r"VmHWM:\\s+(\\d+)", status).group(1), file=sys.stderr)
+sys.exit(code)
+"""
+
+
+def _command(files: list[Path], camera: str) -> tuple[float, float, list[dict[str, Any]]]:
+    """``fzascan scan --json`` of ``files`` as a child process: its wall time (s), its own
+    peak resident memory (MB) and its lines."""
+    args = ["scan", "--json", "--camera", camera, *map(str, files)]
+    t = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-c", _RUN_AND_REPORT, *args], capture_output=True, check=True)
+    wall = time.perf_counter() - t
+    peak = [line.split()[1] for line in proc.stderr.decode().splitlines() if line.startswith("peak-rss-kib ")]
+    lines = [json.loads(line) for line in proc.stdout.decode().splitlines() if line.strip()]
+    return wall, int(peak[-1]) / 1024.0, lines
+
+
+def command_rows(cli_frames: int, dfm_frames: int, seed: int) -> dict[str, Any]:
+    """``fzascan scan`` on fresh files: paper-sim per frame with startup removed, and its peak
+    memory; the DFM frame in this process (time) and as the command (peak memory)."""
+    images = frames(cli_frames, seed + 1)
+    dfm = [dfm_frame(seed + 2 + i) for i in range(dfm_frames)]
+    cam = PRESETS["dfm37ux178"]
+    with tempfile.TemporaryDirectory(prefix="fzascan-coldscan-") as tmp:
+        paths = []
+        for i, (frame, _, _) in enumerate(images):
+            paths.append(Path(tmp) / f"paper-{i}.png")
+            write_frame(paths[-1], np.asarray(frame, dtype=np.uint16))
+        dfm_paths = []
+        for i, (frame, _) in enumerate(dfm):
+            dfm_paths.append(Path(tmp) / f"dfm-{i}.png")
+            write_frame(dfm_paths[-1], frame)
+        one_s, one_mb, _ = _command(paths[:1], "paper-sim")
+        all_s, all_mb, lines = _command(paths, "paper-sim")
+        dfm_s, dfm_mb, dfm_lines = _command(dfm_paths[:1], "dfm37ux178")
+    per_frame_ms = (all_s - one_s) / (cli_frames - 1) * 1e3 if cli_frames > 1 else None
+    decoded = sum(
+        [c["text"] for c in line.get("codes", [])] == [payload]
+        for line, (_, payload, _) in zip(lines, images, strict=False)
+    )
+    in_process: list[dict[str, Any]] = []
+    scan(dfm[0][0], cam, ScanOptions(keep_images=False))  # plans and caches at the binned size
+    for frame, payload in dfm:
+        result = scan(frame, cam, ScanOptions(keep_images=False))
+        in_process.append(
+            {
+                "ms": result.timings_ms["total"],
+                "decoded": [c.text for c in result.codes] == [payload],
+                "binning": result.binning,
+                "timings_ms": result.timings_ms,
+            }
+        )
+    return {
+        "cli": {
+            "frames": cli_frames,
+            "one_file_s": round(one_s, 2),
+            "all_files_s": round(all_s, 2),
+            "per_frame_ms": None if per_frame_ms is None else round(per_frame_ms, 1),
+            "decoded": decoded,
+            "peak_rss_mb": round(max(one_mb, all_mb), 1),
+        },
+        "dfm": {
+            "shape": list(cam.shape),
+            "frames": dfm_frames,
+            "median_ms": round(statistics.median(r["ms"] for r in in_process), 1),
+            "decoded": sum(r["decoded"] for r in in_process),
+            "binning": in_process[0]["binning"],
+            "stage_ms": {
+                k: round(statistics.median(r["timings_ms"].get(k, 0.0) for r in in_process), 1)
+                for k in in_process[0]["timings_ms"]
+            },
+            "command_s": round(dfm_s, 2),
+            "command_decoded": bool(dfm_lines and dfm_lines[0].get("codes")),
+            "peak_rss_mb": round(dfm_mb, 1),
+        },
+    }
+
+
 def table(result: dict[str, Any]) -> str:
     lines = [
         "| scan | cores | decoded | mean distance error | same answer as one core | stage medians, ms | total ms |",
@@ -117,7 +226,80 @@ def table(result: dict[str, Any]) -> str:
             f"| {r['scan']} | {r['cores']} | {r['decoded']}/{r['frames']} | {r['mean_distance_error_pct']:.2f} % | "
             f"{'yes' if r['same_answer_as_one_core'] else 'NO'} | {stages} | {r['median_ms']['total']:.1f} |"
         )
+    commands = result.get("commands")
+    if commands is not None:
+        c, d = commands["cli"], commands["dfm"]
+        per = "n/a" if c["per_frame_ms"] is None else f"{c['per_frame_ms']:.0f}"
+        stages = ", ".join(f"{k} {v:.1f}" for k, v in d["stage_ms"].items() if k != "total")
+        lines += [
+            "",
+            "| what | frames | decoded | per frame (ms) | peak RSS (MB) |",
+            "|---|---|---|---|---|",
+            f"| `fzascan scan` of paper-sim 512 x 512 files (startup removed: {c['all_files_s']:.2f} s for "
+            f"{c['frames']} files less {c['one_file_s']:.2f} s for one) | {c['frames']} | {c['decoded']}/{c['frames']} | "
+            f"{per} | {c['peak_rss_mb']:.0f} |",
+            f"| DFM {d['shape'][1]} x {d['shape'][0]} in this process (binning {d['binning']}; {stages}) | "
+            f"{d['frames']} | {d['decoded']}/{d['frames']} | {d['median_ms']:.0f} | |",
+            f"| `fzascan scan` of one DFM file (the whole command: {d['command_s']:.2f} s) | 1 | "
+            f"{int(d['command_decoded'])}/1 | | {d['peak_rss_mb']:.0f} |",
+        ]
     return "\n".join(lines)
+
+
+@dataclasses.dataclass(frozen=True)
+class ColdSize:
+    """``frames`` fresh paper-sim frames ``rounds`` times each way, ``cli_frames`` files for
+    ``fzascan scan``, ``dfm_frames`` full DFM frames."""
+
+    frames_: int
+    rounds: int
+    cli_frames: int
+    dfm_frames: int
+
+    @property
+    def frames(self) -> int:
+        return (
+            self.frames_ * self.rounds * len(VARIANTS) * len(CORES)
+            + self.cli_frames
+            + 1
+            + 2 * self.dfm_frames
+        )
+
+
+def run_protocol(ctx: Context, size: ColdSize) -> dict[str, Any]:
+    progress = ctx.progress(2, "part")
+    try:
+        result = run(size.frames_, size.rounds, 9_700_000 + ctx.seed)
+        progress.update()
+        result["commands"] = command_rows(size.cli_frames, size.dfm_frames, 9_800_000 + ctx.seed)
+        progress.update()
+    finally:
+        progress.close()
+    return result
+
+
+def report_protocol(section: dict[str, Any]) -> list[str]:
+    return [
+        "## Cold scans: stage by stage, one core and two; `fzascan scan` as a command; the DFM frame",
+        "",
+        f"FFT backend {section['fft_backend']}; fresh frames (seed {section['seed']}), "
+        f"{section['rounds']} round(s) alternating the variants.",
+        "",
+        *table(section).splitlines(),
+    ]
+
+
+PROTOCOLS = (
+    Protocol(
+        "coldscan",
+        "one cold scan stage by stage on one core and two, fzascan scan per frame, the DFM frame, peak RSS",
+        run_protocol,
+        report_protocol,
+        quick=ColdSize(4, 1, 4, 1),
+        full=ColdSize(16, 2, 8, 2),
+        engine=False,
+    ),
+)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -34,6 +34,7 @@ MODULES: tuple[str, ...] = (
     "fzascan.bench.journal",
     "fzascan.bench.live",
     "fzascan.bench.uploads",
+    "fzascan.bench.coldscan",
 )
 
 T = TypeVar("T")
