@@ -10,6 +10,7 @@ COPY pipeline pipeline
 COPY drivers drivers
 COPY service service
 COPY bench bench
+COPY cli cli
 RUN pip install --no-cache-dir '.[aravis]' \
  && apt-get purge -y gcc && apt-get autoremove -y
 RUN useradd --system --gid video fzascan && mkdir /data && chown fzascan /data

@@ -189,3 +189,17 @@ def test_the_checks_see_what_the_code_needs() -> None:
     new = [ROOT / "service" / "newpart" / "x.py", ROOT / "tests" / "service" / "test_x.py"]
     found = {package_of(d, config["package-dir"]) for d in python_folders(new)}
     assert found == {"fzascan.service.newpart"} and not found <= set(config["packages"])
+
+
+def test_the_container_image_copies_every_top_level_package() -> None:
+    """The Dockerfile installs from a copy of the checkout: a top-level package folder it does
+    not copy is missing from the image (the console script then fails to import)."""
+    config = setuptools_config()
+    package_dir = config.get("package-dir", {})
+    tops = {folder(p, package_dir).relative_to(ROOT).parts[0] for p in config["packages"]}
+    copied = set()
+    for line in (ROOT / "Dockerfile").read_text().splitlines():
+        words = line.split()
+        if words[:1] == ["COPY"] and not any(w.startswith("--from") for w in words):
+            copied.update(w.rstrip("/") for w in words[1:-1])
+    assert tops and not tops - copied, f"the Dockerfile copies no {sorted(tops - copied)}"
