@@ -12,7 +12,9 @@ first that reads a code the decoders agree on, or when the budget is spent. Rung
                 reconstruction low-passed (:data:`SMOOTH_SIGMAS_PX`) for the decoders, whose
                 binarisation otherwise sees the pixel-scale noise, not the modules;
 ``smooth-tau``  the same, on ADMM at the lowered weight (two reconstructions, so one
-                decoder's read on each confirms a code);
+                decoder's read on each confirms a code), low-passed narrower too
+                (:data:`SMOOTH_TAU_SIGMAS_PX`): the lowered weight keeps finer modules;
+                both rungs' images are read enlarged as well (:data:`SMOOTH_UPSCALE`);
 ``backprop``    the decoders on the back propagation at the focused distance (one plane:
                 no solver), which keeps some modules the solver smooths away;
 ``contrast``    the reconstruction with its local mean removed and its local contrast
@@ -114,13 +116,21 @@ class Candidate:
 
 @dataclasses.dataclass(frozen=True)
 class Rung:
+    """A rung: ``runs`` is what each candidate costs, in solver runs of the scan's own size
+    (0: none); with ``shared`` only the first does, the others being views of its solve."""
+
     name: str
-    runs: int  # what each candidate costs, in solver runs of the scan's own size (0: none)
+    runs: int
     make: Callable[[_Context], Iterator[Candidate]]
+    shared: bool = False
 
     @property
     def solver(self) -> bool:
         return self.runs > 0
+
+    def cost(self, images: int) -> int:
+        """What the candidate after ``images`` earlier ones costs, in solver runs."""
+        return 0 if self.shared and images > 0 else self.runs
 
 
 @dataclasses.dataclass(frozen=True)
@@ -172,6 +182,16 @@ SMOOTH_BELOW_SNR_DB = 0.0
 #: decoders read such images erratically from one sigma to the next, and a text one decoder
 #: reads on two of them is confirmed (see "Confirmation").
 SMOOTH_SIGMAS_PX = (1.5, 2.5)
+#: The ``smooth-tau`` rung's sigmas: ADMM at the lowered weight keeps modules of 4 to 5
+#: pixels (a version-6 code beyond 250 mm on bench.hard's low-light frames) that the
+#: ``smooth`` sigmas blur away and a narrower low-pass keeps; the finer one comes last, so
+#: the images that read before are read first.
+SMOOTH_TAU_SIGMAS_PX = (*SMOOTH_SIGMAS_PX, 1.0)
+#: The ``smooth`` rungs' images are read enlarged this many times too (:func:`read_views`,
+#: only where the image itself gives no confirmed read): at low light the decoders' finder
+#: search and binarisation lose low-passed codes of 41 modules (version 6, 4 to 8 pixels a
+#: module on bench.hard's low-light frames) that they read enlarged.
+SMOOTH_UPSCALE = 2
 
 
 def smoothed(image: FloatArray, sigma_px: float = SMOOTH_SIGMAS_PX[0]) -> FloatArray:
@@ -204,17 +224,16 @@ def _smooth(ctx: _Context) -> Iterator[Candidate]:
     :data:`SMOOTH_BELOW_SNR_DB`; no solver run)."""
     if ctx.prep.noise.snr_db < SMOOTH_BELOW_SNR_DB:
         for sigma in SMOOTH_SIGMAS_PX:
-            yield Candidate(smoothed(ctx.recon, sigma), ctx.focus.distance_mm, ctx.admm.tau)
+            yield Candidate(smoothed(ctx.recon, sigma), ctx.focus.distance_mm, ctx.admm.tau, SMOOTH_UPSCALE)
 
 
 def _smooth_tau(ctx: _Context) -> Iterator[Candidate]:
     """ADMM at the lowered weight at the focused distance, low-passed for the decoders (low
-    light only). One solver run; the ladder counts each of its images as one, so the
-    budget stays an upper bound."""
+    light only). One solver run, which all its images share (:attr:`Rung.shared`)."""
     if ctx.prep.noise.snr_db < SMOOTH_BELOW_SNR_DB:
         solved = _solve(ctx, ctx.focus.distance_mm, ctx.admm.tau / TAU_FACTOR)
-        for sigma in SMOOTH_SIGMAS_PX:
-            yield dataclasses.replace(solved, image=smoothed(solved.image, sigma))
+        for sigma in SMOOTH_TAU_SIGMAS_PX:
+            yield dataclasses.replace(solved, image=smoothed(solved.image, sigma), upscale=SMOOTH_UPSCALE)
 
 
 def other_peaks(
@@ -278,7 +297,7 @@ RUNGS: dict[str, Rung] = {
         Rung("tau", 1, _tau),
         Rung("smooth", 0, _smooth),
         Rung("flatten", 0, _flatten),
-        Rung("smooth-tau", 1, _smooth_tau),
+        Rung("smooth-tau", 1, _smooth_tau, shared=True),
         Rung("backprop", 0, _backprop),
         Rung("contrast", 0, _contrast),
         Rung("peaks", 1, _peaks),
@@ -427,17 +446,18 @@ def climb(
         how = None
         candidates = rung.make(ctx)
         while True:
-            if rung.solver and out.solver_runs + rung.runs > retry.solver_runs:
+            cost = rung.cost(images)
+            if cost and out.solver_runs + cost > retry.solver_runs:
                 out.stopped = "solver-runs"  # the next rungs without a solver still run
                 break
-            if spent() + solver_ms * rung.runs > retry.budget_ms or spent() >= retry.budget_ms:
+            if spent() + solver_ms * cost > retry.budget_ms or spent() >= retry.budget_ms:
                 out.stopped = "budget"
                 break
             candidate = next(candidates, None)
             if candidate is None:
                 break
             images += 1
-            out.solver_runs += rung.runs
+            out.solver_runs += cost
             found, lone = read_views(candidate.image, names, candidate.upscale)
             how = "decoders" if found else None
             again = [c for c in lone if c.text in seen]

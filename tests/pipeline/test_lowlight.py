@@ -12,6 +12,8 @@ import pytest
 import scipy.ndimage
 
 from fzascan.bench import hard, realistic
+from fzascan.pipeline import prepared as prepared_module
+from fzascan.pipeline import retry as retry_module
 from fzascan.pipeline import scan as scan_module
 from fzascan.pipeline.autofocus import (
     LOW_LIGHT_FOCUS_DB,
@@ -22,7 +24,15 @@ from fzascan.pipeline.backprop import BackPropagator
 from fzascan.pipeline.operators import LinearOperator, dot_test
 from fzascan.pipeline.optics import PRESETS
 from fzascan.pipeline.refine import refine_distance
-from fzascan.pipeline.retry import DEFAULT_RUNGS, SMOOTH_BELOW_SNR_DB, RetryOptions, smoothed
+from fzascan.pipeline.retry import (
+    DEFAULT_RUNGS,
+    RUNGS,
+    SMOOTH_BELOW_SNR_DB,
+    SMOOTH_SIGMAS_PX,
+    SMOOTH_TAU_SIGMAS_PX,
+    RetryOptions,
+    smoothed,
+)
 from fzascan.pipeline.scan import ScanOptions, focus_prepared, prepare, scan
 from fzascan.pipeline.sim import Scene, SceneObject, render
 from tests.conftest import qr_frame
@@ -47,8 +57,10 @@ def low_light_frame(index: int, photons: float = 5e4) -> tuple[np.ndarray, str, 
 
 
 def without_low_light_measures(monkeypatch: pytest.MonkeyPatch) -> ScanOptions:
-    """Options and patches that scan as before: no low-passed focus, no smooth rung."""
-    monkeypatch.setattr(scan_module, "LOW_LIGHT_FOCUS_DB", -math.inf)
+    """Options and patches that scan as before: no low-passed focus, no smooth rung, no
+    enlarged reads of the smooth-tau rung's images."""
+    monkeypatch.setattr(prepared_module, "LOW_LIGHT_FOCUS_DB", -math.inf)
+    monkeypatch.setattr(retry_module, "SMOOTH_UPSCALE", 1)
     return ScanOptions(retry=RetryOptions(rungs=tuple(r for r in DEFAULT_RUNGS if r != "smooth")))
 
 
@@ -60,6 +72,45 @@ def test_a_near_low_light_code_lost_before_now_decodes(monkeypatch):
     with monkeypatch.context() as patch:
         before = scan(frame, AWARE, without_low_light_measures(patch))
     assert before.codes == []
+
+
+def low_light_spec_frame(seed: int, index: int) -> tuple[np.ndarray, str, float]:
+    spec = list(hard.frames_low_light(index + 1, seed))[index]
+    ((payload, z),) = spec.codes
+    return render(spec.scene)[0], payload, z
+
+
+@pytest.mark.parametrize(
+    "seed, index, rung, lost_without",
+    [
+        # a 177 mm version-6 code: the smooth rung's image reads enlarged (and the narrower
+        # low-pass of smooth-tau reads it too: it is lost only without both)
+        (9106, 5, "smooth", [("upscale", "sigma")]),
+        # a 251 mm version-6 code (modules of about 5 pixels): only the lowered weight's image
+        # low-passed at the narrower sigma and enlarged reads it
+        (9112, 29, "smooth-tau", [("upscale",), ("sigma",)]),
+    ],
+)
+def test_low_light_version_6_codes_read_enlarged(monkeypatch, seed, index, rung, lost_without):
+    frame, payload, z = low_light_spec_frame(seed, index)
+    result = scan(frame, AWARE, ScanOptions(keep_images=False))
+    assert [c.text for c in result.codes] == [payload]
+    assert result.retry is not None and result.retry.rung == rung
+    assert result.distance_source == "refined" and abs(result.distance_mm - z) / z < 0.05
+    for off in lost_without:
+        with monkeypatch.context() as patch:
+            if "upscale" in off:
+                patch.setattr(retry_module, "SMOOTH_UPSCALE", 1)
+            if "sigma" in off:
+                patch.setattr(retry_module, "SMOOTH_TAU_SIGMAS_PX", SMOOTH_SIGMAS_PX)
+            assert scan(frame, AWARE, ScanOptions(keep_images=False)).codes == [], off
+
+
+def test_the_smooth_tau_images_share_one_solver_run():
+    rung = RUNGS["smooth-tau"]
+    assert rung.shared and [rung.cost(i) for i in range(3)] == [1, 0, 0]
+    assert [RUNGS["neighbours"].cost(i) for i in range(2)] == [1, 1]
+    assert RUNGS["smooth"].cost(0) == 0
 
 
 def test_the_low_passed_focus_finds_a_near_code_the_plain_one_misses():
@@ -158,6 +209,10 @@ def test_no_code_from_a_low_light_frame_without_one(kind, seed):
     assert result.quality.noise.snr_db < SMOOTH_BELOW_SNR_DB and result.retry.skipped is None
     assert {"smooth", "smooth-tau"} <= {a.rung for a in result.retry.attempts}
     assert not any(a.read for a in result.retry.attempts)
+    # smooth-tau's images are one solve: the budget's other runs went to the next rungs
+    images = {a.rung: a.images for a in result.retry.attempts}
+    assert images["smooth-tau"] == len(SMOOTH_TAU_SIGMAS_PX)
+    assert result.retry.solver_runs == RetryOptions().solver_runs
 
 
 @pytest.mark.parametrize("sigma", [2.0, 50.0, 400.0])
