@@ -54,7 +54,9 @@ class Settings(BaseSettings):
 
     model_config = SettingsConfigDict(env_prefix="FZASCAN_", env_file=None, extra="forbid")
 
-    driver: Literal["replay", "sim", "aravis", "v4l2"] = "replay"
+    driver: Literal["replay", "sim", "aravis", "v4l2"] = Field(
+        "replay", description="the frame source: a recording, the simulator, a GenICam camera, a V4L2 device"
+    )
     source: Path | None = Field(None, description="recording directory (replay) or scene JSON (sim)")
     device: str | None = Field(None, description="camera id (aravis) or device node (v4l2)")
     # -- the real camera (drivers/aravis.py, drivers/v4l2.py; deploy/README.md) -------------
@@ -96,25 +98,46 @@ class Settings(BaseSettings):
     stream_buffers: int = Field(8, ge=8, le=256, description="aravis: stream buffers (at least 8)")
     camera: str | None = Field(None, description="preset or camera JSON; replay defaults to the manifest's")
     replay_fps: float | None = Field(None, ge=0, description="replay rate; unset: the recording's timestamps")
-    replay_loop: bool = True
+    replay_loop: bool = Field(True, description="replay: start the recording again at its end")
     # every replayed frame is scanned: the replay waits for the worker instead of the worker
     # keeping only the newest frame (offline analysis of a recording; live cameras never wait)
-    replay_lossless: bool = False
+    replay_lossless: bool = Field(
+        False, description="replay: every frame is scanned, the replay waiting for the worker"
+    )
 
-    z_min_mm: float = Field(100.0, gt=0)
-    z_max_mm: float = Field(400.0, gt=0)
-    focus: Literal["fast", "sweep"] = "fast"
-    metric: str = "wtn"
-    admm_iterations: int = Field(20, ge=0, le=1000)
-    admm_tau: float = Field(0.3, ge=0)
+    z_min_mm: float = Field(100.0, gt=0, description="nearest object distance the focus search considers")
+    z_max_mm: float = Field(400.0, gt=0, description="farthest object distance the focus search considers")
+    focus: Literal["fast", "sweep"] = Field(
+        "fast",
+        description="fast: coarse planes then a bounded refinement; sweep: every plane (the reference)",
+    )
+    metric: str = Field(
+        "wtn",
+        description="focus metric: wtn (0.3752 TOG + 0.6134 NoG; the paper's weighted metric) or any of pipeline.metrics",
+    )
+    admm_iterations: int = Field(20, ge=0, le=1000, description="TV-ADMM iterations of a full scan")
+    admm_tau: float = Field(0.3, ge=0, description="TV weight on the normalised frame")
     # comma-separated in the environment (FZASCAN_DECODERS=zbar,wechat), not JSON
-    decoders: Annotated[list[str], NoDecode] = Field(default_factory=lambda: list(DEFAULT_ORDER))
-    binning: int | Literal["auto"] = "auto"
+    decoders: Annotated[list[str], NoDecode] = Field(
+        default_factory=lambda: list(DEFAULT_ORDER),
+        description="decoders in the order tried, comma-separated: zbar, wechat, opencv, zxing",
+    )
+    binning: int | Literal["auto"] = Field(
+        "auto",
+        description="frame pixels averaged per scanned pixel along a side; auto: to the mask's finest zone",
+    )
 
-    host: str = "127.0.0.1"
-    port: int = Field(8000, ge=0, le=65535)
-    token: SecretStr | None = None
-    web: bool = True
+    host: str = Field(
+        "127.0.0.1",
+        description="address to bind; beyond loopback a token (or client certificates) is required",
+    )
+    port: int = Field(8000, ge=0, le=65535, description="TCP port of the API, websocket and kiosk page")
+    token: SecretStr | None = Field(
+        None,
+        description="bearer token of the API (all but /health and the kiosk page); required beyond loopback unless "
+        "client certificates (tls_client_ca) stand in for it",
+    )
+    web: bool = Field(True, description="serve the kiosk page at / (false: API only, the headless daemon)")
     # -- TLS on the service's own port (service/tls.py); plain HTTP and WS without it --------
     tls_cert: Path | None = Field(
         None,
@@ -135,7 +158,10 @@ class Settings(BaseSettings):
         "loopback is warned about at start and listed as a /health problem)",
     )
 
-    journal_path: Path = Path("fzascan-journal.sqlite3")
+    journal_path: Path = Field(
+        Path("fzascan-journal.sqlite3"),
+        description="SQLite journal of every result (WAL; clients resume from it)",
+    )
     repeat_window_s: float = Field(10.0, ge=0, description="a payload seen again within this is a repeat")
     # comma-separated in the environment: FZASCAN_ZONE_MM=150,260 (off when unset)
     zone_mm: Annotated[tuple[float, float] | None, NoDecode] = Field(
@@ -145,8 +171,10 @@ class Settings(BaseSettings):
     )
     log_payloads: bool = Field(False, description="log QR payloads in clear (default: a hash)")
     client_queue: int = Field(256, ge=1, le=100_000, description="results buffered per streaming client")
-    max_upload_bytes: int = Field(64 * 1024 * 1024, ge=1024)
-    read_timeout_s: float = Field(2.0, gt=0)
+    max_upload_bytes: int = Field(
+        64 * 1024 * 1024, ge=1024, description="largest POST /scan body (413 beyond)"
+    )
+    read_timeout_s: float = Field(2.0, gt=0, description="how long one driver read may wait for a frame")
     accumulate_frames: int = Field(
         4, ge=1, le=64, description="average up to this many frames of a still scene (1: off)"
     )
@@ -219,9 +247,15 @@ class Settings(BaseSettings):
     )
     # comma-separated in the environment; empty: the bind address and the loopback names
     # ("*" when bound to every interface, where the token is required)
-    allowed_hosts: Annotated[list[str], NoDecode] = Field(default_factory=list)
+    allowed_hosts: Annotated[list[str], NoDecode] = Field(
+        default_factory=list,
+        description="Host header values accepted beside the bound address, comma-separated",
+    )
     # origins (scheme://host:port) allowed beside the service's own page; empty: none
-    allowed_origins: Annotated[list[str], NoDecode] = Field(default_factory=list)
+    allowed_origins: Annotated[list[str], NoDecode] = Field(
+        default_factory=list,
+        description="browser origins (scheme://host:port) allowed beside the service's own page, comma-separated",
+    )
 
     # -- fleet: every journaled result to NATS JetStream (service/fleet.py); off without a URL --
     nats_url: str | None = Field(
@@ -230,23 +264,27 @@ class Settings(BaseSettings):
     nats_stream: str = Field(
         "FZASCAN", description="JetStream stream; created (subjects fzascan.>) if missing"
     )
-    nats_retention: Literal["limits", "interest", "workqueue"] = "limits"
+    nats_retention: Literal["limits", "interest", "workqueue"] = Field(
+        "limits", description="retention policy of a stream the service creates"
+    )
     nats_max_age_s: float | None = Field(None, gt=0, description="age limit of a stream the service creates")
     nats_duplicate_window_s: float = Field(
         120.0, ge=0.1, description="de-duplication window of a created stream"
     )
     site: str | None = Field(None, description="subject token for the site; default: the host name")
     camera_name: str | None = Field(None, description="subject token for the camera; default: from its id")
-    nats_user: str | None = None
-    nats_password: SecretStr | None = None
-    nats_token: SecretStr | None = None
+    nats_user: str | None = Field(None, description="broker user (with nats_password)")
+    nats_password: SecretStr | None = Field(None, description="broker password")
+    nats_token: SecretStr | None = Field(None, description="broker token")
     nats_nkey_seed: Path | None = Field(None, description="NKey seed file")
     nats_creds: Path | None = Field(None, description="user credentials (.creds) file")
     nats_tls_ca: Path | None = Field(None, description="CA bundle for a TLS broker")
     nats_tls_cert: Path | None = Field(None, description="client certificate (mutual TLS)")
     nats_tls_key: Path | None = Field(None, description="client key (mutual TLS)")
-    nats_reconnect_wait_s: float = Field(2.0, gt=0, le=60)
-    nats_ack_timeout_s: float = Field(5.0, gt=0, le=120)
+    nats_reconnect_wait_s: float = Field(2.0, gt=0, le=60, description="pause between reconnection attempts")
+    nats_ack_timeout_s: float = Field(
+        5.0, gt=0, le=120, description="how long a publish waits for JetStream's ack"
+    )
 
     @model_validator(mode="after")
     def _nats_consistent(self) -> Settings:
