@@ -57,6 +57,13 @@ def test_configuration_reference_lists_every_setting() -> None:
         assert f"`FZASCAN_{name.upper()}`" in text
 
 
+def test_every_setting_says_what_it_does() -> None:
+    from fzascan.service.settings import Settings
+
+    bare = [name for name, field in Settings.model_fields.items() if not (field.description or "").strip()]
+    assert not bare, f"settings without a description (the configuration reference's text): {bare}"
+
+
 def test_readme_is_a_short_manual() -> None:
     lines = README.read_text().splitlines()
     assert len(lines) <= 300, f"README.md has {len(lines)} lines"
