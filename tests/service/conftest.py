@@ -88,6 +88,9 @@ def settings_for(recording: Path, tmp_path: Path, **kw) -> Settings:
         "source": recording,
         "journal_path": tmp_path / "journal.sqlite3",
         "replay_loop": False,
+        # the upload pool made on first use: a service started for anything but uploads pays
+        # for no warm-up (tests/service/test_uploads_pool.py starts it with the service)
+        "upload_prestart": False,
     }
     base.update(kw)
     return Settings(**base)

@@ -59,7 +59,7 @@ def uploads_of(server) -> UploadPool:
 
 
 def test_health_says_ok_only_once_every_upload_process_has_warmed_up(recording, tmp_path):
-    s = settings_for(recording, tmp_path, replay_loop=True, upload_workers=2)
+    s = settings_for(recording, tmp_path, replay_loop=True, upload_workers=2, upload_prestart=True)
     with live(s) as server:
         seen: list[tuple[str, bool]] = []
 
