@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import json
 import os
 import statistics
 import sys
@@ -62,10 +63,11 @@ class UploadsSize:
     """``uploads`` posts for one client and per client of four, in each camera state."""
 
     uploads: int
+    stream_s: float = 10.0  # the DFM stream's length
 
     @property
     def frames(self) -> int:
-        return 2 * 2 + 2 * self.uploads * (1 + CLIENTS)
+        return 2 * 2 + 2 * self.uploads * (1 + CLIENTS) + 1
 
 
 def _post(client: httpx.Client, url: str, body: bytes) -> tuple[float, int, list[str]]:
@@ -172,8 +174,83 @@ def load(scene: Path, tmp: Path, uploads: int, camera: str) -> list[dict[str, An
     return rows
 
 
+def _peak_rss_mb(pid: int) -> float | None:
+    """``VmHWM`` of a live process (its resident memory's high-water mark), MB."""
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return None
+    for line in status.splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024.0
+    return None
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for task in Path(f"/proc/{pid}/task").glob("*"):
+        try:
+            out += [int(c) for c in (task / "children").read_text().split()]
+        except OSError:
+            continue
+    return out
+
+
+def dfm_stream(tmp: Path, stream_s: float, seed: int) -> dict[str, Any]:
+    """``fzascan serve --driver sim`` of a full DFM 37UX178 frame with one code at 30 fps for
+    ``stream_s``, one DFM frame uploaded beside it: the service's and its upload processes'
+    peak resident memory, and the live results per second."""
+    from fzascan.bench.coldscan import dfm_frame
+    from fzascan.drivers.frame_files import write_frame
+
+    scene = {
+        "camera": "dfm37ux178",
+        "objects": [
+            {
+                "kind": "qr",
+                "payload": "FZA-DFM-STREAM",
+                "version": 3,
+                "ecc": "M",
+                "side_mm": 180,
+                "distance_mm": 250,
+            }
+        ],
+        "effects": [{"name": "gaussian_noise", "snr_db": 25}, {"name": "quantize", "bits": 12}],
+        "seed": seed,
+        "fps": 30,
+    }
+    path = tmp / "dfm.scene.json"
+    path.write_text(json.dumps(scene))
+    upload = tmp / "dfm-upload.png"
+    write_frame(upload, dfm_frame(seed)[0])
+    with _server(path, tmp / "dfm.sqlite3") as s, httpx.Client() as client:
+        before = s.health() or {}
+        t = time.perf_counter()
+        time.sleep(stream_s / 2)
+        ms, status, texts = _post(client, s.url, upload.read_bytes())
+        time.sleep(max(0.0, stream_s - (time.perf_counter() - t)))
+        after = s.health() or {}
+        wall_s = time.perf_counter() - t
+        server_mb = _peak_rss_mb(s.proc.pid)
+        children_mb = [m for m in map(_peak_rss_mb, _children(s.proc.pid)) if m is not None]
+    scanned = after.get("worker", {}).get("frames_scanned", 0) - before.get("worker", {}).get(
+        "frames_scanned", 0
+    )
+    return {
+        "stream_s": round(wall_s, 1),
+        "live_scans_per_s": round(scanned / wall_s, 1),
+        "upload_ms": round(ms, 1),
+        "upload_status": status,
+        "upload_decoded": bool(texts),
+        "server_peak_rss_mb": None if server_mb is None else round(server_mb, 1),
+        "children_peak_rss_mb": [round(m, 1) for m in sorted(children_mb, reverse=True)],
+        # an upper bound of the whole service's peak: each process's own peak, summed
+        "total_peak_rss_mb_at_most": round((server_mb or 0.0) + sum(children_mb), 1),
+    }
+
+
 def run_uploads(ctx: Context, size: UploadsSize) -> dict[str, Any]:
-    progress = ctx.progress(4, "server")
+    progress = ctx.progress(5, "server")
     rows: list[dict[str, Any]] = []
     colds = []
     with tempfile.TemporaryDirectory(prefix="fzascan-uploads-") as tmp_name:
@@ -186,6 +263,8 @@ def run_uploads(ctx: Context, size: UploadsSize) -> dict[str, Any]:
             for scene, camera in ((blank, "nothing"), (CODE_SCENE, "a code")):
                 rows += load(scene, tmp, size.uploads, camera)
                 progress.update()
+            dfm = dfm_stream(tmp, size.stream_s, ctx.seed)
+            progress.update()
         finally:
             progress.close()
     return {
@@ -195,6 +274,7 @@ def run_uploads(ctx: Context, size: UploadsSize) -> dict[str, Any]:
         "targets": TARGETS,
         "cold": colds,
         "rows": rows,
+        "dfm_stream": dfm,
     }
 
 
@@ -228,6 +308,17 @@ def report_uploads(section: dict[str, Any]) -> list[str]:
             f"| {r['clients']} | {r['camera']} | {r['uploads']} ({r['ok']}, {r['decoded']}) | {r['p50_ms']:.0f} | "
             f"{r['p95_ms']:.0f} | {r['max_ms']:.0f} | {r['per_s']:.2f} | {'' if live is None else live} |"
         )
+    d = section.get("dfm_stream")
+    if d is not None:
+        children = ", ".join(f"{m:.0f}" for m in d["children_peak_rss_mb"]) or "none"
+        lines += [
+            "",
+            f"DFM 37UX178 full sensor (`--driver sim`, one code, 30 fps) for {d['stream_s']:g} s with one DFM "
+            f"frame uploaded beside it ({d['upload_status']}, {d['upload_ms']:.0f} ms, decoded: "
+            f"{d['upload_decoded']}): {d['live_scans_per_s']:g} live scans/s; peak RSS of the service "
+            f"{d['server_peak_rss_mb']} MB, of its upload processes {children} MB (at most "
+            f"{d['total_peak_rss_mb_at_most']:.0f} MB together).",
+        ]
     return lines
 
 
@@ -237,8 +328,8 @@ PROTOCOLS = (
         "POST /scan through fzascan serve: the first upload after start, one client's p50/p95, four clients'",
         run_uploads,
         report_uploads,
-        quick=UploadsSize(8),
-        full=UploadsSize(40),
+        quick=UploadsSize(8, 6.0),
+        full=UploadsSize(40, 30.0),
         engine=False,
     ),
 )
