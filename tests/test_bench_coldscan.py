@@ -1,6 +1,7 @@
 import json
 
 from fzascan.bench import coldscan
+from fzascan.bench.harness import ROOT
 
 
 def test_the_cold_scan_bench_scans_each_frame_both_ways_and_compares_the_answers(tmp_path):
@@ -13,3 +14,13 @@ def test_the_cold_scan_bench_scans_each_frame_both_ways_and_compares_the_answers
         assert row["median_ms"]["total"] >= row["median_ms"]["focus"] > 0
     assert "refine" in rows[("full", "two cores")]["median_ms"]
     assert "refine" not in rows[("no fit, no cross-check", "one core")]["median_ms"]
+
+
+def test_the_command_row_runs_fzascan_scan_and_reads_its_own_peak_memory():
+    """The command is the real console entry in a child interpreter; its peak memory is the
+    child's own high-water mark, not the parent's pages a fork shared before the exec."""
+    sample = ROOT / "service" / "samples" / "paper-sim-qr.png"
+    wall_s, peak_mb, lines = coldscan._command([sample], "paper-sim")
+    assert [line["file"] for line in lines] == [str(sample)]
+    assert [c["text"] for c in lines[0]["codes"]] == ["fzascan sample v3-M 230mm"]
+    assert wall_s > 0 and peak_mb > 0
