@@ -246,7 +246,12 @@ def _threads_nice(value: int) -> None:
     the scan's helper threads and FFT workers are made by the thread that first needs them)."""
     import os
 
-    for tid in os.listdir("/proc/self/task"):
+    try:
+        tids = os.listdir("/proc/self/task")
+    except OSError:  # no /proc: the priority is the process's (not Linux)
+        os.setpriority(os.PRIO_PROCESS, 0, value)
+        return
+    for tid in tids:
         try:
             os.setpriority(os.PRIO_PROCESS, int(tid), value)
         except ProcessLookupError:  # the thread ended between the listing and the call
@@ -278,7 +283,7 @@ def _init_upload_process(live_busy: Any, warmed: Any, camera: CameraModel | None
         os.setpriority(os.PRIO_PROCESS, 0, _base_nice + 1)
         os.setpriority(os.PRIO_PROCESS, 0, _base_nice)
         _can_lower = True
-    except PermissionError:
+    except OSError:  # PermissionError: no right to lower it again
         _can_lower = False
     if _can_lower:
         _follow_live()  # the warm-up yields to the live stream as a scan would
