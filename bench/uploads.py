@@ -7,9 +7,10 @@
 posted to it. Rows, each from a server of its own:
 
 - **cold**: the service started, ``/health`` polled until ``ok``, then the first and second
-  upload; once with the upload pool started and warmed with the service (the default) and
-  once with ``FZASCAN_UPLOAD_PRESTART=false`` (the pool made on first use), back to back, so
-  their ratio is measured under one load of the machine;
+  upload; once with ``FZASCAN_UPLOAD_PRESTART=false`` (the pool made on first use) and then
+  with the upload pool started and warmed with the service (the default), back to back, so
+  their ratio is measured under one load of the machine; the second server goes on to the
+  rows of a camera showing nothing;
 - **one client**: ``uploads`` posts one after another, p50 / p95 of the answer's time and
   the scans per second, the camera showing nothing (a replayed recording of noise alone at
   the sample's level) and showing a code (``--driver sim`` of
@@ -120,13 +121,17 @@ def _server(source: Path, journal: Path, **settings: str) -> Any:
 
 def cold(scene: Path, tmp: Path, prestart: bool) -> dict[str, Any]:
     """Start to ``/health`` ok, then the first two uploads."""
-    body = SAMPLE_PNG.read_bytes()
     t = time.perf_counter()
     with _server(scene, tmp / f"cold-{prestart}.sqlite3", FZASCAN_UPLOAD_PRESTART=str(prestart).lower()) as s:
-        ready_s = time.perf_counter() - t
-        with httpx.Client() as client:
-            first = _post(client, s.url, body)
-            second = _post(client, s.url, body)
+        return first_uploads(s, time.perf_counter() - t, prestart)
+
+
+def first_uploads(s: Any, ready_s: float, prestart: bool) -> dict[str, Any]:
+    """The first two uploads to a server that has just said ok, ``ready_s`` after its start."""
+    body = SAMPLE_PNG.read_bytes()
+    with httpx.Client() as client:
+        first = _post(client, s.url, body)
+        second = _post(client, s.url, body)
     return {
         "pool": "started with the service" if prestart else "made on first use",
         "start_to_ok_s": round(ready_s, 2),
@@ -139,9 +144,15 @@ def cold(scene: Path, tmp: Path, prestart: bool) -> dict[str, Any]:
 
 def load(scene: Path, tmp: Path, uploads: int, camera: str) -> list[dict[str, Any]]:
     """One client, then four, against one warm server."""
+    with _server(scene, tmp / f"load-{camera}.sqlite3") as s:
+        return load_on(s, uploads, camera)
+
+
+def load_on(s: Any, uploads: int, camera: str) -> list[dict[str, Any]]:
+    """One client, then four, against the warm server ``s``."""
     body = SAMPLE_PNG.read_bytes()
     rows = []
-    with _server(scene, tmp / f"load-{camera}.sqlite3") as s, httpx.Client() as client:
+    with httpx.Client() as client:
         _post(client, s.url, body)  # a connection and the pool's first answer
         times, statuses, texts = [], [], []
         t = time.perf_counter()
@@ -154,23 +165,21 @@ def load(scene: Path, tmp: Path, uploads: int, camera: str) -> list[dict[str, An
             {"clients": 1, "camera": camera, **_stats(times, statuses, texts, time.perf_counter() - t)}
         )
 
-        def one_client(_: int) -> list[tuple[float, int, list[str]]]:
-            with httpx.Client() as c:
-                return [_post(c, s.url, body) for _ in range(uploads)]
+    def one_client(_: int) -> list[tuple[float, int, list[str]]]:
+        with httpx.Client() as c:
+            return [_post(c, s.url, body) for _ in range(uploads)]
 
-        before = s.health() or {}
-        t = time.perf_counter()
-        with concurrent.futures.ThreadPoolExecutor(CLIENTS) as pool:
-            got_all = [r for rs in pool.map(one_client, range(CLIENTS)) for r in rs]
-        wall_s = time.perf_counter() - t
-        after = s.health() or {}
-        row = _stats([g[0] for g in got_all], [g[1] for g in got_all], [g[2] for g in got_all], wall_s)
-        scanned = after.get("worker", {}).get("frames_scanned", 0) - before.get("worker", {}).get(
-            "frames_scanned", 0
-        )
-        rows.append(
-            {"clients": CLIENTS, "camera": camera, **row, "live_scans_per_s": round(scanned / wall_s, 1)}
-        )
+    before = s.health() or {}
+    t = time.perf_counter()
+    with concurrent.futures.ThreadPoolExecutor(CLIENTS) as pool:
+        got_all = [r for rs in pool.map(one_client, range(CLIENTS)) for r in rs]
+    wall_s = time.perf_counter() - t
+    after = s.health() or {}
+    row = _stats([g[0] for g in got_all], [g[1] for g in got_all], [g[2] for g in got_all], wall_s)
+    scanned = after.get("worker", {}).get("frames_scanned", 0) - before.get("worker", {}).get(
+        "frames_scanned", 0
+    )
+    rows.append({"clients": CLIENTS, "camera": camera, **row, "live_scans_per_s": round(scanned / wall_s, 1)})
     return rows
 
 
@@ -250,19 +259,24 @@ def dfm_stream(tmp: Path, stream_s: float, seed: int) -> dict[str, Any]:
 
 
 def run_uploads(ctx: Context, size: UploadsSize) -> dict[str, Any]:
-    progress = ctx.progress(5, "server")
+    progress = ctx.progress(4, "server")
     rows: list[dict[str, Any]] = []
     colds = []
     with tempfile.TemporaryDirectory(prefix="fzascan-uploads-") as tmp_name:
         tmp = Path(tmp_name)
         blank = blank_recording(tmp / "blank", ctx.seed)
         try:
-            for prestart in (True, False):
-                colds.append(cold(blank, tmp, prestart))
-                progress.update()
-            for scene, camera in ((blank, "nothing"), (CODE_SCENE, "a code")):
-                rows += load(scene, tmp, size.uploads, camera)
-                progress.update()
+            # the two cold starts back to back (their ratio under one load); the one with the
+            # pool started with the service then serves the rows of a camera showing nothing
+            colds.append(cold(blank, tmp, prestart=False))
+            progress.update()
+            t = time.perf_counter()
+            with _server(blank, tmp / "cold-true.sqlite3", FZASCAN_UPLOAD_PRESTART="true") as s:
+                colds.insert(0, first_uploads(s, time.perf_counter() - t, prestart=True))
+                rows += load_on(s, size.uploads, "nothing")
+            progress.update()
+            rows += load(CODE_SCENE, tmp, size.uploads, "a code")
+            progress.update()
             dfm = dfm_stream(tmp, size.stream_s, ctx.seed)
             progress.update()
         finally:
