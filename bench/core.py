@@ -56,7 +56,7 @@ def core_frame(item: tuple[int, str, int, int]) -> dict[str, Any]:
     scene, payload = make_scene("paper-sim", float(z), version, ecc, 200.0, frame_seed)
     frame, _ = render(scene)
     result = scan(frame, cam, ScanOptions(decode_backprop=True, keep_images=False))
-    ref = sweep(BackPropagator(frame, cam), "wtn", (100.0, 400.0), 5.0)
+    ref = sweep(BackPropagator(frame, cam), metric="wtn", z_range_mm=(100.0, 400.0), step_mm=5.0)
     return {
         "version": version,
         "ecc": ecc,

@@ -121,7 +121,7 @@ def rungs_alone(frame: np.ndarray, camera: CameraModel, payload: str) -> dict[st
         names = DEFAULT_RUNGS if rung == "all" else (rung,)
         opts = dataclasses.replace(options, retry=RetryOptions(UNLIMITED_RUNS, math.inf, names))
         t = time.perf_counter()
-        res = climb(prep, opts, focus, admm, recon, solver_ms)
+        res = climb(prep, opts, focus=focus, admm=admm, recon=recon, solver_ms=solver_ms)
         texts = [c.text for c in res.codes]
         out[rung] = {
             "ok": payload in texts,

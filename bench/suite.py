@@ -72,7 +72,7 @@ def paper_frame(item: tuple[int, str, int, int, int]) -> dict[str, Any]:
     frame, _ = render(scene)
     t0 = time.perf_counter()
     bp = BackPropagator(frame, cam)
-    focus = fast_search(bp, "wtn", (100.0, 400.0))
+    focus = fast_search(bp, metric="wtn", z_range_mm=(100.0, 400.0))
     focus_ms = elapsed_ms(t0)
     spectrum = normalise_measurement(frame)
     images = {"bp": (np.rot90(bp.refocus(focus.distance_mm), 2), focus_ms)}
@@ -236,9 +236,14 @@ def autofocus_frame(
                 continue
             t0 = time.perf_counter()
             if strategy == "fast":
-                r = fast_search(bp, metric, (100.0, 400.0))
+                r = fast_search(bp, metric=metric, z_range_mm=(100.0, 400.0))
             else:
-                r = sweep(bp, metric, (100.0, 400.0), 5.0 if strategy == "sweep5" else 10.0)
+                r = sweep(
+                    bp,
+                    metric=metric,
+                    z_range_mm=(100.0, 400.0),
+                    step_mm=5.0 if strategy == "sweep5" else 10.0,
+                )
             out[f"{metric}/{strategy}"] = [abs(r.distance_mm - z) / z, r.planes_evaluated, elapsed_ms(t0)]
     return out
 
@@ -589,7 +594,7 @@ def run_peers(ctx: Context, size: PeersSize) -> dict[str, Any]:
         ours: dict[str, list[Any]] = {"err": [], "ms": [], "ok": [], "admm_ms": [], "z": []}
         for _, payload, z, frame in frames:
             t0 = time.perf_counter()
-            focus = fast_search(BackPropagator(frame, cam), "wtn", (100.0, 400.0))
+            focus = fast_search(BackPropagator(frame, cam), metric="wtn", z_range_mm=(100.0, 400.0))
             ours["ms"].append(elapsed_ms(t0))
             ours["err"].append(abs(focus.distance_mm - z) / z)
             ours["z"].append(focus.distance_mm)

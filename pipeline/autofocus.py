@@ -204,6 +204,7 @@ class LowPassPropagator(BackPropagator):
 
 def low_pass_planes(
     propagator: BackPropagator,
+    *,
     reference: BackPropagator,
     metric: str,
     z_range_mm: tuple[float, float],
@@ -292,6 +293,7 @@ def sweep_distances(z_min: float, z_max: float, step_mm: float) -> FloatArray:
 
 def sweep(
     propagator: BackPropagator,
+    *,
     metric: str = "wtn",
     z_range_mm: tuple[float, float] = (100.0, 400.0),
     step_mm: float = 5.0,
@@ -303,11 +305,14 @@ def sweep(
     zs = sweep_distances(*z_range_mm, step_mm)
     scores = M.combine(metric, scorer.curve(zs))
     best = int(np.argmax(scores))
-    return _searched(scorer, metric, float(zs[best]), zs, scores, "sweep")
+    return _searched(
+        scorer, metric=metric, distance_mm=float(zs[best]), distances_mm=zs, scores=scores, strategy="sweep"
+    )
 
 
 def _searched(
     scorer: PlaneScorer,
+    *,
     metric: str,
     distance_mm: float,
     distances_mm: FloatArray,
@@ -343,6 +348,7 @@ def _local_maxima(values: FloatArray) -> list[int]:
 
 def fast_search(
     propagator: BackPropagator,
+    *,
     metric: str = "wtn",
     z_range_mm: tuple[float, float] = (100.0, 400.0),
     coarse_planes: int = 7,
@@ -369,19 +375,38 @@ def fast_search(
     scorer = PlaneScorer(propagator, metric, reference)
     if hint_mm is not None and z_min < hint_mm < z_max:
         near = (max(z_min, hint_mm / (1.0 + hint_span)), min(z_max, hint_mm * (1.0 + hint_span)))
-        result = _fast_in(scorer, metric, near, hint_planes, max_refine_planes, tolerance, ambiguity, d)
+        result = _fast_in(
+            scorer,
+            metric=metric,
+            z_range_mm=near,
+            coarse_planes=hint_planes,
+            max_refine_planes=max_refine_planes,
+            tolerance=tolerance,
+            ambiguity=ambiguity,
+            d=d,
+        )
         if result.fallback is None:
             return dataclasses.replace(result, strategy="fast-hint")
-    result = _fast_in(scorer, metric, z_range_mm, coarse_planes, max_refine_planes, tolerance, ambiguity, d)
+    result = _fast_in(
+        scorer,
+        metric=metric,
+        z_range_mm=z_range_mm,
+        coarse_planes=coarse_planes,
+        max_refine_planes=max_refine_planes,
+        tolerance=tolerance,
+        ambiguity=ambiguity,
+        d=d,
+    )
     if result.fallback is None:
         return result
     reason = result.fallback
-    full = sweep(propagator, metric, z_range_mm, fallback_step_mm, scorer=scorer)
+    full = sweep(propagator, metric=metric, z_range_mm=z_range_mm, step_mm=fallback_step_mm, scorer=scorer)
     return dataclasses.replace(full, strategy="fast->sweep", fallback=reason)
 
 
 def _fast_in(
     scorer: PlaneScorer,
+    *,
     metric: str,
     z_range_mm: tuple[float, float],
     coarse_planes: int,
@@ -401,7 +426,15 @@ def _fast_in(
     def finish(z: float, fallback: FocusFallback | None) -> FocusResult:
         scorer(z)  # an evaluated plane: cached
         zs, curves = scorer.evaluated()
-        return _searched(scorer, metric, z, zs, M.combine(metric, curves, bounds), "fast", fallback)
+        return _searched(
+            scorer,
+            metric=metric,
+            distance_mm=z,
+            distances_mm=zs,
+            scores=M.combine(metric, curves, bounds),
+            strategy="fast",
+            fallback=fallback,
+        )
 
     span = float(np.max(coarse) - np.min(coarse))
     if not span > 0:
@@ -439,6 +472,7 @@ def _fast_in(
 
 def autofocus(
     propagator: BackPropagator,
+    *,
     strategy: Literal["fast", "sweep"] = "fast",
     metric: str = "wtn",
     z_range_mm: tuple[float, float] = (100.0, 400.0),
@@ -448,9 +482,14 @@ def autofocus(
 ) -> FocusResult:
     """Dispatch to :func:`sweep` or :func:`fast_search`."""
     if strategy == "sweep":
-        return sweep(propagator, metric, z_range_mm, step_mm, reference=reference)
+        return sweep(propagator, metric=metric, z_range_mm=z_range_mm, step_mm=step_mm, reference=reference)
     if strategy == "fast":
         return fast_search(
-            propagator, metric, z_range_mm, fallback_step_mm=step_mm, hint_mm=hint_mm, reference=reference
+            propagator,
+            metric=metric,
+            z_range_mm=z_range_mm,
+            fallback_step_mm=step_mm,
+            hint_mm=hint_mm,
+            reference=reference,
         )
     raise ValueError(f"unknown focus strategy {strategy!r}; known: sweep, fast")

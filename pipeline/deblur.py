@@ -222,6 +222,7 @@ def estimate_motion(image: FloatArray, min_anisotropy: float = MIN_ANISOTROPY) -
 def deblur_problem(
     spectrum: ComplexArray,
     camera: CameraModel,
+    *,
     distance_mm: float,
     length_px: float,
     angle_deg: float,
@@ -242,6 +243,7 @@ def deblur_problem(
 def reconstruct_deblurred(
     spectrum: ComplexArray,
     camera: CameraModel,
+    *,
     distance_mm: float,
     length_px: float,
     angle_deg: float,
@@ -251,5 +253,7 @@ def reconstruct_deblurred(
     """TV-ADMM on the normalised measurement with the motion in the forward model, with the
     given parameters (the caller lowers ``tau`` and raises the iterations, see
     :data:`TAU_FACTOR`), warm-started from ``x0`` (the blurred reconstruction) if given."""
-    problem = deblur_problem(spectrum, camera, distance_mm, length_px, angle_deg, params.tau)
+    problem = deblur_problem(
+        spectrum, camera, distance_mm=distance_mm, length_px=length_px, angle_deg=angle_deg, tau=params.tau
+    )
     return solve_tv_admm(problem, params, x0=x0)

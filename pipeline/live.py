@@ -351,9 +351,23 @@ def refine_job(
         gray = to_gray8(image)
         fit = None
         if options.refine_distance and not (per_code and len(codes) > 1):
-            fit = refine_distance(data, cam, image, codes[0], z, gray=gray, noise_sigma=prep.noise.sigma)
+            fit = refine_distance(
+                data,
+                cam,
+                reconstruction=image,
+                code=codes[0],
+                start_mm=z,
+                gray=gray,
+                noise_sigma=prep.noise.sigma,
+            )
         checked = tuple(confirm(gray, codes, options.decoders)) if options.confirm else ()
-        depths = measure_code_depths(prep, options, focus, codes, image, fit) if per_code else None
+        depths = (
+            measure_code_depths(
+                prep, options, frame_focus=focus, codes=codes, frame_image=image, refinement=fit
+            )
+            if per_code
+            else None
+        )
         if depths is not None:
             fit = depths.nearest.refinement
             known = {c.text for c in codes}
@@ -419,7 +433,9 @@ def scan_live(
     noise = prep.noise
     if noise.snr_db < live.blank_snr_db:
         z = track.distance_mm if track is not None else float(np.sqrt(np.prod(options.z_range_mm)))
-        quality = solver_quality(prep, None, options.admm, False, noise.fringe_rms)
+        quality = solver_quality(
+            prep, result=None, admm=options.admm, warm=False, fringe_rms=noise.fringe_rms
+        )
         focus = _no_search(options, z, "blank")
         blank = _result(
             prep,
@@ -456,7 +472,9 @@ def scan_live(
         prep.timer.lap("decode")
         if track.reads({c.text for c in codes}):
             codes = [dataclasses.replace(c, confirmed_by=track.confirmed_by.get(c.text, ())) for c in codes]
-            quality = solver_quality(prep, solved, admm, warm is not None, spectrum[1])
+            quality = solver_quality(
+                prep, result=solved, admm=admm, warm=warm is not None, fringe_rms=spectrum[1]
+            )
             focus = _no_search(options, z, "tracked")
             result = _result(
                 prep,
@@ -497,7 +515,7 @@ def scan_live(
         # read them all, or the frame goes on: a code of several the back propagation missed
         # would be measured anew frame after frame, and its own distance never land
         if codes and seen_texts <= {c.text for c in codes}:
-            quality = solver_quality(prep, None, options.admm, False, spectrum[1])
+            quality = solver_quality(prep, result=None, admm=options.admm, warm=False, fringe_rms=spectrum[1])
             return _measured(
                 prep,
                 options,
@@ -536,7 +554,9 @@ def scan_live(
             codes = decode(to_gray8(recon), fast, fallbacks=())
             prep.timer.lap("decode_early")
             if codes and seen_texts <= {c.text for c in codes}:
-                quality = solver_quality(prep, part, admm, warm is not None, spectrum[1])
+                quality = solver_quality(
+                    prep, result=part, admm=admm, warm=warm is not None, fringe_rms=spectrum[1]
+                )
                 return _measured(
                     prep,
                     options,
@@ -557,7 +577,9 @@ def scan_live(
                 and futile_snr_db is not None
                 and noise.snr_db < futile_snr_db + REASK_SNR_DB
             ):
-                quality = solver_quality(prep, part, admm, warm is not None, spectrum[1])
+                quality = solver_quality(
+                    prep, result=part, admm=admm, warm=warm is not None, fringe_rms=spectrum[1]
+                )
                 unread = _measured(
                     prep,
                     options,
@@ -581,7 +603,7 @@ def scan_live(
         texts = {c.text for c in codes}
         codes += [c for c in seen if c.text not in texts]
     prep.timer.lap("decode")
-    quality = solver_quality(prep, solved, admm, warm is not None, spectrum[1])
+    quality = solver_quality(prep, result=solved, admm=admm, warm=warm is not None, fringe_rms=spectrum[1])
     full = _measured(
         prep,
         options,

@@ -206,6 +206,7 @@ def code_region(
 def region_focus(
     prep: PreparedFrame,
     options: ScanOptions,
+    *,
     stack: PlaneStack,
     noise_stack: PlaneStack | None,
     code: Code,
@@ -222,7 +223,12 @@ def region_focus(
     if prep.corrected is not None and noise_stack is not None:
         reference = NoiseTrend(RegionPlanes(noise_stack, box), options.metric, options.z_range_mm)
     focus = autofocus(
-        region, options.focus, options.metric, options.z_range_mm, options.sweep_step_mm, reference=reference
+        region,
+        strategy=options.focus,
+        metric=options.metric,
+        z_range_mm=options.z_range_mm,
+        step_mm=options.sweep_step_mm,
+        reference=reference,
     )
     return code_focus(focus, "region")
 
@@ -385,9 +391,9 @@ class _Measurement:
                 fit = refine_distance(
                     frame.astype(np.float32),
                     prep.camera,
-                    c.image,
-                    c.code,
-                    c.distance_mm,
+                    reconstruction=c.image,
+                    code=c.code,
+                    start_mm=c.distance_mm,
                     extensions=0,
                     noise_sigma=prep.noise.sigma,
                 )
@@ -409,7 +415,11 @@ class _Measurement:
         work = residual.astype(np.float32)
         propagator = BackPropagator(work, prep.camera)
         focus = autofocus(
-            propagator, options.focus, options.metric, options.z_range_mm, options.sweep_step_mm
+            propagator,
+            strategy=options.focus,
+            metric=options.metric,
+            z_range_mm=options.z_range_mm,
+            step_mm=options.sweep_step_mm,
         )
         z = focus.distance_mm
         spectrum = normalise_measurement(work)
@@ -427,6 +437,7 @@ class _Measurement:
 def measure_code_depths(
     prep: PreparedFrame,
     options: ScanOptions,
+    *,
     frame_focus: FocusResult,
     codes: Sequence[Code],
     frame_image: FloatArray,
@@ -453,7 +464,9 @@ def measure_code_depths(
     m.images.append((frame_focus.distance_mm, frame_image))
     candidates = []
     for code in codes[:MAX_CODES]:
-        focus = region_focus(prep, options, m.stack, m.noise_stack, code, frame_focus)
+        focus = region_focus(
+            prep, options, stack=m.stack, noise_stack=m.noise_stack, code=code, frame_focus=frame_focus
+        )
         own, image = m.own_code(code, focus, frame_image)
         candidates.append(_Candidate(own, image, focus))
     first = candidates[0].focus.distance_mm

@@ -117,7 +117,9 @@ class PreparedFrame:
         the frame's own, or below :data:`pipeline.autofocus.LOW_LIGHT_FOCUS_DB` both
         low-passed (pipeline.autofocus, "Low light")."""
         if self.reference is not None and self.noise.snr_db < LOW_LIGHT_FOCUS_DB:
-            return low_pass_planes(self.propagator, self.reference, self.metric, self.z_range_mm)
+            return low_pass_planes(
+                self.propagator, reference=self.reference, metric=self.metric, z_range_mm=self.z_range_mm
+            )
         return self.propagator, self.corrected
 
     @functools.cached_property

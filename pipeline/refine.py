@@ -303,6 +303,7 @@ def _search(
 def refine_distance(
     frame: FloatArray,
     camera: CameraModel,
+    *,
     reconstruction: FloatArray,
     code: Code,
     start_mm: float,
@@ -310,7 +311,6 @@ def refine_distance(
     tolerance: float = 2e-4,
     max_evaluations: int = 20,
     gray: npt.NDArray[np.uint8] | None = None,
-    *,
     extensions: int = MAX_EXTENSIONS,
     noise_sigma: float | None = None,
 ) -> Refinement | None:

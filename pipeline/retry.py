@@ -297,7 +297,13 @@ def _motion(ctx: _Context) -> Iterator[Candidate]:
     start = np.ascontiguousarray(np.rot90(ctx.recon, 2))  # the solver's orientation
     for length_px, angle_deg in estimate.motions:
         x = deblur.reconstruct_deblurred(
-            ctx.prep.normalised[0], ctx.prep.camera, z, length_px, angle_deg, params, x0=start
+            ctx.prep.normalised[0],
+            ctx.prep.camera,
+            distance_mm=z,
+            length_px=length_px,
+            angle_deg=angle_deg,
+            params=params,
+            x0=start,
         ).x
         yield Candidate(np.rot90(x, 2), z, params.tau, deblur.UPSCALE)
 
@@ -425,6 +431,7 @@ def read_views(image: FloatArray, names: tuple[str, ...], upscale: int = 1) -> t
 def climb(
     prep: PreparedFrame,
     options: ScanOptions,
+    *,
     focus: FocusResult,
     admm: ADMMParams,
     recon: FloatArray,
@@ -525,7 +532,13 @@ def refit_low_light(
         gray = to_gray8(plain)
         read = next((c for c in decode(gray, decoders) if c.text == code.text), code)
         again = refine_distance(
-            prep.data, prep.camera, plain, read, z, gray=gray, noise_sigma=prep.noise.sigma
+            prep.data,
+            prep.camera,
+            reconstruction=plain,
+            code=read,
+            start_mm=z,
+            gray=gray,
+            noise_sigma=prep.noise.sigma,
         )
         if again is None or not again.accepted:
             break

@@ -262,6 +262,7 @@ def scan(
     frame: npt.ArrayLike,
     camera: CameraModel,
     options: ScanOptions | None = None,
+    *,
     sequence: int | None = None,
     hint_mm: float | None = None,
     x0: FloatArray | None = None,
@@ -278,7 +279,15 @@ def scan(
     """
     single_threaded_blas()
     retain_freed_memory()
-    return _scan(frame, camera, options or ScanOptions(), sequence, hint_mm, x0, x0_distance_mm)
+    return _scan(
+        frame,
+        camera,
+        options or ScanOptions(),
+        sequence=sequence,
+        hint_mm=hint_mm,
+        x0=x0,
+        x0_distance_mm=x0_distance_mm,
+    )
 
 
 def flicker_options(camera: CameraModel, options: ScanOptions) -> FlickerOptions:
@@ -329,10 +338,10 @@ def focus_prepared(prep: PreparedFrame, options: ScanOptions, hint_mm: float | N
     planes, reference = prep.focus_planes
     focus = autofocus(
         planes,
-        options.focus,
-        options.metric,
-        options.z_range_mm,
-        options.sweep_step_mm,
+        strategy=options.focus,
+        metric=options.metric,
+        z_range_mm=options.z_range_mm,
+        step_mm=options.sweep_step_mm,
         hint_mm=hint_mm if options.focus == "fast" else None,
         reference=reference,
     )
@@ -348,6 +357,7 @@ def _scan(
     frame: npt.ArrayLike,
     camera: CameraModel,
     options: ScanOptions,
+    *,
     sequence: int | None,
     hint_mm: float | None,
     x0: FloatArray | None,
@@ -372,7 +382,9 @@ def _scan(
     retry = None
     if not codes and options.retry.enabled:
         prep.timer.lap("decode")
-        retry = climb(prep, options, focus, admm, recon, prep.timer.timings_ms["admm"])
+        retry = climb(
+            prep, options, focus=focus, admm=admm, recon=recon, solver_ms=prep.timer.timings_ms["admm"]
+        )
         if retry.codes and retry.image is not None and retry.distance_mm is not None:
             # the rung's codes are confirmed already; the fit runs on the rung's image
             codes, recon, z = retry.codes, retry.image, retry.distance_mm
@@ -386,17 +398,28 @@ def _scan(
         checked = _side_thread().submit(confirm, gray, codes, options.decoders) if cross_check else None
         prep.timer.lap("decode")
         sigma = prep.noise.sigma
-        refinement = refine_distance(data, cam, recon, codes[0], z, gray=gray, noise_sigma=sigma)
+        refinement = refine_distance(
+            data, cam, reconstruction=recon, code=codes[0], start_mm=z, gray=gray, noise_sigma=sigma
+        )
         if refinement is not None and not refinement.accepted:
             refinement = _refine_from_other_peaks(
-                data, cam, recon, codes[0], gray, focus, refinement, noise_sigma=sigma
+                data,
+                cam,
+                recon=recon,
+                code=codes[0],
+                gray=gray,
+                focus=focus,
+                rejected=refinement,
+                noise_sigma=sigma,
             )
         if (
             refinement is not None
             and refinement.accepted
             and abs(refinement.distance_mm - z) > REFIT_SHIFT * z
         ):
-            refinement = _refit_where_fitted(prep, cam, admm, codes[0], refinement, options.decoders)
+            refinement = _refit_where_fitted(
+                prep, cam, admm=admm, code=codes[0], fitted=refinement, decoders=options.decoders
+            )
         ladder_view = retry is not None and bool(retry.codes)
         refinement, recon = refit_low_light(
             prep, admm, codes[0], refinement, recon, options.decoders, view=ladder_view
@@ -414,7 +437,9 @@ def _scan(
     code_depths = None
     # each code's distance is its own shadow fit's: a scan without the fit has none to give
     if options.per_code_depth and options.refine_distance and codes:
-        measured = measure_code_depths(prep, options, focus, codes, recon, refinement)
+        measured = measure_code_depths(
+            prep, options, frame_focus=focus, codes=codes, frame_image=recon, refinement=refinement
+        )
         if measured is not None:  # the frame's distance is the nearest code's
             codes, code_depths = measured.codes, measured.depths
             z, refinement = measured.nearest.distance_mm, measured.nearest.refinement
@@ -429,7 +454,9 @@ def _scan(
         bp_codes = decode(bp_image, options.decoders)
         prep.timer.lap("decode_backprop")
 
-    quality = solver_quality(prep, result, admm, warm is not None, spectrum[1], refinement)
+    quality = solver_quality(
+        prep, result=result, admm=admm, warm=warm is not None, fringe_rms=spectrum[1], refinement=refinement
+    )
     # a code's own focus (per-code depths) has no curve of the frame's to take peaks from
     peaks = other_peaks(focus, min_share=COMPARABLE_PEAK) if code_depths is None else []
     uncertainty = distance_uncertainty_mm(z, refinement=refinement, snr_db=prep.noise.snr_db, peaks_mm=peaks)
@@ -465,6 +492,7 @@ REFIT_SHIFT = 0.08
 def _refit_where_fitted(
     prep: PreparedFrame,
     camera: CameraModel,
+    *,
     admm: ADMMParams,
     code: Code,
     fitted: Refinement,
@@ -482,7 +510,13 @@ def _refit_where_fitted(
     if not found:
         return fitted
     second = refine_distance(
-        prep.data, camera, image, found[0], fitted.distance_mm, gray=gray, noise_sigma=prep.noise.sigma
+        prep.data,
+        camera,
+        reconstruction=image,
+        code=found[0],
+        start_mm=fitted.distance_mm,
+        gray=gray,
+        noise_sigma=prep.noise.sigma,
     )
     return second if second is not None and second.accepted else fitted
 
@@ -490,12 +524,12 @@ def _refit_where_fitted(
 def _refine_from_other_peaks(
     data: FloatArray,
     camera: CameraModel,
+    *,
     recon: FloatArray,
     code: Code,
     gray: npt.NDArray[np.uint8],
     focus: FocusResult,
     rejected: Refinement,
-    *,
     noise_sigma: float | None = None,
 ) -> Refinement:
     """A shadow fit that ran into its search's bound from the focus found started in the wrong
@@ -507,7 +541,15 @@ def _refine_from_other_peaks(
     taken (the rejected fit's correlation at its bound is a floor of what lies beyond it). A
     frame whose fit is accepted at once never comes here."""
     for start_mm in other_peaks(focus, min_share=COMPARABLE_PEAK):
-        again = refine_distance(data, camera, recon, code, start_mm, gray=gray, noise_sigma=noise_sigma)
+        again = refine_distance(
+            data,
+            camera,
+            reconstruction=recon,
+            code=code,
+            start_mm=start_mm,
+            gray=gray,
+            noise_sigma=noise_sigma,
+        )
         if again is not None and again.accepted and again.correlation >= rejected.correlation:
             return again
     return rejected
@@ -515,6 +557,7 @@ def _refine_from_other_peaks(
 
 def solver_quality(
     prep: PreparedFrame,
+    *,
     result: ADMMResult | None,
     admm: ADMMParams,
     warm: bool,

@@ -142,9 +142,15 @@ def test_the_deblurred_solve_brings_back_what_the_motion_smoothed():
         num = sum(float(np.vdot(u, v)) for u, v in zip(a, b, strict=True))
         return num / math.sqrt(sum(float(np.vdot(u, u)) for u in a) * sum(float(np.vdot(v, v)) for v in b))
 
-    plain = reconstruct_deblurred(spectrum, SMALL, 200.0, 0.0, 0.0, params).x
-    deblurred = reconstruct_deblurred(spectrum, SMALL, 200.0, length, 147.0, params).x
+    plain = reconstruct_deblurred(
+        spectrum, SMALL, distance_mm=200.0, length_px=0.0, angle_deg=0.0, params=params
+    ).x
+    deblurred = reconstruct_deblurred(
+        spectrum, SMALL, distance_mm=200.0, length_px=length, angle_deg=147.0, params=params
+    ).x
     assert np.all(np.isfinite(deblurred))
     assert score(deblurred) > score(plain) + 0.05
     with pytest.raises(ValueError, match="does not fit"):
-        deblur_problem(spectrum[:, :-1], SMALL, 200.0, length, 147.0, 0.03)
+        deblur_problem(
+            spectrum[:, :-1], SMALL, distance_mm=200.0, length_px=length, angle_deg=147.0, tau=0.03
+        )

@@ -107,7 +107,12 @@ def test_the_uncertainty_predicts_the_spread_of_fits_to_noisy_copies_of_the_mode
     for _ in range(8):
         noisy = (shadow + rng.normal(0.0, sigma_noise, shadow.shape)).astype(np.float32)
         fit = refine_distance(
-            noisy, cam, result.reconstruction, result.codes[0], z * 1.03, noise_sigma=sigma_noise
+            noisy,
+            cam,
+            reconstruction=result.reconstruction,
+            code=result.codes[0],
+            start_mm=z * 1.03,
+            noise_sigma=sigma_noise,
         )
         assert fit is not None and fit.accepted and fit.uncertainty_mm is not None
         fitted.append(fit.distance_mm)

@@ -110,7 +110,7 @@ def test_random_frames_property(rows, cols, dtype, seed):
 
 def test_object_beyond_the_range():
     bp = BackPropagator(qr_frame(450.0, 2), CAM)
-    result = fast_search(bp, "wtn", z_range_mm=(100.0, 400.0))
+    result = fast_search(bp, metric="wtn", z_range_mm=(100.0, 400.0))
     assert result.strategy == "fast->sweep" and result.distance_mm == 400.0
 
 
@@ -286,5 +286,5 @@ def test_shift_equivariance():
 
 
 def test_sweep_on_a_flat_frame_is_defined():
-    result = sweep(BackPropagator(np.full((40, 40), 7.0), CAM), "wtn")
+    result = sweep(BackPropagator(np.full((40, 40), 7.0), CAM), metric="wtn")
     assert result.distance_mm == 100.0 and np.all(result.scores == 0)

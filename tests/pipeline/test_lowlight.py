@@ -122,7 +122,9 @@ def test_the_low_passed_focus_finds_a_near_code_the_plain_one_misses():
     prep = prepare(frame, AWARE, ScanOptions())
     assert prep.noise.snr_db < LOW_LIGHT_FOCUS_DB
     model_z = z / 1.02  # the model's d is 2 % short: its shadow matches the truth's there
-    plain = autofocus(prep.propagator, "fast", "wtn", (100.0, 400.0), reference=prep.corrected)
+    plain = autofocus(
+        prep.propagator, strategy="fast", metric="wtn", z_range_mm=(100.0, 400.0), reference=prep.corrected
+    )
     low = focus_prepared(prep, ScanOptions(), None)
     assert abs(plain.distance_mm - model_z) / model_z > 0.3
     assert abs(low.distance_mm - model_z) / model_z < 0.08
@@ -172,7 +174,9 @@ def test_frames_above_the_threshold_focus_as_before():
     assert prep.noise.snr_db > LOW_LIGHT_FOCUS_DB
     planes, trend = prep.focus_planes
     assert planes is prep.propagator and trend is prep.corrected
-    plain = autofocus(prep.propagator, "fast", "wtn", (100.0, 400.0), reference=prep.corrected)
+    plain = autofocus(
+        prep.propagator, strategy="fast", metric="wtn", z_range_mm=(100.0, 400.0), reference=prep.corrected
+    )
     assert focus_prepared(prep, ScanOptions(), None).distance_mm == plain.distance_mm
 
 
@@ -248,7 +252,12 @@ def test_a_low_light_frame_focused_beyond_the_fits_span_gets_the_fits_distance()
     assert result.reconstruction is not None
     prep = prepare(frame, AWARE, ScanOptions())
     one = refine_distance(
-        prep.data, prep.camera, result.reconstruction, result.codes[0], result.focus.distance_mm, extensions=0
+        prep.data,
+        prep.camera,
+        reconstruction=result.reconstruction,
+        code=result.codes[0],
+        start_mm=result.focus.distance_mm,
+        extensions=0,
     )
     assert one is not None and not one.accepted
 

@@ -157,8 +157,12 @@ def test_a_code_no_plane_decoded_is_found_in_the_residual():
     assert full.reconstruction is not None
     near = [c for c in full.codes if c.text == "NEAR-CODE"]
     assert near
-    fit = refine_distance(prep.data, prep.camera, full.reconstruction, near[0], focus.distance_mm)
-    measured = measure_code_depths(prep, options, focus, near, full.reconstruction, fit)
+    fit = refine_distance(
+        prep.data, prep.camera, reconstruction=full.reconstruction, code=near[0], start_mm=focus.distance_mm
+    )
+    measured = measure_code_depths(
+        prep, options, frame_focus=focus, codes=near, frame_image=full.reconstruction, refinement=fit
+    )
     assert measured is not None
     assert [c.text for c in measured.codes] == ["NEAR-CODE", "FAR-CODE"]
     far = measured.depths["FAR-CODE"]
@@ -174,9 +178,30 @@ def test_no_codes_or_an_explained_single_code_leave_the_scan_alone():
     focus = focus_prepared(prep, options, None)
     result = scan(frame, CAM, dataclasses.replace(options, per_code_depth=False))
     assert result.reconstruction is not None
-    assert measure_code_depths(prep, options, focus, [], result.reconstruction, None) is None
-    fit = refine_distance(prep.data, prep.camera, result.reconstruction, result.codes[0], focus.distance_mm)
-    assert measure_code_depths(prep, options, focus, result.codes, result.reconstruction, fit) is None
+    assert (
+        measure_code_depths(
+            prep, options, frame_focus=focus, codes=[], frame_image=result.reconstruction, refinement=None
+        )
+        is None
+    )
+    fit = refine_distance(
+        prep.data,
+        prep.camera,
+        reconstruction=result.reconstruction,
+        code=result.codes[0],
+        start_mm=focus.distance_mm,
+    )
+    assert (
+        measure_code_depths(
+            prep,
+            options,
+            frame_focus=focus,
+            codes=result.codes,
+            frame_image=result.reconstruction,
+            refinement=fit,
+        )
+        is None
+    )
 
 
 def test_a_blank_frame_scans_without_codes_or_depths():

@@ -63,8 +63,10 @@ def test_noise_corrected_search_stops_low_light_codes_focusing_at_the_far_end():
         frame = low_light_frame(version, z)
         bp, est, ref = reference_for(frame)
         assert est.snr_db < NOISE_CORRECTED_FOCUS_DB
-        a = fast_search(bp, "wtn", (100.0, 400.0))
-        b = fast_search(bp, "wtn", (100.0, 400.0), reference=NoiseTrend(ref, "wtn", (100.0, 400.0)))
+        a = fast_search(bp, metric="wtn", z_range_mm=(100.0, 400.0))
+        b = fast_search(
+            bp, metric="wtn", z_range_mm=(100.0, 400.0), reference=NoiseTrend(ref, "wtn", (100.0, 400.0))
+        )
         assert b.noise_corrected and not a.noise_corrected
         plain.append(abs(a.distance_mm - z) / z)
         corrected.append(abs(b.distance_mm - z) / z)
@@ -81,7 +83,7 @@ def test_pure_noise_is_noise_explained_and_a_code_is_not():
     for frame, explained in ((noise_only, True), (code, False)):
         bp, _, ref = reference_for(frame)
         scorer = PlaneScorer(bp, "wtn", NoisePlanes(ref, "wtn"))
-        focus = fast_search(bp, "wtn", (100.0, 400.0))
+        focus = fast_search(bp, metric="wtn", z_range_mm=(100.0, 400.0))
         excess = noise_excess(scorer, focus.distance_mm)
         focus = dataclasses.replace(focus, signal_excess=excess)
         assert focus.noise_explained is explained

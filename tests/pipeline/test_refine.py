@@ -80,6 +80,7 @@ def test_best_fit_projects_on_the_scale_derivative_within_its_bound():
 class _Fitted:
     fit: ShadowFit
     args: tuple  # refine_distance's positional arguments for the same frame and code
+    kwargs: dict  # and its keyword arguments
     focus_mm: float
 
 
@@ -95,8 +96,9 @@ def _shadow_fit(camera: CameraModel, effects_: list, z: float = 230.0) -> _Fitte
     prep = prepare(frame, camera, ScanOptions())
     b = prep.data.astype(np.float64)
     z0 = result.focus.distance_mm
-    args = (prep.data, prep.camera, result.reconstruction, result.codes[0], z0)
-    return _Fitted(ShadowFit(b - b.mean(), prep.camera, made[0]), args, z0)
+    args = (prep.data, prep.camera)
+    kwargs = {"reconstruction": result.reconstruction, "code": result.codes[0], "start_mm": z0}
+    return _Fitted(ShadowFit(b - b.mean(), prep.camera, made[0]), args, kwargs, z0)
 
 
 @pytest.mark.parametrize(
@@ -129,7 +131,7 @@ def test_shadow_fit_ends_where_the_exact_objective_peaks():
         exact.append(_best_fit(m @ m.T, m @ fit.b, b_norm2)[0])
     k = int(np.argmax(exact))
     assert 0 < k < len(zs) - 1  # an interior peak
-    refined = refine_distance(*fitted.args)
+    refined = refine_distance(*fitted.args, **fitted.kwargs)
     assert refined is not None and refined.accepted
     assert abs(refined.distance_mm - float(zs[k])) <= float(zs[1] - zs[0])
     assert refined.correlation == pytest.approx(math.sqrt(max(exact)), abs=2e-4)
@@ -156,7 +158,11 @@ def test_code_object_needs_corners_and_area():
     assert set(np.unique(obj)) <= {0.0, 1.0}
     assert obj[30, 30] == 1.0 and obj[5, 5] == 0.0  # bright inside, dark beyond the widened corners
     no_fit = refine_distance(
-        np.zeros((64, 64)), PRESETS["paper-sim"].with_shape((64, 64)), image, Code("x", "zbar", ()), 200.0
+        np.zeros((64, 64)),
+        PRESETS["paper-sim"].with_shape((64, 64)),
+        reconstruction=image,
+        code=Code("x", "zbar", ()),
+        start_mm=200.0,
     )
     assert no_fit is None
 
@@ -195,7 +201,7 @@ def test_the_restart_takes_an_interior_fit_no_worse_than_the_rejected_one(monkey
     rejected = _refinement(270.0, 0.70, False)
     tried = []
 
-    def fit(data, camera, recon, code, start_mm, gray=None, noise_sigma=None):
+    def fit(data, camera, *, reconstruction, code, start_mm, gray=None, noise_sigma=None):
         tried.append(start_mm)
         return outcomes[start_mm]
 
@@ -204,25 +210,36 @@ def test_the_restart_takes_an_interior_fit_no_worse_than_the_rejected_one(monkey
     # peaks of about the found one's height (within COMPARABLE_PEAK): 170 first (the higher), then 250
     outcomes = {170.0: _refinement(168.0, 0.69, True), 250.0: _refinement(251.0, 0.72, True)}
     assert (
-        scan_module._refine_from_other_peaks(None, None, None, code, None, focus, rejected).distance_mm
+        scan_module._refine_from_other_peaks(
+            None, None, recon=None, code=code, gray=None, focus=focus, rejected=rejected
+        ).distance_mm
         == 251.0
     )
     assert tried == [170.0, 250.0]
     outcomes = {170.0: _refinement(168.0, 0.71, True), 250.0: _refinement(251.0, 0.72, True)}
     assert (
-        scan_module._refine_from_other_peaks(None, None, None, code, None, focus, rejected).distance_mm
+        scan_module._refine_from_other_peaks(
+            None, None, recon=None, code=code, gray=None, focus=focus, rejected=rejected
+        ).distance_mm
         == 168.0
     )
     # nothing interior and at least as good: the rejected fit stands
     outcomes = {170.0: _refinement(150.0, 0.80, False), 250.0: None}
-    assert scan_module._refine_from_other_peaks(None, None, None, code, None, focus, rejected) is rejected
+    assert (
+        scan_module._refine_from_other_peaks(
+            None, None, recon=None, code=code, gray=None, focus=focus, rejected=rejected
+        )
+        is rejected
+    )
     # a side peak well below the found one is not tried (a wrong camera model's curve: a fit
     # from a weak peak ended inside its span, 28 % off)
     tried.clear()
     weak = dataclasses.replace(focus, scores=np.array([0.5, 0.93, 0.6, 0.8, 0.65, 0.95, 0.8]))
     outcomes = {170.0: _refinement(168.0, 0.71, True), 250.0: _refinement(251.0, 0.72, True)}
     assert (
-        scan_module._refine_from_other_peaks(None, None, None, code, None, weak, rejected).distance_mm
+        scan_module._refine_from_other_peaks(
+            None, None, recon=None, code=code, gray=None, focus=weak, rejected=rejected
+        ).distance_mm
         == 168.0
     )
     assert tried == [170.0]
@@ -242,11 +259,12 @@ def test_a_fit_started_beyond_its_span_continues_past_the_bound():
     result = scan(frame, camera, ScanOptions(confirm=False, keep_images=True))
     assert result.codes and result.reconstruction is not None
     prep = prepare(frame, camera, ScanOptions())
-    args = (prep.data, prep.camera, result.reconstruction, result.codes[0], 0.85 * z)
-    alone = refine_distance(*args, extensions=0)
+    args = (prep.data, prep.camera)
+    kw = {"reconstruction": result.reconstruction, "code": result.codes[0], "start_mm": 0.85 * z}
+    alone = refine_distance(*args, **kw, extensions=0)
     assert alone is not None and not alone.accepted and alone.uncertainty_mm is None
     assert alone.distance_mm > 0.85 * z * 1.1  # ran to the span's far bound
-    on = refine_distance(*args, noise_sigma=prep.noise.sigma)
+    on = refine_distance(*args, **kw, noise_sigma=prep.noise.sigma)
     assert on is not None and on.accepted and on.start_mm == 0.85 * z
     assert abs(on.distance_mm - z) / z < 0.01
     assert on.uncertainty_mm is not None and abs(on.distance_mm - z) <= 3.0 * on.uncertainty_mm
