@@ -8,8 +8,8 @@ mask distance 2 % longer than the model's, mask 50 um off centre, 12-bit, 5e4 ph
 scale; scanned with the "aware" camera model), each through :func:`pipeline.scan.scan` with
 default options (the retry ladder included). Per frame: whether the code decoded, the rung
 that read it, the result's distance and its source, the error against the true distance, the
-shadow fit (start, distance, correlation, accepted), the retry ladder's record (its rungs'
-attempts) and the result's ``distance_uncertainty_mm``, with the error in units of it (``|z - z_true| / sigma``).
+shadow fit (start, distance, correlation, accepted) and the result's
+``distance_uncertainty_mm``, with the error in units of it (``|z - z_true| / sigma``).
 
 The summary gives recognition and the mean and largest distance error of the decoded frames
 (the row's own statistic, restricted to what a client is told a code's distance is), how
@@ -55,7 +55,6 @@ def measure(spec: hard.FrameSpec) -> dict[str, Any]:
         "decoded": payload in [c.text for c in result.codes],
         "wrong_codes": sum(c.text != payload for c in result.codes),
         "rung": None if result.retry is None else result.retry.rung,
-        "retry": None if result.retry is None else result.retry.to_dict(),
         "snr_db": result.quality.noise.snr_db,
         "focus_mm": result.focus.distance_mm,
         "distance_mm": result.distance_mm,
@@ -87,10 +86,6 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
         "decoded_without_uncertainty": sum(r["uncertainty_mm"] is None for r in decoded),
         "sources": {s: sum(r["distance_source"] == s for r in decoded) for s in ("refined", "focus")},
         "wrong_codes": sum(r["wrong_codes"] for r in rows),
-        "scan_ms": {
-            "median": float(np.median([r["scan_ms"] for r in rows])) if rows else math.nan,
-            "mean": float(np.mean([r["scan_ms"] for r in rows])) if rows else math.nan,
-        },
         "rows": rows,
     }
 
@@ -102,8 +97,7 @@ def report_lines(s: dict[str, Any]) -> list[str]:
         f"distance error of decoded frames mean / max {e['mean']:.2f} / {e['max']:.1f} %, "
         f"more than {100 * FAR_OFF:.0f} % off {s['far_off']} (covered within 3 sigma "
         f"{s['far_off_covered_3sigma']}), decoded within 3 sigma {s['decoded_covered_3sigma']} / "
-        f"{s['decoded']}, sources {s['sources']}, wrong codes {s['wrong_codes']}; scan ms median / mean "
-        f"{s['scan_ms']['median']:.0f} / {s['scan_ms']['mean']:.0f}",
+        f"{s['decoded']}, sources {s['sources']}, wrong codes {s['wrong_codes']}",
     ]
 
 

@@ -45,16 +45,6 @@ takes all three solver runs, so the rungs after it run only if they need no solv
 it costs a structure tensor. ``smooth`` and ``smooth-tau`` offer images only below
 :data:`SMOOTH_BELOW_SNR_DB` (low light).
 
-**The distance of a code read at low light.** The shadow fit (:mod:`pipeline.refine`) draws
-its object from the module grid located on the image the code was read on; a rung's image at
-low light is a view made for the decoders (low-passed, at the focus search's distance, which
-is up to a tenth off there), whose blurred grid edges hold the fit short of the code (bench.hard's
-low-light frames: 5-7 % off where the model's own distance is 2 %).
-:func:`refit_low_light` fits such a code again on the plain reconstruction at the distance its
-fit found, twice (:data:`REFIT_ROUNDS`), and keeps the plain image's fit that correlates best
-with the frame; at low light a code the focused image read gets the same refits, since its
-fit moves with the image it is drawn from too.
-
 **Confirmation.** A code found on a rung's image is returned only when a second decoder
 reads the same text on the same image (the cross-check of :func:`pipeline.decode.confirm`,
 made a condition here), or when one decoder reads it on one of the ladder's images and one
@@ -86,12 +76,11 @@ import numpy.typing as npt
 from . import deblur
 from .admm import ADMMParams, reconstruct
 from .autofocus import FocusResult
-from .decode import DECODERS, Code, decode, to_gray8, zxing_available
+from .decode import DECODERS, Code, to_gray8, zxing_available
 from .options import DEFAULT_RUNGS as DEFAULT_RUNGS
 from .options import RetryOptions as RetryOptions
 from .options import ScanOptions
 from .prepared import PreparedFrame
-from .refine import Refinement, refine_distance
 
 FloatArray = npt.NDArray[np.floating[Any]]
 
@@ -495,57 +484,6 @@ def climb(
     if out.codes and out.stopped == "solver-runs":
         out.stopped = None
     return out
-
-
-#: :func:`refit_low_light`'s reconstructions and fits after the first fit.
-REFIT_ROUNDS = 2
-
-
-def refit_low_light(
-    prep: PreparedFrame,
-    admm: ADMMParams,
-    code: Code,
-    fitted: Refinement | None,
-    image: FloatArray,
-    decoders: tuple[str, ...],
-    *,
-    view: bool,
-) -> tuple[Refinement | None, FloatArray]:
-    """The shadow fit of ``code`` on a frame below :data:`SMOOTH_BELOW_SNR_DB`, again on
-    ADMM's image (``admm``) at the distance the last fit found, :data:`REFIT_ROUNDS` times:
-    from the code's corners as ``decoders`` read them there, or, where they do not, as on
-    ``image`` (a code's place in a reconstruction barely moves with the distance it is
-    reconstructed at). At low light each fit's end depends on the image its object was drawn
-    from, by several per cent; the fits on plain images are compared by their correlation
-    with the frame and the best is kept. ``view``: ``image`` is one of the ladder's views
-    (low-passed for the decoders), whose fit is no such candidate and is replaced by the
-    first accepted refit. Returns the fit kept and the image it was made on (the stages after
-    the fit, :mod:`pipeline.multicode`, start from it); above low light, or without an
-    accepted fit, ``fitted`` and ``image`` as they are."""
-    if fitted is None or not fitted.accepted or not prep.noise.snr_db < SMOOTH_BELOW_SNR_DB:
-        return fitted, image
-    best, best_image = (None, image) if view else (fitted, image)
-    last = fitted
-    for _ in range(REFIT_ROUNDS):
-        z = last.distance_mm
-        plain = np.rot90(reconstruct(prep.data, prep.camera, z, admm, spectrum=prep.normalised).x, 2)
-        gray = to_gray8(plain)
-        read = next((c for c in decode(gray, decoders) if c.text == code.text), code)
-        again = refine_distance(
-            prep.data,
-            prep.camera,
-            reconstruction=plain,
-            code=read,
-            start_mm=z,
-            gray=gray,
-            noise_sigma=prep.noise.sigma,
-        )
-        if again is None or not again.accepted:
-            break
-        if best is None or again.correlation > best.correlation:
-            best, best_image = again, plain
-        last = again
-    return (fitted, image) if best is None else (best, best_image)
 
 
 def _confirmed_again(codes: list[Code], seen: dict[str, Code]) -> list[Code]:

@@ -47,7 +47,7 @@ from .prepared import noise_reference as noise_reference
 from .prepared import noise_trend as noise_trend
 from .prepared import signal_share as signal_share
 from .refine import Refinement, distance_uncertainty_mm, refine_distance
-from .retry import RetryOutcome, climb, other_peaks, refit_low_light
+from .retry import RetryOutcome, climb, other_peaks
 
 FloatArray = npt.NDArray[np.floating[Any]]
 
@@ -420,10 +420,6 @@ def _scan(
             refinement = _refit_where_fitted(
                 prep, cam, admm=admm, code=codes[0], fitted=refinement, decoders=options.decoders
             )
-        ladder_view = retry is not None and bool(retry.codes)
-        refinement, recon = refit_low_light(
-            prep, admm, codes[0], refinement, recon, options.decoders, view=ladder_view
-        )
         if refinement is not None and refinement.accepted:
             z = refinement.distance_mm
         if checked is not None:

@@ -21,10 +21,9 @@ from fzascan.pipeline.autofocus import (
     autofocus,
 )
 from fzascan.pipeline.backprop import BackPropagator
-from fzascan.pipeline.decode import Code
 from fzascan.pipeline.operators import LinearOperator, dot_test
 from fzascan.pipeline.optics import PRESETS
-from fzascan.pipeline.refine import Refinement, refine_distance
+from fzascan.pipeline.refine import refine_distance
 from fzascan.pipeline.retry import (
     DEFAULT_RUNGS,
     RUNGS,
@@ -32,7 +31,6 @@ from fzascan.pipeline.retry import (
     SMOOTH_SIGMAS_PX,
     SMOOTH_TAU_SIGMAS_PX,
     RetryOptions,
-    refit_low_light,
     smoothed,
 )
 from fzascan.pipeline.scan import ScanOptions, focus_prepared, prepare, scan
@@ -274,53 +272,7 @@ def test_a_fit_that_lands_far_from_its_image_is_fitted_again_on_one_made_there(m
     assert [c.text for c in result.codes] == [payload] and result.distance_source == "refined"
     assert abs(result.focus.distance_mm - z) / z > 0.15  # the case this covers
     assert abs(result.distance_mm - z) / z < 0.03
-    # without the second fit this frame is the one more than 5 % off (the low-light refits on
-    # plain images, which fit again wherever the first fit landed, left out too)
+    # without the second fit this frame is the one more than 5 % off
     monkeypatch.setattr(scan_module, "REFIT_SHIFT", math.inf)
-    monkeypatch.setattr(retry_module, "REFIT_ROUNDS", 0)
     once = scan(frame, AWARE, ScanOptions(keep_images=False))
     assert abs(once.distance_mm - z) / z > 0.05
-
-
-@pytest.mark.parametrize(
-    "seed, index, rung",
-    [(9113, 26, "smooth-tau"), (9115, 6, "smooth-tau"), (9116, 12, None)],
-)
-def test_a_low_light_code_is_fitted_again_on_plain_images(monkeypatch, seed, index, rung):
-    """bench.hard's low-light frames whose first shadow fit settles more than 5 % off: two
-    codes a smooth rung read, fitted on the rung's low-passed image at the focus's distance,
-    and one the focused image read, whose fit ran from a good focus to 7 % short. Fitted again
-    on ADMM's images where the fits landed, the best-correlated fit is within 5 % (the model's
-    own distance is 2 % short) and its uncertainty covers the model's distance."""
-    frame, payload, z = low_light_spec_frame(seed, index)
-    result = scan(frame, AWARE, ScanOptions(keep_images=False))
-    assert [c.text for c in result.codes] == [payload]
-    assert (None if result.retry is None else result.retry.rung) == rung
-    assert result.distance_source == "refined"
-    assert abs(result.distance_mm - z) / z < 0.05
-    sigma = result.distance_uncertainty_mm
-    assert sigma is not None and abs(result.distance_mm - z / 1.02) <= 3.0 * sigma
-    monkeypatch.setattr(retry_module, "REFIT_ROUNDS", 0)
-    once = scan(frame, AWARE, ScanOptions(keep_images=False))
-    assert [c.text for c in once.codes] == [payload]
-    assert abs(once.distance_mm - z) / z > 0.05
-
-
-def test_the_low_light_refit_leaves_other_fits_alone():
-    frame, _, _ = low_light_frame(LOST_BEFORE)
-    options = ScanOptions()
-    prep = prepare(frame, AWARE, options)
-    admm = prep.admm_params(options)
-    image = np.zeros(prep.data.shape, dtype=np.float32)
-    code = Code("x", "zbar", ())
-    fit = Refinement(200.0, 190.0, 5, 0.5, True)
-    bright = dataclasses.replace(prep, noise=dataclasses.replace(prep.noise, snr_db=SMOOTH_BELOW_SNR_DB))
-    cases = [
-        (prep, dataclasses.replace(fit, accepted=False)),  # a fit not accepted
-        (prep, None),  # no fit
-        (bright, fit),  # above low light: the fit on the focused image stands
-    ]
-    for p, fitted in cases:
-        for view in (False, True):
-            out, out_image = refit_low_light(p, admm, code, fitted, image, ("zbar",), view=view)
-            assert out is fitted and out_image is image
