@@ -84,15 +84,6 @@ from .scan import (
     solver_quality,
 )
 
-#: A still scene's full decode that read nothing is asked again only once a frame's fringe
-#: SNR exceeds that frame's by this much (dB): the next frames of the same still scene
-#: (the accumulator's running mean once it is full, or a code too faint to read) give the
-#: decoders the same image up to noise, and a failing decode is the dearest part of a frame
-#: (every decoder and its fallback views, which on an image without a code cost the most).
-#: Each doubling of the frames accumulated adds 3 dB, so a growing accumulation is still
-#: decoded in full at every step, and a scene that moves is decoded in full at once.
-REASK_SNR_DB = 1.0
-
 
 @dataclasses.dataclass(frozen=True)
 class LiveOptions:
@@ -209,9 +200,6 @@ class LiveScan:
     result: ScanResult
     track: Track | None
     refine: Callable[[], Refined] | None = None
-    #: the fringe SNR of the still scene's last full decode that read nothing, for the
-    #: caller to give the next frame (``scan_live``'s ``futile_snr_db``); ``None``: none
-    futile_snr_db: float | None = None
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -418,15 +406,9 @@ def scan_live(
     track: Track | None,
     moved: bool,
     sequence: int | None = None,
-    futile_snr_db: float | None = None,
 ) -> LiveScan:
     """Scan one frame of a stream given the stream's ``track`` (``None``: nothing tracked) and
-    whether the scene ``moved`` since the previous frame (see the module docstring).
-
-    ``futile_snr_db``: the previous frame's :attr:`LiveScan.futile_snr_db`. A frame of the
-    same still scene whose SNR is not :data:`REASK_SNR_DB` above it, and whose early read
-    found nothing, ends there (path ``early``, no code) instead of going on to the full
-    decode that read nothing before."""
+    whether the scene ``moved`` since the previous frame (see the module docstring)."""
     single_threaded_blas()
     retain_freed_memory()
     prep = prepare(frame, camera, options)
@@ -570,29 +552,6 @@ def scan_live(
                     still=still,
                     solved=part,
                 )
-            if (
-                not codes
-                and not seen
-                and not moved
-                and futile_snr_db is not None
-                and noise.snr_db < futile_snr_db + REASK_SNR_DB
-            ):
-                quality = solver_quality(
-                    prep, result=part, admm=admm, warm=warm is not None, fringe_rms=spectrum[1]
-                )
-                unread = _measured(
-                    prep,
-                    options,
-                    sequence=sequence,
-                    focus=focus,
-                    path="early",
-                    codes=[],
-                    quality=quality,
-                    recon=recon,
-                    bp=bp,
-                    solved=part,
-                )
-                return dataclasses.replace(unread, futile_snr_db=futile_snr_db)
             solved = continued(part, solve(admm.iterations - early, part.x, part.state, resume=True))
     else:
         solved = solve(admm.iterations, x0, state)
@@ -604,7 +563,7 @@ def scan_live(
         codes += [c for c in seen if c.text not in texts]
     prep.timer.lap("decode")
     quality = solver_quality(prep, result=solved, admm=admm, warm=warm is not None, fringe_rms=spectrum[1])
-    full = _measured(
+    return _measured(
         prep,
         options,
         sequence=sequence,
@@ -617,7 +576,6 @@ def scan_live(
         still=still,
         solved=solved,
     )
-    return full if codes else dataclasses.replace(full, futile_snr_db=float(noise.snr_db))
 
 
 def _measured(

@@ -44,8 +44,6 @@ class Taken:
     binning: int = 1  # frame pixels per scanned pixel (a side), binned at take time
     camera: CameraModel | None = None  # the camera at the scanned pixels' pitch
     error: str | None = None
-    #: the still scene's last futile full decode, at take time (:meth:`TrackState.futile_snr_db`)
-    futile_snr_db: float | None = None
 
 
 class Binned(NamedTuple):
@@ -143,7 +141,6 @@ class Intake:
         frame that cannot be scanned (the :class:`Taken` says why)."""
         with self._lock:
             options, accumulator, track = self._options, self._accumulator, self.tracks.current()
-            futile = self.tracks.futile_snr_db()
             if accumulator.max_frames == 1 and self._motion.threshold != accumulator.threshold:
                 self._motion = FrameAccumulator(2, accumulator.threshold)
             motion = self._motion
@@ -178,5 +175,4 @@ class Intake:
             stack=stack,
             binning=binned.factor,
             camera=binned.camera,
-            futile_snr_db=futile,
         )

@@ -44,7 +44,6 @@ def scan_taken(taken: Taken, live: LiveOptions) -> Outcome:
             track=taken.track,
             moved=moved,
             sequence=sequence,
-            futile_snr_db=taken.futile_snr_db,
         )
     except InvalidFrameError as exc:
         return Outcome(taken, error=f"frame {sequence}: {exc}")

@@ -21,17 +21,10 @@ class TrackState:
         self._lock = threading.Lock()
         self._track = track
         self._tracked_on: int | None = None  # the measurement the last tracked frame re-read
-        self._futile: float | None = None  # LiveScan.futile_snr_db of the last frame adopted
 
     def current(self) -> Track | None:
         with self._lock:
             return self._track
-
-    def futile_snr_db(self) -> float | None:
-        """The SNR of the still scene's last full decode that read nothing (``None``: none),
-        as the newest adopted frame left it (:attr:`pipeline.live.LiveScan.futile_snr_db`)."""
-        with self._lock:
-            return self._futile
 
     def tracked_on(self) -> int | None:
         """The ``distance_sequence`` of the measurement the newest tracked frame re-read."""
@@ -43,7 +36,6 @@ class TrackState:
         tracked code (a still scene: a waiting refinement may now be due)."""
         with self._lock:
             track = self._track = next_track(self._track, live)
-            self._futile = live.futile_snr_db
             tracked = live.result.path == "tracked" and track is not None
             if track is not None and tracked:
                 self._tracked_on = track.distance_sequence
@@ -58,4 +50,3 @@ class TrackState:
         """Start over from ``track`` (``None``: the next frame is scanned afresh)."""
         with self._lock:
             self._track = track
-            self._futile = None

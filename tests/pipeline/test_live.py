@@ -9,7 +9,6 @@ import pytest
 
 from fzascan.pipeline.accumulate import FrameAccumulator
 from fzascan.pipeline.live import (
-    REASK_SNR_DB,
     LiveOptions,
     LiveScan,
     Refined,
@@ -308,49 +307,3 @@ def test_tracked_frames_continue_the_previous_frames_solve():
     again = scan_live(frames[2], CAM, OPTIONS, live=LiveOptions(), track=bare, moved=False, sequence=3).result
     assert again.path == "tracked" and not again.quality.warm_start
     assert again.quality.admm_iterations == LiveOptions().early_iterations
-
-
-def _faint(seed: int) -> np.ndarray:
-    """A code too faint to read on a single frame, yet well above the blank threshold."""
-    from fzascan.pipeline.sim import qr_scene, render
-
-    effects = [{"name": "shot_noise", "photons": 6e3}, {"name": "quantize", "bits": 12}]
-    return render(qr_scene("TOO FAINT", 250.0, version=6, effects=effects, seed=seed))[0]
-
-
-def test_a_still_scene_that_read_nothing_is_not_decoded_in_full_again_until_its_snr_rises():
-    frame = _faint(3)
-    first = scan_live(frame, CAM, OPTIONS, live=LiveOptions(), track=None, moved=True, sequence=0)
-    snr = first.result.quality.noise.snr_db
-    assert first.result.path == "full" and first.result.codes == []
-    assert snr > LiveOptions().blank_snr_db and first.futile_snr_db == snr
-    # the same still scene, at the same SNR: the early read, then no full decode again
-    again = scan_live(
-        _faint(4), CAM, OPTIONS, live=LiveOptions(), track=None, moved=False, sequence=1, futile_snr_db=snr
-    )
-    assert again.result.path == "early" and again.result.codes == [] and again.futile_snr_db == snr
-    assert "decode" not in again.result.timings_ms and again.track is None
-    # positive controls: a scene that moved, and a frame whose SNR rose, are decoded in full
-    moved = scan_live(
-        _faint(5), CAM, OPTIONS, live=LiveOptions(), track=None, moved=True, sequence=2, futile_snr_db=snr
-    )
-    assert moved.result.path == "full"
-    rose = scan_live(
-        frame,
-        CAM,
-        OPTIONS,
-        live=LiveOptions(),
-        track=None,
-        moved=False,
-        sequence=3,
-        futile_snr_db=snr - 2 * REASK_SNR_DB,
-    )
-    assert rose.result.path == "full" and rose.futile_snr_db == snr
-
-
-def test_a_code_read_after_a_futile_decode_clears_the_memory():
-    frame = qr_frame(220.0, 2, "M", "READ AT LAST", seed=8)
-    live = scan_live(
-        frame, CAM, OPTIONS, live=LiveOptions(), track=None, moved=False, sequence=0, futile_snr_db=-60.0
-    )
-    assert [c.text for c in live.result.codes] == ["READ AT LAST"] and live.futile_snr_db is None

@@ -34,24 +34,3 @@ def test_a_scan_that_raises_gives_an_error_outcome(monkeypatch):
     monkeypatch.setattr(scanning_module, "scan_live", broken)
     outcome = scan_taken(take(), LiveOptions())
     assert outcome.scan is None and outcome.error == "scan failed: RuntimeError: kernel fault"
-
-
-def test_the_futile_decode_at_take_time_reaches_the_live_scan(monkeypatch):
-    from fzascan.pipeline.live import LiveScan
-
-    from .conftest import result_with
-
-    tracks = TrackState()
-    tracks.adopt(LiveScan(result_with(path="full"), None, futile_snr_db=-9.0))
-    intake = Intake(camera=CAM, options=OPTIONS, tracks=tracks)
-    taken = intake.take(Captured(frame(0), 0.0, 0.0), 0)
-    tracks.reset()  # a later change does not reach a frame already taken
-    seen: dict = {}
-
-    def live(*args, **kw):
-        seen.update(kw)
-        return LiveScan(result_with(path="early"), None)
-
-    monkeypatch.setattr(scanning_module, "scan_live", live)
-    assert taken.futile_snr_db == -9.0 and scan_taken(taken, LiveOptions()).error is None
-    assert seen["futile_snr_db"] == -9.0

@@ -35,17 +35,3 @@ def test_a_refinement_lands_only_on_its_own_measurement_and_reset_starts_over():
     assert tracks.current() == newer
     tracks.reset()
     assert tracks.current() is None
-
-
-def test_the_futile_decode_is_remembered_from_the_newest_frame_and_forgotten_on_reset():
-    state = TrackState()
-    assert state.futile_snr_db() is None
-    state.adopt(LiveScan(result_with(path="full"), None, futile_snr_db=-8.5))
-    assert state.futile_snr_db() == -8.5
-    state.adopt(LiveScan(result_with(path="early"), None, futile_snr_db=-8.5))  # carried on
-    assert state.futile_snr_db() == -8.5
-    state.adopt(LiveScan(result_with("A", path="early"), track("A")))  # a read clears it
-    assert state.futile_snr_db() is None
-    state.adopt(LiveScan(result_with(path="full"), None, futile_snr_db=-7.0))
-    state.reset()
-    assert state.futile_snr_db() is None
