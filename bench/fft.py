@@ -74,7 +74,6 @@ def scans(backends: list[str], frames: int) -> list[dict[str, Any]]:
             160.0 + 180.0 * i / max(frames - 1, 1),
             version=1 + i % 6,
             ecc="MQ"[i % 2],
-            side_mm=200.0,
             camera=cam,
             effects=[{"name": "gaussian_noise", "snr_db": 25}, {"name": "quantize", "bits": 12}],
             seed=7_300_000 + i,

@@ -97,8 +97,6 @@ def frames(kind: SceneKind, n: int, seed: int) -> list[tuple[np.ndarray, str, fl
             z,
             version=version,
             ecc=ecc,
-            side_mm=200.0,
-            camera="paper-sim",
             effects=effects,
             seed=seed * 1000 + i,
         )

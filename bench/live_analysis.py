@@ -271,9 +271,6 @@ def cold_scans(frames: int, seed: int) -> dict[str, Any]:
             "LIVE-WARM",
             250.0,
             version=3,
-            ecc="M",
-            side_mm=200.0,
-            camera="paper-sim",
             effects=NOISE,
             seed=seed,
         )
@@ -289,9 +286,6 @@ def cold_scans(frames: int, seed: int) -> dict[str, Any]:
                 payload,
                 z,
                 version=version,
-                ecc="M",
-                side_mm=200.0,
-                camera="paper-sim",
                 effects=NOISE,
                 seed=seed + 1 + i,
             )

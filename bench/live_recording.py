@@ -131,9 +131,7 @@ def clean_adu(
 ) -> tuple[np.ndarray, float]:
     """The noise-free frame in ADU and the noise sigma in ADU, as ``gaussian_noise`` at
     :data:`SNR_DB` followed by ``quantize`` would make them (full scale: the clean maximum)."""
-    scene = qr_scene(
-        payload, z_mm, version=version, ecc="M", side_mm=side_mm, camera=camera, effects=NOISE, seed=0
-    )
+    scene = qr_scene(payload, z_mm, version=version, side_mm=side_mm, camera=camera, effects=NOISE, seed=0)
     frame, _ = render_clean(scene)
     full = float(np.max(frame))
     scale = EXPOSURE * (2**BITS - 1) / full

@@ -435,9 +435,6 @@ def effects_frame(item: tuple[dict[str, Any], int, int, int]) -> tuple[bool, flo
             payload,
             float(z),
             version=v,
-            ecc="M",
-            side_mm=200.0,
-            camera="paper-sim",
             effects=effects,
             seed=seed + z + v,
         )

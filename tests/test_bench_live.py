@@ -32,11 +32,7 @@ def test_noise_is_the_simulators():
         {"name": "quantize", "bits": live.BITS},
     ]
     adu, sigma = live.clean_adu("paper-sim", "LIVE-T", 240.0, 3, 200.0)
-    ref = render(
-        qr_scene(
-            "LIVE-T", 240.0, version=3, ecc="M", side_mm=200.0, camera="paper-sim", effects=NOISE, seed=77
-        )
-    )[0]
+    ref = render(qr_scene("LIVE-T", 240.0, version=3, effects=NOISE, seed=77))[0]
     mine = live.noisy_frame(adu, sigma, np.random.default_rng(78))
     assert mine.dtype == np.uint16 and mine.max() <= 2**live.BITS - 1
     # same clean frame in ADU, same noise level (quantisation included)

@@ -51,9 +51,7 @@ def warm_up_frame(camera: CameraModel, options: ScanOptions) -> WarmFrame | None
         binned = camera.binned(binning_factor(camera, camera.shape, options))
         z = float(np.sqrt(np.prod(options.z_range_mm)))
         effects = [{"name": "gaussian_noise", "snr_db": 25}]
-        scene = qr_scene(
-            "FZASCAN WARM-UP", z, version=2, ecc="M", side_mm=200.0, camera=binned, effects=effects, seed=1
-        )
+        scene = qr_scene("FZASCAN WARM-UP", z, version=2, camera=binned, effects=effects, seed=1)
         return WarmFrame(np.asarray(render(scene)[0], dtype=np.float32), binned)
     except Exception:  # a camera the simulator cannot model: warm up on the first frames
         log.exception("no warm-up frame for camera %s", camera.name)

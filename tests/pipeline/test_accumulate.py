@@ -16,9 +16,7 @@ def frames(snr_db: float, seeds, **change):
     effects = [{"name": "gaussian_noise", "snr_db": snr_db}, {"name": "quantize", "bits": 12}]
     out = []
     for seed in seeds:
-        scene = qr_scene(
-            "STILL", 250.0, version=3, ecc="M", side_mm=200.0, camera="paper-sim", effects=effects, seed=seed
-        )
+        scene = qr_scene("STILL", 250.0, version=3, effects=effects, seed=seed)
         if change:
             scene = dataclasses.replace(scene, objects=(dataclasses.replace(scene.objects[0], **change),))
         out.append(render(scene)[0])

@@ -23,9 +23,6 @@ def frames(distances, version=3, seed=0):
                 "CAL",
                 float(z),
                 version=version,
-                ecc="M",
-                side_mm=200.0,
-                camera="paper-sim",
                 effects=EFFECTS,
                 seed=seed + z,
             )
@@ -67,7 +64,6 @@ def test_the_mask_offset_is_measured_from_decoded_codes():
                 version=3,
                 ecc="H",
                 side_mm=150.0,
-                camera="paper-sim",
                 effects=effects,
                 seed=z,
             )
@@ -118,9 +114,6 @@ def test_an_undecoded_frame_does_not_pull_a_band_camera_calibration():
                 "BAND",
                 float(z),
                 version=2,
-                ecc="M",
-                side_mm=200.0,
-                camera="paper-sim",
                 effects=optics,
                 seed=z,
             )

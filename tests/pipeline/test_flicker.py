@@ -40,9 +40,6 @@ def frame(effects=(), z=250.0, version=3, seed=1, payload="FLICKER"):
             payload,
             z,
             version=version,
-            ecc="M",
-            side_mm=200.0,
-            camera="paper-sim",
             effects=[*effects, *NOISE],
             seed=seed,
         )

@@ -29,9 +29,6 @@ def test_snr_of_simulated_frames_is_read_back(snr_db, optics):
                 "NOISE",
                 z,
                 version=3,
-                ecc="M",
-                side_mm=200.0,
-                camera="paper-sim",
                 effects=effects,
                 seed=int(z),
             )
@@ -69,9 +66,6 @@ def test_scan_reports_the_noise_level():
             "NOISE",
             250.0,
             version=3,
-            ecc="M",
-            side_mm=200.0,
-            camera="paper-sim",
             effects=[{"name": "gaussian_noise", "snr_db": 15}],
             seed=4,
         )

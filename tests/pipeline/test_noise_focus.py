@@ -29,9 +29,6 @@ def low_light_frame(version: int, z: float, photons: float = 5e4):
             f"N{version}{int(z)}",
             z,
             version=version,
-            ecc="M",
-            side_mm=200.0,
-            camera="paper-sim",
             effects=effects,
             seed=version * 7 + int(z),
         )

@@ -39,8 +39,6 @@ def test_the_shadow_fit_removes_most_of_the_focus_search_bias():
             float(z),
             version=version,
             ecc="LMQH"[version % 4],
-            side_mm=200.0,
-            camera="paper-sim",
             effects=EFFECTS,
             seed=version * 1000 + z + 7,
         )
@@ -85,9 +83,7 @@ class _Fitted:
 
 
 def _shadow_fit(camera: CameraModel, effects_: list, z: float = 230.0) -> _Fitted:
-    scene = qr_scene(
-        "PARSEVAL", z, version=2, ecc="M", side_mm=200.0, camera=camera, effects=effects_, seed=11
-    )
+    scene = qr_scene("PARSEVAL", z, version=2, camera=camera, effects=effects_, seed=11)
     frame = render(scene)[0]
     result = scan(frame, camera, ScanOptions(confirm=False, refine_distance=False, keep_images=True))
     assert result.codes and result.reconstruction is not None
@@ -138,9 +134,7 @@ def test_shadow_fit_ends_where_the_exact_objective_peaks():
 
 
 def test_without_refinement_the_distance_is_the_focus_searchs():
-    scene = qr_scene(
-        "PLAIN", 250.0, version=2, ecc="M", side_mm=200.0, camera="paper-sim", effects=EFFECTS[-2:], seed=3
-    )
+    scene = qr_scene("PLAIN", 250.0, version=2, effects=EFFECTS[-2:], seed=3)
     result = scan(render(scene)[0], PRESETS["paper-sim"], ScanOptions(confirm=False, refine_distance=False))
     assert result.codes and result.distance_mm == result.focus.distance_mm
     assert result.quality.distance_refinement is None
@@ -252,9 +246,7 @@ def test_a_fit_started_beyond_its_span_continues_past_the_bound():
     ends at the code with an uncertainty that covers it."""
     z = 240.0
     camera = PRESETS["paper-sim"]
-    scene = qr_scene(
-        "BEYOND-SPAN", z, version=3, ecc="M", side_mm=200.0, camera="paper-sim", effects=EFFECTS[-2:], seed=9
-    )
+    scene = qr_scene("BEYOND-SPAN", z, version=3, effects=EFFECTS[-2:], seed=9)
     frame = render(scene)[0]
     result = scan(frame, camera, ScanOptions(confirm=False, keep_images=True))
     assert result.codes and result.reconstruction is not None

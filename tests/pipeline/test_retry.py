@@ -47,8 +47,6 @@ def mismatched(payload: str, z: float, version: int, ecc: str, seed: int) -> np.
             z,
             version=version,
             ecc=ecc,
-            side_mm=200.0,
-            camera="paper-sim",
             effects=MISMATCHED,
             seed=seed,
         )
@@ -132,9 +130,6 @@ def moving(payload: str, z: float, version: int, angle_deg: float) -> np.ndarray
             payload,
             z,
             version=version,
-            ecc="M",
-            side_mm=200.0,
-            camera="paper-sim",
             effects=(blur, *NOISE),
             seed=7,
         )

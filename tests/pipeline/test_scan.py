@@ -155,9 +155,6 @@ def test_diffraction_aware_camera_decodes_broadband_binary_mask_frames():
                 payload,
                 z,
                 version=v,
-                ecc="M",
-                side_mm=200.0,
-                camera="paper-sim",
                 effects=effects,
                 seed=int(z) + v,
             )

@@ -21,9 +21,7 @@ class NoDriver:
 
 
 def frame(seq: int, payload: str, center=(0.0, 0.0)) -> Frame:
-    scene = qr_scene(
-        payload, 250.0, version=2, ecc="M", side_mm=200.0, camera="paper-sim", effects=EFFECTS, seed=seq
-    )
+    scene = qr_scene(payload, 250.0, version=2, effects=EFFECTS, seed=seq)
     scene = dataclasses.replace(scene, objects=(dataclasses.replace(scene.objects[0], center_mm=center),))
     pixels = render(scene)[0].astype(np.uint16)
     return Frame(pixels, seq, float(seq), "test", "Mono16")

@@ -308,11 +308,7 @@ def test_calibrate_writes_a_camera_that_scan_accepts(tmp_path, capsys):
     effects = [{"name": "mask_misalignment", "distance_error": 0.02}, {"name": "quantize", "bits": 12}]
     specs = []
     for z in (170, 230, 310):
-        frame, _ = render(
-            qr_scene(
-                "C", float(z), version=2, ecc="M", side_mm=200.0, camera="paper-sim", effects=effects, seed=z
-            )
-        )
+        frame, _ = render(qr_scene("C", float(z), version=2, effects=effects, seed=z))
         write_frame(tmp_path / f"f{z}.png", frame)
         specs.append(f"{tmp_path / f'f{z}.png'}:{z}")
     out = tmp_path / "cam.json"

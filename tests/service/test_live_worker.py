@@ -161,8 +161,6 @@ def test_a_frame_the_camera_binned_is_scanned_at_its_coarser_pitch(tmp_path):
         "BINNED",
         240.0,
         version=3,
-        ecc="M",
-        side_mm=200.0,
         camera=fine,
         effects=[{"name": "gaussian_noise", "snr_db": 25}],
         seed=4,
