@@ -14,8 +14,9 @@ and the mean distance error, and writes ``coldscan.json``. The two ways must giv
 codes and distances (the table says so).
 
 Beside it, what a new user meets: ``fzascan scan`` run as a command on fresh frame files
-(``--cli-frames`` of them in one run, and one alone, so that the difference is the time a
-frame takes with the command's startup removed), and one full DFM 37UX178 frame (3072 x
+(``cli_frames`` of them in one run; the command prints a line per file as it goes, so the
+median gap between two lines is the time one more frame takes, the startup and the first
+scan's warm-up aside), and one full DFM 37UX178 frame (3072 x
 2048) scanned both in this process (its time) and as ``fzascan scan`` (the command's peak
 resident memory, from the kernel's accounting of that child process alone), as is a 512 x
 512 frame. ``fzascan bench --protocol coldscan`` runs all of it.
@@ -25,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import json
 import os
 import statistics
@@ -142,16 +144,32 @@ sys.exit(code)
 """
 
 
-def _command(files: list[Path], camera: str) -> tuple[float, float, list[dict[str, Any]]]:
-    """``fzascan scan --json`` of ``files`` as a child process: its wall time (s), its own
-    peak resident memory (MB) and its lines."""
+def _command(files: list[Path], camera: str) -> tuple[float, list[float], float, list[dict[str, Any]]]:
+    """``fzascan scan --json`` of ``files`` as a child process: its wall time (s), the times
+    (s, since the start) at which each file's line arrived, its own peak resident memory (MB)
+    and its lines. The command prints and flushes a line per file, so the gap between two
+    lines is what one more file costs it, startup aside."""
     args = ["scan", "--json", "--camera", camera, *map(str, files)]
-    t = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-c", _RUN_AND_REPORT, *args], capture_output=True, check=True)
-    wall = time.perf_counter() - t
-    peak = [line.split()[1] for line in proc.stderr.decode().splitlines() if line.startswith("peak-rss-kib ")]
-    lines = [json.loads(line) for line in proc.stdout.decode().splitlines() if line.strip()]
-    return wall, int(peak[-1]) / 1024.0, lines
+    arrivals: list[float] = []
+    lines: list[dict[str, Any]] = []
+    # stderr to a file: a pipe nobody reads while stdout is read could fill and stall the child
+    with tempfile.TemporaryFile() as err_file:
+        t = time.perf_counter()
+        with subprocess.Popen(
+            [sys.executable, "-c", _RUN_AND_REPORT, *args], stdout=subprocess.PIPE, stderr=err_file
+        ) as proc:
+            assert proc.stdout is not None
+            for raw in proc.stdout:
+                if raw.strip():
+                    arrivals.append(time.perf_counter() - t)
+                    lines.append(json.loads(raw))
+        wall = time.perf_counter() - t
+        err_file.seek(0)
+        err = err_file.read().decode()
+    if proc.returncode != 0:
+        raise subprocess.CalledProcessError(proc.returncode, args, stderr=err)
+    peak = [line.split()[1] for line in err.splitlines() if line.startswith("peak-rss-kib ")]
+    return wall, arrivals, int(peak[-1]) / 1024.0, lines
 
 
 def command_rows(cli_frames: int, dfm_frames: int, seed: int) -> dict[str, Any]:
@@ -169,10 +187,10 @@ def command_rows(cli_frames: int, dfm_frames: int, seed: int) -> dict[str, Any]:
         for i, (frame, _) in enumerate(dfm):
             dfm_paths.append(Path(tmp) / f"dfm-{i}.png")
             write_frame(dfm_paths[-1], frame)
-        one_s, one_mb, _ = _command(paths[:1], "paper-sim")
-        all_s, all_mb, lines = _command(paths, "paper-sim")
-        dfm_s, dfm_mb, dfm_lines = _command(dfm_paths[:1], "dfm37ux178")
-    per_frame_ms = (all_s - one_s) / (cli_frames - 1) * 1e3 if cli_frames > 1 else None
+        all_s, arrivals, all_mb, lines = _command(paths, "paper-sim")
+        dfm_s, _, dfm_mb, dfm_lines = _command(dfm_paths[:1], "dfm37ux178")
+    gaps = [b - a for a, b in itertools.pairwise(arrivals)]
+    per_frame_ms = statistics.median(gaps) * 1e3 if gaps else None
     decoded = sum(
         [c["text"] for c in line.get("codes", [])] == [payload]
         for line, (_, payload, _) in zip(lines, images, strict=False)
@@ -192,11 +210,11 @@ def command_rows(cli_frames: int, dfm_frames: int, seed: int) -> dict[str, Any]:
     return {
         "cli": {
             "frames": cli_frames,
-            "one_file_s": round(one_s, 2),
             "all_files_s": round(all_s, 2),
+            "first_line_s": round(arrivals[0], 2) if arrivals else None,
             "per_frame_ms": None if per_frame_ms is None else round(per_frame_ms, 1),
             "decoded": decoded,
-            "peak_rss_mb": round(max(one_mb, all_mb), 1),
+            "peak_rss_mb": round(all_mb, 1),
         },
         "dfm": {
             "shape": list(cam.shape),
@@ -230,13 +248,20 @@ def table(result: dict[str, Any]) -> str:
     if commands is not None:
         c, d = commands["cli"], commands["dfm"]
         per = "n/a" if c["per_frame_ms"] is None else f"{c['per_frame_ms']:.0f}"
+        if c.get("first_line_s") is None:  # a report written before the command's lines were timed one by one
+            how = f"startup removed: {c['all_files_s']:.2f} s for {c['frames']} files less {c['one_file_s']:.2f} s for one"
+        else:
+            how = (
+                f"one command: {c['all_files_s']:.2f} s, the first file's line after {c['first_line_s']:.2f} s; "
+                "per frame: the median gap between two files' lines"
+            )
         stages = ", ".join(f"{k} {v:.1f}" for k, v in d["stage_ms"].items() if k != "total")
         lines += [
             "",
             "| what | frames | decoded | per frame (ms) | peak RSS (MB) |",
             "|---|---|---|---|---|",
-            f"| `fzascan scan` of paper-sim 512 x 512 files (startup removed: {c['all_files_s']:.2f} s for "
-            f"{c['frames']} files less {c['one_file_s']:.2f} s for one) | {c['frames']} | {c['decoded']}/{c['frames']} | "
+            f"| `fzascan scan` of paper-sim 512 x 512 files ({how}) | "
+            f"{c['frames']} | {c['decoded']}/{c['frames']} | "
             f"{per} | {c['peak_rss_mb']:.0f} |",
             f"| DFM {d['shape'][1]} x {d['shape'][0]} in this process (binning {d['binning']}; {stages}) | "
             f"{d['frames']} | {d['decoded']}/{d['frames']} | {d['median_ms']:.0f} | |",
@@ -295,7 +320,7 @@ PROTOCOLS = (
         "one cold scan stage by stage on one core and two, fzascan scan per frame, the DFM frame, peak RSS",
         run_protocol,
         report_protocol,
-        quick=ColdSize(4, 1, 4, 1),
+        quick=ColdSize(4, 1, 6, 1),
         full=ColdSize(16, 2, 8, 2),
         engine=False,
     ),

@@ -18,9 +18,11 @@ def test_the_cold_scan_bench_scans_each_frame_both_ways_and_compares_the_answers
 
 def test_the_command_row_runs_fzascan_scan_and_reads_its_own_peak_memory():
     """The command is the real console entry in a child interpreter; its peak memory is the
-    child's own high-water mark, not the parent's pages a fork shared before the exec."""
+    child's own high-water mark, not the parent's pages a fork shared before the exec; each
+    file's line is timed as it arrives, in the order of the files."""
     sample = ROOT / "service" / "samples" / "paper-sim-qr.png"
-    wall_s, peak_mb, lines = coldscan._command([sample], "paper-sim")
-    assert [line["file"] for line in lines] == [str(sample)]
+    wall_s, arrivals, peak_mb, lines = coldscan._command([sample, sample], "paper-sim")
+    assert [line["file"] for line in lines] == [str(sample)] * 2
     assert [c["text"] for c in lines[0]["codes"]] == ["fzascan sample v3-M 230mm"]
-    assert wall_s > 0 and peak_mb > 0
+    assert len(arrivals) == 2 and 0 < arrivals[0] <= arrivals[1] <= wall_s
+    assert peak_mb > 0
