@@ -10,16 +10,22 @@ the newest frame wins, not ``FZASCAN_REPLAY_LOSSLESS``; ``FZASCAN_REPLAY_LOOP=fa
 temporary journal; every other setting at its default), while a ``websockets`` client in this
 process receives ``/ws/results``.
 
-The script, at 30 fps: a blank scene 1 s; code A at 200 mm 1.5 s; A moving 200 -> 300 mm over
-1.5 s; blank 0.5 s; code B at 320 mm 1.5 s; B replaced by code C at 160 mm 1.5 s (7.5 s,
-225 frames). A quick run (``--quick``) follows :data:`QUICK_SCRIPT`: the same events, each
-code in view 1 s instead of 1.5 (6 s, 180 frames), with 8 cold frames instead of 20.
-Recordings:
+The script: a blank scene 1 s; code A at 200 mm 1.5 s; A moving 200 -> 300 mm over 1.5 s;
+blank 0.5 s; code B at 320 mm 1.5 s; B replaced by code C at 160 mm 1.5 s (7.5 s, 225 frames
+at 30 fps). A quick run (``--quick``) follows :data:`QUICK_SCRIPT`: the same events, each code
+in view 1 s instead of 1.5 (6 s, 180 frames at 30 fps), with 8 cold frames instead of 20.
+Recordings (:data:`SPECS`):
 
-paper-sim   512 x 512, 200 mm symbols, Gaussian noise at 25 dB against the fringe signal,
-            12-bit, 16-bit PNG frames (what the replay reads today)
-dfm         the DFM 37UX178's full 3072 x 2048 sensor, 180 mm symbols, the same noise and
-            ADC, ``.npy`` frames so the replay is not bound by PNG decoding
+paper-sim   512 x 512 at 30 fps, 200 mm symbols, Gaussian noise at 25 dB against the fringe
+            signal, 12-bit, 16-bit PNG frames (what the replay reads today)
+dfm         the DFM 37UX178's full 3072 x 2048 sensor at 30 fps, 180 mm symbols, the same noise
+            and ADC, ``.npy`` frames so the replay is not bound by PNG decoding
+dfm-60      the same camera at its 8-bit rate, 60 fps: the same scenes and 25 dB noise,
+            quantised to 8 bits, ``uint8`` ``.npy`` frames (the replay delivers them as
+            ``Mono8``; the manifest's camera says ``bit_depth`` 8)
+
+A quick run replays paper-sim and dfm-60 once each (:data:`QUICK_RECORDINGS`); a full run
+paper-sim with three seeds, dfm and dfm-60.
 
 Each distinct scene is rendered once without noise (``pipeline.sim.render_clean``; a moving
 code once per ``move_step_frames`` frames, which the truth says) and every frame gets noise of
@@ -42,8 +48,8 @@ frames delivered) and dropped (``/health``); each result's distance error agains
 truth; codes missed and decoded wrong; results by live path; the server's CPU use (user +
 system of ``/proc/PID/stat``, child processes included, over the recording's span) and the
 whole machine's. Also the cold ``fzascan scan`` figure: the median over fresh 512 x 512
-frames, no hint, per stage, in this process after a warm-up scan (and a few of the DFM
-recording's frames).
+frames, no hint, per stage, in this process after a warm-up scan (and a few frames of the
+run's first DFM recording).
 
 Prints the table (measure | value | target) and writes ``results.json`` and
 ``report.md``.
@@ -92,7 +98,9 @@ from fzascan.bench.live_client import (
 from fzascan.bench.live_recording import (
     BITS,
     EXPOSURE,
+    FULL_PAPER_SIM_REPEATS,
     GENERATOR_VERSION,
+    QUICK_RECORDINGS,
     QUICK_SCRIPT,
     SCRIPT,
     SNR_DB,
@@ -109,12 +117,14 @@ from fzascan.bench.live_recording import (
     noisy_frame,
     payload_of,
     plan,
+    spec_of,
     specs,
     two_code_scene,
 )
 from fzascan.bench.live_report import (
     TARGETS,
     report_lines,
+    runs_text,
     script_text,
     table_lines,
     two_codes_lines,
@@ -126,8 +136,10 @@ __all__ = [
     "BITS",
     "CLOCK_TICK_S",
     "EXPOSURE",
+    "FULL_PAPER_SIM_REPEATS",
     "GENERATOR_VERSION",
     "PROTOCOLS",
+    "QUICK_RECORDINGS",
     "QUICK_SCRIPT",
     "ROOT",
     "SCRIPT",
@@ -167,7 +179,9 @@ __all__ = [
     "run_protocol",
     "run_recording",
     "run_two_codes",
+    "runs_text",
     "script_text",
+    "spec_of",
     "specs",
     "table_lines",
     "two_code_scene",
@@ -195,8 +209,8 @@ def run_recording(spec: RecordingSpec, seed: int, cache_dir: Path) -> dict[str, 
 @dataclasses.dataclass(frozen=True)
 class LiveSize:
     """How often the paper-sim recording is replayed (each with a seed of its own; the DFM
-    recording, 2.8 GB, once), whether the recordings follow the quick script, and the fresh
-    frames of the cold-scan figure."""
+    recordings, 2.3-2.8 GB each, once), whether the run is a quick one (:data:`QUICK_RECORDINGS`
+    on the quick script), and the fresh frames of the cold-scan figure."""
 
     paper_sim_repeats: int
     cold_frames: int = 20
@@ -219,12 +233,14 @@ def run(
     cold_frames: int | None = None,
     progress: Any = None,
 ) -> dict[str, Any]:
-    """Every recording replayed (quick: paper-sim and dfm once; full: paper-sim with three
-    seeds) and the cold scans; ``progress.update()`` after each step, if given."""
+    """Every recording of the run replayed (quick: paper-sim and dfm-60 once on the quick
+    script; full: paper-sim with three seeds, dfm and dfm-60), or only ``recordings`` (on the
+    run's script), and the cold scans, the DFM's on the first DFM recording replayed;
+    ``progress.update()`` after each step, if given."""
     size = PROTOCOLS[0].size(quick)
     cache_dir = cache_dir or Path("bench-out/live/recordings")
-    chosen = specs(size.quick_script)
-    names = list(recordings or chosen)
+    names = list(recordings or specs(size.quick_script))
+    chosen = {name: spec_of(name, size.quick_script) for name in names}
     out: dict[str, Any] = {"seed": SEED_BASE + seed, "quick": quick, "recordings": {}}
     # where the protocol's wall time goes (seconds): each step, in the order run
     steps: dict[str, float] = {}
@@ -248,12 +264,12 @@ def run(
             ) - rec_out.get("replay_s", 0.0)
             if progress is not None:
                 progress.update()
-        if name == "dfm":
+        if chosen[name].camera == "dfm37ux178" and "cold_scan_dfm" not in out:
             t_cold = time.perf_counter()
-            rec = out["recordings"]["dfm"]["recording"]
+            rec = out["recordings"][name]["recording"]
             truths = [dict(f.truth or {}) for f in read_recording(rec["path"]).frames]
-            out["cold_scan_dfm"] = cold_scans_recording(Path(rec["path"]), truths)
-            steps["dfm: cold scans"] = time.perf_counter() - t_cold
+            out["cold_scan_dfm"] = {**cold_scans_recording(Path(rec["path"]), truths), "recording": name}
+            steps[f"{name}: cold scans"] = time.perf_counter() - t_cold
     out["wall_s"] = time.perf_counter() - t
     out["steps_s"] = steps
     return out
@@ -298,7 +314,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="fzascan.bench.live", description="camera-rate live scanning, end to end"
     )
-    parser.add_argument("--quick", action="store_true", help="each recording once (about a minute)")
+    parser.add_argument(
+        "--quick", action="store_true", help="paper-sim and dfm-60 once, on the quick script (about a minute)"
+    )
     parser.add_argument("--out", type=Path, default=Path("bench-out/live"))
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--recording", choices=tuple(SPECS), action="append", help="only these (repeatable)")
@@ -338,13 +356,14 @@ def main_two_codes(seed: int, out: Path) -> int:
 PROTOCOLS = (
     Protocol(
         "live",
-        "scripted recordings replayed in real time through fzascan serve to a websocket client",
+        "scripted recordings replayed in real time through fzascan serve to a websocket client; "
+        + runs_text(),
         run_protocol,
         report,
-        # quick: each recording once on the quick script; the cold-scan median over 8 fresh
-        # frames (each QR version, 150-350 mm) instead of 20
+        # quick: paper-sim and dfm-60 once on the quick script; the cold-scan median over 8
+        # fresh frames (each QR version, 150-350 mm) instead of 20
         quick=LiveSize(paper_sim_repeats=1, cold_frames=8, quick_script=True),
-        full=LiveSize(paper_sim_repeats=3),
+        full=LiveSize(paper_sim_repeats=FULL_PAPER_SIM_REPEATS),
         engine=False,
     ),
 )

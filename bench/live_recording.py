@@ -33,7 +33,7 @@ from fzascan.pipeline.sim import Scene, SceneObject, qr_scene, render_clean
 
 GENERATOR_VERSION = 1  # bump when the frames a spec makes change: the cache key includes it
 SNR_DB = 25.0  # bench.core's NOISE: Gaussian at 25 dB against the fringe signal, 12-bit
-BITS = 12
+BITS = 12  # the ADC of a recording unless its spec says otherwise
 EXPOSURE = 0.9  # quantize's default: full scale at 90 % of the code range
 
 
@@ -65,6 +65,10 @@ SCRIPT: tuple[Segment, ...] = (
 
 @dataclasses.dataclass(frozen=True)
 class RecordingSpec:
+    """A recording: the camera preset, the symbols' side, the frame files' kind, the script,
+    the frame rate and the ADC's bits (8: ``uint8`` frames, which the replay delivers as
+    ``Mono8``, and the manifest's camera says ``bit_depth`` 8; more: ``uint16``, ``Mono16``)."""
+
     name: str
     camera: str
     side_mm: float
@@ -72,15 +76,15 @@ class RecordingSpec:
     segments: tuple[Segment, ...] = SCRIPT
     fps: float = 30.0
     move_step_frames: int = 1  # a moving code is rendered anew every this many frames
+    bits: int = BITS
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.bits <= 16:
+            raise ValueError(f"a recording's ADC has 1..16 bits, got {self.bits}")
 
     def key(self, seed: int) -> str:
-        spec = {
-            **dataclasses.asdict(self),
-            "seed": seed,
-            "snr_db": SNR_DB,
-            "bits": BITS,
-            "generator": GENERATOR_VERSION,
-        }
+        # the ADC's bits come in with the fields (a 12-bit spec keys as before they were one)
+        spec = {**dataclasses.asdict(self), "seed": seed, "snr_db": SNR_DB, "generator": GENERATOR_VERSION}
         return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:12]
 
 
@@ -101,14 +105,29 @@ SPECS = {
     "paper-sim": RecordingSpec("paper-sim", "paper-sim", 200.0, ".png"),
     # a full-sensor render costs ~1-2 s here: the moving code steps every 9 frames (0.3 s, ~17 mm)
     "dfm": RecordingSpec("dfm", "dfm37ux178", 180.0, ".npy", move_step_frames=9),
+    # the camera's 8-bit rate: 60 fps of uint8 frames (6.3 MB each), the same scenes and noise
+    # quantised to 8 bits; the moving code steps every 18 frames (0.3 s, as the dfm's)
+    "dfm-60": RecordingSpec("dfm-60", "dfm37ux178", 180.0, ".npy", fps=60.0, move_step_frames=18, bits=8),
 }
+
+#: The recordings of a quick run: the DFM at its 8-bit 60 fps only (the open target; the
+#: 30 fps 12-bit DFM is in the full run), so the quick run replays no more than before.
+QUICK_RECORDINGS = ("paper-sim", "dfm-60")
+#: A full run replays paper-sim this many times (each with a seed of its own), the others once.
+FULL_PAPER_SIM_REPEATS = 3
 
 
 def specs(quick: bool) -> dict[str, RecordingSpec]:
-    """The recordings of a run: :data:`SPECS`, with :data:`QUICK_SCRIPT` in a quick one."""
+    """The recordings of a run: :data:`SPECS`; in a quick one :data:`QUICK_RECORDINGS` with
+    :data:`QUICK_SCRIPT`."""
     if not quick:
         return SPECS
-    return {name: dataclasses.replace(spec, segments=QUICK_SCRIPT) for name, spec in SPECS.items()}
+    return {name: spec_of(name, True) for name in QUICK_RECORDINGS}
+
+
+def spec_of(name: str, quick: bool) -> RecordingSpec:
+    """The recording ``name`` of :data:`SPECS` on a quick run's script or on the full one."""
+    return dataclasses.replace(SPECS[name], segments=QUICK_SCRIPT) if quick else SPECS[name]
 
 
 def payload_of(code: str, seed: int) -> str:
@@ -116,25 +135,29 @@ def payload_of(code: str, seed: int) -> str:
 
 
 # -- recordings ------------------------------------------------------------------------------
-def noisy_frame(clean_adu: npt.NDArray[np.float32], sigma_adu: float, rng: np.random.Generator) -> np.ndarray:
-    """``quantize(gaussian_noise(clean))`` in ADU: ``clip(rint(clean + sigma N(0, 1)), 0, 2^bits - 1)``."""
+def noisy_frame(
+    clean_adu: npt.NDArray[np.float32], sigma_adu: float, rng: np.random.Generator, *, bits: int = BITS
+) -> np.ndarray:
+    """``quantize(gaussian_noise(clean))`` in ADU: ``clip(rint(clean + sigma N(0, 1)), 0, 2^bits - 1)``,
+    as ``uint8`` for an ADC of 8 bits or fewer, else ``uint16``."""
     noise = rng.standard_normal(clean_adu.shape, dtype=np.float32)
     noise *= np.float32(sigma_adu)
     noise += clean_adu
     np.rint(noise, out=noise)
-    np.clip(noise, 0.0, float(2**BITS - 1), out=noise)
-    return noise.astype(np.uint16)
+    np.clip(noise, 0.0, float(2**bits - 1), out=noise)
+    return noise.astype(np.uint8 if bits <= 8 else np.uint16)
 
 
 def clean_adu(
-    camera: str, payload: str, z_mm: float, version: int, side_mm: float
+    camera: str, payload: str, z_mm: float, version: int, side_mm: float, *, bits: int = BITS
 ) -> tuple[np.ndarray, float]:
     """The noise-free frame in ADU and the noise sigma in ADU, as ``gaussian_noise`` at
-    :data:`SNR_DB` followed by ``quantize`` would make them (full scale: the clean maximum)."""
+    :data:`SNR_DB` followed by ``quantize`` to ``bits`` would make them (full scale: the clean
+    maximum, at :data:`EXPOSURE` of ``2^bits - 1``; the sigma is the same share of it at any bits)."""
     scene = qr_scene(payload, z_mm, version=version, side_mm=side_mm, camera=camera, effects=NOISE, seed=0)
     frame, _ = render_clean(scene)
     full = float(np.max(frame))
-    scale = EXPOSURE * (2**BITS - 1) / full
+    scale = EXPOSURE * (2**bits - 1) / full
     sigma = math.sqrt(float(np.var(frame)) / 10.0 ** (SNR_DB / 10.0))
     return (frame * scale).astype(np.float32), sigma * scale
 
@@ -176,7 +199,12 @@ def make_recording(spec: RecordingSpec, seed: int, cache_dir: Path) -> tuple[Pat
     for f in frames:
         if f["code"] is not None and (f["code"], f["z_mm"]) not in renders:
             renders[(f["code"], f["z_mm"])] = clean_adu(
-                spec.camera, payload_of(f["code"], seed), f["z_mm"], f["seg"].version, spec.side_mm
+                spec.camera,
+                payload_of(f["code"], seed),
+                f["z_mm"],
+                f["seg"].version,
+                spec.side_mm,
+                bits=spec.bits,
             )
     render_s = time.perf_counter() - t0
     first = next(iter(renders.values()))
@@ -187,7 +215,8 @@ def make_recording(spec: RecordingSpec, seed: int, cache_dir: Path) -> tuple[Pat
         # and numpy fills the arrays without the GIL, so frames are made on every core
         adu, sigma = blank if f["code"] is None else renders[(f["code"], f["z_mm"])]
         name = f"{f['index']:06d}{spec.file_suffix}"
-        write_frame(partial / name, noisy_frame(adu, sigma, np.random.default_rng([seed, f["index"]])))
+        rng = np.random.default_rng([seed, f["index"]])
+        write_frame(partial / name, noisy_frame(adu, sigma, rng, bits=spec.bits))
         return name
 
     with concurrent.futures.ThreadPoolExecutor(max(1, len(os.sched_getaffinity(0)))) as pool:
@@ -205,11 +234,12 @@ def make_recording(spec: RecordingSpec, seed: int, cache_dir: Path) -> tuple[Pat
             "distances_mm": [] if code is None else [f["z_mm"]],
         }
         entries.append({"file": name, "timestamp_s": f["t_s"], "truth": truth})
-    camera = PRESETS[spec.camera]
+    # the camera as it ran: an 8-bit recording's ADC says 8 bits
+    camera = dataclasses.replace(PRESETS[spec.camera], bit_depth=spec.bits)
     manifest = {"format": FORMAT, "camera": camera.to_dict(), "frames": entries}
     (partial / MANIFEST).write_text(json.dumps(manifest, indent=1))
     info = {
-        "spec": {**dataclasses.asdict(spec), "snr_db": SNR_DB, "bits": BITS},
+        "spec": {**dataclasses.asdict(spec), "snr_db": SNR_DB},
         "seed": seed,
         "frames": len(entries),
         "duration_s": len(entries) / spec.fps,

@@ -11,7 +11,15 @@ import os
 from collections.abc import Sequence
 from typing import Any
 
-from fzascan.bench.live_recording import SCRIPT, TWO_CODES_MM, TWO_CODES_SCRIPT_S, TWO_CODES_SIDE_MM
+from fzascan.bench.live_recording import (
+    FULL_PAPER_SIM_REPEATS,
+    QUICK_RECORDINGS,
+    SCRIPT,
+    SPECS,
+    TWO_CODES_MM,
+    TWO_CODES_SCRIPT_S,
+    TWO_CODES_SIDE_MM,
+)
 
 TARGETS = {
     "entry_to_result_ms": 150.0,
@@ -20,7 +28,46 @@ TARGETS = {
     "cold_scan_ms": 100.0,
     "dfm_results_per_s": 10.0,
     "dfm_entry_to_result_ms": 300.0,
+    # the DFM at its 8-bit rate, 60 fps
+    "dfm60_results_per_s": 45.0,
+    "dfm60_entry_to_result_ms": 120.0,
 }
+
+#: Each recording's targets: (first result, results per second) keys of :data:`TARGETS`; a
+#: recording not named here (a repeat's label ``paper-sim#2`` goes by its name) has
+#: paper-sim's, or the dfm's if its name starts with ``dfm``.
+RECORDING_TARGETS = {
+    "paper-sim": ("entry_to_result_ms", "results_per_s"),
+    "dfm": ("dfm_entry_to_result_ms", "dfm_results_per_s"),
+    "dfm-60": ("dfm60_entry_to_result_ms", "dfm60_results_per_s"),
+}
+
+
+def targets_of(label: str) -> tuple[float, float]:
+    """The first-result (ms) and results-per-second targets of recording ``label``."""
+    name = label.split("#")[0]
+    default = "dfm" if name.startswith("dfm") else "paper-sim"
+    entry, rate = RECORDING_TARGETS.get(name, RECORDING_TARGETS[default])
+    return TARGETS[entry], TARGETS[rate]
+
+
+def _recording_text(name: str) -> str:
+    spec = SPECS[name]
+    return f"{name} ({spec.fps:g} fps, {spec.bits}-bit)"
+
+
+def _and(parts: Sequence[str]) -> str:
+    return " and ".join(parts) if len(parts) < 3 else ", ".join(parts[:-1]) + " and " + parts[-1]
+
+
+def runs_text() -> str:
+    """What a quick and a full run replay: ``quick: paper-sim (30 fps, 12-bit) and ...``."""
+    quick = [_recording_text(n) for n in QUICK_RECORDINGS]
+    full = [
+        f"{n} ({SPECS[n].fps:g} fps, {SPECS[n].bits}-bit)" if n not in QUICK_RECORDINGS else n for n in SPECS
+    ]
+    full = [f"{p} with {FULL_PAPER_SIM_REPEATS} seeds" if p == "paper-sim" else p for p in full]
+    return f"quick: {_and(quick)} once each, on the quick script; full: {_and(full)}"
 
 
 def _f(v: Any, fmt: str = ".0f", unit: str = "") -> str:
@@ -41,16 +88,16 @@ def table_lines(results: dict[str, Any]) -> list[str]:
         if "error" in r:
             lines.append(f"| {label} | {r['error']} | |")
             continue
-        dfm = label.startswith("dfm")
+        spec = r["recording"]["spec"]
+        fps, bits = spec.get("fps", 30.0), spec.get("bits", 12)
         shape = "x".join(str(s) for s in reversed(r["recording"]["shape"]))
-        head = f"**{label}** ({shape}, {r['recording']['frames']} frames at 30 fps)"
+        head = f"**{label}** ({shape}, {r['recording']['frames']} frames at {fps:g} fps, {bits}-bit)"
         each = ", ".join(
             f"{e['label']} {_f(e['time_to_first_result_ms'])}"
             + (" (client late)" if e["client_connected_late"] else "")
             for e in r["entries"]
         )
-        t_entry = TARGETS["dfm_entry_to_result_ms" if dfm else "entry_to_result_ms"]
-        t_rate = TARGETS["dfm_results_per_s" if dfm else "results_per_s"]
+        t_entry, t_rate = targets_of(label)
         lat = r["latency_ms"]
         mark = "" if r["latency_source"] == "frame.captured_s" else " *"
         d = r["distance_error_pct"]
@@ -61,7 +108,7 @@ def table_lines(results: dict[str, Any]) -> list[str]:
             f"{_f(r['results_per_s_in_view'], '.1f')} ({_f(r['decoded_per_s_in_view'], '.1f')}) | >= {t_rate:.0f} |",
             f"| {label}: capture-to-client latency p50 / p95 | {_f(lat['p50'])} / {_f(lat['p95'], unit=' ms')}{mark} | "
             f"<= {TARGETS['latency_p50_ms']:.0f} ms (p50) |",
-            f"| {label}: frames of the 30 fps stream scanned (dropped) | {_f(r['frames_scanned_pct'], '.0f', ' %')} "
+            f"| {label}: frames of the {fps:g} fps stream scanned (dropped) | {_f(r['frames_scanned_pct'], '.0f', ' %')} "
             f"({r['frames_dropped']} of {r['frames_delivered']}) | as many as the targets need |",
             f"| {label}: distance error of decoded results, mean abs / signed median / max | "
             f"{_f(d['mean_abs'], '.2f')} / {_f(d['median_signed'], '+.2f')} / {_f(d['max_abs'], '.2f', ' %')} "
@@ -85,7 +132,8 @@ def table_lines(results: dict[str, Any]) -> list[str]:
     c = results.get("cold_scan_dfm")
     if c:
         lines.append(
-            f"| full DFM frame (3072 x 2048), no hint (median over {c['frames']} frames of the recording) | "
+            f"| full DFM frame (3072 x 2048), no hint (median over {c['frames']} frames of the "
+            f"{c.get('recording', 'dfm')} recording) | "
             f"{c['total_ms_median']:.0f} ms ({_stages_text(c['stages_ms_median'])}) | |"
         )
     return lines
@@ -113,7 +161,9 @@ def report_lines(results: dict[str, Any]) -> list[str]:
     script = script_text(recorded[0] if recorded else [dataclasses.asdict(s) for s in SCRIPT])
     lines = [
         "Scripted recordings replayed in real time through `fzascan serve --driver replay --no-web` "
-        f"(live mode, no loop, default settings) to a websocket client; {script}; 25 dB, 12-bit.",
+        f"(live mode, no loop, default settings) to a websocket client; {script}; 25 dB against the "
+        "fringe signal, quantised to each recording's ADC (its bits in its rows). "
+        f"Recordings of a run: {runs_text()}.",
         "",
         *table_lines(results),
     ]

@@ -4,6 +4,7 @@ measured real things and that its bookkeeping is right."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -11,7 +12,10 @@ import numpy as np
 
 from fzascan.bench import live
 from fzascan.bench.common import NOISE, machine
+from fzascan.bench.live_report import targets_of
 from fzascan.bench.run import report
+from fzascan.drivers.replay import ReplayDriver
+from fzascan.pipeline.scan import ScanOptions, scan
 from fzascan.pipeline.sim import qr_scene, render
 
 TINY = live.RecordingSpec(
@@ -38,6 +42,58 @@ def test_noise_is_the_simulators():
     # same clean frame in ADU, same noise level (quantisation included)
     assert abs(float(np.mean(ref - adu))) < 0.05 and abs(float(np.mean(mine - adu))) < 0.05
     assert abs(np.std(mine - adu) / np.std(ref - adu) - 1) < 0.02
+
+
+def test_noise_at_8_bits_is_the_simulators():
+    """An 8-bit recording's frames: the simulator's gaussian_noise then quantize at 8 bits, uint8."""
+    effects = [{"name": "gaussian_noise", "snr_db": live.SNR_DB}, {"name": "quantize", "bits": 8}]
+    adu, sigma = live.clean_adu("paper-sim", "LIVE-T", 240.0, 3, 200.0, bits=8)
+    adu12, sigma12 = live.clean_adu("paper-sim", "LIVE-T", 240.0, 3, 200.0)
+    # the same scene at 2^8 - 1 instead of 2^12 - 1: the same full scale share and SNR
+    assert abs(float(adu.max()) / 255 - float(adu12.max()) / 4095) < 1e-6
+    assert abs(sigma / float(np.std(adu)) - sigma12 / float(np.std(adu12))) < 1e-6
+    ref = render(qr_scene("LIVE-T", 240.0, version=3, effects=effects, seed=77))[0]
+    mine = live.noisy_frame(adu, sigma, np.random.default_rng(78), bits=8)
+    assert mine.dtype == np.uint8 and ref.max() <= 255
+    assert abs(float(np.mean(ref - adu))) < 0.05 and abs(float(np.mean(mine - adu))) < 0.05
+    assert abs(np.std(mine - adu) / np.std(ref - adu) - 1) < 0.02
+
+
+def test_an_8_bit_recording_replays_as_mono8_and_scans(tmp_path):
+    """An 8-bit spec's recording: uint8 .npy frames, the manifest's camera at 8 bits, the
+    replay delivering Mono8 frames that the pipeline reads, as the 12-bit one's."""
+    spec = live.RecordingSpec(
+        "tiny-8",
+        "paper-sim",
+        200.0,
+        ".npy",
+        segments=(live.Segment(0.1), live.Segment(0.1, "A", 240.0, version=2)),
+        fps=20.0,
+        bits=8,
+    )
+    assert spec.key(5) != dataclasses.replace(spec, bits=12).key(5)
+    path, info = live.make_recording(spec, 5, tmp_path)
+    assert info["spec"]["bits"] == 8 and info["frames"] == 4 and info["bytes"] < 4 * (512 * 512 + 1024)
+    with ReplayDriver(path, fps=0) as driver:
+        assert driver.camera.bit_depth == 8
+        driver.start()
+        frames = [driver.read(1.0) for _ in range(4)]
+    assert {f.pixel_format for f in frames} == {"Mono8"}
+    assert all(f.pixels.dtype == np.uint8 and f.pixels.shape == (512, 512) for f in frames)
+    code = frames[-1]
+    assert code.truth is not None and code.truth["codes"] == [live.payload_of("A", 5)]
+    r = scan(code.pixels, driver.camera, ScanOptions())
+    assert [c.text for c in r.codes] == code.truth["codes"]
+    assert abs(r.distance_mm - 240.0) / 240.0 < 0.03
+
+
+def test_each_recording_has_its_targets():
+    t = live.TARGETS
+    assert targets_of("dfm-60") == (t["dfm60_entry_to_result_ms"], t["dfm60_results_per_s"])
+    assert targets_of("dfm") == (t["dfm_entry_to_result_ms"], t["dfm_results_per_s"])
+    assert targets_of("paper-sim#2") == (t["entry_to_result_ms"], t["results_per_s"])
+    assert (t["dfm60_results_per_s"], t["dfm60_entry_to_result_ms"]) == (45.0, 120.0)
+    assert (live.SPECS["dfm-60"].fps, live.SPECS["dfm-60"].bits) == (60.0, 8)
 
 
 def test_entries_follow_the_truth():
@@ -132,4 +188,6 @@ def test_live_benchmark_end_to_end(tmp_path):
     assert (
         "## Live scanning, end to end" in text
         and "| tiny: codes missed / decoded wrong (scan errors) | 0 / 0 (0) |" in text
+        and f"**tiny** (512x512, {frames} frames at 15 fps, 12-bit)" in text
+        and "| tiny: frames of the 15 fps stream scanned (dropped) |" in text
     )

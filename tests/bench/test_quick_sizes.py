@@ -27,6 +27,7 @@ def test_the_quick_live_script_keeps_every_event_at_the_same_speed():
     for name, spec in live.specs(True).items():
         assert spec.segments == quick and spec.key(1) != live.SPECS[name].key(1)
         assert dataclasses.replace(spec, segments=full) == live.SPECS[name]
+        assert live.spec_of(name, True) == spec and live.spec_of(name, False) == live.SPECS[name]
     assert live.specs(False) == live.SPECS
     segments = [dataclasses.asdict(s) for s in quick]
     assert live.script_text(segments) == (
@@ -34,12 +35,29 @@ def test_the_quick_live_script_keeps_every_event_at_the_same_speed():
     )
 
 
+def test_the_quick_live_run_replays_the_dfm_at_60_fps_only():
+    # the 8-bit 60 fps DFM in place of the 30 fps one, which stays in the full run
+    assert list(live.specs(True)) == ["paper-sim", "dfm-60"]
+    assert list(live.specs(False)) == ["paper-sim", "dfm", "dfm-60"]
+    dfm, dfm60 = live.SPECS["dfm"], live.SPECS["dfm-60"]
+    assert (dfm.fps, dfm.bits, dfm60.fps, dfm60.bits) == (30.0, 12, 60.0, 8)
+    # the same scenes: the camera, the symbols, the frame files, the moving code's step in time
+    assert (dfm60.camera, dfm60.side_mm, dfm60.file_suffix) == (dfm.camera, dfm.side_mm, dfm.file_suffix)
+    assert dfm60.move_step_frames / dfm60.fps == dfm.move_step_frames / dfm.fps
+    assert live.PROTOCOLS[0].summary.endswith(live.runs_text())
+    assert live.runs_text() == (
+        "quick: paper-sim (30 fps, 12-bit) and dfm-60 (60 fps, 8-bit) once each, on the quick script; "
+        "full: paper-sim with 3 seeds, dfm (30 fps, 12-bit) and dfm-60"
+    )
+
+
 def test_the_quick_live_size_counts_its_frames():
     p = protocols()["live"]
     quick_frames = sum(len(live.plan(s)) for s in live.specs(True).values())
-    assert quick_frames == 2 * 180
+    assert quick_frames == 180 + 360  # paper-sim at 30 fps, the DFM at 60
     assert p.quick.frames == quick_frames + p.quick.cold_frames
-    assert p.full.frames == 3 * 225 + 225 + 20  # paper-sim three times, the DFM once, 20 cold frames
+    # paper-sim three times, the DFM at 30 and at 60 fps once each, 20 cold frames
+    assert p.full.frames == 3 * 225 + 225 + 450 + 20
     assert p.quick.cold_frames >= len(realistic.VERSIONS)  # the cold scans see every version
 
 
