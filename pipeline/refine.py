@@ -467,6 +467,21 @@ def padded_spectrum(image: FloatArray, padded: tuple[int, int]) -> ComplexArray:
     return rfft2(canvas)
 
 
+def _re_outer(cy: ComplexArray, *cx: ComplexArray) -> FloatArray:
+    """``Re(sum_i cy_i cx_i^T)`` in float32 as one real matrix product: ``cy`` holds the
+    column factors ``cy_i`` one after another (each of the rows' length), ``cx`` the row
+    factors, one for each."""
+    rows = len(cy) // len(cx)
+    u = np.empty((rows, 2 * len(cx)), dtype=np.float32)
+    w = np.empty((2 * len(cx), len(cx[0])), dtype=np.float32)
+    for i, x in enumerate(cx):
+        part = cy[i * rows : (i + 1) * rows]
+        u[:, 2 * i], u[:, 2 * i + 1] = part.real, -part.imag
+        w[2 * i], w[2 * i + 1] = x.real, x.imag
+    out: FloatArray = u @ w
+    return out
+
+
 class ShadowFit:
     """The shadow models of a code's objects for a frame, as functions of ``s = (1 + d/z)^2``:
     the model of object ``k`` is ``m_k(s) = crop(T_s * pad(o_k)) - mean`` on a grid padded to
@@ -539,21 +554,42 @@ class ShadowFit:
         )
         return out
 
+    def _shadow(self, spectrum: ComplexArray, g: FloatArray, product: ComplexArray, out: FloatArray) -> None:
+        """``out`` (float64, the frame's pixels in a row) = ``crop(irfft2(spectrum g))`` less
+        its mean; ``product`` is scratch of the spectrum's shape."""
+        rows, cols, r0, c0 = self.rows, self.cols, self.r0, self.c0
+        # crop(irfft2(spectrum g)): the inverse along the columns in full, then along the rows
+        # only for the frame's rows (three quarters of a full inverse transform)
+        np.multiply(spectrum, g, out=product)
+        half = ifft(product, axis=0, overwrite=True)[r0 : r0 + rows]
+        m = irfft(half, n=self.padded[1], axis=1)[:, c0 : c0 + cols]
+        np.subtract(m, m.mean(dtype=np.float64), out=out.reshape(rows, cols))
+
+    def _transfer_pair(self, s: float, step: float) -> tuple[FloatArray, FloatArray]:
+        """The mean of the transfer functions at ``s + step`` and ``s - step`` and their
+        central difference, ``(G+ - G-) / (2 step)`` (float32). Without a band the
+        difference is taken in the factors, ``cy+ cx+ - cy- cx- = (cy+ - cy-) cx+ +
+        cy- (cx+ - cx-)``, in float64, so that the small step cancels nothing in float32."""
+        upper = transfer_factors(self.camera, self._distance(s + step), self.padded)
+        lower = transfer_factors(self.camera, self._distance(s - step), self.padded)
+        if upper.contrast is None or lower.contrast is None:
+            mean = _re_outer(np.concatenate([upper.cy, lower.cy]) * 0.25, upper.cx, lower.cx)
+            slope = _re_outer(
+                np.concatenate([upper.cy - lower.cy, lower.cy]) * (0.25 / step), upper.cx, upper.cx - lower.cx
+            )
+            return mean, slope
+        g_up = _re_outer(0.5 * upper.cy, upper.cx) * upper.contrast
+        g_lo = _re_outer(0.5 * lower.cy, lower.cx) * lower.contrast
+        return 0.5 * (g_up + g_lo), (g_up - g_lo) * np.float32(1.0 / (2.0 * step))
+
     def models(self, s: float, own_buffers: bool = False) -> FloatArray:
         """The models ``m_k(s)``, one a row (a view of a buffer the next call overwrites,
         unless ``own_buffers``: then fresh arrays, for calls on two threads at once)."""
         g = transfer_function(self.camera, self._distance(s), self.padded, dtype=np.float32, include_dc=False)
-        rows, cols, r0, c0 = self.rows, self.cols, self.r0, self.c0
         product = np.empty_like(self._product) if own_buffers else self._product
         models = np.empty_like(self._models) if own_buffers else self._models
         for k, spectrum in enumerate(self.spectra):
-            # crop(irfft2(spectrum g)): the inverse along the columns in full, then along the
-            # rows only for the frame's rows (three quarters of a full inverse transform)
-            np.multiply(spectrum, g, out=product)
-            half = ifft(product, axis=0, overwrite=True)[r0 : r0 + rows]
-            m = models[k]
-            m[:] = irfft(half, n=self.padded[1], axis=1)[:, c0 : c0 + cols].ravel()
-            m -= m.mean()
+            self._shadow(spectrum, g, product, models[k])
         return models
 
     def gram(self, s: float, own_buffers: bool = False) -> FloatArray:
@@ -616,29 +652,38 @@ class ShadowFit:
             return None
         if not (math.isfinite(hessian) and hessian > 0):
             return None  # no peak at this scale: the objective is flat or falls nowhere
-        upper = self.models(s + step, own_buffers=True)
-        lower = self.models(s - step, own_buffers=True)
-        models = 0.5 * (upper + lower)
-        slopes = (upper - lower) / (2.0 * step)
-        two = len(models) > 1
+        two = len(self.spectra) > 1
         a = scale if two else 0.0
-        shape = models[0] + a * models[1] if two else models[0]
-        slope = slopes[0] + a * slopes[1] if two else slopes[0]
-        shape_norm2 = float(shape @ shape)
+        # The shadow m_0 + a m_1 at s (the mean of its models at s +- step), its slope in s
+        # (their central difference) and, with two objects, m_1 at s: the transforms are
+        # linear, so the objects and the two distances are combined in the spectrum and three
+        # inverse transforms (two with one object) give all of them. m_0 = shape - a m_1.
+        mean_g, slope_g = self._transfer_pair(s, step)
+        combined = self.spectra[0] + np.float32(a) * self.spectra[1] if two else self.spectra[0]
+        vectors = np.empty((3 if two else 2, self.rows * self.cols))
+        self._shadow(combined, mean_g, self._product, vectors[0])
+        self._shadow(combined, slope_g, self._product, vectors[1])
+        if two:
+            self._shadow(self.spectra[1], mean_g, self._product, vectors[2])
+        # every product of shape (row 0), slope (row 1), m_1 (row 2) and the frame
+        products = vectors @ vectors.T
+        with_b = vectors @ self.b
+        shape_norm2 = float(products[0, 0])
         if not (math.isfinite(shape_norm2) and shape_norm2 > 0):
             return None
-        alpha = float(shape @ self.b) / shape_norm2
+        alpha = float(with_b[0]) / shape_norm2
         free = two and abs(a) < MAX_SCALE_CHANGE
-        basis = models if free else shape[np.newaxis]
-        gram = basis @ basis.T
+        # the basis in the vectors: m_0 and m_1 where the scale is free, the shape alone if not
+        to_basis = np.array([[1.0, 0.0, -a], [0.0, 0.0, 1.0]]) if free else np.eye(1, len(vectors))
+        gram = to_basis @ products @ to_basis.T
         try:
-            coef = np.linalg.solve(gram, basis @ self.b)
-            along = np.linalg.solve(gram, basis @ slope)
+            coef = np.linalg.solve(gram, to_basis @ with_b)
+            along = np.linalg.solve(gram, to_basis @ products[:, 1])
         except np.linalg.LinAlgError:
             return None
-        residual = self.b - coef @ basis
+        residual = self.b - (coef @ to_basis) @ vectors
         # the fitted shadow's amplitude scales its slopes
-        g = alpha * (slope - along @ basis)
+        g = alpha * ((np.eye(1, len(vectors), 1)[0] - along @ to_basis) @ vectors)
         g_norm2 = float(g @ g)
         if not (math.isfinite(g_norm2) and g_norm2 > 0 and np.all(np.isfinite(residual))):
             return None
@@ -663,11 +708,11 @@ class ShadowFit:
         model = max(residual_norm2 - floor, 0.0) / cells * g_norm2 / (hessian * hessian)
         valley = 0.0
         if two and a != 0.0:
-            # both slopes outside the shadow itself (its amplitude is free)
-            g_s = alpha * (slope - (float(shape @ slope) / shape_norm2) * shape)
-            g_a = alpha * (models[1] - (float(shape @ models[1]) / shape_norm2) * shape)
-            g_s_norm2 = float(g_s @ g_s)
+            # both slopes outside the shadow itself (its amplitude is free), g_s = alpha (slope
+            # - <shape, slope> shape / ||shape||^2) and g_a likewise of m_1, from their products
+            g_s_norm2 = alpha * alpha * float(products[1, 1] - products[0, 1] ** 2 / shape_norm2)
+            g_s_a = alpha * alpha * float(products[1, 2] - products[0, 1] * products[0, 2] / shape_norm2)
             if g_s_norm2 > 0:
-                valley = abs(float(g_s @ g_a) / g_s_norm2 * a)
+                valley = abs(g_s_a / g_s_norm2 * a)
         parts = FitUncertainty(math.sqrt(max(noise, 0.0)), valley, math.sqrt(model))
         return parts if all(math.isfinite(v) for v in dataclasses.astuple(parts)) else None

@@ -10,9 +10,11 @@ from fzascan.bench.realistic import BAND_NM, effects
 from fzascan.pipeline import scan as scan_module
 from fzascan.pipeline.autofocus import FocusResult
 from fzascan.pipeline.decode import Code
-from fzascan.pipeline.optics import PRESETS, CameraModel
+from fzascan.pipeline.depth import s_of_z, s_tolerance, z_of_s
+from fzascan.pipeline.optics import PRESETS, CameraModel, transfer_function
 from fzascan.pipeline.refine import (
     MAX_SCALE_CHANGE,
+    UNCERTAINTY_STEP,
     Refinement,
     ShadowFit,
     _best_fit,
@@ -112,6 +114,31 @@ def test_shadow_fit_products_in_the_spectrum_equal_the_models_products(camera, e
         s = (1.0 + fit.d / zz) ** 2
         exact = fit.models(s) @ fit.b
         assert np.allclose(fit.products(s), exact, rtol=2e-5, atol=0)
+
+
+@pytest.mark.parametrize("camera", [PRESETS["paper-sim"], TRUE_D], ids=["gabor", "binary-broadband"])
+def test_the_uncertaintys_transfer_pair_is_the_mean_and_central_difference_of_the_transfer_functions(camera):
+    """What the fit's uncertainty inverts: the mean of the transfer functions at s +- step and
+    their central difference, as from the transfer functions themselves in float64 (with the
+    band's contrast where the camera has one)."""
+    shape = ShadowFit.padded_shape((128, 160))
+    fit = ShadowFit(np.ones((128, 160)), camera, [np.zeros((128, 160), np.float32)])
+    for z in (160.0, 260.0):
+        s = s_of_z(fit.d, z)
+        step = s_tolerance(s, UNCERTAINTY_STEP)
+        upper, lower = (
+            transfer_function(fit.camera, z_of_s(fit.d, s + h), shape, dtype=np.float64, include_dc=False)
+            for h in (step, -step)
+        )
+        mean, slope = fit._transfer_pair(s, step)
+        assert mean.dtype == slope.dtype == np.float32 and mean.shape == upper.shape
+        assert np.allclose(mean, 0.5 * (upper + lower), rtol=0, atol=2e-6 * np.abs(upper).max())
+        exact = (upper - lower) / (2.0 * step)
+        assert np.abs(exact).max() > 0
+        # without a band the difference is taken in the factors (float64); with one, of the
+        # two float32 products
+        tolerance = 1e-6 if camera.wavelength_band_nm is None else 2e-4
+        assert np.allclose(slope, exact, rtol=0, atol=tolerance * np.abs(exact).max())
 
 
 def test_shadow_fit_ends_where_the_exact_objective_peaks():
