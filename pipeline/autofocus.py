@@ -62,6 +62,7 @@ from . import metrics as M
 from .backprop import BackPropagator
 from .cores import helper, map_split
 from .depth import s_of_z, s_tolerance, z_of_s
+from .record import Focus, FocusCurve, dump
 
 FloatArray = npt.NDArray[np.floating[Any]]
 
@@ -103,23 +104,35 @@ class FocusResult:
             return None
         return all(not v >= NOISE_EXPLAINED_EXCESS for v in self.signal_excess.values())
 
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "distance_mm": self.distance_mm,
-            "strategy": self.strategy,
-            "metric": self.metric,
-            "planes_evaluated": self.planes_evaluated,
-            "fallback": self.fallback,
-            "noise_corrected": self.noise_corrected,
-            "signal_excess": None
+    def record(self, *, include_curve: bool = True) -> Focus:
+        """The record's ``focus`` (pipeline.record.Focus); ``include_curve=False`` leaves out
+        the curve of every evaluated plane."""
+        curve = (
+            {
+                "curve": FocusCurve(
+                    distance_mm=[float(z) for z in self.distances_mm],
+                    score=[float(s) for s in self.scores],
+                )
+            }
+            if include_curve
+            else {}
+        )
+        return Focus(
+            distance_mm=self.distance_mm,
+            strategy=self.strategy,
+            metric=self.metric,
+            planes_evaluated=self.planes_evaluated,
+            fallback=self.fallback,
+            noise_corrected=self.noise_corrected,
+            signal_excess=None
             if self.signal_excess is None
             else {k: round(v, 4) if math.isfinite(v) else None for k, v in self.signal_excess.items()},
-            "noise_explained": self.noise_explained,
-            "curve": {
-                "distance_mm": [float(z) for z in self.distances_mm],
-                "score": [float(s) for s in self.scores],
-            },
-        }
+            noise_explained=self.noise_explained,
+            **curve,
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        return dump(self.record())
 
 
 #: Below this excess over noise alone (every base metric) a focus is noise-explained: pure

@@ -22,6 +22,9 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from .record import Code as CodeRecord
+from .record import CodeDistanceSource, CodeFocus, DistanceRefinement, dump
+
 FloatArray = npt.NDArray[np.floating[Any]]
 GrayImage = npt.NDArray[np.uint8]
 
@@ -38,13 +41,38 @@ class Code:
     #: the symbol's QR version, where the decoder reports it (zxing-cpp does); not published
     version: int | None = dataclasses.field(default=None, compare=False)
 
+    def record(
+        self,
+        *,
+        distance_mm: float | None = None,
+        distance_source: CodeDistanceSource | None = None,
+        focus: CodeFocus | None = None,
+        distance_refinement: DistanceRefinement | None = None,
+    ) -> CodeRecord:
+        """The code's entry in a scan's record (pipeline.record.Code): with its own distance
+        where the frame was measured per code (pipeline.multicode.CodeDepth.record), else
+        those fields null (the code is at the frame's distance)."""
+        return CodeRecord(
+            text=self.text,
+            decoder=self.decoder,
+            corners=list(self.corners),
+            confirmed_by=list(self.confirmed_by),
+            distance_mm=distance_mm,
+            distance_source=distance_source,
+            focus=focus,
+            distance_refinement=distance_refinement,
+        )
+
     def to_dict(self) -> dict[str, Any]:
-        return {
-            "text": self.text,
-            "decoder": self.decoder,
-            "corners": [list(p) for p in self.corners],
-            "confirmed_by": list(self.confirmed_by),
-        }
+        """What the decoder read (the record's code without its own-distance fields)."""
+        return dump(
+            CodeRecord(
+                text=self.text,
+                decoder=self.decoder,
+                corners=list(self.corners),
+                confirmed_by=list(self.confirmed_by),
+            )
+        )
 
 
 #: Below this many values :func:`tail_percentiles` is numpy's percentile itself.

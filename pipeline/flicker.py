@@ -47,6 +47,8 @@ import numpy as np
 import numpy.typing as npt
 import scipy.optimize
 
+from .record import Flicker, dump
+
 FloatArray = npt.NDArray[np.floating[Any]]
 
 #: Degree of the Legendre polynomial that models the scene's own trend along the rows.
@@ -137,17 +139,20 @@ class FlickerEstimate:
     mains_hz: float | None
     null_depth: float
 
+    def record(self) -> Flicker:
+        """The record's ``quality.flicker`` (pipeline.record.Flicker)."""
+        return Flicker(
+            depth=round(self.depth, 6),
+            period_rows=round(self.period_rows, 3),
+            phase_rad=round(self.phase_rad, 6),
+            harmonics=[round(h, 6) for h in self.harmonics],
+            peak_to_peak=round(self.peak_to_peak, 6),
+            mains_hz=self.mains_hz,
+            null_depth=round(self.null_depth, 6),
+        )
+
     def to_dict(self) -> dict[str, Any]:
-        """The record's ``quality.flicker``."""
-        return {
-            "depth": round(self.depth, 6),
-            "period_rows": round(self.period_rows, 3),
-            "phase_rad": round(self.phase_rad, 6),
-            "harmonics": [round(h, 6) for h in self.harmonics],
-            "peak_to_peak": round(self.peak_to_peak, 6),
-            "mains_hz": self.mains_hz,
-            "null_depth": round(self.null_depth, 6),
-        }
+        return dump(self.record())
 
 
 @dataclasses.dataclass(frozen=True)

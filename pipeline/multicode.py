@@ -39,7 +39,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Sequence
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -53,12 +53,17 @@ from .operators import irfft2, rfft2
 from .optics import CameraModel, transfer_function
 from .options import ScanOptions
 from .prepared import PreparedFrame
+from .record import Code as CodeRecord
+from .record import CodeDistanceSource as CodeDistanceSource
+from .record import CodeFocus as CodeFocusRecord
+from .record import CodeFocusSource as CodeFocusSource
+from .record import dump, refinement
 from .refine import Refinement, code_object, distance_uncertainty_mm, refine_distance
 
 FloatArray = npt.NDArray[np.floating[Any]]
-#: Where a code's focus comes from (see :class:`CodeFocus`), and its distance (:class:`CodeDepth`).
-CodeFocusSource = Literal["region", "residual", "frame"]
-CodeDistanceSource = Literal["refined", "focus"]
+# Where a code's focus comes from (see :class:`CodeFocus`), and its distance
+# (:class:`CodeDepth`): CodeFocusSource and CodeDistanceSource, declared with the record
+# (pipeline.record) and re-exported here.
 
 #: A code's region: its corners widened about their centre by this factor (the quiet zone
 #: and the blur of a plane slightly out of focus stay inside; a neighbouring code does not).
@@ -92,14 +97,18 @@ class CodeFocus:
     score: float
     planes_evaluated: int
 
+    def record(self) -> CodeFocusRecord:
+        """A code's ``focus`` in the record (pipeline.record.CodeFocus)."""
+        return CodeFocusRecord(
+            distance_mm=self.distance_mm,
+            source=self.source,
+            metric=self.metric,
+            score=round(self.score, 4) if math.isfinite(self.score) else None,
+            planes_evaluated=self.planes_evaluated,
+        )
+
     def to_dict(self) -> dict[str, Any]:
-        return {
-            "distance_mm": self.distance_mm,
-            "source": self.source,
-            "metric": self.metric,
-            "score": round(self.score, 4) if math.isfinite(self.score) else None,
-            "planes_evaluated": self.planes_evaluated,
-        }
+        return dump(self.record())
 
 
 @dataclasses.dataclass(frozen=True)
@@ -116,25 +125,16 @@ class CodeDepth:
     #: the frame's result carries the nearest code's
     distance_uncertainty_mm: float | None = None
 
-    def to_dict(self) -> dict[str, Any]:
-        """The fields of a code's record it fills (pipeline.scan.ScanResult.to_dict; a code
-        not measured on its own has them null, :data:`NOT_MEASURED`)."""
-        return {
-            "distance_mm": self.distance_mm,
-            "distance_source": self.distance_source,
-            "focus": self.focus.to_dict(),
-            "distance_refinement": None if self.refinement is None else self.refinement.to_dict(),
-        }
-
-
-#: A code's own-distance fields where the frame was not measured per code: the code is at the
-#: frame's distance (declared and sent as nulls, so every surface sends the same record).
-NOT_MEASURED: dict[str, Any] = {
-    "distance_mm": None,
-    "distance_source": None,
-    "focus": None,
-    "distance_refinement": None,
-}
+    def record(self, code: Code) -> CodeRecord:
+        """``code``'s entry in the scan's record (pipeline.record.Code) with this, its own
+        distance; a code not measured on its own has those fields null
+        (:meth:`pipeline.decode.Code.record`), so every surface sends the same keys."""
+        return code.record(
+            distance_mm=self.distance_mm,
+            distance_source=self.distance_source,
+            focus=self.focus.record(),
+            distance_refinement=refinement(self.refinement),
+        )
 
 
 @dataclasses.dataclass(frozen=True)

@@ -30,6 +30,7 @@ import numpy.typing as npt
 
 from .admm import fringe_rms
 from .optics import CameraModel
+from .record import Noise, dump
 
 FloatArray = npt.NDArray[np.floating[Any]]
 ComplexArray = npt.NDArray[np.complexfloating[Any, Any]]
@@ -57,12 +58,16 @@ class NoiseEstimate:
     method: NoiseMethod
     bins: int
 
+    def record(self) -> Noise:
+        """The record's ``quality.noise`` (pipeline.record.Noise)."""
+        return Noise(
+            sigma=self.sigma if math.isfinite(self.sigma) else None,
+            snr_db=None if not math.isfinite(self.snr_db) else round(self.snr_db, 2),
+            method=self.method,
+        )
+
     def to_dict(self) -> dict[str, Any]:
-        return {
-            "sigma": self.sigma if math.isfinite(self.sigma) else None,
-            "snr_db": None if not math.isfinite(self.snr_db) else round(self.snr_db, 2),
-            "method": self.method,
-        }
+        return dump(self.record())
 
 
 def fringe_limit(camera: CameraModel, shape: tuple[int, int]) -> float:

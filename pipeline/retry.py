@@ -81,6 +81,7 @@ from .options import DEFAULT_RUNGS as DEFAULT_RUNGS
 from .options import RetryOptions as RetryOptions
 from .options import ScanOptions
 from .prepared import PreparedFrame
+from .record import Retry, RetryAttempt, dump
 
 FloatArray = npt.NDArray[np.floating[Any]]
 
@@ -327,8 +328,19 @@ class Attempt:
     unconfirmed: int
     confirmation: str | None = None
 
+    def record(self) -> RetryAttempt:
+        """The attempt in the record's ``retry.attempts`` (pipeline.record.RetryAttempt)."""
+        return RetryAttempt(
+            rung=self.rung,
+            ms=self.ms,
+            images=self.images,
+            read=self.read,
+            unconfirmed=self.unconfirmed,
+            confirmation=self.confirmation,
+        )
+
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        return dump(self.record())
 
 
 @dataclasses.dataclass
@@ -347,15 +359,19 @@ class RetryOutcome:
     skipped: str | None = None
     stopped: str | None = None
 
+    def record(self) -> Retry:
+        """The record's ``retry`` (pipeline.record.Retry)."""
+        return Retry(
+            rung=self.rung,
+            budget_ms=self.budget_ms if math.isfinite(self.budget_ms) else None,
+            solver_runs=self.solver_runs,
+            skipped=self.skipped,
+            stopped=self.stopped,
+            attempts=[a.record() for a in self.attempts],
+        )
+
     def to_dict(self) -> dict[str, Any]:
-        return {
-            "rung": self.rung,
-            "budget_ms": self.budget_ms if math.isfinite(self.budget_ms) else None,
-            "solver_runs": self.solver_runs,
-            "skipped": self.skipped,
-            "stopped": self.stopped,
-            "attempts": [a.to_dict() for a in self.attempts],
-        }
+        return dump(self.record())
 
 
 def readers(decoders: tuple[str, ...]) -> tuple[str, ...]:

@@ -19,7 +19,7 @@ import concurrent.futures
 import dataclasses
 import functools
 import math
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -33,7 +33,7 @@ from .backprop import BackPropagator
 from .decode import Code, confirm, decode, to_gray8
 from .flicker import FlickerEstimate, FlickerOptions, remove_flicker
 from .memory import retain_freed_memory
-from .multicode import NOT_MEASURED, CodeDepth, measure_code_depths
+from .multicode import CodeDepth, measure_code_depths
 from .noise import NoiseEstimate, estimate_noise
 from .optics import CameraModel
 from .options import DEFAULT_RUNGS as DEFAULT_RUNGS
@@ -46,18 +46,18 @@ from .prepared import StageTimer as StageTimer
 from .prepared import noise_reference as noise_reference
 from .prepared import noise_trend as noise_trend
 from .prepared import signal_share as signal_share
+from .record import Code as CodeRecord
+from .record import DistanceSource as DistanceSource
+from .record import Quality as QualityRecord
+from .record import ScanPath as ScanPath
+from .record import ScanRecord, dump, refinement
 from .refine import Refinement, distance_uncertainty_mm, refine_distance
 from .retry import RetryOutcome, climb, other_peaks
 
 FloatArray = npt.NDArray[np.floating[Any]]
 
-#: Where a result's ``distance_mm`` comes from: "refined" (this frame's shadow fit), "focus"
-#: (this frame's focus search), "tracked" (an earlier frame's measurement of the same code, in
-#: a live stream) or "none" (a blank frame: no measurement).
-DistanceSource = Literal["refined", "focus", "tracked", "none"]
-#: How a frame was scanned: "full" (:func:`scan`, and the live stream's full path) or one of
-#: the live stream's cheaper paths (pipeline.live).
-ScanPath = Literal["full", "blank", "tracked", "bp", "early"]
+# Where a result's ``distance_mm`` comes from (DistanceSource) and how a frame was scanned
+# (ScanPath): declared with the record (pipeline.record) and re-exported here.
 
 
 #: Relative change of distance within which a previous reconstruction warm-starts ADMM.
@@ -88,23 +88,24 @@ class Quality:
     #: the rolling-shutter flicker divided out of the frame (``None``: none was found)
     flicker: FlickerEstimate | None = None
 
+    def record(self) -> QualityRecord:
+        """The record's ``quality`` (pipeline.record.Quality)."""
+        return QualityRecord(
+            noise=self.noise.record(),
+            admm_status=self.admm_status,
+            admm_iterations=self.admm_iterations,
+            tau=self.tau,
+            warm_start=self.warm_start,
+            objective=self.objective,
+            primal_residual=self.primal_residual,
+            dual_residual=self.dual_residual,
+            fringe_rms=self.fringe_rms,
+            distance_refinement=refinement(self.distance_refinement),
+            flicker=None if self.flicker is None else self.flicker.record(),
+        )
+
     def to_dict(self) -> dict[str, Any]:
-        """The record's ``quality`` (service.schema.Quality)."""
-        return {
-            "noise": self.noise.to_dict(),
-            "admm_status": self.admm_status,
-            "admm_iterations": self.admm_iterations,
-            "tau": self.tau,
-            "warm_start": self.warm_start,
-            "objective": self.objective,
-            "primal_residual": self.primal_residual,
-            "dual_residual": self.dual_residual,
-            "fringe_rms": self.fringe_rms,
-            "distance_refinement": None
-            if self.distance_refinement is None
-            else self.distance_refinement.to_dict(),
-            "flicker": None if self.flicker is None else self.flicker.to_dict(),
-        }
+        return dump(self.record())
 
 
 @dataclasses.dataclass
@@ -142,35 +143,38 @@ class ScanResult:
     #: the standard uncertainty of ``distance_mm`` (see above)
     distance_uncertainty_mm: float | None = None
 
-    def to_dict(self, *, include_curve: bool = True) -> dict[str, Any]:
-        """The scan's record, as :class:`service.schema.ScanRecord` declares it (the frame's
-        ``sequence`` is not part of it: the service publishes it in its ``frame`` block);
-        ``include_curve=False`` leaves out the focus curve."""
-        focus = self.focus.to_dict()
-        if not include_curve:
-            focus.pop("curve")
-        out: dict[str, Any] = {
-            "distance_mm": self.distance_mm,
-            "distance_source": self.distance_source,
-            "distance_uncertainty_mm": self.distance_uncertainty_mm,
-            "path": self.path,
-            "codes": [self._code_dict(c) for c in self.codes],
-            "focus": focus,
-            "quality": self.quality.to_dict(),
-            "binning": self.binning,
-            "window": list(self.window),
-            "timings_ms": self.timings_ms,
-        }
+    def record(self, *, include_curve: bool = True) -> ScanRecord:
+        """The scan's record (:class:`pipeline.record.ScanRecord`; the frame's ``sequence`` is
+        not part of it: the service publishes it in its ``frame`` block); ``include_curve=False``
+        leaves out the focus curve. ``backprop_codes`` and ``retry`` are given only where the
+        scan has them, so the record has no such keys otherwise."""
+        optional: dict[str, Any] = {}
         if self.backprop_codes is not None:
-            out["backprop_codes"] = [{**c.to_dict(), **NOT_MEASURED} for c in self.backprop_codes]
+            optional["backprop_codes"] = [c.record() for c in self.backprop_codes]
         if self.retry is not None:
-            out["retry"] = self.retry.to_dict()
-        return out
+            optional["retry"] = self.retry.record()
+        return ScanRecord(
+            distance_mm=self.distance_mm,
+            distance_source=self.distance_source,
+            distance_uncertainty_mm=self.distance_uncertainty_mm,
+            path=self.path,
+            codes=[self._code_record(c) for c in self.codes],
+            focus=self.focus.record(include_curve=include_curve),
+            quality=self.quality.record(),
+            binning=self.binning,
+            window=self.window,
+            timings_ms=self.timings_ms,
+            **optional,
+        )
 
-    def _code_dict(self, code: Code) -> dict[str, Any]:
-        """The code's record, with its own distance where the frame was measured per code."""
+    def to_dict(self, *, include_curve: bool = True) -> dict[str, Any]:
+        """:meth:`record` as JSON-ready values (pipeline.record.dump)."""
+        return dump(self.record(include_curve=include_curve))
+
+    def _code_record(self, code: Code) -> CodeRecord:
+        """The code's entry, with its own distance where the frame was measured per code."""
         depth = None if self.code_depths is None else self.code_depths.get(code.text)
-        return {**code.to_dict(), **(NOT_MEASURED if depth is None else depth.to_dict())}
+        return code.record() if depth is None else depth.record(code)
 
 
 def check_frame(frame: npt.ArrayLike) -> npt.NDArray[Any]:

@@ -1,18 +1,23 @@
-"""The published result record, declared once.
+"""The service's outputs, built on the scan's record, which is declared once, in
+:mod:`pipeline.record`.
 
-What a scan of one frame reports (:class:`ScanRecord`, the pipeline's
-:meth:`pipeline.scan.ScanResult.to_dict`) and what the service publishes for a frame of its
-camera (:class:`Result`: the scan plus the journal id, the frame, its latency and the live
-state). The worker validates every record against :class:`Result` before it journals it;
-REST answers are :class:`Result`s (``response_model``), so ``/openapi.json`` documents them;
-the websocket, server-sent events and NATS send the journaled record unchanged.
-``fzascan scan --json`` prints a :class:`ScanLine` per file (:func:`scan_line`, which the
-CLI and ``fzascan batch`` share), ``fzascan batch`` a :class:`BatchLine`; NATS carries a
-:class:`FleetMessage`, ``/health`` answers a :class:`Health`, and every refusal's body is an
-:class:`Error`.
+What a scan of one frame reports (:class:`ScanRecord` and its parts: :class:`Code`,
+:class:`Focus`, :class:`Quality`, :class:`Noise`, :class:`Flicker`, :class:`Retry`,
+:class:`CodeFocus`, :class:`DistanceRefinement`, ...) is the pipeline's declaration, imported
+and re-exported here: ``service.schema.ScanRecord`` *is* ``pipeline.record.ScanRecord``, and
+the pipeline's results build it (:meth:`pipeline.scan.ScanResult.record`). This module adds
+only what the service itself publishes: for a frame of its camera a :class:`Result` (the
+scan plus the journal id, the frame, its latency and the live state), which
+:func:`service.worker.record.build_record` shapes and the worker validates before it
+journals it; REST answers are :class:`Result`s (``response_model``), so ``/openapi.json``
+documents them; the websocket, server-sent events and NATS send the journaled record
+unchanged. ``fzascan scan --json`` prints a :class:`ScanLine` per file (:func:`scan_line`,
+which the CLI and ``fzascan batch`` share), ``fzascan batch`` a :class:`BatchLine`; NATS
+carries a :class:`FleetMessage`, ``/health`` answers a :class:`Health`, and every refusal's
+body is an :class:`Error`.
 
 Every model refuses fields it does not declare, so a field added to the record without being
-declared here fails the tests. The JSON Schemas in ``docs/`` (``result``, ``scan-line``,
+declared fails where it is made. The JSON Schemas in ``docs/`` (``result``, ``scan-line``,
 ``batch-line``, ``fleet-message``, ``health``: :data:`SCHEMAS`) are generated from these
 models (``python -m fzascan.service.schema --write``) and a test fails when a file and the
 code disagree.
@@ -31,189 +36,76 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, RootModel
 
-from fzascan.pipeline.multicode import CodeDistanceSource, CodeFocusSource
-from fzascan.pipeline.scan import DistanceSource, ScanPath
+# the scan's record is the pipeline's (pipeline.record); these names are that declaration,
+# re-exported, so service.schema.X is the same class as pipeline.record.X
+from fzascan.pipeline.record import (
+    Code,
+    CodeDistanceSource,
+    CodeFocus,
+    CodeFocusSource,
+    DistanceRefinement,
+    DistanceSource,
+    Flicker,
+    Focus,
+    FocusCurve,
+    LivePath,
+    Noise,
+    Quality,
+    Retry,
+    RetryAttempt,
+    ScanPath,
+    ScanRecord,
+)
+
+__all__ = [
+    "SCHEMAS",
+    "BatchFailure",
+    "BatchLine",
+    "BatchOutput",
+    "Code",
+    "CodeDistanceSource",
+    "CodeFocus",
+    "CodeFocusSource",
+    "DistanceRefinement",
+    "DistanceSource",
+    "DriverHealth",
+    "Error",
+    "ExposureHealth",
+    "FleetHealth",
+    "FleetMessage",
+    "Flicker",
+    "Focus",
+    "FocusCurve",
+    "FrameInfo",
+    "Health",
+    "LiveInfo",
+    "LivePath",
+    "Noise",
+    "Quality",
+    "Result",
+    "ResultPage",
+    "RetentionHealth",
+    "Retry",
+    "RetryAttempt",
+    "ScanLine",
+    "ScanPath",
+    "ScanRecord",
+    "UploadsHealth",
+    "WorkerHealth",
+    "WorkerState",
+    "dump",
+    "json_schema",
+    "main",
+    "result_schema",
+    "scan_line",
+    "schema_path",
+]
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
 
 
 class _Record(BaseModel):
     model_config = ConfigDict(extra="forbid")
-
-
-class Code(_Record):
-    """One decoded QR code; corners in the reconstruction's pixels (display orientation)."""
-
-    text: str
-    decoder: str = Field(description="the decoder that read it: zbar, wechat, opencv or zxing")
-    corners: list[tuple[float, float]]
-    confirmed_by: list[str] = Field(description="the other decoders that read the same text")
-    new: bool | None = Field(
-        None, description="not seen within the repeat window (service results only; never for a scan line)"
-    )
-    in_zone: bool | None = Field(
-        None,
-        description="within FZASCAN_ZONE_MM (always true without a zone), by the code's own distance "
-        "where it has one; a code outside is never new; in a live frame of several codes whose own "
-        "distances are still being measured, false (and not new) until they arrive",
-    )
-    # a frame measured per code (several codes, or one focused apart from the frame:
-    # pipeline.multicode); null otherwise: the code is at the frame's distance_mm
-    distance_mm: float | None = Field(None, description="this code's own distance; null: the frame's")
-    distance_source: CodeDistanceSource | None = Field(
-        None,
-        description="refined: the code's shadow fit, the other codes' shadows removed; focus: its own focus",
-    )
-    focus: CodeFocus | None = Field(None, description="the code's own focus search")
-    distance_refinement: DistanceRefinement | None = Field(
-        None, description="the code's shadow fit (null when no fit was made)"
-    )
-
-
-class CodeFocus(_Record):
-    """Where a code's own focus search put it (pipeline.multicode)."""
-
-    distance_mm: float
-    source: CodeFocusSource = Field(
-        description="region: the sharpness of the code's region over the frame's back propagations; "
-        "residual: the focus of the frame with the other codes' shadows removed, where the code was "
-        "found; frame: the frame's own (a region too small to score)"
-    )
-    metric: str
-    score: float | None = Field(
-        description="the metric at that plane, normalised over the search's coarse grid (1: its sharpest)"
-    )
-    planes_evaluated: int
-
-
-class FocusCurve(_Record):
-    distance_mm: list[float]
-    score: list[float | None]
-
-
-class Focus(_Record):
-    """The focus search: where it found the sharpest plane and how."""
-
-    distance_mm: float
-    strategy: str = Field(description="fast, fast-hint, fast->sweep, sweep, tracked or blank")
-    metric: str
-    planes_evaluated: int
-    fallback: str | None
-    noise_corrected: bool
-    signal_excess: dict[str, float | None] | None = Field(
-        description="per base metric, how far the focused plane's sharpness exceeds noise alone"
-    )
-    noise_explained: bool | None
-    curve: FocusCurve | None = None
-
-
-class Noise(_Record):
-    sigma: float | None = Field(description="noise standard deviation, ADU")
-    snr_db: float | None = Field(description="fringe signal over noise")
-    method: str
-
-
-class DistanceRefinement(_Record):
-    """The fit of the decoded code's shadow to the frame (pipeline.refine)."""
-
-    distance_mm: float
-    start_mm: float
-    evaluations: int
-    correlation: float
-    accepted: bool
-    object: str
-    object_scale: float
-
-
-class Flicker(_Record):
-    """The rolling-shutter flicker divided out of the frame (pipeline.flicker)."""
-
-    depth: float = Field(description="the fundamental's amplitude relative to the mean row (0.1: 0.9-1.1)")
-    period_rows: float = Field(description="the bands' period in sensor rows")
-    phase_rad: float = Field(
-        description="the fundamental's phase at sensor row 0 (A sin(2 pi y / P + phase))"
-    )
-    harmonics: list[float] = Field(
-        description="amplitudes of harmonics 2, 3, ... relative to the fundamental"
-    )
-    peak_to_peak: float = Field(description="the range of the row gain that was divided out")
-    mains_hz: float | None = Field(
-        description="the mains frequency the period matches; null: line time unknown"
-    )
-    null_depth: float = Field(description="the amplitude the scene alone reaches (its column means)")
-
-
-class Quality(_Record):
-    noise: Noise
-    admm_status: str | None = Field(description="the solver's stopping reason; null when ADMM did not run")
-    admm_iterations: int
-    tau: float
-    warm_start: bool
-    objective: float | None
-    primal_residual: float | None
-    dual_residual: float | None
-    fringe_rms: float
-    distance_refinement: DistanceRefinement | None
-    flicker: Flicker | None = Field(None, description="the flicker divided out; null: none found")
-
-
-class RetryAttempt(_Record):
-    rung: str
-    ms: float
-    images: int = Field(description="images the rung offered the decoders")
-    read: bool = Field(description="whether two decoders agreed on a code in one of them")
-    unconfirmed: int = Field(description="texts a single decoder read, not returned")
-    confirmation: str | None = Field(
-        None, description="decoders: two decoders on one image; images: the same text on two images"
-    )
-
-
-class Retry(_Record):
-    """The retry ladder (pipeline.retry), present when the focused reconstruction read nothing."""
-
-    rung: str | None = Field(description="the rung whose image gave the codes; null: none did")
-    budget_ms: float | None = Field(description="the ladder's wall-time cap; null: none")
-    solver_runs: int = Field(description="ADMM runs the ladder made")
-    skipped: str | None = Field(description="why the ladder did not run (noise-explained, blank)")
-    stopped: str | None = Field(
-        description="why it stopped before its last rung: budget (wall time) or solver-runs"
-    )
-    attempts: list[RetryAttempt]
-
-
-# the pipeline's own types: one declaration of what a distance stems from and how a frame was scanned
-LivePath = ScanPath
-
-
-class ScanRecord(_Record):
-    """What one frame's scan found (pipeline.scan.ScanResult.to_dict)."""
-
-    distance_mm: float = Field(description="the object distance; see distance_source")
-    distance_uncertainty_mm: float | None = Field(
-        None,
-        description="the standard uncertainty of distance_mm: refined, the shadow fit's own (noise, "
-        "model error and the grid's scale, from the fit's linearisation); focus, a conservative bound (a share of the "
-        "distance, wider at low light, widened to the focus curve's comparable peaks and to where a "
-        "fit that was not accepted ended, quality.distance_refinement); tracked, the track's; "
-        "null: no measurement (a blank frame)",
-    )
-    distance_source: DistanceSource = Field(
-        "focus",
-        description="refined: this frame's shadow fit; focus: this frame's focus search; "
-        "tracked: an earlier frame's measurement of the same code; none: no measurement "
-        "(a blank frame)",
-    )
-    path: LivePath = Field("full", description="how the frame was scanned (pipeline.live)")
-    codes: list[Code]
-    focus: Focus
-    quality: Quality
-    binning: int = Field(description="frame pixels per scanned pixel along a side")
-    window: tuple[int, int, int, int] = Field(description="(row, col, rows, cols) scanned, binned pixels")
-    timings_ms: dict[str, float] = Field(description="per stage, and total")
-    backprop_codes: list[Code] | None = Field(
-        None, description="codes read on the back propagation, if asked"
-    )
-    retry: Retry | None = Field(None, description="the retry ladder, when the focus decoded nothing")
 
 
 class ScanLine(ScanRecord):

@@ -1,10 +1,12 @@
 """The published record of one scanned frame, built from the scan and the frame it was taken
 as: pure functions, no clock, no state.
 
-The record is :meth:`pipeline.scan.ScanResult.to_dict` with the service's part: each code's
-``in_zone`` and ``new``, the ``frame`` as delivered, the ``live`` path with the track it was
-given and the accumulation, the recording's ``truth`` and ``latency_ms``
-(:class:`service.schema.Result` declares it). Whether a code is ``new`` is the repeat
+The record is the scan's (:meth:`pipeline.scan.ScanResult.to_dict`, the dump of the one
+declaration in :mod:`pipeline.record`) with the service's part, shaped here and nowhere else:
+each code's ``in_zone`` and ``new``, the ``frame`` as delivered, the ``live`` path with the
+track it was given and the accumulation, the recording's ``truth`` and ``latency_ms``
+(:class:`service.schema.Result`, which extends :class:`pipeline.record.ScanRecord`, declares
+them; the worker validates every record against it). Whether a code is ``new`` is the repeat
 tracker's answer, which the caller asks for the codes :func:`codes_in_zone` places in the zone
 (a code outside it is no sighting).
 """

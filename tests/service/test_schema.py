@@ -1,5 +1,7 @@
-"""The declared outputs (service/schema.py): every surface sends what it declares, and the JSON
-Schemas in docs/ are the code's and hold for what each command really writes."""
+"""The declared outputs (service/schema.py, on the scan's record of pipeline/record.py): the
+scan's record is declared once, in the pipeline, and the service's models are those classes;
+every surface sends what it declares, and the JSON Schemas in docs/ are the code's and hold
+for what each command really writes."""
 
 from __future__ import annotations
 
@@ -14,18 +16,29 @@ import pydantic
 import pytest
 
 from fzascan.cli import main
+from fzascan.drivers.base import Frame
+from fzascan.pipeline import record as pipeline_record
+from fzascan.pipeline.live import LiveOptions, scan_live
+from fzascan.pipeline.optics import PRESETS
+from fzascan.pipeline.scan import ScanOptions, scan
+from fzascan.service import schema
+from fzascan.service.batch import FrameTask, scan_task
 from fzascan.service.schema import (
     SCHEMAS,
     BatchLine,
     BatchOutput,
+    FleetMessage,
     Health,
     Result,
     ScanLine,
     ScanRecord,
     dump,
     json_schema,
+    scan_line,
     schema_path,
 )
+from fzascan.service.worker import Captured, Taken, build_record
+from tests.conftest import qr_frame
 from tests.service.conftest import PAYLOADS, health, live, settings_for, wait_for
 from tests.service.test_cli import SAMPLE
 from tests.service.test_fleet import broker, done, fleet_settings, stream_messages  # noqa: F401 (a fixture)
@@ -55,6 +68,94 @@ def valid(name: str, documents: list) -> None:
 def test_each_schema_file_in_docs_is_the_code_s(name):
     """Regenerate with ``python -m fzascan.service.schema --write`` after changing a model."""
     assert schema_path(name).read_text() == dump(json_schema(name))
+
+
+def models(module: object) -> dict[str, type[pydantic.BaseModel]]:
+    """The project's public pydantic models a module holds (its own or imported), by name."""
+    return {
+        name: value
+        for name, value in vars(module).items()
+        if isinstance(value, type)
+        and issubclass(value, pydantic.BaseModel)
+        and value.__module__.startswith("fzascan.")
+        and not name.startswith("_")
+    }
+
+
+def test_the_service_s_scan_record_is_the_pipeline_s_not_a_copy():
+    declared = models(pipeline_record)
+    assert {
+        "ScanRecord",
+        "Code",
+        "CodeFocus",
+        "Focus",
+        "FocusCurve",
+        "Quality",
+        "Noise",
+        "Flicker",
+        "DistanceRefinement",
+        "Retry",
+        "RetryAttempt",
+    } <= set(declared)
+    for name, model in declared.items():
+        assert getattr(schema, name) is model, name  # the same class, re-exported
+        assert model.__module__ == pipeline_record.__name__
+    for name in ("DistanceSource", "ScanPath", "LivePath", "CodeFocusSource", "CodeDistanceSource"):
+        assert getattr(schema, name) is getattr(pipeline_record, name), name
+    # the service declares only its extensions: none of its own models is one of the scan's
+    own = {n for n, m in models(schema).items() if m.__module__ == schema.__name__}
+    assert own and not own & set(declared)
+    for extension in (Result, ScanLine, BatchLine, FleetMessage):
+        assert issubclass(extension, pipeline_record.ScanRecord)
+    assert set(Result.model_fields) - set(ScanRecord.model_fields) == {
+        "id",
+        "created_s",
+        "frame",
+        "live",
+        "latency_ms",
+        "truth",
+    }
+
+
+def exactly(out: dict, model: type[pydantic.BaseModel]) -> None:
+    """``out`` is valid for ``model`` and holds exactly what the model reads back: the same
+    keys with the same values."""
+    assert pipeline_record.dump(model.model_validate(out)) == out
+
+
+def test_the_one_declaration_validates_real_outputs():
+    camera = PRESETS["paper-sim"]
+    pixels = qr_frame(250.0, 2, "M", "one declaration")
+    options = ScanOptions(keep_images=False)
+    # a scan of a simulated frame, and its scan line
+    result = scan(pixels, camera, options)
+    assert [c.text for c in result.codes] == ["one declaration"]
+    out = result.to_dict()
+    exactly(out, ScanRecord)
+    assert json.dumps(pipeline_record.dump(ScanRecord.model_validate(out))) == json.dumps(
+        out
+    )  # and its order
+    line = scan_line("frame.png", result)
+    exactly(line, ScanLine)
+    valid("scan-line", [line])
+    # a live record: the live scan of the frame, as the worker builds and journals it
+    scanned = scan_live(pixels, camera, options, live=LiveOptions(), track=None, moved=True).result
+    frame = Frame(
+        pixels, 7, 7.0, "unit", "Mono16", exposure_us=900.0, gain_db=3.0, truth={"distance_mm": 250.0}
+    )
+    taken = Taken(0, Captured(frame, 1000.5, 20.0), None, options)
+    codes = len(scanned.codes)
+    live_record = build_record(
+        result=scanned, taken=taken, in_zone=[True] * codes, new=[True] * codes, latency_ms=12.5
+    )
+    assert codes and live_record["codes"][0]["new"] is True
+    exactly(live_record, Result)
+    valid("result", [live_record])
+    # a batch line, as a batch worker makes it
+    batch_line = scan_task(FrameTask(str(SAMPLE), str(SAMPLE), camera, "rec", 3), options)
+    assert batch_line["codes"] and batch_line["frame_index"] == 3
+    exactly(batch_line, BatchLine)
+    valid("batch-line", [batch_line])
 
 
 def test_the_schemas_tell_the_outputs_apart():
