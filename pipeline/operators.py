@@ -84,6 +84,16 @@ def irfft2(x: ComplexArray, shape: tuple[int, int], overwrite: bool = False) -> 
     return _fft.irfft2(x, s=shape, workers=fft_workers(), overwrite_x=overwrite)  # type: ignore[no-any-return]
 
 
+def fft(x: ComplexArray, axis: int, overwrite: bool = False) -> ComplexArray:
+    """Complex forward transform along one axis."""
+    return _fft.fft(x, axis=axis, workers=fft_workers(), overwrite_x=overwrite)  # type: ignore[no-any-return]
+
+
+def rfft(x: FloatArray, axis: int) -> ComplexArray:
+    """Real forward transform along one axis (the half spectrum along it)."""
+    return _fft.rfft(x, axis=axis, workers=fft_workers())  # type: ignore[no-any-return]
+
+
 def ifft(x: ComplexArray, axis: int, overwrite: bool = False) -> ComplexArray:
     """Complex inverse transform along one axis."""
     return _fft.ifft(x, axis=axis, workers=fft_workers(), overwrite_x=overwrite)  # type: ignore[no-any-return]

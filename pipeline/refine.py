@@ -31,6 +31,7 @@ has the figures behind each choice.
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import math
 from collections.abc import Callable, Sequence
@@ -48,7 +49,7 @@ from .autofocus import LOW_LIGHT_FOCUS_DB
 from .cores import helper, map_split
 from .decode import Code, decode_zxing, to_gray8, zxing_available
 from .depth import s_of_z, s_tolerance, z_of_s
-from .operators import ifft, irfft, rfft2
+from .operators import fft, ifft, irfft, rfft, rfft2
 from .optics import CameraModel, transfer_factors, transfer_function
 from .qrgrid import QUIET_ZONE, locate, symbol_size
 
@@ -263,8 +264,7 @@ def _search(
     # the Gram matrix is interpolated (quadratic in s, from the span's ends and its centre),
     # not frozen.
     nodes = (s_lo, s0, s_hi)
-    # the nodes are independent: some on the scan's second core
-    grams = map_split(lambda node: fit.gram(node, own_buffers=pool is not None), nodes, pool)
+    grams = fit.grams(nodes, pool)
     evaluations = len(nodes)
 
     def gram_at(s: float) -> FloatArray:
@@ -460,11 +460,19 @@ def distance_uncertainty_mm(
 
 def padded_spectrum(image: FloatArray, padded: tuple[int, int]) -> ComplexArray:
     """The half spectrum of ``image`` (float32) centred on a zero ``padded`` canvas, where
-    :class:`ShadowFit` places the frame and its objects."""
+    :class:`ShadowFit` places the frame and its objects. The canvas's zero rows transform to
+    zero: the transform along the rows runs over the image's rows that are not zero (an
+    object's are fewer than the frame's), then along the columns in full."""
     rows, cols = image.shape
-    canvas = np.zeros(padded, dtype=np.float32)
-    canvas[rows // 2 : rows // 2 + rows, cols // 2 : cols // 2 + cols] = image
-    return rfft2(canvas)
+    out = np.zeros((padded[0], padded[1] // 2 + 1), dtype=np.complex64)
+    nonzero = np.flatnonzero(np.any(image != 0, axis=1))
+    if nonzero.size == 0:
+        return out
+    first, last = int(nonzero[0]), int(nonzero[-1]) + 1
+    band = np.zeros((last - first, padded[1]), dtype=np.float32)
+    band[:, cols // 2 : cols // 2 + cols] = image[first:last]
+    out[rows // 2 + first : rows // 2 + last] = rfft(band, axis=1)
+    return fft(out, axis=0, overwrite=True)
 
 
 def _re_outer(cy: ComplexArray, *cx: ComplexArray) -> FloatArray:
@@ -597,6 +605,29 @@ class ShadowFit:
         models = self.models(s, own_buffers)
         out: FloatArray = models @ models.T
         return out
+
+    def grams(self, nodes: Sequence[float], pool: concurrent.futures.Executor | None) -> list[FloatArray]:
+        """:meth:`gram` at each of ``nodes``. The nodes' transfer functions, and then the
+        models (one for each node and object), are independent: every second of them runs on
+        ``pool``'s thread where there is one (the scan's second core), which balances two
+        objects' models over two cores better than whole nodes do."""
+        transfers = map_split(
+            lambda s: transfer_function(
+                self.camera, self._distance(s), self.padded, dtype=np.float32, include_dc=False
+            ),
+            nodes,
+            pool,
+        )
+        count = len(self.spectra)
+        models = np.empty((len(nodes), count, self.rows * self.cols))
+
+        def model(task: tuple[int, int]) -> None:
+            i, k = task
+            product = self._product if pool is None else np.empty_like(self._product)
+            self._shadow(self.spectra[k], transfers[i], product, models[i, k])
+
+        map_split(model, [(i, k) for i in range(len(nodes)) for k in range(count)], pool)
+        return [m @ m.T for m in models]
 
     def uncertainty(
         self,

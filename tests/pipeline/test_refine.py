@@ -19,6 +19,7 @@ from fzascan.pipeline.refine import (
     ShadowFit,
     _best_fit,
     code_object,
+    padded_spectrum,
     refine_distance,
 )
 from fzascan.pipeline.scan import ScanOptions, prepare, scan
@@ -139,6 +140,23 @@ def test_the_uncertaintys_transfer_pair_is_the_mean_and_central_difference_of_th
         # two float32 products
         tolerance = 1e-6 if camera.wavelength_band_nm is None else 2e-4
         assert np.allclose(slope, exact, rtol=0, atol=tolerance * np.abs(exact).max())
+
+
+def test_the_padded_spectrum_is_that_of_the_centred_canvas():
+    """The fit's padded half spectrum, which transforms only the rows that are not zero, is
+    the 2-D transform of the whole canvas with the image at its centre; an empty image's is
+    zero."""
+    rng = np.random.default_rng(3)
+    image = np.zeros((96, 120))
+    image[20:61, 30:90] = rng.normal(size=(41, 60))
+    padded = ShadowFit.padded_shape(image.shape)
+    canvas = np.zeros(padded)
+    canvas[48:144, 60:180] = image
+    exact = np.fft.rfft2(canvas)
+    spectrum = padded_spectrum(image, padded)
+    assert spectrum.dtype == np.complex64 and spectrum.shape == exact.shape
+    assert np.allclose(spectrum, exact, rtol=0, atol=1e-5 * np.abs(exact).max())
+    assert not np.any(padded_spectrum(np.zeros_like(image), padded))
 
 
 def test_shadow_fit_ends_where_the_exact_objective_peaks():
