@@ -186,6 +186,7 @@ def create_app(settings: Settings, driver: Driver | None = None, tls: ServerTls 
                 exposure,
             )
             metrics.registry.register(LimitsCollector(app.state.ctx))
+            worker.register_metrics(metrics.registry)
             if exposure is not None:
                 exposure.register_metrics(metrics.registry)
             log.info(

@@ -28,9 +28,13 @@ Order of the controls (brightness ``B = exposure_us x 10^(gain_db/20)``):
    flicker's bands then);
 2. analogue gain, from the camera's minimum up to ``min(max_gain_db, camera maximum)``
    (it also makes up what rounding down to whole periods lost: at most ``(n+1)/n``);
-3. frame accumulation (1, 2, 4, 8): with exposure and gain at their maximum a frame still
-   too dark by a factor ``D`` needs about ``D`` frames averaged to reach the shot-noise SNR
-   of a well-exposed one (a still code; the worker's motion test restarts it).
+3. frame accumulation (1, 2, 4, 8), once exposure is at its cap: gain brings the level
+   to the target but not the photons, so a frame exposed at the cap that needs a brightness
+   ``D`` times the cap's at the minimum gain (the gain in use, linear, times what the
+   maximum gain still leaves short) holds ``D`` times fewer photons than a well-exposed
+   one and needs about ``D`` frames averaged to reach its shot-noise SNR (a still code;
+   the worker's motion test restarts it). It doubles above ``N (1 + band)`` and halves
+   below ``N/2 (1 - band)``.
 
 Every request is clamped to the camera's :class:`~fzascan.drivers.base.ControlLimits`; a
 control that is not writable is never asked for (it stays at the value frames report).
@@ -42,8 +46,15 @@ near the centre, far from the band's edges). A correction within a factor
 have passed since the last change (noise cannot make it change every frame); a larger one,
 a clipped frame, or the correction that finishes a large step is made on the first frame
 exposed with the current controls.
-Accumulation has its own hysteresis (it doubles above ``N (1 + band)`` and halves below
-``N/2 (1 - band)``). A request equal to the controls in force is not made.
+A request equal to the controls in force is not made.
+
+Frames the loop is moving away from: while a request is pending (the frame was exposed
+with controls the loop is replacing, or made it ask), a frame whose shadow clipped or whose
+level is off the target by more than :attr:`ExposureConfig.skip_factor` is wrong by what
+the loop already knows; :meth:`ExposureController.unusable` says so (``clipped``,
+``off-band``), and the worker skips it (counted by reason, ``fzascan_frames_skipped_total``)
+instead of searching it for a code: the next frames, exposed with the new controls, come
+within a frame or two.
 
 Latency: a change takes effect on the first frame exposed after it. The loop keeps the
 request pending and ignores every frame until one reports (``Frame.exposure_us``,
@@ -70,6 +81,9 @@ Interface (all pure but :func:`limits_of`, which asks a driver):
   refused a value; ``state.to_dict()`` for ``/health`` and ``/metrics``.
 - :func:`effective_mode` ``(mode, supported_controls)``: ``manual`` for a source that
   cannot be re-exposed (a replay, the simulator).
+- :class:`ExposureLoop`: the controller on the capture thread; each call returns a
+  :class:`FrameLight`, the loop's word on that frame for the worker (why it is unusable,
+  if it is, and the accumulation in force).
 
 A capture loop::
 
@@ -358,7 +372,9 @@ class ExposureConfig:
     ``max_latency_frames``: after this many the camera is taken to have changed the
     request. ``exposure_tolerance`` (relative) or ``exposure_tolerance_us`` and
     ``gain_tolerance_db``: how close a frame's values must be to a request to carry it
-    (cameras round to their line time and gain steps).
+    (cameras round to their line time and gain steps). ``skip_factor``: a frame off the
+    target by more than this factor, or clipped, while the loop moves away from its
+    controls, is not worth a scan (:meth:`ExposureController.unusable`).
     """
 
     mode: ExposureMode = "auto"
@@ -370,6 +386,7 @@ class ExposureConfig:
     hold_frames: int = 3
     max_gain_db: float = 24.0
     max_accumulate: int = 8
+    skip_factor: float = 4.0
     max_step_up: float = 64.0
     latency_frames: int = 1
     max_latency_frames: int = 6
@@ -396,6 +413,8 @@ class ExposureConfig:
             raise ValueError(f"max_accumulate must be a power of 2, got {self.max_accumulate!r}")
         if not (math.isfinite(self.max_gain_db) and math.isfinite(self.max_step_up) and self.max_step_up > 1):
             raise ValueError("max_gain_db must be finite and max_step_up above 1")
+        if not (math.isfinite(self.skip_factor) and self.skip_factor >= self.large_step):
+            raise ValueError(f"skip_factor must be at least large_step, got {self.skip_factor!r}")
 
     @property
     def fixed_flicker_hz(self) -> float | None:
@@ -538,6 +557,21 @@ class ExposureController:
             elif control == "gain_db":
                 refused = dataclasses.replace(state.current, gain_db=float(value))
         return dataclasses.replace(state, status="error", problem=problem, refused=refused, requested=None)
+
+    def unusable(self, state: ExposureState, stats: FrameStats) -> str | None:
+        """Why a frame, metered as ``stats`` and after which the loop is in ``state``, is not
+        worth a scan: ``clipped`` (its shadow clipped) or ``off-band`` (its level off the
+        target by more than :attr:`ExposureConfig.skip_factor`), while a request is pending
+        (the loop is moving away from the controls it was exposed with); ``None``: scan it.
+        A frame the loop cannot better (limited, or in the manual and camera modes) is
+        always scanned."""
+        if self.config.mode != "auto" or state.requested is None or stats.samples == 0:
+            return None
+        if stats.clipped:
+            return "clipped"
+        ratio, _ = self._wanted_ratio(stats, state.profile)
+        factor = self.config.skip_factor
+        return None if 1.0 / factor <= ratio <= factor else "off-band"
 
     # -- the loop --------------------------------------------------------------------------
 
@@ -790,11 +824,12 @@ class ExposureController:
             gain = g_lo
         achieved = exposure * _lin(gain)
         ratio = achieved / brightness
-        # accumulation: the deficit against the brightest the sensor allows, with hysteresis
+        # accumulation: the photons short of a well-exposed frame (the brightness wanted over
+        # the longest exposure at the minimum gain: gain makes up the level, not the photons)
         e_top = e_hi
         if period is not None and self.limits.exposure_us.writable and e_hi >= period:
             e_top = int(e_hi / period + 1e-9) * period
-        deficit = brightness / (e_top * _lin(g_hi))
+        deficit = brightness / (e_top * _lin(g_lo))
         n_acc = min(max(1, exposed.accumulate_frames), cfg.max_accumulate)
         band = cfg.dead_band
         while n_acc < cfg.max_accumulate and deficit > n_acc * (1.0 + band):
@@ -835,17 +870,17 @@ class ExposureLoop:
     before the mailbox (so a frame the scans never see still counts for the latency), is
     metered, the controller updated, and what it asks written through the driver's
     ``set_control``; a value the camera refuses leaves the loop in its error state (shown on
-    ``/health``), never an exception on the capture thread. Accumulation is the worker's
-    still-scene accumulator's (``FZASCAN_ACCUMULATE_FRAMES``), which averages a still code
-    whatever the light: the loop asks for none (``max_accumulate`` 1). In the ``manual`` and
+    ``/health``), never an exception on the capture thread. Each call returns the frame's
+    :class:`FrameLight`, which the capture thread hands on with the frame: the accumulation
+    the loop asks for (the worker's still-scene accumulator averages at least that many
+    frames, and at least ``FZASCAN_ACCUMULATE_FRAMES`` unless that is 1: off) and whether the
+    frame is worth a scan (:meth:`ExposureController.unusable`). In the ``manual`` and
     ``camera`` modes the loop only meters (``/health`` shows the light all the same).
 
     ``snapshot()`` is what ``/health`` and ``/metrics`` read, from any thread."""
 
     def __init__(self, config: ExposureConfig, driver: Any) -> None:
-        self._controller = ExposureController(
-            dataclasses.replace(config, max_accumulate=1), limits_of(driver)
-        )
+        self._controller = ExposureController(config, limits_of(driver))
         self._lock = threading.Lock()
         self._state = self._controller.initial(_controls_now(driver))
         self._detected_hz: float | None = None
@@ -889,7 +924,7 @@ class ExposureLoop:
             driver.set_control("auto_exposure", "continuous" if config.mode == "camera" else "off")
         with self._lock:
             limits = self._controller.limits
-            self._controller = ExposureController(dataclasses.replace(config, max_accumulate=1), limits)
+            self._controller = ExposureController(config, limits)
             status: LoopStatus = "settling" if config.mode == "auto" else "off"
             self._state = dataclasses.replace(self._state, mode=config.mode, status=status, problem=None)
 
@@ -901,7 +936,7 @@ class ExposureLoop:
             with self._lock:
                 self._detected_hz = 2.0 * float(mains_hz)
 
-    def __call__(self, frame: Frame, driver: Any) -> None:
+    def __call__(self, frame: Frame, driver: Any) -> FrameLight:
         with self._lock:
             state, controller = self._state, self._controller
             detected, self._detected_hz = self._detected_hz, None
@@ -923,6 +958,24 @@ class ExposureLoop:
         with self._lock:
             if controller is self._controller:  # else a new configuration came in meanwhile
                 self._state = state
+        accumulate = state.current.accumulate_frames if state.current is not None else 1
+        return FrameLight(
+            sequence=frame.sequence,
+            unusable=controller.unusable(state, stats),
+            accumulate_frames=accumulate if controller.config.mode == "auto" else 1,
+        )
+
+
+@dataclasses.dataclass(frozen=True)
+class FrameLight:
+    """The exposure loop's word on one raw frame (:class:`ExposureLoop`), handed on with it
+    to the worker: ``unusable``, why a scan of it would be wasted (``clipped``,
+    ``off-band``: :meth:`ExposureController.unusable`; ``None``: scan it), and the
+    accumulation the loop asks for from this frame on (1 outside the ``auto`` mode)."""
+
+    sequence: int
+    unusable: str | None = None
+    accumulate_frames: int = 1
 
 
 def _controls_now(driver: Any) -> Controls | None:

@@ -13,7 +13,9 @@ hook is called on the capture thread with the raw :class:`~fzascan.drivers.base.
 later drops was still observed) and the driver. Register hooks when building the worker
 (``Worker(..., frame_hooks=[hook])``). A hook runs in the capture loop, so it must be quick;
 an exception it raises never reaches the loop: it is logged, counted
-(``WorkerState.hook_errors``) and shown as the health state's ``last_error``.
+(``WorkerState.hook_errors``) and shown as the health state's ``last_error``. What a hook
+returns, other than ``None``, travels with the frame (``Captured.notes``, in hook order):
+the exposure loop's :class:`~fzascan.service.exposure.FrameLight`, which the intake reads.
 """
 
 from __future__ import annotations
@@ -43,11 +45,13 @@ log = logging.getLogger("fzascan.worker")
 @dataclasses.dataclass(frozen=True)
 class Captured:
     """A frame as the capture thread received it: wall-clock (``time.time()``) and monotonic
-    times of delivery, so latency is measured from the moment the driver handed it over."""
+    times of delivery, so latency is measured from the moment the driver handed it over, and
+    what the frame hooks said of it (``notes``: their return values other than ``None``)."""
 
     frame: Frame
     wall_s: float
     mono_s: float
+    notes: tuple[object, ...] = ()
 
     @classmethod
     def now(cls, frame: Frame) -> Captured:
@@ -94,9 +98,10 @@ class Mailbox:
 
 class FrameHook(Protocol):
     """Called on the capture thread with each raw frame and the driver that delivered it (see
-    the module docstring); its return value is ignored and its exceptions are contained."""
+    the module docstring); what it returns other than ``None`` travels with the frame
+    (``Captured.notes``) and its exceptions are contained."""
 
-    def __call__(self, frame: Frame, driver: Driver) -> None: ...
+    def __call__(self, frame: Frame, driver: Driver) -> object | None: ...
 
 
 class Capture:
@@ -146,7 +151,9 @@ class Capture:
     def deliver(self, frame: Frame) -> None:
         """One frame the driver delivered: stamped, shown to the hooks, put in the mailbox."""
         captured = Captured.now(frame)
-        self.observe(frame)
+        notes = self.observe(frame)
+        if notes:
+            captured = dataclasses.replace(captured, notes=notes)
         with self.state.lock:
             self.state.state = "running"
             self.state.frames_captured += 1
@@ -155,14 +162,20 @@ class Capture:
             with self.state.lock:
                 self.state.frames_dropped += 1
 
-    def observe(self, frame: Frame) -> None:
-        """Run every frame hook on ``frame``; a hook that raises is logged and counted, and the
-        others still run."""
+    def observe(self, frame: Frame) -> tuple[object, ...]:
+        """Run every frame hook on ``frame`` and return what they said of it (their return
+        values other than ``None``, in hook order); a hook that raises is logged and counted,
+        and the others still run."""
+        notes: list[object] = []
         for hook in self.hooks:
             try:
-                hook(frame, self.driver)
+                note = hook(frame, self.driver)
             except Exception as exc:  # a hook must never end or stall the capture loop
                 log.exception("frame hook %r failed on frame %s", hook, frame.sequence)
                 with self.state.lock:
                     self.state.hook_errors += 1
                     self.state.last_error = f"frame hook failed: {type(exc).__name__}: {exc}"
+                continue
+            if note is not None:
+                notes.append(note)
+        return tuple(notes)

@@ -13,6 +13,7 @@ takes the same path in the calling thread, one frame at a time.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import threading
 import time
@@ -134,6 +135,31 @@ class Worker:
         """Apply a settings change: the next frame is scanned afresh with it."""
         self.repeats.window_s = repeat_window_s
         self.intake.configure(options, accumulate_frames, motion_threshold)
+
+    def register_metrics(self, registry: Any) -> None:
+        """``fzascan_frames_skipped_total{reason}`` in ``registry``: the frames taken but not
+        scanned (the exposure loop called them unusable), read at scrape time."""
+        from prometheus_client.core import CounterMetricFamily
+
+        state = self.state
+
+        class Skipped:
+            def collect(self) -> Iterator[CounterMetricFamily]:
+                family = CounterMetricFamily(
+                    "fzascan_frames_skipped",
+                    "Frames taken but not scanned, by reason (the exposure loop called them unusable)",
+                    labels=["reason"],
+                )
+                with state.lock:
+                    counts = dict(state.frames_skipped)
+                for reason, n in sorted(counts.items()):
+                    family.add_metric([reason], n)
+                yield family
+
+            def describe(self) -> list[CounterMetricFamily]:
+                return []
+
+        registry.register(Skipped())
 
     # -- lifecycle -------------------------------------------------------------------------
     def start(self) -> None:
@@ -291,11 +317,16 @@ class Worker:
             self.state.last_error = f"publish failed: {type(exc).__name__}: {exc}"
         log.exception("publishing frame %s failed", outcome.taken.captured.frame.sequence, exc_info=exc)
 
-    def process(self, frame: Frame) -> dict[str, Any] | None:
+    def process(self, frame: Frame, *, notes: Sequence[object] = ()) -> dict[str, Any] | None:
         """Scan one frame now, in the calling thread, through the path the threads take
-        (take, scan, outbox, publish), and return the journaled record; the refinement it asks
-        for is run at once. For offline use and tests, on a worker that was not started."""
+        (take, scan, outbox, publish), and return the journaled record (``None`` for a frame
+        that failed or was skipped: counted); the refinement it asks for is run at once.
+        ``notes``: what frame hooks said of it (an exposure loop's ``FrameLight``), as the
+        capture thread would hand them on. For offline use and tests, on a worker that was
+        not started."""
         captured = Captured.now(frame)
+        if notes:
+            captured = dataclasses.replace(captured, notes=tuple(notes))
         taken = self._take(lambda: captured)
         assert taken is not None
         self._scan(taken)
@@ -340,6 +371,11 @@ class Worker:
         taken = outcome.taken
         frame = taken.captured.frame
         live = outcome.scan
+        if outcome.skipped is not None:  # counted, no record: the track and the stack stand
+            with self.state.lock:
+                skipped = self.state.frames_skipped
+                skipped[outcome.skipped] = skipped.get(outcome.skipped, 0) + 1
+            return None
         if live is None:
             with self.state.lock:
                 self.state.scan_errors += 1

@@ -6,23 +6,31 @@ frame order. The frame is binned first, to the factor the scan would choose, so 
 accumulator, its motion test and the private copy each frame needs work on the small frame.
 The options, the accumulator and the track snapshot are read under one lock, so a settings
 change (:meth:`Intake.configure`, which also drops the track) is seen by a frame whole.
+
+The exposure loop's word on the frame (:class:`~fzascan.service.exposure.FrameLight`, in
+``Captured.notes``) is read here: a frame it calls unusable (clipped, or far off the target
+while the loop moves away from its controls) is taken as ``skipped`` with that reason, before
+any binning, and never folded into the mean nor scanned; the worker counts it. Its
+accumulation deepens the accumulator's (never below ``accumulate_frames``; none at all when
+that is 1). A change of exposure or gain does not restart the accumulation: the accumulator
+folds a relit frame in at the mean's level (:mod:`pipeline.accumulate`), so a still code's
+track goes on through the loop's steps.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
 import threading
 from typing import NamedTuple
 
 import numpy as np
 
-from fzascan.drivers.base import Frame
 from fzascan.pipeline.accumulate import Accumulated, FrameAccumulator
 from fzascan.pipeline.live import Track
 from fzascan.pipeline.optics import CameraModel
 from fzascan.pipeline.scan import InvalidFrameError, ScanOptions, auto_binning, bin_frame, check_frame
 
+from ..exposure import FrameLight
 from .capture import Captured
 from .track import TrackState
 
@@ -33,7 +41,8 @@ class Taken:
     its ``ticket`` in the outbox, the pixels to scan (the binned frame's running mean, a
     private copy), the accumulation, the track and options it is scanned with (``binning``
     1: the frame was binned here by ``binning``, at ``camera``'s pitch), or why it cannot be
-    scanned (``error``)."""
+    scanned (``error``), or why it is not (``skipped``: the exposure loop's
+    :attr:`~fzascan.service.exposure.FrameLight.unusable`)."""
 
     ticket: int
     captured: Captured
@@ -44,6 +53,7 @@ class Taken:
     binning: int = 1  # frame pixels per scanned pixel (a side), binned at take time
     camera: CameraModel | None = None  # the camera at the scanned pixels' pitch
     error: str | None = None
+    skipped: str | None = None
 
 
 class Binned(NamedTuple):
@@ -80,13 +90,9 @@ def bin_for_scan(
     )
 
 
-def exposure_of(frame: Frame) -> float | None:
-    """``exposure_us x 10^(gain_db / 20)``: what a frame's counts scale with (None where the
-    frame does not say)."""
-    if frame.exposure_us is None or not math.isfinite(frame.exposure_us) or frame.exposure_us <= 0:
-        return None
-    gain = frame.gain_db if frame.gain_db is not None and math.isfinite(frame.gain_db) else 0.0
-    return float(frame.exposure_us) * 10.0 ** (gain / 20.0)
+def light_of(captured: Captured) -> FrameLight | None:
+    """The exposure loop's word on ``captured`` (None: no loop saw it)."""
+    return next((n for n in captured.notes if isinstance(n, FrameLight)), None)
 
 
 class Intake:
@@ -105,9 +111,9 @@ class Intake:
         self.tracks = tracks
         self._lock = threading.Lock()  # options, accumulator, motion probe; the track snapshot
         self._options = options
+        self._frames = accumulate_frames  # configured; the exposure loop may ask for more
         self._accumulator = FrameAccumulator(accumulate_frames, motion_threshold)
         self._motion = FrameAccumulator(2, motion_threshold)  # the motion test alone
-        self._exposure: float | None = None  # exposure x gain of the last frame accumulated
 
     @property
     def options(self) -> ScanOptions:
@@ -130,10 +136,11 @@ class Intake:
         with self._lock:
             self._options = options
             acc = self._accumulator
-            frames = acc.max_frames if accumulate_frames is None else accumulate_frames
+            frames = self._frames if accumulate_frames is None else accumulate_frames
             threshold = acc.threshold if motion_threshold is None else motion_threshold
-            if (frames, threshold) != (acc.max_frames, acc.threshold):
+            if (frames, threshold) != (self._frames, acc.threshold):
                 self._accumulator = FrameAccumulator(frames, threshold)  # a new one starts empty
+                self._frames = frames
             self.tracks.reset()
 
     def take(self, captured: Captured, ticket: int) -> Taken:
@@ -141,23 +148,24 @@ class Intake:
         frame that cannot be scanned (the :class:`Taken` says why)."""
         with self._lock:
             options, accumulator, track = self._options, self._accumulator, self.tracks.current()
-            if accumulator.max_frames == 1 and self._motion.threshold != accumulator.threshold:
+            frames = self._frames
+            if frames == 1 and self._motion.threshold != accumulator.threshold:
                 self._motion = FrameAccumulator(2, accumulator.threshold)
             motion = self._motion
         frame = captured.frame
+        light = light_of(captured)
+        if light is not None and light.unusable is not None:
+            return Taken(ticket, captured, track, options, skipped=light.unusable)
+        if frames > 1:  # the loop's accumulation at low light deepens the configured one
+            depth = max(frames, light.accumulate_frames if light is not None else 1)
+            if depth != accumulator.max_frames:
+                accumulator.resize(depth)
         try:
             raw = check_frame(frame.pixels)
             # a frame the camera binned (or a Bayer plane) has coarser pixels than the sensor
             binned = bin_for_scan(raw, self.camera, options, max(1, int(frame.sensor_binning)))
         except InvalidFrameError as exc:
             return Taken(ticket, captured, track, options, error=f"frame {frame.sequence}: {exc}")
-        # a frame exposed otherwise (the exposure loop's step) is another scene to the mean: a
-        # stack of both would hold frames of the old light, which its motion test cannot tell
-        exposure = exposure_of(frame)
-        if exposure is not None and self._exposure is not None and abs(exposure / self._exposure - 1) > 0.01:
-            accumulator.reset()
-            motion.reset()
-        self._exposure = exposure
         # the running mean of a still scene (the frame itself when accumulation is off or
         # the scene moved); a private copy, since the next frame updates the mean in place
         stack = accumulator.add(binned.pixels)

@@ -2,7 +2,9 @@
 
 :func:`scan_taken` never raises for a frame: a frame that cannot be scanned, or a scan that
 fails, gives an :class:`Outcome` with its ``error``, which the outbox passes on in frame order
-like any result (the error is counted in the health state when it is published).
+like any result (the error is counted in the health state when it is published). A frame
+taken as skipped (the exposure loop called it unusable) is not scanned: its outcome says why
+(``skipped``), and the publisher counts it by that reason.
 """
 
 from __future__ import annotations
@@ -20,15 +22,19 @@ log = logging.getLogger("fzascan.worker")
 
 @dataclasses.dataclass(frozen=True)
 class Outcome:
-    """A taken frame's scan (``None`` when it failed) or why it failed (``error``)."""
+    """A taken frame's scan (``None`` when it failed or was skipped), why it failed
+    (``error``) or why it was not scanned (``skipped``)."""
 
     taken: Taken
     scan: LiveScan | None = None
     error: str | None = None
+    skipped: str | None = None
 
 
 def scan_taken(taken: Taken, live: LiveOptions) -> Outcome:
-    """Scan ``taken`` on the cheapest live path that answers."""
+    """Scan ``taken`` on the cheapest live path that answers (none for a skipped frame)."""
+    if taken.skipped is not None and taken.error is None:
+        return Outcome(taken, skipped=taken.skipped)
     if taken.error is not None or taken.pixels is None or taken.camera is None:
         return Outcome(taken, error=taken.error or "frame not taken")
     sequence = taken.captured.frame.sequence

@@ -84,6 +84,8 @@ class WorkerState:
     refinements: int = 0
     refinements_dropped: int = 0  # jobs whose measurement was replaced before they started
     paths: dict[str, int] = dataclasses.field(default_factory=dict)
+    #: frames taken but not scanned, by reason (the exposure loop's FrameLight.unusable)
+    frames_skipped: dict[str, int] = dataclasses.field(default_factory=dict)
     schema_errors: int = 0  # records that did not validate against service.schema.Result
     in_flight: int = 0  # frames being scanned now
     max_in_flight: int = 0

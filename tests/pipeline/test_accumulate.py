@@ -83,3 +83,52 @@ def test_non_finite_frames_do_not_poison_the_mean():
     assert acc.add(bad).reset == "motion"  # scan refuses this frame itself
     good = acc.add(np.ones((64, 64)))
     assert good.reset == "motion" and np.all(np.isfinite(good.frame))
+
+
+def test_a_relit_still_code_is_folded_in_at_the_means_level_and_a_moved_one_is_not():
+    still = frames(25.0, range(1, 4))
+    moved = frames(25.0, [9], center_mm=(2.0, 0.0))[0]
+    acc = FrameAccumulator(max_frames=4)
+    acc.add(still[0])
+    level = float(acc.add(still[1]).frame.mean())
+    relit = acc.add(20.0 * still[2])  # the light stepped x20, the code did not move
+    assert relit.reset is None and relit.frames == 3 and relit.motion < 1.5
+    assert relit.light == pytest.approx(20.0, rel=0.02)
+    assert float(relit.frame.mean()) == pytest.approx(level, rel=0.01)
+    assert acc.add(20.0 * moved).reset == "motion"
+
+
+def _share(before, after, new):
+    """How much of ``new - before`` the mean took in."""
+    d = (new - before).ravel().astype(np.float64)
+    return float(np.dot((after - before).ravel(), d) / np.dot(d, d))
+
+
+def test_a_noisier_frame_of_a_still_code_weighs_less_and_a_cleaner_one_more():
+    clean = frames(25.0, range(1, 5))
+    noisy = frames(0.0, range(5, 7))
+    acc = FrameAccumulator(max_frames=4)
+    for f in clean:
+        before = np.array(acc.add(f).frame)
+    after = np.array(acc.add(noisy[0]).frame)
+    assert _share(before, after, noisy[0]) < 0.05  # equal weights would take in 1/4
+    acc = FrameAccumulator(max_frames=4)
+    for f in noisy:
+        before = np.array(acc.add(f).frame)
+    after = np.array(acc.add(clean[0]).frame)
+    assert _share(before, after, clean[0]) > 0.9  # equal weights: 1/3
+
+
+def test_resizing_keeps_the_mean_and_counts_on_to_the_new_depth():
+    still = frames(10.0, range(1, 9))
+    acc = FrameAccumulator(max_frames=2)
+    assert [acc.add(f).frames for f in still[:3]] == [1, 2, 2]
+    acc.resize(4)
+    assert [acc.add(f).frames for f in still[3:6]] == [3, 4, 4]
+    acc.resize(2)
+    out = acc.add(still[6])
+    assert out.frames == 2 and out.reset is None
+    acc.resize(1)
+    assert acc.add(still[7]).frames == 1
+    with pytest.raises(ValueError):
+        acc.resize(0)

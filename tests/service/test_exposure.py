@@ -312,25 +312,26 @@ def test_gain_rises_only_once_exposure_is_at_its_cap():
     for r in requests:
         if r.gain_db > 0:
             assert r.exposure_us == pytest.approx(CONFIG.max_exposure_us)
-        if r.accumulate_frames > 1:
-            assert r.gain_db == pytest.approx(CONFIG.max_gain_db)
+        if r.accumulate_frames > 1:  # the photons the gain does not make up
+            assert r.exposure_us == pytest.approx(CONFIG.max_exposure_us)
+            assert r.accumulate_frames <= 2 * 10 ** (r.gain_db / 20) + 1e-9
     assert_within_limits(all_steps)
 
 
-# at the cap and 24 dB the peak is light x 4000 x 15.85 counts: the target (3358) is short by
-# a factor 1.6, 3 and 6 at these lights
-@pytest.mark.parametrize("light, frames", [(0.0331, 2), (0.01766, 4), (0.00883, 8)])
-def test_accumulation_is_asked_only_with_gain_at_its_maximum(light, frames):
+# at the cap and 0 dB the peak is light x 4000 counts: the target (3358) is short by a factor
+# 1.6, 3 and 6 at these lights, which the gain makes up in level but not in photons
+@pytest.mark.parametrize("light, frames", [(0.5247, 2), (0.2798, 4), (0.1399, 8)])
+def test_accumulation_makes_up_the_photons_the_gain_does_not(light, frames):
     controller = ExposureController(CONFIG, LIMITS)
     camera = Camera(light, Controls(1000.0, 0.0), seed=5)
     state, steps = drive(controller, camera, 20)
     for s in steps:
         if s.request is not None and s.request.accumulate_frames > 1:
-            assert s.request.gain_db == pytest.approx(CONFIG.max_gain_db)
             assert s.request.exposure_us == pytest.approx(CONFIG.max_exposure_us)
     assert state.current is not None and state.current.accumulate_frames == frames
-    assert state.status == "limited" and state.problem is not None and "too dark" in state.problem
-    assert not any(s.request for s in steps[8:])  # limited is steady too
+    assert state.current.gain_db == pytest.approx(20 * np.log10(3358 / (light * 4000)), abs=1.0)
+    assert state.status == "settled" and state.problem is None  # the gain reaches the level
+    assert not any(s.request for s in steps[8:])
 
 
 def test_a_darker_scene_than_eight_frames_make_up_is_limited_at_eight():
@@ -342,10 +343,10 @@ def test_a_darker_scene_than_eight_frames_make_up_is_limited_at_eight():
 
 def test_more_light_gives_the_accumulation_back_before_anything_else():
     controller = ExposureController(CONFIG, LIMITS)
-    camera = Camera(0.01766, Controls(1000.0, 0.0), seed=6)
+    camera = Camera(0.2798, Controls(1000.0, 0.0), seed=6)
     state, _ = drive(controller, camera, 20)
     assert state.current is not None and state.current.accumulate_frames == 4
-    camera.light *= 40
+    camera.light *= 6
     state, steps = drive(controller, camera, 20, state)
     assert state.current is not None and state.current.accumulate_frames == 1
     assert settled_at(steps) <= 4
@@ -585,3 +586,28 @@ def test_any_light_settles_within_bounds(log_light, log_exposure, gain, seed):
     if state.status == "settled":
         assert in_band(last)
     assert last.clipped_fraction < 1e-3
+
+
+# -- frames the loop is moving away from --------------------------------------------------------
+
+
+def flat(level: float, seed: int = 0) -> FrameStats:
+    pixels = level * FULL + np.random.default_rng(seed).normal(0.0, 2.0, (64, 64))
+    return meter(np.clip(pixels, 0, FULL).astype(np.uint16), FULL)
+
+
+def test_a_frame_the_loop_is_moving_away_from_is_unusable_while_its_request_is_pending():
+    controller = ExposureController(CONFIG, LIMITS)
+    before = controller.initial(Controls(1000.0, 0.0))
+    clipped = flat(1.0)
+    moving, request = controller.update(before, clipped, Controls(1000.0, 0.0))
+    assert request is not None and moving.requested is not None
+    assert controller.unusable(moving, clipped) == "clipped"
+    assert controller.unusable(moving, flat(TARGET / (CONFIG.skip_factor * 1.5))) == "off-band"
+    assert controller.unusable(moving, flat(TARGET / 1.5)) is None  # off, but worth a scan
+    # nothing pending (settled, or limited: the loop cannot better it): every frame is scanned
+    assert controller.unusable(before, clipped) is None
+    manual = ExposureController(dataclasses.replace(CONFIG, mode="manual"), LIMITS)
+    assert manual.unusable(moving, clipped) is None
+    with pytest.raises(ValueError):
+        ExposureConfig(skip_factor=1.2)

@@ -159,3 +159,21 @@ def test_a_detected_mains_lamp_makes_the_exposure_whole_flicker_periods(clock):
     assert exposure >= 10_000.0 and exposure / 10_000.0 == pytest.approx(round(exposure / 10_000.0), abs=0.01)
     assert seen[-1][2].flicker_hz == 100.0
     assert seen[-1][1].level == pytest.approx(config.target, rel=config.dead_band)
+
+
+def test_the_loop_says_which_frames_it_moves_away_from_and_asks_for_accumulation_at_low_light(clock):
+    config = ExposureConfig(max_exposure_us=4000.0)
+    with SimDriver(stepping_scene()) as driver:
+        driver.start()
+        loop = ExposureLoop(config, driver)
+        lights = [loop(driver.read(1.0), driver) for _ in range(int(STEPS[-1][0] * FPS + FPS))]
+    assert [x.sequence for x in lights] == list(range(len(lights)))
+    for i, (t0, level) in enumerate(STEPS):
+        first = round(t0 * FPS)
+        end = round(STEPS[i + 1][0] * FPS) if i + 1 < len(STEPS) else len(lights)
+        segment = lights[first:end]
+        if i > 0:  # the step's first frame is off by x20: the loop moves away from it
+            assert segment[0].unusable in ("clipped", "off-band")
+        assert not any(x.unusable for x in segment[6:])  # settled: every frame is scanned
+        # x0.05 at the 4 ms cap: the gain makes up the level, eight frames the photons
+        assert segment[-1].accumulate_frames == (8 if level < 0.1 else 1)

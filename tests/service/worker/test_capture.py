@@ -102,3 +102,21 @@ def test_lossless_capture_waits_until_the_frame_is_taken():
         stop.set()
         runner.join(30.0)
     assert taken == [0, 1, 2] and state.frames_dropped == 0
+
+
+def test_what_a_hook_returns_travels_with_the_frame():
+    def light(raw: Frame, driver: Driver) -> object:
+        return ("light", raw.sequence)
+
+    def quiet(raw: Frame, driver: Driver) -> None:
+        return None
+
+    driver = ListDriver([frame(0), frame(1)])
+    cap, box, _ = capture(driver, hooks=[quiet, light, quiet])
+    notes = []
+    for _ in range(2):
+        cap.deliver(driver.read(0.0))
+        got = box.get(0.0)
+        assert got is not None
+        notes.append(got.notes)
+    assert notes == [(("light", 0),), (("light", 1),)]

@@ -5,11 +5,13 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import pytest
 
 from fzascan.pipeline.scan import auto_binning
+from fzascan.service.exposure import FrameLight
 from fzascan.service.worker import Captured, Intake, TrackState, bin_for_scan, binning_factor
 
-from .conftest import CAM, OPTIONS, frame, track
+from .conftest import CAM, OPTIONS, frame, noise, track
 
 
 def intake(**kw) -> tuple[Intake, TrackState]:
@@ -80,21 +82,47 @@ def test_a_frame_that_cannot_be_scanned_is_taken_with_its_error():
     assert bad.ticket == 9 and bad.pixels is None and bad.error is not None and "frame 3" in bad.error
 
 
-def test_a_frame_exposed_otherwise_starts_the_accumulation_again():
+def test_a_frame_exposed_otherwise_goes_on_with_the_accumulation_at_the_means_level():
     taker, _ = intake(accumulate_frames=4)
 
-    def exposed(seq: int, exposure_us: float, gain_db: float = 0.0):
-        c = captured(seq)
-        return dataclasses.replace(
-            c, frame=dataclasses.replace(c.frame, exposure_us=exposure_us, gain_db=gain_db)
-        )
+    def exposed(seq: int, scale: float, exposure_us: float):
+        c = captured(seq, pixels=noise(seq) * np.float32(scale))
+        return dataclasses.replace(c, frame=dataclasses.replace(c.frame, exposure_us=exposure_us))
 
     frames = [
-        taker.take(exposed(0, 1000.0), 0),
-        taker.take(exposed(1, 1000.0), 1),
-        taker.take(exposed(2, 50.0), 2),  # the exposure loop stepped: a new stack
-        taker.take(exposed(3, 50.0), 3),
-        taker.take(exposed(4, 25.0, 6.0206), 4),  # the same exposure x gain: the stack goes on
-        taker.take(exposed(5, 50.0, 0.2), 5),  # 0.2 dB is 2 % brighter: a new stack
+        taker.take(exposed(0, 1.0, 1000.0), 0),
+        taker.take(exposed(1, 1.0, 1000.0), 1),
+        taker.take(exposed(2, 0.05, 50.0), 2),  # the exposure loop stepped down: the same scene
+        taker.take(exposed(3, 0.05, 50.0), 3),
     ]
-    assert [t.stack.frames for t in frames if t.stack is not None] == [1, 2, 1, 2, 3, 1]
+    stacks = [t.stack for t in frames if t.stack is not None]
+    assert [s.frames for s in stacks] == [1, 2, 3, 4]
+    assert [s.reset for s in stacks] == [None, None, None, None]
+    assert stacks[2].light == pytest.approx(0.05, rel=0.01)
+    pixels = frames[3].pixels
+    assert pixels is not None and float(pixels.mean()) == pytest.approx(1000.0, rel=0.01)
+
+
+def light(seq: int, **kw) -> Captured:
+    c = captured(seq)
+    return dataclasses.replace(c, notes=(FrameLight(sequence=seq, **kw),))
+
+
+def test_a_frame_the_exposure_loop_calls_unusable_is_skipped_and_kept_out_of_the_mean():
+    taker, tracks = intake(accumulate_frames=4)
+    tracks.reset(track("X"))
+    first = taker.take(light(0), 0)
+    skipped = taker.take(light(1, unusable="clipped"), 1)
+    assert skipped.skipped == "clipped" and skipped.pixels is None and skipped.stack is None
+    assert skipped.track is not None and skipped.track.texts == {"X"}
+    after = taker.take(light(2), 2)
+    assert first.stack is not None and after.stack is not None and after.stack.frames == 2
+
+
+def test_the_loops_accumulation_deepens_the_configured_one_but_never_turns_it_on():
+    taker, _ = intake(accumulate_frames=4)
+    counts = [taker.take(light(i, accumulate_frames=8), i).stack.frames for i in range(10)]  # type: ignore[union-attr]
+    assert counts == [1, 2, 3, 4, 5, 6, 7, 8, 8, 8]
+    assert [taker.take(light(10 + i, accumulate_frames=2), 10 + i).stack.frames for i in range(2)] == [4, 4]  # type: ignore[union-attr]
+    off, _ = intake(accumulate_frames=1)
+    assert {off.take(light(i, accumulate_frames=8), i).stack.frames for i in range(3)} == {1}  # type: ignore[union-attr]

@@ -111,3 +111,29 @@ def test_a_stream_runs_hooks_on_the_capture_thread_and_stop_joins_every_thread(t
         "fzascan-refine",
     ]
     assert not any(worker.threads_alive().values()) and worker.state.state == "stopped"
+
+
+def test_a_frame_the_exposure_loop_calls_unusable_is_counted_not_scanned_and_the_track_stands(tmp_path):
+    from prometheus_client import CollectorRegistry, generate_latest
+
+    from fzascan.service.exposure import FrameLight
+
+    from .conftest import track
+
+    published: list = []
+    worker = make(tmp_path, ListDriver([]), published)
+    registry = CollectorRegistry()
+    worker.register_metrics(registry)
+    worker.tracks.reset(track("X"))
+    assert worker.process(frame(0), notes=[FrameLight(sequence=0, unusable="clipped")]) is None
+    assert worker.process(frame(1), notes=[FrameLight(sequence=1, unusable="off-band")]) is None
+    assert worker.process(frame(2), notes=[FrameLight(sequence=2, unusable="clipped")]) is None
+    assert published == [] and worker.state.frames_scanned == 0 and worker.state.scan_errors == 0
+    assert worker.state.frames_skipped == {"clipped": 2, "off-band": 1}
+    current = worker.tracks.current()
+    assert current is not None and current.texts == {"X"}  # a skipped frame says nothing of the code
+    text = generate_latest(registry).decode()
+    assert 'fzascan_frames_skipped_total{reason="clipped"} 2.0' in text
+    assert 'fzascan_frames_skipped_total{reason="off-band"} 1.0' in text
+    record = worker.process(frame(3), notes=[FrameLight(sequence=3)])
+    assert record is not None and record["frame"]["sequence"] == 3 and worker.state.frames_scanned == 1
