@@ -50,7 +50,7 @@ from .cores import helper, map_split
 from .decode import Code, decode_zxing, to_gray8, zxing_available
 from .depth import s_of_z, s_tolerance, z_of_s
 from .operators import fft, ifft, irfft, rfft, rfft2
-from .optics import CameraModel, transfer_factors, transfer_function
+from .optics import CameraModel, transfer_factors
 from .qrgrid import QUIET_ZONE, locate, symbol_size
 
 FloatArray = npt.NDArray[np.floating[Any]]
@@ -532,9 +532,15 @@ class ShadowFit:
         if self.padded[1] % 2 == 0:
             weights[-1] = 1.0
         weights /= self.padded[0] * self.padded[1]
-        self.cross = np.empty((len(self.spectra), *self.spectra[0].shape), dtype=np.float32)
+        cross = np.empty((len(self.spectra), *self.spectra[0].shape), dtype=np.float32)
         for k, spectrum in enumerate(self.spectra):
-            kernels.cross_spectrum(frame_spectrum, spectrum, weights.astype(np.float32), self.cross[k])
+            kernels.cross_spectrum(frame_spectrum, spectrum, weights.astype(np.float32), cross[k])
+        # the transfer function is even in the row frequency (the chirp spectrum cy and the
+        # band's contrast both are): a row and its mirror image are summed once here, and
+        # every product reads half the rows
+        rows_padded = self.padded[0]
+        self.cross = cross[:, : rows_padded // 2 + 1].copy()
+        self.cross[:, 1 : (rows_padded + 1) // 2] += cross[:, rows_padded - 1 : rows_padded // 2 : -1]
         self._product = np.empty_like(self.spectra[0])
         self._models = np.empty((len(self.spectra), rows * cols))
 
@@ -554,11 +560,13 @@ class ShadowFit:
     def products(self, s: float) -> FloatArray:
         """``<b, m_k(s)>`` for every object ``k``."""
         f = transfer_factors(self.camera, self._distance(s), self.padded)
-        cross = self.cross if f.contrast is None else self.cross * f.contrast
+        half = len(self.cross[0])
+        cross = self.cross if f.contrast is None else self.cross * f.contrast[:half]
+        cy = f.cy[:half]
         # sum(A * 1/2 Re(cy cx)) = 1/2 (Re cy . A Re cx - Im cy . A Im cx), summed in float64
         along = cross @ np.stack([f.cx.real, f.cx.imag], axis=1).astype(np.float32)  # (k, rows, 2)
         out: FloatArray = 0.5 * (
-            along[..., 0].astype(np.float64) @ f.cy.real - along[..., 1].astype(np.float64) @ f.cy.imag
+            along[..., 0].astype(np.float64) @ cy.real - along[..., 1].astype(np.float64) @ cy.imag
         )
         return out
 
@@ -572,6 +580,17 @@ class ShadowFit:
         half = ifft(product, axis=0, overwrite=True)[r0 : r0 + rows]
         m = irfft(half, n=self.padded[1], axis=1)[:, c0 : c0 + cols]
         np.subtract(m, m.mean(dtype=np.float64), out=out.reshape(rows, cols))
+
+    def _transfer(self, s: float) -> FloatArray:
+        """The fringe transfer function at ``s`` on the padded grid (float32), that of
+        :func:`pipeline.optics.transfer_function` without its constant: ``1/2 Re(cy cx)`` as
+        one rank-2 matrix product of its factors, times the band's contrast where there is
+        one."""
+        f = transfer_factors(self.camera, self._distance(s), self.padded)
+        g = _re_outer(0.5 * f.cy, f.cx)
+        if f.contrast is not None:
+            g *= f.contrast
+        return g
 
     def _transfer_pair(self, s: float, step: float) -> tuple[FloatArray, FloatArray]:
         """The mean of the transfer functions at ``s + step`` and ``s - step`` and their
@@ -593,7 +612,7 @@ class ShadowFit:
     def models(self, s: float, own_buffers: bool = False) -> FloatArray:
         """The models ``m_k(s)``, one a row (a view of a buffer the next call overwrites,
         unless ``own_buffers``: then fresh arrays, for calls on two threads at once)."""
-        g = transfer_function(self.camera, self._distance(s), self.padded, dtype=np.float32, include_dc=False)
+        g = self._transfer(s)
         product = np.empty_like(self._product) if own_buffers else self._product
         models = np.empty_like(self._models) if own_buffers else self._models
         for k, spectrum in enumerate(self.spectra):
@@ -611,13 +630,7 @@ class ShadowFit:
         models (one for each node and object), are independent: every second of them runs on
         ``pool``'s thread where there is one (the scan's second core), which balances two
         objects' models over two cores better than whole nodes do."""
-        transfers = map_split(
-            lambda s: transfer_function(
-                self.camera, self._distance(s), self.padded, dtype=np.float32, include_dc=False
-            ),
-            nodes,
-            pool,
-        )
+        transfers = map_split(self._transfer, nodes, pool)
         count = len(self.spectra)
         models = np.empty((len(nodes), count, self.rows * self.cols))
 

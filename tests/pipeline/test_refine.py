@@ -118,10 +118,11 @@ def test_shadow_fit_products_in_the_spectrum_equal_the_models_products(camera, e
 
 
 @pytest.mark.parametrize("camera", [PRESETS["paper-sim"], TRUE_D], ids=["gabor", "binary-broadband"])
-def test_the_uncertaintys_transfer_pair_is_the_mean_and_central_difference_of_the_transfer_functions(camera):
-    """What the fit's uncertainty inverts: the mean of the transfer functions at s +- step and
-    their central difference, as from the transfer functions themselves in float64 (with the
-    band's contrast where the camera has one)."""
+def test_the_fits_transfer_functions_are_the_cameras(camera):
+    """The fit's transfer function at s from its factors, and what the fit's uncertainty
+    inverts, the mean of the transfer functions at s +- step and their central difference: as
+    from the transfer functions themselves in float64 (with the band's contrast where the
+    camera has one)."""
     shape = ShadowFit.padded_shape((128, 160))
     fit = ShadowFit(np.ones((128, 160)), camera, [np.zeros((128, 160), np.float32)])
     for z in (160.0, 260.0):
@@ -131,6 +132,8 @@ def test_the_uncertaintys_transfer_pair_is_the_mean_and_central_difference_of_th
             transfer_function(fit.camera, z_of_s(fit.d, s + h), shape, dtype=np.float64, include_dc=False)
             for h in (step, -step)
         )
+        alone = transfer_function(fit.camera, z, shape, dtype=np.float64, include_dc=False)
+        assert np.allclose(fit._transfer(s), alone, rtol=0, atol=2e-6 * np.abs(alone).max())
         mean, slope = fit._transfer_pair(s, step)
         assert mean.dtype == slope.dtype == np.float32 and mean.shape == upper.shape
         assert np.allclose(mean, 0.5 * (upper + lower), rtol=0, atol=2e-6 * np.abs(upper).max())
