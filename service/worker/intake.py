@@ -15,6 +15,12 @@ accumulation deepens the accumulator's (never below ``accumulate_frames``; none 
 that is 1). A change of exposure or gain does not restart the accumulation: the accumulator
 folds a relit frame in at the mean's level (:mod:`pipeline.accumulate`), so a still code's
 track goes on through the loop's steps.
+
+A frame whose accumulation restarted (motion) marks a change of scene. Until the scan of a
+frame from then on is adopted, the track is the scene's before it (the scans of the frames
+since are still in flight): a later frame that the motion test finds still against the new
+mean is taken as ``track_stale`` and measured afresh, never re-read on that track (its
+warm start holds the old code's image, which two iterations would read back).
 """
 
 from __future__ import annotations
@@ -54,6 +60,7 @@ class Taken:
     camera: CameraModel | None = None  # the camera at the scanned pixels' pitch
     error: str | None = None
     skipped: str | None = None
+    track_stale: bool = False  # the scene changed since the frames the track was adopted from
 
 
 class Binned(NamedTuple):
@@ -114,6 +121,7 @@ class Intake:
         self._frames = accumulate_frames  # configured; the exposure loop may ask for more
         self._accumulator = FrameAccumulator(accumulate_frames, motion_threshold)
         self._motion = FrameAccumulator(2, motion_threshold)  # the motion test alone
+        self._changed_at: int | None = None  # the newest frame whose accumulation restarted
 
     @property
     def options(self) -> ScanOptions:
@@ -147,7 +155,8 @@ class Intake:
         """Bin and accumulate ``captured`` and give it the current track; never raises for a
         frame that cannot be scanned (the :class:`Taken` says why)."""
         with self._lock:
-            options, accumulator, track = self._options, self._accumulator, self.tracks.current()
+            options, accumulator = self._options, self._accumulator
+            track, adopted = self.tracks.snapshot()
             frames = self._frames
             if frames == 1 and self._motion.threshold != accumulator.threshold:
                 self._motion = FrameAccumulator(2, accumulator.threshold)
@@ -174,6 +183,10 @@ class Intake:
             # no accumulation, but the tracked path still needs the motion test
             probe = motion.add(binned.pixels)
             stack = dataclasses.replace(stack, motion=probe.motion, reset=probe.reset)
+        if stack.reset is not None:
+            self._changed_at = frame.sequence
+        changed = self._changed_at
+        stale = track is not None and changed is not None and (adopted is None or adopted < changed)
         return Taken(
             ticket,
             captured,
@@ -183,4 +196,5 @@ class Intake:
             stack=stack,
             binning=binned.factor,
             camera=binned.camera,
+            track_stale=stale,
         )

@@ -39,8 +39,9 @@ def scan_taken(taken: Taken, live: LiveOptions) -> Outcome:
         return Outcome(taken, error=taken.error or "frame not taken")
     sequence = taken.captured.frame.sequence
     stack = taken.stack
-    # a first frame, a restarted accumulation or no motion test: the scene may have moved
-    moved = stack is None or stack.motion is None or stack.reset is not None
+    # a first frame, a restarted accumulation, no motion test, or a track of the scene before
+    # a change whose frames are still being scanned: the scene may have moved
+    moved = stack is None or stack.motion is None or stack.reset is not None or taken.track_stale
     try:
         scan = scan_live(
             taken.pixels,

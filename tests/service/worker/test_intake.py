@@ -126,3 +126,23 @@ def test_the_loops_accumulation_deepens_the_configured_one_but_never_turns_it_on
     assert [taker.take(light(10 + i, accumulate_frames=2), 10 + i).stack.frames for i in range(2)] == [4, 4]  # type: ignore[union-attr]
     off, _ = intake(accumulate_frames=1)
     assert {off.take(light(i, accumulate_frames=8), i).stack.frames for i in range(3)} == {1}  # type: ignore[union-attr]
+
+
+def test_after_a_change_of_scene_the_track_before_it_is_stale_until_a_later_frame_is_adopted():
+    from fzascan.pipeline.live import LiveScan
+
+    from .conftest import result_with
+
+    taker, tracks = intake(accumulate_frames=4)
+    tracks.adopt(LiveScan(result_with("A"), track("A")))  # a scan of frame 0 read A
+    yy, xx = np.mgrid[0:512, 0:512]
+    shown = (1000.0 + 200.0 * np.sin(xx / 3.0) * np.sin(yy / 5.0)).astype(np.float32)
+    before = taker.take(captured(1, pixels=shown + noise(1) - 1000.0), 1)
+    gone = taker.take(captured(2), 2)  # the code left: the accumulation restarts
+    later = taker.take(captured(3), 3)  # still against the new mean, its scan before 2's lands
+    assert before.stack is not None and before.stack.reset is None and not before.track_stale
+    assert gone.stack is not None and gone.stack.reset == "motion"
+    assert later.stack is not None and later.stack.reset is None and later.track_stale
+    blank = dataclasses.replace(result_with(), sequence=2)
+    tracks.adopt(LiveScan(blank, None))  # the scan of frame 2 lands: nothing there
+    assert not taker.take(captured(4), 4).track_stale
