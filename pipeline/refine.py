@@ -475,6 +475,17 @@ def padded_spectrum(image: FloatArray, padded: tuple[int, int]) -> ComplexArray:
     return fft(out, axis=0, overwrite=True)
 
 
+def _inner_products(vectors: FloatArray) -> FloatArray:
+    """``vectors @ vectors.T`` for a few long rows, one dot product per pair: BLAS's matrix
+    product of so flat a matrix is several times slower than its dot products."""
+    count = len(vectors)
+    out = np.empty((count, count))
+    for i in range(count):
+        for j in range(i, count):
+            out[i, j] = out[j, i] = np.dot(vectors[i], vectors[j])
+    return out
+
+
 def _re_outer(cy: ComplexArray, *cx: ComplexArray) -> FloatArray:
     """``Re(sum_i cy_i cx_i^T)`` in float32 as one real matrix product: ``cy`` holds the
     column factors ``cy_i`` one after another (each of the rows' length), ``cx`` the row
@@ -619,14 +630,8 @@ class ShadowFit:
             self._shadow(spectrum, g, product, models[k])
         return models
 
-    def gram(self, s: float, own_buffers: bool = False) -> FloatArray:
-        """``<m_j(s), m_k(s)>`` (``own_buffers`` as in :meth:`models`)."""
-        models = self.models(s, own_buffers)
-        out: FloatArray = models @ models.T
-        return out
-
     def grams(self, nodes: Sequence[float], pool: concurrent.futures.Executor | None) -> list[FloatArray]:
-        """:meth:`gram` at each of ``nodes``. The nodes' transfer functions, and then the
+        """The models' Gram matrix ``<m_j(s), m_k(s)>`` at each ``s`` of ``nodes``. The nodes' transfer functions, and then the
         models (one for each node and object), are independent: every second of them runs on
         ``pool``'s thread where there is one (the scan's second core), which balances two
         objects' models over two cores better than whole nodes do."""
@@ -640,7 +645,7 @@ class ShadowFit:
             self._shadow(self.spectra[k], transfers[i], product, models[i, k])
 
         map_split(model, [(i, k) for i in range(len(nodes)) for k in range(count)], pool)
-        return [m @ m.T for m in models]
+        return [_inner_products(m) for m in models]
 
     def uncertainty(
         self,
@@ -704,14 +709,17 @@ class ShadowFit:
         # inverse transforms (two with one object) give all of them. m_0 = shape - a m_1.
         mean_g, slope_g = self._transfer_pair(s, step)
         combined = self.spectra[0] + np.float32(a) * self.spectra[1] if two else self.spectra[0]
-        vectors = np.empty((3 if two else 2, self.rows * self.cols))
+        # the vectors, and the frame after them for their products with it
+        stacked = np.empty((4 if two else 3, self.rows * self.cols))
+        stacked[-1] = self.b
+        vectors = stacked[:-1]
         self._shadow(combined, mean_g, self._product, vectors[0])
         self._shadow(combined, slope_g, self._product, vectors[1])
         if two:
             self._shadow(self.spectra[1], mean_g, self._product, vectors[2])
         # every product of shape (row 0), slope (row 1), m_1 (row 2) and the frame
-        products = vectors @ vectors.T
-        with_b = vectors @ self.b
+        everything = _inner_products(stacked)
+        products, with_b = everything[:-1, :-1], everything[:-1, -1]
         shape_norm2 = float(products[0, 0])
         if not (math.isfinite(shape_norm2) and shape_norm2 > 0):
             return None

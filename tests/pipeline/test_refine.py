@@ -18,6 +18,7 @@ from fzascan.pipeline.refine import (
     Refinement,
     ShadowFit,
     _best_fit,
+    _inner_products,
     code_object,
     padded_spectrum,
     refine_distance,
@@ -75,6 +76,12 @@ def test_best_fit_projects_on_the_scale_derivative_within_its_bound():
     assert 0.9 < fit < 1.0
     fit, found = _best_fit(gram[:1, :1], models[:1] @ b, float(b @ b))  # no derivative: plain correlation
     assert found == 0.0 and fit == pytest.approx(float(b @ m0) ** 2 / float(m0 @ m0) / float(b @ b))
+
+
+def test_inner_products_are_the_gram_matrix_of_the_rows():
+    rows = np.random.default_rng(5).normal(size=(4, 1000))
+    assert np.allclose(_inner_products(rows), rows @ rows.T, rtol=1e-12, atol=0)
+    assert np.array_equal(_inner_products(rows[:1]), [[float(rows[0] @ rows[0])]])
 
 
 @dataclasses.dataclass
