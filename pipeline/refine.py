@@ -510,8 +510,11 @@ class ShadowFit:
     padded grid, ``<b, crop(y)> = <pad(b), y>``, which Parseval turns into a sum over the half
     spectrum of ``Re(conj(B) O_k) G_s``, and ``G_s`` factors into two 1-D chirp spectra
     (:func:`pipeline.optics.transfer_factors`), so the sum is two matrix-vector products
-    (``b`` is zero-mean, so the models' means drop out). :meth:`gram` gives ``<m_j, m_k>``,
-    which needs the models themselves (two inverse transforms each)."""
+    (``b`` is zero-mean, so the models' means drop out); the transfer function is even in
+    the row frequency, so the frame's and an object's cross spectrum is summed with its
+    mirror rows once and each product reads half of it. :meth:`grams` gives ``<m_j, m_k>``,
+    which needs the models themselves (an inverse transform each, three quarters of a full
+    one: the frame's rows only)."""
 
     def __init__(
         self,
