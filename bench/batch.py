@@ -43,7 +43,7 @@ def make_recording(root: Path, frames: int) -> Path:
         for i in range(frames):
             version, ecc = 1 + i % 6, "LMQH"[i % 4]
             z = 150.0 + 200.0 * ((i * 7) % frames) / max(1, frames - 1)
-            scene, _ = make_scene("paper-sim", z, version, ecc, 200.0, seed=i)
+            scene, _ = make_scene("paper-sim", z=z, version=version, ecc=ecc, side_mm=200.0, seed=i)
             frame, truth = render(scene)
             writer.add(frame, 0.1 * i, {"distance_mm": z, "codes": truth["codes"]})
     return root
@@ -72,7 +72,7 @@ def _cpu_s() -> float:
     return time.process_time()
 
 
-def batch(recording: Path, options: ScanOptions, client: Any, tmp: Path) -> tuple[float, float, list[Any]]:
+def batch(recording: Path, options: ScanOptions, *, client: Any, tmp: Path) -> tuple[float, float, list[Any]]:
     """Wall seconds, CPU seconds summed over the worker processes, and what was found."""
     from fzascan.service.batch import expand_sources, run_batch
 
@@ -146,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
                 for repeat in range(args.repeats):
                     load = os.getloadavg()[0]
                     s_time, s_cpu, s_found = serial(recording, options)
-                    b_time, b_cpu, b_found = batch(recording, options, client, tmp)
+                    b_time, b_cpu, b_found = batch(recording, options, client=client, tmp=tmp)
                     same = same and s_found == b_found
                     runs.append(
                         {

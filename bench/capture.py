@@ -136,7 +136,9 @@ def driver_alone(pixel_format: str, fps: float, seconds: float) -> dict[str, flo
         }
 
 
-def run_one(pixel_format: str, fps: float, seconds: float, warmup_s: float, repeats: int) -> dict[str, Any]:
+def run_one(
+    pixel_format: str, *, fps: float, seconds: float, warmup_s: float, repeats: int
+) -> dict[str, Any]:
     alone = driver_alone(pixel_format, fps, min(seconds, 3.0))
     driver = FullSensorFake(
         "Fake_1", pixel_format=pixel_format, roi=(0, 0, WIDTH, HEIGHT), frame_rate=fps, link_policy="off"
@@ -201,7 +203,9 @@ def main(argv: list[str] | None = None) -> int:
             skipped[fmt] = str(exc)
             continue
         for fps in args.rates:
-            rows.append(run_one(fmt, fps, args.seconds, args.warmup, args.repeats))
+            rows.append(
+                run_one(fmt, fps=fps, seconds=args.seconds, warmup_s=args.warmup, repeats=args.repeats)
+            )
             print(json.dumps(rows[-1]), flush=True)
     mono12p = unpack_bin_ms("Mono12p", args.repeats * 2)
 

@@ -60,7 +60,9 @@ def frames(count: int, seed: int) -> list[tuple[Any, str, float]]:
     out = []
     for i in range(count):
         z = 160.0 + 180.0 * i / max(count - 1, 1)
-        scene, payload = make_scene(cam.name, z, 1 + i % 6, "MQ"[i % 2], 200.0, seed + i)
+        scene, payload = make_scene(
+            cam.name, z=z, version=1 + i % 6, ecc="MQ"[i % 2], side_mm=200.0, seed=seed + i
+        )
         out.append((render(scene)[0], payload, z))
     return out
 
@@ -126,7 +128,7 @@ def run(count: int, rounds: int, seed: int) -> dict[str, Any]:
 
 def dfm_frame(seed: int, z: float = 250.0) -> tuple[Any, str]:
     """A full-sensor DFM frame with one 18 cm code at ``z`` (16-bit ADU)."""
-    scene, payload = make_scene("dfm37ux178", z, 3, "M", 180.0, seed)
+    scene, payload = make_scene("dfm37ux178", z=z, version=3, ecc="M", side_mm=180.0, seed=seed)
     return render(scene)[0].astype(np.uint16), payload
 
 

@@ -40,7 +40,9 @@ def machine() -> dict[str, Any]:
     }
 
 
-def make_scene(camera: str, z: float, version: int, ecc: str, side_mm: float, seed: int) -> tuple[Scene, str]:
+def make_scene(
+    camera: str, *, z: float, version: int, ecc: str, side_mm: float, seed: int
+) -> tuple[Scene, str]:
     payload = f"F{version}{ecc}{int(z)}-{seed % 100:02d}"  # fits a version 1-H symbol
     return qr_scene(
         payload, z, version=version, ecc=ecc, side_mm=side_mm, camera=camera, effects=NOISE, seed=seed

@@ -53,7 +53,9 @@ def core_frame(item: tuple[int, str, int, int]) -> dict[str, Any]:
     version, ecc, z, seed = item
     cam = PRESETS["paper-sim"]
     frame_seed = seed * 100_000 + version * 10_000 + ECC.index(ecc) * 1000 + z
-    scene, payload = make_scene("paper-sim", float(z), version, ecc, 200.0, frame_seed)
+    scene, payload = make_scene(
+        "paper-sim", z=float(z), version=version, ecc=ecc, side_mm=200.0, seed=frame_seed
+    )
     frame, _ = render(scene)
     result = scan(frame, cam, ScanOptions(decode_backprop=True, keep_images=False))
     ref = sweep(BackPropagator(frame, cam), metric="wtn", z_range_mm=(100.0, 400.0), step_mm=5.0)
@@ -151,7 +153,9 @@ class DfmSize:
 def dfm_frame(item: tuple[int, int, int]) -> dict[str, Any]:
     """One full-sensor frame scanned with automatic binning."""
     z, version, seed = item
-    scene, payload = make_scene("dfm37ux178", float(z), version, "M", 180.0, seed * 1000 + z + version)
+    scene, payload = make_scene(
+        "dfm37ux178", z=float(z), version=version, ecc="M", side_mm=180.0, seed=seed * 1000 + z + version
+    )
     frame = render(scene)[0].astype(np.uint16)
     result = scan(frame, PRESETS["dfm37ux178"], ScanOptions(keep_images=False))
     return {

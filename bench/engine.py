@@ -33,7 +33,9 @@ R = TypeVar("R")
 class Progress:
     """A tqdm bar on a terminal; piped (not a TTY), a plain line at every tenth of the work."""
 
-    def __init__(self, name: str, total: int, unit: str, stream: TextIO, position: int | None = None) -> None:
+    def __init__(
+        self, name: str, *, total: int, unit: str, stream: TextIO, position: int | None = None
+    ) -> None:
         self.name, self.total, self.unit, self.stream = name, total, unit, stream
         self.done = 0
         self._next_tenth = 1
@@ -93,7 +95,7 @@ def _warm_up() -> None:
 
     _run_one(
         lambda: scan(
-            render(make_scene("paper-sim", 250.0, 3, "M", 200.0, 7)[0])[0],
+            render(make_scene("paper-sim", z=250.0, version=3, ecc="M", side_mm=200.0, seed=7)[0])[0],
             PRESETS["paper-sim"],
             ScanOptions(keep_images=False),
         )
@@ -168,6 +170,7 @@ class Engine:
         self,
         fn: Callable[[T], R],
         items: Sequence[T],
+        *,
         progress: Progress | None = None,
         priority: int = 0,
         usage: Usage | None = None,
@@ -185,7 +188,7 @@ class Engine:
                     if progress is not None:
                         progress.update()
                 return out
-            return self._map_dask(fn, items, progress, priority, usage)
+            return self._map_dask(fn, items, progress=progress, priority=priority, usage=usage)
         finally:
             if progress is not None:
                 progress.close()
@@ -194,6 +197,7 @@ class Engine:
         self,
         fn: Callable[[T], R],
         items: Sequence[T],
+        *,
         progress: Progress | None,
         priority: int,
         usage: Usage | None,

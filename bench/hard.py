@@ -149,6 +149,7 @@ def _payload(tag: str, i: int, rng: np.random.Generator) -> str:
 def _one_code(
     tag: str,
     i: int,
+    *,
     rng: np.random.Generator,
     effects: list[dict[str, Any]],
     seed: int,
@@ -166,7 +167,7 @@ def _one_code(
 
 
 def _frame(
-    kind: str, scene: Scene, camera: CameraModel, codes: list[tuple[str, float]], **detail: Any
+    kind: str, scene: Scene, camera: CameraModel, *, codes: list[tuple[str, float]], **detail: Any
 ) -> FrameSpec:
     return FrameSpec(kind, scene, camera, tuple(codes), detail)
 
@@ -185,8 +186,8 @@ def _truth_detail(truth: dict[str, Any], codes: list[tuple[str, float]]) -> dict
 def frames_mismatched(n: int, seed: int) -> Iterator[FrameSpec]:
     rng = np.random.default_rng([seed, 1])
     for i in range(n):
-        scene, payload, z = _one_code("A", i, rng, MISMATCHED, seed * 1000 + 100 + i)
-        yield _frame("mismatched-mask", scene, PRESETS["paper-sim"], [(payload, z)])
+        scene, payload, z = _one_code("A", i, rng=rng, effects=MISMATCHED, seed=seed * 1000 + 100 + i)
+        yield _frame("mismatched-mask", scene, PRESETS["paper-sim"], codes=[(payload, z)])
 
 
 def _low_light_scenes(n: int, seed: int, photons: float = 5e4) -> Iterator[tuple[Scene, str, float]]:
@@ -197,13 +198,13 @@ def _low_light_scenes(n: int, seed: int, photons: float = 5e4) -> Iterator[tuple
     ]
     rng = np.random.default_rng([seed, 2])
     for i in range(n):
-        yield _one_code("B", i, rng, effects, seed * 1000 + 200 + i)
+        yield _one_code("B", i, rng=rng, effects=effects, seed=seed * 1000 + 200 + i)
 
 
 def frames_low_light(n: int, seed: int, photons: float = 5e4) -> Iterator[FrameSpec]:
     aware = realistic.cameras()["aware"]
     for scene, payload, z in _low_light_scenes(n, seed, photons):
-        yield _frame("low-light", scene, aware, [(payload, z)])
+        yield _frame("low-light", scene, aware, codes=[(payload, z)])
 
 
 def frames_low_light_accumulated(n: int, seed: int) -> Iterator[FrameSpec]:
@@ -238,7 +239,7 @@ def frames_two_codes(n: int, seed: int) -> Iterator[FrameSpec]:
             )
             codes.append((payload, z))
         scene = Scene(camera=cam, objects=tuple(objs), effects=tuple(NOISE), seed=seed * 1000 + 300 + i)
-        yield _frame("two-codes", scene, cam, codes, near_mm=near, far_mm=far)
+        yield _frame("two-codes", scene, cam, codes=codes, near_mm=near, far_mm=far)
 
 
 def frames_rotation(per_angle: int, seed: int) -> Iterator[FrameSpec]:
@@ -246,8 +247,10 @@ def frames_rotation(per_angle: int, seed: int) -> Iterator[FrameSpec]:
     for a, angle in enumerate(ROTATIONS_DEG):
         for j in range(per_angle):
             i = a * per_angle + j
-            scene, payload, z = _one_code("D", i, rng, NOISE, seed * 1000 + 400 + i, rotation_deg=angle)
-            yield _frame("rotation", scene, PRESETS["paper-sim"], [(payload, z)], rotation_deg=angle)
+            scene, payload, z = _one_code(
+                "D", i, rng=rng, effects=NOISE, seed=seed * 1000 + 400 + i, rotation_deg=angle
+            )
+            yield _frame("rotation", scene, PRESETS["paper-sim"], codes=[(payload, z)], rotation_deg=angle)
 
 
 def frames_tilt(tilt: float, n: int, seed: int) -> Iterator[FrameSpec]:
@@ -257,10 +260,10 @@ def frames_tilt(tilt: float, n: int, seed: int) -> Iterator[FrameSpec]:
         scene, payload, z = _one_code(
             "E",
             i,
-            rng,
-            NOISE,
-            seed * 1000 + 500 + 50 * int(tilt) + i,
-            TILT_Z_RANGE_MM,
+            rng=rng,
+            effects=NOISE,
+            seed=seed * 1000 + 500 + 50 * int(tilt) + i,
+            z_range_mm=TILT_Z_RANGE_MM,
             tilt_deg=tilt,
             tilt_axis_deg=axis,
         )
@@ -268,7 +271,7 @@ def frames_tilt(tilt: float, n: int, seed: int) -> Iterator[FrameSpec]:
             f"tilt-{tilt:.0f}",
             scene,
             PRESETS["paper-sim"],
-            [(payload, z)],
+            codes=[(payload, z)],
             tilt_deg=tilt,
             tilt_axis_deg=round(axis, 1),
         )
@@ -278,7 +281,9 @@ def frames_partial(outside: float, n: int, seed: int) -> Iterator[FrameSpec]:
     rng = np.random.default_rng([seed, 6, int(100 * outside)])
     cam = PRESETS["paper-sim"]
     for i in range(n):
-        scene, payload, z = _one_code("F", i, rng, NOISE, seed * 1000 + 600 + int(1000 * outside) + i)
+        scene, payload, z = _one_code(
+            "F", i, rng=rng, effects=NOISE, seed=seed * 1000 + 600 + int(1000 * outside) + i
+        )
         obj = scene.objects[0]
         # the code's image reaches `outside` of its width beyond a random edge of the sensor
         width = obj.side_mm * cam.image_scale(z)
@@ -289,7 +294,11 @@ def frames_partial(outside: float, n: int, seed: int) -> Iterator[FrameSpec]:
         center = (-sensor[0] / cam.image_scale(z), -sensor[1] / cam.image_scale(z))
         scene = dataclasses.replace(scene, objects=(dataclasses.replace(obj, center_mm=center),))
         yield _frame(
-            f"partial-view-{100 * outside:.0f}", scene, cam, [(payload, z)], outside_width_fraction=outside
+            f"partial-view-{100 * outside:.0f}",
+            scene,
+            cam,
+            codes=[(payload, z)],
+            outside_width_fraction=outside,
         )
 
 
@@ -298,12 +307,14 @@ def frames_motion(modules: float, n: int, seed: int) -> Iterator[FrameSpec]:
     for i in range(n):
         angle = float(rng.uniform(0.0, 360.0))
         blur = {"name": "motion_blur", "length_modules": modules, "angle_deg": angle}
-        scene, payload, z = _one_code("G", i, rng, [blur, *NOISE], seed * 1000 + 700 + int(10 * modules) + i)
+        scene, payload, z = _one_code(
+            "G", i, rng=rng, effects=[blur, *NOISE], seed=seed * 1000 + 700 + int(10 * modules) + i
+        )
         yield _frame(
             f"motion-{modules:g}",
             scene,
             PRESETS["paper-sim"],
-            [(payload, z)],
+            codes=[(payload, z)],
             motion_modules=modules,
             angle_deg=round(angle, 1),
         )
@@ -334,7 +345,7 @@ def screen_photons(scene: Scene, snr_db: float) -> float:
 
 
 def _screen_code(
-    tag: str, i: int, rng: np.random.Generator, screen: dict[str, Any], seed: int, **pose: Any
+    tag: str, i: int, *, rng: np.random.Generator, screen: dict[str, Any], seed: int, **pose: Any
 ) -> tuple[Scene, str, float]:
     """A phone's code (:data:`SCREEN_SIDE_MM`, QR :data:`SCREEN_VERSIONS` in turn, ECC cycling)
     at a random distance in :data:`SCREEN_Z_RANGE_MM`, shown through ``screen``."""
@@ -360,7 +371,7 @@ def frames_screen(brightness: float, n: int, seed: int) -> Iterator[FrameSpec]:
     rng = np.random.default_rng([seed, 8])
     for i in range(n):
         screen = {"name": "screen", "brightness": brightness}
-        scene, payload, z = _screen_code("S", i, rng, screen, seed * 1000 + 800 + i)
+        scene, payload, z = _screen_code("S", i, rng=rng, screen=screen, seed=seed * 1000 + 800 + i)
         yield _screen_frame(f"screen-{100 * brightness:.0f}", scene, [(payload, z)], brightness=brightness)
 
 
@@ -376,7 +387,7 @@ def frames_screen_glare(area: float, n: int, seed: int) -> Iterator[FrameSpec]:
             "glare_center": centre,
             "glare_intensity": SCREEN_GLARE_INTENSITY,
         }
-        scene, payload, z = _screen_code("T", i, rng, screen, seed * 1000 + 850 + i)
+        scene, payload, z = _screen_code("T", i, rng=rng, screen=screen, seed=seed * 1000 + 850 + i)
         yield _screen_frame(
             f"screen-glare-{100 * area:.0f}", scene, [(payload, z)], glare_area=area, glare_center=centre
         )
@@ -389,7 +400,7 @@ def frames_screen_tilt(n: int, seed: int) -> Iterator[FrameSpec]:
         axis = float(rng.uniform(0.0, 180.0))
         screen = {"name": "screen", "brightness": SCREEN_DIM}
         scene, payload, z = _screen_code(
-            "U", i, rng, screen, seed * 1000 + 900 + i, tilt_deg=tilt, tilt_axis_deg=axis
+            "U", i, rng=rng, screen=screen, seed=seed * 1000 + 900 + i, tilt_deg=tilt, tilt_axis_deg=axis
         )
         yield _screen_frame(
             "screen-tilt", scene, [(payload, z)], tilt_deg=round(tilt, 1), tilt_axis_deg=round(axis, 1)
@@ -539,7 +550,7 @@ def _serial(fn: Callable[[FrameSpec], dict[str, Any]], items: list[FrameSpec]) -
     return [fn(item) for item in items]
 
 
-def run_kind(kind: Kind, quick: bool, seed: int, mapper: Mapper = _serial) -> dict[str, Any]:
+def run_kind(kind: Kind, *, quick: bool, seed: int, mapper: Mapper = _serial) -> dict[str, Any]:
     return summarise(kind, mapper(hard_frame, list(kind.frames(quick, seed))))
 
 
@@ -547,7 +558,9 @@ def chosen(only: tuple[str, ...] = ()) -> list[Kind]:
     return [k for k in kinds() if not only or k.name in only or k.group in only]
 
 
-def run_kinds(quick: bool, seed: int, only: tuple[str, ...] = (), mapper: Mapper = _serial) -> dict[str, Any]:
+def run_kinds(
+    *, quick: bool, seed: int, only: tuple[str, ...] = (), mapper: Mapper = _serial
+) -> dict[str, Any]:
     """Every chosen kind's frames in one map (so the engine keeps its workers busy), then a
     summary per kind."""
     selected = chosen(only)
@@ -573,7 +586,7 @@ class HardSize:
 
 def run(ctx: Context, size: HardSize) -> dict[str, Any]:
     """The protocol ``hard`` of ``fzascan bench``: every kind's frames on the engine."""
-    return run_kinds(size.quick, ctx.seed, mapper=lambda fn, items: ctx.map(fn, items))
+    return run_kinds(quick=size.quick, seed=ctx.seed, mapper=lambda fn, items: ctx.map(fn, items))
 
 
 def report(section: dict[str, Any]) -> list[str]:
@@ -610,7 +623,7 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"unknown kind {name!r}; known: {', '.join(sorted(known))}")
     t = time.perf_counter()
     with threadpool_limits(limits=1, user_api="blas"):
-        results = run_kinds(args.quick, args.seed, tuple(args.kind or ()))
+        results = run_kinds(quick=args.quick, seed=args.seed, only=tuple(args.kind or ()))
     results.update(machine=machine(), seed=args.seed, quick=args.quick, seconds=time.perf_counter() - t)
     print("\n".join(["", *report(results)]))
     args.out.mkdir(parents=True, exist_ok=True)

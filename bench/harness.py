@@ -78,6 +78,7 @@ def get_health(port: int, timeout_s: float = 2.0, tls: ssl.SSLContext | None = N
 
 def wait_healthy(
     port: int,
+    *,
     proc: subprocess.Popen[bytes] | None = None,
     ready: Callable[[Health], bool] = lambda h: True,
     timeout_s: float = 90.0,
@@ -161,7 +162,7 @@ def serve(
     stopped on the way out."""
     server = start(source, env, *extra, driver=driver, log=log)
     try:
-        wait_healthy(server.port, server.proc, ready, timeout_s)
+        wait_healthy(server.port, proc=server.proc, ready=ready, timeout_s=timeout_s)
         yield server
     finally:
         stop(server.proc)
@@ -187,6 +188,7 @@ async def _collect(
 def collect_results(
     port: int,
     until: Callable[[list[dict[str, Any]]], bool],
+    *,
     after: int = 0,
     timeout_s: float = 60.0,
     query: str = "",

@@ -133,7 +133,7 @@ def rungs_alone(frame: np.ndarray, camera: CameraModel, payload: str) -> dict[st
     return out
 
 
-def run_scene(name: str, kind: SceneKind, n: int, seed: int) -> dict[str, Any]:
+def run_scene(name: str, kind: SceneKind, *, n: int, seed: int) -> dict[str, Any]:
     rows = []
     for frame, payload, z in frames(kind, n, seed):
         t = time.perf_counter()
@@ -281,7 +281,7 @@ def main(argv: list[str] | None = None) -> int:
     kinds = scene_kinds()
     results: dict[str, Any] = {"scenes": {}}
     for i, name in enumerate(args.scene or kinds):
-        results["scenes"][name] = run_scene(name, kinds[name], n, args.seed + i)
+        results["scenes"][name] = run_scene(name, kinds[name], n=n, seed=args.seed + i)
     results["codeless"] = run_codeless(4 if args.quick else 8, args.seed + 99)
     results.update(
         machine=machine(),

@@ -63,6 +63,7 @@ def _reads(image: np.ndarray, payload: str) -> tuple[bool, int]:
 def _admm(
     prep: PreparedFrame,
     options: ScanOptions,
+    *,
     z: float,
     tau_factor: float = 1.0,
     iterations: int | None = None,
@@ -116,10 +117,10 @@ def diagnose(spec: hard.FrameSpec, options: ScanOptions | None = None) -> dict[s
         wrong += w
 
     images = {
-        "tau": _admm(prep, options, z_model),
-        "tau/3": _admm(prep, options, z_model, tau_factor=1 / 3),
-        "tau*2": _admm(prep, options, z_model, tau_factor=2.0),
-        "iter*3": _admm(prep, options, z_model, iterations=3 * options.admm.iterations),
+        "tau": _admm(prep, options, z=z_model),
+        "tau/3": _admm(prep, options, z=z_model, tau_factor=1 / 3),
+        "tau*2": _admm(prep, options, z=z_model, tau_factor=2.0),
+        "iter*3": _admm(prep, options, z=z_model, iterations=3 * options.admm.iterations),
     }
     for name, image in images.items():
         attempt(f"model {name}", image)
@@ -128,8 +129,8 @@ def diagnose(spec: hard.FrameSpec, options: ScanOptions | None = None) -> dict[s
         attempt(f"model {name} contrast", local_contrast(images[name]))
         for sigma in SMOOTH_PX:
             attempt(f"model {name} smooth{sigma:g}", _smooth(images[name], sigma))
-    at_focus = {"tau": _admm(prep, options, result.focus.distance_mm)}
-    at_focus["tau/3"] = _admm(prep, options, result.focus.distance_mm, tau_factor=1 / 3)
+    at_focus = {"tau": _admm(prep, options, z=result.focus.distance_mm)}
+    at_focus["tau/3"] = _admm(prep, options, z=result.focus.distance_mm, tau_factor=1 / 3)
     for name, image in at_focus.items():
         for sigma in SMOOTH_PX:
             attempt(f"focus {name} smooth{sigma:g}", _smooth(image, sigma))

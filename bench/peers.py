@@ -133,7 +133,7 @@ def ensure_env(name: str, requirements: Sequence[str] | None = None, timeout_s: 
     return python
 
 
-def run(name: str, job: dict[str, Any], workdir: Path, timeout_s: float = 1800) -> dict[str, Any]:
+def run(name: str, job: dict[str, Any], workdir: Path, *, timeout_s: float = 1800) -> dict[str, Any]:
     python = ensure_env(name)
     job_file, out_file = workdir / f"{name}-job.json", workdir / f"{name}-out.json"
     job_file.write_text(json.dumps(job))

@@ -104,7 +104,7 @@ def versions_at(k: int, distances: int, per_distance: int) -> list[int]:
 
 
 def calibration_frames(
-    noise: str, seed: int, setup: Setup = SETUPS["paper-sim"], versions_per_distance: int = 6
+    noise: str, *, seed: int, setup: Setup = SETUPS["paper-sim"], versions_per_distance: int = 6
 ) -> tuple[list[np.ndarray], list[float]]:
     frames, distances = [], []
     for i, z in enumerate(CALIBRATION_DISTANCES_MM):
@@ -175,7 +175,10 @@ def calibration_task(item: tuple[str, str, int, int]) -> dict[str, Any]:
     setup_name, noise, seed, per_distance = item
     setup = SETUPS[setup_name]
     t = time.perf_counter()
-    cal = calibrate(*calibration_frames(noise, seed, setup, per_distance), cameras(setup.preset)["aware"])
+    cal = calibrate(
+        *calibration_frames(noise, seed=seed, setup=setup, versions_per_distance=per_distance),
+        cameras(setup.preset)["aware"],
+    )
     return {"camera": cal.camera, "calibration": {**cal.to_dict(), "seconds": time.perf_counter() - t}}
 
 
@@ -223,7 +226,7 @@ def _pixels(setup: str) -> int:
     return h * w
 
 
-def _largest_first(fn: Any, items: list[Any], setups: list[str], ctx: Context, unit: str) -> list[Any]:
+def _largest_first(fn: Any, items: list[Any], *, setups: list[str], ctx: Context, unit: str) -> list[Any]:
     """``ctx.map`` with the full-sensor tasks submitted first (the longest first, so that no
     worker is left with one of them at the end), the results in ``items``' order."""
     order = sorted(range(len(items)), key=lambda i: -_pixels(setups[i]))
@@ -240,9 +243,9 @@ def run(ctx: Context, size: RealisticSize) -> dict[str, Any]:
     cals = _largest_first(
         calibration_task,
         [(name, noise, ctx.seed, size.calibration_versions(name)) for name, noise in conditions],
-        [name for name, _ in conditions],
-        ctx,
-        "calibration",
+        setups=[name for name, _ in conditions],
+        ctx=ctx,
+        unit="calibration",
     )
     items, owner = [], []
     for (name, noise), cal in zip(conditions, cals, strict=True):
@@ -250,18 +253,18 @@ def run(ctx: Context, size: RealisticSize) -> dict[str, Any]:
         for version, k, z in size.held_out(name):
             items.append((name, noise, version, k, z, ctx.seed, cams))
             owner.append((name, noise))
-    frames = _largest_first(frame_task, items, [name for name, _ in owner], ctx, "frame")
+    frames = _largest_first(frame_task, items, setups=[name for name, _ in owner], ctx=ctx, unit="frame")
     results: dict[str, Any] = {"conditions": {}}
     for (name, noise), cal in zip(conditions, cals, strict=True):
         rows = [r for o, rs in zip(owner, frames, strict=True) if o == (name, noise) for r in rs]
         results["conditions"][f"{name}/{noise}"] = summarise(
-            rows, size.distances(name), SETUPS[name].side_mm, cal["calibration"]
+            rows, distances=size.distances(name), side_mm=SETUPS[name].side_mm, calibration=cal["calibration"]
         )
     return results
 
 
 def summarise(
-    rows: list[dict[str, Any]], distances: list[int], side_mm: float, calibration: dict[str, Any]
+    rows: list[dict[str, Any]], *, distances: list[int], side_mm: float, calibration: dict[str, Any]
 ) -> dict[str, Any]:
     summary = {}
     for name in ("geometric", "aware", "calibrated"):

@@ -71,13 +71,17 @@ class Context:
         """``[fn(item) for item in items]`` on the engine (the batch engine's Dask workers, or
         this process with ``--serial``), in input order, with progress. ``fn`` must be a
         module-level function and the items picklable: they travel to worker processes."""
-        return self.engine.map(fn, items, self.progress(len(items), unit), self.priority, self.usage)
+        return self.engine.map(
+            fn, items, progress=self.progress(len(items), unit), priority=self.priority, usage=self.usage
+        )
 
     def progress(self, total: int, unit: str = "step") -> Progress:
         """A progress display for work this process does itself (``update()`` once a unit)."""
         from fzascan.bench.engine import Progress
 
-        return Progress(self.name, total, unit, self.progress_stream, self.position)
+        return Progress(
+            self.name, total=total, unit=unit, stream=self.progress_stream, position=self.position
+        )
 
 
 @dataclasses.dataclass(frozen=True)

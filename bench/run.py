@@ -92,7 +92,7 @@ def sized(p: Protocol, quick: bool, images_per_kind: int | None) -> Any:
 
 
 def _record(
-    p: Protocol, size: Any, serial: bool, wall_s: float, usage: Usage, cpu_s: float
+    p: Protocol, *, size: Any, serial: bool, wall_s: float, usage: Usage, cpu_s: float
 ) -> dict[str, Any]:
     return {
         "frames": size.frames,
@@ -107,7 +107,7 @@ def _record(
     }
 
 
-def _print_done(name: str, r: dict[str, Any], own: str, stream: TextIO) -> None:
+def _print_done(name: str, r: dict[str, Any], *, own: str, stream: TextIO) -> None:
     print(
         f"{name}: {r['wall_s']:.0f} s (CPU: tasks {r['task_cpu_s']:.0f} s over {r['tasks']}, "
         f"{own} {r['process_cpu_s']:.0f} s)",
@@ -120,6 +120,7 @@ def _pipeline(
     chosen: list[Protocol],
     args: argparse.Namespace,
     engine: Engine,
+    *,
     stream: TextIO,
     results: dict[str, Any],
     save: Callable[[], None],
@@ -163,11 +164,13 @@ def _pipeline(
                         engine.cancel()
                     continue
                 # two protocols ending together may be seen in either order
-                r = _record(p, size, False, max(0.0, finished - last), usage, cpu)
+                r = _record(
+                    p, size=size, serial=False, wall_s=max(0.0, finished - last), usage=usage, cpu_s=cpu
+                )
                 r.update(started_s=started - t0, finished_s=finished - t0, pipelined=True)
                 last = max(last, finished)
                 results[p.name], results["protocols"][p.name] = section, r
-                _print_done(p.name, r, "its thread", stream)
+                _print_done(p.name, r, own="its thread", stream=stream)
                 save()
         except BaseException:  # an interrupt: the threads stop at their next result
             engine.cancel()
@@ -229,7 +232,7 @@ def main(argv: list[str] | None = None, progress_stream: TextIO | None = None) -
     with Engine(args.workers, serial=serial) as engine:
         if on_engine:
             engine.start()  # its start and warm-up are counted apart from every protocol
-            _pipeline(on_engine, args, engine, stream, results, save)
+            _pipeline(on_engine, args, engine, stream=stream, results=results, save=save)
         # nothing left runs on the workers: the in-process protocols (timing floors, peers,
         # live's real-time replays) get the machine without them
         engine.close()
@@ -242,9 +245,16 @@ def main(argv: list[str] | None = None, progress_stream: TextIO | None = None) -
             print(f"{p.name}: {size.frames} frames ...", file=stream, flush=True)
             t, cpu = time.perf_counter(), time.process_time()
             results[p.name] = p.run(ctx, size)
-            r = _record(p, size, serial, time.perf_counter() - t, usage, time.process_time() - cpu)
+            r = _record(
+                p,
+                size=size,
+                serial=serial,
+                wall_s=time.perf_counter() - t,
+                usage=usage,
+                cpu_s=time.process_time() - cpu,
+            )
             results["protocols"][p.name] = r
-            _print_done(p.name, r, "this process", stream)
+            _print_done(p.name, r, own="this process", stream=stream)
             save()
         results["engine"] = engine.description if any(p.engine for p in chosen) else None
         results["engine_start_s"] = engine.start_s

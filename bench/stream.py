@@ -80,7 +80,7 @@ def stalled_client(port: int, after: int) -> socket.socket:
     return harness.stalled_client(port, harness.websocket_request(port, f"/ws/results?after={after}"))
 
 
-async def phase(port: int, readers: int, stalled: int, seconds: float) -> dict[str, Any]:
+async def phase(port: int, *, readers: int, stalled: int, seconds: float) -> dict[str, Any]:
     last = httpx.get(f"http://127.0.0.1:{port}/health", timeout=5).json()["last_result_id"]
     url = f"ws://127.0.0.1:{port}/ws/results?after={last}"  # live results only
     start = asyncio.Event()
@@ -110,8 +110,8 @@ async def phase(port: int, readers: int, stalled: int, seconds: float) -> dict[s
 def fanout(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory() as tmp, serve(Path(tmp)) as (port, _server):
         readers = args.clients - args.stalled
-        a = asyncio.run(phase(port, readers, 0, args.seconds))
-        b = asyncio.run(phase(port, readers, args.stalled, args.seconds))
+        a = asyncio.run(phase(port, readers=readers, stalled=0, seconds=args.seconds))
+        b = asyncio.run(phase(port, readers=readers, stalled=args.stalled, seconds=args.seconds))
     ratio = b["rate_median"] / a["rate_median"] if a["rate_median"] else float("nan")
     print(
         f"## Websocket fan-out, {args.clients} clients ({args.stalled} never read), {args.seconds:.0f} s per phase"
@@ -302,7 +302,7 @@ def run_bombs(tmp: Path, repeats: int = 5) -> list[dict[str, Any]]:
 
 
 # -- flood ---------------------------------------------------------------------------------
-def _flooder(port: int, body: bytes, stop: threading.Event, outcomes: dict[int, int]) -> None:
+def _flooder(port: int, *, body: bytes, stop: threading.Event, outcomes: dict[int, int]) -> None:
     with httpx.Client(timeout=120) as client:
         while not stop.is_set():
             try:
@@ -350,7 +350,10 @@ def run_flood(tmp: Path, flooders: int, seconds: float) -> dict[str, Any]:
         rate_before = _live_rate(port, min(10.0, seconds))
         stop, outcomes = threading.Event(), dict[int, int]()
         threads = [
-            threading.Thread(target=_flooder, args=(port, body, stop, outcomes)) for _ in range(flooders)
+            threading.Thread(
+                target=_flooder, args=(port,), kwargs={"body": body, "stop": stop, "outcomes": outcomes}
+            )
+            for _ in range(flooders)
         ]
         for t in threads:
             t.start()

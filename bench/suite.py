@@ -67,7 +67,12 @@ def paper_frame(item: tuple[int, str, int, int, int]) -> dict[str, Any]:
     cam = PRESETS["paper-sim"]
     names = decoders()
     scene, payload = make_scene(
-        "paper-sim", float(z), version, ecc, 200.0, seed + 7 * image + 1000 * version + z
+        "paper-sim",
+        z=float(z),
+        version=version,
+        ecc=ecc,
+        side_mm=200.0,
+        seed=seed + 7 * image + 1000 * version + z,
     )
     frame, _ = render(scene)
     t0 = time.perf_counter()
@@ -226,7 +231,9 @@ def autofocus_frame(
     as (relative error, planes, ms)."""
     version, z, seed, metric_list, costly_strategies = item
     cam = PRESETS["paper-sim"]
-    scene, _ = make_scene("paper-sim", float(z), version, "M", 200.0, seed + 31 * version + z)
+    scene, _ = make_scene(
+        "paper-sim", z=float(z), version=version, ecc="M", side_mm=200.0, seed=seed + 31 * version + z
+    )
     frame, _ = render(scene)
     bp = BackPropagator(frame, cam)
     out = {}
@@ -336,7 +343,9 @@ def resolution_frame(item: tuple[int, int, int, tuple[int, ...]]) -> dict[str, l
     """One full-sensor frame scanned at every binning factor: (decoded, error, ms) each."""
     z, v, seed, factors = item
     cam = PRESETS["dfm37ux178"]
-    scene, payload = make_scene("dfm37ux178", float(z), v, "M", 180.0, seed + z + v)
+    scene, payload = make_scene(
+        "dfm37ux178", z=float(z), version=v, ecc="M", side_mm=180.0, seed=seed + z + v
+    )
     frame = render(scene)[0].astype(np.uint16)
     out = {}
     for b in factors:
@@ -483,7 +492,7 @@ def _metric_on_plane(bp: BackPropagator, metric: str) -> float:
 def run_stages(ctx: Context, size: StagesSize) -> dict[str, Any]:
     """In this process (the floor and the stage must share the machine's state)."""
     cam = PRESETS["paper-sim"]
-    scene, _ = make_scene("paper-sim", 250.0, 3, "M", 200.0, ctx.seed)
+    scene, _ = make_scene("paper-sim", z=250.0, version=3, ecc="M", side_mm=200.0, seed=ctx.seed)
     frame, _ = render(scene)
     repeats = size.repeats
     progress = ctx.progress(7)
@@ -580,7 +589,9 @@ def run_peers(ctx: Context, size: PeersSize) -> dict[str, Any]:
         work = Path(tmp)
         frames: list[tuple[Path, str, float, Any]] = []
         for i, (z_case, v) in enumerate(cases):
-            scene, payload = make_scene("paper-sim", float(z_case), v, "M", 200.0, seed + 13 * i)
+            scene, payload = make_scene(
+                "paper-sim", z=float(z_case), version=v, ecc="M", side_mm=200.0, seed=seed + 13 * i
+            )
             frame, _ = render(scene)
             path = work / f"frame{i}.npy"
             np.save(path, frame.astype(np.float32))

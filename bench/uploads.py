@@ -85,7 +85,9 @@ def _percentile(values: list[float], q: float) -> float:
     return ordered[k]
 
 
-def _stats(times: list[float], statuses: list[int], texts: list[list[str]], wall_s: float) -> dict[str, Any]:
+def _stats(
+    times: list[float], *, statuses: list[int], texts: list[list[str]], wall_s: float
+) -> dict[str, Any]:
     return {
         "uploads": len(times),
         "ok": sum(s == 200 for s in statuses),
@@ -142,7 +144,7 @@ def first_uploads(s: Any, ready_s: float, prestart: bool) -> dict[str, Any]:
     }
 
 
-def load(scene: Path, tmp: Path, uploads: int, camera: str) -> list[dict[str, Any]]:
+def load(scene: Path, *, tmp: Path, uploads: int, camera: str) -> list[dict[str, Any]]:
     """One client, then four, against one warm server."""
     with _server(scene, tmp / f"load-{camera}.sqlite3") as s:
         return load_on(s, uploads, camera)
@@ -162,7 +164,11 @@ def load_on(s: Any, uploads: int, camera: str) -> list[dict[str, Any]]:
             statuses.append(status)
             texts.append(got)
         rows.append(
-            {"clients": 1, "camera": camera, **_stats(times, statuses, texts, time.perf_counter() - t)}
+            {
+                "clients": 1,
+                "camera": camera,
+                **_stats(times, statuses=statuses, texts=texts, wall_s=time.perf_counter() - t),
+            }
         )
 
     def one_client(_: int) -> list[tuple[float, int, list[str]]]:
@@ -175,7 +181,12 @@ def load_on(s: Any, uploads: int, camera: str) -> list[dict[str, Any]]:
         got_all = [r for rs in pool.map(one_client, range(CLIENTS)) for r in rs]
     wall_s = time.perf_counter() - t
     after = s.health() or {}
-    row = _stats([g[0] for g in got_all], [g[1] for g in got_all], [g[2] for g in got_all], wall_s)
+    row = _stats(
+        [g[0] for g in got_all],
+        statuses=[g[1] for g in got_all],
+        texts=[g[2] for g in got_all],
+        wall_s=wall_s,
+    )
     scanned = after.get("worker", {}).get("frames_scanned", 0) - before.get("worker", {}).get(
         "frames_scanned", 0
     )
@@ -275,7 +286,7 @@ def run_uploads(ctx: Context, size: UploadsSize) -> dict[str, Any]:
                 colds.insert(0, first_uploads(s, time.perf_counter() - t, prestart=True))
                 rows += load_on(s, size.uploads, "nothing")
             progress.update()
-            rows += load(CODE_SCENE, tmp, size.uploads, "a code")
+            rows += load(CODE_SCENE, tmp=tmp, uploads=size.uploads, camera="a code")
             progress.update()
             dfm = dfm_stream(tmp, size.stream_s, ctx.seed)
             progress.update()

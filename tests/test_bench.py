@@ -60,7 +60,7 @@ def test_registry_refuses_a_name_declared_twice():
 
 def test_progress_is_plain_lines_when_not_a_tty():
     stream = io.StringIO()
-    p = Progress("effects", 20, "frame", stream)
+    p = Progress("effects", total=20, unit="frame", stream=stream)
     for _ in range(20):
         p.update()
     p.close()
@@ -79,7 +79,7 @@ def test_progress_is_a_bar_on_a_terminal():
             return True
 
     stream = Terminal()
-    p = Progress("effects", 5, "frame", stream)
+    p = Progress("effects", total=5, unit="frame", stream=stream)
     for _ in range(5):
         p.update()
     p.close()

@@ -27,7 +27,9 @@ FRAMES = [(1, "L", 170, 5), (3, "Q", 260, 5), (6, "H", 340, 5)]
 def scan_codes(item: tuple[int, str, int, int]) -> dict[str, Any]:
     """The product scan of one frame: its codes, distances and binning (no times)."""
     version, ecc, z, seed = item
-    frame, _ = render(make_scene("paper-sim", float(z), version, ecc, 200.0, seed)[0])
+    frame, _ = render(
+        make_scene("paper-sim", z=float(z), version=version, ecc=ecc, side_mm=200.0, seed=seed)[0]
+    )
     r = scan(frame, PRESETS["paper-sim"], ScanOptions(keep_images=False))
     return {
         "codes": [c.text for c in r.codes],
@@ -46,7 +48,9 @@ def test_engine_results_equal_the_serial_scan():
     core_serial = Engine(serial=True).map(core_frame, FRAMES)
     stream = io.StringIO()
     with Engine(workers=2) as engine:
-        parallel = engine.map(scan_codes, FRAMES, Progress("t", len(FRAMES), "frame", stream))
+        parallel = engine.map(
+            scan_codes, FRAMES, progress=Progress("t", total=len(FRAMES), unit="frame", stream=stream)
+        )
         core_parallel = engine.map(core_frame, FRAMES)
         assert engine.start_s > 0 and "2 single-threaded" in engine.description
     assert all(row["codes"] for row in serial), serial  # the frames decode: the comparison means something

@@ -69,5 +69,7 @@ def test_quick_realistic_calibrates_the_dfm_on_one_frame_per_distance():
     # three paper-sim conditions of 6 held-out and 6 calibration frames, the DFM's 6 and 3
     assert p.quick.frames == 3 * (6 + 6) + (6 + 3)
     assert p.full.frames == 3 * (6 * 21 + 18) + (6 * 9 + 18)
-    frames, distances = realistic.calibration_frames("gaussian-25dB", 1, realistic.SETUPS["paper-sim"], 1)
+    frames, distances = realistic.calibration_frames(
+        "gaussian-25dB", seed=1, setup=realistic.SETUPS["paper-sim"], versions_per_distance=1
+    )
     assert distances == list(realistic.CALIBRATION_DISTANCES_MM) and len(frames) == 3

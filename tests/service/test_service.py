@@ -23,7 +23,9 @@ ROOT = Path(__file__).resolve().parents[2]
 
 def collect(server, n: int, after: int = 0, query: str = "") -> list[dict]:
     """The first ``n`` results the websocket sends after ``after``."""
-    got = harness.collect_results(server.port, lambda got: len(got) >= n, after, 120.0, query)
+    got = harness.collect_results(
+        server.port, lambda got: len(got) >= n, after=after, timeout_s=120.0, query=query
+    )
     assert len(got) >= n, f"{len(got)} of {n} results within 120 s"
     return got[:n]
 
@@ -206,12 +208,14 @@ def test_killed_server_loses_no_journaled_result(recording, tmp_path):
     env = harness.serve_env(tmp_path / "journal.sqlite3", FZASCAN_REPLAY_FPS="3")
     server = harness.start(recording, env, "--no-web", driver="replay")
     try:
-        harness.wait_healthy(server.port, server.proc, lambda h: h["last_result_id"] >= 2, timeout_s=60)
+        harness.wait_healthy(
+            server.port, proc=server.proc, ready=lambda h: h["last_result_id"] >= 2, timeout_s=60
+        )
         seen = httpx.get(server.url + "/results?after=0", timeout=5).json()["results"]
         server.proc.send_signal(signal.SIGKILL)  # no shutdown at all
         server.proc.wait(10)
         server = harness.start(recording, env, "--no-web", driver="replay")  # on a port of its own
-        harness.wait_healthy(server.port, server.proc, timeout_s=60)
+        harness.wait_healthy(server.port, proc=server.proc, timeout_s=60)
         after = httpx.get(server.url + "/results?after=0&limit=1000", timeout=5).json()["results"]
     finally:
         server.proc.kill()

@@ -58,7 +58,9 @@ def tls_serve(root: Path, tls: ssl.SSLContext, **settings: str) -> Iterator[harn
         server = harness.start(RECORDING, env, "--no-web", driver="replay", log=log)
         try:
             try:
-                harness.wait_healthy(server.port, server.proc, lambda h: h["last_result_id"] >= 1, tls=tls)
+                harness.wait_healthy(
+                    server.port, proc=server.proc, ready=lambda h: h["last_result_id"] >= 1, tls=tls
+                )
             except RuntimeError as exc:
                 raise AssertionError(f"{exc}: {(root / 'serve.log').read_text()[-3000:]}") from None
             yield server
@@ -249,11 +251,13 @@ def test_sighup_without_tls_is_logged_and_the_service_keeps_serving(tmp_path):
     with (root / "serve.log").open("wb") as log:
         server = harness.start(RECORDING, env, "--no-web", driver="replay", log=log)
         try:
-            first = harness.wait_healthy(server.port, server.proc, lambda h: h["last_result_id"] >= 1)
+            first = harness.wait_healthy(
+                server.port, proc=server.proc, ready=lambda h: h["last_result_id"] >= 1
+            )
             server.proc.send_signal(signal.SIGHUP)
             wait_for(lambda: "SIGHUP: no TLS files to read again" in (root / "serve.log").read_text())
             later = harness.wait_healthy(
-                server.port, server.proc, lambda h: h["last_result_id"] > first["last_result_id"]
+                server.port, proc=server.proc, ready=lambda h: h["last_result_id"] > first["last_result_id"]
             )
             assert server.proc.poll() is None and later["last_result_id"] > first["last_result_id"]
         finally:
