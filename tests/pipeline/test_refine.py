@@ -5,6 +5,7 @@ import math
 
 import numpy as np
 import pytest
+import scipy.ndimage
 
 from fzascan.bench.realistic import BAND_NM, effects
 from fzascan.pipeline import scan as scan_module
@@ -14,7 +15,9 @@ from fzascan.pipeline.depth import s_of_z, s_tolerance, z_of_s
 from fzascan.pipeline.optics import PRESETS, CameraModel, transfer_function
 from fzascan.pipeline.refine import (
     MAX_SCALE_CHANGE,
+    SPECTRUM_SMOOTHING,
     UNCERTAINTY_STEP,
+    FitUncertainty,
     Refinement,
     ShadowFit,
     _best_fit,
@@ -167,6 +170,59 @@ def test_the_padded_spectrum_is_that_of_the_centred_canvas():
     assert spectrum.dtype == np.complex64 and spectrum.shape == exact.shape
     assert np.allclose(spectrum, exact, rtol=0, atol=1e-5 * np.abs(exact).max())
     assert not np.any(padded_spectrum(np.zeros_like(image), padded))
+
+
+def _uncertainty_from_the_models(
+    fit: ShadowFit, s: float, a: float, *, step: float, curvature: float, cells: int, noise_sigma: float
+) -> FitUncertainty:
+    """ShadowFit.uncertainty's definition spelt out on the models at s +- step, each object's
+    own inverse transform, and the vectors themselves."""
+    b = fit.b
+    hessian = 0.5 * float(b @ b) * curvature
+    upper, lower = fit.models(s + step, own_buffers=True), fit.models(s - step, own_buffers=True)
+    models, slopes = 0.5 * (upper + lower), (upper - lower) / (2.0 * step)
+    shape, slope = models[0] + a * models[1], slopes[0] + a * slopes[1]
+    alpha = float(shape @ b) / float(shape @ shape)
+    basis = models if abs(a) < MAX_SCALE_CHANGE else shape[np.newaxis]
+    gram = basis @ basis.T
+    residual = b - np.linalg.solve(gram, basis @ b) @ basis
+    g = alpha * (slope - np.linalg.solve(gram, basis @ slope) @ basis)
+    rows, cols = fit.rows, fit.cols
+    power = np.abs(np.fft.rfft2(residual.reshape(rows, cols))) ** 2
+    power = scipy.ndimage.uniform_filter(power, size=SPECTRUM_SMOOTHING, mode=("wrap", "reflect"))
+    weights = np.full(power.shape[1], 2.0)
+    weights[0] = weights[-1] = 1.0  # an even width
+    spectrum = np.abs(np.fft.rfft2(g.reshape(rows, cols))) ** 2
+    n = float(rows * cols)
+    noise = float(np.sum(power * spectrum * weights)) / (n * n) / hessian**2
+    model = max(float(residual @ residual) - n * noise_sigma**2, 0.0) / cells * float(g @ g) / hessian**2
+    g_s = alpha * (slope - float(shape @ slope) / float(shape @ shape) * shape)
+    g_a = alpha * (models[1] - float(shape @ models[1]) / float(shape @ shape) * shape)
+    valley = abs(float(g_s @ g_a) / float(g_s @ g_s) * a)
+    return FitUncertainty(math.sqrt(noise), valley, math.sqrt(model))
+
+
+@pytest.mark.parametrize(
+    "camera, effects_",
+    [(PRESETS["paper-sim"], EFFECTS[-2:]), (TRUE_D, EFFECTS)],
+    ids=["gabor", "binary-broadband"],
+)
+def test_the_fits_uncertainty_is_its_definition_on_the_models(camera, effects_):
+    """The uncertainty's three inverse transforms (objects and distances combined in the
+    spectrum) and its products from one Gram matrix give each part as the models at s +- step
+    do, with the scale free and on its bound."""
+    fitted = _shadow_fit(camera, effects_)
+    fit = fitted.fit
+    s = s_of_z(fit.d, fitted.focus_mm)
+    step = s_tolerance(s, UNCERTAINTY_STEP)
+    for a in (0.004, -MAX_SCALE_CHANGE):
+        args = {"step": step, "curvature": 50.0, "cells": 625, "noise_sigma": 0.5}
+        parts = fit.uncertainty(s, a, **args)
+        assert parts is not None
+        exact = _uncertainty_from_the_models(fit, s, a, **args)
+        assert exact.noise > 0 and exact.scale > 0 and exact.model > 0
+        for got, want in zip(dataclasses.astuple(parts), dataclasses.astuple(exact), strict=True):
+            assert got == pytest.approx(want, rel=1e-4)
 
 
 def test_shadow_fit_ends_where_the_exact_objective_peaks():
