@@ -78,7 +78,7 @@ def packed_row_bytes(pixel_format: str, width: int) -> int:
 
 
 def _rows(
-    buffer: bytes | memoryview | npt.NDArray[Any], height: int, row_bytes: int, stride: int
+    buffer: bytes | memoryview | npt.NDArray[Any], *, height: int, row_bytes: int, stride: int
 ) -> npt.NDArray[np.uint8]:
     data = np.frombuffer(buffer, dtype=np.uint8)
     if stride < row_bytes:
@@ -150,7 +150,7 @@ def unpack(
         raise PixelFormatError(f"image size must be positive, got {width} x {height}")
     name = canonical(pixel_format)
     row_bytes = packed_row_bytes(name, width)
-    rows = _rows(buffer, height, row_bytes, stride_bytes or row_bytes)
+    rows = _rows(buffer, height=height, row_bytes=row_bytes, stride=stride_bytes or row_bytes)
     if name == "Mono8":
         return rows.copy()
     if name in ("Mono10", "Mono12", "Mono16", "Mono12Msb"):

@@ -161,6 +161,7 @@ def write_recording(
     root: str | os.PathLike[str],
     camera: CameraModel,
     frames: Iterable[tuple[npt.ArrayLike, float, Mapping[str, Any] | None]],
+    *,
     on_frame: Callable[[int], None] | None = None,
 ) -> int:
     """Write ``frames`` (pixels, timestamp_s, truth) into a new recording at ``root``; the

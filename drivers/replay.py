@@ -78,6 +78,7 @@ class ReplayDriver(BaseDriver):
     def __init__(
         self,
         source: str | os.PathLike[str],
+        *,
         fps: float | None = None,
         loop: bool = False,
         faults: Sequence[Mapping[str, Any] | Fault] = (),

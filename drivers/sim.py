@@ -366,7 +366,7 @@ def _shadow(scene: Scene, previous: _Shadow | None) -> _Shadow:
     except ValueError as exc:
         raise SceneError(f"scene does not render: {exc}") from None
     ctx: dict[str, Any] = {**optics, "frame_index": 0, "drift_seed": scene.seed}
-    lit = apply_frame_effects(clean, plan.static, np.random.default_rng(scene.seed), ctx)
+    lit = apply_frame_effects(clean, plan.static, rng=np.random.default_rng(scene.seed), ctx=ctx)
     # the exposure reference: the clean shadow's maximum, raised by the ambient light, as the
     # renderer's full scale is
     reference = float(ctx["full_scale"])

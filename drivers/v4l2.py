@@ -362,12 +362,12 @@ class V4L2Driver(BaseDriver):
     def __init__(
         self,
         device: str = "/dev/video0",
+        *,
         pixel_format: str = "Mono16",
         msb_aligned: bool = True,
         control_map: ControlMap | None = None,
         capture_factory: Callable[[str], CaptureLike] = opencv_capture,
         device_factory: Callable[[str], V4L2Device] = V4L2Device,
-        *,
         auto_exposure: AutoExposure | None = None,
     ) -> None:
         super().__init__(camera_id=f"v4l2:{device}")
@@ -748,7 +748,7 @@ class V4L2Driver(BaseDriver):
             )
         return raw
 
-    def _write(self, cid: int, value: float, auto_off: int | None = None, manual: int = 0) -> None:
+    def _write(self, cid: int, value: float, *, auto_off: int | None = None, manual: int = 0) -> None:
         """Set a control (checked first), switching its automatic mode ``auto_off`` to
         ``manual`` before, where the device has one."""
         raw = self._checked(cid, value)

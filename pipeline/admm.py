@@ -292,7 +292,7 @@ def cached_operators(
         if found is not None:
             _kernel_cache.move_to_end(key)
             return found
-    g = fringe_transfer_function(camera, distance_mm, shape, rdtype)
+    g = fringe_transfer_function(camera, distance_mm, shape=shape, dtype=rdtype)
     built = (g, fourier_kernels(g, shape, eta=eta, mu=mu))
     if g.nbytes + built[1].nbytes <= KERNEL_CACHE_BYTES:
         with _kernel_lock:

@@ -169,6 +169,7 @@ class NoiseTrend(NoisePlanes):
     def __init__(
         self,
         reference: BackPropagator,
+        *,
         metric: str,
         z_range_mm: tuple[float, float],
         planes: int = 7,
@@ -226,7 +227,7 @@ def low_pass_planes(
     """The low-light focus search's planes: the frame's and the noise frame's back
     propagations through the same low-pass, and the noise trend fitted to the latter."""
     return LowPassPropagator(propagator, sigma_px), NoiseTrend(
-        LowPassPropagator(reference, sigma_px), metric, z_range_mm
+        LowPassPropagator(reference, sigma_px), metric=metric, z_range_mm=z_range_mm
     )
 
 

@@ -59,7 +59,7 @@ class BackPropagator:
         applied a second time, keeps out the noise at frequencies the diffracted fringes no
         longer carry (which misfocuses the geometric filter at low light; bench.realistic
         compares the two)."""
-        return fringe_transfer_function(self.camera, distance_mm, self.shape, self.dtype)
+        return fringe_transfer_function(self.camera, distance_mm, shape=self.shape, dtype=self.dtype)
 
     def refocus(self, distance_mm: float) -> FloatArray:
         """The real BP image at ``distance_mm`` (same shape as the frame): the spectrum times

@@ -78,7 +78,7 @@ UPSCALE = 2
 
 
 def motion_transfer(
-    shape: tuple[int, int], length_px: float, angle_deg: float, dtype: npt.DTypeLike = np.float32
+    shape: tuple[int, int], *, length_px: float, angle_deg: float, dtype: npt.DTypeLike = np.float32
 ) -> FloatArray:
     """The half-spectrum transfer function of a uniform motion ``length_px`` long (sensor
     pixels) at ``angle_deg`` (from the column axis towards the row axis), centred: a box,
@@ -99,7 +99,9 @@ class MotionBlur(CircularConvolution):
     transfer function is real)."""
 
     def __init__(self, shape: tuple[int, int], length_px: float, angle_deg: float) -> None:
-        super().__init__(motion_transfer(shape, length_px, angle_deg, np.float64), shape)
+        super().__init__(
+            motion_transfer(shape, length_px=length_px, angle_deg=angle_deg, dtype=np.float64), shape
+        )
         self.length_px, self.angle_deg = length_px, angle_deg
 
 
@@ -235,8 +237,8 @@ def deblur_problem(
     if spectrum.shape != (shape[0], shape[1] // 2 + 1):
         raise ValueError(f"half spectrum of shape {spectrum.shape} does not fit the camera's grid {shape}")
     rdtype = spectrum.real.dtype
-    g = fringe_transfer_function(camera, distance_mm, shape, rdtype)
-    b = motion_transfer(shape, length_px, angle_deg, rdtype)
+    g = fringe_transfer_function(camera, distance_mm, shape=shape, dtype=rdtype)
+    b = motion_transfer(shape, length_px=length_px, angle_deg=angle_deg, dtype=rdtype)
     return TVDeconvolution(spectrum, (g * b).astype(rdtype), shape, tau)
 
 

@@ -259,7 +259,7 @@ class _Profile:
         coef = np.linalg.solve(gram, rhs[:, :, None])[:, :, 0]
         return np.einsum("nk,nk->n", rhs, coef)
 
-    def refine(self, frequency: float, lo: float, hi: float, harmonics: int = HARMONICS) -> _Fit:
+    def refine(self, frequency: float, *, lo: float, hi: float, harmonics: int = HARMONICS) -> _Fit:
         """The best fit in ``[lo, hi]`` about ``frequency`` (bounded Brent on :meth:`explained`
         with ``harmonics`` harmonics; the fit returned has all :data:`HARMONICS`)."""
         if not hi > lo:
@@ -311,7 +311,7 @@ class _Profiles:
         if not subharmonics:
             return profile.fit(f)
         lobe = 0.5 / n
-        fit = profile.refine(f, max(f_lo, f - lobe), min(f_hi, f + lobe))
+        fit = profile.refine(f, lo=max(f_lo, f - lobe), hi=min(f_hi, f + lobe))
         f = fit.frequency
         best = fit
         for divisor in (2, 3):
@@ -329,7 +329,7 @@ class _Profiles:
                 best is fit or float(sub_explained[top]) > best.explained
             ):
                 g = float(near[top] / nfft)
-                best = profile.refine(g, max(f_lo, g - 1.0 / nfft), g + 1.0 / nfft)
+                best = profile.refine(g, lo=max(f_lo, g - 1.0 / nfft), hi=g + 1.0 / nfft)
         return best
 
 
@@ -426,7 +426,7 @@ def estimate_flicker(
     if known:
         fits = [
             rows_profiles.at(SEARCH_TREND_DEGREE).refine(
-                1.0 / p, (1 - KNOWN_PERIOD_TOLERANCE) / p, (1 + KNOWN_PERIOD_TOLERANCE) / p
+                1.0 / p, lo=(1 - KNOWN_PERIOD_TOLERANCE) / p, hi=(1 + KNOWN_PERIOD_TOLERANCE) / p
             )
             for p in known
         ]

@@ -221,7 +221,9 @@ def region_focus(
     region = RegionPlanes(stack, box)
     reference = None
     if prep.corrected is not None and noise_stack is not None:
-        reference = NoiseTrend(RegionPlanes(noise_stack, box), options.metric, options.z_range_mm)
+        reference = NoiseTrend(
+            RegionPlanes(noise_stack, box), metric=options.metric, z_range_mm=options.z_range_mm
+        )
     focus = autofocus(
         region,
         strategy=options.focus,
@@ -241,7 +243,7 @@ def code_focus(focus: FocusResult, source: CodeFocusSource) -> CodeFocus:
 
 
 def code_shadow(
-    objects: Sequence[FloatArray], scale: float, camera: CameraModel, distance_mm: float
+    objects: Sequence[FloatArray], *, scale: float, camera: CameraModel, distance_mm: float
 ) -> FloatArray:
     """The shadow on the sensor of a code drawn as pipeline.refine draws it (``objects[0]``
     plus ``scale`` times its scale derivative ``objects[1]``, display orientation), about its
@@ -289,7 +291,7 @@ class _Candidate:
         )
 
 
-def unexplained_share(residual_norm2: float, frame_norm2: float, pixels: int, sigma: float) -> float:
+def unexplained_share(residual_norm2: float, *, frame_norm2: float, pixels: int, sigma: float) -> float:
     """``(||r||^2 - N sigma^2) / (||b||^2 - N sigma^2)``: the share of the frame's signal (its
     energy about its mean above white noise of ``sigma`` over ``N`` pixels) that a model
     leaves in the residual ``r``; 0 for a frame without signal above noise."""
@@ -356,7 +358,11 @@ class _Measurement:
         for c in candidates:
             objects = self.objects(c)
             scale = 0.0 if c.refinement is None else c.refinement.object_scale
-            out.append(None if objects is None else code_shadow(objects, scale, cam, c.distance_mm))
+            out.append(
+                None
+                if objects is None
+                else code_shadow(objects, scale=scale, camera=cam, distance_mm=c.distance_mm)
+            )
         return out
 
     def others_removed(self, candidates: Sequence[_Candidate]) -> tuple[list[FloatArray], FloatArray]:
@@ -458,7 +464,7 @@ def measure_code_depths(
     if len(codes) == 1 and refinement is not None and refinement.accepted:
         # the fit's squared correlation is the share of the frame's energy its model explains
         left = b_norm2 * (1.0 - refinement.correlation**2)
-        if unexplained_share(left, b_norm2, data.size, sigma) <= UNEXPLAINED_SHARE:
+        if unexplained_share(left, frame_norm2=b_norm2, pixels=data.size, sigma=sigma) <= UNEXPLAINED_SHARE:
             return None
     m = _Measurement(prep, options, frame_focus)
     m.images.append((frame_focus.distance_mm, frame_image))
@@ -473,7 +479,8 @@ def measure_code_depths(
     disagrees = abs(first - frame_focus.distance_mm) > FOCUS_DISAGREEMENT * frame_focus.distance_mm
     left = m.fit(candidates)
     while (
-        len(candidates) < MAX_CODES and unexplained_share(left, b_norm2, data.size, sigma) > UNEXPLAINED_SHARE
+        len(candidates) < MAX_CODES
+        and unexplained_share(left, frame_norm2=b_norm2, pixels=data.size, sigma=sigma) > UNEXPLAINED_SHARE
     ):
         found = m.search_residual(m.residual(candidates), {c.code.text for c in candidates})
         if found is None:

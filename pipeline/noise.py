@@ -77,7 +77,7 @@ def fringe_limit(camera: CameraModel, shape: tuple[int, int]) -> float:
 
 
 @functools.lru_cache(maxsize=8)
-def _noise_band(rows: int, cols: int, pitch_mm: float, limit: float) -> npt.NDArray[np.bool_]:
+def _noise_band(rows: int, *, cols: int, pitch_mm: float, limit: float) -> npt.NDArray[np.bool_]:
     """Half-spectrum bins beyond the fringe limit (cached: every frame of a stream asks for
     the same grid)."""
     fy = np.fft.fftfreq(rows, d=pitch_mm)[:, None]
@@ -107,7 +107,7 @@ def estimate_noise(
     rows, cols = shape
     n = rows * cols
     rms = fringe_rms(spectrum, shape)
-    band = _noise_band(rows, cols, camera.pitch_mm, fringe_limit(camera, shape))
+    band = _noise_band(rows, cols=cols, pitch_mm=camera.pitch_mm, limit=fringe_limit(camera, shape))
     count = int(np.count_nonzero(band))
     method: NoiseMethod
     if count >= MIN_NOISE_BINS:
@@ -131,7 +131,7 @@ def estimate_noise(
 
 
 def noise_frame(
-    shape: tuple[int, int], sigma: float, dtype: npt.DTypeLike = np.float32, seed: int = 0
+    shape: tuple[int, int], *, sigma: float, dtype: npt.DTypeLike = np.float32, seed: int = 0
 ) -> FloatArray:
     """White Gaussian noise of ``sigma`` (a fixed seed: the same frame gives the same focus),
     the reference the focus search compares a frame's sharpness with."""

@@ -291,7 +291,11 @@ def chirp_spectrum_1d(n: int, pitch_mm: float, shadow_radius_mm: float) -> npt.N
 
 
 def band_contrast(
-    rho2: npt.NDArray[np.floating[Any]], band_nm: tuple[float, float], step_nm: float, length_mm: float = 1.0
+    rho2: npt.NDArray[np.floating[Any]],
+    band_nm: tuple[float, float],
+    *,
+    step_nm: float,
+    length_mm: float = 1.0,
 ) -> npt.NDArray[np.float64]:
     """The model of broadband diffraction: the band average of ``cos(pi lambda L rho^2)``,
     the fringe contrast left at spatial frequency ``rho`` (``rho2 = rho^2``, cycles^2/mm^2)
@@ -310,7 +314,7 @@ def band_contrast(
 
 
 def diffraction_contrast(
-    rho2: npt.NDArray[np.floating[Any]], band_nm: tuple[float, float], step_nm: float, length_mm: float
+    rho2: npt.NDArray[np.floating[Any]], band_nm: tuple[float, float], *, step_nm: float, length_mm: float
 ) -> npt.NDArray[np.float64]:
     """:func:`band_contrast` on an arbitrary grid of ``rho^2`` for one ``L``, linearly
     interpolated in a table over the grid's own range (the simulator's evaluation: one
@@ -318,7 +322,7 @@ def diffraction_contrast(
     flat = np.asarray(rho2, dtype=np.float64).ravel()
     top = float(flat.max()) if flat.size else 0.0
     table_x = np.linspace(0.0, top, 4097)
-    table = band_contrast(table_x, band_nm, step_nm, length_mm)
+    table = band_contrast(table_x, band_nm, step_nm=step_nm, length_mm=length_mm)
     return np.interp(flat, table_x, table).reshape(np.shape(rho2))
 
 
@@ -348,7 +352,12 @@ def transfer_factors(
         # frequency as the mask diffracts (see diffraction_contrast)
         length = camera.mask_distance_mm * camera.magnification(distance_mm)
         contrast = _contrast_on_grid(
-            rows, cols, camera.pitch_mm, camera.wavelength_band_nm, camera.wavelength_step_nm, length
+            rows,
+            cols=cols,
+            pitch_mm=camera.pitch_mm,
+            band_nm=camera.wavelength_band_nm,
+            step_nm=camera.wavelength_step_nm,
+            length_mm=length,
         )
     return TransferFactors(cy, cx, contrast)
 
@@ -404,13 +413,13 @@ def _contrast_table(band_nm: tuple[float, float], step_nm: float, top: float) ->
     reconstruction's tabulation: one table serves every distance of a camera, where the
     transfer function is rebuilt for every focus plane and a fresh table per plane would
     cost more than the plane itself."""
-    out = band_contrast(np.linspace(0.0, top, _TABLE_SAMPLES), band_nm, step_nm).astype(np.float32)
+    out = band_contrast(np.linspace(0.0, top, _TABLE_SAMPLES), band_nm, step_nm=step_nm).astype(np.float32)
     out.flags.writeable = False
     return out
 
 
 def _contrast_on_grid(
-    rows: int, cols: int, pitch_mm: float, band_nm: tuple[float, float], step_nm: float, length_mm: float
+    rows: int, *, cols: int, pitch_mm: float, band_nm: tuple[float, float], step_nm: float, length_mm: float
 ) -> npt.NDArray[np.float32]:
     """The band's fringe contrast on the half-spectrum grid for ``L = length_mm``: one table
     per camera (``t = L rho^2`` covers every distance beyond d, where L < 2 d), then a
@@ -433,6 +442,7 @@ def fringe_gain(camera: CameraModel, distance_mm: float) -> float:
 def fringe_transfer_function(
     camera: CameraModel,
     distance_mm: float,
+    *,
     shape: tuple[int, int] | None = None,
     dtype: npt.DTypeLike = np.float32,
 ) -> npt.NDArray[np.floating[Any]]:

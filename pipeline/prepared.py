@@ -54,16 +54,16 @@ def noise_reference(propagator: BackPropagator, noise: NoiseEstimate) -> BackPro
     """The back propagation of a noise-only frame at the estimated level (``None`` when the
     frame is noise-free or the level unknown)."""
     if math.isfinite(noise.sigma) and noise.sigma > 0:
-        return BackPropagator(noise_frame(propagator.shape, noise.sigma), propagator.camera)
+        return BackPropagator(noise_frame(propagator.shape, sigma=noise.sigma), propagator.camera)
     return None
 
 
 def noise_trend(
-    reference: BackPropagator | None, noise: NoiseEstimate, metric: str, z_range_mm: tuple[float, float]
+    reference: BackPropagator | None, noise: NoiseEstimate, *, metric: str, z_range_mm: tuple[float, float]
 ) -> NoiseTrend | None:
     """The noise trend the focus search scores against below :data:`NOISE_CORRECTED_FOCUS_DB`."""
     if reference is not None and noise.snr_db < NOISE_CORRECTED_FOCUS_DB:
-        return NoiseTrend(reference, metric, z_range_mm)
+        return NoiseTrend(reference, metric=metric, z_range_mm=z_range_mm)
     return None
 
 
@@ -109,7 +109,7 @@ class PreparedFrame:
 
     @functools.cached_property
     def corrected(self) -> NoiseTrend | None:
-        return noise_trend(self.reference, self.noise, self.metric, self.z_range_mm)
+        return noise_trend(self.reference, self.noise, metric=self.metric, z_range_mm=self.z_range_mm)
 
     @functools.cached_property
     def focus_planes(self) -> tuple[BackPropagator, NoiseTrend | None]:

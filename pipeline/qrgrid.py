@@ -189,7 +189,7 @@ class ModuleGrid:
         return out
 
 
-def _modules(image: FloatArray, homography: FloatArray, n: int, turn: int) -> tuple[FloatArray, float]:
+def _modules(image: FloatArray, *, homography: FloatArray, n: int, turn: int) -> tuple[FloatArray, float]:
     """Thresholded modules (function patterns set) and the pattern correlation."""
     q = QUIET_ZONE
     samples = sample_centres(image, homography, n + 2 * q)
@@ -205,7 +205,7 @@ def _modules(image: FloatArray, homography: FloatArray, n: int, turn: int) -> tu
 
 
 def _best_version(
-    img: FloatArray, quad: FloatArray, edge: float, versions: Iterable[int]
+    img: FloatArray, *, quad: FloatArray, edge: float, versions: Iterable[int]
 ) -> tuple[float, int, int] | None:
     """(correlation, version, turn) of the best-correlating version and orientation."""
     best: tuple[float, int, int] | None = None
@@ -241,18 +241,18 @@ def locate(
     edge = float(np.mean([np.hypot(*(quad[i] - quad[(i + 1) % 4])) for i in range(4)]))
     best = None
     if version is not None and 1 <= version <= max_version:
-        best = _best_version(img, quad, edge, (version,))
+        best = _best_version(img, quad=quad, edge=edge, versions=(version,))
     if best is None or best[0] < MIN_TEMPLATE_CORRELATION:
-        best = _best_version(img, quad, edge, range(1, max_version + 1))
+        best = _best_version(img, quad=quad, edge=edge, versions=range(1, max_version + 1))
     if best is None or best[0] < MIN_TEMPLATE_CORRELATION:
         return None
     _, version, turn = best
     n = symbol_size(version)
     start = _corner_homography(quad, n)
-    modules, start_corr = _modules(img, start, n, turn)
+    modules, start_corr = _modules(img, homography=start, n=n, turn=turn)
     homography, alignment = _align(img, modules, start)
     if alignment is not None:
-        aligned_modules, corr = _modules(img, homography, n, turn)
+        aligned_modules, corr = _modules(img, homography=homography, n=n, turn=turn)
         # an alignment that moved a corner by more than a module from the decoder's found
         # something else (the decoders place corners to about a pixel): keep the corners
         square = _symbol_corners(n).reshape(4, 1, 2)

@@ -99,7 +99,7 @@ EFFECTS: dict[str, Effect] = {}
 
 
 def _effect(
-    name: str, stage: str, doc: str, one_of: tuple[str, ...] = (), **params: Param
+    name: str, *, stage: str, doc: str, one_of: tuple[str, ...] = (), **params: Param
 ) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
     def register(fn: Callable[..., Any]) -> Callable[..., Any]:
         EFFECTS[name] = Effect(stage, fn, params, doc, one_of)
@@ -131,8 +131,8 @@ def _pair(v: Any) -> bool:
 # -- optics --------------------------------------------------------------------------------
 @_effect(
     "binary_mask",
-    "optics",
-    "the fabricated binary FZP (transmission 0/1) instead of the Gabor plate, as its odd "
+    stage="optics",
+    doc="the fabricated binary FZP (transmission 0/1) instead of the Gabor plate, as its odd "
     "harmonics cos((2k+1) pi r^2/r1'^2); `harmonics` 0 keeps all below the sampling limit",
     harmonics=Param(int, default=0, check=lambda v: 0 <= v <= 200, rule="an integer in 0..200"),
 )
@@ -143,8 +143,8 @@ def binary_mask(cfg: OpticsConfig, *, harmonics: int = 0) -> None:
 
 @_effect(
     "finite_aperture",
-    "optics",
-    "an opaque surround beyond the mask radius `radius_mm` (its shadow is magnified too)",
+    stage="optics",
+    doc="an opaque surround beyond the mask radius `radius_mm` (its shadow is magnified too)",
     radius_mm=Param(float, check=_pos, rule="a positive number"),
 )
 def finite_aperture(cfg: OpticsConfig, *, radius_mm: float) -> None:
@@ -153,8 +153,8 @@ def finite_aperture(cfg: OpticsConfig, *, radius_mm: float) -> None:
 
 @_effect(
     "broadband",
-    "optics",
-    "Fresnel diffraction of the mask over d for a wavelength band: fringe contrast at "
+    stage="optics",
+    doc="Fresnel diffraction of the mask over d for a wavelength band: fringe contrast at "
     "frequency rho scaled by the band average of cos(pi lambda L rho^2), L = d (1 + d/z)",
     band_nm=Param(
         list, default=[440.0, 700.0], check=lambda v: _pair(v) and 0 < v[0] <= v[1], rule="[min, max] nm"
@@ -168,8 +168,8 @@ def broadband(cfg: OpticsConfig, *, band_nm: Sequence[float] = (440.0, 700.0), s
 
 @_effect(
     "pixel_integration",
-    "optics",
-    "each pixel integrates the shadow over its area (`fill_factor` of the pitch per axis) "
+    stage="optics",
+    doc="each pixel integrates the shadow over its area (`fill_factor` of the pitch per axis) "
     "instead of sampling it at its centre",
     fill_factor=Param(float, default=1.0, check=_unit, rule="in (0, 1]"),
 )
@@ -180,8 +180,8 @@ def pixel_integration(cfg: OpticsConfig, *, fill_factor: float = 1.0) -> None:
 
 @_effect(
     "mask_misalignment",
-    "optics",
-    "mask offset `shift_mm` [x, y], rotation about the sensor centre `rotation_deg`, and "
+    stage="optics",
+    doc="mask offset `shift_mm` [x, y], rotation about the sensor centre `rotation_deg`, and "
     "a relative error `distance_error` of the true mask-sensor distance against the model",
     shift_mm=Param(list, default=[0.0, 0.0], check=_pair, rule="[x, y] in mm"),
     rotation_deg=Param(float, default=0.0, check=math.isfinite, rule="a finite number"),
@@ -204,8 +204,8 @@ def mask_misalignment(
 # -- object --------------------------------------------------------------------------------
 @_effect(
     "display_pixels",
-    "object",
-    "the code shown on a monitor: pixels of `pitch_mm` in the object plane, each lit over "
+    stage="object",
+    doc="the code shown on a monitor: pixels of `pitch_mm` in the object plane, each lit over "
     "`fill` of its area (the black matrix between them is dark)",
     pitch_mm=Param(float, check=_pos, rule="a positive number"),
     fill=Param(float, default=0.8, check=_unit, rule="in (0, 1]"),
@@ -217,8 +217,8 @@ def display_pixels(cfg: ObjectConfig, *, pitch_mm: float, fill: float = 0.8) -> 
 
 @_effect(
     "motion_blur",
-    "object",
-    "uniform linear motion of every object during the exposure, parallel to the sensor: "
+    stage="object",
+    doc="uniform linear motion of every object during the exposure, parallel to the sensor: "
     "`length_mm` in the object plane, or `length_modules` of each code's modules (one of "
     "the two), at `angle_deg` counterclockwise from the x axis as the scene is seen; the "
     "object is rendered exactly at time samples 1/4 pixel apart along the path and averaged",
@@ -239,7 +239,7 @@ def motion_blur(
 MOTION_STEP_PX = 0.25
 
 
-def motion_offsets(length_mm: float, angle_deg: float, scale: float, pitch_mm: float) -> FloatArray:
+def motion_offsets(length_mm: float, *, angle_deg: float, scale: float, pitch_mm: float) -> FloatArray:
     """Displacements ``[x, y]`` (mm, object plane, y down as the scene is seen) of the object
     at the midpoints of equal parts of the exposure, for a uniform motion of ``length_mm``
     centred on the object's position: at most :data:`MOTION_STEP_PX` apart on the sensor,
@@ -294,8 +294,8 @@ def _glare_centre(v: Any) -> bool:
 
 @_effect(
     "screen",
-    "object",
-    "the code on a phone's self-lit screen in a lit room: white at `brightness` of the "
+    stage="object",
+    doc="the code on a phone's self-lit screen in a lit room: white at `brightness` of the "
     "display's full white, black at `black_level` + `black_rise` sin^2(viewing angle) of white, "
     "through a pixel grid of `pitch_mm` lit over `fill` (display_pixels' model); a lamp's glare "
     "on the glass, a Gaussian spot at `glare_center` [u, v] (object widths from its centre) "
@@ -384,8 +384,8 @@ def screen(
 # -- frame ---------------------------------------------------------------------------------
 @_effect(
     "vignetting",
-    "frame",
-    "cos^power obliquity of the light reaching each pixel from the mask (power 4: cos^4)",
+    stage="frame",
+    doc="cos^power obliquity of the light reaching each pixel from the mask (power 4: cos^4)",
     power=Param(float, default=4.0, check=_nonneg, rule="a number >= 0"),
 )
 def vignetting(
@@ -403,8 +403,8 @@ def vignetting(
 
 @_effect(
     "ambient_light",
-    "frame",
-    "uniform light that does not pass the mask's zones: `fraction` of the mean signal",
+    stage="frame",
+    doc="uniform light that does not pass the mask's zones: `fraction` of the mean signal",
     fraction=Param(float, check=_nonneg, rule="a number >= 0"),
 )
 def ambient_light(
@@ -470,8 +470,8 @@ def flicker_gain(
 
 @_effect(
     "flicker",
-    "frame",
-    "a lamp on the mains seen through a rolling shutter: the light `1 + depth sum_k h_k "
+    stage="frame",
+    doc="a lamp on the mains seen through a rolling shutter: the light `1 + depth sum_k h_k "
     "sin(2 pi k f t + phi_k)` at f = 2 `mains_hz` (h_1 = 1, phi_1 = `phase_deg`; `harmonics` "
     "[h_2, h_3, ...] at `harmonic_phases_deg`), row y exposed from `line_time_us` y for "
     "`exposure_us` (0: an instant; whole flicker periods average it out); frame i starts at "
@@ -524,8 +524,8 @@ def flicker(
 
 @_effect(
     "exposure_drift",
-    "frame",
-    "frame-to-frame gain drift: a log-normal random walk of `sigma` per frame (seeded by the scene)",
+    stage="frame",
+    doc="frame-to-frame gain drift: a log-normal random walk of `sigma` per frame (seeded by the scene)",
     sigma=Param(float, check=_nonneg, rule="a number >= 0"),
 )
 def exposure_drift(
@@ -581,8 +581,8 @@ def light_level(levels: Sequence[Sequence[float]], time_s: float) -> float:
 
 @_effect(
     "light_schedule",
-    "frame",
-    "the scene's light stepping over time: `levels` [[t_s, level], ...], each level (relative "
+    stage="frame",
+    doc="the scene's light stepping over time: `levels` [[t_s, level], ...], each level (relative "
     "to the scene's nominal light) holding from its time until the next step's, 1 before the "
     "first; frame i is at i / the scene's fps (the sim driver: its stream's time). The exposure "
     "reference stays where it was, as a camera's fixed exposure does: list it before the "
@@ -605,8 +605,8 @@ def light_schedule(
 
 @_effect(
     "shot_noise",
-    "frame",
-    "Poisson photon noise with `photons` at full scale (the clean frame's maximum)",
+    stage="frame",
+    doc="Poisson photon noise with `photons` at full scale (the clean frame's maximum)",
     photons=Param(float, check=_pos, rule="a positive number"),
 )
 def shot_noise(
@@ -621,8 +621,8 @@ def shot_noise(
 
 @_effect(
     "read_noise",
-    "frame",
-    "Gaussian read noise of `electrons` rms, with `full_well_electrons` at full scale",
+    stage="frame",
+    doc="Gaussian read noise of `electrons` rms, with `full_well_electrons` at full scale",
     electrons=Param(float, check=_nonneg, rule="a number >= 0"),
     full_well_electrons=Param(float, default=15000.0, check=_pos, rule="a positive number"),
 )
@@ -640,8 +640,8 @@ def read_noise(
 
 @_effect(
     "gaussian_noise",
-    "frame",
-    "white Gaussian noise at `snr_db` against the fringe signal (the variance of the frame about its "
+    stage="frame",
+    doc="white Gaussian noise at `snr_db` against the fringe signal (the variance of the frame about its "
     "mean, a flicker's row gain divided out)",
     snr_db=Param(float, check=math.isfinite, rule="a finite number"),
 )
@@ -657,8 +657,8 @@ def gaussian_noise(
 
 @_effect(
     "saturation",
-    "frame",
-    "the sensor clips at `level` times full scale (full well or ADC range)",
+    stage="frame",
+    doc="the sensor clips at `level` times full scale (full well or ADC range)",
     level=Param(float, default=1.0, check=_pos, rule="a positive number"),
 )
 def saturation(
@@ -670,8 +670,8 @@ def saturation(
 
 @_effect(
     "quantize",
-    "frame",
-    "ADC: full scale maps to `exposure` of the code range of `bits` bits; rounded and "
+    stage="frame",
+    doc="ADC: full scale maps to `exposure` of the code range of `bits` bits; rounded and "
     "clipped; `alignment` msb puts the code in the top bits of a 16-bit container",
     bits=Param(int, check=lambda v: 1 <= v <= 16, rule="an integer in 1..16"),
     exposure=Param(float, default=0.9, check=_unit, rule="in (0, 1]"),
@@ -697,8 +697,8 @@ def quantize(
 
 @_effect(
     "black_level",
-    "frame",
-    "the sensor's black-level offset of `adu` codes (after quantize), clipped to the code range",
+    stage="frame",
+    doc="the sensor's black-level offset of `adu` codes (after quantize), clipped to the code range",
     adu=Param(int, check=lambda v: 0 <= v <= 65535, rule="an integer in 0..65535"),
 )
 def black_level(frame: FloatArray, rng: np.random.Generator, ctx: dict[str, Any], *, adu: int) -> FloatArray:
@@ -811,7 +811,7 @@ def object_config(effects: Sequence[Mapping[str, Any]]) -> ObjectConfig:
 
 
 def apply_frame_effects(
-    frame: FloatArray, effects: Sequence[Mapping[str, Any]], rng: np.random.Generator, ctx: dict[str, Any]
+    frame: FloatArray, effects: Sequence[Mapping[str, Any]], *, rng: np.random.Generator, ctx: dict[str, Any]
 ) -> FloatArray:
     """Apply the frame-stage effects in order; ``ctx`` needs ``camera``, ``mask_distance_mm``
     and ``mask_offset_mm``; ``full_scale`` defaults to the frame's maximum."""

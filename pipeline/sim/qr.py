@@ -54,6 +54,7 @@ def overlap_matrix_intervals(
 
 def rasterize_cells(
     cells: npt.NDArray[Any],
+    *,
     cell_mm: float,
     center_mm: tuple[float, float],
     pixel_edges_y: npt.NDArray[np.floating[Any]],

@@ -63,6 +63,7 @@ def object_cells(obj: SceneObject) -> FloatArray:
 def pinhole_image(
     obj: SceneObject,
     camera: CameraModel,
+    *,
     margin: int,
     offset_mm: tuple[float, float] = (0.0, 0.0),
     ocfg: ObjectConfig | None = None,
@@ -73,7 +74,9 @@ def pinhole_image(
     ``offset_mm`` ([x, y] on the sensor) moves the image, as an offset mask centre does; it
     is the mask's offset times the magnification at the object's distance.
     """
-    strips = object_strips(obj, camera, margin, _mask_centre(obj, camera, offset_mm), ocfg)
+    strips = object_strips(
+        obj, camera, margin=margin, mask_centre_mm=_mask_centre(obj, camera, offset_mm), ocfg=ocfg
+    )
     image = strips[0][1]
     for _, more in strips[1:]:
         image = image + more
@@ -91,6 +94,7 @@ def _mask_centre(
 def object_strips(
     obj: SceneObject,
     camera: CameraModel,
+    *,
     margin: int,
     mask_centre_mm: tuple[float, float] = (0.0, 0.0),
     ocfg: ObjectConfig | None = None,
@@ -114,12 +118,36 @@ def object_strips(
         cells = ocfg.screen.emission(cells, viewing_cosine(obj))
     blur_mm = ocfg.blur_mm(obj.side_mm, cells.shape[1])
     if not obj.posed:
-        return [(obj.distance_mm, _facing_image(obj, cells, camera, margin, mask_centre_mm, ocfg, blur_mm))]
+        return [
+            (
+                obj.distance_mm,
+                _facing_image(
+                    obj,
+                    cells,
+                    camera,
+                    margin=margin,
+                    mask_centre_mm=mask_centre_mm,
+                    ocfg=ocfg,
+                    blur_mm=blur_mm,
+                ),
+            )
+        ]
     pose = ObjectPose.of(obj, cells.shape)
     z_near, z_far = pose.depth_range_mm()
-    n = strip_count(z_near, z_far, camera, margin)
-    offsets = motion_offsets(blur_mm, ocfg.blur_angle_deg, camera.image_scale(z_near), camera.pitch_mm)
-    images = _ray_traced(pose, cells, camera, margin, mask_centre_mm, ocfg, offsets, (z_near, z_far, n))
+    n = strip_count(z_near, z_far_mm=z_far, camera=camera, margin=margin)
+    offsets = motion_offsets(
+        blur_mm, angle_deg=ocfg.blur_angle_deg, scale=camera.image_scale(z_near), pitch_mm=camera.pitch_mm
+    )
+    images = _ray_traced(
+        pose,
+        cells,
+        camera,
+        margin=margin,
+        mask_centre_mm=mask_centre_mm,
+        ocfg=ocfg,
+        offsets=offsets,
+        strips=(z_near, z_far, n),
+    )
     step = (z_far - z_near) / n
     return [(z_near + (k + 0.5) * step, images[k]) for k in range(n)]
 
@@ -128,6 +156,7 @@ def _facing_image(
     obj: SceneObject,
     cells: FloatArray,
     camera: CameraModel,
+    *,
     margin: int,
     mask_centre_mm: tuple[float, float],
     ocfg: ObjectConfig,
@@ -142,16 +171,24 @@ def _facing_image(
     turned = np.rot90(cells, round(obj.rotation_deg / 90.0) % 4)
     turned = turned[::-1, ::-1]  # the pinhole inverts the scene
     ey, ex = _edges(rows, p, margin), _edges(cols, p, margin)
-    offsets = motion_offsets(blur_mm, ocfg.blur_angle_deg, scale, p)
+    offsets = motion_offsets(blur_mm, angle_deg=ocfg.blur_angle_deg, scale=scale, pitch_mm=p)
     image: FloatArray | None = None
     for dx, dy in offsets:
         cx, cy = obj.center_mm[0] + dx, obj.center_mm[1] + dy
         center = (-cy * scale + mask_centre_mm[1] * m, -cx * scale + mask_centre_mm[0] * m)
         if ocfg.display_pitch_mm is None:
-            one = rasterize_cells(turned, cell_mm, center, ey, ex)
+            one = rasterize_cells(
+                turned, cell_mm=cell_mm, center_mm=center, pixel_edges_y=ey, pixel_edges_x=ex
+            )
         else:
             one = _display_image(
-                turned, cell_mm, center, ocfg.display_pitch_mm * scale, ocfg.display_fill, ey, ex
+                turned,
+                cell_mm=cell_mm,
+                center=center,
+                pixel_mm=ocfg.display_pitch_mm * scale,
+                fill=ocfg.display_fill,
+                ey=ey,
+                ex=ex,
             )
         image = one if image is None else image + one
     assert image is not None
@@ -169,7 +206,7 @@ MAX_STRIPS = 512
 _CHUNK_SAMPLES = 1 << 21
 
 
-def strip_count(z_near_mm: float, z_far_mm: float, camera: CameraModel, margin: int) -> int:
+def strip_count(z_near_mm: float, *, z_far_mm: float, camera: CameraModel, margin: int) -> int:
     """Strips of equal depth span for an object between ``z_near_mm`` and ``z_far_mm``.
 
     A strip's shadow is drawn at its centre's distance; a point ``dz`` away from it casts a
@@ -242,12 +279,12 @@ def _ray_traced(
     pose: ObjectPose,
     cells: FloatArray,
     camera: CameraModel,
+    *,
     margin: int,
     mask_centre_mm: tuple[float, float],
     ocfg: ObjectConfig,
     offsets: FloatArray,
     strips: tuple[float, float, int],
-    *,
     values: Callable[[FloatArray, FloatArray], FloatArray] | None = None,
 ) -> FloatArray:
     """Per-strip pinhole images ``(n, rows + 2 margin, cols + 2 margin)`` of a posed object:
@@ -300,7 +337,9 @@ def _ray_traced(
             z = c[2] + u * e_u[2] + v * e_v[2]
             # a sample's footprint in the object plane: its spacing on the sensor times z / d
             if values is None:
-                value = _cell_values(cells, u, v, cell_mm, ocfg, (p / S) * np.abs(z) / d)
+                value = _cell_values(
+                    cells, u=u, v=v, cell_mm=cell_mm, ocfg=ocfg, footprint_mm=(p / S) * np.abs(z) / d
+                )
             else:
                 value = values(u, v)
             value[(det == 0.0) | ~(z > 0)] = 0.0
@@ -314,6 +353,7 @@ def _ray_traced(
 
 def _cell_values(
     cells: FloatArray,
+    *,
     u: FloatArray,
     v: FloatArray,
     cell_mm: float,
@@ -364,6 +404,7 @@ def _cell_values(
 
 def _display_image(
     cells: FloatArray,
+    *,
     cell_mm: float,
     center: tuple[float, float],
     pixel_mm: float,
@@ -399,6 +440,7 @@ def viewing_cosine(obj: SceneObject) -> float:
 def glare_strips(
     obj: SceneObject,
     camera: CameraModel,
+    *,
     margin: int,
     mask_centre_mm: tuple[float, float] = (0.0, 0.0),
     ocfg: ObjectConfig | None = None,
@@ -422,7 +464,9 @@ def glare_strips(
     peak = screen.glare_intensity * ocfg.display_fill  # the full-brightness white's mean light
     gu, gv = screen.glare_center[0] * pose.width_mm, screen.glare_center[1] * pose.height_mm
     if not obj.posed:
-        image = _facing_glare(pose, camera, margin, mask_centre_mm, spot=(gu, gv, sigma), peak=peak)
+        image = _facing_glare(
+            pose, camera, margin=margin, mask_centre_mm=mask_centre_mm, spot=(gu, gv, sigma), peak=peak
+        )
         return [(obj.distance_mm, image)]
     hw, hh = 0.5 * pose.width_mm, 0.5 * pose.height_mm
 
@@ -431,17 +475,17 @@ def glare_strips(
         return np.where(inside, peak * np.exp(-((u - gu) ** 2 + (v - gv) ** 2) / (2.0 * sigma * sigma)), 0.0)
 
     z_near, z_far = pose.depth_range_mm()
-    n = strip_count(z_near, z_far, camera, margin)
+    n = strip_count(z_near, z_far_mm=z_far, camera=camera, margin=margin)
     still = np.zeros((1, 2))
     images = _ray_traced(
         pose,
         np.zeros(cells_shape),
         camera,
-        margin,
-        mask_centre_mm,
-        ocfg,
-        still,
-        (z_near, z_far, n),
+        margin=margin,
+        mask_centre_mm=mask_centre_mm,
+        ocfg=ocfg,
+        offsets=still,
+        strips=(z_near, z_far, n),
         values=spot,
     )
     step = (z_far - z_near) / n
@@ -451,9 +495,9 @@ def glare_strips(
 def _facing_glare(
     pose: ObjectPose,
     camera: CameraModel,
+    *,
     margin: int,
     mask_centre_mm: tuple[float, float],
-    *,
     spot: tuple[float, float, float],
     peak: float,
 ) -> FloatArray:
@@ -469,15 +513,19 @@ def _facing_glare(
     s = sigma * camera.image_scale(float(pose.center[2]))
     k = 1.0 / (math.sqrt(2.0) * s)
 
-    def axis(edges: FloatArray, at: float, lo: float, hi: float) -> FloatArray:
+    def axis(edges: FloatArray, *, at: float, lo: float, hi: float) -> FloatArray:
         a, b = np.clip(edges[:-1], lo, hi), np.clip(edges[1:], lo, hi)
         # the integral of exp(-(t - at)^2 / 2 s^2) over [a, b], per pixel pitch
         return (scipy.special.erf((b - at) * k) - scipy.special.erf((a - at) * k)) * (
             s * math.sqrt(0.5 * math.pi) / p
         )
 
-    wy = axis(_edges(rows, p, margin), float(q[1]), float(outline[:, 1].min()), float(outline[:, 1].max()))
-    wx = axis(_edges(cols, p, margin), float(q[0]), float(outline[:, 0].min()), float(outline[:, 0].max()))
+    wy = axis(
+        _edges(rows, p, margin), at=float(q[1]), lo=float(outline[:, 1].min()), hi=float(outline[:, 1].max())
+    )
+    wx = axis(
+        _edges(cols, p, margin), at=float(q[0]), lo=float(outline[:, 0].min()), hi=float(outline[:, 0].max())
+    )
     return peak * np.outer(wy, wx)
 
 
@@ -502,18 +550,23 @@ def chirp_vector(offsets_mm: FloatArray, a2: float, width_mm: float | None) -> C
     return ((c2 - c1) + 1j * (s2 - s1)) / (k * width_mm)
 
 
-def _band_filter(a_shape: tuple[int, int], pitch: float, length_mm: float, ocfg: OpticsConfig) -> FloatArray:
+def _band_filter(
+    a_shape: tuple[int, int], *, pitch: float, length_mm: float, ocfg: OpticsConfig
+) -> FloatArray:
     """Band average of ``cos(pi lambda L rho^2)`` on an rFFT grid."""
     assert ocfg.band_nm is not None
     fy = np.fft.fftfreq(a_shape[0], d=pitch)[:, None]
     fx = np.fft.rfftfreq(a_shape[1], d=pitch)[None, :]
-    return diffraction_contrast(fy * fy + fx * fx, ocfg.band_nm, ocfg.band_step_nm, length_mm)
+    return diffraction_contrast(
+        fy * fy + fx * fx, ocfg.band_nm, step_nm=ocfg.band_step_nm, length_mm=length_mm
+    )
 
 
 def shadow_convolution(
     image: FloatArray,
     camera: CameraModel,
     distance_mm: float,
+    *,
     margin: int,
     ocfg: OpticsConfig | None = None,
 ) -> FloatArray:
@@ -579,7 +632,9 @@ def shadow_convolution(
         scipy.fft.next_fast_len(shadow.shape[1], real=True),
     )
     spec = scipy.fft.rfft2(shadow, s=pad, workers=-1)
-    spec *= _band_filter(pad, p, camera.mask_distance_mm * camera.magnification(distance_mm), ocfg)
+    spec *= _band_filter(
+        pad, pitch=p, length_mm=camera.mask_distance_mm * camera.magnification(distance_mm), ocfg=ocfg
+    )
     return scipy.fft.irfft2(spec, s=pad, workers=-1)[blur : blur + rows, blur : blur + cols]
 
 
@@ -606,16 +661,16 @@ MAX_MARGIN_SENSORS = 1
 
 
 def _outline(
-    obj: SceneObject, camera: CameraModel, ocfg_obj: ObjectConfig, mask_centre_mm: tuple[float, float]
+    obj: SceneObject, camera: CameraModel, *, ocfg_obj: ObjectConfig, mask_centre_mm: tuple[float, float]
 ) -> FloatArray:
     """The sensor positions ``[x, y]`` of the object's outline corners at both ends of its motion."""
     cells_shape = obj.cells_shape()
     pose = ObjectPose.of(obj, cells_shape)
     offsets = motion_offsets(
         ocfg_obj.blur_mm(obj.side_mm, cells_shape[1]),
-        ocfg_obj.blur_angle_deg,
-        camera.image_scale(pose.depth_range_mm()[0]),
-        camera.pitch_mm,
+        angle_deg=ocfg_obj.blur_angle_deg,
+        scale=camera.image_scale(pose.depth_range_mm()[0]),
+        pitch_mm=camera.pitch_mm,
     )
     return np.concatenate(
         [project(pose.corners((dx, dy)), camera, mask_centre_mm) for dx, dy in offsets[[0, -1]]]
@@ -623,7 +678,7 @@ def _outline(
 
 
 def _margin(
-    scene: Scene, camera: CameraModel, ocfg_obj: ObjectConfig, mask_centre_mm: tuple[float, float]
+    scene: Scene, camera: CameraModel, *, ocfg_obj: ObjectConfig, mask_centre_mm: tuple[float, float]
 ) -> int:
     """Pixels beyond the sensor edge that any object's image reaches (its pose, its motion
     and the mask's offset included); :class:`ValueError` beyond :data:`MAX_MARGIN_SENSORS`."""
@@ -631,7 +686,7 @@ def _margin(
     p = camera.pitch_mm
     need = 0.0
     for i, obj in enumerate(scene.objects):
-        q = np.abs(_outline(obj, camera, ocfg_obj, mask_centre_mm))
+        q = np.abs(_outline(obj, camera, ocfg_obj=ocfg_obj, mask_centre_mm=mask_centre_mm))
         reach = max(float(q[:, 1].max()) - 0.5 * rows * p, float(q[:, 0].max()) - 0.5 * cols * p)
         if reach > MAX_MARGIN_SENSORS * max(rows, cols) * p:
             raise ValueError(
@@ -654,7 +709,7 @@ def in_view_fraction(
     if not whole > 0:
         return 0.0
     for axis, bound, sign in ((0, hw, 1.0), (0, -hw, -1.0), (1, hh, 1.0), (1, -hh, -1.0)):
-        poly = _clip(poly, axis, bound, sign)
+        poly = _clip(poly, axis=axis, bound=bound, sign=sign)
         if len(poly) < 3:
             return 0.0
     return min(1.0, _area(poly) / whole)
@@ -665,7 +720,7 @@ def _area(poly: FloatArray) -> float:
     return 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
 
 
-def _clip(poly: FloatArray, axis: int, bound: float, sign: float) -> FloatArray:
+def _clip(poly: FloatArray, *, axis: int, bound: float, sign: float) -> FloatArray:
     """Sutherland-Hodgman: the part of a polygon with ``sign * (p[axis] - bound) <= 0``."""
     out = []
     n = len(poly)
@@ -703,20 +758,20 @@ def _render_objects(
     cam, ocfg = true_camera(scene)
     ocfg_obj = object_config(scene.effects)
     centre = ocfg.mask_offset_mm
-    margin = _margin(scene, cam, ocfg_obj, centre)
+    margin = _margin(scene, cam, ocfg_obj=ocfg_obj, mask_centre_mm=centre)
     rows, cols = cam.shape
     frame = np.zeros((rows, cols))
     truth = np.zeros((rows, cols))
     glare = np.zeros((rows, cols)) if ocfg_obj.screen is not None and ocfg_obj.screen.glare else None
     records = []
     for obj in scene.objects:
-        strips = object_strips(obj, cam, margin, centre, ocfg_obj)
+        strips = object_strips(obj, cam, margin=margin, mask_centre_mm=centre, ocfg=ocfg_obj)
         for distance, img in strips:
-            frame += shadow_convolution(img, cam, distance, margin, ocfg)
+            frame += shadow_convolution(img, cam, distance, margin=margin, ocfg=ocfg)
             truth += img[margin : margin + rows, margin : margin + cols]
         if glare is not None:
-            for distance, img in glare_strips(obj, cam, margin, centre, ocfg_obj):
-                glare += shadow_convolution(img, cam, distance, margin, ocfg)
+            for distance, img in glare_strips(obj, cam, margin=margin, mask_centre_mm=centre, ocfg=ocfg_obj):
+                glare += shadow_convolution(img, cam, distance, margin=margin, ocfg=ocfg)
                 truth += img[margin : margin + rows, margin : margin + cols]
         fraction = in_view_fraction(obj, cam, centre)
         records.append(
@@ -775,7 +830,7 @@ def render(scene: Scene, frame_index: int = 0) -> tuple[FloatArray, dict[str, An
     }
     if screen is not None:  # the exposure set for the room with the screen at full brightness
         ctx["full_scale"] = screen["full_scale"]
-    frame = apply_frame_effects(frame, scene.effects, rng, ctx)
+    frame = apply_frame_effects(frame, scene.effects, rng=rng, ctx=ctx)
     truth = {
         "distances_mm": [o.distance_mm for o in scene.objects],
         "codes": [o.payload for o in scene.objects if o.kind == "qr"],

@@ -180,7 +180,7 @@ def test_cached_kernels_give_the_same_bits_and_stay_in_budget():
     spec, _ = normalise_measurement(frame)
     from fzascan.pipeline.optics import fringe_transfer_function
 
-    unkeyed = TVDeconvolution(spec, fringe_transfer_function(cam, 250.0, frame.shape), frame.shape, 0.3)
+    unkeyed = TVDeconvolution(spec, fringe_transfer_function(cam, 250.0, shape=frame.shape), frame.shape, 0.3)
     fresh = solve_tv_admm(unkeyed, ADMMParams(iterations=5))  # built for this problem alone
     assert np.array_equal(first.x, again.x) and np.array_equal(first.x, fresh.x)
     # another penalty is another kernel; many distances never outgrow the budget

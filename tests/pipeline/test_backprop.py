@@ -27,7 +27,7 @@ def test_backprop_is_the_scaled_adjoint_of_the_forward_model():
 
 def test_filter_has_no_dc_and_unit_scale():
     cam = PRESETS["paper-sim"]
-    f = fringe_transfer_function(cam, 250.0, cam.shape)
+    f = fringe_transfer_function(cam, 250.0, shape=cam.shape)
     assert np.array_equal(BackPropagator(np.zeros(cam.shape), cam).filter(250.0), f)
     assert f[0, 0] == 0.0
     # unit fringe gain; the truncated chirp's DFT ripples (Gibbs) by up to about a third

@@ -35,7 +35,7 @@ def _angle_error(a: float, b: float) -> float:
 def test_the_blur_and_its_composition_with_the_fza_pass_the_dot_test(shape, length, angle):
     blur = MotionBlur(shape, length, angle)
     cam = dataclasses.replace(SMALL, shape=shape)
-    fza = CircularConvolution(fringe_transfer_function(cam, 250.0, shape, np.float64), shape)
+    fza = CircularConvolution(fringe_transfer_function(cam, 250.0, shape=shape, dtype=np.float64), shape)
     for op in (blur, fza @ blur, FiniteDifference(shape) @ fza @ blur, blur.H):
         lhs, rhs = dot_test(op, np.random.default_rng(5))
         assert lhs == pytest.approx(rhs, rel=1e-10, abs=1e-10)
@@ -58,7 +58,7 @@ def test_the_blur_spreads_a_point_along_its_direction_and_keeps_the_mean():
 @pytest.mark.parametrize("length, angle", [(math.nan, 0.0), (-1.0, 0.0), (3.0, math.inf)])
 def test_bad_motions_are_refused(length, angle):
     with pytest.raises(ValueError, match="motion"):
-        motion_transfer((8, 8), length, angle)
+        motion_transfer((8, 8), length_px=length, angle_deg=angle)
 
 
 def _code_images(length_modules: float, angle_deg: float, seed: int = 3) -> tuple[np.ndarray, np.ndarray]:

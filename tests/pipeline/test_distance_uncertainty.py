@@ -100,7 +100,7 @@ def test_the_uncertainty_predicts_the_spread_of_fits_to_noisy_copies_of_the_mode
     made = code_object(result.reconstruction, result.codes[0])
     assert made is not None
     cam = prepare(frame, CAM, ScanOptions()).camera
-    shadow = code_shadow(made[0], 0.0, cam, z)
+    shadow = code_shadow(made[0], scale=0.0, camera=cam, distance_mm=z)
     sigma_noise = 3.0 * float(shadow.std())  # about -10 dB
     rng = np.random.default_rng(11)
     fitted, predicted = [], []

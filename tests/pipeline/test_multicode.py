@@ -238,12 +238,14 @@ def test_code_region_clips_and_refuses_degenerate_corners():
 
 
 def test_unexplained_share_is_bounded_and_zero_without_signal():
-    assert unexplained_share(0.0, 0.0, 100, 1.0) == 0.0  # a flat frame
-    assert unexplained_share(50.0, 100.0, 100, 1.0) == 0.0  # noise alone: nothing to explain
-    assert unexplained_share(100.0, 300.0, 100, 1.0) == 0.0  # the residual is noise
-    assert unexplained_share(200.0, 300.0, 100, 1.0) == pytest.approx(0.5)
-    assert unexplained_share(500.0, 300.0, 100, 1.0) == 1.0
-    assert unexplained_share(150.0, 300.0, 100, float("nan")) == pytest.approx(0.5)
+    assert unexplained_share(0.0, frame_norm2=0.0, pixels=100, sigma=1.0) == 0.0  # a flat frame
+    assert (
+        unexplained_share(50.0, frame_norm2=100.0, pixels=100, sigma=1.0) == 0.0
+    )  # noise alone: nothing to explain
+    assert unexplained_share(100.0, frame_norm2=300.0, pixels=100, sigma=1.0) == 0.0  # the residual is noise
+    assert unexplained_share(200.0, frame_norm2=300.0, pixels=100, sigma=1.0) == pytest.approx(0.5)
+    assert unexplained_share(500.0, frame_norm2=300.0, pixels=100, sigma=1.0) == 1.0
+    assert unexplained_share(150.0, frame_norm2=300.0, pixels=100, sigma=float("nan")) == pytest.approx(0.5)
 
 
 def test_a_codes_shadow_is_the_fits_model_of_it():
@@ -254,7 +256,7 @@ def test_a_codes_shadow_is_the_fits_model_of_it():
     fit = result.quality.distance_refinement
     made = code_object(result.reconstruction, result.codes[0])
     assert made is not None and fit is not None
-    model = code_shadow(made[0], fit.object_scale, CAM, fit.distance_mm)
+    model = code_shadow(made[0], scale=fit.object_scale, camera=CAM, distance_mm=fit.distance_mm)
     b = frame - frame.mean()
     correlation = float(b.ravel() @ model.ravel()) / np.sqrt(
         float(b.ravel() @ b.ravel()) * float(model.ravel() @ model.ravel())

@@ -38,13 +38,13 @@ def low_light_frame(version: int, z: float, photons: float = 5e4):
 def reference_for(frame):
     bp = BackPropagator(frame, CAM)
     est = estimate_noise(bp.spectrum, bp.shape, CAM, frame)
-    return bp, est, BackPropagator(noise_frame(frame.shape, est.sigma), CAM)
+    return bp, est, BackPropagator(noise_frame(frame.shape, sigma=est.sigma), CAM)
 
 
 def test_the_noise_trend_rises_with_distance_and_fits_the_noise_planes():
     rng = np.random.default_rng(1)
     noise = BackPropagator(rng.normal(0, 5.0, (256, 256)), CAM)
-    trend = NoiseTrend(noise, "wtn", (100.0, 400.0))
+    trend = NoiseTrend(noise, metric="wtn", z_range_mm=(100.0, 400.0))
     planes = NoisePlanes(noise, "wtn")
     near, far = trend.values(110.0), trend.values(390.0)
     assert far["tog"] > near["tog"] and far["nog"] > near["nog"]  # the passband grows with z
@@ -62,7 +62,10 @@ def test_noise_corrected_search_stops_low_light_codes_focusing_at_the_far_end():
         assert est.snr_db < NOISE_CORRECTED_FOCUS_DB
         a = fast_search(bp, metric="wtn", z_range_mm=(100.0, 400.0))
         b = fast_search(
-            bp, metric="wtn", z_range_mm=(100.0, 400.0), reference=NoiseTrend(ref, "wtn", (100.0, 400.0))
+            bp,
+            metric="wtn",
+            z_range_mm=(100.0, 400.0),
+            reference=NoiseTrend(ref, metric="wtn", z_range_mm=(100.0, 400.0)),
         )
         assert b.noise_corrected and not a.noise_corrected
         plain.append(abs(a.distance_mm - z) / z)

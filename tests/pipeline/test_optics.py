@@ -140,7 +140,7 @@ def test_wavelength_band_makes_the_transfer_function_diffraction_aware():
     fy = np.fft.fftfreq(64, d=0.01)[:, None]
     fx = np.fft.rfftfreq(64, d=0.01)[None, :]
     length = 2.5 * (1 + 2.5 / z)
-    contrast = diffraction_contrast(fy**2 + fx**2, (440.0, 700.0), 20.0, length)
+    contrast = diffraction_contrast(fy**2 + fx**2, (440.0, 700.0), step_nm=20.0, length_mm=length)
     # the band average itself, summed directly: both tabulations agree with it to 2e-3
     lams = np.arange(440.0, 700.0 + 1e-9, 20.0) * 1e-6
     exact = np.mean([np.cos(np.pi * lam * length * (fy**2 + fx**2)) for lam in lams], axis=0)

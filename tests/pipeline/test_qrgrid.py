@@ -36,7 +36,9 @@ def drawn(version: int, module_px: float, origin: tuple[float, float], shape=(25
     edges_y = np.arange(shape[0] + 1, dtype=np.float64)
     edges_x = np.arange(shape[1] + 1, dtype=np.float64)
     centre = (origin[1] + 0.5 * m * module_px, origin[0] + 0.5 * m * module_px)
-    image = rasterize_cells(cells, module_px, centre, edges_y, edges_x)
+    image = rasterize_cells(
+        cells, cell_mm=module_px, center_mm=centre, pixel_edges_y=edges_y, pixel_edges_x=edges_x
+    )
     image = scipy.ndimage.gaussian_filter(image, 0.8)
     image += np.random.default_rng(seed).normal(0.0, 0.08, shape)
     x0, y0 = origin[0] + 4 * module_px - 0.5, origin[1] + 4 * module_px - 0.5

@@ -40,7 +40,7 @@ def test_clean_frame_is_the_linear_model():
 
 def test_pinhole_image_is_inverted_and_demagnified():
     scene = _scene(center_mm=[40.0, 0.0])
-    img = pinhole_image(scene.objects[0], scene.camera, 0)
+    img = pinhole_image(scene.objects[0], scene.camera, margin=0)
     cols = np.flatnonzero(img.sum(axis=0) > 0)
     centre_px = 0.5 * (cols[0] + cols[-1] + 1) - 256
     assert centre_px * 0.01 == pytest.approx(-40.0 * 2.5 / 250.0, abs=0.02)

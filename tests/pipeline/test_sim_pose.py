@@ -60,8 +60,8 @@ def test_the_ray_traced_raster_agrees_with_the_exact_one():
 def test_rotation_keeps_the_area_and_turns_the_outline():
     ones = SceneObject(kind="image", distance_mm=250.0, side_mm=100.0, image=np.ones((20, 20)))
     cam = CameraModel.from_dict(SMALL)
-    flat = pinhole_image(ones, cam, 0)
-    turned = pinhole_image(SceneObject(**{**ones.__dict__, "rotation_deg": 45.0}), cam, 0)
+    flat = pinhole_image(ones, cam, margin=0)
+    turned = pinhole_image(SceneObject(**{**ones.__dict__, "rotation_deg": 45.0}), cam, margin=0)
     assert turned.sum() == pytest.approx(flat.sum(), rel=2e-3)  # 1 mm on the sensor, squared
     cols = np.flatnonzero(turned.sum(axis=0) > 0)
     assert (cols[-1] - cols[0] + 1) == pytest.approx(100 * math.sqrt(2), abs=2)  # the diagonal
@@ -84,11 +84,11 @@ def test_tilted_strips_sit_at_the_distances_the_geometry_gives():
         kind="qr", payload="POSE", version=1, ecc="L", side_mm=side, distance_mm=z0, tilt_deg=tilt
     )
     cam = CameraModel.from_dict(SMALL)
-    strips = object_strips(obj, cam, 0)
+    strips = object_strips(obj, cam, margin=0)
     s, c = math.sin(math.radians(tilt)), math.cos(math.radians(tilt))
     z_near, z_far = z0 - 0.5 * side * s, z0 + 0.5 * side * s
     n = len(strips)
-    assert n == strip_count(z_near, z_far, cam, 0) > 1
+    assert n == strip_count(z_near, z_far_mm=z_far, camera=cam, margin=0) > 1
     half = 0.5 * (z_far - z_near) / n
     np.testing.assert_allclose([z for z, _ in strips], z_near + half * (2 * np.arange(n) + 1), rtol=1e-12)
     # the strips are thin enough: their zone-plate scale error at the farthest offset
@@ -105,7 +105,7 @@ def test_tilted_strips_sit_at_the_distances_the_geometry_gives():
         assert np.all(depth[rows] >= z - half - row_depth_step[rows] - 1e-9)
         assert np.all(depth[rows] <= z + half + row_depth_step[rows] + 1e-9)
     # and together they are the whole pinhole image
-    np.testing.assert_allclose(sum(img for _, img in strips), pinhole_image(obj, cam, 0), atol=1e-12)
+    np.testing.assert_allclose(sum(img for _, img in strips), pinhole_image(obj, cam, margin=0), atol=1e-12)
 
 
 def test_a_tilted_code_is_foreshortened_in_perspective():

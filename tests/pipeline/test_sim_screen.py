@@ -147,15 +147,20 @@ def test_without_the_screen_the_render_is_the_objects_shadow_as_before():
         frame, truth = render(s)
         ocfg, ocfg_obj = optics_config(s.effects), object_config(s.effects)
         assert ocfg_obj.screen is None
-        margin = _margin(s, s.camera, ocfg_obj, ocfg.mask_offset_mm)
+        margin = _margin(s, s.camera, ocfg_obj=ocfg_obj, mask_centre_mm=ocfg.mask_offset_mm)
         obj = s.objects[0]
-        assert glare_strips(obj, s.camera, margin, ocfg.mask_offset_mm, ocfg_obj) == []
+        assert (
+            glare_strips(obj, s.camera, margin=margin, mask_centre_mm=ocfg.mask_offset_mm, ocfg=ocfg_obj)
+            == []
+        )
         clean = np.zeros((128, 128))
-        for distance, img in object_strips(obj, s.camera, margin, ocfg.mask_offset_mm, ocfg_obj):
-            clean += shadow_convolution(img, s.camera, distance, margin, ocfg)
+        for distance, img in object_strips(
+            obj, s.camera, margin=margin, mask_centre_mm=ocfg.mask_offset_mm, ocfg=ocfg_obj
+        ):
+            clean += shadow_convolution(img, s.camera, distance, margin=margin, ocfg=ocfg)
         ctx = {"camera": s.camera, "mask_distance_mm": 2.5, "mask_offset_mm": (0.0, 0.0)}
         ctx.update(frame_index=0, drift_seed=s.seed)
-        expected = apply_frame_effects(clean, s.effects, np.random.default_rng([s.seed, 0]), ctx)
+        expected = apply_frame_effects(clean, s.effects, rng=np.random.default_rng([s.seed, 0]), ctx=ctx)
         np.testing.assert_array_equal(frame, expected)
         assert "screen" not in truth and "viewing_angle_deg" not in truth["objects"][0]
 
