@@ -34,3 +34,26 @@ def test_a_scan_that_raises_gives_an_error_outcome(monkeypatch):
     monkeypatch.setattr(scanning_module, "scan_live", broken)
     outcome = scan_taken(take(), LiveOptions())
     assert outcome.scan is None and outcome.error == "scan failed: RuntimeError: kernel fault"
+
+
+def test_a_stale_track_or_a_skipped_frame_is_never_re_read_on_the_track(monkeypatch):
+    import dataclasses
+
+    seen: list[bool] = []
+    scan_live = scanning_module.scan_live
+
+    def live(*args, moved: bool, **kw):
+        seen.append(moved)
+        return scan_live(*args, moved=moved, **kw)
+
+    monkeypatch.setattr(scanning_module, "scan_live", live)
+    intake = Intake(camera=CAM, options=OPTIONS, tracks=TrackState(), accumulate_frames=2)
+    first = intake.take(Captured(frame(0), 0.0, 0.0), 0)
+    still = intake.take(Captured(frame(1), 1.0, 1.0), 1)
+    assert still.stack is not None and still.stack.reset is None and still.stack.motion is not None
+    for taken in (first, still, dataclasses.replace(still, track_stale=True)):
+        assert scan_taken(taken, LiveOptions()).scan is not None
+    assert seen == [True, False, True]
+    skipped = scan_taken(dataclasses.replace(still, skipped="clipped"), LiveOptions())
+    assert skipped.scan is None and skipped.error is None and skipped.skipped == "clipped"
+    assert len(seen) == 3  # not scanned
