@@ -584,7 +584,9 @@ class ShadowFit:
         )
         return out
 
-    def _shadow(self, spectrum: ComplexArray, g: FloatArray, product: ComplexArray, out: FloatArray) -> None:
+    def _shadow(
+        self, spectrum: ComplexArray, g: FloatArray, *, product: ComplexArray, out: FloatArray
+    ) -> None:
         """``out`` (float64, the frame's pixels in a row) = ``crop(irfft2(spectrum g))`` less
         its mean; ``product`` is scratch of the spectrum's shape."""
         rows, cols, r0, c0 = self.rows, self.cols, self.r0, self.c0
@@ -630,7 +632,7 @@ class ShadowFit:
         product = np.empty_like(self._product) if own_buffers else self._product
         models = np.empty_like(self._models) if own_buffers else self._models
         for k, spectrum in enumerate(self.spectra):
-            self._shadow(spectrum, g, product, models[k])
+            self._shadow(spectrum, g, product=product, out=models[k])
         return models
 
     def grams(self, nodes: Sequence[float], pool: concurrent.futures.Executor | None) -> list[FloatArray]:
@@ -645,7 +647,7 @@ class ShadowFit:
         def model(task: tuple[int, int]) -> None:
             i, k = task
             product = self._product if pool is None else np.empty_like(self._product)
-            self._shadow(self.spectra[k], transfers[i], product, models[i, k])
+            self._shadow(self.spectra[k], transfers[i], product=product, out=models[i, k])
 
         map_split(model, [(i, k) for i in range(len(nodes)) for k in range(count)], pool)
         return [_inner_products(m) for m in models]
@@ -716,10 +718,10 @@ class ShadowFit:
         stacked = np.empty((4 if two else 3, self.rows * self.cols))
         stacked[-1] = self.b
         vectors = stacked[:-1]
-        self._shadow(combined, mean_g, self._product, vectors[0])
-        self._shadow(combined, slope_g, self._product, vectors[1])
+        self._shadow(combined, mean_g, product=self._product, out=vectors[0])
+        self._shadow(combined, slope_g, product=self._product, out=vectors[1])
         if two:
-            self._shadow(self.spectra[1], mean_g, self._product, vectors[2])
+            self._shadow(self.spectra[1], mean_g, product=self._product, out=vectors[2])
         # every product of shape (row 0), slope (row 1), m_1 (row 2) and the frame
         everything = _inner_products(stacked)
         products, with_b = everything[:-1, :-1], everything[:-1, -1]
