@@ -177,3 +177,38 @@ def test_the_loop_says_which_frames_it_moves_away_from_and_asks_for_accumulation
         assert not any(x.unusable for x in segment[6:])  # settled: every frame is scanned
         # x0.05 at the 4 ms cap: the gain makes up the level, eight frames the photons
         assert segment[-1].accumulate_frames == (8 if level < 0.1 else 1)
+
+
+def test_the_service_skips_and_counts_the_frames_the_loop_moves_away_from(tmp_path):
+    import json
+    import warnings
+
+    from fzascan.service.app import create_app
+    from fzascan.service.settings import Settings
+    from tests.service.conftest import wait_for
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", "Using `httpx` with `starlette.testclient`")
+        from fastapi.testclient import TestClient
+
+    # x20 the nominal light from the start: the first frames clip until the loop steps down
+    effects = [{"name": "light_schedule", "levels": [[0.0, 20.0]]}]
+    scene = tmp_path / "scene.json"
+    scene.write_text(
+        json.dumps({"camera": CAMERA, "objects": [QR], "effects": effects, "seed": 3, "fps": 20})
+    )
+    settings = Settings(
+        driver="sim",
+        source=scene,
+        camera="paper-sim",
+        journal_path=tmp_path / "journal.sqlite",
+        web=False,
+        allowed_hosts=["testserver"],
+    )
+    with TestClient(create_app(settings)) as client:
+        line = 'fzascan_frames_skipped_total{reason="clipped"}'
+        wait_for(lambda: line in client.get("/metrics").text, timeout=60)
+        wait_for(lambda: client.get("/health").json()["exposure"]["state"] == "settled", timeout=60)
+        worker = client.app.state.ctx.worker
+        assert worker.state.frames_skipped.get("clipped", 0) >= 1
+        assert worker.state.scan_errors == 0
