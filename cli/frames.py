@@ -162,7 +162,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     controls = {
         k: v for k, v in (("exposure_us", args.exposure_us), ("gain_db", args.gain_db)) if v is not None
     }
-    progress = Progress(args.frames, sys.stderr, "fzascan record")
+    progress = Progress(args.frames, stream=sys.stderr, label="fzascan record")
     try:
         driver = make_driver(spec)
         done = record_driver(
@@ -187,7 +187,7 @@ def _record_scenes(args: argparse.Namespace) -> int:
     if not args.scene:
         raise CliError("--driver sim needs at least one --scene")
     scenes = [scene_file(p) for p in args.scene]
-    progress = Progress(args.frames, sys.stderr, "fzascan record")
+    progress = Progress(args.frames, stream=sys.stderr, label="fzascan record")
     try:
         frames = scene_frames(
             scenes,
@@ -247,7 +247,7 @@ class _Reported(Sequence[Any]):
 def cmd_calibrate(args: argparse.Namespace) -> int:
     camera = camera_model(args.camera)
     frames, distances = _calibration_frames(args.frames)
-    progress = Progress(len(frames), sys.stderr, "fzascan calibrate")
+    progress = Progress(len(frames), stream=sys.stderr, label="fzascan calibrate")
     try:
         result = calibrate(
             _Reported(frames, progress), distances, camera, fit_zone_radius=args.fit_zone_radius

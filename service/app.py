@@ -146,7 +146,10 @@ def create_app(settings: Settings, driver: Driver | None = None, tls: ServerTls 
             journal_pool = ThreadPoolExecutor(settings.journal_threads, thread_name_prefix="fzascan-journal")
             stack.callback(journal_pool.shutdown, wait=False, cancel_futures=True)
             uploads = UploadPool(
-                settings.upload_workers, settings.upload_queue, settings.upload_timeout_s, live=worker.state
+                settings.upload_workers,
+                queue=settings.upload_queue,
+                timeout_s=settings.upload_timeout_s,
+                live=worker.state,
             )
             stack.callback(uploads.close)
             if settings.upload_prestart:  # warmed in the background; /health says starting till then

@@ -173,7 +173,7 @@ class Progress(_progress.Progress):
     """The batch's progress (``service.progress``): frames, with the errors so far."""
 
     def __init__(self, total: int, stream: TextIO) -> None:
-        super().__init__(total, stream, "fzascan batch")
+        super().__init__(total, stream=stream, label="fzascan batch")
 
 
 @dataclasses.dataclass

@@ -14,7 +14,7 @@ class Progress:
     """``total`` units of work for ``label``; :meth:`update` after each, with the counts to
     show beside it (``errors=1``)."""
 
-    def __init__(self, total: int, stream: TextIO, label: str, unit: str = "frame") -> None:
+    def __init__(self, total: int, *, stream: TextIO, label: str, unit: str = "frame") -> None:
         self.total, self.done, self.stream = total, 0, stream
         self.label, self.unit = label, unit
         self._next_tenth = 1

@@ -197,6 +197,7 @@ class ServerTls:
     def __init__(
         self,
         cert: Path,
+        *,
         key: Path,
         client_ca: Path | None = None,
         clock: Callable[[], float] = time.time,
@@ -221,7 +222,7 @@ class ServerTls:
         """The TLS ``settings`` ask for (``tls_cert``, ``tls_key``, ``tls_client_ca``), or None."""
         if settings.tls_cert is None or settings.tls_key is None:
             return None
-        return cls(settings.tls_cert, settings.tls_key, settings.tls_client_ca)
+        return cls(settings.tls_cert, key=settings.tls_key, client_ca=settings.tls_client_ca)
 
     def _now(self) -> dt.datetime:
         return dt.datetime.fromtimestamp(self.clock(), dt.UTC)

@@ -217,7 +217,7 @@ def _decode_png(body: bytes, shape: tuple[int, int]) -> npt.NDArray[Any]:
 
 
 def scan_upload(
-    body: bytes, suffix: str, shape: tuple[int, int], camera: CameraModel, options: ScanOptions
+    body: bytes, *, suffix: str, shape: tuple[int, int], camera: CameraModel, options: ScanOptions
 ) -> dict[str, Any]:
     """Decode and scan one upload (runs in a pool process); the result as the REST API gives it."""
     _follow_live()
@@ -355,7 +355,7 @@ class UploadPool:
     camera shows something to scan (:class:`LiveActivity`): each scan's process yields the
     cores to the live stream then, and runs at the service's priority otherwise."""
 
-    def __init__(self, workers: int, queue: int, timeout_s: float, live: Any = None) -> None:
+    def __init__(self, workers: int, *, queue: int, timeout_s: float, live: Any = None) -> None:
         self.workers = workers
         self.capacity = workers + queue
         self.timeout_s = timeout_s
@@ -417,6 +417,7 @@ class UploadPool:
     async def run(
         self,
         body: bytes,
+        *,
         suffix: str,
         shape: tuple[int, int],
         camera: CameraModel,
@@ -435,7 +436,10 @@ class UploadPool:
             if self.activity is not None:
                 self._live_busy.value = self.activity.busy()
             future = pool.schedule(
-                scan_upload, (body, suffix, shape, camera, options), timeout=self.timeout_s
+                scan_upload,
+                args=(body,),
+                kwargs={"suffix": suffix, "shape": shape, "camera": camera, "options": options},
+                timeout=self.timeout_s,
             )
             self.scheduled += 1
             waiter = asyncio.wrap_future(future)

@@ -119,7 +119,14 @@ async def scan_upload(request: Request, ctx: CtxDep) -> dict[str, Any]:
     max_pixels = ctx.settings.max_upload_pixels or camera.shape[0] * camera.shape[1]
     try:
         shape = check_declared(body, suffix, max_pixels)
-        return await ctx.uploads.run(body, suffix, shape, camera, options, request.is_disconnected)
+        return await ctx.uploads.run(
+            body,
+            suffix=suffix,
+            shape=shape,
+            camera=camera,
+            options=options,
+            client_gone=request.is_disconnected,
+        )
     except UploadRefused as exc:
         headers = None if exc.retry_after_s is None else {"Retry-After": str(int(exc.retry_after_s))}
         raise HTTPException(exc.status, exc.message, headers=headers) from None

@@ -38,7 +38,7 @@ def strict_json(row: Any) -> str:
     return to_json(row, inf_nan_mode="null").decode()
 
 
-async def _stream(c: ServiceContext, after: int, sub: Any, heartbeat_s: float | None = None) -> Any:
+async def _stream(c: ServiceContext, *, after: int, sub: Any, heartbeat_s: float | None = None) -> Any:
     """Results after ``after`` from the journal, then live ones from ``sub``; yields
     :data:`OVERFLOW` (and ends) when the client overflowed, :data:`HEARTBEAT` after
     ``heartbeat_s`` without a result."""
@@ -98,7 +98,7 @@ async def ws_results(
         raise WebSocketException(status.WS_1013_TRY_AGAIN_LATER, "too many streaming clients")
     try:
         await websocket.accept(subprotocol=subprotocol)
-        sender = asyncio.create_task(_send_results(websocket, c, after, sub))
+        sender = asyncio.create_task(_send_results(websocket, c, after=after, sub=sub))
         try:
             # the client sends nothing; reading is how a disconnect is noticed at once, so the
             # sender does not wait on a dead socket for the next result
@@ -120,7 +120,7 @@ async def ws_results(
         c.broadcaster.unsubscribe(sub)
 
 
-async def _close_or_abort(websocket: WebSocket, c: ServiceContext, code: int, reason: str) -> None:
+async def _close_or_abort(websocket: WebSocket, c: ServiceContext, *, code: int, reason: str) -> None:
     """Close with a timeout: a close frame queues behind whatever a stalled client never
     read, so after ``stream_close_timeout_s`` the connection is aborted instead."""
     try:
@@ -129,15 +129,15 @@ async def _close_or_abort(websocket: WebSocket, c: ServiceContext, code: int, re
         _abort(websocket.scope)
 
 
-async def _send_results(websocket: WebSocket, c: ServiceContext, after: int, sub: Any) -> None:
+async def _send_results(websocket: WebSocket, c: ServiceContext, *, after: int, sub: Any) -> None:
     timeout_s = c.settings.stream_send_timeout_s
-    stream = _stream(c, after, sub)
+    stream = _stream(c, after=after, sub=sub)
     try:
         async for row in stream:
             if row is OVERFLOW:
                 c.broadcaster.unsubscribe(sub)
                 await _close_or_abort(
-                    websocket, c, 1013, "client too slow: queue overflowed; reconnect with after"
+                    websocket, c, code=1013, reason="client too slow: queue overflowed; reconnect with after"
                 )
                 return
             try:
@@ -147,7 +147,7 @@ async def _send_results(websocket: WebSocket, c: ServiceContext, after: int, sub
                 c.broadcaster.overflows += 1  # counted with the queue overflows: a dropped slow client
                 c.broadcaster.unsubscribe(sub)
                 await _close_or_abort(
-                    websocket, c, 1013, "client too slow: send timed out; reconnect with after"
+                    websocket, c, code=1013, reason="client too slow: send timed out; reconnect with after"
                 )
                 return
     except (WebSocketDisconnect, RuntimeError, OSError):
@@ -207,7 +207,7 @@ async def events(
         c.broadcaster.unsubscribe(sub)
 
     async def gen() -> Any:
-        stream = _stream(c, after, sub, heartbeat_s=c.settings.sse_heartbeat_s)
+        stream = _stream(c, after=after, sub=sub, heartbeat_s=c.settings.sse_heartbeat_s)
         try:
             async for row in stream:
                 if row is OVERFLOW:

@@ -83,7 +83,7 @@ def test_health_says_ok_only_once_every_upload_process_has_warmed_up(recording, 
 
 
 def test_a_pool_never_started_is_ready_and_starts_on_first_use():
-    pool = UploadPool(1, 0, 60.0)
+    pool = UploadPool(1, queue=0, timeout_s=60.0)
     try:
         assert pool.ready and pool._pool is None
     finally:
@@ -106,12 +106,21 @@ def upload(pool: UploadPool, frame: np.ndarray) -> dict:
     async def never_gone() -> bool:
         return False
 
-    return asyncio.run(pool.run(npy(frame), ".npy", frame.shape, CAM, ScanOptions(), never_gone))
+    return asyncio.run(
+        pool.run(
+            npy(frame),
+            suffix=".npy",
+            shape=frame.shape,
+            camera=CAM,
+            options=ScanOptions(),
+            client_gone=never_gone,
+        )
+    )
 
 
 def test_each_upload_runs_at_full_priority_while_the_camera_shows_nothing_and_yields_while_it_scans():
     state = WorkerState()
-    pool = UploadPool(1, 0, 60.0, live=state)
+    pool = UploadPool(1, queue=0, timeout_s=60.0, live=state)
     pool.activity = LiveActivity(state, hold_s=0.5)
     frame = qr_frame(260.0, 2, "M", PAYLOADS[3])
     base = os.getpriority(os.PRIO_PROCESS, 0)
