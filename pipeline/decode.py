@@ -279,6 +279,7 @@ def _unmirror(code: Code, width: int) -> Code:
 def decode(
     image: FloatArray | GrayImage,
     decoders: Sequence[str] = DEFAULT_ORDER,
+    *,
     stop_at_first: bool = True,
     fallbacks: Sequence[str] = FALLBACKS,
 ) -> list[Code]:

@@ -100,7 +100,7 @@ def haar_diagonal_detail(image: npt.ArrayLike) -> npt.NDArray[np.float64]:
 
 
 def estimate_noise(
-    spectrum: ComplexArray, shape: tuple[int, int], camera: CameraModel, frame: FloatArray | None = None
+    spectrum: ComplexArray, shape: tuple[int, int], camera: CameraModel, *, frame: FloatArray | None = None
 ) -> NoiseEstimate:
     """Noise of a frame from its half spectrum (``rfft2`` of the frame, pedestal removed).
     ``frame`` is needed only for the fallback when no noise-only band exists."""

@@ -225,7 +225,7 @@ def _best_version(
 
 
 def locate(
-    image: npt.ArrayLike, corners: npt.ArrayLike, max_version: int = 40, version: int | None = None
+    image: npt.ArrayLike, corners: npt.ArrayLike, *, max_version: int = 40, version: int | None = None
 ) -> ModuleGrid | None:
     """The module grid of the symbol whose four ``corners`` (x, y, as the decoders give them)
     lie in ``image``; ``None`` when there are not four finite corners, the symbol is too small

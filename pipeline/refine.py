@@ -172,6 +172,7 @@ def _code_object(
 def pixel_object(
     reconstruction: FloatArray,
     code: Code,
+    *,
     expand: float = QUIET_ZONE_EXPAND,
     gray: npt.NDArray[np.uint8] | None = None,
 ) -> FloatArray | None:
@@ -348,7 +349,9 @@ def refine_distance(
     if made is None:
         return None
     objects, kind, cells = made
-    fit = ShadowFit(b, camera, objects, None if frame_spectrum is None else frame_spectrum.result())
+    fit = ShadowFit(
+        b, camera, objects, frame_spectrum=None if frame_spectrum is None else frame_spectrum.result()
+    )
     d = camera.mask_distance_mm
 
     def search(centre_mm: float) -> _Search:
@@ -521,6 +524,7 @@ class ShadowFit:
         b: FloatArray,
         camera: CameraModel,
         objects: list[FloatArray],
+        *,
         frame_spectrum: ComplexArray | None = None,
     ) -> None:
         """``frame_spectrum``, where the caller has it, is ``padded_spectrum(b, padded)``."""

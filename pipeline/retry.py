@@ -239,6 +239,7 @@ def _smooth_tau(ctx: _Context) -> Iterator[Candidate]:
 
 def other_peaks(
     focus: FocusResult,
+    *,
     limit: int = MAX_PEAKS,
     separation: float = PEAK_SEPARATION,
     min_share: float | None = None,

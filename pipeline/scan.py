@@ -321,7 +321,7 @@ def prepare(frame: npt.ArrayLike, camera: CameraModel, options: ScanOptions) -> 
     data = data[r0 : r0 + rows, c0 : c0 + cols]
     cam = camera.binned(factor).with_shape(data.shape)
     propagator = BackPropagator(data, cam)
-    noise = estimate_noise(propagator.spectrum, propagator.shape, cam, data)
+    noise = estimate_noise(propagator.spectrum, propagator.shape, cam, frame=data)
     timer.lap("fft")
     return PreparedFrame(
         data,

@@ -33,28 +33,28 @@ def test_snr_of_simulated_frames_is_read_back(snr_db, optics):
                 seed=int(z),
             )
         )
-        est = estimate_noise(spectrum(frame), frame.shape, CAM, frame)
+        est = estimate_noise(spectrum(frame), frame.shape, CAM, frame=frame)
         assert est.method == "spectrum"
         assert est.snr_db == pytest.approx(snr_db, abs=1.5)
 
 
 def test_white_noise_sigma_is_exact_and_the_fallback_agrees(rng):
     noise = 3.0 * rng.standard_normal((512, 512))
-    est = estimate_noise(spectrum(noise), noise.shape, CAM, noise)
+    est = estimate_noise(spectrum(noise), noise.shape, CAM, frame=noise)
     assert est.sigma == pytest.approx(3.0, rel=0.02)
     # a coarse pitch leaves no band beyond the fringes: the Haar fallback
     coarse = CAM.binned(8).with_shape((512, 512))
     assert fringe_limit(coarse, (512, 512)) * coarse.pitch_mm > 0.5 * np.sqrt(2)
-    est = estimate_noise(spectrum(noise), noise.shape, coarse, noise)
+    est = estimate_noise(spectrum(noise), noise.shape, coarse, frame=noise)
     assert est.method == "haar-mad" and est.sigma == pytest.approx(3.0, rel=0.03)
 
 
 def test_degenerate_frames_give_defined_estimates():
     flat = np.full((64, 64), 7.0)
-    est = estimate_noise(spectrum(flat), flat.shape, CAM, flat)
+    est = estimate_noise(spectrum(flat), flat.shape, CAM, frame=flat)
     assert est.sigma == 0.0 and est.snr_db == np.inf and est.to_dict()["snr_db"] is None
     tiny = np.ones((3, 2))
-    est = estimate_noise(spectrum(tiny), tiny.shape, CAM.binned(50).with_shape((3, 2)), tiny)
+    est = estimate_noise(spectrum(tiny), tiny.shape, CAM.binned(50).with_shape((3, 2)), frame=tiny)
     assert est.method == "none" and np.isnan(est.sigma)
 
 

@@ -37,7 +37,7 @@ def low_light_frame(version: int, z: float, photons: float = 5e4):
 
 def reference_for(frame):
     bp = BackPropagator(frame, CAM)
-    est = estimate_noise(bp.spectrum, bp.shape, CAM, frame)
+    est = estimate_noise(bp.spectrum, bp.shape, CAM, frame=frame)
     return bp, est, BackPropagator(noise_frame(frame.shape, sigma=est.sigma), CAM)
 
 
