@@ -123,10 +123,10 @@ def estimate_noise(
     signal_var = rms * rms - sigma * sigma
     if sigma > 0 and signal_var > 0:
         snr_db = 10.0 * math.log10(signal_var / (sigma * sigma))
-    elif sigma > 0:
-        snr_db = -math.inf
-    else:
+    elif signal_var > 0:  # fringes and no noise at all
         snr_db = math.inf
+    else:  # no fringe above the noise; also a frame with neither (uniform: no shadow to read)
+        snr_db = -math.inf
     return NoiseEstimate(sigma, rms, snr_db, method, count)
 
 

@@ -52,7 +52,9 @@ def test_white_noise_sigma_is_exact_and_the_fallback_agrees(rng):
 def test_degenerate_frames_give_defined_estimates():
     flat = np.full((64, 64), 7.0)
     est = estimate_noise(spectrum(flat), flat.shape, CAM, frame=flat)
-    assert est.sigma == 0.0 and est.snr_db == np.inf and est.to_dict()["snr_db"] is None
+    # a uniform frame has neither fringes nor noise: nothing to read, so no signal (a blank
+    # frame to the live path, e.g. a still 8-bit camera whose noise is below half a count)
+    assert est.sigma == 0.0 and est.snr_db == -np.inf and est.to_dict()["snr_db"] is None
     tiny = np.ones((3, 2))
     est = estimate_noise(spectrum(tiny), tiny.shape, CAM.binned(50).with_shape((3, 2)), frame=tiny)
     assert est.method == "none" and np.isnan(est.sigma)
