@@ -220,7 +220,7 @@ def stalled_client(port: int, request: bytes, rcvbuf: int = 2048) -> socket.sock
 
 
 async def connect_websocket(
-    url: str, proc: subprocess.Popen[bytes] | None = None, timeout_s: float = 120.0, max_size: int = 2**26
+    url: str, *, proc: subprocess.Popen[bytes] | None = None, timeout_s: float = 120.0, max_size: int = 2**26
 ) -> Any:
     """A websocket client of ``url``, connected as soon as the server accepts it (tried again
     every 20 ms); ``RuntimeError`` if ``proc`` exits first or ``timeout_s`` passes."""

@@ -111,7 +111,7 @@ def rungs_alone(frame: np.ndarray, camera: CameraModel, payload: str) -> dict[st
     focus = focus_prepared(prep, options, None)
     admm = prep.admm_params(options)
     t = time.perf_counter()
-    solved = reconstruct(prep.data, prep.camera, focus.distance_mm, admm, spectrum=prep.normalised)
+    solved = reconstruct(prep.data, prep.camera, focus.distance_mm, params=admm, spectrum=prep.normalised)
     solver_ms = (time.perf_counter() - t) * 1e3
     recon = np.rot90(solved.x, 2)
     out = {}

@@ -362,7 +362,7 @@ async def _step_client(
     exits, the socket closes, or the time runs out): the capture and the exposure samples."""
     cap = Capture(loadavg_start=os.getloadavg())
     ws = await harness.connect_websocket(
-        f"ws://{harness.LOOPBACK}:{port}/ws/results?after=0", proc, SERVER_START_TIMEOUT_S
+        f"ws://{harness.LOOPBACK}:{port}/ws/results?after=0", proc=proc, timeout_s=SERVER_START_TIMEOUT_S
     )
     cap.connected_s = time.time()
     last_t = [-math.inf]

@@ -202,7 +202,7 @@ def run_recording(spec: RecordingSpec, seed: int, cache_dir: Path) -> dict[str, 
         t = time.perf_counter()
         cap, settings = replay(path, info["duration_s"], Path(tmp))
         replay_s = time.perf_counter() - t
-    out = analyse(cap, truths, spec.fps, info["duration_s"])
+    out = analyse(cap, truths, fps=spec.fps, recording_duration_s=info["duration_s"])
     return {"recording": {**info, "path": str(path)}, "service": settings, "replay_s": replay_s, **out}
 
 
@@ -228,6 +228,7 @@ class LiveSize:
 def run(
     quick: bool,
     seed: int,
+    *,
     cache_dir: Path | None = None,
     recordings: Sequence[str] | None = None,
     cold_frames: int | None = None,
@@ -280,7 +281,14 @@ def run_protocol(ctx: Context, size: LiveSize) -> dict[str, Any]:
     steps = 1 + sum(size.repeats(name) for name in specs(size.quick_script))
     progress = ctx.progress(steps, "step")
     try:
-        return run(ctx.quick, ctx.seed, ctx.out / "recordings", None, size.cold_frames, progress)
+        return run(
+            ctx.quick,
+            ctx.seed,
+            cache_dir=ctx.out / "recordings",
+            recordings=None,
+            cold_frames=size.cold_frames,
+            progress=progress,
+        )
     finally:
         progress.close()
 
@@ -295,7 +303,7 @@ def run_two_codes(seed: int, cache_dir: Path) -> dict[str, Any]:
     truths = [dict(f.truth or {}) for f in read_recording(path).frames]
     with tempfile.TemporaryDirectory(prefix="fzascan-live-") as tmp:
         cap, settings = replay(path, info["duration_s"], Path(tmp))
-    out = analyse(cap, truths, TWO_CODES_FPS, info["duration_s"])
+    out = analyse(cap, truths, fps=TWO_CODES_FPS, recording_duration_s=info["duration_s"])
     if "error" not in out:
         with_capture = [
             (m, (rec.get("frame") or {}).get("captured_s"), (rec.get("truth") or {}).get("frame_index"))
@@ -330,7 +338,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.two_codes:
         return main_two_codes(args.seed, args.out)
     results: dict[str, Any] = {"machine": machine()}
-    results["live"] = run(args.quick, args.seed, args.out / "recordings", args.recording, args.cold_frames)
+    results["live"] = run(
+        args.quick,
+        args.seed,
+        cache_dir=args.out / "recordings",
+        recordings=args.recording,
+        cold_frames=args.cold_frames,
+    )
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "results.json").write_text(json.dumps(results, indent=1, default=float))
     text = "\n".join(["# fzascan live benchmark", "", *report_lines(results["live"])]) + "\n"

@@ -53,7 +53,7 @@ def entries_of(truths: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 def analyse(
-    cap: Capture, truths: Sequence[dict[str, Any]], fps: float, recording_duration_s: float
+    cap: Capture, truths: Sequence[dict[str, Any]], *, fps: float, recording_duration_s: float
 ) -> dict[str, Any]:
     """The live figures from one replay's messages and the recording's truth."""
     msgs = []

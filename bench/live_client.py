@@ -88,7 +88,9 @@ def _poll(port: int, pid: int) -> tuple[dict[str, Any] | None, float, float, flo
 
 async def _session(port: int, proc: subprocess.Popen[bytes], duration_s: float) -> Capture:
     cap = Capture(loadavg_start=os.getloadavg())
-    ws = await harness.connect_websocket(f"ws://{harness.LOOPBACK}:{port}/ws/results?after=0", proc, 120.0)
+    ws = await harness.connect_websocket(
+        f"ws://{harness.LOOPBACK}:{port}/ws/results?after=0", proc=proc, timeout_s=120.0
+    )
     cap.connected_s = time.time()
     last_message = [time.monotonic()]
 

@@ -149,7 +149,7 @@ def noisy_frame(
 
 
 def clean_adu(
-    camera: str, payload: str, z_mm: float, version: int, side_mm: float, *, bits: int = BITS
+    camera: str, payload: str, z_mm: float, *, version: int, side_mm: float, bits: int = BITS
 ) -> tuple[np.ndarray, float]:
     """The noise-free frame in ADU and the noise sigma in ADU, as ``gaussian_noise`` at
     :data:`SNR_DB` followed by ``quantize`` to ``bits`` would make them (full scale: the clean
@@ -202,8 +202,8 @@ def make_recording(spec: RecordingSpec, seed: int, cache_dir: Path) -> tuple[Pat
                 spec.camera,
                 payload_of(f["code"], seed),
                 f["z_mm"],
-                f["seg"].version,
-                spec.side_mm,
+                version=f["seg"].version,
+                side_mm=spec.side_mm,
                 bits=spec.bits,
             )
     render_s = time.perf_counter() - t0

@@ -70,7 +70,7 @@ def _admm(
 ) -> np.ndarray:
     params = prep.admm_params(options, iterations)
     params = dataclasses.replace(params, tau=params.tau * tau_factor)
-    result = reconstruct(prep.data, prep.camera, z, params, spectrum=prep.normalised)
+    result = reconstruct(prep.data, prep.camera, z, params=params, spectrum=prep.normalised)
     return np.rot90(result.x, 2)
 
 

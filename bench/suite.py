@@ -83,7 +83,7 @@ def paper_frame(item: tuple[int, str, int, int, int]) -> dict[str, Any]:
     images = {"bp": (np.rot90(bp.refocus(focus.distance_mm), 2), focus_ms)}
     for k in ITERATIONS:
         t0 = time.perf_counter()
-        r = reconstruct(frame, cam, focus.distance_mm, ADMMParams(iterations=k), spectrum=spectrum)
+        r = reconstruct(frame, cam, focus.distance_mm, params=ADMMParams(iterations=k), spectrum=spectrum)
         images[f"admm{k}"] = (np.rot90(r.x, 2), focus_ms + elapsed_ms(t0))
     out: dict[str, Any] = {"z": z}
     for config, (image_, ms) in images.items():
@@ -511,9 +511,9 @@ def run_stages(ctx: Context, size: StagesSize) -> dict[str, Any]:
         for m in ("tog", "nog", "nog-exact")
     }
     progress.update()
-    admm20 = timed(lambda: reconstruct(frame, cam, 250.0, ADMMParams(iterations=20)), repeats)
+    admm20 = timed(lambda: reconstruct(frame, cam, 250.0, params=ADMMParams(iterations=20)), repeats)
     progress.update()
-    admm0 = timed(lambda: reconstruct(frame, cam, 250.0, ADMMParams(iterations=0)), repeats)
+    admm0 = timed(lambda: reconstruct(frame, cam, 250.0, params=ADMMParams(iterations=0)), repeats)
     progress.update()
     # the iteration against four FFTs with the best of each, which a busy machine disturbs least
     it_best = (admm20.min - admm0.min) / 20
@@ -607,7 +607,7 @@ def run_peers(ctx: Context, size: PeersSize) -> dict[str, Any]:
             ours["err"].append(abs(focus.distance_mm - z) / z)
             ours["z"].append(focus.distance_mm)
             t0 = time.perf_counter()
-            r = reconstruct(frame, cam, focus.distance_mm, ADMMParams(iterations=20))
+            r = reconstruct(frame, cam, focus.distance_mm, params=ADMMParams(iterations=20))
             ours["admm_ms"].append(elapsed_ms(t0))
             ours["ok"].append(payload in [c.text for c in decode(np.rot90(r.x, 2))])
             progress.update()

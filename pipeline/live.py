@@ -333,7 +333,14 @@ def refine_job(
             if partial is not None:
                 admm = dataclasses.replace(admm, iterations=max(0, admm.iterations - partial.iterations))
             solved = reconstruct(
-                data, cam, z, admm, x0=x0, state=s0, spectrum=prep.normalised, resume=partial is not None
+                data,
+                cam,
+                z,
+                params=admm,
+                x0=x0,
+                state=s0,
+                spectrum=prep.normalised,
+                resume=partial is not None,
             )
             image, state = np.rot90(solved.x, 2), solved.state
         gray = to_gray8(image)
@@ -447,7 +454,7 @@ def scan_live(
         cold_iterations = live.early_iterations if live.early_iterations > 0 else None
         admm = prep.admm_params(options, live.tracked_iterations if warm is not None else cold_iterations)
         x0, state = (None, None) if warm is None else warm
-        solved = reconstruct(prep.data, prep.camera, z, admm, x0=x0, state=state, spectrum=spectrum)
+        solved = reconstruct(prep.data, prep.camera, z, params=admm, x0=x0, state=state, spectrum=spectrum)
         prep.timer.lap("admm")
         recon = np.rot90(solved.x, 2)
         codes = _decode_tracked(to_gray8(recon), options, track)
@@ -519,15 +526,15 @@ def scan_live(
     early = live.early_iterations
 
     def solve(
-        iterations: int, x0: FloatArray | None, state: ADMMState | None, resume: bool = False
+        iterations: int, *, x0: FloatArray | None, state: ADMMState | None, resume: bool = False
     ) -> ADMMResult:
         params = dataclasses.replace(admm, iterations=iterations)
         return reconstruct(
-            prep.data, prep.camera, z, params, x0=x0, state=state, spectrum=spectrum, resume=resume
+            prep.data, prep.camera, z, params=params, x0=x0, state=state, spectrum=spectrum, resume=resume
         )
 
     if 0 < early < admm.iterations:
-        part = solve(early, x0, state)
+        part = solve(early, x0=x0, state=state)
         prep.timer.lap("admm")
         if part.status != "max_iterations":  # converged already, or stopped on a non-finite value
             solved = part
@@ -552,9 +559,9 @@ def scan_live(
                     still=still,
                     solved=part,
                 )
-            solved = continued(part, solve(admm.iterations - early, part.x, part.state, resume=True))
+            solved = continued(part, solve(admm.iterations - early, x0=part.x, state=part.state, resume=True))
     else:
-        solved = solve(admm.iterations, x0, state)
+        solved = solve(admm.iterations, x0=x0, state=state)
     prep.timer.lap("admm")
     recon = np.rot90(solved.x, 2)
     codes = decode(to_gray8(recon), options.decoders)

@@ -329,7 +329,11 @@ class _Measurement:
                 return image
         prep = self.prep
         solved = reconstruct(
-            prep.data, prep.camera, distance_mm, prep.admm_params(self.options), spectrum=prep.normalised
+            prep.data,
+            prep.camera,
+            distance_mm,
+            params=prep.admm_params(self.options),
+            spectrum=prep.normalised,
         )
         image = np.rot90(solved.x, 2)
         self.images.append((distance_mm, image))
@@ -429,7 +433,7 @@ class _Measurement:
         )
         z = focus.distance_mm
         spectrum = normalise_measurement(work)
-        solved = reconstruct(work, prep.camera, z, prep.admm_params(options), spectrum=spectrum)
+        solved = reconstruct(work, prep.camera, z, params=prep.admm_params(options), spectrum=spectrum)
         image = np.rot90(solved.x, 2)
         gray = to_gray8(image)
         for code in decode(gray, options.decoders):

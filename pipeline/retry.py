@@ -145,7 +145,7 @@ class _Context:
 def _solve(ctx: _Context, z: float, tau: float) -> Candidate:
     params = dataclasses.replace(ctx.admm, tau=tau)
     prep = ctx.prep
-    result = reconstruct(prep.data, prep.camera, z, params, spectrum=prep.normalised)
+    result = reconstruct(prep.data, prep.camera, z, params=params, spectrum=prep.normalised)
     return Candidate(np.rot90(result.x, 2), z, tau)
 
 

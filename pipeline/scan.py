@@ -377,7 +377,7 @@ def _scan(
     if warm is not None and x0_distance_mm is not None and abs(z - x0_distance_mm) > WARM_START_TOLERANCE * z:
         warm = None  # the object moved: a cold start is better than a wrong image
     admm = prep.admm_params(options)
-    result = reconstruct(data, cam, z, admm, x0=warm, spectrum=spectrum)
+    result = reconstruct(data, cam, z, params=admm, x0=warm, spectrum=spectrum)
     prep.timer.lap("admm")
 
     recon = np.rot90(result.x, 2)
@@ -503,7 +503,7 @@ def _refit_where_fitted(
     from; one reconstructed far from the code's distance (a low-light focus can be a fifth
     off) blurs the grid's edges, and the fit then settles short of the true distance. The
     second fit is kept where the same text decodes there and it is accepted."""
-    again = reconstruct(prep.data, camera, fitted.distance_mm, admm, spectrum=prep.normalised)
+    again = reconstruct(prep.data, camera, fitted.distance_mm, params=admm, spectrum=prep.normalised)
     image = np.rot90(again.x, 2)
     gray = to_gray8(image)
     found = [c for c in decode(gray, decoders) if c.text == code.text]

@@ -540,7 +540,7 @@ class ExposureController:
         the frame does not say), ``flicker_hz`` the flicker the caller detected in it (None:
         none seen). Returns the new state and the controls to apply, or None."""
         try:
-            return self._update(state, stats, exposed, flicker_hz)
+            return self._update(state, stats, exposed=exposed, flicker_hz=flicker_hz)
         except Exception as exc:  # a defect must not stop capture: it shows as an error
             return dataclasses.replace(
                 state, status="error", problem=f"exposure loop failed: {type(exc).__name__}: {exc}"
@@ -576,7 +576,7 @@ class ExposureController:
     # -- the loop --------------------------------------------------------------------------
 
     def _update(
-        self, state: ExposureState, stats: FrameStats, exposed: Controls | None, flicker_hz: float | None
+        self, state: ExposureState, stats: FrameStats, *, exposed: Controls | None, flicker_hz: float | None
     ) -> tuple[ExposureState, Controls | None]:
         cfg = self.config
         s = dataclasses.replace(

@@ -35,7 +35,7 @@ def test_noise_is_the_simulators():
         {"name": "gaussian_noise", "snr_db": live.SNR_DB},
         {"name": "quantize", "bits": live.BITS},
     ]
-    adu, sigma = live.clean_adu("paper-sim", "LIVE-T", 240.0, 3, 200.0)
+    adu, sigma = live.clean_adu("paper-sim", "LIVE-T", 240.0, version=3, side_mm=200.0)
     ref = render(qr_scene("LIVE-T", 240.0, version=3, effects=NOISE, seed=77))[0]
     mine = live.noisy_frame(adu, sigma, np.random.default_rng(78))
     assert mine.dtype == np.uint16 and mine.max() <= 2**live.BITS - 1
@@ -47,8 +47,8 @@ def test_noise_is_the_simulators():
 def test_noise_at_8_bits_is_the_simulators():
     """An 8-bit recording's frames: the simulator's gaussian_noise then quantize at 8 bits, uint8."""
     effects = [{"name": "gaussian_noise", "snr_db": live.SNR_DB}, {"name": "quantize", "bits": 8}]
-    adu, sigma = live.clean_adu("paper-sim", "LIVE-T", 240.0, 3, 200.0, bits=8)
-    adu12, sigma12 = live.clean_adu("paper-sim", "LIVE-T", 240.0, 3, 200.0)
+    adu, sigma = live.clean_adu("paper-sim", "LIVE-T", 240.0, version=3, side_mm=200.0, bits=8)
+    adu12, sigma12 = live.clean_adu("paper-sim", "LIVE-T", 240.0, version=3, side_mm=200.0)
     # the same scene at 2^8 - 1 instead of 2^12 - 1: the same full scale share and SNR
     assert abs(float(adu.max()) / 255 - float(adu12.max()) / 4095) < 1e-6
     assert abs(sigma / float(np.std(adu)) - sigma12 / float(np.std(adu12))) < 1e-6
@@ -139,7 +139,7 @@ def test_analysis_of_known_messages():
         message(5, [], 0.0, 0.03, 210.0),  # y never read: missed
     ]
     cap.health = {"worker": {"frames_dropped": 1}, "driver": {"delivered": 6}}
-    r = live.analyse(cap, truths, fps, 0.6)
+    r = live.analyse(cap, truths, fps=fps, recording_duration_s=0.6)
     assert r["clock"] == "frame.captured_s" and r["results_received"] == r["results_live"] == 5
     x, y = r["entries"]
     assert (x["label"], x["enter"], x["exit"], y["label"], y["enter"]) == ("x", 1, 4, "y", 5)

@@ -86,7 +86,7 @@ def binning_factor(sensor: CameraModel, shape: tuple[int, int], options: ScanOpt
 
 
 def bin_for_scan(
-    raw: np.ndarray, camera: CameraModel, options: ScanOptions, sensor_binning: int = 1
+    raw: np.ndarray, camera: CameraModel, options: ScanOptions, *, sensor_binning: int = 1
 ) -> Binned:
     """A frame whose pixels span ``sensor_binning`` sensor pixels of ``camera`` a side, binned
     by the factor the scan would choose."""
@@ -172,7 +172,7 @@ class Intake:
         try:
             raw = check_frame(frame.pixels)
             # a frame the camera binned (or a Bayer plane) has coarser pixels than the sensor
-            binned = bin_for_scan(raw, self.camera, options, max(1, int(frame.sensor_binning)))
+            binned = bin_for_scan(raw, self.camera, options, sensor_binning=max(1, int(frame.sensor_binning)))
         except InvalidFrameError as exc:
             return Taken(ticket, captured, track, options, error=f"frame {frame.sequence}: {exc}")
         # the running mean of a still scene (the frame itself when accumulation is off or

@@ -91,16 +91,16 @@ def test_float32_matches_float64(rng):
 def test_normalisation_makes_tau_scale_free():
     frame = qr_frame(250.0, 3)
     cam = PRESETS["paper-sim"]
-    a = reconstruct(frame, cam, 250.0, ADMMParams(iterations=10))
-    b = reconstruct(frame * 37.0 + 1000.0, cam, 250.0, ADMMParams(iterations=10))
+    a = reconstruct(frame, cam, 250.0, params=ADMMParams(iterations=10))
+    b = reconstruct(frame * 37.0 + 1000.0, cam, 250.0, params=ADMMParams(iterations=10))
     np.testing.assert_allclose(a.x, b.x, atol=1e-3 * np.abs(a.x).max())
 
 
 def test_warm_start_continues_where_it_stopped():
     frame = qr_frame(250.0, 3)
     cam = PRESETS["paper-sim"]
-    cold = reconstruct(frame, cam, 250.0, ADMMParams(iterations=10))
-    warm = reconstruct(frame, cam, 250.0, ADMMParams(iterations=10), x0=cold.x)
+    cold = reconstruct(frame, cam, 250.0, params=ADMMParams(iterations=10))
+    warm = reconstruct(frame, cam, 250.0, params=ADMMParams(iterations=10), x0=cold.x)
     assert warm.history[0].objective < cold.history[0].objective
 
 
@@ -109,16 +109,18 @@ def test_a_resumed_solve_gives_the_bits_of_one_run():
     the first part's iterate and whole state, is the plain run of twenty, bit for bit."""
     frame = qr_frame(250.0, 3)
     cam = PRESETS["paper-sim"]
-    whole = reconstruct(frame, cam, 250.0, ADMMParams(iterations=20, tol=0))
-    first = reconstruct(frame, cam, 250.0, ADMMParams(iterations=4, tol=0))
+    whole = reconstruct(frame, cam, 250.0, params=ADMMParams(iterations=20, tol=0))
+    first = reconstruct(frame, cam, 250.0, params=ADMMParams(iterations=4, tol=0))
     rest = reconstruct(
-        frame, cam, 250.0, ADMMParams(iterations=16, tol=0), x0=first.x, state=first.state, resume=True
+        frame, cam, 250.0, params=ADMMParams(iterations=16, tol=0), x0=first.x, state=first.state, resume=True
     )
     both = continued(first, rest)
     assert np.array_equal(both.x, whole.x)
     assert both.history == whole.history and both.iterations == 20 and both.status == whole.status
     # without resume the splits are formed afresh (a warm start for another frame): close, not equal
-    warm = reconstruct(frame, cam, 250.0, ADMMParams(iterations=16, tol=0), x0=first.x, state=first.state)
+    warm = reconstruct(
+        frame, cam, 250.0, params=ADMMParams(iterations=16, tol=0), x0=first.x, state=first.state
+    )
     assert not np.array_equal(warm.x, whole.x)
     assert np.linalg.norm(warm.x - whole.x) < 0.05 * np.linalg.norm(whole.x)
 
@@ -126,12 +128,12 @@ def test_a_resumed_solve_gives_the_bits_of_one_run():
 def test_resuming_needs_the_whole_state():
     frame = qr_frame(250.0, 3)
     cam = PRESETS["paper-sim"]
-    first = reconstruct(frame, cam, 250.0, ADMMParams(iterations=2))
+    first = reconstruct(frame, cam, 250.0, params=ADMMParams(iterations=2))
     partial = first.state.multipliers()
     assert first.state.resumable and not partial.resumable
     for x0, state in ((None, first.state), (first.x, partial), (first.x, None)):
         with pytest.raises(ValueError, match="resuming"):
-            reconstruct(frame, cam, 250.0, ADMMParams(iterations=2), x0=x0, state=state, resume=True)
+            reconstruct(frame, cam, 250.0, params=ADMMParams(iterations=2), x0=x0, state=state, resume=True)
 
 
 def test_a_state_rebuilt_from_its_fields_resumes_to_the_bits_of_one_run():
@@ -140,13 +142,13 @@ def test_a_state_rebuilt_from_its_fields_resumes_to_the_bits_of_one_run():
     was given as it was (the solver copies it, so one state serves any number of resumes)."""
     frame = qr_frame(250.0, 3)
     cam = PRESETS["paper-sim"]
-    whole = reconstruct(frame, cam, 250.0, ADMMParams(iterations=12, tol=0))
-    first = reconstruct(frame, cam, 250.0, ADMMParams(iterations=5, tol=0))
+    whole = reconstruct(frame, cam, 250.0, params=ADMMParams(iterations=12, tol=0))
+    first = reconstruct(frame, cam, 250.0, params=ADMMParams(iterations=5, tol=0))
     fields = {f.name: np.array(getattr(first.state, f.name)) for f in dataclasses.fields(ADMMState)}
     rebuilt = ADMMState(**fields)
     for state in (first.state, rebuilt):
         rest = reconstruct(
-            frame, cam, 250.0, ADMMParams(iterations=7, tol=0), x0=first.x, state=state, resume=True
+            frame, cam, 250.0, params=ADMMParams(iterations=7, tol=0), x0=first.x, state=state, resume=True
         )
         assert np.array_equal(continued(first, rest).x, whole.x)
         for name, kept in fields.items():
@@ -163,10 +165,12 @@ def test_a_multiplier_warm_start_rereads_the_next_frame_in_few_iterations():
     than two from the iterate alone."""
     cam = PRESETS["paper-sim"]
     before, after = qr_frame(250.0, 3, seed=1), qr_frame(250.0, 3, seed=2)
-    prev = reconstruct(before, cam, 250.0, ADMMParams(iterations=20))
-    target = reconstruct(after, cam, 250.0, ADMMParams(iterations=200, tol=0)).x
-    with_state = reconstruct(after, cam, 250.0, ADMMParams(iterations=2), x0=prev.x, state=prev.state).x
-    x_only = reconstruct(after, cam, 250.0, ADMMParams(iterations=2), x0=prev.x).x
+    prev = reconstruct(before, cam, 250.0, params=ADMMParams(iterations=20))
+    target = reconstruct(after, cam, 250.0, params=ADMMParams(iterations=200, tol=0)).x
+    with_state = reconstruct(
+        after, cam, 250.0, params=ADMMParams(iterations=2), x0=prev.x, state=prev.state
+    ).x
+    x_only = reconstruct(after, cam, 250.0, params=ADMMParams(iterations=2), x0=prev.x).x
     assert np.linalg.norm(with_state - target) < np.linalg.norm(x_only - target)
 
 
@@ -174,8 +178,8 @@ def test_cached_kernels_give_the_same_bits_and_stay_in_budget():
     frame = qr_frame(250.0, 3)
     cam = PRESETS["paper-sim"]
     clear_kernel_cache()
-    first = reconstruct(frame, cam, 250.0, ADMMParams(iterations=5))
-    again = reconstruct(frame, cam, 250.0, ADMMParams(iterations=5))  # from the cache
+    first = reconstruct(frame, cam, 250.0, params=ADMMParams(iterations=5))
+    again = reconstruct(frame, cam, 250.0, params=ADMMParams(iterations=5))  # from the cache
     assert len(admm_module._kernel_cache) == 1
     spec, _ = normalise_measurement(frame)
     from fzascan.pipeline.optics import fringe_transfer_function
@@ -184,10 +188,10 @@ def test_cached_kernels_give_the_same_bits_and_stay_in_budget():
     fresh = solve_tv_admm(unkeyed, ADMMParams(iterations=5))  # built for this problem alone
     assert np.array_equal(first.x, again.x) and np.array_equal(first.x, fresh.x)
     # another penalty is another kernel; many distances never outgrow the budget
-    reconstruct(frame, cam, 250.0, ADMMParams(iterations=1, mu=2.0))
+    reconstruct(frame, cam, 250.0, params=ADMMParams(iterations=1, mu=2.0))
     assert len(admm_module._kernel_cache) == 2
     for z in np.linspace(150.0, 350.0, 40):
-        reconstruct(frame, cam, float(z), ADMMParams(iterations=0))
+        reconstruct(frame, cam, float(z), params=ADMMParams(iterations=0))
     held = sum(g.nbytes + k.nbytes for g, k in admm_module._kernel_cache.values())
     assert 0 < held <= KERNEL_CACHE_BYTES
     clear_kernel_cache()

@@ -196,7 +196,7 @@ def test_noise_gain_is_bounded_at_zeros_of_g():
     ],
 )
 def test_admm_extreme_parameters(params):
-    result = reconstruct(qr_frame(250.0, 2), CAM, 250.0, params)
+    result = reconstruct(qr_frame(250.0, 2), CAM, 250.0, params=params)
     assert result.status in ("max_iterations", "converged")
     assert np.all(np.isfinite(result.x))
     assert all(math.isfinite(h.objective) and math.isfinite(h.primal_residual) for h in result.history)
@@ -232,7 +232,7 @@ def test_residual_rates():
 def test_inconsistent_data_stays_bounded():
     cam = CameraModel(pitch_mm=0.01, zone_radius_mm=0.3, mask_distance_mm=2.5, shape=(64, 64))
     noise = np.random.default_rng(2).standard_normal(cam.shape) * 1e3
-    result = reconstruct(noise, cam, 200.0, ADMMParams(iterations=300, tol=0.0))
+    result = reconstruct(noise, cam, 200.0, params=ADMMParams(iterations=300, tol=0.0))
     obj = np.array([h.objective for h in result.history])
     assert np.all(np.isfinite(obj)) and obj.max() < 10 * obj[0] + 1
     assert np.all(np.isfinite(result.x)) and np.abs(result.x).max() < 1e3
