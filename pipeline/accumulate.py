@@ -166,11 +166,13 @@ class FrameAccumulator:
                 self._weight *= (self.max_frames - 1) / self.max_frames
             self._count = min(self._count + 1, self.max_frames)
             self._weight += weight
-            np.subtract(x, self._mean, out=self._scratch, dtype=np.float32)
-            if light is not None:  # (x / light - mean): the frame at the mean's level
-                np.subtract(x, self._mean * np.float32(light), out=self._scratch, dtype=np.float32)
-                self._scratch *= np.float32(1.0 / light)
             share = weight / self._weight if self._weight > 0 else 1.0 / self._count
+            if light is None:
+                np.subtract(x, self._mean, out=self._scratch, dtype=np.float32)
+            else:  # (x / light - mean): the frame at the mean's level
+                np.multiply(self._mean, np.float32(light), out=self._scratch)
+                np.subtract(x, self._scratch, out=self._scratch, dtype=np.float32)
+                share /= light
             self._scratch *= np.float32(share)
             self._mean += self._scratch
         view = self._mean.view()
