@@ -560,7 +560,6 @@ class ShadowFit:
         self.cross = cross[:, : rows_padded // 2 + 1].copy()
         self.cross[:, 1 : (rows_padded + 1) // 2] += cross[:, rows_padded - 1 : rows_padded // 2 : -1]
         self._product = np.empty_like(self.spectra[0])
-        self._models = np.empty((len(self.spectra), rows * cols))
 
     @staticmethod
     def padded_shape(shape: tuple[int, ...]) -> tuple[int, int]:
@@ -629,12 +628,13 @@ class ShadowFit:
         g_lo = _re_outer(0.5 * lower.cy, lower.cx) * lower.contrast
         return 0.5 * (g_up + g_lo), (g_up - g_lo) * np.float32(1.0 / (2.0 * step))
 
-    def models(self, s: float, own_buffers: bool = False) -> FloatArray:
-        """The models ``m_k(s)``, one a row (a view of a buffer the next call overwrites,
-        unless ``own_buffers``: then fresh arrays, for calls on two threads at once)."""
+    def models(self, s: float) -> FloatArray:
+        """The models ``m_k(s)``, one a row, in fresh arrays: what :meth:`products`,
+        :meth:`grams` and :meth:`uncertainty` compute without them, spelt out (the fit itself
+        never asks for them)."""
         g = self._transfer(s)
-        product = np.empty_like(self._product) if own_buffers else self._product
-        models = np.empty_like(self._models) if own_buffers else self._models
+        product = np.empty_like(self._product)
+        models = np.empty((len(self.spectra), self.rows * self.cols))
         for k, spectrum in enumerate(self.spectra):
             self._shadow(spectrum, g, product=product, out=models[k])
         return models

@@ -179,7 +179,7 @@ def _uncertainty_from_the_models(
     own inverse transform, and the vectors themselves."""
     b = fit.b
     hessian = 0.5 * float(b @ b) * curvature
-    upper, lower = fit.models(s + step, own_buffers=True), fit.models(s - step, own_buffers=True)
+    upper, lower = fit.models(s + step), fit.models(s - step)
     models, slopes = 0.5 * (upper + lower), (upper - lower) / (2.0 * step)
     shape, slope = models[0] + a * models[1], slopes[0] + a * slopes[1]
     alpha = float(shape @ b) / float(shape @ shape)
