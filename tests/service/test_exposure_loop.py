@@ -98,20 +98,23 @@ def test_a_refused_exposure_leaves_a_clear_error_and_the_stream_going(clock):
     assert len(seen) == 45  # every frame was delivered and metered
 
 
-def test_the_service_runs_the_loop_on_a_sim_camera_and_switches_its_mode(tmp_path):
+def _sim_service(tmp_path, effects):
+    """The app on the sim driver showing :data:`QR` under ``effects`` at 20 fps, as a test
+    client (its lifespan runs when it is entered)."""
     import json
     import warnings
 
     from fzascan.service.app import create_app
     from fzascan.service.settings import Settings
-    from tests.service.conftest import wait_for
 
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", "Using `httpx` with `starlette.testclient`")
         from fastapi.testclient import TestClient
 
     scene = tmp_path / "scene.json"
-    scene.write_text(json.dumps({"camera": CAMERA, "objects": [QR], "effects": [], "seed": 3, "fps": 20}))
+    scene.write_text(
+        json.dumps({"camera": CAMERA, "objects": [QR], "effects": effects, "seed": 3, "fps": 20})
+    )
     settings = Settings(
         driver="sim",
         source=scene,
@@ -120,7 +123,13 @@ def test_the_service_runs_the_loop_on_a_sim_camera_and_switches_its_mode(tmp_pat
         web=False,
         allowed_hosts=["testserver"],
     )
-    with TestClient(create_app(settings)) as client:
+    return TestClient(create_app(settings))
+
+
+def test_the_service_runs_the_loop_on_a_sim_camera_and_switches_its_mode(tmp_path):
+    from tests.service.conftest import wait_for
+
+    with _sim_service(tmp_path, []) as client:
         # the loop meters the camera's frames and reports them; auto is the cameras' default
         wait_for(lambda: client.get("/health").json()["exposure"]["frames"] >= 3, timeout=60)
         exposure = client.get("/health").json()["exposure"]
@@ -180,32 +189,11 @@ def test_the_loop_says_which_frames_it_moves_away_from_and_asks_for_accumulation
 
 
 def test_the_service_skips_and_counts_the_frames_the_loop_moves_away_from(tmp_path):
-    import json
-    import warnings
-
-    from fzascan.service.app import create_app
-    from fzascan.service.settings import Settings
     from tests.service.conftest import wait_for
-
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", "Using `httpx` with `starlette.testclient`")
-        from fastapi.testclient import TestClient
 
     # x20 the nominal light from the start: the first frames clip until the loop steps down
     effects = [{"name": "light_schedule", "levels": [[0.0, 20.0]]}]
-    scene = tmp_path / "scene.json"
-    scene.write_text(
-        json.dumps({"camera": CAMERA, "objects": [QR], "effects": effects, "seed": 3, "fps": 20})
-    )
-    settings = Settings(
-        driver="sim",
-        source=scene,
-        camera="paper-sim",
-        journal_path=tmp_path / "journal.sqlite",
-        web=False,
-        allowed_hosts=["testserver"],
-    )
-    with TestClient(create_app(settings)) as client:
+    with _sim_service(tmp_path, effects) as client:
         line = 'fzascan_frames_skipped_total{reason="clipped"}'
         wait_for(lambda: line in client.get("/metrics").text, timeout=60)
         wait_for(lambda: client.get("/health").json()["exposure"]["state"] == "settled", timeout=60)
